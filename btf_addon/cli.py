@@ -1,0 +1,54 @@
+"""``python -m btf_addon`` and ``blender -c btf``: one CLI for the whole pipeline.
+
+Every subcommand prints human-readable text, or JSON with ``--json``. Bad
+input of any kind exits with code 2 and one line ``error: <file>: <problem>``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from .errors import BTFError
+
+# each module has ``register(subparsers)`` adding its commands with set_defaults(func=...)
+COMMAND_MODULES = ["btf_addon.cli_core", "btf_addon.compress.cli", "btf_addon.render.cli"]
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="btf", description="BTF material pipeline (Bonn BTF report design)")
+    sub = p.add_subparsers(dest="command", required=True)
+    for m in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(m)
+        except ModuleNotFoundError as e:
+            if e.name and m.startswith(e.name):
+                continue   # that part of the pipeline is not installed in this build
+            raise
+        mod.register(sub)
+    return p
+
+
+def emit(args, obj, text=None):
+    """Print ``obj`` as JSON with --json, else ``text`` (or a key: value listing)."""
+    if getattr(args, "json", False):
+        print(json.dumps(obj, indent=1, default=str))
+    elif text is not None:
+        print(text)
+    else:
+        for k, v in obj.items():
+            print(f"{k}: {v}")
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except BTFError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return int(rc or 0)

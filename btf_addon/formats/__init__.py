@@ -1,0 +1,57 @@
+"""Readers and writers of real BTF formats; ``open_btf`` picks the reader.
+
+Each reader module exposes ``sniff(path) -> bool`` and ``read(path, **kw)``
+returning a :class:`~btf_addon.btf.BTF` (or, for factorized Bonn files, a
+:class:`~btf_addon.compress.base.Compressed`). Writers are ``write(obj, path)``.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+
+from ..errors import BTFError
+
+# order matters: most specific first
+READERS = ["native", "compressed", "bonn", "lp", "folders"]
+WRITERS = {
+    "native": ("btf_addon.btf", "write_native"),
+    "dfmf": ("btf_addon.formats.bonn", "write_dfmf"),
+    "utia-png": ("btf_addon.formats.folders", "write_utia_png"),
+    "utia-exr": ("btf_addon.formats.folders", "write_utia_exr"),
+    "lp": ("btf_addon.formats.lp", "write_lp"),
+}
+
+
+def _native_sniff(path):
+    from ..btf import NATIVE_MANIFEST
+    return os.path.isfile(os.path.join(path, NATIVE_MANIFEST))
+
+
+def open_btf(path, **kw):
+    """Open any supported BTF (file, folder or zip). Raises BTFError naming the path."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise BTFError("no such file or directory", path)
+    if _native_sniff(path):
+        from ..btf import read_native
+        return read_native(path)
+    from ..compress.base import is_compressed_dir, load_compressed
+    if os.path.isdir(path) and is_compressed_dir(path):
+        return load_compressed(path)
+    for name in READERS[2:]:
+        try:
+            mod = importlib.import_module(f"{__package__}.{name}")
+        except ImportError:
+            continue
+        if mod.sniff(path):
+            return mod.read(path, **kw)
+    raise BTFError("not a recognised BTF (native, compressed, Bonn .btf, RTI .lp, UBO/UTIA/Bonn-EXR "
+                   "image folder or zip, folder + angle table)", path)
+
+
+def write_btf(obj, path, to):
+    """Write ``obj`` (BTF or Compressed) in format ``to`` (a key of WRITERS)."""
+    if to not in WRITERS:
+        raise BTFError(f"unknown output format {to!r}; choose from {', '.join(WRITERS)}")
+    modname, fn = WRITERS[to]
+    return getattr(importlib.import_module(modname), fn)(obj, path)
