@@ -1,7 +1,8 @@
 """Angular sampling of the hemisphere: measured view or light directions.
 
 Directions live in the local tangent frame: z = surface normal, x = texture
-u direction, y = texture v direction. θ is the polar angle from z, φ the
+u direction, y = texture v direction. Texture v grows towards the *top* of the
+image (row 0), as Blender's UVs do, so +y points from row y+1 to row y. θ is the polar angle from z, φ the
 azimuth from x towards y, both in **radians** internally.
 
 Interpolation between measured directions is barycentric over a Delaunay

@@ -1,0 +1,40 @@
+# Two commands for a fresh clone: `make demo` and `make test`. Both bootstrap .venv.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+REQS   := requirements.txt requirements-dev.txt
+STAMP  := $(VENV)/.installed-$(shell cat $(REQS) | sha1sum | cut -c1-12)
+BLENDER_EXT = $(VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
+DEMO_OUT ?= out/demo
+
+.PHONY: venv demo test extension bench clean
+
+$(STAMP): $(REQS)
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "bpy 5.0.1 needs Python 3.11, found " + sys.version' 
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-dev.txt
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m btf_addon demo --out $(DEMO_OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+# The extension zip: wheels (never numpy) downloaded into ./wheels, built with Blender's own CLI.
+extension: $(STAMP)
+	$(PY) -m pip download -q --no-deps --only-binary=:all: --python-version 3.11 \
+	  --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d wheels -r requirements-extension.txt
+	$(PY) $(BLENDER_EXT) validate .
+	@mkdir -p build
+	$(PY) $(BLENDER_EXT) build --source-dir . --output-dir build
+
+bench: $(STAMP)
+	$(PY) -m pip install -q -r requirements-bench.txt
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf build out .pytest_cache
