@@ -13,7 +13,7 @@ import sys
 from .errors import BTFError
 
 # each module has ``register(subparsers)`` adding its commands with set_defaults(func=...)
-COMMAND_MODULES = ["btf_addon.cli_core", "btf_addon.compress.cli", "btf_addon.render.cli"]
+COMMAND_MODULES = ["btf_addon.cli_core", "btf_addon.demo", "btf_addon.compress.cli", "btf_addon.render.cli"]
 
 
 def build_parser():

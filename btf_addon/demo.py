@@ -1,0 +1,112 @@
+"""``python -m btf_addon demo``: the whole pipeline on the built-in default sample, end to end.
+
+1. simulate (or take from the cache) the default sample — 64² texels × 81 views × 81 lights, 8-bit sRGB;
+2. write it in two real formats (UTIA EXR folder, Bonn DFMF ``.btf``), read both back, print ``info``;
+3. compress it (FMF, PCMF), report error and time;
+4. write the factor images; 5. render it in Cycles through the OSL shader and compare with the numpy
+   reference renderer.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from .errors import BTFError
+
+
+def _step(msg):
+    print(f"\n== {msg}", flush=True)
+
+
+def run(out, kind="corduroy", texels=64, render=True):
+    from . import gonio
+    from .formats import open_btf, write_btf
+    os.makedirs(out, exist_ok=True)
+    summary = {}
+
+    _step(f"1. default sample: {kind}, {texels}² texels, UBO2003 81×81 (cached in {gonio.cache_dir()})")
+    t0 = time.perf_counter()
+    btf = gonio.cached_sample(kind, texels)
+    print(btf, f"({time.perf_counter() - t0:.1f} s)")
+
+    _step("2. real formats: write UTIA EXR and Bonn DFMF, read back")
+    utia = os.path.join(out, "sample_utia_exr")
+    write_btf(btf, utia, "utia-exr")
+    back = open_btf(utia)
+    info = back.info()
+    print(json.dumps({k: info[k] for k in ("format", "width", "height", "n_views", "n_lights", "dtype",
+                                             "cosine_included", "value_min", "value_max")}))
+    err = float(np.abs(back.image(40, 17) - btf.image(40, 17)).max())
+    print(f"UTIA EXR round trip: max |Δ| = {err:.2e} (half precision)")
+    summary["utia_exr_max_abs_err"] = err
+
+    dfmf = os.path.join(out, "sample.btf")
+    write_btf(btf, dfmf, "dfmf")
+    back = open_btf(dfmf)
+    info = back.info()
+    print(json.dumps({k: info.get(k) for k in ("format", "width", "height", "n_views", "n_lights",
+                                               "cosine_included", "value_min", "value_max")}))
+    summary["dfmf_bytes"] = os.path.getsize(dfmf)
+
+    _step("3. compression: FMF and PCMF, error against time")
+    from .compress import encode
+    from .metrics import evaluate
+    comps = {}
+    for name, params in (("fmf", {"components": 16}), ("pcmf", {"clusters": 16, "components": 8})):
+        comp = encode(btf, name, **params)
+        m = evaluate(btf, comp, max_pairs=512)
+        comps[name] = comp
+        comp.save(os.path.join(out, f"compressed_{name}"))
+        print(f"{name:5s} {params}: {comp.nbytes / 2**20:6.2f} MiB (ratio {btf.n_views * btf.n_lights * btf.n_texels * 3 / comp.nbytes:5.1f}), "
+              f"encode {comp.encode_s:5.2f} s, RMSE {m['rmse']:.4f}, PSNR {m['psnr_db']:.1f} dB, "
+              f"ΔE2000 mean {m['delta_e2000_mean']:.2f}")
+        summary[name] = {k: m[k] for k in ("rmse", "psnr_db", "delta_e2000_mean")} | {"encode_s": comp.encode_s}
+
+    _step("4. factor images (OpenEXR, half, MIP levels) + manifest")
+    from .render.factor_images import write_factor_images
+    fdir = os.path.join(out, "factors_fmf")
+    manifest = write_factor_images(comps["fmf"], fdir)
+    print(f"{fdir}: {len(os.listdir(fdir))} files, method {manifest.get('method')}")
+
+    if render:
+        _step("5. render: Cycles OSL path vs the numpy reference (plane, top-ortho camera, sun at 45°)")
+        import subprocess
+        import sys
+        from .imageio import read_exr
+        common = ["--btf", os.path.join(out, "compressed_fmf"), "--scene", "plane", "--camera", "top-ortho",
+                  "--light", "sun:45,30", "--size", "64", "64", "--samples", "16"]
+        ref = os.path.join(out, "render_reference.exr")
+        img = os.path.join(out, "render_cycles_osl.exr")
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        for extra, path in ((["--reference"], ref), (["--engine", "cycles", "--path", "osl"], img)):
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "btf_addon", "render", *common, *extra, "--out", path],
+                               cwd=root, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise BTFError(f"render failed: {r.stderr.strip()[-2000:]}")
+            print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
+        a, b = read_exr(img), read_exr(ref)
+        rel = float(np.sqrt(((a - b) ** 2).mean()) / max(np.sqrt((b ** 2).mean()), 1e-12))
+        print(f"Cycles OSL vs numpy reference: relative RMSE {rel:.3f}")
+        summary["render_rel_rmse"] = rel
+
+    with open(os.path.join(out, "demo_summary.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=float)
+    _step(f"done: {out}")
+    return summary
+
+
+def cmd_demo(args):
+    run(args.out, args.kind, args.texels, render=not args.no_render)
+
+
+def register(sub):
+    p = sub.add_parser("demo", help="run the whole pipeline on the default sample")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--kind", default="corduroy")
+    p.add_argument("--texels", type=int, default=64)
+    p.add_argument("--no-render", action="store_true")
+    p.set_defaults(func=cmd_demo)
