@@ -32,8 +32,14 @@ def cmd_convert(args):
     from .cli import emit
     from .formats import open_btf, write_btf
     obj = open_btf(args.input)
-    write_btf(obj, args.output, args.to)
-    emit(args, {"input": args.input, "output": args.output, "to": args.to}, f"wrote {args.output} ({args.to})")
+    r = write_btf(obj, args.output, args.to)
+    res = {"input": args.input, "output": args.output, "to": args.to}
+    if isinstance(r, dict):
+        res.update({k: v for k, v in r.items() if isinstance(v, (str, int, float, bool, list))})
+    text = f"wrote {args.output} ({args.to})"
+    for w in res.get("warnings", []):
+        text += f"\nwarning: {w}"
+    emit(args, res, text)
 
 
 def cmd_slice(args):
