@@ -99,14 +99,26 @@ def run(out, kind="corduroy", texels=64, render=True):
     return summary
 
 
+DEFAULT_RECIPE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "samples", "default.json")
+
+
 def cmd_demo(args):
-    run(args.out, args.kind, args.texels, render=not args.no_render)
+    kind, texels = args.kind, args.texels
+    if kind is None or texels is None:
+        try:
+            with open(DEFAULT_RECIPE) as f:
+                recipe = json.load(f)
+        except (OSError, ValueError):
+            recipe = {}
+        kind = kind or recipe.get("kind", "corduroy")
+        texels = texels or int(recipe.get("texels", 64))
+    run(args.out, kind, texels, render=not args.no_render)
 
 
 def register(sub):
     p = sub.add_parser("demo", help="run the whole pipeline on the default sample")
     p.add_argument("--out", default="out/demo")
-    p.add_argument("--kind", default="corduroy")
-    p.add_argument("--texels", type=int, default=64)
+    p.add_argument("--kind", default=None, help="sample kind (default: samples/default.json)")
+    p.add_argument("--texels", type=int, default=None)
     p.add_argument("--no-render", action="store_true")
     p.set_defaults(func=cmd_demo)
