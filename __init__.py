@@ -4,7 +4,7 @@ Importing this package does not import bpy; Blender calls ``register()``.
 """
 from __future__ import annotations
 
-_modules = ("operators",)
+_modules = ("shaders", "operators")
 
 
 def _submodules():

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-_modules = ()
+_modules = ("apply_material", "panel", "cli_command")
 
 
 def _subs():

@@ -1,0 +1,572 @@
+"""Native-closure BTF ("closure fit"): per-view reflectance fields as Blender closures.
+
+Following the reflectance-field model of the seed's §3.1.3 (eq. 5/6), every
+measured view direction v gets, per texel x, a small analytic model of the
+reflectance field RF_{x,v}(l) -- but the lobes are chosen to be exactly the
+closures Blender evaluates, so that the renderer (Cycles or EEVEE) does the
+lighting itself: every light type, shadows, the world and global illumination.
+
+Per (view, texel) the parameters are::
+
+    albedo ρ (RGB)       Diffuse BSDF colour
+    k_s                  Glossy BSDF (GGX) colour, grey
+    n = (n_x, n_y, n_z)  shading normal of both lobes, in the local frame
+    r                    Glossy roughness (Blender's; α = r²)
+
+and the model value, in the BTF's reflectance units with the light cosine
+included (π × radiance / irradiance of a sun), is::
+
+    ρ (n·l)⁺  +  k_s π D(h) G / (4 (n·v))          (zero unless n·l > 0 and n·v > 0)
+
+with the GGX normal distribution D and the height-correlated Smith term G, as
+in Cycles' ``bsdf_microfacet`` (distribution "GGX", no Fresnel: the Glossy
+BSDF's colour is the weight). A Blender sun of strength E (W/m²) lit onto a
+Diffuse BSDF of albedo ρ gives radiance ρ E (n·l)/π, so a closure material
+under a sun of strength π reproduces the BTF values themselves.
+
+At an unmeasured view the node group interpolates the *parameters* of the 3
+nearest measured views barycentrically (normal: the normalised weighted sum)
+and evaluates one pair of closures with the true view and light directions;
+``decode`` does exactly that, so numpy and Blender agree everywhere.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+
+import numpy as np
+
+from ..errors import BTFError, check_dims
+from .base import Compressed, register_method
+
+ROUGH_MIN = 0.08          # below this GGX is a near-delta lobe no measured sampling can fit
+ROUGH_MAX = 1.0
+MAX_TILT_DEG = 45.0       # Cycles bends shading normals whose view reflection falls below the surface
+ROUGH_GRID = (0.15, 0.25, 0.35, 0.5, 0.7, 0.9)
+LUM = np.array([0.2126, 0.7152, 0.0722])
+HALF_MAX = 60000.0        # albedo / k_s beyond this need float32 (and a float32 texture)
+HALF_MIN = 1e-2           # a view peaking below this would put its darker texels among half subnormals
+QUANT_MODES = ("f16", "f32", "u8")   # f16 = what the half-float textures hold
+
+
+def _store(albedo, normal, quant, path=None):
+    """The stored arrays for a quantization mode (see ``ClosureFit``)."""
+    if quant == "f32":
+        return {"albedo": albedo.astype(np.float32), "normal": normal.astype(np.float32)}
+    if quant == "f16":
+        amax = np.abs(albedo).max(axis=(1, 2))
+        if np.all((amax < HALF_MAX) & ((amax >= HALF_MIN) | (amax == 0))):
+            return {"albedo": albedo.astype(np.float16), "normal": normal.astype(np.float16)}
+        # beyond (or below) half floats: a per-view scale keeps the stored values in range
+        # (the texture is then float32)
+        scale = np.maximum(np.abs(albedo).max(axis=1), 1e-30).astype(np.float32)
+        return {"albedo": (albedo / scale[:, None, :]).astype(np.float16), "albedo_scale": scale,
+                "normal": normal.astype(np.float16)}
+    scale = np.maximum(albedo.max(axis=1), 1e-30).astype(np.float32)          # (V, 4), per view
+    qa = np.round(np.clip(albedo / scale[:, None, :], 0, 1) * 255).astype(np.uint8)
+    n = normal.astype(np.float64)
+    qn = np.concatenate([(n[..., :3] + 1.0) * 0.5, n[..., 3:]], axis=-1)
+    qn = np.round(np.clip(qn, 0, 1) * 255).astype(np.uint8)
+    return {"albedo": qa, "albedo_scale": scale, "normal": qn}
+
+STIFF_PARAMS = {"closure": {"iterations": 4}}
+
+CLOSURE_MANIFEST = "closure.json"
+CLOSURE_FORMAT = "btf_addon-closure-images"
+
+
+# ---------------------------------------------------------------------------
+# The closure model (broadcasting numpy; every argument (..., k))
+# ---------------------------------------------------------------------------
+
+def _ggx_core(ci, co, ch, a2):
+    ok = (ci > 1e-6) & (co > 1e-6)
+    ci_ = np.where(ok, ci, 1.0)
+    co_ = np.where(ok, co, 1.0)
+    t = ch * ch * (a2 - 1.0) + 1.0
+    D = a2 / (math.pi * t * t)
+    ci2, co2 = ci_ * ci_, co_ * co_
+    lam_i = 0.5 * (np.sqrt(1.0 + a2 * (1.0 - ci2) / ci2) - 1.0)
+    lam_o = 0.5 * (np.sqrt(1.0 + a2 * (1.0 - co2) / co2) - 1.0)
+    G = 1.0 / (1.0 + lam_i + lam_o)
+    return np.where(ok, (math.pi / 4.0) * D * G / co_, 0.0)
+
+
+def ggx_lobe(n, v, l, rough):
+    """π D G / (4 n·v) of Blender's GGX Glossy BSDF: the light response per unit colour.
+
+    n, v, l : (..., 3) unit vectors (shading normal, towards viewer, towards light)
+    rough : (...) Blender roughness (α = rough²)
+    Returns (...) float: the reflectance-unit value, cosine of the light included.
+    """
+    ci = np.sum(n * l, axis=-1)
+    co = np.sum(n * v, axis=-1)
+    h = v + l
+    h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+    ch = np.sum(n * h, axis=-1)
+    return _ggx_core(ci, co, ch, np.asarray(rough, dtype=np.float64) ** 4)
+
+
+def closure_value(albedo, ks, n, rough, v, l):
+    """Model value (..., 3): ρ (n·l)⁺ + k_s · ggx_lobe."""
+    ci = np.maximum(np.sum(n * l, axis=-1), 0.0)
+    return albedo * ci[..., None] + (ks * ggx_lobe(n, v, l, rough))[..., None]
+
+
+def _normal_from_xy(nx, ny, v=None):
+    """Unit normals from (n_x, n_y), tilt ≤ MAX_TILT_DEG; with a view ``v`` also keep the
+    mirror direction of v above the surface (R·z ≥ 0.05), where Cycles would bend the normal."""
+    s = np.sqrt(nx * nx + ny * ny)
+    lim = math.sin(math.radians(MAX_TILT_DEG))
+    f = np.where(s > lim, lim / np.maximum(s, 1e-12), 1.0)
+    nx, ny = nx * f, ny * f
+    if v is not None:
+        for _ in range(12):
+            nz = np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 0.0))
+            nv = nx * v[0] + ny * v[1] + nz * v[2]
+            bad = 2.0 * nv * nz - v[2] < 0.05
+            if not np.any(bad):
+                break
+            nx = np.where(bad, nx * 0.85, nx)
+            ny = np.where(bad, ny * 0.85, ny)
+    return np.stack([nx, ny, np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 0.0))], axis=-1), nx, ny
+
+
+# ---------------------------------------------------------------------------
+# The fit: batched over all texels of one view
+# ---------------------------------------------------------------------------
+
+def _bases(nrm, rough, v, L):
+    """Diffuse and specular bases (M, T) for normals (T,3), roughness (T,), view (3,), lights (M,3)."""
+    ci = L @ nrm.T                                    # (M, T)
+    co = (nrm @ v)[None]                              # (1, T)
+    H = L + v[None]
+    H = H / np.maximum(np.linalg.norm(H, axis=1, keepdims=True), 1e-12)
+    ch = H @ nrm.T
+    return np.maximum(ci, 0.0), _ggx_core(ci, co, ch, (rough ** 4)[None])
+
+
+def _linear_solve(dif, spec, Y, ridge=1e-6):
+    """Least squares for (ρ_R, ρ_G, ρ_B, k_s) ≥ 0 given the bases; Y (M, T, C). Returns (T, C+1), sse (T,)."""
+    C = Y.shape[2]
+    dd = np.sum(dif * dif, 0)
+    ds = np.sum(dif * spec, 0)
+    ss = np.sum(spec * spec, 0)
+    dy = np.einsum("mt,mtc->tc", dif, Y)
+    sy = np.einsum("mt,mtc->t", spec, Y)
+    # the 4x4 normal equations have this block structure: ρ_c couples only to k_s
+    T = Y.shape[1]
+    A = np.zeros((T, C + 1, C + 1))
+    b = np.zeros((T, C + 1))
+    idx = np.arange(C)
+    A[:, idx, idx] = dd[:, None]
+    A[:, idx, C] = ds[:, None]
+    A[:, C, idx] = ds[:, None]
+    A[:, C, C] = C * ss
+    b[:, :C] = dy
+    b[:, C] = sy
+    scale = np.maximum(np.einsum("tii->t", A) / (C + 1), 1e-12)
+    A[:, np.arange(C + 1), np.arange(C + 1)] += ridge * scale[:, None]
+    p = np.linalg.solve(A, b[..., None])[..., 0]
+    # k_s < 0 is not a closure: refit the albedo alone there
+    neg = p[:, C] < 0
+    if np.any(neg):
+        p[neg, C] = 0.0
+        p[neg, :C] = dy[neg] / np.maximum(dd[neg], 1e-12)[:, None]
+    p[:, :C] = np.maximum(p[:, :C], 0.0)
+    pred = dif[..., None] * p[None, :, :C] + (spec * p[None, :, C])[..., None]
+    sse = np.sum((pred - Y) ** 2, axis=(0, 2))
+    return p, sse
+
+
+def _predict(P, v, L):
+    nrm, _, _ = _normal_from_xy(P[:, 4], P[:, 5])
+    dif, spec = _bases(nrm, P[:, 6], v, L)
+    return dif[..., None] * P[None, :, :3] + (spec * P[None, :, 3])[..., None], dif, spec
+
+
+def _project(P, v):
+    P[:, :4] = np.maximum(P[:, :4], 0.0)
+    _, P[:, 4], P[:, 5] = _normal_from_xy(P[:, 4], P[:, 5], v)
+    P[:, 6] = np.clip(P[:, 6], ROUGH_MIN, ROUGH_MAX)
+    return P
+
+
+def _grid_init(nx, ny, v, L, Y, grid=ROUGH_GRID):
+    """Best roughness of ``grid`` for fixed normals, ρ and k_s solved linearly: P (T, 7), sse (T,)."""
+    T = Y.shape[1]
+    nrm, nx, ny = _normal_from_xy(nx, ny, v)
+    best = None
+    for r in grid:
+        rr = np.full(T, r)
+        dif, spec = _bases(nrm, rr, v, L)
+        p, sse = _linear_solve(dif, spec, Y)
+        cand = np.concatenate([p, nx[:, None], ny[:, None], rr[:, None]], axis=1)
+        if best is None:
+            best = (cand, sse)
+        else:
+            take = sse < best[1]
+            best = (np.where(take[:, None], cand, best[0]), np.where(take, sse, best[1]))
+    return best
+
+
+def fit_view(v, L, Y, iterations=8):
+    """Fit the closure model for one view to all texels at once.
+
+    v : (3,) view direction; L : (M, 3) light directions; Y : (M, T, C) target values
+    (cosine included). Returns P (T, 7) = ρ_R, ρ_G, ρ_B, k_s, n_x, n_y, r and the SSE (T,).
+
+    Initialisation: two normal candidates per texel -- the geometric normal and a
+    photometric-stereo normal from Y_lum ≈ b·l over the lights away from the
+    mirror direction (one shared pseudo-inverse; the specular peak would drag
+    it) -- each with the best roughness of a small grid, ρ and k_s solved
+    linearly; two such starts (whole grid / broad lobes only). Then
+    Levenberg–Marquardt on all 7 parameters from both starts at once, one
+    damping per texel and start, the Jacobian of n_x, n_y, r by forward
+    differences; the better end point wins.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    M, T, C = Y.shape
+    lum = Y[..., :3] @ LUM if C >= 3 else Y.mean(-1)
+    H = L + v[None]
+    H = H / np.maximum(np.linalg.norm(H, axis=1, keepdims=True), 1e-12)
+    away = H[:, 2] < math.cos(math.radians(25.0))
+    if away.sum() < 6:
+        away = np.ones(M, dtype=bool)
+    b = np.linalg.pinv(L[away]) @ lum[away]              # (3, T)
+    bn = np.linalg.norm(b, axis=0)
+    good = (b[2] > 1e-9) & (bn > 1e-12)
+    zero = np.zeros(T)
+    ps = (np.where(good, b[0] / np.maximum(bn, 1e-12), 0.0), np.where(good, b[1] / np.maximum(bn, 1e-12), 0.0))
+    starts = []
+    # two starts per texel, refined side by side: the best of the whole roughness grid, and the
+    # best broad lobe -- a sharp lobe between sparse light samples is a common local minimum
+    for grid in (ROUGH_GRID, [r for r in ROUGH_GRID if r >= 0.35]):
+        P, sse = _grid_init(zero, zero, v, L, Y, grid)
+        P2, sse2 = _grid_init(ps[0], ps[1], v, L, Y, grid)
+        starts.append(np.where((sse2 < sse)[:, None], P2, P))
+    P = _project(np.concatenate(starts), v)
+    Y = np.concatenate([Y, Y], axis=1)
+    T2 = 2 * T
+    pred, dif, spec = _predict(P, v, L)
+    res = pred - Y
+    sse = np.sum(res * res, axis=(0, 2))
+    lam = np.full(T2, 1e-2)
+    eps = 1e-4
+    eye = np.eye(7)[None]
+    for _ in range(int(iterations)):
+        # J = [dif·e_c (c < C) | spec (all channels) | ∂pred/∂(n_x, n_y, r)]; JᵀJ and Jᵀr by blocks,
+        # reductions over lights and channels only (no (T, M·C, 7) Jacobian, no batched tiny matmuls)
+        Jn = []
+        for k in range(3):
+            Q = P.copy()
+            Q[:, 4 + k] += eps
+            pq, _, _ = _predict(Q, v, L)
+            Jn.append((pq - pred) / eps)                   # (M, T2, C)
+        JtJ = np.zeros((T2, 7, 7))
+        Jtr = np.zeros((T2, 7))
+        dd = np.einsum("mt,mt->t", dif, dif)
+        ds = np.einsum("mt,mt->t", dif, spec)
+        for c in range(C):
+            JtJ[:, c, c] = dd
+            JtJ[:, c, 3] = JtJ[:, 3, c] = ds
+        JtJ[:, 3, 3] = C * np.einsum("mt,mt->t", spec, spec)
+        Jtr[:, :C] = np.einsum("mt,mtc->tc", dif, res)
+        Jtr[:, 3] = np.einsum("mt,mtc->t", spec, res)
+        for k in range(3):
+            dk = np.einsum("mt,mtc->tc", dif, Jn[k])
+            JtJ[:, :C, 4 + k] = JtJ[:, 4 + k, :C] = dk
+            JtJ[:, 3, 4 + k] = JtJ[:, 4 + k, 3] = np.einsum("mt,mtc->t", spec, Jn[k])
+            for k2 in range(k, 3):
+                JtJ[:, 4 + k, 4 + k2] = JtJ[:, 4 + k2, 4 + k] = np.einsum("mtc,mtc->t", Jn[k], Jn[k2])
+            Jtr[:, 4 + k] = np.einsum("mtc,mtc->t", Jn[k], res)
+        dg = np.einsum("tii->ti", JtJ)
+        A = JtJ + (lam[:, None] * np.maximum(dg, 1e-9))[:, :, None] * eye
+        step = np.linalg.solve(A, -Jtr[..., None])[..., 0]
+        Pn = _project(P + step, v)
+        predn, difn, specn = _predict(Pn, v, L)
+        resn = predn - Y
+        ssen = np.sum(resn * resn, axis=(0, 2))
+        acc = ssen < sse
+        P = np.where(acc[:, None], Pn, P)
+        sse = np.where(acc, ssen, sse)
+        a3 = acc[None, :, None]
+        res = np.where(a3, resn, res)
+        pred = np.where(a3, predn, pred)
+        dif = np.where(acc[None], difn, dif)
+        spec = np.where(acc[None], specn, spec)
+        lam = np.clip(np.where(acc, lam * 0.3, lam * 10.0), 1e-7, 1e7)
+    second = sse[T:] < sse[:T]
+    P = np.where(second[:, None], P[T:], P[:T])
+    sse = np.where(second, sse[T:], sse[:T])
+    return P, sse
+
+
+# ---------------------------------------------------------------------------
+# The compression method
+# ---------------------------------------------------------------------------
+
+@register_method("closure")
+class ClosureFit(Compressed):
+    """Per-view Diffuse + GGX Glossy closures with a fitted shading normal (see module docstring).
+
+    Arrays: ``albedo`` (V, T, 4) = ρ_R, ρ_G, ρ_B, k_s; ``normal`` (V, T, 4) = n_x,
+    n_y, n_z (local frame), roughness r. ``quant``: "f16" (default: what the
+    half-float textures hold, so decode sees what the shader sees), "f32", or
+    "u8" (8 bits with a per-view ``albedo_scale`` (V, 4); normals mapped from [−1, 1]).
+    """
+
+    @classmethod
+    def encode(cls, btf, iterations=8, quant="f16"):
+        check_dims(btf.meta.get("path"), iterations=max(1, int(iterations)))
+        if quant not in QUANT_MODES:
+            raise BTFError(f"unknown quantization {quant!r} for the closure fit; choose from {', '.join(QUANT_MODES)}",
+                           btf.meta.get("path"))
+        if btf.n_channels != 3:
+            raise BTFError(f"the closure fit needs RGB BTFs, this one has {btf.n_channels} channels",
+                           btf.meta.get("path"))
+        V, T = btf.n_views, btf.n_texels
+        L = btf.lights.vectors
+        cosl = np.maximum(L[:, 2], 1e-3)
+        albedo = np.zeros((V, T, 4), dtype=np.float32)
+        normal = np.zeros((V, T, 4), dtype=np.float32)
+        sse_tot, ss_tot = 0.0, 0.0
+        for iv in range(V):
+            Y = btf.to_linear(btf.data[iv]).reshape(btf.n_lights, T, 3).astype(np.float64)
+            if not btf.cosine_included:
+                Y = Y * cosl[:, None, None]
+            # the fit works in units of this view's RMS value: any overall scale of the BTF fits alike
+            s = float(np.sqrt(np.mean(Y * Y)))
+            s = s if s > 0 and np.isfinite(s) else 1.0
+            P, sse = fit_view(btf.views.vectors[iv], L, Y / s, iterations)
+            P[:, :4] *= s
+            sse = sse * s * s
+            nrm, _, _ = _normal_from_xy(P[:, 4], P[:, 5], btf.views.vectors[iv])
+            albedo[iv] = np.concatenate([P[:, :3], P[:, 3:4]], 1)
+            normal[iv] = np.concatenate([nrm, P[:, 6:7]], 1)
+            sse_tot += float(sse.sum())
+            ss_tot += float(np.sum(Y * Y))
+        arrays = _store(albedo, normal, quant, btf.meta.get("path"))
+        info = {"fit_rel_rmse": math.sqrt(sse_tot / max(ss_tot, 1e-300)), "iterations": int(iterations)}
+        return cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
+                   {"iterations": int(iterations), "quant": quant}, arrays, info)
+
+    # -- parameters ------------------------------------------------------------
+    def params_all(self):
+        """Dequantized parameters: albedo (V, T, 4) and normal+roughness (V, T, 4), float64."""
+        a = np.asarray(self.arrays["albedo"])
+        nr = np.asarray(self.arrays["normal"])
+        if "albedo_scale" in self.arrays:
+            a = a.astype(np.float64) / (255.0 if a.dtype == np.uint8 else 1.0)
+            a = a * np.asarray(self.arrays["albedo_scale"], np.float64)[:, None, :]
+        if nr.dtype == np.uint8:
+            nr = nr.astype(np.float64) / 255.0
+            nr = np.concatenate([nr[..., :3] * 2.0 - 1.0, nr[..., 3:]], axis=-1)
+        return np.asarray(a, dtype=np.float64), np.asarray(nr, dtype=np.float64)
+
+    def _params(self, iv, texels):
+        if not hasattr(self, "_pa"):
+            self._pa = self.params_all()
+        a, nr = self._pa[0][iv], self._pa[1][iv]
+        if texels is not None:
+            a = a[..., texels, :]
+            nr = nr[..., texels, :]
+        return a, nr
+
+    def decode_measured(self, iv, il, texels=None):
+        iv = np.asarray(iv, dtype=np.int64).ravel()
+        il = np.asarray(il, dtype=np.int64).ravel()
+        if len(iv) != len(il):
+            raise BTFError("decode_measured needs as many view as light indices")
+        T = self.n_texels if texels is None else len(np.asarray(texels))
+        out = np.empty((len(iv), T, 3), dtype=np.float32)
+        V = self.views.vectors
+        Lv = self.lights.vectors
+        tx = None if texels is None else np.asarray(texels, dtype=np.int64)
+        for u in np.unique(iv):
+            sel = np.nonzero(iv == u)[0]
+            a, nr = self._params(u, tx)
+            # the shader renormalises the (half-float) normal; so does the decode
+            n = nr[None, :, :3] / np.maximum(np.linalg.norm(nr[None, :, :3], axis=-1, keepdims=True), 1e-12)
+            vals = closure_value(a[None, :, :3], a[None, :, 3], n, nr[None, :, 3],
+                                 V[u][None, None], Lv[il[sel]][:, None, :])
+            if not self.cosine_included:
+                vals = vals / np.maximum(Lv[il[sel], 2], 1e-3)[:, None, None]
+            out[sel] = vals
+        return out
+
+    def interp_params(self, view_dirs, texels=None):
+        """Parameters at any view directions, interpolated as the node group does.
+
+        Returns albedo (N, T, 4) and normal-with-roughness (N, T, 4), the normal renormalised.
+        """
+        v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+        idx, w = self.views.interp_weights(v)
+        tx = None if texels is None else np.asarray(texels, dtype=np.int64)
+        T = self.n_texels if tx is None else len(tx)
+        A = np.zeros((len(v), T, 4))
+        Nr = np.zeros((len(v), T, 4))
+        for k in range(3):
+            a, nr = self._params(idx[:, k], tx)
+            A += w[:, k, None, None] * a
+            Nr += w[:, k, None, None] * nr
+        Nr[..., :3] /= np.maximum(np.linalg.norm(Nr[..., :3], axis=-1, keepdims=True), 1e-12)
+        return A, Nr
+
+    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=128):
+        """What the node group computes at N shading points: float32 (N, 3).
+
+        The parameters of each of the 3 views from the view lookup image (nearest texel
+        of the hemi-octahedral map) are filtered bilinearly with periodic wrap (Blender
+        Linear on the padded atlas), blended with the lookup weights, the normal
+        renormalised, and the closures evaluated with the true local directions.
+        view_dirs, light_dirs : (N, 3) local; uv : (N, 2) surface UV (v up).
+        """
+        from ..render.factor_images import bilinear_taps, lookup_tables, octa_texel
+        v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+        l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
+        v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-300)
+        key = ("lookup", lookup_size)
+        if getattr(self, "_lk", (None,))[0] != key:
+            self._lk = (key, lookup_tables(self.views, lookup_size))
+        idx_img, w_img = self._lk[1]
+        r, c = octa_texel(v, lookup_size)
+        idx = idx_img[r, c].astype(np.int64)
+        w = w_img[r, c].astype(np.float64)
+        rows, cols, wts = bilinear_taps(uv, self.width, self.height)
+        tex = rows * self.width + cols                         # (N, 4)
+        alb, nrm = self.params_all()
+        A = np.zeros((len(v), 4))
+        Nr = np.zeros((len(v), 4))
+        for k in range(3):
+            for t in range(4):
+                f = (w[:, k] * wts[:, t])[:, None]
+                A += f * alb[idx[:, k], tex[:, t]]
+                Nr += f * nrm[idx[:, k], tex[:, t]]
+        Nr[:, :3] /= np.maximum(np.linalg.norm(Nr[:, :3], axis=1, keepdims=True), 1e-12)
+        vals = closure_value(A[:, :3], A[:, 3], Nr[:, :3], Nr[:, 3], v, l)
+        if not self.cosine_included:
+            vals = vals / np.maximum(l[:, 2:3], 1e-3)
+        return vals.astype(np.float32)
+
+    def decode(self, view_dirs, light_dirs, texels=None):
+        v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+        l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
+        if len(v) != len(l):
+            raise BTFError("decode needs as many view as light directions")
+        v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-300)
+        A, Nr = self.interp_params(v, texels)
+        vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
+        if not self.cosine_included:
+            vals = vals / np.maximum(l[:, 2], 1e-3)[:, None, None]
+        return vals.astype(np.float32)
+
+
+# ---------------------------------------------------------------------------
+# Parameter textures for the node group
+# ---------------------------------------------------------------------------
+
+def atlas_layout(n_views, width, height, pad=1):
+    """Tile grid of the per-view parameter atlas: one (W+2p)×(H+2p) tile per measured view.
+
+    Tile ``i`` sits at column ``i % cols`` and row ``i // cols`` counted from the
+    *bottom* of the image (Blender's v axis), so the shader addresses it as
+    ``u_A = (col·(W+2p) + p + u·W) / W_A``, ``v_A = (row·(H+2p) + p + v·H) / H_A``.
+    """
+    cols = int(math.ceil(math.sqrt(n_views)))
+    rows = int(math.ceil(n_views / cols))
+    tw, th = width + 2 * pad, height + 2 * pad
+    return {"cols": cols, "rows": rows, "tile_w": tw, "tile_h": th, "pad": pad,
+            "width": cols * tw, "height": rows * th, "tex_w": width, "tex_h": height}
+
+
+def pack_atlas(per_view, lay):
+    """(V, H, W, 4) images (row 0 = top) -> one atlas (H_A, W_A, 4), row 0 = top, periodic padding."""
+    V, H, W, C = per_view.shape
+    p = lay["pad"]
+    out = np.zeros((lay["height"], lay["width"], C), dtype=np.float32)
+    for i in range(V):
+        col, row = i % lay["cols"], i // lay["cols"]
+        tile = np.pad(per_view[i].astype(np.float32), ((p, p), (p, p), (0, 0)), mode="wrap")
+        y1 = lay["height"] - row * lay["tile_h"]
+        x0 = col * lay["tile_w"]
+        out[y1 - lay["tile_h"]:y1, x0:x0 + lay["tile_w"]] = tile
+    return out
+
+
+def write_closure_images(comp, out_dir, lookup_size=128):
+    """Write the closure parameters as textures plus ``closure.json``, atomically (a fresh directory).
+
+    Files: ``closure_albedo.exr`` (RGBA = ρ, k_s), ``closure_normal.exr`` (RGBA = n_x, n_y, n_z, r),
+    both per-view atlases (``atlas_layout``), and ``view_index.exr`` / ``view_weight.exr``
+    (float32 RGB: the 3 nearest measured views and weights, ``factor_images.lookup_tables``,
+    hemi-octahedral map, Closest). All are data: Non-Color, Channel Packed; the atlases half float.
+    Returns the manifest dict.
+    """
+    from ..btf import _replace_dir
+    from ..imageio import write_exr
+    from ..render.factor_images import lookup_tables
+    if getattr(comp, "method", None) != "closure":
+        raise BTFError(f"write_closure_images needs a closure fit, got method {getattr(comp, 'method', None)!r}")
+    out_dir = os.fspath(out_dir)
+    V, H, W = len(comp.views), comp.height, comp.width
+    lay = atlas_layout(V, W, H)
+    parent = os.path.dirname(os.path.abspath(out_dir))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".tmp-closure-", dir=parent)
+    try:
+        alb, nrm = comp.params_all()
+        alb = alb.astype(np.float32).reshape(V, H, W, 4)
+        nrm = nrm.astype(np.float32).reshape(V, H, W, 4)
+        amax = float(np.abs(alb).max(initial=0.0))
+        write_exr(os.path.join(tmp, "closure_albedo.exr"), pack_atlas(alb, lay),
+                  half=bool(amax < HALF_MAX and (amax >= HALF_MIN or amax == 0)))
+        write_exr(os.path.join(tmp, "closure_normal.exr"), pack_atlas(nrm, lay), half=True)
+        idx, w = lookup_tables(comp.views, lookup_size)
+        write_exr(os.path.join(tmp, "view_index.exr"), idx, half=False)
+        write_exr(os.path.join(tmp, "view_weight.exr"), w, half=False)
+        man = {"format": CLOSURE_FORMAT, "version": 1, "method": "closure", "model": "diffuse+ggx",
+               "roughness": "blender (alpha = r^2)", "units": "reflectance, light cosine included; "
+               "a sun of strength pi reproduces the BTF values",
+               "cosine_included": bool(comp.cosine_included), "n_views": V, "width": W, "height": H,
+               "atlas": lay, "images": {"albedo": "closure_albedo.exr", "normal": "closure_normal.exr",
+                                        "view_index": "view_index.exr", "view_weight": "view_weight.exr"},
+               "lookup": {"size": int(lookup_size), "map": "hemi-octahedral (btf_addon.render.factor_images)",
+                          "filter": "closest"},
+               "colorspace": "Non-Color", "alpha": "CHANNEL_PACKED",
+               "views": comp.views.to_json()}
+        with open(os.path.join(tmp, CLOSURE_MANIFEST), "w") as f:
+            json.dump(man, f, indent=1)
+        _replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return man
+
+
+def read_closure_manifest(path):
+    """The manifest of a directory written by ``write_closure_images``; BTFError if it is not one."""
+    path = os.fspath(path)
+    mp = os.path.join(path, CLOSURE_MANIFEST)
+    try:
+        with open(mp) as f:
+            m = json.load(f)
+    except FileNotFoundError:
+        raise BTFError(f"not a closure-image directory (no {CLOSURE_MANIFEST})", path) from None
+    except (OSError, ValueError) as e:
+        raise BTFError(f"corrupt manifest ({e})", mp) from None
+    if m.get("format") != CLOSURE_FORMAT:
+        raise BTFError(f"manifest format is {m.get('format')!r}, expected {CLOSURE_FORMAT!r}", mp)
+    for k in ("atlas", "images", "n_views"):
+        if k not in m:
+            raise BTFError(f"manifest lacks {k!r}", mp)
+    for fn in m["images"].values():
+        if not os.path.isfile(os.path.join(path, fn)):
+            raise BTFError(f"image {fn!r} named by the manifest is missing", path)
+    return m

@@ -1,0 +1,40 @@
+"""Material properties panel: which BTF reconstruction path the active material uses, and a switch."""
+from __future__ import annotations
+
+import bpy
+
+from .apply_material import PATH_LABEL, PATH_VALUE, active_path
+
+
+class BTF_PT_material(bpy.types.Panel):
+    bl_label = "BTF"
+    bl_idname = "BTF_PT_material"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "material"
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == "MESH"
+
+    def draw(self, context):
+        layout = self.layout
+        mat = context.object.active_material
+        path = active_path(mat)
+        if path is None:
+            layout.label(text="Not a BTF material")
+        else:
+            layout.label(text=f"Active: {PATH_LABEL.get(path, path)}", icon="MATERIAL")
+            layout.label(text=mat.get("btf_source", ""))
+        row = layout.row(align=True)
+        if mat is not None and "btf_source" in mat:
+            row.operator_context = "EXEC_DEFAULT"    # switching keeps the source: no file browser
+        for key, value in PATH_VALUE.items():
+            op = row.operator("btf.apply_material", text=PATH_LABEL[value], depress=(value == path))
+            op.path = key
+            if mat is not None and "btf_source" in mat:
+                op.directory = mat["btf_source"]
+
+
+classes = (BTF_PT_material,)
+register, unregister = bpy.utils.register_classes_factory(classes)

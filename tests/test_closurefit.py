@@ -1,0 +1,139 @@
+"""The native-closure BTF fit (btf_addon/compress/closurefit.py), numpy only.
+
+The closure model itself is checked against Cycles in tests/test_nodegroups.py; here:
+the fit recovers parameters it is given, its error on a simulated gonio sample is
+reported, and the parameter textures reproduce the model.
+"""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from btf_addon import BTF, BTFError, Sampling
+from btf_addon.compress import encode, load_compressed, load_methods
+from btf_addon.compress import closurefit as cf
+from btf_addon.imageio import read_exr
+
+load_methods()
+
+
+def _synthetic(seed=0, h=4, w=4):
+    """A BTF made by the closure model itself, the same parameters for every view (a true BRDF)."""
+    rng = np.random.default_rng(seed)
+    views = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 6, 30)], "t-views")
+    lights = Sampling.from_rings([(0, 1, 0), (20, 6, 0), (40, 8, 10), (60, 12, 0), (75, 12, 15)], "t-lights")
+    T = h * w
+    rho = rng.uniform(0.1, 0.6, (T, 3))
+    ks = rng.uniform(0.05, 0.3, T)
+    tilt = np.radians(rng.uniform(0, 10, T))    # every view keeps its mirror direction above the surface
+    az = rng.uniform(0, 2 * np.pi, T)
+    n = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 1)
+    r = rng.uniform(0.25, 0.6, T)
+    V, L = views.vectors, lights.vectors
+    data = cf.closure_value(rho[None, None], ks[None, None], n[None, None], r[None, None],
+                            V[:, None, None], L[None, :, None])              # (V, L, T, 3)
+    btf = BTF(data.reshape(len(V), len(L), h, w, 3).astype(np.float32), views, lights)
+    return btf, dict(rho=rho, ks=ks, n=n, r=r)
+
+
+def test_fit_recovers_known_closure_parameters():
+    btf, truth = _synthetic()
+    comp = encode(btf, "closure", iterations=12, quant="f32")
+    alb, nr = comp.params_all()
+    ok_rho = np.abs(alb[..., :3] - truth["rho"][None]).max(-1) < 0.01
+    ok_ks = np.abs(alb[..., 3] - truth["ks"][None]) < 0.02
+    ang = np.degrees(np.arccos(np.clip((nr[..., :3] * truth["n"][None]).sum(-1), -1, 1)))
+    ok_n = ang < 2.0
+    # roughness is weakly determined where the lobe is faint (k_s ≈ 0.05) and seen at 60°
+    ok_r = np.abs(nr[..., 3] - truth["r"][None]) < 0.04
+    ok = ok_rho & ok_ks & ok_n & ok_r
+    # Levenberg–Marquardt from two starts still ends in a local minimum for the odd texel at
+    # grazing views (a sharp lobe between sparse light samples); measured: 1 of 208 (view, texel) off
+    assert ok.mean() >= 0.95, ok.mean()
+    assert np.all(ok[0]), "the normal-incidence view is always recovered"
+    assert comp.info_["fit_rel_rmse"] < 0.01
+    # decode at measured views is the model; decode at an unmeasured view interpolates parameters
+    d = comp.decode_all()
+    ref = btf.data.reshape(d.shape)
+    assert np.sqrt(np.mean((d - ref) ** 2) / np.mean(ref ** 2)) < 0.01
+    v = np.array([math.sin(0.3), 0.0, math.cos(0.3)])
+    l = np.array([-math.sin(0.5), 0.1, math.cos(0.5)])
+    l /= np.linalg.norm(l)
+    got = comp.decode(v[None], l[None])[0]
+    want = cf.closure_value(truth["rho"], truth["ks"], truth["n"], truth["r"], v, l)
+    assert np.sqrt(np.mean((got - want) ** 2) / np.mean(want ** 2)) < 0.01
+
+
+def test_btf_without_the_light_cosine_round_trips():
+    btf, _ = _synthetic(seed=5, h=2, w=3)
+    cosl = np.maximum(btf.lights.vectors[:, 2], 1e-3)
+    raw = BTF((btf.data / cosl[None, :, None, None, None]).astype(np.float32), btf.views, btf.lights,
+              cosine_included=False)
+    comp = encode(raw, "closure", iterations=12, quant="f32")
+    d = comp.decode_all()
+    ref = raw.data.reshape(d.shape)
+    assert not comp.cosine_included
+    # without the cosine, grazing lights (cos 75° = 0.26) weigh the fit's residual up ~4×: measured 1.1 %
+    assert np.sqrt(np.mean((d - ref) ** 2) / np.mean(ref ** 2)) < 0.02
+    # the stored closures are those of the cosine-included BTF: Blender's lighting adds the cosine
+    alb, _ = comp.params_all()
+    ref_c, _ = encode(btf, "closure", iterations=12, quant="f32").params_all()
+    assert np.abs(np.median(alb[0, :, :3] - ref_c[0, :, :3])) < 0.01
+
+
+def test_fit_error_on_gonio_sample_is_reported(tmp_path):
+    from btf_addon import gonio
+    btf = gonio.make_sample("plaster", 8, seed=1)
+    comp = encode(btf, "closure", iterations=6)
+    d = comp.decode_all()
+    ref = btf.to_linear(btf.data).reshape(d.shape)
+    rel = float(np.sqrt(np.mean((d - ref) ** 2) / np.mean(ref ** 2)))
+    print(f"closure fit on gonio plaster 8x8, 81x81: rel RMSE {rel:.4f}, {comp.nbytes} bytes "
+          f"(raw {btf.nbytes}), {comp.encode_s:.1f} s")
+    # measured 0.065 on this sample (16x16); grazing views carry most of it (Fresnel, masking)
+    assert rel < 0.12
+    assert comp.nbytes * 20 < btf.nbytes
+    comp.save(tmp_path / "c")
+    back = load_compressed(tmp_path / "c")
+    assert np.allclose(back.decode_all(), d)
+
+
+def test_parameter_textures_reproduce_the_model(tmp_path):
+    btf, _ = _synthetic(seed=3, h=3, w=5)
+    comp = encode(btf, "closure", iterations=4)
+    man = cf.write_closure_images(comp, tmp_path / "cl")
+    assert json.load(open(tmp_path / "cl" / cf.CLOSURE_MANIFEST))["atlas"] == man["atlas"]
+    lay = man["atlas"]
+    atl = read_exr(os.path.join(tmp_path / "cl", man["images"]["normal"]))
+    assert atl.shape[:2] == (lay["height"], lay["width"])
+    alb, nr = comp.params_all()
+    # texel (y, x) of view i sits at (col·tw + pad + x, from the bottom row·th + pad + (H−1−y))
+    for i in (0, len(comp.views) - 1):
+        col, row = i % lay["cols"], i // lay["cols"]
+        for y, x in ((0, 0), (2, 4), (1, 2)):
+            top = lay["height"] - 1 - (row * lay["tile_h"] + lay["pad"] + (comp.height - 1 - y))
+            px = atl[top, col * lay["tile_w"] + lay["pad"] + x]
+            assert np.allclose(px, nr[i, y * comp.width + x], atol=2e-3)
+    # the padding wraps periodically (the reference renderer's Repeat filtering)
+    top0 = lay["height"] - lay["pad"] - comp.height   # top row of tile 0's texels
+    assert np.allclose(atl[top0 - 1, lay["pad"]], nr[0, (comp.height - 1) * comp.width], atol=2e-3)
+    idx = read_exr(os.path.join(tmp_path / "cl", man["images"]["view_index"]))
+    assert idx.max() <= len(comp.views) - 1 and np.all(idx == np.round(idx))
+
+
+def test_bad_input_is_one_clear_error(tmp_path):
+    btf, _ = _synthetic()
+    with pytest.raises(BTFError, match="quantization"):
+        encode(btf, "closure", quant="u4")
+    with pytest.raises(BTFError, match="closure.json"):
+        cf.read_closure_manifest(tmp_path)
+    grey = BTF(btf.data[..., :1], btf.views, btf.lights, channels=("Y",))
+    with pytest.raises(BTFError, match="RGB"):
+        encode(grey, "closure")
+    comp = encode(btf, "closure", iterations=1)
+    cf.write_closure_images(comp, tmp_path / "cl")
+    os.remove(tmp_path / "cl" / "view_weight.exr")
+    with pytest.raises(BTFError, match="view_weight.exr"):
+        cf.read_closure_manifest(tmp_path / "cl")

@@ -1,0 +1,153 @@
+"""The node-group BTF paths (shaders/nodegroups.py) in real Cycles and EEVEE renders.
+
+Truth is the numpy reference renderer (``btf_addon.render.reference``) on the
+uncompressed BTF, plus, for the exactness of the node math, the numpy emulations
+of what each group computes: ``LoadedFactors.decode_points`` (real-time group)
+and ``ClosureFit.eval_points`` (closure group). Tiny scenes: 8² texels, ≤ 16² px,
+Cycles CPU with the SVM shading system (with OSL on, Cycles' image nodes go
+through OIIO, which MIP-filters even Closest lookups and so blends view indices),
+2 EEVEE renders in the whole file.
+
+Error budget (measured):
+* closure fit error at the test's view/light: ≈ 4–9 % (its own report);
+* half floats and the 128² lookups: ≤ 1.5 % (the view at θ = 0 sits on a corner of
+  4 lookup texels);
+* EEVEE: the real-time group ≈ 2 % off its emulation (GPU texture filtering of the
+  spatial factors); the closures ≈ 6 % (EEVEE's GGX and sun lighting are LTC
+  approximations of what Cycles evaluates exactly).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from btf_addon import gonio
+from btf_addon.compress import encode, load_methods
+from btf_addon.compress.closurefit import write_closure_images
+from btf_addon.imageio import read_exr
+from btf_addon.render import factor_images as fi
+from btf_addon.render import reference as ref
+from btf_addon.render.cli import parse_camera, parse_light
+
+pytestmark = pytest.mark.bpy
+N = 8
+ORBIT = "orbit:40,30,2.2"
+
+
+def _mod(name):
+    import importlib
+    return importlib.import_module(f"btf_material.shaders.{name}")
+
+
+def rel_rmse(a, b, mask=None):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if mask is not None:
+        a, b = a[mask], b[mask]
+    return float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2)))
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ng")
+    load_methods()
+    btf = gonio.make_sample("plaster", texels=N, seed=1)
+    clo = encode(btf, "closure", iterations=6)
+    write_closure_images(clo, d / "closure")
+    fmf = encode(btf, "fmf", components=4)
+    fi.write_factor_images(fmf, d / "fmf")
+    return {"btf": btf, "closure": clo, "cdir": str(d / "closure"), "fdir": str(d / "fmf"), "tmp": d}
+
+
+def _interior(camera, size):
+    """Pixels whose centre ray hits the plane away from its rim: a silhouette pixel is a coverage
+    question (Cycles' 0.01 px filter still straddles the edge), not a shading one."""
+    o, d = ref.camera_rays(parse_camera(camera), size)
+    hit, _, uv, _ = ref.intersect("plane", o, d, N, N)
+    inside = hit & np.all((uv > 0.01) & (uv < 0.99), axis=1)
+    return inside.reshape(size[1], size[0])
+
+
+def _render(ext, sample, build, camera, lights, engine="cycles", size=(N, N), samples=4):
+    S = _mod("scene")
+    scene = S.reset()
+    plane = S.build_plane(scene, N, N)
+    S.add_camera(scene, parse_camera(camera))
+    for spec in lights:
+        S.add_light(scene, parse_light(spec))
+    plane.data.materials.append(build(scene))
+    S.setup_render(scene, engine, samples, size)
+    scene.cycles.shading_system = False
+    out = sample["tmp"] / f"render_{engine}.exr"
+    S.render_to(scene, str(out))
+    return read_exr(out)[..., :3]
+
+
+def _closure_truth(comp, camera, light, size):
+    """What the closure group computes at each pixel, from the numpy model (``eval_points``)."""
+    L = parse_light(light)
+    o, d = ref.camera_rays(parse_camera(camera), size)
+    hit, P, uv, F = ref.intersect("plane", o, d, N, N)
+    th, ph = math.radians(L["theta"]), math.radians(L["phi"])
+    wl = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
+    vloc = np.einsum("nij,nj->ni", F, -d)
+    lloc = np.einsum("nij,j->ni", F, wl)
+    out = comp.eval_points(vloc, lloc, uv) * L["strength"] * ref.SUN_RADIANCE_FACTOR
+    out[~hit] = 0.0
+    return out.reshape(size[1], size[0], 3)
+
+
+def test_closure_material_in_cycles_matches_the_reference(bpy, ext, sample):
+    NG = _mod("nodegroups")
+    # top-ortho, sun from a measured light direction: the measured image (×S/π) is the truth
+    light = "sun:45,0,3.14159265"
+    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), "top-ortho", [light])
+    truth = ref.render(sample["btf"], "plane", "top-ortho", [light])
+    model = ref.render(sample["closure"], "plane", "top-ortho", [light])
+    fit_err = rel_rmse(model, truth)
+    print(f"closure, Cycles top-ortho: vs BTF {rel_rmse(img, truth):.4f} (fit alone {fit_err:.4f}), "
+          f"vs model {rel_rmse(img, model):.4f}")
+    assert rel_rmse(img, model) < 0.015            # Blender's closures = the numpy model
+    assert rel_rmse(img, truth) < fit_err + 0.015  # = the BTF up to the fit error
+    assert fit_err < 0.1
+    # a perspective view between measured views: 3-view parameter blend + Blender's GGX
+    light = "sun:30,200,2"
+    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), ORBIT, [light],
+                  size=(16, 16))
+    emu = _closure_truth(sample["closure"], ORBIT, light, (16, 16))
+    truth = ref.render(sample["btf"], "plane", ORBIT, [light], size=(16, 16))
+    m = _interior(ORBIT, (16, 16))
+    print(f"closure, Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, vs BTF {rel_rmse(img, truth, m):.4f}")
+    assert rel_rmse(img, emu, m) < 0.01
+    assert rel_rmse(img, truth, m) < 0.15
+
+
+def test_realtime_group_in_cycles_matches_the_reference(bpy, ext, sample):
+    NG = _mod("nodegroups")
+    lights = ["sun:30,200,2", "point:0.3,0.2,1,60"]
+    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", sample["fdir"], 2, sc), ORBIT, lights,
+                  size=(16, 16))
+    lf = fi.load_factor_images(sample["fdir"])
+    emu = ref.render(lf, "plane", ORBIT, lights, size=(16, 16))
+    truth = ref.render(sample["btf"], "plane", ORBIT, lights, size=(16, 16))
+    m = _interior(ORBIT, (16, 16))
+    comp_err = rel_rmse(emu, truth, m)
+    print(f"real-time, Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, vs BTF {rel_rmse(img, truth, m):.4f} "
+          f"(FMF-4 alone {comp_err:.4f})")
+    assert rel_rmse(img, emu, m) < 0.005
+    assert rel_rmse(img, truth, m) < comp_err + 0.005
+
+
+def test_both_groups_in_eevee(bpy, ext, sample):
+    NG = _mod("nodegroups")
+    lights = ["sun:30,200,2"]
+    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", sample["fdir"], 1, sc), ORBIT, lights,
+                  engine="eevee", size=(16, 16))
+    emu = ref.render(fi.load_factor_images(sample["fdir"]), "plane", ORBIT, lights, size=(16, 16))
+    m = _interior(ORBIT, (16, 16))
+    e_rt = rel_rmse(img, emu, m)
+    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), ORBIT, lights,
+                  engine="eevee", size=(16, 16))
+    e_cl = rel_rmse(img, _closure_truth(sample["closure"], ORBIT, lights[0], (16, 16)), m)
+    print(f"EEVEE orbit: real-time vs emulation {e_rt:.4f}, closures vs emulation {e_cl:.4f}")
+    assert e_rt < 0.04
+    assert e_cl < 0.10

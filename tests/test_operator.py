@@ -1,0 +1,74 @@
+"""The "Apply BTF material" operator (operators/apply_material.py) on a selected object, in bpy."""
+import importlib
+
+import pytest
+
+from btf_addon import gonio
+from btf_addon.btf import write_native
+from btf_addon.compress import encode, load_methods
+from btf_addon.render import factor_images as fi
+
+pytestmark = pytest.mark.bpy
+
+
+@pytest.fixture
+def registered(bpy, ext):
+    ext.register()
+    yield bpy
+    ext.unregister()
+
+
+def _images(mat):
+    grp = [n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup"]
+    tree = grp[0].node_tree if grp else mat.node_tree
+    return [n for n in tree.nodes if n.bl_idname == "ShaderNodeTexImage"]
+
+
+def test_apply_material_paths_and_switch(registered, tmp_path):
+    bpy = registered
+    load_methods()
+    btf = gonio.make_sample("plaster", texels=4, seed=2)
+    write_native(btf, tmp_path / "plaster")
+    fi.write_factor_images(encode(btf, "fmf", components=2), tmp_path / "fmf")
+    S = importlib.import_module("btf_material.shaders.scene")
+    AM = importlib.import_module("btf_material.operators.apply_material")
+    scene = bpy.context.scene
+    plane = S.build_plane(scene, 4, 4)
+    bpy.context.view_layer.objects.active = plane
+    plane.select_set(True)
+
+    # native closures straight from a BTF folder: the operator fits it and writes the textures beside it
+    assert bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "plaster")) == {"FINISHED"}
+    mat = plane.material_slots[0].material
+    assert AM.active_path(mat) == "closures"
+    assert (tmp_path / "plaster.closure" / "closure.json").is_file()
+    texs = _images(mat)
+    assert len(texs) >= 8
+    for n in texs:
+        assert n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED"
+        if "index" in n.image.name or "weight" in n.image.name:
+            assert n.interpolation == "Closest"
+
+    # switch to the real-time group: a new material, the path property follows
+    assert bpy.ops.btf.apply_material(path="REALTIME", directory=str(tmp_path / "fmf"), max_lights=1) == {"FINISHED"}
+    mat2 = plane.material_slots[0].material
+    assert mat2 != mat and AM.active_path(mat2) == "realtime"
+    texs = _images(mat2)
+    assert any(n.image.name.startswith("angular") and n.interpolation == "Closest" for n in texs)
+    assert all(n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED" for n in texs)
+
+    # and to OSL (the OSL helper's builder); it needs Cycles' OSL shading system
+    assert bpy.ops.btf.apply_material(path="OSL", directory=str(tmp_path / "fmf")) == {"FINISHED"}
+    mat3 = plane.material_slots[0].material
+    assert AM.active_path(mat3) == "osl" and scene.cycles.shading_system
+
+    # `blender -c btf …` runs the same CLI; the command is registered with the add-on
+    CC = importlib.import_module("btf_material.operators.cli_command")
+    assert CC._handle is not None
+    assert CC.btf_command(["info", str(tmp_path / "plaster")]) == 0
+    assert CC.btf_command(["info", str(tmp_path / "missing-folder")]) == 2
+
+    # bad input: one clear error naming the folder, nothing applied
+    with pytest.raises(RuntimeError, match="missing-folder"):
+        bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "missing-folder"))
+    assert plane.material_slots[0].material == mat3
