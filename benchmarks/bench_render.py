@@ -1,0 +1,232 @@
+"""Render cost of the BTF materials against a Principled BSDF, side by side (Cycles CPU, same scene and size).
+
+    .venv/bin/python benchmarks/bench_render.py [--size 128] [--samples 16] [--texels 32] [--json OUT]
+
+Rows:
+
+* ``osl`` — the OSL BTF shader (FMF factor images), vs ``principled`` — a
+  Principled BSDF reading as many image textures as the OSL shader does (the
+  same factor EXRs, mixed into its base colour), once under one sun and once
+  under an HDRI world (the OSL shader: 64 median-cut directions, one drawn per
+  sample). Target: ``osl / principled ≤ 2``.
+* ``env cost`` — the OSL shader with 1, 8 and 64 environment directions: the
+  time per sample must stay flat (one direction drawn per sample).
+* further rows (native closures, EEVEE) come from ``EXTRA_CASES``: a builder
+  module appends ``(label, lighting, build(ctx) -> material, engine)`` there;
+  ``shaders/nodegroups.py``'s ``build_closure_material`` / ``build_realtime_material``
+  are added automatically when that module provides them.
+
+Each case is rendered at ``samples`` and ``2·samples`` after a warm-up render
+(shader compile, OIIO cache, BVH); ``CPU s`` is the process CPU time (all
+render threads) at ``samples``, ``ms/spp`` the slope between the two counts
+(the per-sample cost without scene sync). CPU time, not wall time, is the
+measure because the machine's cores are shared with other jobs; wall seconds
+are printed beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+EXTRA_CASES = []     # (label, lighting "sun"|"hdri", build(ctx) -> bpy material, engine "cycles"|"eevee")
+
+
+def write_sky(path, w=256, h=128):
+    """A synthetic HDRI: sky gradient, dim ground and a small bright sun patch."""
+    from btf_addon.imageio import write_exr
+    th = math.pi * (np.arange(h) + 0.5) / h
+    ph = 2 * math.pi * (0.5 - (np.arange(w) + 0.5) / w)
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    sky = np.stack([0.3 + 0.2 * np.cos(T), 0.4 + 0.3 * np.cos(T), 0.6 + 0.3 * np.cos(T)], -1)
+    sky = np.where((np.cos(T) > 0)[..., None], sky, 0.05)
+    d = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1)
+    c = np.array([math.sin(0.7) * math.cos(2.1), math.sin(0.7) * math.sin(2.1), math.cos(0.7)])
+    sky = sky + np.exp((d @ c - 1) / 0.002)[..., None] * np.array([200.0, 160.0, 90.0])
+    write_exr(path, sky.astype(np.float32))
+    return path
+
+
+def texture_files(factor_dir):
+    """Every image the OSL shader samples for these factor images."""
+    with open(os.path.join(factor_dir, "factors.json")) as f:
+        m = json.load(f)
+    files = list(m["spatial"]["levels"][0]["files"]) + [m["angular"]["file"]]
+    files += [m["lookup"][k][x] for k in ("view", "light") for x in ("index", "weight")]
+    if m.get("cluster"):
+        files.append(m["cluster"]["file"])
+    return [os.path.join(factor_dir, f) for f in files]
+
+
+def principled_material(name, files):
+    """A Principled BSDF whose base colour and roughness read ``len(files)`` UV-mapped image textures."""
+    import bpy
+    mat = bpy.data.materials.new(name)
+    nt = mat.node_tree
+    bsdf = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    tc = nt.nodes.new("ShaderNodeTexCoord")
+    acc = None
+    for i, f in enumerate(files):
+        tex = nt.nodes.new("ShaderNodeTexImage")
+        tex.image = bpy.data.images.load(f, check_existing=True)
+        tex.image.colorspace_settings.is_data = True
+        tex.interpolation = "Linear"
+        nt.links.new(tc.outputs["UV"], tex.inputs["Vector"])
+        if acc is None:
+            acc = tex.outputs["Color"]
+            continue
+        mix = nt.nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        mix.blend_type = "MIX"
+        mix.inputs["Factor"].default_value = 1.0 / (i + 1)
+        nt.links.new(acc, mix.inputs["A"])
+        nt.links.new(tex.outputs["Color"], mix.inputs["B"])
+        acc = mix.outputs["Result"]
+    nt.links.new(acc, bsdf.inputs["Base Color"])
+    sep = nt.nodes.new("ShaderNodeSeparateColor")
+    nt.links.new(acc, sep.inputs["Color"])
+    nt.links.new(sep.outputs["Green"], bsdf.inputs["Roughness"])
+    return mat
+
+
+def time_case(ctx, build, lighting, engine="cycles"):
+    """(total seconds at ctx.samples, seconds per sample) for one material under one lighting.
+
+    EEVEE's "per sample" is per TAA sample: its frame time vs Principled's is the row's ratio.
+    """
+    import bpy
+    S = ctx["S"]
+    scn = S.reset()
+    obj = S.build_sphere(scn)
+    floor = S.build_plane(scn)
+    floor.scale = (4, 4, 1)
+    floor.location = (0, 0, -0.5)
+    S.add_camera(scn, {"kind": "orbit", "theta": 60.0, "phi": -60.0, "dist": 2.4})
+    if lighting == "sun":
+        S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
+    else:
+        S.set_world_env(scn, ctx["hdri"])
+    S.setup_render(scn, engine, ctx["samples"], (ctx["size"], ctx["size"]), filter_width=1.5)
+    mat = build(ctx, scn)
+    obj.data.materials.append(mat)
+    floor.data.materials.append(mat)
+    out = os.path.join(ctx["tmp"], "bench.exr")
+    cpu, wall = {}, {}
+    # the first render warms every cache; each count keeps its best of `repeats`
+    for spp, reps in ((1, 1), (ctx["samples"], ctx["repeats"]), (2 * ctx["samples"], ctx["repeats"])):
+        if engine == "cycles":
+            scn.cycles.samples = spp
+        else:
+            scn.eevee.taa_render_samples = spp
+        for _ in range(reps):
+            c0, t0 = time.process_time(), time.perf_counter()
+            S.render_to(scn, out)
+            cpu[spp] = min(cpu.get(spp, float("inf")), time.process_time() - c0)
+            wall[spp] = min(wall.get(spp, float("inf")), time.perf_counter() - t0)
+    n = ctx["samples"]
+    bpy.data.materials.remove(mat)
+    return {"cpu_s": cpu[n], "cpu_per_sample_s": (cpu[2 * n] - cpu[n]) / n, "wall_s": wall[n]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--samples", type=int, default=16)
+    p.add_argument("--texels", type=int, default=32)
+    p.add_argument("--components", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=2, help="timed renders per sample count (best kept)")
+    p.add_argument("--json", default=None)
+    p.add_argument("--eevee", action=argparse.BooleanOptionalAction, default=True,
+                   help="EEVEE rows (real-time group vs Principled) when shaders/nodegroups.py provides them")
+    args = p.parse_args(argv)
+
+    os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
+    from btf_addon import gonio
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.extension import load_extension
+    from btf_addon.render import factor_images as fi
+    import importlib
+    ext = load_extension()
+    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
+    om = importlib.import_module(f"{ext.__name__}.shaders.osl_material")
+
+    tmp = tempfile.mkdtemp(prefix="btf-bench-")
+    load_methods()
+    btf = gonio.make_sample("leather", texels=args.texels, seed=0)
+    fdir = os.path.join(tmp, "factors")
+    fi.write_factor_images(encode(btf, "fmf", components=args.components), fdir)
+    files = texture_files(fdir)
+    hdri = write_sky(os.path.join(tmp, "sky.exr"))
+    from btf_addon.btf import write_native
+    write_native(btf, os.path.join(tmp, "btf"))
+    ctx = {"S": S, "tmp": tmp, "size": args.size, "samples": args.samples, "repeats": args.repeats,
+           "hdri": hdri, "factors": fdir,
+           "btf": btf, "btf_dir": os.path.join(tmp, "btf")}
+
+    def osl(env_n=64):
+        def build(ctx, scn):
+            return om.build_osl_material("BTF", ctx["factors"], scn, env_lights=env_n)
+        return build
+
+    def principled(ctx, scn):
+        return principled_material("Principled", files)
+
+    cases = [("osl", "sun", osl(), "cycles"), ("principled", "sun", principled, "cycles"),
+             ("osl", "hdri", osl(), "cycles"), ("principled", "hdri", principled, "cycles")]
+    try:
+        ng = importlib.import_module(f"{ext.__name__}.shaders.nodegroups")
+    except ImportError:
+        ng = None
+    if ng is not None and hasattr(ng, "build_closure_material"):
+        for light in ("sun", "hdri"):
+            cases.append(("native closures", light, lambda c, s: ng.build_closure_material("BTF", c["btf_dir"]),
+                          "cycles"))
+    if ng is not None and hasattr(ng, "build_realtime_material"):
+        def realtime(c, s):
+            return ng.build_realtime_material("BTF", c["factors"], scene=s)
+        if args.eevee:
+            cases += [("realtime", "sun", realtime, "eevee"), ("principled", "sun", principled, "eevee")]
+    cases += EXTRA_CASES
+
+    print(f"BTF {args.texels}² leather, FMF {args.components} components, {len(files)} image textures; "
+          f"sphere + floor, {args.size}² px, {args.samples} spp, {os.cpu_count()} CPUs (shared)")
+    rows = []
+    for label, light, build, engine in cases:
+        rows.append({"case": label, "lighting": light, "engine": engine, **time_case(ctx, build, light, engine)})
+    env_rows = []
+    for n in (1, 8, 64):
+        env_rows.append({"env_directions": n, **time_case(ctx, osl(n), "hdri")})
+
+    base = {(r["lighting"], r["engine"]): r for r in rows if r["case"] == "principled"}
+    print("\nCPU seconds (all render threads; robust to other processes on the machine), wall seconds aside")
+    print(f"{'case':<18}{'lighting':<9}{'engine':<8}{'CPU s':>8}{'× Princ.':>10}{'CPU ms/spp':>12}"
+          f"{'× Princ.':>10}{'wall s':>8}")
+    for r in rows:
+        b = base.get((r["lighting"], r["engine"]))
+        r["ratio_cpu"] = r["cpu_s"] / b["cpu_s"] if b else float("nan")
+        r["ratio_per_sample"] = (r["cpu_per_sample_s"] / b["cpu_per_sample_s"]
+                                 if b and b["cpu_per_sample_s"] > 0 else float("nan"))
+        print(f"{r['case']:<18}{r['lighting']:<9}{r['engine']:<8}{r['cpu_s']:>8.2f}{r['ratio_cpu']:>10.2f}"
+              f"{1000 * r['cpu_per_sample_s']:>12.1f}{r['ratio_per_sample']:>10.2f}{r['wall_s']:>8.2f}")
+    print(f"\n{'env directions':<16}{'CPU s':>8}{'CPU ms/spp':>12}{'× 1 direction':>15}{'wall s':>8}")
+    for r in env_rows:
+        r["ratio"] = r["cpu_per_sample_s"] / env_rows[0]["cpu_per_sample_s"]
+        print(f"{r['env_directions']:<16}{r['cpu_s']:>8.2f}{1000 * r['cpu_per_sample_s']:>12.1f}"
+              f"{r['ratio']:>15.2f}{r['wall_s']:>8.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": rows, "env": env_rows, "args": vars(args)}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,16 @@
+"""Blender-side rendering: the OSL BTF shader, light wiring, scene builders and the ``render`` job.
+
+Every module here imports bpy; importing this package alone does not.
+``register()`` installs the light-wiring handler (``lights.register``).
+"""
+from __future__ import annotations
+
+
+def register():
+    from . import lights
+    lights.register()
+
+
+def unregister():
+    from . import lights
+    lights.unregister()

@@ -1,0 +1,220 @@
+"""Light wiring: scene lights feed a shader's inputs through drivers, so moving a light re-lights the BTF.
+
+OSL sees no lights and node groups have no light loop, so every light becomes
+a *slot* of input sockets named ``L{i}_<field>``; :func:`wire_lights` puts a
+driver on each socket present on the node, reading the light object's world
+matrix and light data. Drivers are evaluated by the depsgraph, so a moved or
+re-coloured light updates the viewport and final renders without any handler.
+
+Slot fields (world space):
+
+=========  ======  ==========================================================
+``pos``    vector  light position (column 3 of ``matrix_world``)
+``zaxis``  vector  the light's local +Z axis (column 2); it shines along −Z
+``xaxis``  vector  local +X (column 0, includes object scale; area lights)
+``yaxis``  vector  local +Y (column 1, includes object scale; area lights)
+``color``  color   ``light.color × light.energy`` (W/m² for suns, W otherwise)
+``spot``   vector  ``(cos(spot_size/2), (1 − cos(spot_size/2))·spot_blend, 0)``
+``size``   vector  area ``(size_x, size_y, 0)`` in light-local units
+``kind``   float   0 unused slot, 1 point, 2 sun, 3 spot, 4 area (constant)
+=========  ======  ==========================================================
+
+Adding or removing a light, or changing a light's type or area shape, changes
+the scene's *light signature*; the OSL shader's source depends on it (only
+the light blocks the scene has are compiled), so :func:`wire_lights`
+regenerates the script of an OSL node whose signature is stale, and the
+``depsgraph_update_post`` handler (:func:`register`) calls it for every
+material that was wired. The world HDRI is handled the same way: a changed
+environment image or strength re-runs the median cut
+(``osl_material.sync_environment``).
+"""
+from __future__ import annotations
+
+import bpy
+
+KIND_CODE = {"POINT": 1, "SUN": 2, "SPOT": 3, "AREA": 4}
+FIELDS_BY_KIND = {
+    "POINT": ("pos", "color"),
+    "SUN": ("zaxis", "color"),
+    "SPOT": ("pos", "zaxis", "color", "spot"),
+    "AREA": ("pos", "xaxis", "yaxis", "zaxis", "color", "size"),
+}
+ALL_FIELDS = ("pos", "zaxis", "xaxis", "yaxis", "color", "spot", "size", "kind")
+SIGNATURE_PROP = "btf_light_signature"
+_MATRIX_COLUMN = {"xaxis": 0, "yaxis": 1, "zaxis": 2, "pos": 3}
+
+
+def socket_name(i, field):
+    return f"L{i}_{field}"
+
+
+def scene_lights(scene, max_lights=None):
+    """The lights that render, in a stable order (by name); at most ``max_lights``."""
+    lights = sorted((o for o in scene.objects
+                     if o.type == "LIGHT" and not o.hide_render and o.data.type in KIND_CODE),
+                    key=lambda o: o.name)
+    return lights if max_lights is None else lights[:max_lights]
+
+
+def light_signature(lights):
+    """What the OSL source depends on: the kinds (and area shapes) of the lights, in order."""
+    return ";".join(f"{o.data.type}:{o.data.shape if o.data.type == 'AREA' else ''}" for o in lights)
+
+
+def _clear_drivers(sock):
+    n = len(sock.default_value) if hasattr(sock.default_value, "__len__") else 0
+    if n:
+        for k in range(n):
+            sock.driver_remove("default_value", k)
+    else:
+        sock.driver_remove("default_value")
+
+
+def _prop_driver(sock, index, obj, id_type, path):
+    fc = sock.driver_add("default_value", index) if index is not None else sock.driver_add("default_value")
+    d = fc.driver
+    d.type = "SUM"
+    for v in list(d.variables):
+        d.variables.remove(v)
+    v = d.variables.new()
+    v.name = "p"
+    v.type = "SINGLE_PROP"
+    v.targets[0].id_type = id_type
+    v.targets[0].id = obj
+    v.targets[0].data_path = path
+    return fc
+
+
+def _expr_driver(sock, index, light, expr, props):
+    fc = sock.driver_add("default_value", index) if index is not None else sock.driver_add("default_value")
+    d = fc.driver
+    d.type = "SCRIPTED"
+    for v in list(d.variables):
+        d.variables.remove(v)
+    for name, path in props.items():
+        v = d.variables.new()
+        v.name = name
+        v.type = "SINGLE_PROP"
+        v.targets[0].id_type = "LIGHT"
+        v.targets[0].id = light
+        v.targets[0].data_path = path
+    # only Blender's simple-expression subset, so the driver runs without Python auto-exec
+    d.expression = expr
+    return fc
+
+
+def _wire_slot(node, i, obj):
+    light = obj.data
+    for field in ALL_FIELDS:
+        sock = node.inputs.get(socket_name(i, field))
+        if sock is None:
+            continue
+        _clear_drivers(sock)
+        if field in _MATRIX_COLUMN:
+            c = _MATRIX_COLUMN[field]
+            for r in range(3):
+                # RNA indexes matrix_world column first: [c][r] is row r of column c
+                _prop_driver(sock, r, obj, "OBJECT", f"matrix_world[{c}][{r}]")
+        elif field == "color":
+            for k in range(3):
+                _expr_driver(sock, k, light, "c*e", {"c": f"color[{k}]", "e": "energy"})
+        elif field == "spot":
+            if light.type == "SPOT":
+                _expr_driver(sock, 0, light, "cos(s/2)", {"s": "spot_size"})
+                _expr_driver(sock, 1, light, "(1-cos(s/2))*b", {"s": "spot_size", "b": "spot_blend"})
+            sock.default_value[2] = 0.0
+        elif field == "size":
+            if light.type == "AREA":
+                _prop_driver(sock, 0, light, "LIGHT", "size")
+                _prop_driver(sock, 1, light, "LIGHT",
+                             "size_y" if light.shape in ("RECTANGLE", "ELLIPSE") else "size")
+            sock.default_value[2] = 0.0
+        elif field == "kind":
+            sock.default_value = float(KIND_CODE[light.type])
+
+
+def _clear_slot(node, i):
+    for field in ALL_FIELDS:
+        sock = node.inputs.get(socket_name(i, field))
+        if sock is None:
+            continue
+        _clear_drivers(sock)
+        if field == "kind":
+            sock.default_value = 0.0
+        elif field == "color":
+            sock.default_value = (0.0, 0.0, 0.0, 1.0)
+
+
+def slot_count(node):
+    """How many light slots a node's inputs offer."""
+    n = 0
+    while any(node.inputs.get(socket_name(n, f)) is not None for f in ALL_FIELDS):
+        n += 1
+    return n
+
+
+def _is_btf_osl(node):
+    return node.bl_idname == "ShaderNodeScript" and bool(node.get("btf_osl"))
+
+
+def _targets(material_or_node):
+    if isinstance(material_or_node, bpy.types.Material):
+        tree = material_or_node.node_tree
+        return [n for n in tree.nodes if _is_btf_osl(n) or slot_count(n) > 0] if tree else []
+    return [material_or_node]
+
+
+def wire_lights(material_or_node, scene, max_lights=None):
+    """Drive the light-slot inputs of a material's BTF nodes (or of one node) from ``scene``'s lights.
+
+    An OSL BTF node gets exactly one slot per light (its script is regenerated
+    when the light signature changed); any other node (a node group with
+    ``L{i}_*`` inputs) gets the first ``min(slots, max_lights)`` lights and its
+    remaining slots are switched off. Returns the wired light objects.
+    """
+    lights = scene_lights(scene, max_lights)
+    sig = light_signature(lights)
+    for node in _targets(material_or_node):
+        if _is_btf_osl(node):
+            from . import osl_material
+            env_changed = osl_material.sync_environment(node, scene)
+            if node.get(SIGNATURE_PROP) != sig or env_changed:
+                osl_material.regenerate(node, lights)
+                node[SIGNATURE_PROP] = sig
+            use = lights
+        else:
+            use = lights[:slot_count(node)]
+        for i, obj in enumerate(use):
+            _wire_slot(node, i, obj)
+        for i in range(len(use), slot_count(node)):
+            _clear_slot(node, i)
+        node["btf_max_lights"] = -1 if max_lights is None else int(max_lights)
+    if isinstance(material_or_node, bpy.types.Material):
+        material_or_node[SIGNATURE_PROP] = sig
+        material_or_node["btf_max_lights"] = -1 if max_lights is None else int(max_lights)
+    return lights
+
+
+@bpy.app.handlers.persistent
+def _on_depsgraph_update(scene, depsgraph=None):
+    for mat in bpy.data.materials:
+        if SIGNATURE_PROP not in mat:
+            continue
+        ml = int(mat.get("btf_max_lights", -1))
+        lights = scene_lights(scene, None if ml < 0 else ml)
+        stale = light_signature(lights) != mat[SIGNATURE_PROP]
+        if not stale and mat.node_tree is not None:
+            from . import osl_material
+            stale = any(osl_material.env_stale(n, scene) for n in mat.node_tree.nodes if _is_btf_osl(n))
+        if stale:
+            wire_lights(mat, scene, None if ml < 0 else ml)
+
+
+def register():
+    if _on_depsgraph_update not in bpy.app.handlers.depsgraph_update_post:
+        bpy.app.handlers.depsgraph_update_post.append(_on_depsgraph_update)
+
+
+def unregister():
+    if _on_depsgraph_update in bpy.app.handlers.depsgraph_update_post:
+        bpy.app.handlers.depsgraph_update_post.remove(_on_depsgraph_update)

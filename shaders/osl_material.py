@@ -1,0 +1,653 @@
+"""The OSL BTF material (Cycles CPU): exact reconstruction of the factor images, lit by the scene's lights.
+
+OSL in Cycles can neither define closures nor see the scene's lights, so the
+shader computes the reflected radiance itself and outputs it as
+``emission()``:
+
+    L = Σ_lights E_i · BTF(x, v, l_i) · V_i / π   (+ ambient · BTF(x, v, n))
+
+with ``E_i`` the irradiance the light gives a surface facing it (units in
+``shaders/scene.py``), ``V_i`` a ``trace()`` shadow ray and the BTF value
+read from the factor images of ``btf_addon/render/factor_images.py`` exactly
+as ``LoadedFactors.decode_points`` does: view and light each interpolated
+over their 3 nearest measured directions (9 pairs) from the lookup images,
+spatial factors bilinearly filtered (per corner for clustered methods).
+
+Local frame: ``z`` = the shading normal ``N``, ``x`` = the UV tangent (a
+Tangent node on the UV map) made orthogonal to it, ``y = z × x``; the view is
+Cycles' ``I``, which points from ``P`` towards the viewer. Shadow rays start
+1e-5 (relative) off the geometric normal. Spatial factors are read at MIP
+level 0 (the factor images' MIP chain is there for the node groups).
+
+The source is *generated* (:func:`generate_source`): the layout constants of
+the manifest are baked in, and there is exactly one code block per scene
+light (a light the scene does not have costs nothing); the light parameters
+are input sockets driven by ``shaders/lights.py``. The environment (a world
+HDRI) is a table of median-cut directional lights from
+``btf_addon/render/envmap.py``; each shading sample draws ``env_samples`` of
+them at random (a hash of the jittered hit point), weighted by their count,
+so its cost does not grow with the number of directions. The script is
+INTERNAL (a text datablock), so a saved .blend carries it; the factor images
+are read by OIIO straight from their folder (absolute paths in the node's
+string inputs: linear data, no colour management), so that folder must stay.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import bpy
+
+from ..btf_addon.errors import BTFError
+from ..btf_addon.render import factor_images as fi
+
+SHADER_NAME = "btf_material"
+NODE_FLAG = "btf_osl"
+OPTIONS_PROP = "btf_options"
+DEFAULT_OPTIONS = {"area_samples": 2, "env_samples": 1, "env_lights": 64, "ambient": 0.0,
+                   "env_file": "", "env_count": 0}
+ENV_KEY_PROP = "btf_env_key"
+
+
+# ---------------------------------------------------------------------------
+# source generation
+# ---------------------------------------------------------------------------
+
+_HELPERS = r"""
+color btf_fetch(string f, float s, float t, output float a)
+{
+    a = 0;
+    return texture(f, s, t, 0, 0, 0, 0, "interp", "closest", "wrap", "clamp", "alpha", a,
+                   "missingcolor", color(1, 0, 1));
+}
+
+color btf_texel(string f, int col, int row, float W, float H, output float a)
+{
+    return btf_fetch(f, (col + 0.5) / W, (row + 0.5) / H, a);
+}
+
+void btf_lookup(string fi, string fw, vector d, output float idx[3], output float w[3])
+{
+    float z = max(d[2], 0.0);
+    float s = fabs(d[0]) + fabs(d[1]) + z;
+    if (s == 0) s = 1;
+    float px = d[0] / s, py = d[1] / s;
+    // the normal maps to a texel corner of the (even-sized) map: a 1e-6 bias makes float32 round
+    // there the way the float64 emulation does, and moves nothing else by more than 1e-4 texel
+    float u = (px + py + 1) * 0.5 + 1e-6, t = 1 - (px - py + 1) * 0.5 + 1e-6;
+    float a;
+    color ci = btf_fetch(fi, u, t, a);
+    color cw = btf_fetch(fw, u, t, a);
+    for (int k = 0; k < 3; k++) {
+        idx[k] = ci[k];
+        w[k] = cw[k];
+    }
+}
+
+float btf_rand(point p, float salt)
+{
+    return noise("hash", p, salt);
+}
+"""
+
+
+class _Gen:
+    """Writes the OSL for one factor-image manifest (constants baked in)."""
+
+    def __init__(self, m):
+        md, sp, an = m["model"], m["spatial"], m["angular"]
+        self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
+        self.D = int(md["n_model_channels"])
+        self.P, self.Q = int(sp["n_scalars"]), int(an["n_scalars"])
+        self.nsg, self.nag = int(sp["n_groups"]), int(an["n_groups"])
+        self.set_mode = md["set_mode"]
+        self.color = md["color"]
+        self.clustered = m.get("cluster") is not None
+        lv0 = sp["levels"][0]
+        self.tw, self.th = int(lv0["tile_w"]), int(lv0["tile_h"])
+        self.sw, self.sh = int(lv0["width"]), int(lv0["height"])
+        self.tiles_x = int(sp["tiles_x"])
+        self.aw, self.ah = int(an["width"]), int(an["height"])
+        self.bpr, self.NV, self.NL = int(an["blocks_per_row"]), int(an["block_rows"]), int(an["block_cols"])
+        self.cosine = bool(m["cosine_included"])
+        self.nch = len(m["channels"])
+        self.linear_color = self.color["model"] in ("rgb", "linear")
+        if self.color["model"] not in fi.COLOR_MODELS:
+            raise BTFError(f"the OSL shader has no colour model {self.color['model']!r}")
+
+    # -- small emitters --------------------------------------------------------------
+    def spatial_params(self):
+        return [f"f_sg{g:02d}" for g in range(self.nsg)]
+
+    def contract(self, g, a):
+        """OSL expression list z[d] = Σ_j g[..]·a[..]."""
+        out = []
+        for d in range(self.D):
+            terms = [f"{g}[{j * self.sg + (d if self.sg > 1 else 0)}] * {a}[{j * self.sa + (d if self.sa > 1 else 0)}]"
+                     for j in range(self.J)]
+            out.append(" + ".join(terms))
+        return out
+
+    def colour(self, z):
+        """OSL expression of the output colour from model channels z (list of expressions)."""
+        m = self.color["model"]
+        if m == "rgb":
+            vals = z
+        else:
+            M = self.color["matrix"]
+            if m == "linear":
+                off = self.color.get("offset", [0.0] * len(M))
+                vals = [" + ".join([f"({float(M[r][c])!r}) * ({z[c]})" for c in range(len(z))]
+                                   + [repr(float(off[r]))]) for r in range(len(M))]
+            else:
+                eps = float(self.color.get("eps", 1e-5))
+                # z arrives as a list of expressions; the caller bound them to zz0..2 first
+                vals = [" + ".join(f"({float(M[r][c])!r}) * yuv{c}" for c in range(3)) for r in range(len(M))]
+                return ("ylog", eps, vals)
+        if len(vals) == 1:
+            return f"color({vals[0]})"
+        return f"color({', '.join(vals[:3])})"
+
+    def colour_stmt(self, target, weight, g, a, ind):
+        """Statements ``target += weight * colour(contract(g, a))``."""
+        z = self.contract(g, a)
+        c = self.colour(z)
+        if isinstance(c, tuple):
+            _, eps, vals = c
+            s = [f"{ind}{{",
+                 f"{ind}    float zz0 = {z[0]}, zz1 = {z[1]}, zz2 = {z[2]};",
+                 f"{ind}    float yy = exp(min(zz0, 80.0)) - {eps!r};",
+                 f"{ind}    float yuv0 = yy, yuv1 = zz1 * (yy + {eps!r}), yuv2 = zz2 * (yy + {eps!r});",
+                 f"{ind}    {target} += {weight} * color({', '.join(vals[:3])});",
+                 f"{ind}}}"]
+            return s
+        return [f"{ind}{target} += {weight} * {c};"]
+
+    def fetch_angular(self, arr, k, iv, il, ind, accumulate=None):
+        """Statements filling float ``arr[Q]`` (or ``arr[q] += w·A`` with accumulate=w) with A(k, iv, il)."""
+        s = []
+        for qg in range(self.nag):
+            blk = f"({k}) * {self.nag} + {qg}"
+            s.append(f"{ind}{{")
+            s.append(f"{ind}    int blk = {blk};")
+            s.append(f"{ind}    float al; color cf = btf_texel(f_angular, (blk % {self.bpr}) * {self.NL} + ({il}), "
+                     f"(blk / {self.bpr}) * {self.NV} + ({iv}), {self.aw}.0, {self.ah}.0, al);")
+            for c in range(4):
+                q = 4 * qg + c
+                if q >= self.Q:
+                    break
+                val = f"cf[{c}]" if c < 3 else "al"
+                if accumulate is None:
+                    s.append(f"{ind}    {arr}[{q}] = {val};")
+                else:
+                    s.append(f"{ind}    {arr}[{q}] += {accumulate} * {val};")
+            s.append(f"{ind}}}")
+        return s
+
+    def zero(self, arr, n, ind):
+        return [f"{ind}float {arr}[{n}];", f"{ind}for (int q = 0; q < {n}; q++) {arr}[q] = 0;"]
+
+    def spatial_closest(self, arr, set_expr, row, col, ind, weight=None):
+        """Statements filling (or accumulating ``weight``·) float ``arr[P]`` from G of set at a tile texel."""
+        s = [f"{ind}{{",
+             f"{ind}    int ss = {set_expr};",
+             f"{ind}    int pc = (ss % {self.tiles_x}) * {self.tw} + ({col});",
+             f"{ind}    int pr = (ss / {self.tiles_x}) * {self.th} + ({row});"]
+        for g in range(self.nsg):
+            s.append(f"{ind}    {{ float al; color cf = btf_texel(f_sg{g:02d}, pc, pr, {self.sw}.0, {self.sh}.0, al);")
+            for c in range(4):
+                p = 4 * g + c
+                if p >= self.P:
+                    break
+                val = f"cf[{c}]" if c < 3 else "al"
+                s.append(f"{ind}      {arr}[{p}] {'+=' if weight else '='} {weight + ' * ' if weight else ''}{val};")
+            s.append(f"{ind}    }}")
+        s.append(f"{ind}}}")
+        return s
+
+    # -- the per-shading-point prologue ---------------------------------------------
+    def prologue(self):
+        ind = "    "
+        s = [f"{ind}float fx = UV[0] * {self.tw} - 0.5, fy = (1 - UV[1]) * {self.th} - 0.5;",
+             f"{ind}float x0f = floor(fx), y0f = floor(fy);",
+             f"{ind}float tx = fx - x0f, ty = fy - y0f;",
+             f"{ind}int x0 = (int)mod(x0f, {self.tw}.0), y0 = (int)mod(y0f, {self.th}.0);",
+             f"{ind}int x1 = (x0 + 1) % {self.tw}, y1 = (y0 + 1) % {self.th};",
+             f"{ind}int tapc[4] = {{x0, x1, x0, x1}};",
+             f"{ind}int tapr[4] = {{y0, y0, y1, y1}};",
+             f"{ind}float tapw[4] = {{(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty}};"]
+        if self.set_mode == "shared" and not self.clustered:
+            # one tile: OIIO's own periodic bilinear filter is the documented filter
+            s += [f"{ind}float g[{self.P}];"]
+            for g in range(self.nsg):
+                s.append(f"{ind}{{ float al = 0; color c = texture(f_sg{g:02d}, UV[0], 1 - UV[1], 0, 0, 0, 0, "
+                         f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
+                for c in range(4):
+                    p = 4 * g + c
+                    if p >= self.P:
+                        break
+                    s.append(f"{ind}  g[{p}] = {'c[%d]' % c if c < 3 else 'al'};")
+                s.append(f"{ind}}}")
+        elif self.set_mode == "shared":
+            for c in range(4):
+                s += [f"{ind}float gc{c}[{self.P}];"]
+                s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", ind)
+                s += [f"{ind}int kc{c};",
+                      f"{ind}{{ float al; color kk = btf_texel(f_cluster, tapc[{c}], tapr[{c}], {self.tw}.0, "
+                      f"{self.th}.0, al); kc{c} = (int)(kk[0] + 0.5); }}"]
+        elif self.set_mode == "view":
+            for a in range(3):
+                s += self.zero(f"gv{a}", self.P, ind)
+                s += [f"{ind}if (wvs[{a}] > 0) {{"]
+                s += [f"{ind}    for (int k4 = 0; k4 < 4; k4++) {{"]
+                s += self.spatial_closest(f"gv{a}", f"(int)(ivs[{a}] + 0.5)", "tapr[k4]", "tapc[k4]", ind + "        ",
+                                          weight="tapw[k4]")
+                s += [f"{ind}    }}", f"{ind}}}"]
+        return s
+
+    # -- BTF value for a local light direction ``lv`` into ``val`` ----------------
+    def evaluate(self, ind):
+        s = [f"{ind}float ils[3], wls[3];",
+             f"{ind}btf_lookup(f_lli, f_llw, lv, ils, wls);",
+             f"{ind}color val = 0;"]
+        pair_loop = [f"{ind}for (int a = 0; a < 3; a++) {{",
+                     f"{ind}    for (int b = 0; b < 3; b++) {{",
+                     f"{ind}        float w = wvs[a] * wls[b];",
+                     f"{ind}        if (w > 0) {{",
+                     f"{ind}            int iv = (int)(ivs[a] + 0.5), il = (int)(ils[b] + 0.5);"]
+        close2 = [f"{ind}        }}", f"{ind}    }}", f"{ind}}}"]
+        i3 = ind + "            "
+        if self.set_mode == "shared":
+            corners = [("g", "0", None)] if not self.clustered else [(f"gc{c}", f"kc{c}", f"tapw[{c}]")
+                                                                     for c in range(4)]
+            for g, k, wc in corners:
+                tgt = "val" if wc is None else "valc"
+                s.append(f"{ind}{{")
+                if wc is not None:
+                    s.append(f"{ind}color valc = 0;")
+                if self.linear_color:
+                    # linear colour: Σ_pairs w·colour(G·A) = colour(G·Σ_pairs w·A)
+                    s += self.zero("ab", self.Q, ind)
+                    s += pair_loop
+                    s += self.fetch_angular("ab", k, "iv", "il", i3, accumulate="w")
+                    s += close2
+                    s += self.colour_stmt(tgt, "1.0", g, "ab", ind)
+                else:
+                    s += pair_loop
+                    s += [f"{i3}float ap[{self.Q}];"]
+                    s += self.fetch_angular("ap", k, "iv", "il", i3)
+                    s += self.colour_stmt(tgt, "w", g, "ap", i3)
+                    s += close2
+                if wc is not None:
+                    s.append(f"{ind}val += {wc} * valc;")
+                s.append(f"{ind}}}")
+        elif self.set_mode == "view":
+            s += [f"{ind}for (int a = 0; a < 3; a++) {{",
+                  f"{ind}    if (wvs[a] > 0) {{",
+                  f"{ind}        int iv = (int)(ivs[a] + 0.5);",
+                  f"{ind}        float gsel[{self.P}];",
+                  f"{ind}        for (int p = 0; p < {self.P}; p++) gsel[p] = (a == 0) ? gv0[p] : ((a == 1) ? gv1[p] : gv2[p]);"]
+            i2 = ind + "        "
+            s += self.zero("ab", self.Q, i2)
+            s += [f"{i2}for (int b = 0; b < 3; b++) {{",
+                  f"{i2}    if (wls[b] > 0) {{",
+                  f"{i2}        int il = (int)(ils[b] + 0.5);"]
+            if self.linear_color:
+                s += self.fetch_angular("ab", "0", "iv", "il", i2 + "        ", accumulate="wls[b]")
+                s += [f"{i2}    }}", f"{i2}}}"]
+                s += self.colour_stmt("val", "wvs[a]", "gsel", "ab", i2)
+            else:
+                s += [f"{i2}        float ap[{self.Q}];"]
+                s += self.fetch_angular("ap", "0", "iv", "il", i2 + "        ")
+                s += self.colour_stmt("val", "wvs[a] * wls[b]", "gsel", "ap", i2 + "        ")
+                s += [f"{i2}    }}", f"{i2}}}"]
+            s += [f"{ind}    }}", f"{ind}}}"]
+        else:   # "pair": every measured image is its own spatial set
+            s += pair_loop
+            s += self.zero("gp", self.P, i3)
+            s += [f"{i3}for (int k4 = 0; k4 < 4; k4++) {{"]
+            s += self.spatial_closest("gp", f"iv * {self.NL} + il", "tapr[k4]", "tapc[k4]", i3 + "    ",
+                                      weight="tapw[k4]")
+            s += [f"{i3}}}", f"{i3}float ap[{self.Q}];"]
+            s += self.fetch_angular("ap", "0", "iv", "il", i3)
+            s += self.colour_stmt("val", "w", "gp", "ap", i3)
+            s += close2
+        if not self.cosine:
+            s.append(f"{ind}val *= max(lv[2], 0.0);")
+        return s
+
+
+def _light_block(gen, i, kind, shape, area_n):
+    ind = "        "
+    L = f"L{i}_"
+    s = [f"    // light {i}: {kind}{' ' + shape if shape else ''}", "    {"]
+    body_eval = gen.evaluate(ind + "    ")
+
+    def lit(weight_expr, trace_args):
+        return ([f"{ind}float cn = dot(wi, nn);",
+                 f"{ind}if (cn > 0 && !trace(Po + (dot(wi, Ngo) > 0 ? 1 : -1) * Ngo, wi{trace_args})) {{",
+                 f"{ind}    vector lv = vector(dot(wi, tx_), dot(wi, ty_), cn);"]
+                + body_eval + [f"{ind}    Lo += ({weight_expr}) * val;", f"{ind}}}"])
+
+    if kind == "SUN":
+        s += [f"{ind}vector wi = normalize({L}zaxis);"] + lit(f"{L}color", "")
+    elif kind in ("POINT", "SPOT"):
+        s += [f"{ind}vector dl = {L}pos - P;",
+              f"{ind}float d2 = max(dot(dl, dl), 1e-12), dd = sqrt(d2);",
+              f"{ind}vector wi = dl / dd;",
+              f"{ind}float att = 1.0 / (4 * M_PI * d2);"]
+        if kind == "SPOT":
+            s += [f"{ind}float ca = dot(wi, normalize({L}zaxis));",
+                  f"{ind}float t_ = ca - {L}spot[0];",
+                  f"{ind}if (t_ <= 0) att = 0;",
+                  f"{ind}else if ({L}spot[1] > 0 && t_ < {L}spot[1]) att *= smoothstep(0, {L}spot[1], t_);"]
+        s += [f"{ind}if (att > 0) {{"] + ["    " + x for x in lit(f"{L}color * att", ', "maxdist", dd')] + \
+             [f"{ind}}}"]
+    elif kind == "AREA":
+        disk = shape in ("DISK", "ELLIPSE")
+        s += [f"{ind}vector en = normalize({L}zaxis);",
+              f"{ind}for (int si = 0; si < {area_n}; si++) {{",
+              f"{ind}  for (int sj = 0; sj < {area_n}; sj++) {{",
+              f"{ind}    float r1 = btf_rand(P, {100 + 4 * i}.0 + 0.37 * (si * {area_n} + sj));",
+              f"{ind}    float r2 = btf_rand(P, {101 + 4 * i}.0 + 0.37 * (si * {area_n} + sj));",
+              f"{ind}    float su = (si + r1) / {area_n}.0, sv = (sj + r2) / {area_n}.0;"]
+        if disk:
+            s += [f"{ind}    float rr = 0.5 * sqrt(su), ph = 2 * M_PI * sv;",
+                  f"{ind}    point q = {L}pos + {L}xaxis * ({L}size[0] * rr * cos(ph)) + "
+                  f"{L}yaxis * ({L}size[1] * rr * sin(ph));"]
+        else:
+            s += [f"{ind}    point q = {L}pos + {L}xaxis * ({L}size[0] * (su - 0.5)) + "
+                  f"{L}yaxis * ({L}size[1] * (sv - 0.5));"]
+        s += [f"{ind}    vector dl = q - P;",
+              f"{ind}    float d2 = max(dot(dl, dl), 1e-12), dd = sqrt(d2);",
+              f"{ind}    vector wi = dl / dd;",
+              # one-sided Lambertian emitter of radiance P/(πA): A cancels in E = L·A·cos/d²
+              f"{ind}    float ce = dot(wi, en);",
+              f"{ind}    if (ce > 0) {{"]
+        s += ["      " + x for x in lit(f"{L}color * (ce / (M_PI * d2 * {area_n * area_n}.0))",
+                                       ', "maxdist", dd')]
+        s += [f"{ind}    }}", f"{ind}  }}", f"{ind}}}"]
+    else:
+        raise BTFError(f"the OSL shader has no {kind} light")
+    s.append("    }")
+    return s
+
+
+def _light_params(i, kind):
+    from .lights import FIELDS_BY_KIND
+    types = {"pos": "point", "zaxis": "vector", "xaxis": "vector", "yaxis": "vector", "color": "color",
+             "spot": "vector", "size": "vector"}
+    defaults = {"pos": "point(0, 0, 0)", "zaxis": "vector(0, 0, 1)", "xaxis": "vector(1, 0, 0)",
+                "yaxis": "vector(0, 1, 0)", "color": "color(0)", "spot": "vector(0.5, 0, 0)",
+                "size": "vector(1, 1, 0)"}
+    return [f"    {types[f]} L{i}_{f} = {defaults[f]}," for f in FIELDS_BY_KIND[kind]]
+
+
+def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1):
+    """OSL source for one factor-image manifest and a list of ``(kind, shape)`` lights.
+
+    ``env``: include the environment block (``f_env`` table, ``env_count``
+    directions, ``env_samples`` drawn per shading sample); ``ambient``: include
+    the ambient term ``ambient · BTF(x, v, n)``.
+    """
+    gen = _Gen(manifest)
+    params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
+    params += [f'    string {p} = "",' for p in gen.spatial_params()]
+    params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
+               '    string f_lli = "",', '    string f_llw = "",']
+    if gen.clustered:
+        params.append('    string f_cluster = "",')
+    if env:
+        params += ['    string f_env = "",', "    int env_count = 0,", "    float env_strength = 1.0,"]
+    if ambient:
+        params.append("    color ambient = color(0),")
+    for i, (kind, _shape) in enumerate(light_kinds):
+        params += _light_params(i, kind)
+    params.append("    output closure color BSDF = 0")
+    body = ["    vector nn = normalize(N);",
+            "    vector t0 = Tangent - dot(Tangent, nn) * nn;",
+            "    if (length(t0) < 1e-6) t0 = cross(nn, fabs(nn[2]) < 0.9 ? vector(0, 0, 1) : vector(0, 1, 0));",
+            "    vector tx_ = normalize(t0);",
+            "    vector ty_ = cross(nn, tx_);",
+            # Cycles' I points from P towards the viewer (the OSL spec has it the other way)
+            "    vector wo = normalize(I);",
+            # shadow rays start a hair off the surface: from P itself they hit the triangle next door
+            "    point Po = P;",
+            "    vector Ngo = normalize(Ng) * 1e-5 * max(1.0, max(fabs(P[0]), max(fabs(P[1]), fabs(P[2]))));",
+            "    vector vloc = vector(dot(wo, tx_), dot(wo, ty_), dot(wo, nn));",
+            "    float ivs[3], wvs[3];",
+            "    btf_lookup(f_lvi, f_lvw, vloc, ivs, wvs);"]
+    body += gen.prologue()
+    body.append("    color Lo = 0;")
+    for i, (kind, shape) in enumerate(light_kinds):
+        body += _light_block(gen, i, kind, shape, int(area_samples))
+    if env:
+        ind = "        "
+        body += ["    // environment: median-cut directions, env_samples of them drawn per sample",
+                 "    if (env_count > 0) {",
+                 f"    for (int es = 0; es < {int(env_samples)}; es++) {{",
+                 f"{ind}float r = btf_rand(P, 7.0 + 0.61 * es);",
+                 f"{ind}int idx = min((int)(r * env_count), env_count - 1);",
+                 f"{ind}float al, s_ = (idx + 0.5) / env_count;",
+                 f"{ind}color dc = btf_fetch(f_env, s_, 0.25, al);",
+                 f"{ind}color ec = btf_fetch(f_env, s_, 0.75, al);",
+                 f"{ind}vector wi = normalize(vector(dc[0], dc[1], dc[2]));",
+                 f"{ind}float cn = dot(wi, nn);",
+                 f"{ind}if (cn > 0 && !trace(Po + (dot(wi, Ngo) > 0 ? 1 : -1) * Ngo, wi)) {{",
+                 f"{ind}    vector lv = vector(dot(wi, tx_), dot(wi, ty_), cn);"]
+        body += gen.evaluate(ind + "    ")
+        body += [f"{ind}    Lo += (env_strength * env_count / {int(env_samples)}.0) * ec * val;",
+                 f"{ind}}}", "    }", "    }"]
+    if ambient:
+        body += ["    {", "        vector lv = vector(0, 0, 1);"] + gen.evaluate("        ") + \
+                ["        Lo += M_PI * ambient * val;", "    }"]
+    body.append("    BSDF = emission() * (Lo / M_PI);")
+    head = (f"// generated by shaders/osl_material.py for {manifest.get('method')} factor images "
+            f"({len(light_kinds)} lights{', env' if env else ''}); do not edit\n")
+    return head + _HELPERS + f"\nshader {SHADER_NAME}(\n" + "\n".join(params) + "\n)\n{\n" + "\n".join(body) + "\n}\n"
+
+
+# ---------------------------------------------------------------------------
+# Blender side
+# ---------------------------------------------------------------------------
+
+def _ensure_oslquery():
+    try:
+        import oslquery  # noqa: F401
+    except ImportError:
+        # bpy from PyPI keeps oslquery in Blender's own site-packages, off sys.path;
+        # Blender proper has it on sys.path already, so this only runs outside Blender
+        p = os.path.join(bpy.utils.resource_path("LOCAL"), "python", "lib",
+                         f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages")
+        if os.path.isdir(p) and p not in sys.path:
+            sys.path.append(p)
+
+
+def compile_node(node):
+    """Compile an INTERNAL script node; raises BTFError with the compiler's message."""
+    _ensure_oslquery()
+    from cycles import osl
+    msgs = []
+    osl.update_script_node(node, lambda kind, msg: msgs.append((set(kind), msg)))
+    errors = [m for k, m in msgs if "ERROR" in k]
+    if errors or not node.outputs.get("BSDF"):
+        raise BTFError("OSL compilation failed: " + "; ".join(errors or [m for _, m in msgs] or ["no output"]),
+                       node.script.name if node.script else None)
+
+
+def _manifest(factor_dir):
+    p = os.path.join(factor_dir, fi.MANIFEST)
+    try:
+        with open(p) as f:
+            m = json.load(f)
+    except FileNotFoundError:
+        raise BTFError(f"not a factor-image folder (no {fi.MANIFEST})", factor_dir) from None
+    except (OSError, ValueError) as e:
+        raise BTFError(f"corrupt manifest ({e})", p) from None
+    if m.get("format") != fi.FORMAT:
+        raise BTFError(f"not a {fi.FORMAT} manifest", p)
+    return m
+
+
+def _file_inputs(manifest, factor_dir):
+    sp, lk = manifest["spatial"], manifest["lookup"]
+    files = {f"f_sg{g:02d}": fn for g, fn in enumerate(sp["levels"][0]["files"])}
+    files["f_angular"] = manifest["angular"]["file"]
+    files["f_lvi"], files["f_lvw"] = lk["view"]["index"], lk["view"]["weight"]
+    files["f_lli"], files["f_llw"] = lk["light"]["index"], lk["light"]["weight"]
+    if manifest.get("cluster"):
+        files["f_cluster"] = manifest["cluster"]["file"]
+    out = {}
+    for k, fn in files.items():
+        p = os.path.join(factor_dir, fn)
+        if not os.path.isfile(p):
+            raise BTFError("factor image missing", p)
+        out[k] = p
+    return out
+
+
+def options(node):
+    opts = dict(DEFAULT_OPTIONS)
+    opts.update(json.loads(node.get(OPTIONS_PROP, "{}")))
+    return opts
+
+
+def _env_key(node, scene):
+    from .scene import world_env
+    we = world_env(scene)
+    n = int(options(node)["env_lights"])
+    if we is None or n < 1:
+        return ""
+    return json.dumps([_stamp(we[0]), float(we[1]), n])
+
+
+def _stamp(path):
+    try:
+        st = os.stat(path)
+        return f"{os.path.abspath(path)}:{st.st_size}:{st.st_mtime_ns}"
+    except OSError:
+        return os.path.abspath(path)
+
+
+def env_stale(node, scene):
+    """Whether the node's environment table no longer matches the scene's world."""
+    return node.get(ENV_KEY_PROP, "") != _env_key(node, scene)
+
+
+def env_table(env_path, strength, n_lights, folder):
+    """Median-cut an equirect world into ``n_lights`` directions, cached in ``folder``: (table, count)."""
+    import hashlib
+    from ..btf_addon.imageio import read_exr
+    from ..btf_addon.render import envmap
+    key = hashlib.sha1(f"{_stamp(env_path)}|{float(strength)!r}|{int(n_lights)}".encode()).hexdigest()[:12]
+    path = os.path.join(folder, f"env_{key}.exr")
+    if not os.path.isfile(path):
+        dirs, power = envmap.median_cut(envmap.read_env(env_path, strength), int(n_lights))
+        write_env_table(path, dirs, power)
+    return path, read_exr(path).shape[1]
+
+
+def sync_environment(node, scene):
+    """Point the node's env block at the scene's world (median-cut table); True if it changed."""
+    key = _env_key(node, scene)
+    if node.get(ENV_KEY_PROP, "") == key:
+        return False
+    opts = options(node)
+    if key:
+        from .scene import world_env
+        path, strength = world_env(scene)
+        opts["env_file"], opts["env_count"] = env_table(path, strength, opts["env_lights"],
+                                                        node["btf_factor_dir"])
+    else:
+        opts["env_file"], opts["env_count"] = "", 0
+    node[OPTIONS_PROP] = json.dumps(opts)
+    node[ENV_KEY_PROP] = key
+    return True
+
+
+def regenerate(node, lights):
+    """Rewrite and recompile a BTF script node's source for ``lights`` (light objects), keep its links."""
+    opts = options(node)
+    factor_dir = node["btf_factor_dir"]
+    manifest = _manifest(factor_dir)
+    kinds = [(o.data.type, o.data.shape if o.data.type == "AREA" else "") for o in lights]
+    env = bool(opts["env_file"]) and opts["env_count"] > 0
+    src = generate_source(manifest, kinds, env=env, ambient=opts["ambient"] > 0,
+                          area_samples=opts["area_samples"], env_samples=opts["env_samples"])
+    text = node.script or bpy.data.texts.new(f"{SHADER_NAME}.osl")
+    text.clear()
+    text.write(src)
+    node.mode = "INTERNAL"
+    # assigning the text makes Cycles compile it; only ever assign a complete source
+    node.script = text
+    compile_node(node)
+    for k, p in _file_inputs(manifest, factor_dir).items():
+        node.inputs[k].default_value = p
+    if env:
+        node.inputs["f_env"].default_value = opts["env_file"]
+        node.inputs["env_count"].default_value = int(opts["env_count"])
+    if opts["ambient"] > 0:
+        a = float(opts["ambient"])
+        node.inputs["ambient"].default_value = (a, a, a, 1.0)
+    return src
+
+
+def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
+                       area_samples=2):
+    """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
+
+    ``env_lights``: median-cut directions for the scene's world HDRI (an
+    Environment Texture world; 0 = ignore the world), ``env_samples`` of them
+    drawn per shading sample; the table follows the world (see
+    ``lights.wire_lights``). ``ambient``: uniform ambient radiance (0 = no
+    ambient block at all). ``area_samples``: N for N×N strata per area light.
+    """
+    _ensure_oslquery()    # setting a script node's script makes Cycles compile it at once
+    factor_dir = os.path.abspath(os.fspath(factor_dir))
+    manifest = _manifest(factor_dir)
+    _file_inputs(manifest, factor_dir)
+    mat = bpy.data.materials.new(name)
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.location = (400, 0)
+    tc = nt.nodes.new("ShaderNodeTexCoord")
+    tc.location = (-400, 100)
+    tg = nt.nodes.new("ShaderNodeTangent")
+    tg.direction_type = "UV_MAP"
+    tg.location = (-400, -150)
+    sn = nt.nodes.new("ShaderNodeScript")
+    sn.name = sn.label = "BTF (OSL)"
+    sn[NODE_FLAG] = True
+    sn["btf_factor_dir"] = factor_dir
+    sn[OPTIONS_PROP] = json.dumps({"area_samples": int(area_samples), "env_samples": int(env_samples),
+                                   "env_lights": int(env_lights), "ambient": float(ambient)})
+    from .lights import wire_lights
+    wire_lights(sn, scene, max_lights)
+    nt.links.new(tc.outputs["UV"], sn.inputs["UV"])
+    nt.links.new(tg.outputs["Tangent"], sn.inputs["Tangent"])
+    nt.links.new(sn.outputs["BSDF"], out.inputs["Surface"])
+    # the BTF surface emits what it reflects; Cycles must not sample it as a light
+    mat.cycles.emission_sampling = "NONE"
+    mat["btf_path"] = "osl"
+    mat["btf_factor_dir"] = factor_dir
+    from .lights import SIGNATURE_PROP
+    mat[SIGNATURE_PROP] = sn[SIGNATURE_PROP]
+    mat["btf_max_lights"] = -1 if max_lights is None else int(max_lights)
+    return mat
+
+
+def write_env_table(path, dirs, irradiance):
+    """The env light table: an N×2 float EXR, row 0 = world directions, row 1 = irradiance E (RGB)."""
+    import numpy as np
+    from ..btf_addon.imageio import write_exr
+    dirs = np.asarray(dirs, dtype=np.float32).reshape(-1, 3)
+    e = np.asarray(irradiance, dtype=np.float32).reshape(len(dirs), -1)
+    if e.shape[1] == 1:
+        e = np.repeat(e, 3, axis=1)
+    img = np.zeros((2, len(dirs), 3), np.float32)
+    img[0], img[1] = dirs, e[:, :3]
+    write_exr(path, img)
+    return len(dirs)
