@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(PY) -m btf_addon demo --out $(DEMO_OUT)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 tests
 
 # The extension zip: wheels (never numpy) downloaded into ./wheels, built with Blender's own CLI.
 extension: $(STAMP)
