@@ -1,7 +1,7 @@
 """Compression methods of the seed's §3 behind one interface (see ``base``)."""
 from .base import METHODS, Compressed, encode, load_compressed, register_method, is_compressed_dir  # noqa: F401
 
-_METHOD_MODULES = ["lafortune", "linear"]   # filled as modules land: e.g. "linear", "lafortune"
+_METHOD_MODULES = ["lafortune", "linear", "pertexel", "closurefit"]   # filled as modules land: e.g. "linear", "lafortune"
 
 
 def load_methods():

@@ -43,11 +43,24 @@ def encode(btf, method, **params):
         cls = METHODS[method]
     except KeyError:
         raise BTFError(f"unknown compression method {method!r}; known: {', '.join(sorted(METHODS))}") from None
+    _check_params(cls, method, params)
     btf.check_finite()
     t0 = time.perf_counter()
     comp = cls.encode(btf, **params)
     comp.encode_s = time.perf_counter() - t0
     return comp
+
+
+def _check_params(cls, method, params):
+    """BTFError for a parameter the method's ``encode`` does not name (``**params`` methods check their own)."""
+    import inspect
+    sig = inspect.signature(cls.encode)
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+        return
+    known = [n for n in sig.parameters if n != "btf"]
+    extra = sorted(set(params) - set(known))
+    if extra:
+        raise BTFError(f"method {method!r} takes no parameter {', '.join(extra)}; it takes: {', '.join(known)}")
 
 
 class Compressed:

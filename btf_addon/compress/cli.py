@@ -1,0 +1,75 @@
+"""``compress`` and ``report`` subcommands."""
+from __future__ import annotations
+
+import os
+
+from ..errors import BTFError
+from .quant import MODES
+
+
+def register(subparsers):
+    p = subparsers.add_parser("compress", help="compress a BTF with one method (§3 of the seed)")
+    p.add_argument("input", help="BTF (any readable format)")
+    p.add_argument("--method", required=True, help="compression method (fmf, pcmf, laf, …)")
+    p.add_argument("--components", type=int, help="components / terms c")
+    p.add_argument("--clusters", type=int, help="clusters k (pcmf; factor clustering of svd/hf/cmf)")
+    p.add_argument("--lobes", type=int, help="Lafortune lobes")
+    p.add_argument("--quant", choices=MODES, help="storage of the factors")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other method parameter (repeatable)")
+    p.add_argument("--out", required=True, help="output container directory")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_compress)
+
+    r = subparsers.add_parser("report", help="compress with many methods; error against run time")
+    r.add_argument("input")
+    r.add_argument("--methods", help="comma-separated specs, e.g. fmf:c=8,pcmf:k=32:c=8,laf:k=2 "
+                                     "(c components, k clusters or lobes, q quant); default: every family")
+    r.add_argument("--max-pairs", type=int, help="evaluate on this many (view, light) pairs (deterministic subset)")
+    r.add_argument("--out", required=True)
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_report)
+
+
+def _open_reference(path):
+    from ..btf import BTF
+    from ..formats import open_btf
+    obj = open_btf(path)
+    if not isinstance(obj, BTF):
+        raise BTFError("input is already compressed; compress the measured BTF", path)
+    return obj
+
+
+def cmd_compress(args):
+    from .. import cli
+    from . import load_methods
+    from .base import encode
+    from .report import _value
+    load_methods()
+    btf = _open_reference(args.input)
+    params = {k: getattr(args, k) for k in ("components", "clusters", "lobes", "quant") if getattr(args, k) is not None}
+    for kv in args.param:
+        if "=" not in kv:
+            raise BTFError(f"--param {kv!r} is not KEY=VALUE")
+        k, v = kv.split("=", 1)
+        params[k.strip()] = _value(v.strip())
+    comp = encode(btf, args.method, **params)
+    comp.save(args.out)
+    out = {"method": comp.method, "params": comp.params, "out": os.path.abspath(args.out), "bytes": comp.nbytes,
+           "input_bytes": btf.nbytes, "ratio": btf.nbytes / max(comp.nbytes, 1), "encode_s": comp.encode_s,
+           "fit": {k: v for k, v in comp.info_.items() if isinstance(v, (int, float, str, bool))}}
+    cli.emit(args, out, text=(f"{comp.method} {comp.params}: {comp.nbytes} bytes "
+                              f"(ratio {out['ratio']:.1f}), encoded in {comp.encode_s:.2f} s -> {args.out}"))
+    return 0
+
+
+def cmd_report(args):
+    from .. import cli
+    from .report import default_methods, parse_methods, run_report
+    btf = _open_reference(args.input)
+    methods = parse_methods(args.methods) if args.methods else default_methods()
+    quiet = getattr(args, "json", False)
+    rows = run_report(btf, methods, args.out, max_pairs=args.max_pairs, log=None if quiet else print)
+    cli.emit(args, {"out": os.path.abspath(args.out), "rows": rows},
+             text=f"report of {len(rows)} runs -> {os.path.join(args.out, 'report.md')}")
+    return 0
