@@ -19,6 +19,7 @@ units: a white Lambertian sample lit at θ_l with ``cosine_included`` reads
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -271,10 +272,7 @@ def write_native(btf: BTF, path, chunk_bytes=256 << 20):
     written without loading it whole.
     """
     path = os.fspath(path)
-    parent = os.path.dirname(os.path.abspath(path))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-btf-", dir=parent)
-    try:
+    with atomic_dir(path, prefix=".tmp-btf-") as tmp:
         manifest = {
             "format": NATIVE_FORMAT, "version": 1, "kind": "btf",
             "shape": list(btf.data.shape), "dtype": btf.dtype, "layout": "view,light,y,x,c",
@@ -295,6 +293,17 @@ def write_native(btf: BTF, path, chunk_bytes=256 << 20):
         del mm
         with open(os.path.join(tmp, NATIVE_MANIFEST), "w") as f:
             json.dump(manifest, f, indent=1)
+
+
+@contextlib.contextmanager
+def atomic_dir(path, prefix=".tmp-"):
+    """Yield a temp directory beside ``path``; it replaces ``path`` on success and is removed on any error."""
+    path = os.fspath(path)
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=prefix, dir=parent)
+    try:
+        yield tmp
         _replace_dir(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 
 import numpy as np
 
-from ..btf import NATIVE_FORMAT, _replace_dir, _jsonable
+from ..btf import NATIVE_FORMAT, _jsonable, atomic_dir
 from ..errors import BTFError
 from ..sampling import Sampling, sph_to_vec
 
@@ -180,10 +178,7 @@ class Compressed:
     def save(self, path):
         """Write a container directory (compressed.json + one .npy per array), atomically."""
         path = os.fspath(path)
-        parent = os.path.dirname(os.path.abspath(path))
-        os.makedirs(parent, exist_ok=True)
-        tmp = tempfile.mkdtemp(prefix=".tmp-comp-", dir=parent)
-        try:
+        with atomic_dir(path, prefix=".tmp-comp-") as tmp:
             arrays = {}
             for name, a in self.arrays.items():
                 fn = f"{name}.npy"
@@ -196,10 +191,6 @@ class Compressed:
                  "encode_s": self.encode_s, "info": _jsonable(self.info_)}
             with open(os.path.join(tmp, COMPRESSED_MANIFEST), "w") as f:
                 json.dump(m, f, indent=1)
-            _replace_dir(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
 
     @classmethod
     def from_state(cls, views, lights, width, height, channels, cosine_included, params, arrays, info):

@@ -34,8 +34,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 
 import numpy as np
 
@@ -509,7 +507,7 @@ def write_closure_images(comp, out_dir, lookup_size=128):
     hemi-octahedral map, Closest). All are data: Non-Color, Channel Packed; the atlases half float.
     Returns the manifest dict.
     """
-    from ..btf import _replace_dir
+    from ..btf import atomic_dir
     from ..imageio import write_exr
     from ..render.factor_images import lookup_tables
     if getattr(comp, "method", None) != "closure":
@@ -517,10 +515,7 @@ def write_closure_images(comp, out_dir, lookup_size=128):
     out_dir = os.fspath(out_dir)
     V, H, W = len(comp.views), comp.height, comp.width
     lay = atlas_layout(V, W, H)
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-closure-", dir=parent)
-    try:
+    with atomic_dir(out_dir, prefix=".tmp-closure-") as tmp:
         alb, nrm = comp.params_all()
         alb = alb.astype(np.float32).reshape(V, H, W, 4)
         nrm = nrm.astype(np.float32).reshape(V, H, W, 4)
@@ -543,10 +538,6 @@ def write_closure_images(comp, out_dir, lookup_size=128):
                "views": comp.views.to_json()}
         with open(os.path.join(tmp, CLOSURE_MANIFEST), "w") as f:
             json.dump(man, f, indent=1)
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return man
 
 

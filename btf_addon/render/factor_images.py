@@ -112,13 +112,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..btf import BTF, _replace_dir
+from ..btf import BTF, atomic_dir
 from ..errors import BTFError, check_alloc
 from ..imageio import read_exr, write_exr
 from ..sampling import Sampling
@@ -701,10 +699,7 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
                        f"(limit {MAX_TEXTURE_SIDE})")
 
     out_dir = os.fspath(out_dir)
-    parent = os.path.dirname(os.path.abspath(out_dir))
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-factors-", dir=parent)
-    try:
+    with atomic_dir(out_dir, prefix=".tmp-factors-") as tmp:
         level_info = []
         for m, g in enumerate(gs):
             files = []
@@ -751,10 +746,6 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
         }
         with open(os.path.join(tmp, MANIFEST), "w") as f:
             json.dump(manifest, f, indent=1)
-        _replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return manifest
 
 
