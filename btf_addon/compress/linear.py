@@ -457,8 +457,10 @@ class FMF(_LinearModel):
     ``center`` K = components + 1 (factor 0 is the mean ABRDF).
     """
 
+    # Reading the data dominates: 3 passes with a wide sketch (l = c + 48) beat 4 passes with l = c + 10 in
+    # time and match their error (256² corduroy, rank 32: RMSE 0.0439994 vs 0.0439993, 21 s vs 26 s).
     @classmethod
-    def encode(cls, btf, components=8, center=True, quant="f32", oversample=10, power_iters=4, seed=0):
+    def encode(cls, btf, components=8, center=True, quant="f32", oversample=48, power_iters=3, seed=0):
         path = btf.meta.get("path")
         c = int_param("components", components, 1, 1 << 16, path)
         mode = qz.check_mode(quant)
