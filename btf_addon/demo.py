@@ -17,6 +17,10 @@ import numpy as np
 from .errors import BTFError
 
 
+def summary_bytes(path):
+    return f"{os.path.getsize(path) / 2**20:.2f} MiB"
+
+
 def _step(msg):
     print(f"\n== {msg}", flush=True)
 
@@ -49,7 +53,13 @@ def run(out, kind="corduroy", texels=64, render=True):
     info = back.info()
     print(json.dumps({k: info.get(k) for k in ("format", "width", "height", "n_views", "n_lights",
                                                "cosine_included", "value_min", "value_max")}))
+    pairs = [(0, 0), (20, 45), (40, 17), (80, 3)]
+    diff = np.concatenate([(back.decode_image(v, l) - btf.image(v, l)).ravel() for v, l in pairs])
+    ref = np.concatenate([btf.image(v, l).ravel() for v, l in pairs])
+    rel = float(np.sqrt((diff ** 2).mean() / (ref ** 2).mean()))
+    print(f"DFMF {summary_bytes(dfmf)} (a factorization, not lossless): relative RMSE {rel:.3f} on {len(pairs)} images")
     summary["dfmf_bytes"] = os.path.getsize(dfmf)
+    summary["dfmf_rel_rmse"] = rel
 
     _step("3. compression: FMF and PCMF, error against time")
     from .compress import encode
