@@ -322,17 +322,25 @@ def _replace_dir(tmp, path):
         os.replace(tmp, path)
 
 
-def read_native(path, mode="r"):
-    """Open a native container directory; the data is memmapped (``mode`` 'r' or 'r+')."""
-    path = os.fspath(path)
-    mpath = os.path.join(path, NATIVE_MANIFEST)
-    if not os.path.isfile(mpath):
-        raise BTFError(f"not a native BTF container (no {NATIVE_MANIFEST})", path)
+def read_manifest(folder, filename, what):
+    """The JSON object ``folder/filename`` and its path; one BTFError if it is missing, corrupt or not an object."""
+    mpath = os.path.join(os.fspath(folder), filename)
     try:
         with open(mpath) as f:
             m = json.load(f)
+    except FileNotFoundError:
+        raise BTFError(f"not a {what} (no {filename})", os.fspath(folder)) from None
     except (OSError, ValueError) as e:
         raise BTFError(f"corrupt manifest ({e})", mpath) from None
+    if not isinstance(m, dict):
+        raise BTFError(f"corrupt manifest (a JSON {type(m).__name__}, not an object)", mpath)
+    return m, mpath
+
+
+def read_native(path, mode="r"):
+    """Open a native container directory; the data is memmapped (``mode`` 'r' or 'r+')."""
+    path = os.fspath(path)
+    m, mpath = read_manifest(path, NATIVE_MANIFEST, "native BTF container")
     if m.get("format") != NATIVE_FORMAT or m.get("kind") != "btf":
         raise BTFError(f"manifest is not a {NATIVE_FORMAT} BTF (format={m.get('format')!r}, "
                        f"kind={m.get('kind')!r})", mpath)

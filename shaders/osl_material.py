@@ -39,6 +39,7 @@ import sys
 
 import bpy
 
+from ..btf_addon.btf import read_manifest
 from ..btf_addon.errors import BTFError
 from ..btf_addon.render import factor_images as fi
 
@@ -477,14 +478,7 @@ def compile_node(node):
 
 
 def _manifest(factor_dir):
-    p = os.path.join(factor_dir, fi.MANIFEST)
-    try:
-        with open(p) as f:
-            m = json.load(f)
-    except FileNotFoundError:
-        raise BTFError(f"not a factor-image folder (no {fi.MANIFEST})", factor_dir) from None
-    except (OSError, ValueError) as e:
-        raise BTFError(f"corrupt manifest ({e})", p) from None
+    m, p = read_manifest(factor_dir, fi.MANIFEST, "factor-image folder")
     if m.get("format") != fi.FORMAT:
         raise BTFError(f"not a {fi.FORMAT} manifest", p)
     return m

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from ..btf import NATIVE_FORMAT, _jsonable, atomic_dir
+from ..btf import NATIVE_FORMAT, _jsonable, atomic_dir, read_manifest
 from ..errors import BTFError
 from ..sampling import Sampling, sph_to_vec
 
@@ -205,14 +205,7 @@ def is_compressed_dir(path):
 def load_compressed(path):
     """Open a directory written by ``Compressed.save``."""
     path = os.fspath(path)
-    mpath = os.path.join(path, COMPRESSED_MANIFEST)
-    try:
-        with open(mpath) as f:
-            m = json.load(f)
-    except FileNotFoundError:
-        raise BTFError(f"not a compressed BTF container (no {COMPRESSED_MANIFEST})", path) from None
-    except (OSError, ValueError) as e:
-        raise BTFError(f"corrupt manifest ({e})", mpath) from None
+    m, mpath = read_manifest(path, COMPRESSED_MANIFEST, "compressed BTF container")
     if m.get("format") != NATIVE_FORMAT or m.get("kind") != "compressed":
         raise BTFError("manifest is not a compressed BTF", mpath)
     from . import load_methods

@@ -543,15 +543,9 @@ def write_closure_images(comp, out_dir, lookup_size=128):
 
 def read_closure_manifest(path):
     """The manifest of a directory written by ``write_closure_images``; BTFError if it is not one."""
+    from ..btf import read_manifest
     path = os.fspath(path)
-    mp = os.path.join(path, CLOSURE_MANIFEST)
-    try:
-        with open(mp) as f:
-            m = json.load(f)
-    except FileNotFoundError:
-        raise BTFError(f"not a closure-image directory (no {CLOSURE_MANIFEST})", path) from None
-    except (OSError, ValueError) as e:
-        raise BTFError(f"corrupt manifest ({e})", mp) from None
+    m, mp = read_manifest(path, CLOSURE_MANIFEST, "closure-image directory")
     if m.get("format") != CLOSURE_FORMAT:
         raise BTFError(f"manifest format is {m.get('format')!r}, expected {CLOSURE_FORMAT!r}", mp)
     for k in ("atlas", "images", "n_views"):

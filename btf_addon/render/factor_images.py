@@ -116,7 +116,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..btf import BTF, atomic_dir
+from ..btf import BTF, atomic_dir, read_manifest
 from ..errors import BTFError, check_alloc
 from ..imageio import read_exr, write_exr
 from ..sampling import Sampling
@@ -785,14 +785,7 @@ class LoadedFactors:
 
     def __init__(self, path):
         self.path = os.fspath(path)
-        mpath = os.path.join(self.path, MANIFEST)
-        try:
-            with open(mpath) as f:
-                m = json.load(f)
-        except FileNotFoundError:
-            raise BTFError(f"not a factor-image folder (no {MANIFEST})", self.path) from None
-        except (OSError, ValueError) as e:
-            raise BTFError(f"corrupt manifest ({e})", mpath) from None
+        m, mpath = read_manifest(self.path, MANIFEST, "factor-image folder")
         if m.get("format") != FORMAT:
             raise BTFError(f"manifest format is {m.get('format')!r}, not {FORMAT}", mpath)
         try:
