@@ -118,7 +118,7 @@ def test_degenerate_samplings():
 # -- the container ---------------------------------------------------------------------
 def _tiny(dtype=np.float32, nv=3, nl=4, h=5, w=6, seed=0):
     rng = np.random.default_rng(seed)
-    views = Sampling.from_degrees([0, 30, 60], [0, 90, 200])[:nv] if False else Sampling.from_degrees([0, 30, 60][:nv], [0, 90, 200][:nv])
+    views = Sampling.from_degrees([0, 30, 60][:nv], [0, 90, 200][:nv])
     lights = Sampling.from_degrees([0, 20, 40, 70][:nl], [0, 45, 180, 300][:nl])
     a = rng.random((nv, nl, h, w, 3))
     if np.dtype(dtype).kind == "u":
@@ -186,9 +186,6 @@ def test_native_bad_input(tmp_path):
 
 def test_native_write_is_atomic(tmp_path, monkeypatch):
     b = _tiny()
-
-    class Exploding(np.ndarray):
-        pass
 
     def boom(*a, **k):
         raise OSError("disk full")
