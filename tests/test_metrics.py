@@ -100,7 +100,8 @@ def test_evaluate_known_offset(tmp_path):
     np.testing.assert_allclose(ev["per_texel_rmse"], 0.01, atol=1e-6)
     np.testing.assert_allclose(ev["per_pair_rmse"], 0.01, atol=1e-6)
     same = evaluate(ref, comp)
-    assert same["rmse"] == 0 and same["delta_e2000_mean"] == 0 and same["psnr_db"] == float("inf")
+    # identical values: zero error (ΔE2000 through atan2/sqrt may leave ~1e-15)
+    assert same["rmse"] == 0 and same["delta_e2000_mean"] < 1e-9 and same["psnr_db"] == float("inf")
     assert ev["delta_e2000_mean"] > 0 and ev["delta_e2000_p95"] >= 0
     paths = save_error_maps(ev, str(tmp_path), "x")
     assert all(os.path.getsize(p) > 0 for p in paths)
