@@ -160,14 +160,27 @@ class Compressed:
         l = _as_vec(light_dir)[None]
         return self.decode(v, l)[0].reshape(self.height, self.width, self.n_channels)
 
-    def info(self):
+    def value_range(self):
+        """(min, max) of the decoded values at every measured pair, streamed.
+
+        Raises BTFError naming the source if any decoded value is NaN/Inf (corrupt factors).
+        """
         lo, hi = np.inf, -np.inf
         nv, nl = len(self.views), len(self.lights)
         step = max(1, (64 << 20) // max(1, self.n_texels * self.n_channels * 4))
         for s in range(0, nv * nl, step):
             p = np.arange(s, min(nv * nl, s + step))
             d = self.decode_measured(p // nl, p % nl)
+            if not np.all(np.isfinite(d)):
+                bad = int(p[np.nonzero(~np.all(np.isfinite(d.reshape(len(p), -1)), axis=1))[0][0]])
+                raise BTFError(f"decoded values contain NaN/Inf (first at view {bad // nl}, light {bad % nl}): "
+                               "the factors are corrupt", getattr(self, "path", None))
             lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
+        return lo, hi
+
+    def info(self):
+        lo, hi = self.value_range()
+        nv, nl = len(self.views), len(self.lights)
         return {"format": f"compressed:{self.method}", "method": self.method, "params": self.params,
                 "width": self.width, "height": self.height, "n_views": nv, "n_lights": nl,
                 "channels": list(self.channels), "dtype": "float32",
@@ -196,6 +209,17 @@ class Compressed:
     def from_state(cls, views, lights, width, height, channels, cosine_included, params, arrays, info):
         """Rebuild from saved state; subclasses override when they keep derived fields."""
         return cls(views, lights, width, height, channels, cosine_included, params, arrays, info)
+
+
+def paired_dirs(view_dirs, light_dirs):
+    """Unit view and light directions, float64 ``(N, 3)`` each; BTFError if their counts differ."""
+    v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+    l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
+    if len(v) != len(l):
+        raise BTFError("decode needs as many view as light directions")
+    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+    l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-300)
+    return v, l
 
 
 def is_compressed_dir(path):

@@ -38,7 +38,7 @@ import os
 import numpy as np
 
 from ..errors import BTFError, check_dims
-from .base import Compressed, register_method
+from .base import Compressed, paired_dirs, register_method
 
 ROUGH_MIN = 0.08          # below this GGX is a near-delta lobe no measured sampling can fit
 ROUGH_MAX = 1.0
@@ -453,12 +453,7 @@ class ClosureFit(Compressed):
         return vals.astype(np.float32)
 
     def decode(self, view_dirs, light_dirs, texels=None):
-        v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
-        l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
-        if len(v) != len(l):
-            raise BTFError("decode needs as many view as light directions")
-        v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-        l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-300)
+        v, l = paired_dirs(view_dirs, light_dirs)
         A, Nr = self.interp_params(v, texels)
         vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
         if not self.cosine_included:

@@ -59,7 +59,7 @@ import copy
 import numpy as np
 
 from ..errors import BTFError
-from .base import Compressed, register_method
+from .base import Compressed, paired_dirs, register_method
 from . import lm, quant
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])   # Rec. 709 luminance of linear sRGB
@@ -144,14 +144,7 @@ def _array(comp, name):
     return cache[name]
 
 
-def _dirs(view_dirs, light_dirs):
-    v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
-    l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
-    if len(v) != len(l):
-        raise BTFError("decode needs as many view as light directions")
-    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-    l = l / np.maximum(np.linalg.norm(l, axis=1, keepdims=True), 1e-300)
-    return v, l
+_dirs = paired_dirs
 
 
 def _texel_index(comp, texels):

@@ -392,18 +392,7 @@ class _BonnCompressed(Compressed):
 
     def check_finite(self):
         """Raise BTFError naming the file if any decoded value is NaN/Inf; returns (min, max)."""
-        lo, hi = np.inf, -np.inf
-        nv, nl = len(self.views), len(self.lights)
-        step = max(1, (64 << 20) // max(1, self.n_texels * self.n_channels * 4))
-        for s in range(0, nv * nl, step):
-            p = np.arange(s, min(nv * nl, s + step))
-            d = self.decode_measured(p // nl, p % nl)
-            if not np.all(np.isfinite(d)):
-                bad = int(p[np.nonzero(~np.all(np.isfinite(d.reshape(len(p), -1)), axis=1))[0][0]])
-                raise BTFError(f"decoded values contain NaN/Inf (first at view {bad // nl}, light {bad % nl}): "
-                               "the factors are corrupt", self.path)
-            lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
-        return lo, hi
+        return self.value_range()
 
     def info(self):
         lo, hi = self.check_finite()
