@@ -11,9 +11,11 @@ per run:
                n_iter='auto') on the same matrix, built in memory as float32 first
                (the build is timed separately and not counted);
 * ``pcmf``     32 clusters × 8 components;
-* ``laf``      2 Lafortune lobes, when the method is registered.
+* ``laf``      2 Lafortune lobes, fitted in ``--laf-workers`` processes (0 = every core);
+               its RMSE is the LM's final cost over every measurement.
 
-Each worker reports wall time, CPU time (user + system: steadier than wall
+Each worker reports wall time, CPU time (user + system, its worker processes
+included: steadier than wall
 time on a shared machine), peak RSS (``resource.getrusage``, includes the
 memmapped file pages it touched) and the peak of Python-tracked allocations
 (``tracemalloc``; numpy reports its buffers there). The RMSE of both rank-32
@@ -45,12 +47,17 @@ def _sample(args):
 
 
 def _cpu():
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    t = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        r = resource.getrusage(who)
+        t += r.ru_utime + r.ru_stime
+    return t
 
 
 def _peak():
+    # worker processes (LAF) count separately: the largest child's peak
     return {"peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+            "child_peak_rss_gb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2 ** 20,
             "tracemalloc_peak_gb": tracemalloc.get_traced_memory()[1] / 2 ** 30}
 
 
@@ -89,8 +96,13 @@ def worker(args):
         out["kl_iterations"] = comp.info_["kl_iterations"]
     elif args.worker == "laf":
         t0, c0 = time.perf_counter(), _cpu()
-        comp = encode(btf, "laf", lobes=2)
+        comp = encode(btf, "laf", lobes=2, workers=args.laf_workers)
         out["time_s"], out["cpu_s"] = time.perf_counter() - t0, _cpu() - c0
+        from btf_addon.parallel import n_workers
+        out["workers"] = n_workers(args.laf_workers, btf.height)
+        # the LM cost is over every measurement of every texel: its total is the model's error
+        se = float(np.sum(comp.fit_maps["rmse"].astype(np.float64) ** 2)) * btf.n_views * btf.n_lights * btf.n_channels
+        out["rmse"] = float(np.sqrt(se / (btf.n_texels * btf.n_views * btf.n_lights * btf.n_channels)))
         fit = comp.info_.get("fit", {})
         out["fit"] = {k: v for k, v in fit.items() if isinstance(v, (int, float, str, bool))} \
             if isinstance(fit, dict) else str(fit)
@@ -113,9 +125,19 @@ def rmse_of_factors(btf, h, g):
     return float(np.sqrt(se / n)), float(np.sqrt(se / xx))
 
 
+def rms_of(btf):
+    """Root mean square of the BTF's values, one streamed pass."""
+    from btf_addon.compress.linear import column_blocks
+    xx = 0.0
+    for _, _, xb in column_blocks(btf):
+        xx += float(np.einsum("ij,ij->i", xb, xb).sum(dtype=np.float64))
+    return float(np.sqrt(xx / (btf.n_views * btf.n_lights * btf.n_texels * btf.n_channels)))
+
+
 def run(name, args, factors, timeout):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", name, "--texels", str(args.texels),
-           "--kind", args.kind, "--rank", str(args.rank), "--factors", factors]
+           "--kind", args.kind, "--rank", str(args.rank), "--factors", factors,
+           "--laf-workers", str(args.laf_workers)]
     t0 = time.perf_counter()
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -136,6 +158,7 @@ def main(argv=None):
     ap.add_argument("--rank", type=int, default=32)
     ap.add_argument("--runs", default="fmf,sklearn,pcmf,laf")
     ap.add_argument("--laf-timeout", type=int, default=3600)
+    ap.add_argument("--laf-workers", type=int, default=0, help="LAF worker processes (0 = every core)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--factors", help=argparse.SUPPRESS)
@@ -157,16 +180,18 @@ def main(argv=None):
         if os.path.isfile(f):
             z = np.load(f)
             res[name]["rmse"], res[name]["rel_rmse"] = rmse_of_factors(btf, z["h"], z["g"])
+        elif "rmse" in res[name]:
+            res[name]["rel_rmse"] = res[name]["rmse"] / rms_of(btf)
         print(f"  {name}: {res[name]}", flush=True)
     print()
-    print(f"{'run':10s} {'time s':>9s} {'CPU s':>9s} {'peak RSS GB':>12s} {'tracemalloc GB':>15s} {'RMSE':>10s} {'rel':>8s}")
+    print(f"{'run':10s} {'time s':>9s} {'CPU s':>9s} {'peak RSS GB':>12s} {'child RSS GB':>13s} {'tracemalloc GB':>15s} {'RMSE':>10s} {'rel':>8s}")
     for name, r in res.items():
         if "error" in r:
             print(f"{name:10s} error: {r['error']}")
             continue
         rm = f"{r['rmse']:.6f}" if "rmse" in r else "–"
         rel = f"{r['rel_rmse']:.5f}" if "rel_rmse" in r else (f"{r['fit_rel']:.5f}" if "fit_rel" in r else "–")
-        print(f"{name:10s} {r['time_s']:9.1f} {r.get('cpu_s', float('nan')):9.1f} {r['peak_rss_gb']:12.2f} {r['tracemalloc_peak_gb']:15.2f} {rm:>10s} {rel:>8s}")
+        print(f"{name:10s} {r['time_s']:9.1f} {r.get('cpu_s', float('nan')):9.1f} {r['peak_rss_gb']:12.2f} {r.get('child_peak_rss_gb', 0.0):13.2f} {r['tracemalloc_peak_gb']:15.2f} {rm:>10s} {rel:>8s}")
     f, s, p = res.get("fmf", {}), res.get("sklearn", {}), res.get("pcmf", {})
     checks = {}
     if "time_s" in f and "time_s" in s:
@@ -183,6 +208,10 @@ def main(argv=None):
     if "time_s" in p and "time_s" in f:
         checks["pcmf_time_over_fmf"] = p["time_s"] / f["time_s"]
         checks["pcmf_time_target_4"] = checks["pcmf_time_over_fmf"] <= 4.0
+    la = res.get("laf", {})
+    if "time_s" in la and "time_s" in f:
+        checks["laf_time_over_fmf"] = la["time_s"] / f["time_s"]
+        checks["laf_workers"] = la.get("workers")
     print()
     for k, v in checks.items():
         print(f"{k}: {v}")

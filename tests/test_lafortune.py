@@ -158,6 +158,40 @@ def test_laf_streaming_blocks_match_one_block():
         np.testing.assert_allclose(small[k], big[k], rtol=1e-6, atol=1e-9)
 
 
+def _twelve_texel_btf():
+    rng = np.random.default_rng(6)
+    T = 12
+    rho_d = rng.uniform(0.1, 0.4, (T, 3))
+    rho_s = rng.uniform(0.5, 1.0, (T, 2, 3))
+    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.8, 1.0, (T, 2, 3)))
+    n = np.stack([rng.uniform(20, 60, T), rng.uniform(1, 4, T)], axis=1)
+    return _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 3, 4)
+
+
+def test_laf_worker_processes_match_serial():
+    btf = _twelve_texel_btf()
+    one, res1 = LF.fit_laf_streamed(btf, lobes=2, iterations=40, block_bytes=1 << 20, workers=1)
+    two, res2 = LF.fit_laf_streamed(btf, lobes=2, iterations=40, block_bytes=1 << 20, workers=2)
+    assert len(res2) == len(res1) == 3                 # three row blocks, shared by two processes
+    for k in one:
+        np.testing.assert_allclose(two[k], one[k], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.concatenate([r["status"] for r in res2]),
+                                  np.concatenate([r["status"] for r in res1]))
+
+
+def test_lm_cache_sized_batches_match_one_batch(monkeypatch):
+    from btf_addon.compress import lm
+    btf = _twelve_texel_btf()
+    P, R = LF._laf_geometry(btf)
+    Y = LF._read_items(btf, 0, btf.height).reshape(-1, len(P), 3)
+    whole = lm.fit_lobes(Y, P, R, 2, LF._laf_candidates(), iterations=40)
+    monkeypatch.setattr(lm, "BATCH_MEASUREMENTS", 5 * len(P))     # batches of 5, 5 and 2 texels
+    split = lm.fit_lobes(Y, P, R, 2, LF._laf_candidates(), iterations=40)
+    assert set(split) == set(whole)
+    for k in whole:
+        np.testing.assert_allclose(split[k], whole[k], rtol=1e-9, atol=1e-12)
+
+
 # ---------------------------------------------------------------------------
 # SLAF, RF-PTM, RF-LAF, RFP
 # ---------------------------------------------------------------------------

@@ -60,10 +60,12 @@ import numpy as np
 
 from ..errors import BTFError
 from .base import Compressed, paired_dirs, register_method
+from .. import parallel
 from . import lm, quant
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])   # Rec. 709 luminance of linear sRGB
 DEFAULT_BLOCK_BYTES = 96 << 20
+PARALLEL_MIN_MEASUREMENTS = 1 << 24   # texels × pairs below which ``workers=0`` fits in this process
 F32_SAFE = 1e30
 N_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 # LAF start shapes (max-norm canonical): mirror, off-specular, two anisotropic, retro, normal
@@ -204,7 +206,7 @@ def _laf_candidates():
 
 
 def _laf_params(method, params, extra=()):
-    allowed = ("lobes", "iterations", "quant", "block_bytes") + tuple(extra)
+    allowed = ("lobes", "iterations", "quant", "block_bytes", "workers") + tuple(extra)
     _check_params(method, params, allowed)
     k = _int_param("lobes", params.get("lobes", 2), 1, 4)
     it = _int_param("iterations", params.get("iterations", 60), 1, 10000)
@@ -213,12 +215,26 @@ def _laf_params(method, params, extra=()):
     return k, it, qmode, bb
 
 
-def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTES, progress=None):
+def _workers_param(params):
+    """``workers``: worker processes for the per-texel fits (0 = every core; see ``parallel.n_workers``)."""
+    return _int_param("workers", params.get("workers", 0), 0, 256)
+
+
+def _laf_block(Y, P, R, k, cands, iterations):
+    """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes)."""
+    return lm.fit_lobes(Y, P, R, k, cands, norm="max", iterations=iterations)
+
+
+def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTES, progress=None,
+                     workers=0):
     """Fit LAF lobes to a whole BTF in texel blocks, memory bounded.
 
-    The BTF (memmapped or not) is read one block of texel rows at a time;
-    the LM works on sub-blocks sized so that its arrays stay within
-    ``block_bytes``. This is the benchmark hook of ``benchmarks/``.
+    The BTF (memmapped or not) is read one block of texel rows at a time
+    (``block_bytes`` of float64 data); each block is one LM problem set
+    (``lm.fit_lobes``, which batches it to cache size). Blocks go to
+    ``workers`` processes (0 = every core, see ``parallel.n_workers``); the
+    result does not depend on the number of workers. This is also the
+    benchmark hook of ``benchmarks/``.
 
     Parameters
     ----------
@@ -226,12 +242,13 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     lobes, iterations : int
     block_bytes : int, working-memory budget per block (bytes)
     progress : optional callable(done_texels, total_texels)
+    workers : int, worker processes (0 = automatic, 1 = this process only)
 
     Returns
     -------
     params : dict of float64 arrays ``rho_d (T, C)``, ``rho_s (T, k, C)``,
         ``C (T, k, 3)``, ``log_n (T, k)`` (T = H·W, flat texel order)
-    results : list of per-sub-block LM result dicts (see ``lm.fit_lobes``)
+    results : list of per-block LM result dicts (see ``lm.fit_lobes``)
     """
     P, R = _laf_geometry(btf)
     M, nc, k = len(P), btf.n_channels, lobes
@@ -239,19 +256,18 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     out = {"rho_d": np.zeros((T, nc)), "rho_s": np.zeros((T, k, nc)),
            "C": np.zeros((T, k, 3)), "log_n": np.zeros((T, k))}
     cands = _laf_candidates()
+    blocks = list(_row_blocks(btf, M * nc * 8 * 2, block_bytes))
+    # automatic: a small fit is done before worker processes would have started
+    nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
+    tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations) for y0, y1 in blocks)
     results = []
-    per_item = _lm_item_bytes(M, k, nc)
-    for y0, y1 in _row_blocks(btf, M * nc * 8 * 2, block_bytes):
-        Y = _read_items(btf, y0, y1).reshape(-1, M, nc)
-        t0 = y0 * btf.width
-        for s, e in _sub_blocks(len(Y), per_item, block_bytes):
-            res = lm.fit_lobes(Y[s:e], P, R, k, cands, norm="max", iterations=iterations)
-            sl = slice(t0 + s, t0 + e)
-            out["rho_d"][sl] = res["rho_d"]
-            out["rho_s"][sl] = res["rho_s"]
-            out["C"][sl] = res["C"]
-            out["log_n"][sl] = res["eta"]
-            results.append(res)
+    for (y0, y1), res in zip(blocks, parallel.ordered_map(_laf_block, tasks, nw)):
+        sl = slice(y0 * btf.width, y1 * btf.width)
+        out["rho_d"][sl] = res["rho_d"]
+        out["rho_s"][sl] = res["rho_s"]
+        out["C"][sl] = res["C"]
+        out["log_n"][sl] = res["eta"]
+        results.append(res)
         if progress is not None:
             progress(y1 * btf.width, T)
     return out, results
@@ -296,7 +312,7 @@ class LafortuneCompressed(Compressed):
     @classmethod
     def encode(cls, btf, **params):
         k, it, qmode, bb = _laf_params("laf", params)
-        out, results = fit_laf_streamed(btf, k, it, bb)
+        out, results = fit_laf_streamed(btf, k, it, bb, workers=_workers_param(params))
         comp = cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
                    params={"lobes": k, "iterations": it, "quant": qmode})
         comp.info_["fit"] = lm.summarize(results, btf.n_views * btf.n_lights * btf.n_channels)

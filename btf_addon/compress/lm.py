@@ -1,9 +1,18 @@
 """Batched Levenberg–Marquardt for sums of Lafortune lobes (seed §3.1, eq. 1–3).
 
 One fit problem per *item* (a texel for LAF/SLAF, a texel × view for the
-reflectance fields); all items of a block are solved at once with arrays of
+reflectance fields); all items of a batch are solved at once with arrays of
 shape ``(B, ...)``, a damping factor per item and a batched solve over
 the stack of normal equations (Cholesky). There is no Python loop over items.
+
+Speed (why the loop looks the way it does): the iteration is bound by memory
+traffic, not arithmetic. Batches are cache-sized (``BATCH_MEASUREMENTS``),
+the Jacobian basis is written in place into one buffer, the data are kept
+channel-major ``(b, nc, M)`` and compacted only when items finish, and the
+lobe values of an accepted trial step are reused as the next iteration's
+(one lobe evaluation per iteration). Together 4× faster than fresh arrays
+per step on a 64² × 81 × 81 BTF; texel blocks can further run in worker
+processes (``btf_addon.parallel``, used by ``laf``).
 
 The model of one item, for measurements ``m`` and channels ``c``::
 
@@ -53,6 +62,7 @@ import numpy as np
 LOG_S_MAX = 60.0          # exp cap for lobe values during a trial step (canonical lobes are <= 1)
 N_MIN, N_MAX = 1.0, 1e5   # exponent bounds
 LAM0, LAM_MAX = 1e-3, 1e12
+BATCH_MEASUREMENTS = 1 << 16   # items × measurements per LM batch (cache-sized, see fit_lobes)
 RHO_CAP = 1e3             # lobe albedo bound, relative to the item's largest value / R
 STATUS = {0: "converged", 1: "stalled", 2: "max_iterations"}
 
@@ -141,6 +151,30 @@ def lobe_values(P, C, eta, grad=False):
     return s, dsdd, dsde
 
 
+def _lobe_parts(P, C, eta):
+    """``(d, ld, s)`` (B, k, M): ``d = P.C``, ``ld = log d`` (0 where d <= 0), ``s = d⁺^n``."""
+    d = (C.reshape(-1, 3) @ P.T).reshape(C.shape[:-1] + (len(P),))   # one GEMM, not one per item
+    pos = d > 0
+    # masks by multiplication, not ``where=``: numpy's masked ufunc loops are several times slower
+    ld = np.log(np.maximum(d, 1e-300))
+    ld *= pos
+    t = np.exp(eta)[..., None] * ld
+    np.minimum(t, LOG_S_MAX, out=t)
+    s = np.exp(t, out=t)
+    s *= pos
+    return d, ld, s
+
+
+def _lobe_grads(d, ld, s, eta):
+    """``ds/d(P.C)`` and ``ds/d eta`` from :func:`_lobe_parts` (0 where d <= 0)."""
+    ns = np.exp(eta)[..., None] * s
+    # n s / d = n d^(n-1): exact where s is not capped, which canonical lobes (s <= 1) never are;
+    # s = 0 where d <= 0, so the clamped divisor only avoids 0/0
+    dsdd = ns / np.maximum(d, 1e-300)
+    dsde = ns * ld
+    return dsdd, dsde
+
+
 class Layout:
     """Index bookkeeping: flat parameter vector <-> (rho_d, rho_s, C, eta)."""
 
@@ -203,6 +237,25 @@ def _rows(R, B):
 def _cost(f, Y):
     r = f - Y
     return 0.5 * np.einsum("bmc,bmc->b", r, r)
+
+
+def _model_t(s, rho_d, rho_s, R):
+    """Model channel-major ``(b, nc, M)`` from lobe values ``s (b, k, M)`` and row scale ``R (b, M)``."""
+    # k ≤ 4 rank-1 updates: a batched (nc × k)·(k × M) matmul is dominated by per-item overhead
+    f = np.empty((len(s), rho_s.shape[2], s.shape[2]))
+    np.copyto(f, rho_d[:, :, None])
+    for j in range(s.shape[1]):
+        f += rho_s[:, j, :, None] * s[:, j, None, :]
+    f *= R[:, None, :]
+    return f
+
+
+def _cost_t(f, Yt):
+    """``0.5 Σ (f − Y)²`` per item for channel-major ``f, Yt (b, nc, M)``; ``f`` is overwritten."""
+    f -= Yt
+    b = len(f)
+    r = f.reshape(b, -1)
+    return 0.5 * np.einsum("bm,bm->b", r, r)
 
 
 def canonicalize(rho_s, C, eta, norm, init_dir):
@@ -308,6 +361,31 @@ def candidate_arrays(candidates, B):
 
 def fit_lobes(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
               ftol=1e-6, gtol=1e-7, init=None):
+    """Fit every item of ``Y``; see :func:`_fit_lobes_batch` for the parameters and result.
+
+    Items are solved in batches of about ``BATCH_MEASUREMENTS`` measurements (8 texels of
+    a 81 × 81 BTF): the LM is bound by memory traffic, and a batch whose arrays stay in
+    the CPU cache runs about 1.5 × faster than one large batch.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    B, M = Y.shape[:2]
+    step = max(1, BATCH_MEASUREMENTS // max(1, M))
+    if B <= step:
+        return _fit_lobes_batch(Y, P, R, k, candidates, norm, diffuse, iterations, ftol, gtol, init)
+    R = np.asarray(R, dtype=np.float64)
+    per_item_cands = isinstance(candidates, tuple) and len(candidates) == 2 and np.ndim(candidates[0]) == 3
+    parts = []
+    for s in range(0, B, step):
+        sl = slice(s, s + step)
+        cands = (candidates[0][sl], candidates[1]) if per_item_cands else candidates
+        ini = None if init is None else tuple(np.asarray(a)[sl] for a in init)
+        parts.append(_fit_lobes_batch(Y[sl], P, R[sl] if R.ndim == 2 else R, k, cands, norm, diffuse,
+                                      iterations, ftol, gtol, ini))
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def _fit_lobes_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
+                     ftol=1e-6, gtol=1e-7, init=None):
     """Fit ``rho_d + Σ_j rho_s,j max(P.C_j, 0)^n_j`` to every item of a block.
 
     Parameters
@@ -365,25 +443,42 @@ def fit_lobes(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
     act = np.nonzero(~exact)[0]
     cols = lay.cols
     qd = 1 if diffuse else 0
+    PT = np.ascontiguousarray(P.T)
+    Fbuf = np.empty((len(act), lay.Q, M)) if len(act) else None
+    # working copies of the active items, channel-major (b, nc, M): contiguous along the
+    # measurements for every product below
+    ya_idx = act.copy()
+    Ya = np.ascontiguousarray(np.swapaxes(Y[act], 1, 2))
+    Ra = np.ascontiguousarray(Rb[act])
+    Ld, Lld, Ls = _lobe_parts(P, *lay.unpack(th[act])[2:])
     for _ in range(int(iterations)):
         if len(act) == 0:
             break
         a = act
+        if len(a) != len(Ya):
+            # the active set only shrinks: compact the per-item data once per change
+            kr = np.isin(ya_idx, a)
+            Ya, Ra, ya_idx = Ya[kr], Ra[kr], ya_idx[kr]
+            Ld, Lld, Ls = Ld[kr], Lld[kr], Ls[kr]
         ta = th[a]
         rd, rs, Ca, ea = lay.unpack(ta)
-        Ra = Rb[a]
-        s, dsdd, dsde = lobe_values(P, Ca, ea, grad=True)                # (b, k, M)
-        Fq = np.empty((len(a), lay.Q, M))
+        s = Ls                                                           # (b, k, M)
+        dsdd, dsde = _lobe_grads(Ld, Lld, Ls, ea)
+        # the Jacobian basis is filled in place into one buffer for the whole fit: a fresh
+        # (b, Q, M) array per iteration costs ten times the arithmetic in page faults
+        Fq = Fbuf[:len(a)]
         if diffuse:
-            Fq[:, 0] = Ra
-        Fq[:, qd:qd + k] = s * Ra[:, None]
-        g3 = dsdd[:, :, None, :] * P.T[None, None] * Ra[:, None, None]   # (b, k, 3, M)
-        Fq[:, qd + k:qd + 4 * k] = g3.reshape(len(a), 3 * k, M)
-        Fq[:, qd + 4 * k:] = dsde * Ra[:, None]
-        f = np.swapaxes(s, 1, 2) @ rs + rd[:, None, :]
-        r = f * Ra[:, :, None] - Y[a]                                    # (b, M, nc)
+            np.copyto(Fq[:, 0], Ra)
+        np.multiply(s, Ra[:, None], out=Fq[:, qd:qd + k])
+        for j in range(k):
+            sr = dsdd[:, j] * Ra
+            for i in range(3):
+                np.multiply(sr, PT[i], out=Fq[:, qd + k + 3 * j + i])
+        np.multiply(dsde, Ra[:, None], out=Fq[:, qd + 4 * k:])
+        r = _model_t(s, rd, rs, Ra)
+        r -= Ya                                                          # (b, nc, M)
         G = Fq @ np.swapaxes(Fq, 1, 2)                                   # (b, Q, Q)
-        FTr = Fq @ r                                                     # (b, Q, nc)
+        FTr = np.swapaxes(r @ np.swapaxes(Fq, 1, 2), 1, 2)               # (b, Q, nc)
         # channel scales of every parameter's Jacobian column: (b, nc, P)
         S = np.zeros((len(a), nc, lay.P))
         if diffuse:
@@ -427,9 +522,12 @@ def fit_lobes(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
         # canonical form (the function is unchanged), then the albedo bound again
         nrs, nC = canonicalize(nrs, nC, ne, norm, init_dir[a])
         nrs = np.minimum(nrs, cap[a, None, None])
-        newc = _cost(model(P, Ra, nrd, nrs, nC, ne), Y[a])
+        nd, nld, ns = _lobe_parts(P, nC, ne)
+        newc = _cost_t(_model_t(ns, nrd, nrs, Ra), Ya)
         ok = np.isfinite(newc) & (newc < cost[a]) & ~bad
         iters[a] += 1
+        # the accepted trial's lobe values are the next iteration's (no second evaluation)
+        Ld[ok], Lld[ok], Ls[ok] = nd[ok], nld[ok], ns[ok]
         # accepted: canonicalize (function unchanged), lower damping
         if np.any(ok):
             o = a[ok]
