@@ -179,6 +179,16 @@ def test_laf_worker_processes_match_serial():
                                   np.concatenate([r["status"] for r in res1]))
 
 
+def test_slaf_worker_processes_match_serial():
+    btf = _twelve_texel_btf()
+    one = encode(btf, "slaf", lobes=1, iterations=20, rounds=2, block_bytes=1 << 20, workers=1)
+    two = encode(btf, "slaf", lobes=1, iterations=20, rounds=2, block_bytes=1 << 20, workers=2)
+    for k in one.arrays:
+        np.testing.assert_allclose(two.arrays[k], one.arrays[k], rtol=1e-6, atol=1e-9)
+    for key in ("converged_fraction", "iterations_max", "iterations_mean"):
+        assert two.info_["fit"][key] == one.info_["fit"][key]
+
+
 def test_lm_cache_sized_batches_match_one_batch(monkeypatch):
     from btf_addon.compress import lm
     btf = _twelve_texel_btf()

@@ -493,13 +493,29 @@ def pack_atlas(per_view, lay):
     return out
 
 
+def tile_origins(idx, lay):
+    """Atlas UV of each looked-up view's texture origin: ``(u0, v0)``, each shaped like ``idx``.
+
+    ``u0 = (col·(W+2p) + p) / W_A``, ``v0 = (row·(H+2p) + p) / H_A`` for view index
+    ``i = row·cols + col`` (``atlas_layout``), so that the node group addresses tile
+    texel UV ``(u, v)`` with one multiply-add per axis, ``u_A = u0 + u·W/W_A``: the
+    index → tile arithmetic (floor, divide, …) is done once here, not per shading point.
+    """
+    i = np.rint(np.asarray(idx, dtype=np.float64)).astype(np.int64)
+    col, row = i % lay["cols"], i // lay["cols"]
+    u0 = (col * lay["tile_w"] + lay["pad"]) / lay["width"]
+    v0 = (row * lay["tile_h"] + lay["pad"]) / lay["height"]
+    return u0.astype(np.float32), v0.astype(np.float32)
+
+
 def write_closure_images(comp, out_dir, lookup_size=128):
     """Write the closure parameters as textures plus ``closure.json``, atomically (a fresh directory).
 
     Files: ``closure_albedo.exr`` (RGBA = ρ, k_s), ``closure_normal.exr`` (RGBA = n_x, n_y, n_z, r),
     both per-view atlases (``atlas_layout``), and ``view_index.exr`` / ``view_weight.exr``
     (float32 RGB: the 3 nearest measured views and weights, ``factor_images.lookup_tables``,
-    hemi-octahedral map, Closest). All are data: Non-Color, Channel Packed; the atlases half float.
+    hemi-octahedral map, Closest) with ``view_tile_u.exr`` / ``view_tile_v.exr`` (float32 RGB:
+    the atlas origins of those 3 views, ``tile_origins``). All are data: Non-Color, Channel Packed; the atlases half float.
     Returns the manifest dict.
     """
     from ..btf import atomic_dir
@@ -521,12 +537,16 @@ def write_closure_images(comp, out_dir, lookup_size=128):
         idx, w = lookup_tables(comp.views, lookup_size)
         write_exr(os.path.join(tmp, "view_index.exr"), idx, half=False)
         write_exr(os.path.join(tmp, "view_weight.exr"), w, half=False)
-        man = {"format": CLOSURE_FORMAT, "version": 1, "method": "closure", "model": "diffuse+ggx",
+        u0, v0 = tile_origins(idx, lay)
+        write_exr(os.path.join(tmp, "view_tile_u.exr"), u0, half=False)
+        write_exr(os.path.join(tmp, "view_tile_v.exr"), v0, half=False)
+        man = {"format": CLOSURE_FORMAT, "version": 2, "method": "closure", "model": "diffuse+ggx",
                "roughness": "blender (alpha = r^2)", "units": "reflectance, light cosine included; "
                "a sun of strength pi reproduces the BTF values",
                "cosine_included": bool(comp.cosine_included), "n_views": V, "width": W, "height": H,
                "atlas": lay, "images": {"albedo": "closure_albedo.exr", "normal": "closure_normal.exr",
-                                        "view_index": "view_index.exr", "view_weight": "view_weight.exr"},
+                                        "view_index": "view_index.exr", "view_weight": "view_weight.exr",
+                                        "view_tile_u": "view_tile_u.exr", "view_tile_v": "view_tile_v.exr"},
                "lookup": {"size": int(lookup_size), "map": "hemi-octahedral (btf_addon.render.factor_images)",
                           "filter": "closest"},
                "colorspace": "Non-Color", "alpha": "CHANNEL_PACKED",
@@ -546,6 +566,11 @@ def read_closure_manifest(path):
     for k in ("atlas", "images", "n_views"):
         if k not in m:
             raise BTFError(f"manifest lacks {k!r}", mp)
+    missing = sorted({"albedo", "normal", "view_index", "view_weight", "view_tile_u", "view_tile_v"}
+                     - set(m["images"]))
+    if missing:
+        raise BTFError(f"manifest names no image for {', '.join(missing)} (version {m.get('version')}; "
+                       f"rewrite the folder with write_closure_images)", mp)
     for fn in m["images"].values():
         if not os.path.isfile(os.path.join(path, fn)):
             raise BTFError(f"image {fn!r} named by the manifest is missing", path)

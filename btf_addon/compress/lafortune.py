@@ -351,6 +351,33 @@ def _slaf_scale(Y, fhat, nv, nl):
     return np.where(ok, np.maximum(num / np.where(ok, den, 1.0), 0.0), 1.0)
 
 
+def _slaf_block(Yb, P, R, k, cands, it, rounds, nv, nl):
+    """SLAF fit of one row block (module level: runs in worker processes) -> (LM result, T (B, nV))."""
+    res = lm.fit_lobes(Yb, P, R, k, cands, norm="max", iterations=it)
+    Tv = np.ones((len(Yb), nv))
+    iters = res["iterations"].copy()
+    prev = res["cost"]
+    for _ in range(rounds):
+        par = (res["rho_d"], res["rho_s"], res["C"], res["eta"])
+        fhat = lm.model(P, R, *par)
+        Tn = _slaf_scale(Yb, fhat, nv, nl)
+        mean = Tn.mean(axis=1)
+        good = mean > 1e-300
+        Tn = np.where(good[:, None], Tn / np.where(good, mean, 1.0)[:, None], 1.0)
+        m = np.where(good, mean, 1.0)
+        Tv = Tn
+        Rb = R[None, :] * np.repeat(Tv, nl, axis=1)
+        init = (par[0] * m[:, None], par[1] * m[:, None, None], par[2], par[3])
+        res = lm.fit_lobes(Yb, P, Rb, k, cands, norm="max", iterations=it, init=init)
+        iters += res["iterations"]
+        # the alternation has settled once a round changes no cost noticeably
+        if np.all(np.abs(prev - res["cost"]) <= 1e-7 * np.maximum(prev, 1e-300)):
+            break
+        prev = res["cost"]
+    res["iterations"] = iters
+    return res, Tv
+
+
 @register_method("slaf")
 class ScaledLafortuneCompressed(LafortuneCompressed):
     """LAF lobes times a per-texel, per-view scale ``T_x(v)`` (eq. 4).
@@ -373,41 +400,19 @@ class ScaledLafortuneCompressed(LafortuneCompressed):
                "C": np.zeros((T, k, 3)), "log_n": np.zeros((T, k)), "T": np.ones((T, nv))}
         cands = _laf_candidates()
         results = []
-        per_item = _lm_item_bytes(M, k, nc) + 8 * M * 3
-        for y0, y1 in _row_blocks(btf, M * nc * 8 * 2, bb):
-            Y = _read_items(btf, y0, y1).reshape(-1, M, nc)
-            t0 = y0 * btf.width
-            for s, e in _sub_blocks(len(Y), per_item, bb):
-                Yb = Y[s:e]
-                res = lm.fit_lobes(Yb, P, R, k, cands, norm="max", iterations=it)
-                Tv = np.ones((e - s, nv))
-                iters = res["iterations"].copy()
-                prev = res["cost"]
-                for _ in range(rounds):
-                    par = (res["rho_d"], res["rho_s"], res["C"], res["eta"])
-                    fhat = lm.model(P, R, *par)
-                    Tn = _slaf_scale(Yb, fhat, nv, nl)
-                    mean = Tn.mean(axis=1)
-                    good = mean > 1e-300
-                    Tn = np.where(good[:, None], Tn / np.where(good, mean, 1.0)[:, None], 1.0)
-                    m = np.where(good, mean, 1.0)
-                    Tv = Tn
-                    Rb = R[None, :] * np.repeat(Tv, nl, axis=1)
-                    init = (par[0] * m[:, None], par[1] * m[:, None, None], par[2], par[3])
-                    res = lm.fit_lobes(Yb, P, Rb, k, cands, norm="max", iterations=it, init=init)
-                    iters += res["iterations"]
-                    # the alternation has settled once a round changes no cost noticeably
-                    if np.all(np.abs(prev - res["cost"]) <= 1e-7 * np.maximum(prev, 1e-300)):
-                        break
-                    prev = res["cost"]
-                res["iterations"] = iters
-                sl = slice(t0 + s, t0 + e)
-                out["rho_d"][sl] = res["rho_d"]
-                out["rho_s"][sl] = res["rho_s"]
-                out["C"][sl] = res["C"]
-                out["log_n"][sl] = res["eta"]
-                out["T"][sl] = Tv
-                results.append(res)
+        blocks = list(_row_blocks(btf, M * nc * 8 * 2, bb))
+        workers = _workers_param(params)
+        nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
+        tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, it, rounds, nv, nl)
+                 for y0, y1 in blocks)
+        for (y0, y1), (res, Tv) in zip(blocks, parallel.ordered_map(_slaf_block, tasks, nw)):
+            sl = slice(y0 * btf.width, y1 * btf.width)
+            out["rho_d"][sl] = res["rho_d"]
+            out["rho_s"][sl] = res["rho_s"]
+            out["C"][sl] = res["C"]
+            out["log_n"][sl] = res["eta"]
+            out["T"][sl] = Tv
+            results.append(res)
         comp = cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
                    params={"lobes": k, "iterations": it, "rounds": rounds, "quant": qmode})
         comp.info_["fit"] = lm.summarize(results, M * nc)
