@@ -16,8 +16,12 @@ spatial factors bilinearly filtered (per corner for clustered methods).
 Local frame: ``z`` = the shading normal ``N``, ``x`` = the UV tangent (a
 Tangent node on the UV map) made orthogonal to it, ``y = z × x``; the view is
 Cycles' ``I``, which points from ``P`` towards the viewer. Shadow rays start
-1e-5 (relative) off the geometric normal. Spatial factors are read at MIP
-level 0 (the factor images' MIP chain is there for the node groups).
+1e-5 (relative) off the geometric normal. Shared, unclustered spatial
+factors (FMF, DFMF) are MIP-filtered by the ray footprint (``mip``, on by
+default: OIIO's automatic MIP chain of the level-0 file, the same 2×2 box
+levels as the factor images' own); clustered and per-view factors are read at
+level 0 with the layout's per-corner bilinear filter, so they alias when
+strongly minified (render more samples).
 
 The source is *generated* (:func:`generate_source`): the layout constants of
 the manifest are baked in, and there is exactly one code block per scene
@@ -47,7 +51,7 @@ SHADER_NAME = "btf_material"
 NODE_FLAG = "btf_osl"
 OPTIONS_PROP = "btf_options"
 DEFAULT_OPTIONS = {"area_samples": 2, "env_samples": 1, "env_lights": 64, "ambient": 0.0,
-                   "env_file": "", "env_count": 0}
+                   "env_file": "", "env_count": 0, "mip": True}
 ENV_KEY_PROP = "btf_env_key"
 
 
@@ -96,7 +100,8 @@ float btf_rand(point p, float salt)
 class _Gen:
     """Writes the OSL for one factor-image manifest (constants baked in)."""
 
-    def __init__(self, m):
+    def __init__(self, m, mip=True):
+        self.mip = bool(mip)
         md, sp, an = m["model"], m["spatial"], m["angular"]
         self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
         self.D = int(md["n_model_channels"])
@@ -219,10 +224,14 @@ class _Gen:
              f"{ind}int tapr[4] = {{y0, y0, y1, y1}};",
              f"{ind}float tapw[4] = {{(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty}};"]
         if self.set_mode == "shared" and not self.clustered:
-            # one tile: OIIO's own periodic bilinear filter is the documented filter
+            # one tile: OIIO's own periodic bilinear filter is the documented filter. With ``mip`` the
+            # lookup keeps the UV derivatives (ray differentials) and OIIO filters from the MIP chain
+            # it builds for the file (Cycles runs its texture system with automip: the same 2×2 box
+            # levels as the factor images' own chain); without, explicit zero derivatives = level 0
+            derivs = "" if self.mip else "0, 0, 0, 0, "
             s += [f"{ind}float g[{self.P}];"]
             for g in range(self.nsg):
-                s.append(f"{ind}{{ float al = 0; color c = texture(f_sg{g:02d}, UV[0], 1 - UV[1], 0, 0, 0, 0, "
+                s.append(f"{ind}{{ float al = 0; color c = texture(f_sg{g:02d}, UV[0], 1 - UV[1], {derivs}"
                          f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
                 for c in range(4):
                     p = 4 * g + c
@@ -385,14 +394,17 @@ def _light_params(i, kind):
     return [f"    {types[f]} L{i}_{f} = {defaults[f]}," for f in FIELDS_BY_KIND[kind]]
 
 
-def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1):
+def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1,
+                    mip=True):
     """OSL source for one factor-image manifest and a list of ``(kind, shape)`` lights.
 
     ``env``: include the environment block (``f_env`` table, ``env_count``
     directions, ``env_samples`` drawn per shading sample); ``ambient``: include
-    the ambient term ``ambient · BTF(x, v, n)``.
+    the ambient term ``ambient · BTF(x, v, n)``. ``mip``: MIP-filter the spatial
+    factors by the ray footprint (shared, unclustered factors; the others are
+    read at level 0 with the per-corner filter of the layout).
     """
-    gen = _Gen(manifest)
+    gen = _Gen(manifest, mip)
     params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
     params += [f'    string {p} = "",' for p in gen.spatial_params()]
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
@@ -568,7 +580,8 @@ def regenerate(node, lights):
     kinds = [(o.data.type, o.data.shape if o.data.type == "AREA" else "") for o in lights]
     env = bool(opts["env_file"]) and opts["env_count"] > 0
     src = generate_source(manifest, kinds, env=env, ambient=opts["ambient"] > 0,
-                          area_samples=opts["area_samples"], env_samples=opts["env_samples"])
+                          area_samples=opts["area_samples"], env_samples=opts["env_samples"],
+                          mip=bool(opts["mip"]))
     text = node.script or bpy.data.texts.new(f"{SHADER_NAME}.osl")
     text.clear()
     text.write(src)
@@ -588,7 +601,7 @@ def regenerate(node, lights):
 
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
-                       area_samples=2):
+                       area_samples=2, mip=True):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -596,6 +609,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     drawn per shading sample; the table follows the world (see
     ``lights.wire_lights``). ``ambient``: uniform ambient radiance (0 = no
     ambient block at all). ``area_samples``: N for N×N strata per area light.
+    ``mip``: MIP-filter shared spatial factors by the ray footprint (anti-aliased
+    minification; off = point-sampled level 0, what ``LoadedFactors`` emulates).
     """
     _ensure_oslquery()    # setting a script node's script makes Cycles compile it at once
     factor_dir = os.path.abspath(os.fspath(factor_dir))
@@ -617,7 +632,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     sn[NODE_FLAG] = True
     sn["btf_factor_dir"] = factor_dir
     sn[OPTIONS_PROP] = json.dumps({"area_samples": int(area_samples), "env_samples": int(env_samples),
-                                   "env_lights": int(env_lights), "ambient": float(ambient)})
+                                   "env_lights": int(env_lights), "ambient": float(ambient),
+                                   "mip": bool(mip)})
     from .lights import wire_lights
     wire_lights(sn, scene, max_lights)
     nt.links.new(tc.outputs["UV"], sn.inputs["UV"])

@@ -117,7 +117,8 @@ def test_generated_source_compiles_for_every_layout_and_light_kind(shaders, samp
         scn, obj = _scene(shaders, "plane", cam, (N, N))
         for spec in lights:
             shaders.shaders.scene.add_light(scn, spec)
-        img, _ = _render(shaders, scn, obj, d, (N, N), 1, tmp_path)
+        # point-sampled level 0 (no MIP): what the emulation computes
+        img, _ = _render(shaders, scn, obj, d, (N, N), 1, tmp_path, mip=False)
         emul = ref.render(fi.load_factor_images(d), "plane", cam, lights, size=(N, N))
         print(f"FIG layout {name}: Cycles vs factor emulation rel RMSE {rel_rmse(img, emul, emul.sum(-1) > 0):.2e} "
               f"over {(emul.sum(-1) > 0).sum()} px")
@@ -125,6 +126,36 @@ def test_generated_source_compiles_for_every_layout_and_light_kind(shaders, samp
     # a scene with no lights compiles to no light block at all
     src = om.generate_source(om._manifest(sample["fmf"]), [])
     assert "trace(" not in src and "L0_" not in src
+
+
+@pytest.mark.parametrize("mip", [True, False])
+def test_minified_texture_is_mip_filtered(shaders, tmp_path, mip):
+    """A 60² one-texel checker (0.1 / 0.9) seen on 8² px at 1 spp: MIP filtering gives its mean
+    0.5 in every pixel; point sampling aliases (pixels land on arbitrary checker phases)."""
+    from btf_addon.btf import BTF
+    from btf_addon.sampling import Sampling
+    n = 60
+    ubo = Sampling.ubo2003()
+    yy, xx = np.mgrid[0:n, 0:n]
+    chk = (((yy + xx) % 2) * 0.8 + 0.1).astype(np.float32)
+    btf = BTF(np.broadcast_to(chk[None, None, :, :, None], (81, 81, n, n, 3)).copy(), ubo, ubo,
+              cosine_included=False)
+    load_methods()
+    d = tmp_path / "checker"
+    fi.write_factor_images(encode(btf, "fmf", components=1), d)
+    S = shaders.shaders.scene
+    scn = S.reset()
+    obj = S.build_plane(scn, n, n)
+    S.add_camera(scn, parse_camera("top-ortho"))
+    # a sun of strength π straight above: radiance = the BTF value (cosine not included: × cos 0 = 1)
+    S.add_light(scn, {"kind": "sun", "theta": 0.0, "phi": 0.0, "strength": math.pi})
+    img, _ = _render(shaders, scn, obj, str(d), (8, 8), 1, tmp_path, mip=mip)
+    g = img[..., 1]
+    print(f"FIG minified checker, mip={mip}: mean {g.mean():.4f}, std {g.std():.4f}")
+    if mip:
+        assert np.max(np.abs(g - 0.5)) < 2e-3
+    else:
+        assert g.std() > 0.05 and abs(g.mean() - 0.5) < 0.1
 
 
 def test_top_ortho_sun_reproduces_the_measured_slice(shaders, sample, tmp_path):
