@@ -143,29 +143,24 @@ def test_laf_decode_is_the_continuous_model():
     assert np.all(comp.decode([[0, 0, 1.0]], [[0.3, 0.0, -0.5]]) == 0)
 
 
-def test_laf_streaming_blocks_match_one_block():
+def _twelve_texel_btf(lobes=2):
+    """3 × 4 texels of known LAF lobes: a sharp one near the mirror and, with 2 lobes, a broad one."""
     rng = np.random.default_rng(6)
     T = 12
     rho_d = rng.uniform(0.1, 0.4, (T, 3))
-    rho_s = rng.uniform(0.5, 1.0, (T, 1, 3))
-    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.8, 1.0, (T, 1, 3)))
-    n = rng.uniform(5, 30, (T, 1))
-    btf = _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 3, 4)
+    rho_s = rng.uniform(0.5, 1.0, (T, lobes, 3))
+    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.8, 1.0, (T, lobes, 3)))
+    n = np.stack([rng.uniform(20, 60, T), rng.uniform(1, 4, T)][:lobes], axis=1)
+    return _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 3, 4)
+
+
+def test_laf_streaming_blocks_match_one_block():
+    btf = _twelve_texel_btf(lobes=1)
     big, res_big = LF.fit_laf_streamed(btf, lobes=1, iterations=40)
     small, res_small = LF.fit_laf_streamed(btf, lobes=1, iterations=40, block_bytes=1 << 20)
     assert len(res_small) > len(res_big)              # really split into blocks
     for k in big:
         np.testing.assert_allclose(small[k], big[k], rtol=1e-6, atol=1e-9)
-
-
-def _twelve_texel_btf():
-    rng = np.random.default_rng(6)
-    T = 12
-    rho_d = rng.uniform(0.1, 0.4, (T, 3))
-    rho_s = rng.uniform(0.5, 1.0, (T, 2, 3))
-    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.8, 1.0, (T, 2, 3)))
-    n = np.stack([rng.uniform(20, 60, T), rng.uniform(1, 4, T)], axis=1)
-    return _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 3, 4)
 
 
 def test_laf_worker_processes_match_serial():
