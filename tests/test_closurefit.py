@@ -100,6 +100,17 @@ def test_fit_error_on_gonio_sample_is_reported(tmp_path):
     assert np.allclose(back.decode_all(), d)
 
 
+def test_worker_processes_match_serial():
+    btf, _ = _synthetic(seed=5, h=2, w=3)
+    one = encode(btf, "closure", iterations=6, quant="f32", workers=1)
+    two = encode(btf, "closure", iterations=6, quant="f32", workers=2)
+    for k in one.arrays:
+        np.testing.assert_allclose(two.arrays[k], one.arrays[k], rtol=1e-6, atol=1e-7)
+    assert abs(two.info_["fit_rel_rmse"] - one.info_["fit_rel_rmse"]) < 1e-9
+    with pytest.raises(BTFError, match="workers"):
+        encode(btf, "closure", iterations=1, workers=-1)
+
+
 def test_parameter_textures_reproduce_the_model(tmp_path):
     btf, _ = _synthetic(seed=3, h=3, w=5)
     comp = encode(btf, "closure", iterations=4)

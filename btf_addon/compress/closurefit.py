@@ -48,6 +48,7 @@ LUM = np.array([0.2126, 0.7152, 0.0722])
 HALF_MAX = 60000.0        # albedo / k_s beyond this need float32 (and a float32 texture)
 HALF_MIN = 1e-2           # a view peaking below this would put its darker texels among half subnormals
 QUANT_MODES = ("f16", "f32", "u8")   # f16 = what the half-float textures hold
+PARALLEL_MIN_MEASUREMENTS = 1 << 24   # views × lights × texels below which workers=0 fits in this process
 
 
 def _store(albedo, normal, quant, path=None):
@@ -319,7 +320,9 @@ class ClosureFit(Compressed):
     """
 
     @classmethod
-    def encode(cls, btf, iterations=8, quant="f16"):
+    def encode(cls, btf, iterations=8, quant="f16", workers=0):
+        """Fit every measured view; ``workers`` processes share the views (0 = every core for a
+        large BTF, see ``btf_addon.parallel``; the result does not depend on it)."""
         check_dims(btf.meta.get("path"), iterations=max(1, int(iterations)))
         if quant not in QUANT_MODES:
             raise BTFError(f"unknown quantization {quant!r} for the closure fit; choose from {', '.join(QUANT_MODES)}",
@@ -333,21 +336,17 @@ class ClosureFit(Compressed):
         albedo = np.zeros((V, T, 4), dtype=np.float32)
         normal = np.zeros((V, T, 4), dtype=np.float32)
         sse_tot, ss_tot = 0.0, 0.0
-        for iv in range(V):
-            Y = btf.to_linear(btf.data[iv]).reshape(btf.n_lights, T, 3).astype(np.float64)
-            if not btf.cosine_included:
-                Y = Y * cosl[:, None, None]
-            # the fit works in units of this view's RMS value: any overall scale of the BTF fits alike
-            s = float(np.sqrt(np.mean(Y * Y)))
-            s = s if s > 0 and np.isfinite(s) else 1.0
-            P, sse = fit_view(btf.views.vectors[iv], L, Y / s, iterations)
-            P[:, :4] *= s
-            sse = sse * s * s
-            nrm, _, _ = _normal_from_xy(P[:, 4], P[:, 5], btf.views.vectors[iv])
-            albedo[iv] = np.concatenate([P[:, :3], P[:, 3:4]], 1)
-            normal[iv] = np.concatenate([nrm, P[:, 6:7]], 1)
-            sse_tot += float(sse.sum())
-            ss_tot += float(np.sum(Y * Y))
+        from .. import parallel
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 0 <= workers <= 256:
+            raise BTFError(f"workers must be an integer 0..256, got {workers!r}", btf.meta.get("path"))
+        nw = 1 if not workers and V * T * btf.n_lights < PARALLEL_MIN_MEASUREMENTS else \
+            parallel.n_workers(workers, V)
+        tasks = ((btf.views.vectors[iv], L, btf.to_linear(btf.data[iv]).reshape(btf.n_lights, T, 3),
+                  None if btf.cosine_included else cosl, iterations) for iv in range(V))
+        for iv, (alb, nrm, sse, ss) in enumerate(parallel.ordered_map(_fit_one_view, tasks, nw)):
+            albedo[iv], normal[iv] = alb, nrm
+            sse_tot += sse
+            ss_tot += ss
         arrays = _store(albedo, normal, quant, btf.meta.get("path"))
         info = {"fit_rel_rmse": math.sqrt(sse_tot / max(ss_tot, 1e-300)), "iterations": int(iterations)}
         return cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
@@ -464,6 +463,27 @@ class ClosureFit(Compressed):
 # ---------------------------------------------------------------------------
 # Parameter textures for the node group
 # ---------------------------------------------------------------------------
+
+def _fit_one_view(v, L, Y, cosl, iterations):
+    """Closure fit of one view (module level: runs in worker processes).
+
+    ``Y`` (n_lights, T, 3) linear values, multiplied by ``cosl`` (n_lights,) when the
+    BTF excludes the cosine. Returns albedo+k_s (T, 4), normal+roughness (T, 4),
+    the squared error and the sum of squares of the data.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    if cosl is not None:
+        Y = Y * cosl[:, None, None]
+    # the fit works in units of this view's RMS value: any overall scale of the BTF fits alike
+    s = float(np.sqrt(np.mean(Y * Y)))
+    s = s if s > 0 and np.isfinite(s) else 1.0
+    P, sse = fit_view(v, L, Y / s, iterations)
+    P[:, :4] *= s
+    nrm, _, _ = _normal_from_xy(P[:, 4], P[:, 5], v)
+    return (np.concatenate([P[:, :3], P[:, 3:4]], 1).astype(np.float32),
+            np.concatenate([nrm, P[:, 6:7]], 1).astype(np.float32),
+            float(sse.sum()) * s * s, float(np.sum(Y * Y)))
+
 
 def atlas_layout(n_views, width, height, pad=1):
     """Tile grid of the per-view parameter atlas: one (W+2p)×(H+2p) tile per measured view.
