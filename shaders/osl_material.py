@@ -78,7 +78,7 @@ void btf_lookup(string fi, string fw, vector d, output float idx[3], output floa
     float s = fabs(d[0]) + fabs(d[1]) + z;
     if (s == 0) s = 1;
     float px = d[0] / s, py = d[1] / s;
-    // the normal maps to a texel corner of the (even-sized) map: a 1e-6 bias makes float32 round
+    // on an even-sized map the normal falls on a texel corner: a 1e-6 bias makes float32 round
     // there the way the float64 emulation does, and moves nothing else by more than 1e-4 texel
     float u = (px + py + 1) * 0.5 + 1e-6, t = 1 - (px - py + 1) * 0.5 + 1e-6;
     float a;

@@ -10,8 +10,8 @@ Error budget used in the bounds (measured on these samples, printed as FIG lines
   reference renderer): ≈ 3e-6 (float32 vs float64), up to 3e-3 where a light
   direction falls on a lookup-texel boundary;
 * half-float spatial factors vs the measured images: ≈ 0.1 %;
-* the 128² direction-lookup images vs exact barycentric interpolation: ≈ 2 % at
-  unmeasured directions (0 at measured ones);
+* the 255² direction-lookup images vs exact barycentric interpolation: ≈ 0.6 % at
+  unmeasured directions (1.2 % with 128²; 0 at measured ones);
 * compression: measured in each test as the reference rendered from the
   factor images against the reference from the uncompressed BTF;
 * Monte Carlo: env and area lights only (∝ 1/√(samples · draws)).

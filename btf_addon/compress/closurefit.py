@@ -414,7 +414,7 @@ class ClosureFit(Compressed):
         Nr[..., :3] /= np.maximum(np.linalg.norm(Nr[..., :3], axis=-1, keepdims=True), 1e-12)
         return A, Nr
 
-    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=128):
+    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=None):
         """What the node group computes at N shading points: float32 (N, 3).
 
         The parameters of each of the 3 views from the view lookup image (nearest texel
@@ -423,7 +423,8 @@ class ClosureFit(Compressed):
         renormalised, and the closures evaluated with the true local directions.
         view_dirs, light_dirs : (N, 3) local; uv : (N, 2) surface UV (v up).
         """
-        from ..render.factor_images import bilinear_taps, lookup_tables, octa_texel
+        from ..render.factor_images import LOOKUP_SIZE, bilinear_taps, lookup_tables, octa_texel
+        lookup_size = LOOKUP_SIZE if lookup_size is None else int(lookup_size)
         v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
         l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
         v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
@@ -528,7 +529,7 @@ def tile_origins(idx, lay):
     return u0.astype(np.float32), v0.astype(np.float32)
 
 
-def write_closure_images(comp, out_dir, lookup_size=128):
+def write_closure_images(comp, out_dir, lookup_size=None):
     """Write the closure parameters as textures plus ``closure.json``, atomically (a fresh directory).
 
     Files: ``closure_albedo.exr`` (RGBA = ρ, k_s), ``closure_normal.exr`` (RGBA = n_x, n_y, n_z, r),
@@ -540,7 +541,8 @@ def write_closure_images(comp, out_dir, lookup_size=128):
     """
     from ..btf import atomic_dir
     from ..imageio import write_exr
-    from ..render.factor_images import lookup_tables
+    from ..render.factor_images import LOOKUP_SIZE, lookup_tables
+    lookup_size = LOOKUP_SIZE if lookup_size is None else int(lookup_size)
     if getattr(comp, "method", None) != "closure":
         raise BTFError(f"write_closure_images needs a closure fit, got method {getattr(comp, 'method', None)!r}")
     out_dir = os.fspath(out_dir)

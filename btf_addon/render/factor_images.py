@@ -63,7 +63,7 @@ Cycles' own OSL image node passes ``1 − v``). Integer fetches use
     sit in a grid ``blocks_per_row`` wide:
     ``col = (blk % blocks_per_row)·NL + il``, ``row = (blk // blocks_per_row)·NV + iv``.
 ``lookup_view_index.exr``, ``lookup_view_weight.exr``, ``lookup_light_index.exr``, ``lookup_light_weight.exr``
-    float32 RGB, N×N (``lookup.size``, default 128), NEAREST filtering: the 3
+    float32 RGB, N×N (``lookup.size``, default 255), NEAREST filtering: the 3
     nearest measured directions (indices, as exact float integers) and their
     barycentric weights (sum 1) of ``Sampling.interp_weights`` evaluated at the
     texel-centre direction, except that the texel holding a measured direction
@@ -123,7 +123,10 @@ from ..sampling import Sampling
 
 FORMAT = "btf_addon-factor-images"
 MANIFEST = "factors.json"
-LOOKUP_SIZE = 128
+# odd: the normal (θ = 0, a measured view of every sampling) falls on a texel centre, not a corner
+# of 4; 255² halves the lookup error of 128² at unmeasured directions (measured: 1.19 % -> 0.59 % rel.
+# RMSE against exact barycentric interpolation, UBO2003, a smooth lobe) for 0.8 MB per image
+LOOKUP_SIZE = 255
 # G is scaled so max |G| = this: far below half's 65504 (bilinear/box filters never
 # exceed the max), and values down to 1.5e-8 × max stay normal half numbers.
 HALF_TARGET_MAX = 4096.0
