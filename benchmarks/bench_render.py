@@ -120,7 +120,7 @@ def time_case(ctx, build, lighting, engine="cycles"):
     obj.data.materials.append(mat)
     floor.data.materials.append(mat)
     out = os.path.join(ctx["tmp"], "bench.exr")
-    cpu, wall = {}, {}
+    cpu, wall, sync, rend = {}, {}, {}, {}
     # the first render warms every cache; each count keeps its best of `repeats`
     for spp, reps in ((1, 1), (ctx["samples"], ctx["repeats"]), (2 * ctx["samples"], ctx["repeats"])):
         if engine == "cycles":
@@ -132,9 +132,32 @@ def time_case(ctx, build, lighting, engine="cycles"):
             S.render_to(scn, out)
             cpu[spp] = min(cpu.get(spp, float("inf")), time.process_time() - c0)
             wall[spp] = min(wall.get(spp, float("inf")), time.perf_counter() - t0)
+            if engine == "cycles":
+                st = cycles_times(out)
+                sync[spp] = min(sync.get(spp, float("inf")), st.get("synchronization_time", float("nan")))
+                rend[spp] = min(rend.get(spp, float("inf")), st.get("render_time", float("nan")))
     n = ctx["samples"]
     bpy.data.materials.remove(mat)
-    return {"cpu_s": cpu[n], "cpu_per_sample_s": (cpu[2 * n] - cpu[n]) / n, "wall_s": wall[n]}
+    res = {"cpu_s": cpu[n], "cpu_per_sample_s": (cpu[2 * n] - cpu[n]) / n, "wall_s": wall[n]}
+    if engine == "cycles":
+        # Cycles' own clocks (EXR metadata): scene sync (BVH, images, the world's importance map)
+        # apart from path tracing, so a per-sample cost free of the sync's run-to-run noise
+        res.update({"sync_s": sync[n], "render_s": rend[n], "render_per_sample_s": (rend[2 * n] - rend[n]) / n})
+    return res
+
+
+def cycles_times(exr_path):
+    """Cycles' time statistics in a render's EXR header: {'render_time': s, 'synchronization_time': s, …}."""
+    import OpenEXR
+    out = {}
+    for k, v in OpenEXR.File(exr_path).header().items():
+        if k.startswith("cycles.") and k.endswith("_time"):
+            parts = str(v.decode() if isinstance(v, bytes) else v).split(":")
+            try:
+                out[k.rsplit(".", 1)[1]] = sum(float(x) * 60 ** i for i, x in enumerate(reversed(parts)))
+            except ValueError:
+                pass
+    return out
 
 
 def main(argv=None):

@@ -90,18 +90,23 @@ def main(argv=None):
     for label, light, build, engine in cases:
         t = br.time_case(ctx, build, light, engine)
         # CPU seconds of this process (Blender renders in-process): robust to other load on shared CPUs
-        rows.append({"case": label, "lighting": light, "engine": engine, "cpu_s": t["cpu_s"],
-                     "cpu_per_sample_s": t["cpu_per_sample_s"], "wall_s": t["wall_s"]})
+        rows.append({"case": label, "lighting": light, "engine": engine, **t})
     base = {(r["lighting"], r["engine"]): r for r in rows if r["case"] == "principled"}
     print(f"\n{'case':<18}{'lighting':<9}{'engine':<8}{'CPU s':>8}{'CPU ms/spp':>12}{'wall s':>8}"
-          f"{'× principled (CPU)':>20}{'× (per spp)':>13}")
+          f"{'sync s':>8}{'trace s':>9}{'× principled (CPU)':>20}{'× (per spp)':>13}{'× (trace)':>11}")
     for r in rows:
         b = base[(r["lighting"], r["engine"])]
         r["ratio_cpu"] = r["cpu_s"] / b["cpu_s"]
         r["ratio_per_sample"] = r["cpu_per_sample_s"] / b["cpu_per_sample_s"] if b["cpu_per_sample_s"] > 0 else None
+        # Cycles' path-tracing clock alone (no scene sync): the steadiest per-material figure
+        r["ratio_trace"] = r["render_s"] / b["render_s"] if b.get("render_s") else None
         per = f"{r['ratio_per_sample']:.2f}" if r["ratio_per_sample"] is not None else "n/a"
+        tr = f"{r['ratio_trace']:.2f}" if r["ratio_trace"] is not None else "n/a"
+        sy = f"{r['sync_s']:.2f}" if "sync_s" in r else "–"
+        rs = f"{r['render_s']:.2f}" if "render_s" in r else "–"
         print(f"{r['case']:<18}{r['lighting']:<9}{r['engine']:<8}{r['cpu_s']:>8.3f}"
-              f"{1000 * r['cpu_per_sample_s']:>12.2f}{r['wall_s']:>8.3f}{r['ratio_cpu']:>20.2f}{per:>13}")
+              f"{1000 * r['cpu_per_sample_s']:>12.2f}{r['wall_s']:>8.3f}{sy:>8}{rs:>9}{r['ratio_cpu']:>20.2f}"
+              f"{per:>13}{tr:>11}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "args": vars(args)}, f, indent=1)
