@@ -13,14 +13,17 @@ from ..btf_addon.errors import BTFError
 PATHS = (
     ("OSL", "OSL exact", "Cycles OSL shader: exact factor reconstruction, shadows by trace(), every light type"),
     ("CLOSURES", "Native closures", "Closure fit: Diffuse + GGX closures per view, lit natively in Cycles and EEVEE"),
-    ("REALTIME", "Real-time", "Node group evaluating the factors for a few scene lights, no shadows (EEVEE preview)"),
+    ("REALTIME", "Real-time", "Node group evaluating the compressed factors (FMF, DFMF, PCMF, PVMF, tensor) for a "
+                              "few scene lights, no shadows (EEVEE preview)"),
 )
 PATH_VALUE = {"OSL": "osl", "CLOSURES": "closures", "REALTIME": "realtime"}
 PATH_LABEL = {PATH_VALUE[k]: label for k, label, _ in PATHS}
 
 
 def factor_dir_for(source):
-    """A factor-image folder for ``source``: itself, or written beside it from a compressed BTF / tiny BTF."""
+    """A factor-image folder for ``source``: itself, or written beside it (``<source>.factors``) from a compressed
+    BTF (any method with a factor-image adapter: FMF, DFMF, PVMF, PCMF, tensor, Bonn) or a tiny BTF (its raw
+    table, which the OSL path evaluates and the real-time group refuses)."""
     from ..btf_addon.render import factor_images as fi
     source = os.path.abspath(os.fspath(source))
     if os.path.isfile(os.path.join(source, fi.MANIFEST)):

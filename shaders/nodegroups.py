@@ -3,16 +3,31 @@
 Two groups (seed §5.3–5.4):
 
 ``build_realtime_material(name, factor_dir, max_lights=4)``
-    Direct evaluation of linear-basis factor images (``btf_addon.render.factor_images``
-    layout, read exactly as ``LoadedFactors.decode_points`` reads it) for up to
-    ``max_lights`` scene lights, no shadows, output through an Emission shader: the
-    EEVEE preview path. Local view and light directions come from the Geometry and
-    Tangent nodes; the hemi-octahedral lookup images (Closest) give the 3 nearest
-    views and lights and their weights; the 9 angular texels of each light are fetched
-    (Closest) and dotted with the spatial factors (Linear, Repeat). Lights reach the
-    group through the ``L{i}_*`` input sockets that ``shaders.lights.wire_lights``
-    drives from the scene (sun and point lights; a spot or area light is lit as a
-    point light at its position).
+    Direct evaluation of factor images (``btf_addon.render.factor_images`` layout, computing
+    exactly what ``LoadedFactors.decode_points`` computes at MIP level 0) for up to
+    ``max_lights`` scene lights, no shadows, output through an Emission shader: the EEVEE
+    preview path. Local view and light directions come from the Geometry and Tangent
+    nodes; the hemi-octahedral lookup images (Closest) give the 3 nearest views and lights
+    and their weights; the angular texels of the 9 (view, light) pairs of each light are
+    fetched (Closest) and combined with the spatial factors. Handled: set modes "shared"
+    (FMF, tensor, DFMF, Bonn FMF/DFMF, PCMF) and "view" (PVMF: one atlas tile per view,
+    fetched Closest and filtered bilinearly in the group with periodic wrap inside the
+    tile), with or without clusters (PCMF: the exact "bilinear-per-corner" filter — the
+    whole reconstruction at each of the 4 taps with that tap's cluster id from
+    ``cluster.exr``, blended with the bilinear weights), and every colour model: "rgb" and
+    "linear" commute with the blend (``Σ_j G_j · Σ_pairs w·A_j``, the FMF fast path, G
+    filtered by Blender: Linear, Repeat); "ylog-ratio" (Bonn DFMF model 11) and "exp" are
+    applied to each measured pair before the 9-pair blend. Refused with a BTFError naming
+    the folder: the raw table (set mode "pair", one spatial set per measured image) and
+    non-RGB factors — the OSL path takes both. Lights reach the group through the
+    ``L{i}_*`` input sockets that ``shaders.lights.wire_lights`` drives from the scene (sun
+    and point lights; a spot or area light is lit as a point light at its position).
+
+    Built as nested groups (pair ⊂ block = one light at one corner ⊂ outer group), so it
+    builds in about a second whatever the model; ``_Tree.fetch`` documents how the fetches
+    are ordered to keep Cycles' 255-float SVM stack small (peak 60–140 floats with 4 lights
+    for the models below, measured from Cycles' compile report; before, the FMF group ran
+    out of stack — and rendered black — with 4 lights in the scene).
 
 ``build_closure_material(name, closure_dir)``
     The native-closure BTF (``btf_addon.compress.closurefit``): the parameter atlases of
@@ -25,9 +40,15 @@ index and lookup images use Closest interpolation. In Cycles render the groups w
 the SVM shading system: with OSL on, Cycles sends image nodes through OIIO, which
 MIP-filters even Closest lookups and so blends neighbouring view indices.
 
-Measured (tests/test_nodegroups.py, 8² texels, 16² px): the closure group in Cycles is
-0.2 % (top-ortho) / 0.04 % (orbit) relative RMSE from ``ClosureFit.eval_points``; the
-real-time group 0.06 % from ``LoadedFactors.decode_points``; in EEVEE 6 % and 2 %.
+Measured (tests/test_nodegroups.py, 8² texels, 16² px, orbit camera): the closure group in
+Cycles is 0.1 % (top-ortho) / 0.03 % (orbit) relative RMSE from ``ClosureFit.eval_points``,
+in EEVEE 6 %. The real-time group in Cycles (a sun and a point light) against
+``LoadedFactors.decode_points``: FMF 0.05 %, PCMF 0.05 %, PVMF 0.04 %, view sets with
+clusters 0.08 %, DFMF (ylog-ratio) 0.04 %, log-RGB ("exp") 0.04 %; in EEVEE (one sun)
+FMF 2.1 % (GPU bilinear filtering of the spatial factors), PCMF 0.04 % (Closest fetches,
+weights computed in the group; PVMF likewise 0.03 %, DFMF 2.0 %, exp 1.7 % measured by hand).
+Against the uncompressed BTF each is its compression error (FMF-4 1.0 %, PCMF 0.7 %,
+PVMF-3 0.9 %, DFMF 3/2/2 4.8 %, log-FMF-4 4.8 %) + ≤ 0.01 %.
 """
 from __future__ import annotations
 
@@ -41,7 +62,8 @@ from .lights import socket_name
 
 PATH_PROP = "btf_path"          # the material's reconstruction path: "osl" | "closures" | "realtime"
 DIR_PROP = "btf_factor_dir"
-REALTIME_COLORS = ("rgb", "linear")
+REALTIME_COLORS = ("rgb", "linear", "ylog-ratio", "exp")
+REALTIME_SET_MODES = ("shared", "view")
 
 
 # ---------------------------------------------------------------------------
@@ -54,6 +76,7 @@ class _Tree:
     def __init__(self, tree):
         self.t = tree
         self.x = 0
+        self.dep = None     # the spare output of the last ``fetch`` (see there)
 
     def node(self, kind, **props):
         n = self.t.nodes.new(kind)
@@ -103,11 +126,49 @@ class _Tree:
     def image(self, img, vec, interpolation="Closest", extension="EXTEND"):
         n = self.node("ShaderNodeTexImage", interpolation=interpolation, extension=extension)
         n.image = img
+        # setting the (identity) texture mapping runs its update, which flags it as a unit matrix: without
+        # that EEVEE gives every image node a mat4 + 2 vec3 of uniforms (96 B; the material's uniform
+        # block holds 64 KiB, so a group of more than ~680 fetches would not compile) and a matrix product
+        n.texture_mapping.translation = (0.0, 0.0, 0.0)
         self._in(n.inputs["Vector"], vec)
         return n.outputs["Color"], n.outputs["Alpha"]
 
     def link(self, a, b):
         self.t.links.new(a, b)
+
+    def fetch(self, img, u, v, need=4):
+        """RGBA scalars of ``img`` (Closest) at computed coordinates ``(u, v)``: a list of 4 float
+        sockets, None where not needed (``need``: a count of leading channels or 4 booleans).
+
+        Two rules of Cycles' SVM compiler (Blender 5.0, measured with its "Peak stack usage"
+        report; the stack holds 255 floats and a shader that needs more renders black):
+        a Separate node keeps a stack slot for every unlinked output until the shader ends,
+        and a computed vector reaching an image's coordinate input goes through a conversion
+        node that is compiled after everything else that is ready — so, unordered, the
+        coordinates of every fetch of the group would be on the stack at the same time.
+        Each fetch therefore takes the previous fetch's spare output as its z coordinate,
+        which a flat 2D image lookup ignores (Cycles and EEVEE): the fetches are compiled one
+        after the other, and the channels a fetch does not use are consumed by the next one.
+        """
+        if isinstance(need, int):
+            need = [c < need for c in range(4)]
+        vec = self.combine(u, v, 0.0 if self.dep is None else self.dep)
+        col, alpha = self.image(img, vec)
+        sep = self.node("ShaderNodeSeparateColor")
+        self.link(col, sep.inputs[0])
+        outs = list(sep.outputs)[:3] + [alpha]
+        self.dep = next((outs[c] for c in range(4) if need[c]), alpha)
+        self.sink([outs[c] for c in range(3) if not need[c]])
+        return [outs[c] if need[c] else None for c in range(4)]
+
+    def sink(self, socks):
+        """Consume otherwise unlinked Separate outputs (see ``fetch``) into the chain value: Combine XYZ
+        nodes (all inputs linked, so no EEVEE uniforms), read as a float by the next fetch."""
+        items = ([] if self.dep is None else [self.dep]) + [s for s in socks if s is not None]
+        while len(items) > 1:
+            grp, items = items[:3], items[3:]
+            items.insert(0, self.combine(*(grp + [grp[-1]] * (3 - len(grp)))))
+        self.dep = items[0] if items else None
 
 
 def load_data_image(path):
@@ -144,19 +205,25 @@ def _to_local(t, d, x, y, N):
     return t.vmath("DOT_PRODUCT", d, x), t.vmath("DOT_PRODUCT", d, y), t.vmath("DOT_PRODUCT", d, N)
 
 
-def _octa_uv(t, lx, ly, lz):
-    """The hemi-octahedral lookup coordinate of a local direction (``factor_images.octa_encode``)."""
+def _octa_uv(t, lx, ly, lz, pair=False):
+    """The hemi-octahedral lookup coordinate of a local direction (``factor_images.octa_encode``):
+    a vector socket, or with ``pair`` the float sockets (u, v)."""
     z = t.math("MAXIMUM", lz, 0.0)
     s = t.math("ADD", t.math("ADD", t.math("ABSOLUTE", lx), t.math("ABSOLUTE", ly)), z)
     s = t.math("MAXIMUM", s, 1e-12)
     px, py = t.math("DIVIDE", lx, s), t.math("DIVIDE", ly, s)
     u = t.math("MULTIPLY_ADD", t.math("ADD", px, py), 0.5, 0.5)
     v = t.math("MULTIPLY_ADD", t.math("SUBTRACT", px, py), 0.5, 0.5)
-    return t.combine(u, v, 0.0)
+    return (u, v) if pair else t.combine(u, v, 0.0)
 
 
 def _lookup(t, idx_img, w_img, uv):
-    """3 indices and 3 weights (lists of float sockets) from the lookup images at ``uv``."""
+    """3 indices and 3 weights (lists of float sockets) from the lookup images at ``uv``.
+
+    ``uv``: a vector socket, or a pair of float sockets (then fetched in order, ``_Tree.fetch``).
+    """
+    if isinstance(uv, tuple):
+        return t.fetch(idx_img, uv[0], uv[1], 3)[:3], t.fetch(w_img, uv[0], uv[1], 3)[:3]
     ci, _ = t.image(idx_img, uv)
     cw, _ = t.image(w_img, uv)
     return list(t.separate(ci)), list(t.separate(cw))
@@ -193,22 +260,19 @@ def build_closure_group(name, closure_dir):
     gout = t.node("NodeGroupOutput")
     N, x, y, V, _ = _local_frame(t)
     vx, vy, vz = _to_local(t, V, x, y, N)
-    iv, wv = _lookup(t, imgs["view_index"], imgs["view_weight"], _octa_uv(t, vx, vy, vz))
+    ouv = _octa_uv(t, vx, vy, vz)
+    wv = t.separate(t.image(imgs["view_weight"], ouv)[0])
+    # the atlas origins of the 3 nearest views come from lookup images (closurefit.tile_origins):
+    # one multiply-add per axis here instead of the index -> tile arithmetic at every shading point
+    u0 = t.separate(t.image(imgs["view_tile_u"], ouv)[0])
+    v0 = t.separate(t.image(imgs["view_tile_v"], ouv)[0])
     uv = t.node("ShaderNodeTexCoord").outputs["UV"]
     us, vs, _ = t.separate(uv)
     fu, fv = t.math("FRACT", us), t.math("FRACT", vs)
-    cols = float(lay["cols"])
     albedo = spec = nrm = rough = None
     for k in range(3):
-        # tile of view index i: row = ⌊(i + ½)/cols⌋ (½ guards exact multiples), col = i − row·cols
-        row = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", iv[k], 0.5), cols))
-        col = t.math("SUBTRACT", iv[k], t.math("MULTIPLY", row, cols))
-        au = t.math("DIVIDE", t.math("ADD", t.math("MULTIPLY", col, float(lay["tile_w"])),
-                                     t.math("MULTIPLY_ADD", fu, float(lay["tex_w"]), float(lay["pad"]))),
-                    float(lay["width"]))
-        av = t.math("DIVIDE", t.math("ADD", t.math("MULTIPLY", row, float(lay["tile_h"])),
-                                     t.math("MULTIPLY_ADD", fv, float(lay["tex_h"]), float(lay["pad"]))),
-                    float(lay["height"]))
+        au = t.math("MULTIPLY_ADD", fu, float(lay["tex_w"]) / float(lay["width"]), u0[k])
+        av = t.math("MULTIPLY_ADD", fv, float(lay["tex_h"]) / float(lay["height"]), v0[k])
         auv = t.combine(au, av, 0.0)
         ca, aa = t.image(imgs["albedo"], auv, "Linear", "EXTEND")
         cn, an = t.image(imgs["normal"], auv, "Linear", "EXTEND")
@@ -283,136 +347,474 @@ def build_closure_material(name, closure_dir_or_btf_dir):
 # ---------------------------------------------------------------------------
 
 def _factor_manifest(factor_dir):
+    """(manifest, LoadedFactors) of a factor-image folder; BTFError for what the group cannot evaluate."""
     from ..btf_addon.render.factor_images import load_factor_images
     lf = load_factor_images(factor_dir)   # validates the folder, names a bad file
     m = lf.manifest
     md = m["model"]
-    if md["set_mode"] != "shared" or m.get("cluster") is not None:
-        raise BTFError(f"the real-time node group evaluates shared spatial factors without clusters "
-                       f"(FMF-style); method {m['method']!r} has set mode {md['set_mode']!r}"
-                       f"{' and clusters' if m.get('cluster') else ''}: use the OSL path", factor_dir)
+    if md["set_mode"] not in REALTIME_SET_MODES:
+        raise BTFError(f"the real-time node group evaluates factor models (set modes "
+                       f"{', '.join(REALTIME_SET_MODES)}); method {m['method']!r} is written as the raw table "
+                       f"(set mode {md['set_mode']!r}: one spatial set per measured image): use the OSL path "
+                       f"or a compressed BTF", factor_dir)
     if md["color"]["model"] not in REALTIME_COLORS:
         raise BTFError(f"the real-time node group handles colour models {REALTIME_COLORS}, "
                        f"not {md['color']['model']!r}: use the OSL path", factor_dir)
     if len(m["channels"]) != 3:
-        raise BTFError(f"the real-time node group needs RGB, the factors have {len(m['channels'])} channels",
-                       factor_dir)
-    return m
+        raise BTFError(f"the real-time node group needs RGB, the factors have {len(m['channels'])} channels: "
+                       f"use the OSL path", factor_dir)
+    return m, lf
+
+
+def _zero_angular(lf):
+    """Angular scalars q that are 0 in every block: their products are left out (exact: 0·G adds 0).
+
+    A DFMF term lives in one model channel (sa = 3, the other two scalars are 0), so this
+    cuts its per-pair dot products to one product per term.
+    """
+    import numpy as np
+    K = int(lf.manifest["model"]["n_clusters"])
+    iv, il = (a.ravel() for a in np.meshgrid(np.arange(lf.NV), np.arange(lf.NL), indexing="ij"))
+    nz = np.zeros(lf.Q, bool)
+    for k in range(K):
+        nz |= np.any(lf.angular(np.full(len(iv), k), iv, il) != 0, axis=0)
+    return {int(q) for q in np.flatnonzero(~nz)}
 
 
 def _scalars(t, groups):
     """RGBA group sockets [(colour, alpha), …] -> flat list of float sockets (4 per group)."""
     out = []
     for col, alpha in groups:
-        r, g, b = t.separate(col)
-        out += [r, g, b, alpha]
+        sep = t.node("ShaderNodeSeparateColor")     # a colour input: no conversion node (see ``_Tree.fetch``)
+        t.link(col, sep.inputs[0])
+        out += list(sep.outputs)[:3] + [alpha]
     return out
 
 
-def build_realtime_group(name, factor_dir, max_lights=4):
-    """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder."""
-    factor_dir = os.path.abspath(os.fspath(factor_dir))
-    m = _factor_manifest(factor_dir)
-    md, sp, an, lk = m["model"], m["spatial"], m["angular"], m["lookup"]
-    J, sg, sa, D = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"]), \
-        int(md["n_model_channels"])
-    NV, NL, bpr, nag = int(an["block_rows"]), int(an["block_cols"]), int(an["blocks_per_row"]), int(an["n_groups"])
-    AW, AH = float(an["width"]), float(an["height"])
-    img = lambda fn: load_data_image(os.path.join(factor_dir, fn))  # noqa: E731
-    g_imgs = [img(fn) for fn in sp["levels"][0]["files"]]
-    a_img = img(an["file"])
-    vl = (img(lk["view"]["index"]), img(lk["view"]["weight"]))
-    ll = (img(lk["light"]["index"]), img(lk["light"]["weight"]))
-
+def _sub_group(name, inputs, outputs):
+    """A helper node group: inputs (names of floats, or (name, socket type)), outputs (name, socket type);
+    returns (tree, _Tree, input node, output node)."""
     ng, t = _new_group(name)
-    for i in range(int(max_lights)):
-        for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
-                            ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat")):
-            s = ng.interface.new_socket(socket_name(i, field), in_out="INPUT", socket_type=kind)
-            if field == "color":
-                s.default_value = (0.0, 0.0, 0.0, 1.0)
-    ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
-    gin = t.node("NodeGroupInput")
-    gout = t.node("NodeGroupOutput")
-    N, x, y, V, P = _local_frame(t)
-    vx, vy, vz = _to_local(t, V, x, y, N)
-    iv, wv = _lookup(t, vl[0], vl[1], _octa_uv(t, vx, vy, vz))
-    uv = t.node("ShaderNodeTexCoord").outputs["UV"]
-    G = _scalars(t, [t.image(gi, uv, "Linear", "REPEAT") for gi in g_imgs])[:J * sg]
-    # the angular block grid: view iv, light il, group qg -> texel (col, row from the top)
-    view_rows = [t.math("ADD", iv[a], 0.5) for a in range(3)]     # row centre of view iv in block row 0
-    total = None
-    for i in range(int(max_lights)):
-        kind = gin.outputs[socket_name(i, "kind")]
-        is_sun = t.math("COMPARE", kind, 2.0, 0.25)
-        on = t.math("GREATER_THAN", kind, 0.5)
-        to_pt = t.vmath("SUBTRACT", gin.outputs[socket_name(i, "pos")], P)
-        d2 = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", to_pt, to_pt), 1e-12)
-        ldir = t.vmath("ADD", t.vmath("SCALE", gin.outputs[socket_name(i, "zaxis")], scale=is_sun),
-                       t.vmath("SCALE", t.vmath("NORMALIZE", to_pt), scale=t.math("SUBTRACT", 1.0, is_sun)))
-        # irradiance facing the light: sun E = S, point E = P/(4π d²); then radiance = BTF · E / π
-        att = t.math("ADD", is_sun, t.math("DIVIDE", t.math("SUBTRACT", 1.0, is_sun),
-                                           t.math("MULTIPLY", d2, 4.0 * math.pi)))
-        lx, ly, lz = _to_local(t, ldir, x, y, N)
-        il, wl = _lookup(t, ll[0], ll[1], _octa_uv(t, lx, ly, lz))
-        # Σ over the 9 (view, light) pairs of w·A: a linear colour model commutes with the blend.
-        # Texel (col, row from top) of view iv, light il, group qg: col = bc·NL + il, row = br·NV + iv.
-        us = {(b, qg): t.math("DIVIDE", t.math("ADD", il[b], float(divmod(qg, bpr)[1] * NL) + 0.5), AW)
-              for b in range(3) for qg in range(nag)}
-        vs = {(a, qg): t.math("SUBTRACT", 1.0, t.math("DIVIDE", view_rows[a], AH) if divmod(qg, bpr)[0] == 0
-                              else t.math("DIVIDE", t.math("ADD", view_rows[a], float(divmod(qg, bpr)[0] * NV)), AH))
-              for a in range(3) for qg in range(nag)}
-        acc = [None] * nag
-        for a in range(3):
-            for b in range(3):
-                w = t.math("MULTIPLY", wv[a], wl[b])
-                for qg in range(nag):
-                    col, alpha = t.image(a_img, t.combine(us[b, qg], vs[a, qg], 0.0))
-                    term = (t.vmath("SCALE", col, scale=w), t.math("MULTIPLY", alpha, w))
-                    acc[qg] = term if acc[qg] is None else (t.vmath("ADD", acc[qg][0], term[0]),
-                                                            t.math("ADD", acc[qg][1], term[1]))
-        Aw = _scalars(t, acc)[:J * sa]
+    for nm in inputs:
+        nm, kind = (nm, "NodeSocketFloat") if isinstance(nm, str) else nm
+        ng.interface.new_socket(nm, in_out="INPUT", socket_type=kind)
+    for nm, kind in outputs:
+        ng.interface.new_socket(nm, in_out="OUTPUT", socket_type=kind)
+    return ng, t, t.node("NodeGroupInput"), t.node("NodeGroupOutput")
+
+
+def _instance(t, tree, **inputs):
+    """A group node of ``tree`` in ``t`` with its inputs linked / set by name."""
+    n = t.node("ShaderNodeGroup")
+    n.node_tree = tree
+    for k, v in inputs.items():
+        t._in(n.inputs[k], v)
+    return n
+
+
+class _Realtime:
+    """Builds the real-time group of one factor-image folder (``build_realtime_group``).
+
+    Nested groups keep it quick to build (every new node costs Blender a tree update in
+    proportion to the tree's size: one flat group of a PCMF-8 with 4 lights took 3 minutes):
+    a *pair* group (the angular fetches of one measured (view, light) pair, weighted, and
+    for a non-linear colour model its non-linear part), a *block* group (one light at one
+    spatial corner: the corner's cluster id and G, the angular texel addresses, 9 pair
+    instances, the dot product and colour), for view sets a *view G* group (one view's tile,
+    filtered by hand) and the outer group (local frame, view lookup, spatial filtering, per
+    light its direction, lookup, weights and one block per corner). Blender inlines them
+    before Cycles and EEVEE compile. Every fetch with a computed coordinate is ordered
+    through ``_Tree.dep`` (see ``_Tree.fetch``), across the groups too.
+    """
+
+    def __init__(self, name, factor_dir):
+        self.name = name
+        self.dir = factor_dir
+        m, lf = _factor_manifest(factor_dir)
+        self.m = m
+        md, sp, an, lk = m["model"], m["spatial"], m["angular"], m["lookup"]
+        self.J, self.sg, self.sa, self.D = int(md["n_terms"]), int(md["spatial_channels"]), \
+            int(md["angular_channels"]), int(md["n_model_channels"])
+        self.P, self.Q = self.J * self.sg, self.J * self.sa
+        self.color = md["color"]
+        self.linear = self.color["model"] in ("rgb", "linear")
+        self.shared = md["set_mode"] == "shared"
+        self.clustered = m.get("cluster") is not None
+        self.NV, self.NL = int(an["block_rows"]), int(an["block_cols"])
+        self.bpr, self.nag = int(an["blocks_per_row"]), int(an["n_groups"])
+        self.AW, self.AH = float(an["width"]), float(an["height"])
+        lv0 = sp["levels"][0]
+        self.TW, self.TH = int(lv0["tile_w"]), int(lv0["tile_h"])
+        self.SW, self.SH = float(lv0["width"]), float(lv0["height"])
+        self.tiles_x = float(sp["tiles_x"])
+        img = lambda fn: load_data_image(os.path.join(factor_dir, fn))  # noqa: E731
+        self.g_imgs = [img(fn) for fn in lv0["files"]]
+        self.a_img = img(an["file"])
+        self.k_img = img(m["cluster"]["file"]) if self.clustered else None
+        self.vl = (img(lk["view"]["index"]), img(lk["view"]["weight"]))
+        self.ll = (img(lk["light"]["index"]), img(lk["light"]["weight"]))
+        self.zero = _zero_angular(lf)
+        self.a_need = {qg: [4 * qg + c < self.Q and 4 * qg + c not in self.zero for c in range(4)]
+                       for qg in range(self.nag)}
+        self.live = [qg for qg in range(self.nag) if any(self.a_need[qg])]
+
+    # -- shared helpers ------------------------------------------------------------------
+    def pixel(self, t, col, row, tile=None, atlas=True):
+        """(u, v) of the centre of tile texel (col, row from the top) in the spatial atlas (tile: (tc, tr)
+        sockets, or None for tile 0), or with ``atlas=False`` in the one-tile cluster map."""
+        if tile is not None:
+            col = t.math("MULTIPLY_ADD", tile[0], float(self.TW), col)
+            row = t.math("MULTIPLY_ADD", tile[1], float(self.TH), row)
+        w, h = (self.SW, self.SH) if atlas else (float(self.TW), float(self.TH))
+        return (t.math("DIVIDE", t.math("ADD", col, 0.5), w),
+                t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", row, 0.5), h)))
+
+    def fetch_g(self, t, col, row, tile=None):
+        """G (P scalars) of one texel, Closest."""
+        u, v = self.pixel(t, col, row, tile)
+        out = []
+        for gi, gimg in enumerate(self.g_imgs):
+            out += t.fetch(gimg, u, v, min(4, self.P - 4 * gi))
+        return out[:self.P]
+
+    def tile(self, t, iv):
+        """(tile column, tile row) of view iv's spatial set (set s = iv: s % tiles_x, s // tiles_x)."""
+        tr = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", iv, 0.5), self.tiles_x))   # ½ guards exact multiples
+        return t.math("SUBTRACT", iv, t.math("MULTIPLY", tr, self.tiles_x)), tr
+
+    def dot(self, t, Gs, As):
+        """z_d = Σ_j G[j·sg + d·(sg>1)] · A[j·sa + d·(sa>1)], leaving out the all-zero angular scalars."""
         z = []
-        for d in range(D):
+        for d in range(self.D):
             acc = None
-            for j in range(J):
-                gq = G[j * sg + (d if sg > 1 else 0)]
-                aq = Aw[j * sa + (d if sa > 1 else 0)]
-                p = t.math("MULTIPLY", gq, aq)
-                acc = p if acc is None else t.math("ADD", acc, p)
-            z.append(acc)
-        val = _color(t, z, md["color"])
-        scale = t.math("MULTIPLY", t.math("MULTIPLY", att, on), 1.0 / math.pi)
-        scale = t.math("MULTIPLY", scale, t.math("GREATER_THAN", lz, 0.0))
-        if not m["cosine_included"]:
-            scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
-        lit = t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), gin.outputs[socket_name(i, "color")])
-        total = lit if total is None else t.vmath("ADD", total, lit)
-    em = t.node("ShaderNodeEmission")
-    if total is not None:
-        t.link(total, em.inputs["Color"])
-    else:
-        em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    em.inputs["Strength"].default_value = 1.0
-    t.link(em.outputs[0], gout.inputs["Emission"])
-    ng["btf_factor_dir"] = factor_dir
-    return ng
+            for j in range(self.J):
+                q = j * self.sa + (d if self.sa > 1 else 0)
+                if q in self.zero:
+                    continue
+                gq = Gs[j * self.sg + (d if self.sg > 1 else 0)]
+                acc = t.math("MULTIPLY", gq, As[q]) if acc is None else t.math("MULTIPLY_ADD", gq, As[q], acc)
+            z.append(0.0 if acc is None else acc)
+        return z
+
+    def view_g_group(self):
+        """Inputs dep, iv, x0/x1/y0/y1 (tap texels), t0–t3 (their bilinear weights); outputs dep and
+        g{p}: G of view iv's spatial set, bilinear with periodic wrap inside its atlas tile."""
+        ng, t, gin, gout = _sub_group(f"{self.name} · view G", ["dep", "iv", "x0", "x1", "y0", "y1"] +
+                                      [f"t{c}" for c in range(4)],
+                                      [("dep", "NodeSocketFloat")] + [(f"g{p}", "NodeSocketFloat")
+                                                                      for p in range(self.P)])
+        g = gin.outputs
+        t.dep = g["dep"]
+        til, acc = self.tile(t, g["iv"]), [None] * self.P
+        for c, (col, row) in enumerate((("x0", "y0"), ("x1", "y0"), ("x0", "y1"), ("x1", "y1"))):
+            w = g[f"t{c}"]
+            for p, gq in enumerate(self.fetch_g(t, g[col], g[row], til)):
+                acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
+        for p in range(self.P):
+            t.link(acc[p], gout.inputs[f"g{p}"])
+        t.link(t.dep, gout.inputs["dep"])
+        return ng
+
+    # -- one measured pair ----------------------------------------------------------------
+    def pair_group(self):
+        """One measured pair. Inputs dep, w, u{qg}/v{qg} (the pair's texel centres of the angular groups) and
+        linear colour: c{qg} (vector) / a{qg} (float), the running Σ w·A of group qg's RGB / alpha;
+        non-linear colour: g{p} (G). Outputs dep and c{qg}/a{qg} (linear: + w·A) or rgb = w·pre-colour
+        (``_color_pre``: the non-linear part of the colour model, per pair)."""
+        ins = ["dep", "w"] + [f"{c}{qg}" for qg in self.live for c in "uv"]
+        outs = [("dep", "NodeSocketFloat")]
+        if self.linear:
+            for qg in self.live:
+                ins.append((f"c{qg}", "NodeSocketVector"))
+                outs.append((f"c{qg}", "NodeSocketVector"))
+                if self.a_need[qg][3]:
+                    ins.append(f"a{qg}")
+                    outs.append((f"a{qg}", "NodeSocketFloat"))
+        else:
+            ins += [f"g{p}" for p in range(self.P)]
+            outs.append(("rgb", "NodeSocketVector"))
+        ng, t, gin, gout = _sub_group(f"{self.name} · pair", ins, outs)
+        g = gin.outputs
+        t.dep = g["dep"]
+        if self.linear:
+            # the whole RGBA group weighted at once (vector multiply-add), no Separate node per fetch
+            wv = t.combine(g["w"], g["w"], g["w"])
+            for qg in self.live:
+                col, alpha = t.image(self.a_img, t.combine(g[f"u{qg}"], g[f"v{qg}"], t.dep))
+                t.dep = alpha
+                acc = t.node("ShaderNodeVectorMath", operation="MULTIPLY_ADD")
+                for i, val in enumerate((col, wv, g[f"c{qg}"])):
+                    t.link(val, acc.inputs[i])
+                t.link(acc.outputs["Vector"], gout.inputs[f"c{qg}"])
+                if self.a_need[qg][3]:
+                    t.link(t.math("MULTIPLY_ADD", alpha, g["w"], g[f"a{qg}"]), gout.inputs[f"a{qg}"])
+        else:
+            A = []
+            for qg in range(self.nag):
+                A += t.fetch(self.a_img, g[f"u{qg}"], g[f"v{qg}"], self.a_need[qg]) if qg in self.live else [None] * 4
+            z = self.dot(t, [g[f"g{p}"] for p in range(self.P)], A)
+            t.link(t.vmath("SCALE", _color_pre(t, z, self.color), scale=g["w"]), gout.inputs["rgb"])
+        t.link(t.dep, gout.inputs["dep"])
+        return ng
+
+    # -- one light at one spatial corner ----------------------------------------------------------
+    def block_group(self, pair):
+        """Inputs dep, iv0–2, il0–2, w0–8 (w_ab at 3a + b) and the corner: tc, tr (tap texel, clustered
+        models) or g{p} (filtered G, shared sets) or g{a}_{p} (G of the 3 views' sets); outputs dep, rgb."""
+        P = self.P
+        ins = ["dep"] + [f"iv{a}" for a in range(3)] + [f"il{b}" for b in range(3)] + [f"w{i}" for i in range(9)]
+        if self.clustered:
+            ins += ["tc", "tr"]
+        elif self.shared:
+            ins += [f"g{p}" for p in range(P)]
+        else:
+            ins += [f"g{a}_{p}" for a in range(3) for p in range(P)]
+        ng, t, gin, gout = _sub_group(f"{self.name} · block", ins,
+                                      [("dep", "NodeSocketFloat"), ("rgb", "NodeSocketVector")])
+        g = gin.outputs
+        t.dep = g["dep"]
+        iv = [g[f"iv{a}"] for a in range(3)]
+        il = [g[f"il{b}"] for b in range(3)]
+        if self.clustered:
+            k = t.fetch(self.k_img, *self.pixel(t, g["tc"], g["tr"], atlas=False), 1)[0]
+            if self.shared:
+                gc = self.fetch_g(t, g["tc"], g["tr"])
+                G = lambda a: gc  # noqa: E731
+            else:
+                cache = {}
+
+                def G(a):
+                    if a not in cache:
+                        cache[a] = self.fetch_g(t, g["tc"], g["tr"], self.tile(t, iv[a]))
+                    return cache[a]
+        else:
+            k = None
+            if self.shared:
+                gs = [g[f"g{p}"] for p in range(P)]
+                G = lambda a: gs  # noqa: E731
+            else:
+                G = lambda a: [g[f"g{a}_{p}"] for p in range(P)]  # noqa: E731
+        # angular texel of (view iv, light il) in block k·nag + qg: ((blk % bpr)·NL + il, (blk // bpr)·NV + iv)
+        ucol, vrow = {}, {}
+        for qg in self.live:
+            if k is None:
+                br, bc = divmod(qg, self.bpr)
+                cb, rb = float(bc * self.NL) + 0.5, float(br * self.NV) + 0.5
+            else:
+                blk = t.math("MULTIPLY_ADD", k, float(self.nag), float(qg))
+                br = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", blk, 0.5), float(self.bpr)))
+                bc = t.math("SUBTRACT", blk, t.math("MULTIPLY", br, float(self.bpr)))
+                cb, rb = t.math("MULTIPLY_ADD", bc, float(self.NL), 0.5), t.math("MULTIPLY_ADD", br, float(self.NV), 0.5)
+            for b in range(3):
+                ucol[b, qg] = t.math("DIVIDE", t.math("ADD", il[b], cb), self.AW)
+            for a in range(3):
+                vrow[a, qg] = t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", iv[a], rb), self.AH))
+
+        def run_pair(a, b, **extra):
+            uvs = {f"{c}{qg}": (ucol[b, qg] if c == "u" else vrow[a, qg]) for qg in self.live for c in "uv"}
+            n = _instance(t, pair, dep=t.dep, w=g[f"w{3 * a + b}"], **uvs, **extra)
+            t.dep = n.outputs["dep"]
+            return n
+
+        if self.linear:
+            # a linear colour model commutes with the blend: weight the angular factors, then one dot
+            # product per spatial set (shared: Σ_j G_j · Σ_pairs w·A_j; view sets: per view a)
+            z = [None] * self.D
+            for views in ([(0, 1, 2)] if self.shared else [(0,), (1,), (2,)]):
+                acc = {}
+                for qg in self.live:
+                    acc[f"c{qg}"] = (0.0, 0.0, 0.0)
+                    if self.a_need[qg][3]:
+                        acc[f"a{qg}"] = 0.0
+                for a in views:
+                    for b in range(3):
+                        n = run_pair(a, b, **acc)
+                        acc = {key: n.outputs[key] for key in acc}
+                As = [None] * (4 * self.nag)
+                for qg in self.live:
+                    sep = t.separate(acc[f"c{qg}"])
+                    t.sink([sep[c] for c in range(3) if not self.a_need[qg][c]])
+                    for c in range(3):
+                        if self.a_need[qg][c]:
+                            As[4 * qg + c] = sep[c]
+                    if self.a_need[qg][3]:
+                        As[4 * qg + 3] = acc[f"a{qg}"]
+                za = self.dot(t, G(views[0]), As)
+                z = [zd if zs is None else t.math("ADD", zs, zd) for zs, zd in zip(z, za)]
+            rgb = _color(t, z, self.color)
+        else:
+            rgb = None          # non-linear colour: per measured pair, then the 9-pair blend
+            for a in range(3):
+                Ga = G(a)
+                for b in range(3):
+                    n = run_pair(a, b, **{f"g{p}": Ga[p] for p in range(P)})
+                    rgb = n.outputs["rgb"] if rgb is None else t.vmath("ADD", rgb, n.outputs["rgb"])
+            rgb = _color_post(t, rgb, self.color)
+        t.link(rgb, gout.inputs["rgb"])
+        t.link(t.dep, gout.inputs["dep"])
+        return ng
+
+    # -- the outer group ---------------------------------------------------------------------
+    def build(self, max_lights):
+        P = self.P
+        block = self.block_group(self.pair_group())
+        ng, t = _new_group(self.name)
+        for i in range(int(max_lights)):
+            for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
+                                ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat")):
+                s = ng.interface.new_socket(socket_name(i, field), in_out="INPUT", socket_type=kind)
+                if field == "color":
+                    s.default_value = (0.0, 0.0, 0.0, 1.0)
+        ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+        gin = t.node("NodeGroupInput")
+        gout = t.node("NodeGroupOutput")
+        N, x, y, V, Pos = _local_frame(t)
+        vx, vy, vz = _to_local(t, V, x, y, N)
+        iv, wv = _lookup(t, self.vl[0], self.vl[1], _octa_uv(t, vx, vy, vz, pair=True))
+        uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+
+        # spatial corners: (bilinear weight | None, block inputs)
+        corners = []
+        if not self.clustered and self.shared:      # G filtered by Blender (Linear, Repeat)
+            Gs = _scalars(t, [t.image(gi, uv, "Linear", "REPEAT") for gi in self.g_imgs])[:P]
+            corners.append((None, {f"g{p}": Gs[p] for p in range(P)}))
+        else:
+            # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top
+            su, sv, _ = t.separate(uv)
+            fx = t.math("MULTIPLY_ADD", su, float(self.TW), -0.5)
+            fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), float(self.TH), -0.5)
+            x0f, y0f = t.math("FLOOR", fx), t.math("FLOOR", fy)
+            tx, ty = t.math("SUBTRACT", fx, x0f), t.math("SUBTRACT", fy, y0f)
+            x0, y0 = t.math("FLOORED_MODULO", x0f, float(self.TW)), t.math("FLOORED_MODULO", y0f, float(self.TH))
+            x1 = t.math("FLOORED_MODULO", t.math("ADD", x0f, 1.0), float(self.TW))
+            y1 = t.math("FLOORED_MODULO", t.math("ADD", y0f, 1.0), float(self.TH))
+            sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
+            taps = [(x0, y0, t.math("MULTIPLY", sx, sy)), (x1, y0, t.math("MULTIPLY", tx, sy)),
+                    (x0, y1, t.math("MULTIPLY", sx, ty)), (x1, y1, t.math("MULTIPLY", tx, ty))]
+            if self.clustered:      # each tap reconstructed with its own cluster (in the block)
+                corners = [(w, {"tc": col, "tr": row}) for col, row, w in taps]
+            else:                   # view sets: G of each view's tile, filtered by hand, for all lights
+                vg, ins = self.view_g_group(), {}
+                tap_in = {"x0": x0, "x1": x1, "y0": y0, "y1": y1, **{f"t{c}": taps[c][2] for c in range(4)}}
+                for a in range(3):
+                    n = _instance(t, vg, dep=t.dep, iv=iv[a], **tap_in)
+                    t.dep = n.outputs["dep"]
+                    ins.update({f"g{a}_{p}": n.outputs[f"g{p}"] for p in range(P)})
+                corners.append((None, ins))
+
+        total = None
+        for i in range(int(max_lights)):
+            kind = gin.outputs[socket_name(i, "kind")]
+            is_sun = t.math("COMPARE", kind, 2.0, 0.25)
+            on = t.math("GREATER_THAN", kind, 0.5)
+            to_pt = t.vmath("SUBTRACT", gin.outputs[socket_name(i, "pos")], Pos)
+            d2 = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", to_pt, to_pt), 1e-12)
+            ldir = t.vmath("ADD", t.vmath("SCALE", gin.outputs[socket_name(i, "zaxis")], scale=is_sun),
+                           t.vmath("SCALE", t.vmath("NORMALIZE", to_pt), scale=t.math("SUBTRACT", 1.0, is_sun)))
+            # irradiance facing the light: sun E = S, point E = P/(4π d²); then radiance = BTF · E / π
+            att = t.math("ADD", is_sun, t.math("DIVIDE", t.math("SUBTRACT", 1.0, is_sun),
+                                               t.math("MULTIPLY", d2, 4.0 * math.pi)))
+            lx, ly, lz = _to_local(t, ldir, x, y, N)
+            il, wl = _lookup(t, self.ll[0], self.ll[1], _octa_uv(t, lx, ly, lz, pair=True))
+            w = {f"w{3 * a + b}": t.math("MULTIPLY", wv[a], wl[b]) for a in range(3) for b in range(3)}
+            val = None
+            for wc, ins in corners:
+                n = _instance(t, block, dep=t.dep, **{f"iv{a}": iv[a] for a in range(3)},
+                              **{f"il{b}": il[b] for b in range(3)}, **w, **ins)
+                t.dep = n.outputs["dep"]
+                vc = n.outputs["rgb"] if wc is None else t.vmath("SCALE", n.outputs["rgb"], scale=wc)
+                val = vc if val is None else t.vmath("ADD", val, vc)
+            scale = t.math("MULTIPLY", t.math("MULTIPLY", att, on), 1.0 / math.pi)
+            scale = t.math("MULTIPLY", scale, t.math("GREATER_THAN", lz, 0.0))
+            if not self.m["cosine_included"]:
+                scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
+            lit = t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), gin.outputs[socket_name(i, "color")])
+            total = lit if total is None else t.vmath("ADD", total, lit)
+        em = t.node("ShaderNodeEmission")
+        if total is not None:
+            t.link(total, em.inputs["Color"])
+        else:
+            em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+        em.inputs["Strength"].default_value = 1.0
+        t.link(em.outputs[0], gout.inputs["Emission"])
+        ng["btf_factor_dir"] = self.dir
+        return ng
 
 
-def _color(t, z, color):
-    """Model channels -> RGB vector socket (``factor_images.apply_color`` for rgb / linear)."""
-    if color["model"] == "rgb":
-        return t.combine(*z[:3])
-    M = color["matrix"]
-    off = color.get("offset", [0.0] * len(M))
+def build_realtime_group(name, factor_dir, max_lights=4):
+    """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder.
+
+    Evaluates what ``LoadedFactors.decode_points`` computes (level 0, no MIP) for
+    set modes "shared" (FMF, DFMF, PCMF, tensor) and "view" (PVMF), with or without
+    clusters, and every colour model. Three shapes of the per-light sum:
+
+    * shared sets, linear colour ("rgb", "linear"): ``Σ_j G_j · (Σ_pairs w·A_j)``, one
+      spatial fetch per group for all lights (Linear, Repeat), 9 angular fetches per group
+      and light;
+    * "view" sets (PVMF), linear colour: ``Σ_a Σ_j G_j(iv_a) · (Σ_b w_ab A_j(iv_a, il_b))``,
+      G of each of the 3 views' tiles filtered by hand (4 Closest fetches, periodic wrap
+      inside the tile), shared by all lights;
+    * non-linear colour ("ylog-ratio", "exp"): ``Σ_pairs w · colour(Σ_j G_j A_j)`` (the
+      colour is applied per measured pair, before the blend).
+
+    Clustered models (PCMF, spatial filter "bilinear-per-corner") are evaluated exactly:
+    the whole reconstruction at each of the 4 bilinear taps (Closest G and cluster id
+    fetches, periodic wrap) with that tap's angular block ``k·n_groups + QG``, blended
+    with the bilinear weights — 4× the angular fetches of an unclustered model (the tap's
+    id and G are fetched again for each light, which keeps Cycles' SVM stack small).
+    Angular scalars that are 0 in every block (a DFMF term has one non-zero channel of 3)
+    are left out of the products. Refused (BTFError): the raw table (set mode "pair") and
+    non-RGB factors.
+    """
+    factor_dir = os.path.abspath(os.fspath(factor_dir))
+    return _Realtime(name, factor_dir).build(max_lights)
+
+
+def _matrix(t, z, M, off=None):
+    """Sockets/floats z -> the 3 sockets (or floats) M·z + off."""
     out = []
     for r in range(3):
-        acc = off[r]
+        acc = 0.0 if off is None else float(off[r])
         for c in range(len(z)):
             p = t.math("MULTIPLY", z[c], float(M[r][c]))
             acc = p if isinstance(acc, float) and acc == 0.0 else t.math("ADD", acc, p)
         out.append(acc)
-    return t.combine(*out)
+    return out
+
+
+def _color(t, z, color):
+    """Model channels (sockets or floats) -> RGB vector socket, linear colour models ("rgb", "linear")."""
+    if color["model"] == "rgb":
+        return t.combine(*z[:3])
+    M = color["matrix"]
+    return t.combine(*_matrix(t, z, M, color.get("offset", [0.0] * len(M))))
+
+
+def _exp80(t, v):
+    """exp(clamp(v, −80, 80)), as ``factor_images.apply_color``."""
+    return t.math("EXPONENT", t.math("MINIMUM", t.math("MAXIMUM", v, -80.0), 80.0))
+
+
+def _color_pre(t, z, color):
+    """The per-pair, non-linear part of a colour model (vector socket): "exp" e_d = exp(z_d);
+    "ylog-ratio" (Bonn model 11) (e, z1·e, z2·e) with e = exp(z0) = Y + ε.
+
+    The rest is linear and so is applied once after the 9-pair blend (``_color_post``):
+    Σ w·(e − ε) = Σ w·e − ε (the weights sum to 1) and M commutes with the blend.
+    """
+    e = _exp80(t, z[0])
+    if color["model"] == "exp":
+        return t.combine(e, _exp80(t, z[1]), _exp80(t, z[2]))
+    return t.combine(e, t.math("MULTIPLY", z[1], e), t.math("MULTIPLY", z[2], e))
+
+
+def _color_post(t, vec, color):
+    """After the blend: "exp" value = Σw·e − ε; "ylog-ratio" rgb = M·(Σw·e − ε, U, V)."""
+    eps = float(color.get("eps", 1e-5))
+    if color["model"] == "exp":
+        return t.vmath("SUBTRACT", vec, (eps, eps, eps))
+    yuv = t.vmath("SUBTRACT", vec, (eps, 0.0, 0.0))
+    return t.combine(*(t.vmath("DOT_PRODUCT", yuv, tuple(float(c) for c in row)) for row in color["matrix"]))
 
 
 def build_realtime_material(name, factor_dir, max_lights=4, scene=None):

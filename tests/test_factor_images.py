@@ -217,6 +217,21 @@ def test_angular_address_formula(btf, tmp_path):
         assert ang[row, col, ch] == pytest.approx(want, rel=1e-6, abs=1e-12)
 
 
+def test_view_sets_with_clusters(btf, tmp_path):
+    """Set mode "view" with a cluster map (no method writes it; the real-time group handles it): each tap of
+    the per-corner filter reads G of the pair's own view set."""
+    m = fi.to_factor_model(encode(btf, "pvmf", components=2))
+    k = ((np.arange(H)[:, None] + 2 * np.arange(W)[None, :]) % 3).astype(np.int32)
+    A = np.concatenate([m.angular * s for s in (1.0, 0.8, 1.25)], axis=0)
+    model = fi.FactorModel(m.spatial, A, m.n_terms, m.sg, m.sa, m.n_model_channels, m.views, m.lights, "view",
+                           k, m.color, m.channels, m.cosine_included, "pvmf+clusters", m.params)
+    fi.write_factor_images(model, tmp_path / "f")
+    lf = fi.load_factor_images(tmp_path / "f")
+    iv, il = np.array([0, 3, 9, 14]), np.array([5, 0, 14, 2])
+    out = lf.decode(m.views.vectors[iv], m.lights.vectors[il], fi.texel_uv(W, H))
+    assert _rel(out, model.decode_measured(iv, il)) < HALF_REL
+
+
 def test_raw_btf_and_half_range(tmp_path):
     """A raw table far beyond half range (1e5) and far below it (1e-6) survives at half precision."""
     for scale in (1e5, 1e-6):

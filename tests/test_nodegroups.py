@@ -6,14 +6,19 @@ of what each group computes: ``LoadedFactors.decode_points`` (real-time group)
 and ``ClosureFit.eval_points`` (closure group). Tiny scenes: 8² texels, ≤ 16² px,
 Cycles CPU with the SVM shading system (with OSL on, Cycles' image nodes go
 through OIIO, which MIP-filters even Closest lookups and so blends view indices),
-2 EEVEE renders in the whole file.
+3 EEVEE renders in the whole file. The real-time group is checked for every shape it
+evaluates: FMF (shared sets, linear colour), PCMF (clusters, bilinear-per-corner),
+PVMF (per-view atlas tiles), view sets with clusters (synthetic), DFMF (ylog-ratio)
+and a log-RGB model (exp), and it refuses the raw table.
 
 Error budget (measured):
 * closure fit error at the test's view/light: ≈ 4–9 % (its own report);
-* half floats and the 128² lookups: ≤ 1.5 % (the view at θ = 0 sits on a corner of
-  4 lookup texels);
-* EEVEE: the real-time group ≈ 2 % off its emulation (GPU texture filtering of the
-  spatial factors); the closures ≈ 6 % (EEVEE's GGX and sun lighting are LTC
+* half floats and the 255² direction lookups: ≤ 1 % (0.6 % at unmeasured directions);
+* real-time group in Cycles: 0.04–0.08 % from its emulation for every model (Cycles'
+  pixel filter footprint), so 0.5 % is the bound;
+* EEVEE: the real-time group ≈ 2 % off its emulation where Blender filters the spatial
+  factors (GPU bilinear weights), 0.04 % where the group fetches Closest and weights the
+  taps itself (PCMF); the closures ≈ 6 % (EEVEE's GGX and sun lighting are LTC
   approximations of what Cycles evaluates exactly).
 """
 import math
@@ -21,7 +26,7 @@ import math
 import numpy as np
 import pytest
 
-from btf_addon import gonio
+from btf_addon import BTFError, gonio
 from btf_addon.compress import encode, load_methods
 from btf_addon.compress.closurefit import write_closure_images
 from btf_addon.imageio import read_exr
@@ -121,20 +126,79 @@ def test_closure_material_in_cycles_matches_the_reference(bpy, ext, sample):
     assert rel_rmse(img, truth, m) < 0.15
 
 
-def test_realtime_group_in_cycles_matches_the_reference(bpy, ext, sample):
+def _check_realtime_in_cycles(ext, sample, fdir, label):
+    """Cycles render of the real-time group (a sun and a point light, orbit camera) against its
+    emulation (tight: the node math) and against the uncompressed BTF (its compression error)."""
     NG = _mod("nodegroups")
     lights = ["sun:30,200,2", "point:0.3,0.2,1,60"]
-    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", sample["fdir"], 2, sc), ORBIT, lights,
+    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", fdir, 2, sc), ORBIT, lights,
                   size=(16, 16))
-    lf = fi.load_factor_images(sample["fdir"])
-    emu = ref.render(lf, "plane", ORBIT, lights, size=(16, 16))
+    emu = ref.render(fi.load_factor_images(fdir), "plane", ORBIT, lights, size=(16, 16))
     truth = ref.render(sample["btf"], "plane", ORBIT, lights, size=(16, 16))
     m = _interior(ORBIT, (16, 16))
     comp_err = rel_rmse(emu, truth, m)
-    print(f"real-time, Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, vs BTF {rel_rmse(img, truth, m):.4f} "
-          f"(FMF-4 alone {comp_err:.4f})")
+    print(f"real-time {label}, Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, "
+          f"vs BTF {rel_rmse(img, truth, m):.4f} (compression alone {comp_err:.4f})")
     assert rel_rmse(img, emu, m) < 0.005
     assert rel_rmse(img, truth, m) < comp_err + 0.005
+
+
+def test_realtime_group_in_cycles_matches_the_reference(bpy, ext, sample):
+    _check_realtime_in_cycles(ext, sample, sample["fdir"], "FMF-4")
+
+
+def _log_fmf(btf, terms=4, eps=1e-3):
+    """A log-RGB factor model (colour "exp", as Bonn DFMF colour model 12): rank-``terms`` SVD of
+    log(BTF + ε) with per-channel spatial factors (sg = 3, sa = 1; DFMF has sg = 1, sa = 3)."""
+    nv, nl, h, w, c = len(btf.views), len(btf.lights), btf.height, btf.width, btf.n_channels
+    X = np.log(np.maximum(btf.to_linear(np.asarray(btf.data)).reshape(nv * nl, h * w * c), 0.0) + eps)
+    U, S, Vt = np.linalg.svd(X.astype(np.float64), full_matrices=False)
+    G = Vt[:terms].T.reshape(h * w, c, terms).transpose(0, 2, 1).reshape(1, h, w, terms * c)
+    A = (U[:, :terms] * S[:terms]).reshape(1, nv, nl, terms)
+    return fi.FactorModel(G.astype(np.float32), A.astype(np.float32), terms, c, 1, c, btf.views, btf.lights,
+                          color={"model": "exp", "eps": eps}, channels=tuple(btf.channels),
+                          cosine_included=btf.cosine_included, method="log-fmf")
+
+
+def _view_sets_with_clusters(btf):
+    """PVMF's per-view sets with 3 clusters whose angular tables are scaled copies: no method writes
+    this, but the group handles set mode "view" and clusters together (the per-corner tile fetches)."""
+    m = fi.to_factor_model(encode(btf, "pvmf", components=2))
+    k = ((np.arange(m.height)[:, None] + 2 * np.arange(m.width)[None, :]) % 3).astype(np.int32)
+    A = np.concatenate([m.angular * s for s in (1.0, 0.8, 1.25)], axis=0)
+    return fi.FactorModel(m.spatial, A, m.n_terms, m.sg, m.sa, m.n_model_channels, m.views, m.lights, "view", k,
+                          m.color, m.channels, m.cosine_included, "pvmf+clusters", m.params)
+
+
+# clustered (bilinear-per-corner), per-view sets (atlas), both, and the two non-linear colour models
+RT_MODELS = {
+    "pcmf": lambda btf: encode(btf, "pcmf", clusters=3, components=2),
+    "pvmf": lambda btf: encode(btf, "pvmf", components=3),
+    "view-sets+clusters": _view_sets_with_clusters,
+    "dfmf-ylog": lambda btf: encode(btf, "dfmf", components=3, chroma_components=2, color_model=11),
+    "exp": _log_fmf,
+}
+
+
+def _rt_dir(sample, method):
+    """The factor images of ``RT_MODELS[method]`` for the sample (written once per module)."""
+    fdir = sample["tmp"] / f"rt-{method}"
+    if not (fdir / fi.MANIFEST).is_file():
+        fi.write_factor_images(RT_MODELS[method](sample["btf"]), fdir)
+    return fdir
+
+
+@pytest.mark.parametrize("method", list(RT_MODELS))
+def test_realtime_group_other_methods_in_cycles(bpy, ext, sample, method):
+    _check_realtime_in_cycles(ext, sample, _rt_dir(sample, method), method)
+
+
+def test_realtime_group_refuses_the_raw_table(bpy, ext, sample):
+    NG = _mod("nodegroups")
+    fdir = sample["tmp"] / "rt-raw"
+    fi.write_factor_images(sample["btf"], fdir, mips=False)
+    with pytest.raises(BTFError, match="raw table.*OSL path"):
+        NG.build_realtime_group("BTF raw", fdir, 1)
 
 
 def test_both_groups_in_eevee(bpy, ext, sample):
@@ -151,3 +215,16 @@ def test_both_groups_in_eevee(bpy, ext, sample):
     print(f"EEVEE orbit: real-time vs emulation {e_rt:.4f}, closures vs emulation {e_cl:.4f}")
     assert e_rt < 0.04
     assert e_cl < 0.10
+
+
+def test_realtime_group_clusters_in_eevee(bpy, ext, sample):
+    # PCMF: the 4 per-corner reconstructions (Closest fetches, bilinear weights computed in the group)
+    NG = _mod("nodegroups")
+    fdir = _rt_dir(sample, "pcmf")
+    lights = ["sun:30,200,2"]
+    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", fdir, 1, sc), ORBIT, lights,
+                  engine="eevee", size=(16, 16))
+    emu = ref.render(fi.load_factor_images(fdir), "plane", ORBIT, lights, size=(16, 16))
+    err = rel_rmse(img, emu, _interior(ORBIT, (16, 16)))
+    print(f"EEVEE orbit: real-time PCMF vs emulation {err:.4f}")
+    assert err < 0.01

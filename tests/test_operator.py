@@ -19,9 +19,19 @@ def registered(bpy, ext):
 
 
 def _images(mat):
-    grp = [n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup"]
-    tree = grp[0].node_tree if grp else mat.node_tree
-    return [n for n in tree.nodes if n.bl_idname == "ShaderNodeTexImage"]
+    """The image nodes of a material, nested node groups included."""
+    out, trees, seen = [], [mat.node_tree], set()
+    while trees:
+        tree = trees.pop()
+        if tree.name in seen:
+            continue
+        seen.add(tree.name)
+        for n in tree.nodes:
+            if n.bl_idname == "ShaderNodeTexImage":
+                out.append(n)
+            elif n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None:
+                trees.append(n.node_tree)
+    return out
 
 
 def test_apply_material_paths_and_switch(registered, tmp_path):
@@ -56,6 +66,13 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     texs = _images(mat2)
     assert any(n.image.name.startswith("angular") and n.interpolation == "Closest" for n in texs)
     assert all(n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED" for n in texs)
+
+    # a clustered compressed BTF: its factor images are written beside it, the group reads the cluster map
+    encode(btf, "pcmf", clusters=2, components=1).save(tmp_path / "pcmf")
+    assert bpy.ops.btf.apply_material(path="REALTIME", directory=str(tmp_path / "pcmf"), max_lights=1) == {"FINISHED"}
+    assert (tmp_path / "pcmf.factors" / fi.MANIFEST).is_file()
+    assert any(n.image.name.startswith("cluster") and n.interpolation == "Closest"
+               for n in _images(plane.material_slots[0].material))
 
     # and to OSL (the OSL helper's builder); it needs Cycles' OSL shading system
     assert bpy.ops.btf.apply_material(path="OSL", directory=str(tmp_path / "fmf")) == {"FINISHED"}

@@ -902,8 +902,13 @@ class LoadedFactors:
             out = 0
             for c in range(4):
                 k = kmap[rows[:, c], cols[:, c]]
-                g = self.spatial(level, np.zeros(n, np.int64), rows[:, c], cols[:, c])
-                out = out + wts[:, c, None].astype(np.float32) * self._pairs(g, None, iv, wv, il, wl, k)
+                if self.set_mode == "shared":
+                    g = self.spatial(level, np.zeros(n, np.int64), rows[:, c], cols[:, c])
+                    val = self._pairs(g, None, iv, wv, il, wl, k)
+                else:       # G of each pair's set at this tap
+                    tap = (level, rows[:, c:c + 1], cols[:, c:c + 1], np.ones((n, 1)))
+                    val = self._pairs(None, tap, iv, wv, il, wl, k)
+                out = out + wts[:, c, None].astype(np.float32) * val
         return np.asarray(out, dtype=np.float32)
 
     def _pairs(self, g, taps, iv, wv, il, wl, k):
@@ -917,7 +922,8 @@ class LoadedFactors:
                 if taps is not None:   # per-pair spatial set (view / pair modes), filtered G of that set
                     level, rows, cols, wts = taps
                     s = self.set_index(iv[:, a], il[:, b])
-                    g = sum(wts[:, c, None] * self.spatial(level, s, rows[:, c], cols[:, c]) for c in range(4))
+                    g = sum(wts[:, c, None] * self.spatial(level, s, rows[:, c], cols[:, c])
+                            for c in range(rows.shape[1]))
                 z = contract(g, A, self.J, self.sg, self.sa, self.D)
                 out = out + w[:, None] * apply_color(z, self.color)
         return out
