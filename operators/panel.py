@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import bpy
 
+from ..shaders.nodegroups import SVM_STACK_SAFE
 from .apply_material import PATH_LABEL, PATH_VALUE, active_path
 
 
@@ -26,6 +27,11 @@ class BTF_PT_material(bpy.types.Panel):
         else:
             layout.label(text=f"Active: {PATH_LABEL.get(path, path)}", icon="MATERIAL")
             layout.label(text=mat.get("btf_source", ""))
+            if path == "realtime" and context.scene.render.engine == "CYCLES" and \
+                    mat.get("btf_svm_stack_estimate", 0) > SVM_STACK_SAFE:
+                # built for EEVEE, then the scene switched to Cycles: say so before it renders black
+                layout.label(text="Too large for Cycles' shader stack: renders black in Cycles (use OSL)",
+                             icon="ERROR")
         row = layout.row(align=True)
         if mat is not None and "btf_source" in mat:
             row.operator_context = "EXEC_DEFAULT"    # switching keeps the source: no file browser

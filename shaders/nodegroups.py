@@ -817,9 +817,53 @@ def _color_post(t, vec, color):
     return t.combine(*(t.vmath("DOT_PRODUCT", yuv, tuple(float(c) for c in row)) for row in color["matrix"]))
 
 
+# Cycles' SVM evaluates a shader on a stack of 255 floats and renders black when a shader needs more;
+# a real-time group measured at a peak of 253 already did, hence the margin
+SVM_STACK_FLOATS = 255
+SVM_STACK_SAFE = 250
+
+
+def svm_stack_estimate(factor_dir, max_lights):
+    """Estimated peak of Cycles' SVM stack (floats) for the real-time group of ``factor_dir``.
+
+    Fitted to Cycles' own "Peak stack usage" report (Blender 5.0, 8² texels, 1 and 4 light
+    slots) and rounded up: shared sets 101–217 for FMF-8…32 and 163 for DFMF-8 against
+    estimates 104–225 and 171; clustered (PCMF-8…24) 126–212 against 130–220; view sets
+    (PVMF-4…16) 110–239 against 115–247. It grows with the spatial scalars ``P`` the group
+    holds (3 views' for view sets), the angular ones ``Q`` and ~4 floats per light slot.
+    """
+    from ..btf_addon.btf import read_manifest
+    from ..btf_addon.render.factor_images import MANIFEST
+    m, mp = read_manifest(os.fspath(factor_dir), MANIFEST, "factor-image folder")
+    try:
+        md = m["model"]
+        J, sg, sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
+        view_sets = md["set_mode"] == "view"
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFError(f"corrupt manifest (model: {e!r})", mp) from None
+    P, Q = J * sg, J * sa
+    extra = 5 * max(0, int(max_lights) - 1)
+    if m.get("cluster") is not None:
+        return int(math.ceil(80 + 1.4 * (P + Q) + extra))
+    if view_sets:
+        return int(math.ceil(60 + 1.1 * (3 * P + Q) + extra))
+    return int(math.ceil(65 + 1.1 * (P + Q) + extra))
+
+
 def build_realtime_material(name, factor_dir, max_lights=4, scene=None):
-    """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview)."""
+    """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
+
+    In a Cycles scene a model too large for Cycles' SVM stack (``svm_stack_estimate`` above
+    ``SVM_STACK_SAFE``: it would render black) is refused; EEVEE has no such limit.
+    """
+    scene = scene or bpy.context.scene
+    est = svm_stack_estimate(factor_dir, max_lights)
+    if scene.render.engine == "CYCLES" and est > SVM_STACK_SAFE:
+        raise BTFError(f"the real-time group of this model needs about {est} of the {SVM_STACK_FLOATS} floats of "
+                       f"Cycles' shader stack with {max_lights} light slot(s) and would render black: use EEVEE, "
+                       f"fewer components or light slots, or the OSL path", factor_dir)
     mat = _fresh_material(name)
+    mat["btf_svm_stack_estimate"] = est
     grp = mat.node_tree.nodes.new("ShaderNodeGroup")
     grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights)
     grp.label = "BTF (real-time)"
@@ -829,5 +873,5 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None):
     mat[PATH_PROP] = "realtime"
     mat[DIR_PROP] = os.path.abspath(os.fspath(factor_dir))
     from .lights import wire_lights
-    wire_lights(mat, scene or bpy.context.scene, max_lights)
+    wire_lights(mat, scene, max_lights)
     return mat

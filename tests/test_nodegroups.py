@@ -228,3 +228,29 @@ def test_realtime_group_clusters_in_eevee(bpy, ext, sample):
     err = rel_rmse(img, emu, _interior(ORBIT, (16, 16)))
     print(f"EEVEE orbit: real-time PCMF vs emulation {err:.4f}")
     assert err < 0.01
+
+
+def test_realtime_group_refuses_what_overflows_cycles_svm_stack(bpy, ext, sample):
+    """FMF-48 with 4 light slots needs more than Cycles' 255-float SVM stack (measured: it renders
+    black); in a Cycles scene it is refused with one clear error, in EEVEE it builds. FMF-32 with one
+    slot is under the limit and renders what the emulation says (not black)."""
+    NG = _mod("nodegroups")
+    S = _mod("scene")
+    big = sample["tmp"] / "rt-fmf48"
+    fi.write_factor_images(encode(sample["btf"], "fmf", components=48), big, mips=False)
+    assert NG.svm_stack_estimate(big, 4) > NG.SVM_STACK_SAFE
+    scene = S.reset()
+    S.setup_render(scene, "cycles", 1, (4, 4))
+    with pytest.raises(BTFError, match="255 floats of Cycles' shader stack") as e:
+        NG.build_realtime_material("BTF", big, 4, scene)
+    assert str(big) in str(e.value)
+    S.setup_render(scene, "eevee", 1, (4, 4))
+    assert NG.build_realtime_material("BTF", big, 4, scene)["btf_svm_stack_estimate"] > NG.SVM_STACK_SAFE
+    ok = sample["tmp"] / "rt-fmf32"
+    fi.write_factor_images(encode(sample["btf"], "fmf", components=32), ok, mips=False)
+    assert NG.svm_stack_estimate(ok, 1) <= NG.SVM_STACK_SAFE
+    lights = ["sun:30,200,2"]
+    img = _render(ext, sample, lambda sc: NG.build_realtime_material("BTF", ok, 1, sc), ORBIT, lights,
+                  size=(16, 16))
+    emu = ref.render(fi.load_factor_images(ok), "plane", ORBIT, lights, size=(16, 16))
+    assert rel_rmse(img, emu, _interior(ORBIT, (16, 16))) < 0.005
