@@ -160,6 +160,26 @@ def cycles_times(exr_path):
     return out
 
 
+def setup(args, prefix, *modules):
+    """The shared start of both render benchmarks: the extension loaded (a temporary user repo),
+    its ``shaders.scene`` and ``modules``, a temporary folder, the ``args.texels``² leather sample
+    and its FMF (``args.components``) factor images. Returns (modules by name, tmp, btf, factor dir)."""
+    import importlib
+    os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
+    from btf_addon import gonio
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.extension import load_extension
+    from btf_addon.render import factor_images as fi
+    ext = load_extension()
+    mods = {m: importlib.import_module(f"{ext.__name__}.shaders.{m}") for m in ("scene",) + modules}
+    tmp = tempfile.mkdtemp(prefix=prefix)
+    load_methods()
+    btf = gonio.make_sample("leather", texels=args.texels, seed=0)
+    fdir = os.path.join(tmp, "factors")
+    fi.write_factor_images(encode(btf, "fmf", components=args.components), fdir)
+    return mods, tmp, btf, fdir
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--size", type=int, default=128)
@@ -172,21 +192,8 @@ def main(argv=None):
                    help="EEVEE rows (real-time group vs Principled) when shaders/nodegroups.py provides them")
     args = p.parse_args(argv)
 
-    os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
-    from btf_addon import gonio
-    from btf_addon.compress import encode, load_methods
-    from btf_addon.extension import load_extension
-    from btf_addon.render import factor_images as fi
-    import importlib
-    ext = load_extension()
-    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
-    om = importlib.import_module(f"{ext.__name__}.shaders.osl_material")
-
-    tmp = tempfile.mkdtemp(prefix="btf-bench-")
-    load_methods()
-    btf = gonio.make_sample("leather", texels=args.texels, seed=0)
-    fdir = os.path.join(tmp, "factors")
-    fi.write_factor_images(encode(btf, "fmf", components=args.components), fdir)
+    mods, tmp, btf, fdir = setup(args, "btf-bench-", "osl_material", "nodegroups")
+    S, om, ng = mods["scene"], mods["osl_material"], mods["nodegroups"]
     files = texture_files(fdir)
     hdri = write_sky(os.path.join(tmp, "sky.exr"))
     from btf_addon.btf import write_native
@@ -205,19 +212,13 @@ def main(argv=None):
 
     cases = [("osl", "sun", osl(), "cycles"), ("principled", "sun", principled, "cycles"),
              ("osl", "hdri", osl(), "cycles"), ("principled", "hdri", principled, "cycles")]
-    try:
-        ng = importlib.import_module(f"{ext.__name__}.shaders.nodegroups")
-    except ImportError:
-        ng = None
-    if ng is not None and hasattr(ng, "build_closure_material"):
-        for light in ("sun", "hdri"):
-            cases.append(("native closures", light, lambda c, s: ng.build_closure_material("BTF", c["btf_dir"]),
-                          "cycles"))
-    if ng is not None and hasattr(ng, "build_realtime_material"):
-        def realtime(c, s):
-            return ng.build_realtime_material("BTF", c["factors"], scene=s)
-        if args.eevee:
-            cases += [("realtime", "sun", realtime, "eevee"), ("principled", "sun", principled, "eevee")]
+    for light in ("sun", "hdri"):
+        cases.append(("native closures", light, lambda c, s: ng.build_closure_material("BTF", c["btf_dir"]),
+                      "cycles"))
+    def realtime(c, s):
+        return ng.build_realtime_material("BTF", c["factors"], scene=s)
+    if args.eevee:
+        cases += [("realtime", "sun", realtime, "eevee"), ("principled", "sun", principled, "eevee")]
     cases += EXTRA_CASES
 
     print(f"BTF {args.texels}² leather, FMF {args.components} components, {len(files)} image textures; "

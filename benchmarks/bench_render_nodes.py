@@ -7,7 +7,7 @@ floor, orbit camera, best of ``repeats`` after a warm-up render; CPU seconds of 
 rendering process, so other load on shared CPUs does not skew the ratios):
 
 * ``native closures`` (Cycles CPU, one sun, and an HDRI world) vs ``principled`` reading
-  the same number of image textures (8: the closure group's 2 view lookups + 3 views ×
+  the same number of image textures (9: the closure group's 3 view lookups + 3 views ×
   2 parameter atlases). Target: ≤ 1.3×.
 * ``realtime`` (EEVEE, one sun, the FMF factor images) vs ``principled`` reading the
   factor images (EEVEE): the frame-time ratio.
@@ -19,11 +19,9 @@ node groups) and cost differs. Times are wall-clock seconds on this machine's CP
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import sys
-import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
@@ -42,26 +40,16 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
-    os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
     import bench_render as br
-    from btf_addon import gonio
-    from btf_addon.compress import encode, load_methods
+    mods, tmp, btf, fdir = br.setup(args, "btf-bench-nodes-", "nodegroups")
+    S, ng = mods["scene"], mods["nodegroups"]
+    from btf_addon.compress import encode
     from btf_addon.compress.closurefit import write_closure_images
-    from btf_addon.extension import load_extension
-    from btf_addon.render import factor_images as fi
-    ext = load_extension()
-    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
-    ng = importlib.import_module(f"{ext.__name__}.shaders.nodegroups")
-
-    tmp = tempfile.mkdtemp(prefix="btf-bench-nodes-")
-    load_methods()
-    btf = gonio.make_sample("leather", texels=args.texels, seed=0)
-    fdir = os.path.join(tmp, "factors")
-    fi.write_factor_images(encode(btf, "fmf", components=args.components), fdir)
     clo = encode(btf, "closure", iterations=args.iterations)
     cdir = os.path.join(tmp, "closure")
     man = write_closure_images(clo, cdir)
-    cfiles = [os.path.join(cdir, man["images"][k]) for k in ("view_index", "view_weight")]
+    # the images the closure group fetches: 3 view lookups, then albedo and normal of 3 views
+    cfiles = [os.path.join(cdir, man["images"][k]) for k in ("view_weight", "view_tile_u", "view_tile_v")]
     cfiles += [os.path.join(cdir, man["images"][k]) for _ in range(3) for k in ("albedo", "normal")]
     ffiles = br.texture_files(fdir)
     ctx = {"S": S, "tmp": tmp, "size": args.size, "samples": args.samples, "repeats": args.repeats,

@@ -39,8 +39,13 @@ def rmse(a, b):
     return float(np.sqrt(np.mean(d * d))) if d.size else 0.0
 
 
-def relative_rmse(ref, test):
-    """rmse / RMS(ref); 0 when both are zero, inf when only ref is zero."""
+def relative_rmse(ref, test, mask=None):
+    """rmse / RMS(ref); 0 when both are zero, inf when only ref is zero.
+
+    ``mask``: optional boolean array selecting the entries (e.g. the pixels of an image) to compare.
+    """
+    if mask is not None:
+        ref, test = np.asarray(ref)[mask], np.asarray(test)[mask]
     e = rmse(ref, test)
     n = float(np.sqrt(np.mean(np.asarray(ref, dtype=np.float64) ** 2))) if np.size(ref) else 0.0
     if n == 0:

@@ -30,6 +30,7 @@ from btf_addon import BTFError, gonio
 from btf_addon.compress import encode, load_methods
 from btf_addon.compress.closurefit import write_closure_images
 from btf_addon.imageio import read_exr
+from btf_addon.metrics import relative_rmse
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
@@ -45,10 +46,8 @@ def _mod(name):
 
 
 def rel_rmse(a, b, mask=None):
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if mask is not None:
-        a, b = a[mask], b[mask]
-    return float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2)))
+    """Relative RMSE of ``a`` against the truth ``b``."""
+    return relative_rmse(b, a, mask)
 
 
 @pytest.fixture(scope="module")
