@@ -7,7 +7,7 @@ floor, orbit camera, best of ``repeats`` after a warm-up render; CPU seconds of 
 rendering process, so other load on shared CPUs does not skew the ratios):
 
 * ``native closures`` (Cycles CPU, one sun, and an HDRI world) vs ``principled`` reading
-  the same number of image textures (9: the closure group's 3 view lookups + 3 views ×
+  the same number of image textures (8: the closure group's 2 view lookups + 3 views ×
   2 parameter atlases). Target: ≤ 1.3×.
 * ``realtime`` (EEVEE, one sun, the FMF factor images) vs ``principled`` reading the
   factor images (EEVEE): the frame-time ratio.
@@ -48,8 +48,8 @@ def main(argv=None):
     clo = encode(btf, "closure", iterations=args.iterations)
     cdir = os.path.join(tmp, "closure")
     man = write_closure_images(clo, cdir)
-    # the images the closure group fetches: 3 view lookups, then albedo and normal of 3 views
-    cfiles = [os.path.join(cdir, man["images"][k]) for k in ("view_weight", "view_tile_u", "view_tile_v")]
+    # the images the closure group fetches: 2 view lookups, then albedo and normal of 3 views
+    cfiles = [os.path.join(cdir, man["images"][k]) for k in ("view_lookup_a", "view_lookup_b")]
     cfiles += [os.path.join(cdir, man["images"][k]) for _ in range(3) for k in ("albedo", "normal")]
     ffiles = br.texture_files(fdir)
     ctx = {"S": S, "tmp": tmp, "size": args.size, "samples": args.samples, "repeats": args.repeats,

@@ -248,24 +248,40 @@ def _fresh_material(name):
 # native closures
 # ---------------------------------------------------------------------------
 
+def _vmadd(t, a, b, c=None):
+    """Vector ``a·b + c`` (``a·b`` without ``c``) socket."""
+    if c is None:
+        return t.vmath("MULTIPLY", a, b)
+    n = t.node("ShaderNodeVectorMath", operation="MULTIPLY_ADD")
+    for i, v in enumerate((a, b, c)):
+        t._in(n.inputs[i], v)
+    return n.outputs["Vector"]
+
+
 def build_closure_group(name, closure_dir):
     """The node group (output ``BSDF``) of a directory written by ``write_closure_images``."""
     from ..btf_addon.compress.closurefit import read_closure_manifest
     closure_dir = os.path.abspath(os.fspath(closure_dir))
     m = read_closure_manifest(closure_dir)
     lay = m["atlas"]
-    imgs = {k: load_data_image(os.path.join(closure_dir, fn)) for k, fn in m["images"].items()}
+    imgs = {k: load_data_image(os.path.join(closure_dir, m["images"][k]))
+            for k in ("albedo", "normal", "view_lookup_a", "view_lookup_b")}
     ng, t = _new_group(name)
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     gout = t.node("NodeGroupOutput")
     N, x, y, V, _ = _local_frame(t)
     vx, vy, vz = _to_local(t, V, x, y, N)
     ouv = _octa_uv(t, vx, vy, vz)
-    wv = t.separate(t.image(imgs["view_weight"], ouv)[0])
-    # the atlas origins of the 3 nearest views come from lookup images (closurefit.tile_origins):
-    # one multiply-add per axis here instead of the index -> tile arithmetic at every shading point
-    u0 = t.separate(t.image(imgs["view_tile_u"], ouv)[0])
-    v0 = t.separate(t.image(imgs["view_tile_v"], ouv)[0])
+    # 2 lookup fetches (closurefit.write_closure_images): weights w0, w1 (w2 = 1 − w0 − w1) and the
+    # atlas origins of the 3 nearest views (closurefit.tile_origins), so that addressing a view's tile
+    # is one multiply-add per axis here instead of index -> tile arithmetic at every shading point
+    ca_, aa_ = t.image(imgs["view_lookup_a"], ouv)
+    cb_, ab_ = t.image(imgs["view_lookup_b"], ouv)
+    w0, w1, u00 = t.separate(ca_)
+    u01 = aa_
+    u02, v00, v01 = t.separate(cb_)
+    wv = [w0, w1, t.math("SUBTRACT", t.math("SUBTRACT", 1.0, w0), w1)]
+    u0, v0 = [u00, u01, u02], [v00, v01, ab_]
     uv = t.node("ShaderNodeTexCoord").outputs["UV"]
     us, vs, _ = t.separate(uv)
     fu, fv = t.math("FRACT", us), t.math("FRACT", vs)
@@ -276,16 +292,13 @@ def build_closure_group(name, closure_dir):
         auv = t.combine(au, av, 0.0)
         ca, aa = t.image(imgs["albedo"], auv, "Linear", "EXTEND")
         cn, an = t.image(imgs["normal"], auv, "Linear", "EXTEND")
+        # weighted sums as multiply-adds: one node per term and view
         w = wv[k]
-        terms = (t.vmath("SCALE", ca, scale=w), t.math("MULTIPLY", aa, w),
-                 t.vmath("SCALE", cn, scale=w), t.math("MULTIPLY", an, w))
-        if albedo is None:
-            albedo, spec, nrm, rough = terms
-        else:
-            albedo = t.vmath("ADD", albedo, terms[0])
-            spec = t.math("ADD", spec, terms[1])
-            nrm = t.vmath("ADD", nrm, terms[2])
-            rough = t.math("ADD", rough, terms[3])
+        w3 = t.combine(w, w, w)
+        albedo = _vmadd(t, ca, w3, albedo)
+        nrm = _vmadd(t, cn, w3, nrm)
+        spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
+        rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
     nx, ny, nz = t.separate(nrm)
     nw = t.vmath("ADD", t.vmath("ADD", t.vmath("SCALE", x, scale=nx), t.vmath("SCALE", y, scale=ny)),
                  t.vmath("SCALE", N, scale=nz))

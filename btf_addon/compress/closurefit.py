@@ -535,8 +535,10 @@ def write_closure_images(comp, out_dir, lookup_size=None):
     Files: ``closure_albedo.exr`` (RGBA = ρ, k_s), ``closure_normal.exr`` (RGBA = n_x, n_y, n_z, r),
     both per-view atlases (``atlas_layout``), and ``view_index.exr`` / ``view_weight.exr``
     (float32 RGB: the 3 nearest measured views and weights, ``factor_images.lookup_tables``,
-    hemi-octahedral map, Closest) with ``view_tile_u.exr`` / ``view_tile_v.exr`` (float32 RGB:
-    the atlas origins of those 3 views, ``tile_origins``). All are data: Non-Color, Channel Packed; the atlases half float.
+    hemi-octahedral map, Closest) and what the node group reads instead, ``view_lookup_a.exr`` /
+    ``view_lookup_b.exr`` (float32 RGBA: ``w0, w1, u0_0, u0_1`` / ``u0_2, v0_0, v0_1, v0_2``, the
+    weights but the third (``1 − w0 − w1``) and the atlas origins of the 3 views, ``tile_origins``:
+    two fetches per shading point). All are data: Non-Color, Channel Packed; the atlases half float.
     Returns the manifest dict.
     """
     from ..btf import atomic_dir
@@ -560,15 +562,17 @@ def write_closure_images(comp, out_dir, lookup_size=None):
         write_exr(os.path.join(tmp, "view_index.exr"), idx, half=False)
         write_exr(os.path.join(tmp, "view_weight.exr"), w, half=False)
         u0, v0 = tile_origins(idx, lay)
-        write_exr(os.path.join(tmp, "view_tile_u.exr"), u0, half=False)
-        write_exr(os.path.join(tmp, "view_tile_v.exr"), v0, half=False)
-        man = {"format": CLOSURE_FORMAT, "version": 2, "method": "closure", "model": "diffuse+ggx",
+        write_exr(os.path.join(tmp, "view_lookup_a.exr"),
+                  np.stack([w[..., 0], w[..., 1], u0[..., 0], u0[..., 1]], axis=-1), half=False)
+        write_exr(os.path.join(tmp, "view_lookup_b.exr"),
+                  np.stack([u0[..., 2], v0[..., 0], v0[..., 1], v0[..., 2]], axis=-1), half=False)
+        man = {"format": CLOSURE_FORMAT, "version": 3, "method": "closure", "model": "diffuse+ggx",
                "roughness": "blender (alpha = r^2)", "units": "reflectance, light cosine included; "
                "a sun of strength pi reproduces the BTF values",
                "cosine_included": bool(comp.cosine_included), "n_views": V, "width": W, "height": H,
                "atlas": lay, "images": {"albedo": "closure_albedo.exr", "normal": "closure_normal.exr",
                                         "view_index": "view_index.exr", "view_weight": "view_weight.exr",
-                                        "view_tile_u": "view_tile_u.exr", "view_tile_v": "view_tile_v.exr"},
+                                        "view_lookup_a": "view_lookup_a.exr", "view_lookup_b": "view_lookup_b.exr"},
                "lookup": {"size": int(lookup_size), "map": "hemi-octahedral (btf_addon.render.factor_images)",
                           "filter": "closest"},
                "colorspace": "Non-Color", "alpha": "CHANNEL_PACKED",
@@ -588,7 +592,7 @@ def read_closure_manifest(path):
     for k in ("atlas", "images", "n_views"):
         if k not in m:
             raise BTFError(f"manifest lacks {k!r}", mp)
-    missing = sorted({"albedo", "normal", "view_index", "view_weight", "view_tile_u", "view_tile_v"}
+    missing = sorted({"albedo", "normal", "view_index", "view_weight", "view_lookup_a", "view_lookup_b"}
                      - set(m["images"]))
     if missing:
         raise BTFError(f"manifest names no image for {', '.join(missing)} (version {m.get('version')}; "
