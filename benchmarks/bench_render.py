@@ -11,10 +11,9 @@ Rows:
   sample). Target: ``osl / principled ≤ 2``.
 * ``env cost`` — the OSL shader with 1, 8 and 64 environment directions: the
   time per sample must stay flat (one direction drawn per sample).
-* further rows (native closures, EEVEE) come from ``EXTRA_CASES``: a builder
-  module appends ``(label, lighting, build(ctx) -> material, engine)`` there;
-  ``shaders/nodegroups.py``'s ``build_closure_material`` / ``build_realtime_material``
-  are added automatically when that module provides them.
+* ``realtime`` (EEVEE) — the real-time node group vs the same Principled in EEVEE: the
+  frame-time ratio. The native-closure rows are in ``bench_render_nodes.py`` (SVM shading
+  system for both sides; this file's Cycles rows run the OSL shading system).
 
 Each case is rendered at ``samples`` and ``2·samples`` after a warm-up render
 (shader compile, OIIO cache, BVH); ``CPU s`` is the process CPU time (all
@@ -37,9 +36,6 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-
-EXTRA_CASES = []     # (label, lighting "sun"|"hdri", build(ctx) -> bpy material, engine "cycles"|"eevee")
-
 
 def write_sky(path, w=256, h=128):
     """A synthetic HDRI: sky gradient, dim ground and a small bright sun patch."""
@@ -160,6 +156,15 @@ def cycles_times(exr_path):
     return out
 
 
+def svm(build):
+    """``build`` with Cycles' SVM shading system: the node groups need it (under OSL, OIIO
+    MIP-filters their Closest lookups), and their Principled baselines are timed alike."""
+    def wrapped(c, scn):
+        scn.cycles.shading_system = False
+        return build(c, scn)
+    return wrapped
+
+
 def setup(args, prefix, *modules):
     """The shared start of both render benchmarks: the extension loaded (a temporary user repo),
     its ``shaders.scene`` and ``modules``, a temporary folder, the ``args.texels``² leather sample
@@ -212,14 +217,12 @@ def main(argv=None):
 
     cases = [("osl", "sun", osl(), "cycles"), ("principled", "sun", principled, "cycles"),
              ("osl", "hdri", osl(), "cycles"), ("principled", "hdri", principled, "cycles")]
-    for light in ("sun", "hdri"):
-        cases.append(("native closures", light, lambda c, s: ng.build_closure_material("BTF", c["btf_dir"]),
-                      "cycles"))
+    # no closure rows here: against this file's Principled (OSL shading system, for the OSL rows)
+    # they would mix shading systems; bench_render_nodes.py times them against an SVM Principled
     def realtime(c, s):
         return ng.build_realtime_material("BTF", c["factors"], scene=s)
     if args.eevee:
         cases += [("realtime", "sun", realtime, "eevee"), ("principled", "sun", principled, "eevee")]
-    cases += EXTRA_CASES
 
     print(f"BTF {args.texels}² leather, FMF {args.components} components, {len(files)} image textures; "
           f"sphere + floor, {args.size}² px, {args.samples} spp, {os.cpu_count()} CPUs (shared)")

@@ -55,16 +55,10 @@ def main(argv=None):
     ctx = {"S": S, "tmp": tmp, "size": args.size, "samples": args.samples, "repeats": args.repeats,
            "hdri": br.write_sky(os.path.join(tmp, "sky.exr"))}
 
-    def svm(build):
-        def wrapped(c, scn):
-            scn.cycles.shading_system = False
-            return build(c, scn)
-        return wrapped
-
-    closures = svm(lambda c, s: ng.build_closure_material("BTF", cdir))
-    principled_c = svm(lambda c, s: br.principled_material("Principled", cfiles))
-    realtime = svm(lambda c, s: ng.build_realtime_material("BTF", fdir, 1, s))
-    principled_f = svm(lambda c, s: br.principled_material("Principled", ffiles))
+    closures = br.svm(lambda c, s: ng.build_closure_material("BTF", cdir))
+    principled_c = br.svm(lambda c, s: br.principled_material("Principled", cfiles))
+    realtime = br.svm(lambda c, s: ng.build_realtime_material("BTF", fdir, 1, s))
+    principled_f = br.svm(lambda c, s: br.principled_material("Principled", ffiles))
     cases = [("native closures", "sun", closures, "cycles"), ("principled", "sun", principled_c, "cycles"),
              ("native closures", "hdri", closures, "cycles"), ("principled", "hdri", principled_c, "cycles")]
     if args.eevee:

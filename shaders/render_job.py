@@ -114,6 +114,10 @@ def run(argv):
     S.setup_render(scene, args.engine, args.samples, size, args.filter_width, args.seed)
     mat = build_material(args.path, S.BTF_MATERIAL_NAME, args, factor_dir, scene)
     _assign(targets, mat)
+    if args.engine == "cycles" and args.path != "osl":
+        # the node groups need SVM: under OSL, Cycles sends image nodes through OIIO, which
+        # MIP-filters even Closest lookups and so blends their view indices and tile origins
+        scene.cycles.shading_system = False
 
     out = os.path.abspath(args.out)
     with atomic_path(out) as tmp:
@@ -126,7 +130,8 @@ def run(argv):
         write_exr(tmp, img)
     return {"out": out, "engine": args.engine, "path": args.path, "render_s": render_s,
             "size": list(size), "samples": args.samples, "factors": factor_dir,
-            "env_lights": _env_count(mat)}
+            "env_lights": _env_count(mat),
+            "shading_system": ("osl" if scene.cycles.shading_system else "svm") if args.engine == "cycles" else None}
 
 
 def _env_count(mat):

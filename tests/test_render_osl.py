@@ -16,6 +16,7 @@ Error budget used in the bounds (measured on these samples, printed as FIG lines
   factor images against the reference from the uncompressed BTF;
 * Monte Carlo: env and area lights only (∝ 1/√(samples · draws)).
 """
+import json
 import math
 import os
 import subprocess
@@ -352,6 +353,34 @@ def test_render_cli_blender_and_reference(sample, tmp_path):
                          env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown light 'laser:1,2'" in bad.stderr
     assert not os.path.exists(tmp_path / "x.exr")
+
+
+def test_render_cli_node_group_paths_render_with_svm(sample, tmp_path):
+    """``render --path realtime`` (an FMF container) and ``--path closures`` (the BTF) against
+    ``--reference`` of the same input; the CLI switches Cycles to SVM for them (under OSL, OIIO
+    MIP-filters the groups' Closest lookups)."""
+    fmf_dir = tmp_path / "fmf"
+    encode(sample["btf"], "fmf", components=8).save(fmf_dir)
+    env = dict(os.environ, PYTHONPATH=ROOT)
+
+    def run(src, *extra):
+        out = tmp_path / f"{len(os.listdir(tmp_path))}.exr"
+        r = subprocess.run([sys.executable, "-m", "btf_addon", "render", "--btf", str(src), "--scene", "plane",
+                            "--camera", "orbit:35,-40,2.2", "--light", "sun:30,60", "--samples", "2",
+                            "--size", "16", "16", "--out", str(out), "--json", *extra],
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        if "--reference" not in extra:
+            assert json.loads(r.stdout)["shading_system"] == "svm", r.stdout[-1000:]
+        return read_exr(out)[..., :3]
+
+    rt, rt_ref = run(fmf_dir, "--path", "realtime"), run(fmf_dir, "--reference")
+    cl, cl_ref = run(sample["dir"] / "leather", "--path", "closures"), run(sample["dir"] / "leather", "--reference")
+    m = rt_ref.sum(-1) > 0
+    print(f"FIG cli node groups: realtime vs reference(FMF) {rel_rmse(rt, rt_ref, m):.4f}, "
+          f"closures vs reference(BTF) {rel_rmse(cl, cl_ref, m):.4f}")
+    assert rel_rmse(rt, rt_ref, m) < 0.01
+    assert rel_rmse(cl, cl_ref, m) < 0.10        # the closure fit's own error (a few %)
 
 
 def test_render_cli_on_a_blend_file_uses_its_camera_and_lights(shaders, sample, tmp_path):
