@@ -196,8 +196,10 @@ def _local_frame(t):
     tg = t.node("ShaderNodeTangent", direction_type="UV_MAP")
     N = geo.outputs["Normal"]
     T = tg.outputs["Tangent"]
-    x = t.vmath("NORMALIZE", t.vmath("SUBTRACT", T, t.vmath("SCALE", N, scale=t.vmath("DOT_PRODUCT", T, N))))
-    y = t.vmath("CROSS_PRODUCT", N, x)
+    # y = N × x with x the tangent made orthogonal to N: N × T already has y's direction, and
+    # x = y × N (3 nodes, not Gram–Schmidt's 5; EEVEE's tangent is not orthogonal to N, Cycles' is)
+    y = t.vmath("NORMALIZE", t.vmath("CROSS_PRODUCT", N, T))
+    x = t.vmath("CROSS_PRODUCT", y, N)
     return N, x, y, geo.outputs["Incoming"], geo.outputs["Position"]
 
 
