@@ -124,31 +124,11 @@ def canonical_norm(C, norm):
     return np.sqrt(np.sum(C * C, axis=-1))
 
 
-def lobe_values(P, C, eta, grad=False):
-    """Lobe values for each item.
-
-    Parameters
-    ----------
-    P : (M, 3) geometry.
-    C : (B, k, 3) lobe vectors.
-    eta : (B, k) log exponents.
-
-    Returns
-    -------
-    s : (B, k, M); with ``grad`` also ``dsdd`` (B, k, M) = ds/d(P.C) and
-    ``dsde`` (B, k, M) = ds/d eta.
-    """
-    d = C @ P.T                                    # (B, k, M)
-    n = np.exp(eta)[..., None]
-    pos = d > 0
-    ld = np.log(np.where(pos, d, 1.0))
-    s = np.where(pos, np.exp(np.minimum(n * ld, LOG_S_MAX)), 0.0)
-    if not grad:
-        return s
-    # n d^(n-1) is bounded for n >= 1; computed in log space to stay finite
-    dsdd = np.where(pos, n * np.exp(np.minimum((n - 1.0) * ld, LOG_S_MAX)), 0.0)
-    dsde = n * s * ld
-    return s, dsdd, dsde
+def lobe_values(P, C, eta):
+    """Lobe values ``s (B, k, M) = max(P.C, 0)^n`` for geometry ``P (M, 3)``, lobe vectors
+    ``C (B, k, 3)`` and log exponents ``eta (B, k)`` (the fit's own loop uses
+    :func:`_lobe_parts`, which also keeps ``P.C`` and its log for the derivatives)."""
+    return _lobe_parts(P, C, eta)[2]
 
 
 def _lobe_parts(P, C, eta):
