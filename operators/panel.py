@@ -7,6 +7,15 @@ from ..shaders.nodegroups import SVM_STACK_SAFE
 from .apply_material import PATH_LABEL, PATH_VALUE, active_path
 
 
+def cycles_warning(mat, scene):
+    """What is wrong with rendering BTF material ``mat`` in ``scene``'s Cycles, or None."""
+    if active_path(mat) == "realtime" and scene.render.engine == "CYCLES" and \
+            mat.get("btf_svm_stack_estimate", 0) > SVM_STACK_SAFE:
+        # built for EEVEE, then the scene switched to Cycles: say so before it renders black
+        return "Too large for Cycles' shader stack: renders black in Cycles (use OSL)"
+    return None
+
+
 class BTF_PT_material(bpy.types.Panel):
     bl_label = "BTF"
     bl_idname = "BTF_PT_material"
@@ -27,11 +36,9 @@ class BTF_PT_material(bpy.types.Panel):
         else:
             layout.label(text=f"Active: {PATH_LABEL.get(path, path)}", icon="MATERIAL")
             layout.label(text=mat.get("btf_source", ""))
-            if path == "realtime" and context.scene.render.engine == "CYCLES" and \
-                    mat.get("btf_svm_stack_estimate", 0) > SVM_STACK_SAFE:
-                # built for EEVEE, then the scene switched to Cycles: say so before it renders black
-                layout.label(text="Too large for Cycles' shader stack: renders black in Cycles (use OSL)",
-                             icon="ERROR")
+            warning = cycles_warning(mat, context.scene)
+            if warning:
+                layout.label(text=warning, icon="ERROR")
         row = layout.row(align=True)
         if mat is not None and "btf_source" in mat:
             row.operator_context = "EXEC_DEFAULT"    # switching keeps the source: no file browser

@@ -244,7 +244,14 @@ def test_realtime_group_refuses_what_overflows_cycles_svm_stack(bpy, ext, sample
         NG.build_realtime_material("BTF", big, 4, scene)
     assert str(big) in str(e.value)
     S.setup_render(scene, "eevee", 1, (4, 4))
-    assert NG.build_realtime_material("BTF", big, 4, scene)["btf_svm_stack_estimate"] > NG.SVM_STACK_SAFE
+    mat = NG.build_realtime_material("BTF", big, 4, scene)
+    assert mat["btf_svm_stack_estimate"] > NG.SVM_STACK_SAFE
+    # the BTF panel warns once the scene switches to Cycles
+    import importlib
+    panel = importlib.import_module("btf_material.operators.panel")
+    assert panel.cycles_warning(mat, scene) is None
+    S.setup_render(scene, "cycles", 1, (4, 4))
+    assert "renders black in Cycles" in panel.cycles_warning(mat, scene)
     ok = sample["tmp"] / "rt-fmf32"
     fi.write_factor_images(encode(sample["btf"], "fmf", components=32), ok, mips=False)
     assert NG.svm_stack_estimate(ok, 1) <= NG.SVM_STACK_SAFE
