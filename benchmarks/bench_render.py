@@ -26,13 +26,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
 import time
 
-import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -40,15 +38,8 @@ sys.path.insert(0, ROOT)
 def write_sky(path, w=256, h=128):
     """A synthetic HDRI: sky gradient, dim ground and a small bright sun patch."""
     from btf_addon.imageio import write_exr
-    th = math.pi * (np.arange(h) + 0.5) / h
-    ph = 2 * math.pi * (0.5 - (np.arange(w) + 0.5) / w)
-    T, P = np.meshgrid(th, ph, indexing="ij")
-    sky = np.stack([0.3 + 0.2 * np.cos(T), 0.4 + 0.3 * np.cos(T), 0.6 + 0.3 * np.cos(T)], -1)
-    sky = np.where((np.cos(T) > 0)[..., None], sky, 0.05)
-    d = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1)
-    c = np.array([math.sin(0.7) * math.cos(2.1), math.sin(0.7) * math.sin(2.1), math.cos(0.7)])
-    sky = sky + np.exp((d @ c - 1) / 0.002)[..., None] * np.array([200.0, 160.0, 90.0])
-    write_exr(path, sky.astype(np.float32))
+    from btf_addon.render.envmap import synthetic_sky
+    write_exr(path, synthetic_sky(h, w, 0.002, (200.0, 160.0, 90.0)))
     return path
 
 
@@ -185,8 +176,8 @@ def setup(args, prefix, *modules):
     return mods, tmp, btf, fdir
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_common_args(p):
+    """The scene, sample and timing options both render benchmarks take."""
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--texels", type=int, default=32)
@@ -194,7 +185,12 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=2, help="timed renders per sample count (best kept)")
     p.add_argument("--json", default=None)
     p.add_argument("--eevee", action=argparse.BooleanOptionalAction, default=True,
-                   help="EEVEE rows (real-time group vs Principled) when shaders/nodegroups.py provides them")
+                   help="EEVEE rows (real-time group vs Principled)")
+    return p
+
+
+def main(argv=None):
+    p = add_common_args(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
     args = p.parse_args(argv)
 
     mods, tmp, btf, fdir = setup(args, "btf-bench-", "osl_material", "nodegroups")

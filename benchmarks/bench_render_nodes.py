@@ -29,18 +29,11 @@ sys.path.insert(0, HERE)
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--samples", type=int, default=16)
-    p.add_argument("--texels", type=int, default=32)
-    p.add_argument("--components", type=int, default=8)
+    import bench_render as br
+    p = br.add_common_args(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
     p.add_argument("--iterations", type=int, default=6, help="closure-fit LM iterations")
-    p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--eevee", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
-    import bench_render as br
     mods, tmp, btf, fdir = br.setup(args, "btf-bench-nodes-", "nodegroups")
     S, ng = mods["scene"], mods["nodegroups"]
     from btf_addon.compress import encode

@@ -70,36 +70,32 @@ def _clear_drivers(sock):
         sock.driver_remove("default_value")
 
 
-def _prop_driver(sock, index, obj, id_type, path):
+def _driver(sock, index, kind, variables):
+    """A fresh driver of type ``kind`` on ``sock`` (component ``index``) reading
+    ``variables`` = [(name, id_type, id, data_path)] as single properties."""
     fc = sock.driver_add("default_value", index) if index is not None else sock.driver_add("default_value")
     d = fc.driver
-    d.type = "SUM"
+    d.type = kind
     for v in list(d.variables):
         d.variables.remove(v)
-    v = d.variables.new()
-    v.name = "p"
-    v.type = "SINGLE_PROP"
-    v.targets[0].id_type = id_type
-    v.targets[0].id = obj
-    v.targets[0].data_path = path
-    return fc
-
-
-def _expr_driver(sock, index, light, expr, props):
-    fc = sock.driver_add("default_value", index) if index is not None else sock.driver_add("default_value")
-    d = fc.driver
-    d.type = "SCRIPTED"
-    for v in list(d.variables):
-        d.variables.remove(v)
-    for name, path in props.items():
+    for name, id_type, ident, path in variables:
         v = d.variables.new()
         v.name = name
         v.type = "SINGLE_PROP"
-        v.targets[0].id_type = "LIGHT"
-        v.targets[0].id = light
+        v.targets[0].id_type = id_type
+        v.targets[0].id = ident
         v.targets[0].data_path = path
+    return fc
+
+
+def _prop_driver(sock, index, obj, id_type, path):
+    return _driver(sock, index, "SUM", [("p", id_type, obj, path)])
+
+
+def _expr_driver(sock, index, light, expr, props):
+    fc = _driver(sock, index, "SCRIPTED", [(name, "LIGHT", light, path) for name, path in props.items()])
     # only Blender's simple-expression subset, so the driver runs without Python auto-exec
-    d.expression = expr
+    fc.driver.expression = expr
     return fc
 
 

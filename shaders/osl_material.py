@@ -97,6 +97,12 @@ float btf_rand(point p, float salt)
 """
 
 
+def _rgba(group, n, color="cf", alpha="al"):
+    """``(scalar index, OSL expression)`` of the channels of RGBA texel ``group`` that hold one of
+    the ``n`` packed scalars (4 per texel: ``color[0..2]``, then ``alpha``)."""
+    return [(4 * group + c, f"{color}[{c}]" if c < 3 else alpha) for c in range(4) if 4 * group + c < n]
+
+
 class _Gen:
     """Writes the OSL for one factor-image manifest (constants baked in)."""
 
@@ -179,11 +185,7 @@ class _Gen:
             s.append(f"{ind}    int blk = {blk};")
             s.append(f"{ind}    float al; color cf = btf_texel(f_angular, (blk % {self.bpr}) * {self.NL} + ({il}), "
                      f"(blk / {self.bpr}) * {self.NV} + ({iv}), {self.aw}.0, {self.ah}.0, al);")
-            for c in range(4):
-                q = 4 * qg + c
-                if q >= self.Q:
-                    break
-                val = f"cf[{c}]" if c < 3 else "al"
+            for q, val in _rgba(qg, self.Q):
                 if accumulate is None:
                     s.append(f"{ind}    {arr}[{q}] = {val};")
                 else:
@@ -202,11 +204,7 @@ class _Gen:
              f"{ind}    int pr = (ss / {self.tiles_x}) * {self.th} + ({row});"]
         for g in range(self.nsg):
             s.append(f"{ind}    {{ float al; color cf = btf_texel(f_sg{g:02d}, pc, pr, {self.sw}.0, {self.sh}.0, al);")
-            for c in range(4):
-                p = 4 * g + c
-                if p >= self.P:
-                    break
-                val = f"cf[{c}]" if c < 3 else "al"
+            for p, val in _rgba(g, self.P):
                 s.append(f"{ind}      {arr}[{p}] {'+=' if weight else '='} {weight + ' * ' if weight else ''}{val};")
             s.append(f"{ind}    }}")
         s.append(f"{ind}}}")
@@ -233,11 +231,8 @@ class _Gen:
             for g in range(self.nsg):
                 s.append(f"{ind}{{ float al = 0; color c = texture(f_sg{g:02d}, UV[0], 1 - UV[1], {derivs}"
                          f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
-                for c in range(4):
-                    p = 4 * g + c
-                    if p >= self.P:
-                        break
-                    s.append(f"{ind}  g[{p}] = {'c[%d]' % c if c < 3 else 'al'};")
+                for p, val in _rgba(g, self.P, "c"):
+                    s.append(f"{ind}  g[{p}] = {val};")
                 s.append(f"{ind}}}")
         elif self.set_mode == "shared":
             for c in range(4):

@@ -52,6 +52,37 @@ def _sorted_lobes(comp):
         np.exp(np.take_along_axis(ln, o, 1))
 
 
+def _mirror_lobe_btf(seed, n_range):
+    """2 × 2 texels of one exact mirror lobe each (random albedos, exponent in ``n_range``):
+    the BTF and its true ``(rho_d, rho_s, C, n)``."""
+    rng = np.random.default_rng(seed)
+    T = 4
+    rho_d = rng.uniform(0.1, 0.4, (T, 3))
+    rho_s = rng.uniform(0.5, 1.0, (T, 1, 3))
+    C = np.tile([-1.0, -1.0, 1.0], (T, 1, 1))
+    n = rng.uniform(*n_range, (T, 1))
+    return _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 2, 2), (rho_d, rho_s, C, n)
+
+
+def _near_mirror_lobes(seed, T=4):
+    """True parameters of one lobe per texel near the mirror direction, n = 4…60."""
+    rng = np.random.default_rng(seed)
+    rho_d = rng.uniform(0.05, 0.5, (T, 3))
+    rho_s = rng.uniform(0.3, 2.0, (T, 1, 3))
+    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.75, 1.0, (T, 1, 3)))
+    n = rng.uniform(4, 60, (T, 1))
+    return rho_d, rho_s, C, n
+
+
+def _assert_recovered(comp, rho_d, rho_s, C, n):
+    """The fitted lobes (sorted by exponent) are the true ones: albedos and n to 0.1 %, C to 1e-4."""
+    rd, rs, CC, nn = _sorted_lobes(comp)
+    assert np.max(np.abs(rd - rho_d) / rho_d) < 1e-3
+    assert np.max(np.abs(rs - rho_s) / rho_s) < 1e-3
+    assert np.max(np.abs(CC - C)) < 1e-4
+    assert np.max(np.abs(nn - n) / n) < 1e-3
+
+
 def _canon(C):
     return C / np.abs(C).max(axis=-1, keepdims=True)
 
@@ -62,19 +93,10 @@ def _canon(C):
 
 @pytest.mark.parametrize("cosine", [True, False])
 def test_laf_recovers_one_lobe(cosine):
-    rng = np.random.default_rng(3)
-    T = 4
-    rho_d = rng.uniform(0.05, 0.5, (T, 3))
-    rho_s = rng.uniform(0.3, 2.0, (T, 1, 3))
-    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.75, 1.0, (T, 1, 3)))
-    n = rng.uniform(4, 60, (T, 1))
+    rho_d, rho_s, C, n = _near_mirror_lobes(3)
     btf = _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n, cosine), UBO, UBO, 2, 2, cosine)
     comp = encode(btf, "laf", lobes=1)
-    rd, rs, CC, nn = _sorted_lobes(comp)
-    assert np.max(np.abs(rd - rho_d) / rho_d) < 1e-3
-    assert np.max(np.abs(rs - rho_s) / rho_s) < 1e-3
-    assert np.max(np.abs(CC - C)) < 1e-4
-    assert np.max(np.abs(nn - n) / n) < 1e-3
+    _assert_recovered(comp, rho_d, rho_s, C, n)
     assert comp.info_["fit"]["converged_fraction"] == 1.0
     assert _rmse(comp.decode_all(), _ref(btf)) < 1e-5
 
@@ -91,11 +113,7 @@ def test_laf_recovers_two_lobes():
     n = np.stack([rng.uniform(40, 90, T), rng.uniform(2, 6, T)], axis=1)
     btf = _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 2, 2)
     comp = encode(btf, "laf", lobes=2)
-    rd, rs, CC, nn = _sorted_lobes(comp)
-    assert np.max(np.abs(rd - rho_d) / rho_d) < 1e-3
-    assert np.max(np.abs(rs - rho_s) / rho_s) < 1e-3
-    assert np.max(np.abs(CC - C)) < 1e-4
-    assert np.max(np.abs(nn - n) / n) < 1e-3
+    _assert_recovered(comp, rho_d, rho_s, C, n)
     fit = comp.info_["fit"]
     assert fit["converged_fraction"] == 1.0 and fit["iterations_max"] >= 1
     maps = comp.fit_maps
@@ -107,12 +125,7 @@ def test_laf_recovers_two_lobes():
 @pytest.mark.parametrize("factor", [1e-30, 1e6])
 def test_laf_fit_is_scale_free(factor):
     """Scaling the data scales the albedos and leaves the lobe shapes alone (no absolute tolerances)."""
-    rng = np.random.default_rng(16)
-    T = 4
-    rho_d = rng.uniform(0.05, 0.5, (T, 3))
-    rho_s = rng.uniform(0.3, 2.0, (T, 1, 3))
-    C = _canon(np.array([-1.0, -1.0, 1.0]) * rng.uniform(0.75, 1.0, (T, 1, 3)))
-    n = rng.uniform(4, 60, (T, 1))
+    rho_d, rho_s, C, n = _near_mirror_lobes(16)
     btf = _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n) * factor, UBO, UBO, 2, 2)
     comp = encode(btf, "laf", lobes=1)
     rd, rs, CC, nn = _sorted_lobes(comp)
@@ -124,13 +137,7 @@ def test_laf_fit_is_scale_free(factor):
 
 def test_laf_decode_is_the_continuous_model():
     """At unmeasured directions LAF evaluates its lobes, not an interpolation."""
-    rng = np.random.default_rng(5)
-    T = 4
-    rho_d = rng.uniform(0.1, 0.4, (T, 3))
-    rho_s = rng.uniform(0.5, 1.0, (T, 1, 3))
-    C = np.tile([-1.0, -1.0, 1.0], (T, 1, 1))
-    n = rng.uniform(10, 30, (T, 1))
-    btf = _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 2, 2)
+    btf, (rho_d, rho_s, C, n) = _mirror_lobe_btf(5, (10, 30))
     comp = encode(btf, "laf", lobes=1)
     vs = Sampling.from_degrees([7, 22, 40, 52, 68], [10, 100, 200, 33, 300])
     ls = Sampling.from_degrees([12, 27, 41, 50, 63], [190, 280, 20, 213, 120])
@@ -446,13 +453,7 @@ def test_lm_never_returns_nan_on_hostile_items():
 # ---------------------------------------------------------------------------
 
 def _small_btf():
-    rng = np.random.default_rng(15)
-    T = 4
-    rho_d = rng.uniform(0.1, 0.4, (T, 3))
-    rho_s = rng.uniform(0.5, 1.0, (T, 1, 3))
-    C = np.tile([-1.0, -1.0, 1.0], (T, 1, 1))
-    n = rng.uniform(5, 30, (T, 1))
-    return _to_btf(_truth_values(UBO, UBO, rho_d, rho_s, C, n), UBO, UBO, 2, 2)
+    return _mirror_lobe_btf(15, (5, 30))[0]
 
 
 @pytest.mark.parametrize("method,params", [

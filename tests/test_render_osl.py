@@ -236,16 +236,8 @@ def test_occluder_casts_a_shadow_through_trace(shaders, sample, tmp_path):
 
 def _sky(path):
     """A 64×32 equirect: a bluish sky gradient plus a warm bright patch at θ ≈ 40°, φ ≈ 120°."""
-    h, w = 32, 64
-    th = math.pi * (np.arange(h) + 0.5) / h
-    phi = 2 * math.pi * (0.5 - (np.arange(w) + 0.5) / w)
-    T, Ph = np.meshgrid(th, phi, indexing="ij")
-    sky = np.stack([0.3 + 0.2 * np.cos(T), 0.4 + 0.3 * np.cos(T), 0.6 + 0.3 * np.cos(T)], -1)
-    sky = np.where((np.cos(T) > 0)[..., None], sky, 0.05)
-    d = np.stack([np.sin(T) * np.cos(Ph), np.sin(T) * np.sin(Ph), np.cos(T)], -1)
-    c = np.array([math.sin(0.7) * math.cos(2.1), math.sin(0.7) * math.sin(2.1), math.cos(0.7)])
-    patch = np.exp((d @ c - 1) / 0.02)[..., None] * np.array([8.0, 6.0, 3.0])
-    write_exr(path, (sky + patch).astype(np.float32))
+    from btf_addon.render.envmap import synthetic_sky
+    write_exr(path, synthetic_sky(32, 64, 0.02, (8.0, 6.0, 3.0)))
     return str(path)
 
 

@@ -68,6 +68,20 @@ def pixel_directions(h, w):
                     axis=-1)
 
 
+def synthetic_sky(h, w, sun_width, sun_rgb, sun_theta=0.7, sun_phi=2.1):
+    """A procedural equirect HDRI ``(h, w, 3)`` float32 for tests and benchmarks: a bluish sky
+    gradient over a dim ground (0.05) plus a sun patch ``sun_rgb · exp((d·c − 1) / sun_width)``
+    around the direction ``c`` at ``sun_theta``, ``sun_phi`` (radians)."""
+    d = pixel_directions(h, w)
+    cz = d[..., 2:3]
+    sky = np.concatenate([0.3 + 0.2 * cz, 0.4 + 0.3 * cz, 0.6 + 0.3 * cz], axis=-1)
+    sky = np.where(cz > 0, sky, 0.05)
+    c = np.array([math.sin(sun_theta) * math.cos(sun_phi), math.sin(sun_theta) * math.sin(sun_phi),
+                  math.cos(sun_theta)])
+    return (sky + np.exp((d @ c - 1) / sun_width)[..., None] * np.asarray(sun_rgb, dtype=np.float64)
+            ).astype(np.float32)
+
+
 def pixel_solid_angles(h, w):
     """Exact solid angle ``(h, w)`` of each pixel (sums to 4π)."""
     edges = np.cos(np.pi * np.arange(h + 1) / h)
