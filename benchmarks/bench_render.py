@@ -125,11 +125,13 @@ def time_case(ctx, build, lighting, engine="cycles"):
                 rend[spp] = min(rend.get(spp, float("inf")), st.get("render_time", float("nan")))
     n = ctx["samples"]
     bpy.data.materials.remove(mat)
-    res = {"cpu_s": cpu[n], "cpu_per_sample_s": (cpu[2 * n] - cpu[n]) / n, "wall_s": wall[n]}
+    res = {"cpu_s": cpu[n], "cpu_2x_s": cpu[2 * n], "cpu_per_sample_s": (cpu[2 * n] - cpu[n]) / n,
+           "wall_s": wall[n]}
     if engine == "cycles":
         # Cycles' own clocks (EXR metadata): scene sync (BVH, images, the world's importance map)
         # apart from path tracing, so a per-sample cost free of the sync's run-to-run noise
-        res.update({"sync_s": sync[n], "render_s": rend[n], "render_per_sample_s": (rend[2 * n] - rend[n]) / n})
+        res.update({"sync_s": sync[n], "render_s": rend[n], "render_2x_s": rend[2 * n],
+                    "render_per_sample_s": (rend[2 * n] - rend[n]) / n})
     return res
 
 

@@ -17,6 +17,12 @@ PATHS = (
                               "few scene lights, no shadows (EEVEE preview)"),
 )
 PATH_VALUE = {"OSL": "osl", "CLOSURES": "closures", "REALTIME": "realtime"}
+CLOSURE_VIEWS = (
+    ("STOCHASTIC", "Stochastic", "One of the 3 nearest views per sample, by its weight: the BTF's own view "
+                                 "interpolation once converged, one view's cost (final renders)"),
+    ("BLEND", "Blend", "The 3 views' parameters blended: noise-free at any sample count, 3 views' cost "
+                       "(EEVEE viewport)"),
+)
 PATH_LABEL = {PATH_VALUE[k]: label for k, label, _ in PATHS}
 
 
@@ -41,11 +47,12 @@ def factor_dir_for(source):
     return out
 
 
-def build_material(path, source, scene, name="BTF", max_lights=4):
-    """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``."""
+def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic"):
+    """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
+    ``closure_views``: how the closures path combines views ("stochastic" | "blend")."""
     from ..shaders import nodegroups
     if path == "closures":
-        return nodegroups.build_closure_material(name, source)
+        return nodegroups.build_closure_material(name, source, views=closure_views)
     if path == "realtime":
         return nodegroups.build_realtime_material(name, factor_dir_for(source), max_lights, scene)
     if path == "osl":
@@ -56,7 +63,7 @@ def build_material(path, source, scene, name="BTF", max_lights=4):
     raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")
 
 
-def apply_btf_material(objects, path, source, scene, max_lights=4, name=None):
+def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic"):
     """Give every mesh in ``objects`` one new BTF material (replacing its first slot); returns the material.
 
     The material records its path in ``material["btf_path"]`` and its source in
@@ -71,7 +78,8 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None):
     source = os.path.abspath(bpy.path.abspath(os.fspath(source)))
     if not os.path.isdir(source):
         raise BTFError("BTF source folder not found", source)
-    mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}", max_lights)
+    mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}", max_lights,
+                         closure_views)
     mat["btf_source"] = source
     if path == "osl":
         scene.cycles.shading_system = True
@@ -100,6 +108,7 @@ class BTF_OT_apply_material(bpy.types.Operator):
         name="BTF folder", subtype="DIR_PATH",
         description="A BTF, a compressed BTF, a factor-image folder or a closure-image folder")
     max_lights: bpy.props.IntProperty(name="Lights (real-time)", default=4, min=1, max=16)
+    closure_views: bpy.props.EnumProperty(name="Views (native closures)", items=CLOSURE_VIEWS, default="STOCHASTIC")
 
     @classmethod
     def poll(cls, context):
@@ -112,7 +121,7 @@ class BTF_OT_apply_material(bpy.types.Operator):
     def execute(self, context):
         try:
             mat = apply_btf_material(context.selected_objects, PATH_VALUE[self.path], self.directory,
-                                     context.scene, self.max_lights)
+                                     context.scene, self.max_lights, closure_views=self.closure_views.lower())
         except BTFError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -16,6 +16,15 @@ def cycles_warning(mat, scene):
     return None
 
 
+def active_label(mat):
+    """The panel's name for the reconstruction a BTF material uses ("Native closures (stochastic views)", …)."""
+    path = active_path(mat)
+    label = PATH_LABEL.get(path, path)
+    if path == "closures" and mat.get("btf_closure_views"):
+        label += f" ({mat['btf_closure_views']} views)"
+    return label
+
+
 class BTF_PT_material(bpy.types.Panel):
     bl_label = "BTF"
     bl_idname = "BTF_PT_material"
@@ -34,7 +43,7 @@ class BTF_PT_material(bpy.types.Panel):
         if path is None:
             layout.label(text="Not a BTF material")
         else:
-            layout.label(text=f"Active: {PATH_LABEL.get(path, path)}", icon="MATERIAL")
+            layout.label(text=f"Active: {active_label(mat)}", icon="MATERIAL")
             layout.label(text=mat.get("btf_source", ""))
             warning = cycles_warning(mat, context.scene)
             if warning:

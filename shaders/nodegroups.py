@@ -260,9 +260,35 @@ def _vmadd(t, a, b, c=None):
     return n.outputs["Vector"]
 
 
-def build_closure_group(name, closure_dir):
-    """The node group (output ``BSDF``) of a directory written by ``write_closure_images``."""
+CLOSURE_VIEWS = ("stochastic", "blend")
+
+
+def _mix_vec(t, fac, a, b):
+    """Vector ``a`` where ``fac`` is 0, ``b`` where it is 1 (a Mix node)."""
+    n = t.node("ShaderNodeMix", data_type="VECTOR")
+    t._in(n.inputs["Factor"], fac)
+    t._in(n.inputs[4], a)
+    t._in(n.inputs[5], b)
+    return n.outputs[1]
+
+
+def build_closure_group(name, closure_dir, views="stochastic"):
+    """The node group (output ``BSDF``) of a directory written by ``write_closure_images``.
+
+    ``views``: how the 3 nearest measured views (lookup weights w_k) are combined.
+
+    * ``"stochastic"``: one view per shading sample, view k with probability w_k (a white-noise
+      hash of the shading position, which differs at every sample). Its expectation is
+      Σ_k w_k·f_k, the BTF-value interpolation of the reference renderer, and it costs one view's
+      fetches and closures; the choice adds noise that converges with the samples, like the
+      lighting's (Cycles; EEVEE accumulates it over its TAA samples).
+    * ``"blend"``: the parameters of the 3 views blended with w_k, then one closure pair:
+      noise-free at any sample count (EEVEE viewport), 3 views' fetches, and between views
+      an approximation of the value interpolation (blended normals and roughness).
+    """
     from ..btf_addon.compress.closurefit import read_closure_manifest
+    if views not in CLOSURE_VIEWS:
+        raise BTFError(f"unknown closure view combination {views!r} ({', '.join(CLOSURE_VIEWS)})")
     closure_dir = os.path.abspath(os.fspath(closure_dir))
     m = read_closure_manifest(closure_dir)
     lay = m["atlas"]
@@ -271,40 +297,54 @@ def build_closure_group(name, closure_dir):
     ng, t = _new_group(name)
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     gout = t.node("NodeGroupOutput")
-    N, x, y, V, _ = _local_frame(t)
+    N, x, y, V, P = _local_frame(t)
     vx, vy, vz = _to_local(t, V, x, y, N)
     ouv = _octa_uv(t, vx, vy, vz)
     # 2 lookup fetches (closurefit.write_closure_images): weights w0, w1 (w2 = 1 − w0 − w1) and the
     # atlas origins of the 3 nearest views (closurefit.tile_origins), so that addressing a view's tile
-    # is one multiply-add per axis here instead of index -> tile arithmetic at every shading point
+    # is one vector add here instead of index -> tile arithmetic at every shading point
     ca_, aa_ = t.image(imgs["view_lookup_a"], ouv)
     cb_, ab_ = t.image(imgs["view_lookup_b"], ouv)
     w0, w1, u00 = t.separate(ca_)
-    u01 = aa_
     u02, v00, v01 = t.separate(cb_)
-    wv = [w0, w1, t.math("SUBTRACT", t.math("SUBTRACT", 1.0, w0), w1)]
-    u0, v0 = [u00, u01, u02], [v00, v01, ab_]
+    origins = [t.combine(u, v, 0.0) for u, v in ((u00, v00), (aa_, v01), (u02, ab_))]
     uv = t.node("ShaderNodeTexCoord").outputs["UV"]
-    us, vs, _ = t.separate(uv)
-    fu, fv = t.math("FRACT", us), t.math("FRACT", vs)
-    albedo = spec = nrm = rough = None
-    for k in range(3):
-        au = t.math("MULTIPLY_ADD", fu, float(lay["tex_w"]) / float(lay["width"]), u0[k])
-        av = t.math("MULTIPLY_ADD", fv, float(lay["tex_h"]) / float(lay["height"]), v0[k])
-        auv = t.combine(au, av, 0.0)
+    # the tile texel offset, shared by the views: fract (the BTF repeats over UV) scaled to one tile
+    fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv),
+                  (float(lay["tex_w"]) / float(lay["width"]), float(lay["tex_h"]) / float(lay["height"]), 0.0))
+
+    def params(origin):
+        auv = t.vmath("ADD", fuv, origin)
         ca, aa = t.image(imgs["albedo"], auv, "Linear", "EXTEND")
         cn, an = t.image(imgs["normal"], auv, "Linear", "EXTEND")
-        # weighted sums as multiply-adds: one node per term and view
-        w = wv[k]
-        w3 = t.combine(w, w, w)
-        albedo = _vmadd(t, ca, w3, albedo)
-        nrm = _vmadd(t, cn, w3, nrm)
-        spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
-        rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
+        return ca, aa, cn, an
+
+    if views == "stochastic":
+        noise = t.node("ShaderNodeTexWhiteNoise", noise_dimensions="3D")
+        t.link(P, noise.inputs["Vector"])
+        r = noise.outputs["Value"]
+        # view 0 where r < w0, view 1 where w0 ≤ r < w0 + w1, else view 2
+        first = t.math("LESS_THAN", r, w0)
+        second = t.math("LESS_THAN", r, t.math("ADD", w0, w1))
+        origin = _mix_vec(t, first, _mix_vec(t, second, origins[2], origins[1]), origins[0])
+        albedo, spec, nrm, rough = params(origin)
+    else:
+        wv = [w0, w1, t.math("SUBTRACT", t.math("SUBTRACT", 1.0, w0), w1)]
+        albedo = spec = nrm = rough = None
+        for k in range(3):
+            ca, aa, cn, an = params(origins[k])
+            # weighted sums as multiply-adds: one node per term and view
+            w = wv[k]
+            w3 = t.combine(w, w, w)
+            albedo = _vmadd(t, ca, w3, albedo)
+            nrm = _vmadd(t, cn, w3, nrm)
+            spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
+            rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
     nx, ny, nz = t.separate(nrm)
+    # not normalised here: both engines' closures normalise their normal input (Cycles'
+    # svm_node_closure_bsdf: safe_normalize_fallback)
     nw = t.vmath("ADD", t.vmath("ADD", t.vmath("SCALE", x, scale=nx), t.vmath("SCALE", y, scale=ny)),
                  t.vmath("SCALE", N, scale=nz))
-    nw = t.vmath("NORMALIZE", nw)
     dif = t.node("ShaderNodeBsdfDiffuse")
     t.link(albedo, dif.inputs["Color"])
     t.link(nw, dif.inputs["Normal"])
@@ -317,6 +357,7 @@ def build_closure_group(name, closure_dir):
     t.link(gl.outputs[0], add.inputs[1])
     t.link(add.outputs[0], gout.inputs["BSDF"])
     ng["btf_closure_dir"] = closure_dir
+    ng["btf_closure_views"] = views
     return ng
 
 
@@ -344,16 +385,20 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
     return out_dir
 
 
-def build_closure_material(name, closure_dir_or_btf_dir):
-    """A material that is the native-closure BTF of a closure-image directory (or a BTF, fitted first)."""
+def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic"):
+    """A material that is the native-closure BTF of a closure-image directory (or a BTF, fitted first).
+
+    ``views``: "stochastic" | "blend" (``build_closure_group``).
+    """
     cdir = ensure_closure_dir(closure_dir_or_btf_dir)
     mat = _fresh_material(name)
     grp = mat.node_tree.nodes.new("ShaderNodeGroup")
-    grp.node_tree = build_closure_group(f"BTF Closures {name}", cdir)
-    grp.label = "BTF (native closures)"
+    grp.node_tree = build_closure_group(f"BTF Closures {name}", cdir, views)
+    grp.label = f"BTF (native closures, {views} views)"
     _set_output(mat, grp.outputs["BSDF"])
     mat[PATH_PROP] = "closures"
     mat[DIR_PROP] = cdir
+    mat["btf_closure_views"] = views
     return mat
 
 

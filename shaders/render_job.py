@@ -73,7 +73,7 @@ def build_material(path, name, args, factor_dir, scene):
         raise BTFError(f"--path {path}: shaders/nodegroups.py has no builder for it")
     if path == "closures":
         # lit by Blender's own closures: nothing to wire
-        return fn(name, args.btf)
+        return fn(name, args.btf, views=args.closure_views)
     return fn(name, factor_dir, scene=scene)
 
 

@@ -66,6 +66,42 @@ def test_fit_recovers_known_closure_parameters():
     assert np.sqrt(np.mean((got - want) ** 2) / np.mean(want ** 2)) < 0.01
 
 
+def test_decode_between_views_stochastic_and_blend():
+    """Between measured views, ``decode`` gives the view interpolation of the closures' values
+    (``views="stochastic"``, what the default node group converges to) or the closures of the
+    blended parameters (``"blend"``). Analytic truth: pure diffuse closures (k_s = 0) whose shading
+    normal tilts a different way in every view, so the value ρ (n_k·l)⁺ is not linear in n_k."""
+    btf, _ = _synthetic(seed=5, h=2, w=2)
+    comp = encode(btf, "closure", iterations=2, quant="f32")
+    V, T = len(comp.views), comp.n_texels
+    az = np.linspace(0, 2 * np.pi, V, endpoint=False)
+    n = np.stack([0.4 * np.cos(az), 0.4 * np.sin(az), np.ones(V)], 1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rho = 0.5
+    comp.arrays["albedo"] = np.concatenate([np.full((V, T, 3), rho), np.zeros((V, T, 1))], -1).astype(np.float32)
+    comp.arrays["normal"] = np.concatenate([np.repeat(n[:, None], T, 1), np.full((V, T, 1), 0.5)],
+                                           -1).astype(np.float32)
+    comp.__dict__.pop("_pa", None)
+    rng = np.random.default_rng(1)
+    th, ph = rng.uniform(0.2, 1.0, 20), rng.uniform(0, 2 * np.pi, 20)
+    v = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+    l = np.stack([np.sin(th[::-1]) * np.cos(-ph), np.sin(th[::-1]) * np.sin(-ph), np.cos(th[::-1])], 1)
+    idx, w = comp.views.interp_weights(v)
+    stoch = (w[:, :, None] * rho * np.maximum(np.einsum("nkc,nc->nk", n[idx], l), 0)[:, :, None]).sum(1)
+    nb = np.einsum("nk,nkc->nc", w, n[idx])
+    nb /= np.linalg.norm(nb, axis=1, keepdims=True)
+    blend = rho * np.maximum(np.einsum("nc,nc->n", nb, l), 0)
+    got_s = comp.decode(v, l, views="stochastic")
+    got_b = comp.decode(v, l, views="blend")
+    assert got_s.shape == (20, T, 3)
+    assert np.allclose(got_s, stoch[:, None, :], atol=1e-5)
+    assert np.allclose(got_b, blend[:, None, None], atol=1e-5)
+    assert np.abs(got_s - got_b).max() > 1e-3          # the two really differ here
+    assert np.allclose(comp.decode(v, l), got_s)       # the default is the value interpolation
+    with pytest.raises(BTFError, match="unknown closure view combination"):
+        comp.decode(v, l, views="nearest")
+
+
 def test_btf_without_the_light_cosine_round_trips():
     btf, _ = _synthetic(seed=5, h=2, w=3)
     cosl = np.maximum(btf.lights.vectors[:, 2], 1e-3)

@@ -6,7 +6,7 @@ of what each group computes: ``LoadedFactors.decode_points`` (real-time group)
 and ``ClosureFit.eval_points`` (closure group). Tiny scenes: 8² texels, ≤ 16² px,
 Cycles CPU with the SVM shading system (with OSL on, Cycles' image nodes go
 through OIIO, which MIP-filters even Closest lookups and so blends view indices),
-3 EEVEE renders in the whole file. The real-time group is checked for every shape it
+4 EEVEE renders in the whole file. The real-time group is checked for every shape it
 evaluates: FMF (shared sets, linear colour), PCMF (clusters, bilinear-per-corner),
 PVMF (per-view atlas tiles), view sets with clusters (synthetic), DFMF (ylog-ratio)
 and a log-RGB model (exp), and it refuses the raw table.
@@ -86,8 +86,9 @@ def _render(ext, sample, build, camera, lights, engine="cycles", size=(N, N), sa
     return read_exr(out)[..., :3]
 
 
-def _closure_truth(comp, camera, light, size):
-    """What the closure group computes at each pixel, from the numpy model (``eval_points``)."""
+def _closure_truth(comp, camera, light, size, views="stochastic"):
+    """What the closure group computes at each pixel, from the numpy model (``eval_points``):
+    for ``views="stochastic"`` the expectation of its per-sample view choice."""
     L = parse_light(light)
     o, d = ref.camera_rays(parse_camera(camera), size)
     hit, P, uv, F = ref.intersect("plane", o, d, N, N)
@@ -95,34 +96,42 @@ def _closure_truth(comp, camera, light, size):
     wl = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
     vloc = np.einsum("nij,nj->ni", F, -d)
     lloc = np.einsum("nij,j->ni", F, wl)
-    out = comp.eval_points(vloc, lloc, uv) * L["strength"] * ref.SUN_RADIANCE_FACTOR
+    out = comp.eval_points(vloc, lloc, uv, views=views) * L["strength"] * ref.SUN_RADIANCE_FACTOR
     out[~hit] = 0.0
     return out.reshape(size[1], size[0], 3)
 
 
-def test_closure_material_in_cycles_matches_the_reference(bpy, ext, sample):
+@pytest.mark.parametrize("views", ["stochastic", "blend"])
+def test_closure_material_in_cycles_matches_the_reference(bpy, ext, sample, views):
     NG = _mod("nodegroups")
+
+    def build(sc):
+        return NG.build_closure_material("BTF", sample["cdir"], views=views)
     # top-ortho, sun from a measured light direction: the measured image (×S/π) is the truth
     light = "sun:45,0,3.14159265"
-    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), "top-ortho", [light])
+    img = _render(ext, sample, build, "top-ortho", [light])
     truth = ref.render(sample["btf"], "plane", "top-ortho", [light])
     model = ref.render(sample["closure"], "plane", "top-ortho", [light])
     fit_err = rel_rmse(model, truth)
-    print(f"closure, Cycles top-ortho: vs BTF {rel_rmse(img, truth):.4f} (fit alone {fit_err:.4f}), "
+    print(f"closure ({views}), Cycles top-ortho: vs BTF {rel_rmse(img, truth):.4f} (fit alone {fit_err:.4f}), "
           f"vs model {rel_rmse(img, model):.4f}")
     assert rel_rmse(img, model) < 0.015            # Blender's closures = the numpy model
     assert rel_rmse(img, truth) < fit_err + 0.015  # = the BTF up to the fit error
     assert fit_err < 0.1
-    # a perspective view between measured views: 3-view parameter blend + Blender's GGX
+    # a perspective view between measured views: Blender's GGX, and the 3 views chosen per sample
+    # (64 samples: the choice's noise ≈ 0.5 %) or their parameters blended
     light = "sun:30,200,2"
-    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), ORBIT, [light],
-                  size=(16, 16))
-    emu = _closure_truth(sample["closure"], ORBIT, light, (16, 16))
+    img = _render(ext, sample, build, ORBIT, [light], size=(16, 16), samples=64 if views == "stochastic" else 4)
+    emu = _closure_truth(sample["closure"], ORBIT, light, (16, 16), views)
+    other = _closure_truth(sample["closure"], ORBIT, light, (16, 16), ({"blend", "stochastic"} - {views}).pop())
     truth = ref.render(sample["btf"], "plane", ORBIT, [light], size=(16, 16))
     m = _interior(ORBIT, (16, 16))
-    print(f"closure, Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, vs BTF {rel_rmse(img, truth, m):.4f}")
+    print(f"closure ({views}), Cycles orbit: vs emulation {rel_rmse(img, emu, m):.4f}, vs BTF "
+          f"{rel_rmse(img, truth, m):.4f}; the two view combinations differ by {rel_rmse(other, emu, m):.4f}")
     assert rel_rmse(img, emu, m) < 0.01
     assert rel_rmse(img, truth, m) < 0.15
+    # the emulation tells the two apart: the render follows its own view combination
+    assert rel_rmse(img, emu, m) < rel_rmse(img, other, m)
 
 
 def _check_realtime_in_cycles(ext, sample, fdir, label):
@@ -208,12 +217,14 @@ def test_both_groups_in_eevee(bpy, ext, sample):
     emu = ref.render(fi.load_factor_images(sample["fdir"]), "plane", ORBIT, lights, size=(16, 16))
     m = _interior(ORBIT, (16, 16))
     e_rt = rel_rmse(img, emu, m)
-    img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"]), ORBIT, lights,
-                  engine="eevee", size=(16, 16))
-    e_cl = rel_rmse(img, _closure_truth(sample["closure"], ORBIT, lights[0], (16, 16)), m)
-    print(f"EEVEE orbit: real-time vs emulation {e_rt:.4f}, closures vs emulation {e_cl:.4f}")
+    e_cl = {}
+    for views, spp in (("stochastic", 16), ("blend", 4)):
+        img = _render(ext, sample, lambda sc: NG.build_closure_material("BTF", sample["cdir"], views=views), ORBIT,
+                      lights, engine="eevee", size=(16, 16), samples=spp)
+        e_cl[views] = rel_rmse(img, _closure_truth(sample["closure"], ORBIT, lights[0], (16, 16), views), m)
+    print(f"EEVEE orbit: real-time vs emulation {e_rt:.4f}, closures vs emulation {e_cl}")
     assert e_rt < 0.04
-    assert e_cl < 0.10
+    assert max(e_cl.values()) < 0.10
 
 
 def test_realtime_group_clusters_in_eevee(bpy, ext, sample):

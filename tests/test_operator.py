@@ -1,5 +1,6 @@
 """The "Apply BTF material" operator (operators/apply_material.py) on a selected object, in bpy."""
 import importlib
+import os
 
 import pytest
 
@@ -52,12 +53,25 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     mat = plane.material_slots[0].material
     assert AM.active_path(mat) == "closures"
     assert (tmp_path / "plaster.closure" / "closure.json").is_file()
-    texs = _images(mat)
-    assert len(texs) >= 8
-    for n in texs:
-        assert n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED"
-        if "index" in n.image.name or "weight" in n.image.name:
-            assert n.interpolation == "Closest"
+    PN = importlib.import_module("btf_material.operators.panel")
+    assert PN.active_label(mat) == "Native closures (stochastic views)"
+
+    def check_closure_images(mat, n_views):
+        texs = _images(mat)
+        # the 2 view lookups (Closest), then albedo and normal atlases (Linear) of each view fetched
+        names = sorted(os.path.basename(n.image.filepath) for n in texs)
+        assert names == sorted(["view_lookup_a.exr", "view_lookup_b.exr"]
+                               + ["closure_albedo.exr", "closure_normal.exr"] * n_views)
+        for n in texs:
+            assert n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED"
+            assert n.interpolation == ("Closest" if "lookup" in n.image.name else "Linear")
+    check_closure_images(mat, 1)             # one view drawn per sample
+    # the blended views: 3 views' parameters per shading point
+    assert bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "plaster"),
+                                      closure_views="BLEND") == {"FINISHED"}
+    mat = plane.material_slots[0].material
+    assert PN.active_label(mat) == "Native closures (blend views)"
+    check_closure_images(mat, 3)
 
     # switch to the real-time group: a new material, the path property follows
     assert bpy.ops.btf.apply_material(path="REALTIME", directory=str(tmp_path / "fmf"), max_lights=1) == {"FINISHED"}

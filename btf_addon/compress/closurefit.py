@@ -24,10 +24,15 @@ BSDF's colour is the weight). A Blender sun of strength E (W/m²) lit onto a
 Diffuse BSDF of albedo ρ gives radiance ρ E (n·l)/π, so a closure material
 under a sun of strength π reproduces the BTF values themselves.
 
-At an unmeasured view the node group interpolates the *parameters* of the 3
-nearest measured views barycentrically (normal: the normalised weighted sum)
-and evaluates one pair of closures with the true view and light directions;
-``decode`` does exactly that, so numpy and Blender agree everywhere.
+At an unmeasured view the node group combines the 3 nearest measured views
+(barycentric weights w_k) in one of two ways, both evaluating the closures with
+the true view and light directions. By default it draws one view per shading
+sample with probability w_k, so the render converges to Σ_k w_k f_k(v, l): the
+BTF-value interpolation of the reference renderer, at one view's cost. With
+``views="blend"`` it blends the parameters (normal: the normalised weighted sum)
+and evaluates one closure pair: noise-free at any sample count, an approximation
+between views. ``decode`` and ``eval_points`` compute either, so numpy and Blender
+agree everywhere.
 """
 from __future__ import annotations
 
@@ -397,7 +402,7 @@ class ClosureFit(Compressed):
         return out
 
     def interp_params(self, view_dirs, texels=None):
-        """Parameters at any view directions, interpolated as the node group does.
+        """Parameters at any view directions, blended as the "blend" node group does.
 
         Returns albedo (N, T, 4) and normal-with-roughness (N, T, 4), the normal renormalised.
         """
@@ -414,16 +419,20 @@ class ClosureFit(Compressed):
         Nr[..., :3] /= np.maximum(np.linalg.norm(Nr[..., :3], axis=-1, keepdims=True), 1e-12)
         return A, Nr
 
-    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=None):
+    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=None, views="stochastic"):
         """What the node group computes at N shading points: float32 (N, 3).
 
-        The parameters of each of the 3 views from the view lookup image (nearest texel
-        of the hemi-octahedral map) are filtered bilinearly with periodic wrap (Blender
-        Linear on the padded atlas), blended with the lookup weights, the normal
-        renormalised, and the closures evaluated with the true local directions.
+        The 3 views and weights come from the view lookup image (nearest texel of the
+        hemi-octahedral map); each view's parameters are filtered bilinearly with periodic
+        wrap (Blender Linear on the padded atlas). ``views`` (``build_closure_group``):
+        "stochastic" gives the group's expectation, Σ_k w_k · closures(view k's parameters);
+        "blend" the closures of the w-blended parameters (normal renormalised). The closures
+        are evaluated with the true local directions.
         view_dirs, light_dirs : (N, 3) local; uv : (N, 2) surface UV (v up).
         """
         from ..render.factor_images import LOOKUP_SIZE, bilinear_taps, lookup_tables, octa_texel
+        if views not in ("stochastic", "blend"):
+            raise BTFError(f"unknown closure view combination {views!r} (stochastic, blend)")
         lookup_size = LOOKUP_SIZE if lookup_size is None else int(lookup_size)
         v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
         l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
@@ -439,26 +448,55 @@ class ClosureFit(Compressed):
         rows, cols, wts = bilinear_taps(uv, self.width, self.height)
         tex = rows * self.width + cols                         # (N, 4)
         alb, nrm = self.params_all()
-        A = np.zeros((len(v), 4))
-        Nr = np.zeros((len(v), 4))
+
+        def closures(A, Nr):
+            Nr = Nr.copy()
+            Nr[:, :3] /= np.maximum(np.linalg.norm(Nr[:, :3], axis=1, keepdims=True), 1e-12)
+            return closure_value(A[:, :3], A[:, 3], Nr[:, :3], Nr[:, 3], v, l)
+
+        per_view = []
         for k in range(3):
+            A = np.zeros((len(v), 4))
+            Nr = np.zeros((len(v), 4))
             for t in range(4):
-                f = (w[:, k] * wts[:, t])[:, None]
-                A += f * alb[idx[:, k], tex[:, t]]
-                Nr += f * nrm[idx[:, k], tex[:, t]]
-        Nr[:, :3] /= np.maximum(np.linalg.norm(Nr[:, :3], axis=1, keepdims=True), 1e-12)
-        vals = closure_value(A[:, :3], A[:, 3], Nr[:, :3], Nr[:, 3], v, l)
+                A += wts[:, t, None] * alb[idx[:, k], tex[:, t]]
+                Nr += wts[:, t, None] * nrm[idx[:, k], tex[:, t]]
+            per_view.append((A, Nr))
+        if views == "stochastic":
+            vals = sum(w[:, k, None] * closures(*per_view[k]) for k in range(3))
+        else:
+            vals = closures(sum(w[:, k, None] * per_view[k][0] for k in range(3)),
+                            sum(w[:, k, None] * per_view[k][1] for k in range(3)))
         if not self.cosine_included:
             vals = vals / np.maximum(l[:, 2:3], 1e-3)
         return vals.astype(np.float32)
 
-    def decode(self, view_dirs, light_dirs, texels=None):
+    def decode(self, view_dirs, light_dirs, texels=None, views="stochastic"):
+        """Values at arbitrary directions: the closures evaluated at the true light direction.
+
+        ``views="stochastic"`` (default, what the default node group converges to): the
+        3 nearest views' closures weighted by their interpolation weights, Σ_k w_k f_k(v, l),
+        the view interpolation every other method's ``decode`` does. ``"blend"``: the closures
+        of the blended parameters (``interp_params``, the "blend" node group).
+        """
         v, l = paired_dirs(view_dirs, light_dirs)
-        A, Nr = self.interp_params(v, texels)
-        vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
+        if views == "blend":
+            A, Nr = self.interp_params(v, texels)
+            vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
+        elif views == "stochastic":
+            idx, w = self.views.interp_weights(v)
+            tx = None if texels is None else np.asarray(texels, dtype=np.int64)
+            vals = 0.0
+            for k in range(3):
+                a, nr = self._params(idx[:, k], tx)
+                n = nr[..., :3] / np.maximum(np.linalg.norm(nr[..., :3], axis=-1, keepdims=True), 1e-12)
+                vals = vals + w[:, k, None, None] * closure_value(a[..., :3], a[..., 3], n, nr[..., 3],
+                                                                  v[:, None, :], l[:, None, :])
+        else:
+            raise BTFError(f"unknown closure view combination {views!r} (stochastic, blend)")
         if not self.cosine_included:
             vals = vals / np.maximum(l[:, 2], 1e-3)[:, None, None]
-        return vals.astype(np.float32)
+        return np.asarray(vals, dtype=np.float32)
 
 
 # ---------------------------------------------------------------------------

@@ -102,6 +102,9 @@ def add_render_args(p):
     p.add_argument("--engine", default="cycles", choices=("cycles", "eevee"))
     p.add_argument("--path", default="osl", choices=("osl", "closures", "realtime"),
                    help="OSL exact shader (Cycles), native-closure fit, or real-time node group")
+    p.add_argument("--closure-views", default="stochastic", choices=("stochastic", "blend"),
+                   help="--path closures: one of the 3 nearest views per sample (converges to the BTF's view "
+                        "interpolation) or their parameters blended (noise-free)")
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=None,
                    help="output size in pixels (default: the BTF's texel size)")
@@ -202,7 +205,7 @@ def cmd_render(args):
 def to_argv(args):
     """Rebuild an argument list from parsed args (the child parses the same options)."""
     out = ["--btf", args.btf, "--scene", args.scene, "--engine", args.engine, "--path", args.path,
-           "--samples", str(args.samples), "--out", args.out, "--filter-width", repr(args.filter_width),
+           "--closure-views", args.closure_views, "--samples", str(args.samples), "--out", args.out, "--filter-width", repr(args.filter_width),
            "--env-lights", str(args.env_lights), "--env-samples", str(args.env_samples),
            "--area-samples", str(args.area_samples), "--ambient", repr(args.ambient), "--seed", str(args.seed)]
     if args.camera:
