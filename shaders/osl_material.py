@@ -19,9 +19,11 @@ Cycles' ``I``, which points from ``P`` towards the viewer. Shadow rays start
 1e-5 (relative) off the geometric normal. Shared, unclustered spatial
 factors (FMF, DFMF) are MIP-filtered by the ray footprint (``mip``, on by
 default: OIIO's automatic MIP chain of the level-0 file, the same 2×2 box
-levels as the factor images' own); clustered and per-view factors are read at
-level 0 with the layout's per-corner bilinear filter, so they alias when
-strongly minified (render more samples).
+levels as the factor images' own). Clustered, per-view and per-pair factors,
+which OIIO cannot filter (per-corner clusters, atlas tiles), read the factor
+images' own MIP level nearest to the ray footprint (the longer UV derivative in
+level-0 texels, log2, rounded) with the layout's per-corner bilinear filter
+there: ``LoadedFactors.decode_points(level=…)`` is its emulation.
 
 The source is *generated* (:func:`generate_source`): the layout constants of
 the manifest are baked in, and there is exactly one code block per scene
@@ -90,6 +92,18 @@ void btf_lookup(string fi, string fw, vector d, output float idx[3], output floa
     }
 }
 
+void btf_taps(point UV, float tw, float th, output int tapc[4], output int tapr[4], output float tapw[4])
+{
+    float fx = UV[0] * tw - 0.5, fy = (1 - UV[1]) * th - 0.5;
+    float x0f = floor(fx), y0f = floor(fy);
+    float tx = fx - x0f, ty = fy - y0f;
+    int x0 = (int)mod(x0f, tw), y0 = (int)mod(y0f, th);
+    int x1 = (x0 + 1) % (int)tw, y1 = (y0 + 1) % (int)th;
+    tapc[0] = x0; tapc[1] = x1; tapc[2] = x0; tapc[3] = x1;
+    tapr[0] = y0; tapr[1] = y0; tapr[2] = y1; tapr[3] = y1;
+    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;
+}
+
 float btf_rand(point p, float salt)
 {
     return noise("hash", p, salt);
@@ -119,6 +133,9 @@ class _Gen:
         lv0 = sp["levels"][0]
         self.tw, self.th = int(lv0["tile_w"]), int(lv0["tile_h"])
         self.sw, self.sh = int(lv0["width"]), int(lv0["height"])
+        # (tile w, tile h, atlas w, atlas h) per MIP level
+        self.level_dims = [(int(lv["tile_w"]), int(lv["tile_h"]), int(lv["width"]), int(lv["height"]))
+                           for lv in sp["levels"]]
         self.tiles_x = int(sp["tiles_x"])
         self.aw, self.ah = int(an["width"]), int(an["height"])
         self.bpr, self.NV, self.NL = int(an["blocks_per_row"]), int(an["block_rows"]), int(an["block_cols"])
@@ -127,10 +144,21 @@ class _Gen:
         self.linear_color = self.color["model"] in ("rgb", "linear")
         if self.color["model"] not in fi.COLOR_MODELS:
             raise BTFError(f"the OSL shader has no colour model {self.color['model']!r}")
+        # the layouts OIIO cannot filter (per-corner clusters, atlas tiles) pick one of the factor
+        # images' own MIP levels by the ray footprint; shared unclustered factors use OIIO's chain
+        self.oiio_mip = self.set_mode == "shared" and not self.clustered
+        self.n_levels = len(self.level_dims) if (self.mip and not self.oiio_mip) else 1
 
     # -- small emitters --------------------------------------------------------------
+    @staticmethod
+    def level_suffix(level):
+        return "" if level == 0 else f"_l{level}"
+
     def spatial_params(self):
-        return [f"f_sg{g:02d}" for g in range(self.nsg)]
+        return [f"f_sg{g:02d}{self.level_suffix(lv)}" for lv in range(self.n_levels) for g in range(self.nsg)]
+
+    def cluster_params(self):
+        return [f"f_cluster{self.level_suffix(lv)}" for lv in range(self.n_levels)] if self.clustered else []
 
     def contract(self, g, a):
         """OSL expression list z[d] = Σ_j g[..]·a[..]."""
@@ -196,14 +224,17 @@ class _Gen:
     def zero(self, arr, n, ind):
         return [f"{ind}float {arr}[{n}];", f"{ind}for (int q = 0; q < {n}; q++) {arr}[q] = 0;"]
 
-    def spatial_closest(self, arr, set_expr, row, col, ind, weight=None):
-        """Statements filling (or accumulating ``weight``·) float ``arr[P]`` from G of set at a tile texel."""
+    def spatial_closest(self, arr, set_expr, row, col, ind, weight=None, level=0):
+        """Statements filling (or accumulating ``weight``·) float ``arr[P]`` from G of set at a tile texel
+        of MIP ``level``."""
+        tw, th, sw, sh = self.level_dims[level]
+        sfx = self.level_suffix(level)
         s = [f"{ind}{{",
              f"{ind}    int ss = {set_expr};",
-             f"{ind}    int pc = (ss % {self.tiles_x}) * {self.tw} + ({col});",
-             f"{ind}    int pr = (ss / {self.tiles_x}) * {self.th} + ({row});"]
+             f"{ind}    int pc = (ss % {self.tiles_x}) * {tw} + ({col});",
+             f"{ind}    int pr = (ss / {self.tiles_x}) * {th} + ({row});"]
         for g in range(self.nsg):
-            s.append(f"{ind}    {{ float al; color cf = btf_texel(f_sg{g:02d}, pc, pr, {self.sw}.0, {self.sh}.0, al);")
+            s.append(f"{ind}    {{ float al; color cf = btf_texel(f_sg{g:02d}{sfx}, pc, pr, {sw}.0, {sh}.0, al);")
             for p, val in _rgba(g, self.P):
                 s.append(f"{ind}      {arr}[{p}] {'+=' if weight else '='} {weight + ' * ' if weight else ''}{val};")
             s.append(f"{ind}    }}")
@@ -213,15 +244,8 @@ class _Gen:
     # -- the per-shading-point prologue ---------------------------------------------
     def prologue(self):
         ind = "    "
-        s = [f"{ind}float fx = UV[0] * {self.tw} - 0.5, fy = (1 - UV[1]) * {self.th} - 0.5;",
-             f"{ind}float x0f = floor(fx), y0f = floor(fy);",
-             f"{ind}float tx = fx - x0f, ty = fy - y0f;",
-             f"{ind}int x0 = (int)mod(x0f, {self.tw}.0), y0 = (int)mod(y0f, {self.th}.0);",
-             f"{ind}int x1 = (x0 + 1) % {self.tw}, y1 = (y0 + 1) % {self.th};",
-             f"{ind}int tapc[4] = {{x0, x1, x0, x1}};",
-             f"{ind}int tapr[4] = {{y0, y0, y1, y1}};",
-             f"{ind}float tapw[4] = {{(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty}};"]
-        if self.set_mode == "shared" and not self.clustered:
+        s = [f"{ind}int tapc[4], tapr[4];", f"{ind}float tapw[4];"]
+        if self.oiio_mip:
             # one tile: OIIO's own periodic bilinear filter is the documented filter. With ``mip`` the
             # lookup keeps the UV derivatives (ray differentials) and OIIO filters from the MIP chain
             # it builds for the file (Cycles runs its texture system with automip: the same 2×2 box
@@ -234,21 +258,40 @@ class _Gen:
                 for p, val in _rgba(g, self.P, "c"):
                     s.append(f"{ind}  g[{p}] = {val};")
                 s.append(f"{ind}}}")
-        elif self.set_mode == "shared":
+            return s
+        if self.set_mode == "shared":
             for c in range(4):
-                s += [f"{ind}float gc{c}[{self.P}];"]
-                s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", ind)
-                s += [f"{ind}int kc{c};",
-                      f"{ind}{{ float al; color kk = btf_texel(f_cluster, tapc[{c}], tapr[{c}], {self.tw}.0, "
-                      f"{self.th}.0, al); kc{c} = (int)(kk[0] + 0.5); }}"]
+                s += [f"{ind}float gc{c}[{self.P}];", f"{ind}int kc{c};"]
         elif self.set_mode == "view":
             for a in range(3):
                 s += self.zero(f"gv{a}", self.P, ind)
-                s += [f"{ind}if (wvs[{a}] > 0) {{"]
-                s += [f"{ind}    for (int k4 = 0; k4 < 4; k4++) {{"]
-                s += self.spatial_closest(f"gv{a}", f"(int)(ivs[{a}] + 0.5)", "tapr[k4]", "tapc[k4]", ind + "        ",
-                                          weight="tapw[k4]")
-                s += [f"{ind}    }}", f"{ind}}}"]
+        s += [f"{ind}int lvl = 0;"]
+        if self.n_levels > 1:
+            # the level whose texels match the ray footprint (nearest level, 2×2 box chain): the
+            # longer UV derivative in level-0 texels, log2, rounded, within the chain
+            s += [f"{ind}{{",
+                  f"{ind}    float fpx = length(vector(Dx(UV[0]) * {self.tw}, Dx(UV[1]) * {self.th}, 0));",
+                  f"{ind}    float fpy = length(vector(Dy(UV[0]) * {self.tw}, Dy(UV[1]) * {self.th}, 0));",
+                  f"{ind}    lvl = (int)clamp(floor(log2(max(max(fpx, fpy), 1e-8)) + 0.5), 0, {self.n_levels - 1});",
+                  f"{ind}}}"]
+        for lv in range(self.n_levels):
+            tw, th = self.level_dims[lv][:2]
+            i2 = ind + "    "
+            s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{",
+                  f"{i2}btf_taps(UV, {tw}.0, {th}.0, tapc, tapr, tapw);"]
+            if self.set_mode == "shared":
+                for c in range(4):
+                    s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", i2, level=lv)
+                    s += [f"{i2}{{ float al; color kk = btf_texel(f_cluster{self.level_suffix(lv)}, tapc[{c}], "
+                          f"tapr[{c}], {tw}.0, {th}.0, al); kc{c} = (int)(kk[0] + 0.5); }}"]
+            elif self.set_mode == "view":
+                for a in range(3):
+                    s += [f"{i2}if (wvs[{a}] > 0) {{",
+                          f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{"]
+                    s += self.spatial_closest(f"gv{a}", f"(int)(ivs[{a}] + 0.5)", "tapr[k4]", "tapc[k4]",
+                                              i2 + "        ", weight="tapw[k4]", level=lv)
+                    s += [f"{i2}    }}", f"{i2}}}"]
+            s += [f"{ind}}}"]
         return s
 
     # -- BTF value for a local light direction ``lv`` into ``val`` ----------------
@@ -312,8 +355,11 @@ class _Gen:
             s += pair_loop
             s += self.zero("gp", self.P, i3)
             s += [f"{i3}for (int k4 = 0; k4 < 4; k4++) {{"]
-            s += self.spatial_closest("gp", f"iv * {self.NL} + il", "tapr[k4]", "tapc[k4]", i3 + "    ",
-                                      weight="tapw[k4]")
+            for lv in range(self.n_levels):
+                if self.n_levels > 1:
+                    s += [f"{i3}    {'if' if lv == 0 else 'else if'} (lvl == {lv})"]
+                s += self.spatial_closest("gp", f"iv * {self.NL} + il", "tapr[k4]", "tapc[k4]", i3 + "    ",
+                                          weight="tapw[k4]", level=lv)
             s += [f"{i3}}}", f"{i3}float ap[{self.Q}];"]
             s += self.fetch_angular("ap", "0", "iv", "il", i3)
             s += self.colour_stmt("val", "w", "gp", "ap", i3)
@@ -396,16 +442,15 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     ``env``: include the environment block (``f_env`` table, ``env_count``
     directions, ``env_samples`` drawn per shading sample); ``ambient``: include
     the ambient term ``ambient · BTF(x, v, n)``. ``mip``: MIP-filter the spatial
-    factors by the ray footprint (shared, unclustered factors; the others are
-    read at level 0 with the per-corner filter of the layout).
+    factors by the ray footprint (shared, unclustered factors through OIIO; the
+    others from the factor images' level nearest the footprint, per-corner filtered).
     """
     gen = _Gen(manifest, mip)
     params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
     params += [f'    string {p} = "",' for p in gen.spatial_params()]
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
                '    string f_lli = "",', '    string f_llw = "",']
-    if gen.clustered:
-        params.append('    string f_cluster = "",')
+    params += [f'    string {p} = "",' for p in gen.cluster_params()]
     if env:
         params += ['    string f_env = "",', "    int env_count = 0,", "    float env_strength = 1.0,"]
     if ambient:
@@ -492,13 +537,18 @@ def _manifest(factor_dir):
 
 
 def _file_inputs(manifest, factor_dir):
+    """{script input name: absolute path} of every image a shader for ``manifest`` may read (all MIP
+    levels: a shader reads those it was generated for, ``_Gen.n_levels``)."""
     sp, lk = manifest["spatial"], manifest["lookup"]
-    files = {f"f_sg{g:02d}": fn for g, fn in enumerate(sp["levels"][0]["files"])}
+    files = {}
+    for lv, info in enumerate(sp["levels"]):
+        sfx = _Gen.level_suffix(lv)
+        files.update({f"f_sg{g:02d}{sfx}": fn for g, fn in enumerate(info["files"])})
+        if manifest.get("cluster"):
+            files[f"f_cluster{sfx}"] = manifest["cluster"]["file"] if lv == 0 else info["cluster_file"]
     files["f_angular"] = manifest["angular"]["file"]
     files["f_lvi"], files["f_lvw"] = lk["view"]["index"], lk["view"]["weight"]
     files["f_lli"], files["f_llw"] = lk["light"]["index"], lk["light"]["weight"]
-    if manifest.get("cluster"):
-        files["f_cluster"] = manifest["cluster"]["file"]
     out = {}
     for k, fn in files.items():
         p = os.path.join(factor_dir, fn)
@@ -585,7 +635,8 @@ def regenerate(node, lights):
     node.script = text
     compile_node(node)
     for k, p in _file_inputs(manifest, factor_dir).items():
-        node.inputs[k].default_value = p
+        if k in node.inputs:
+            node.inputs[k].default_value = p
     if env:
         node.inputs["f_env"].default_value = opts["env_file"]
         node.inputs["env_count"].default_value = int(opts["env_count"])
@@ -604,8 +655,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     drawn per shading sample; the table follows the world (see
     ``lights.wire_lights``). ``ambient``: uniform ambient radiance (0 = no
     ambient block at all). ``area_samples``: N for N×N strata per area light.
-    ``mip``: MIP-filter shared spatial factors by the ray footprint (anti-aliased
-    minification; off = point-sampled level 0, what ``LoadedFactors`` emulates).
+    ``mip``: MIP-filter the spatial factors by the ray footprint (anti-aliased
+    minification; off = level 0, what ``LoadedFactors.decode_points`` emulates by default).
     """
     _ensure_oslquery()    # setting a script node's script makes Cycles compile it at once
     factor_dir = os.path.abspath(os.fspath(factor_dir))

@@ -158,6 +158,69 @@ def test_minified_texture_is_mip_filtered(shaders, tmp_path, mip):
         assert g.std() > 0.05 and abs(g.mean() - 0.5) < 0.1
 
 
+def _minified_plane(shaders, n, px):
+    """A plane of n² texels seen from top-ortho on px² pixels under a sun of strength π straight above."""
+    S = shaders.shaders.scene
+    scn = S.reset()
+    obj = S.build_plane(scn, n, n)
+    S.add_camera(scn, parse_camera("top-ortho"))
+    S.add_light(scn, {"kind": "sun", "theta": 0.0, "phi": 0.0, "strength": math.pi})
+    return scn, obj
+
+
+@pytest.mark.parametrize("method", ["pvmf", "pcmf", "raw"])
+def test_minified_atlas_and_clustered_factors_read_their_mip_level(shaders, tmp_path, method):
+    """Per-view and per-pair (atlas tiles) and clustered (per-corner) factors, which OIIO cannot MIP-filter, read
+    the factor images' level nearest the ray footprint: 64² texels on 8² px is 8 texels per pixel,
+    level 3 (8² texels), whose texel centres are the pixel centres. Truth: the emulation of that
+    level (``decode_points(level=3)``), and for the unclustered ones (a 2×2 box chain, linear) the
+    8×8 block means of the texture itself."""
+    from btf_addon.btf import BTF
+    from btf_addon.sampling import Sampling
+    n, px = 64, 8
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[0:n, 0:n]
+    chk = (((yy + xx) % 2) * 0.8 + 0.1).astype(np.float32)
+    views = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 6, 30)], "t-views")
+    lights = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 8, 10)], "t-lights")
+    base = (chk * rng.uniform(0.6, 1.4, (n, n))).astype(np.float32)
+    data = np.broadcast_to(base[None, None, :, :, None], (len(views), len(lights), n, n, 3)).copy()
+    if method == "pcmf":
+        data[..., 1] *= np.linspace(0.5, 1.0, len(lights))[None, :, None, None]  # per-cluster angular shapes
+    btf = BTF(data, views, lights, cosine_included=False)
+    load_methods()
+    d = tmp_path / method
+    kw = {"pvmf": dict(components=1), "pcmf": dict(clusters=2, components=1)}
+    fi.write_factor_images(btf if method == "raw" else encode(btf, method, **kw[method]), d)
+    lf = fi.load_factor_images(d)
+    assert len(lf.levels) == 7
+    scn, obj = _minified_plane(shaders, n, px)
+    imgs = {}
+    for mip in (True, False):
+        imgs[mip], _ = _render(shaders, scn, obj, str(d), (px, px), 1, tmp_path, fresh=True, mip=mip)
+    # the emulation at each pixel centre (UV of the top-ortho plane; v up, row 0 = top)
+    c = (np.arange(px) + 0.5) / px
+    uv = np.stack(np.meshgrid(c, 1 - c), -1).reshape(-1, 2)
+    up = np.tile([[0.0, 0.0, 1.0]], (len(uv), 1))
+    want3 = lf.decode_points(up, up, uv, level=3).reshape(px, px, 3)
+    want0 = lf.decode_points(up, up, uv, level=0).reshape(px, px, 3)
+    e3, e0 = rel_rmse(imgs[True], want3), rel_rmse(imgs[False], want0)
+    print(f"FIG minified {method}: mip on vs level-3 emulation {e3:.2e}, off vs level 0 {e0:.2e}; "
+          f"levels 3 and 0 differ by {rel_rmse(want3, want0):.3f}")
+    assert e3 < 5e-3 and e0 < 5e-3
+    assert rel_rmse(want3, want0) > 0.05          # the two levels really differ here
+    # magnified (2 px per texel): level 0, with MIP on as well
+    big, _ = _render(shaders, scn, obj, str(d), (2 * n, 2 * n), 1, tmp_path, fresh=True, mip=True)
+    c = (np.arange(2 * n) + 0.5) / (2 * n)
+    uv = np.stack(np.meshgrid(c, 1 - c), -1).reshape(-1, 2)
+    up = np.tile([[0.0, 0.0, 1.0]], (len(uv), 1))
+    assert rel_rmse(big, lf.decode_points(up, up, uv, level=0).reshape(2 * n, 2 * n, 3)) < 5e-3
+    if method != "pcmf":
+        blocks = base.reshape(px, n // px, px, n // px).mean(axis=(1, 3))
+        assert rel_rmse(imgs[True][..., 0], blocks) < 5e-3
+        assert rel_rmse(imgs[False][..., 0], blocks) > 0.05      # level 0 aliases
+
+
 def test_top_ortho_sun_reproduces_the_measured_slice(shaders, sample, tmp_path):
     """plane + top-ortho + sun at a measured (θ, φ) = slice(view 0, that light) · S/π."""
     btf = sample["btf"]
