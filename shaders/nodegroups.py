@@ -260,9 +260,6 @@ def _vmadd(t, a, b, c=None):
     return n.outputs["Vector"]
 
 
-CLOSURE_VIEWS = ("stochastic", "blend")
-
-
 def _mix_vec(t, fac, a, b):
     """Vector ``a`` where ``fac`` is 0, ``b`` where it is 1 (a Mix node)."""
     n = t.node("ShaderNodeMix", data_type="VECTOR")
@@ -286,9 +283,8 @@ def build_closure_group(name, closure_dir, views="stochastic"):
       noise-free at any sample count (EEVEE viewport), 3 views' fetches, and between views
       an approximation of the value interpolation (blended normals and roughness).
     """
-    from ..btf_addon.compress.closurefit import read_closure_manifest
-    if views not in CLOSURE_VIEWS:
-        raise BTFError(f"unknown closure view combination {views!r} ({', '.join(CLOSURE_VIEWS)})")
+    from ..btf_addon.compress.closurefit import check_views, read_closure_manifest
+    check_views(views)
     closure_dir = os.path.abspath(os.fspath(closure_dir))
     m = read_closure_manifest(closure_dir)
     lay = m["atlas"]

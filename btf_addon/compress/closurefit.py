@@ -314,6 +314,16 @@ def fit_view(v, L, Y, iterations=8):
 # The compression method
 # ---------------------------------------------------------------------------
 
+VIEW_COMBINATIONS = ("stochastic", "blend")   # how the node group combines the 3 nearest views
+
+
+def check_views(views):
+    """``views`` if it is one of ``VIEW_COMBINATIONS``, else one BTFError."""
+    if views not in VIEW_COMBINATIONS:
+        raise BTFError(f"unknown closure view combination {views!r} ({', '.join(VIEW_COMBINATIONS)})")
+    return views
+
+
 @register_method("closure")
 class ClosureFit(Compressed):
     """Per-view Diffuse + GGX Glossy closures with a fitted shading normal (see module docstring).
@@ -431,8 +441,7 @@ class ClosureFit(Compressed):
         view_dirs, light_dirs : (N, 3) local; uv : (N, 2) surface UV (v up).
         """
         from ..render.factor_images import LOOKUP_SIZE, bilinear_taps, lookup_tables, octa_texel
-        if views not in ("stochastic", "blend"):
-            raise BTFError(f"unknown closure view combination {views!r} (stochastic, blend)")
+        check_views(views)
         lookup_size = LOOKUP_SIZE if lookup_size is None else int(lookup_size)
         v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
         l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
@@ -480,10 +489,10 @@ class ClosureFit(Compressed):
         of the blended parameters (``interp_params``, the "blend" node group).
         """
         v, l = paired_dirs(view_dirs, light_dirs)
-        if views == "blend":
+        if check_views(views) == "blend":
             A, Nr = self.interp_params(v, texels)
             vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
-        elif views == "stochastic":
+        else:
             idx, w = self.views.interp_weights(v)
             tx = None if texels is None else np.asarray(texels, dtype=np.int64)
             vals = 0.0
@@ -492,8 +501,6 @@ class ClosureFit(Compressed):
                 n = nr[..., :3] / np.maximum(np.linalg.norm(nr[..., :3], axis=-1, keepdims=True), 1e-12)
                 vals = vals + w[:, k, None, None] * closure_value(a[..., :3], a[..., 3], n, nr[..., 3],
                                                                   v[:, None, :], l[:, None, :])
-        else:
-            raise BTFError(f"unknown closure view combination {views!r} (stochastic, blend)")
         if not self.cosine_included:
             vals = vals / np.maximum(l[:, 2], 1e-3)[:, None, None]
         return np.asarray(vals, dtype=np.float32)

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 
+from ..compress.closurefit import VIEW_COMBINATIONS
 from ..errors import BTFError
 
 CAMERA_HELP = "top-ortho | orbit:THETA,PHI,DIST (degrees, metres)"
@@ -102,7 +103,7 @@ def add_render_args(p):
     p.add_argument("--engine", default="cycles", choices=("cycles", "eevee"))
     p.add_argument("--path", default="osl", choices=("osl", "closures", "realtime"),
                    help="OSL exact shader (Cycles), native-closure fit, or real-time node group")
-    p.add_argument("--closure-views", default="stochastic", choices=("stochastic", "blend"),
+    p.add_argument("--closure-views", default="stochastic", choices=VIEW_COMBINATIONS,
                    help="--path closures: one of the 3 nearest views per sample (converges to the BTF's view "
                         "interpolation) or their parameters blended (noise-free)")
     p.add_argument("--samples", type=int, default=16)
@@ -205,7 +206,8 @@ def cmd_render(args):
 def to_argv(args):
     """Rebuild an argument list from parsed args (the child parses the same options)."""
     out = ["--btf", args.btf, "--scene", args.scene, "--engine", args.engine, "--path", args.path,
-           "--closure-views", args.closure_views, "--samples", str(args.samples), "--out", args.out, "--filter-width", repr(args.filter_width),
+           "--closure-views", args.closure_views, "--samples", str(args.samples), "--out", args.out,
+           "--filter-width", repr(args.filter_width),
            "--env-lights", str(args.env_lights), "--env-samples", str(args.env_samples),
            "--area-samples", str(args.area_samples), "--ambient", repr(args.ambient), "--seed", str(args.seed)]
     if args.camera:
