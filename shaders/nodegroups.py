@@ -191,7 +191,7 @@ def _new_group(name):
 
 
 def _local_frame(t):
-    """(N, tangent x, bitangent y, view V) sockets: the BTF local frame of the shading point."""
+    """(N, tangent x, bitangent y, view V, position P) sockets: the BTF local frame of the shading point."""
     geo = t.node("ShaderNodeNewGeometry")
     tg = t.node("ShaderNodeTangent", direction_type="UV_MAP")
     N = geo.outputs["Normal"]

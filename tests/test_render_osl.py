@@ -198,12 +198,14 @@ def test_minified_atlas_and_clustered_factors_read_their_mip_level(shaders, tmp_
     imgs = {}
     for mip in (True, False):
         imgs[mip], _ = _render(shaders, scn, obj, str(d), (px, px), 1, tmp_path, fresh=True, mip=mip)
-    # the emulation at each pixel centre (UV of the top-ortho plane; v up, row 0 = top)
-    c = (np.arange(px) + 0.5) / px
-    uv = np.stack(np.meshgrid(c, 1 - c), -1).reshape(-1, 2)
-    up = np.tile([[0.0, 0.0, 1.0]], (len(uv), 1))
-    want3 = lf.decode_points(up, up, uv, level=3).reshape(px, px, 3)
-    want0 = lf.decode_points(up, up, uv, level=0).reshape(px, px, 3)
+    def emulated(size, level):
+        """The emulation at each pixel centre (UV of the top-ortho plane; v up, row 0 = top), seen and
+        lit from straight above."""
+        c = (np.arange(size) + 0.5) / size
+        uv = np.stack(np.meshgrid(c, 1 - c), -1).reshape(-1, 2)
+        up = np.tile([[0.0, 0.0, 1.0]], (len(uv), 1))
+        return lf.decode_points(up, up, uv, level=level).reshape(size, size, 3)
+    want3, want0 = emulated(px, 3), emulated(px, 0)
     e3, e0 = rel_rmse(imgs[True], want3), rel_rmse(imgs[False], want0)
     print(f"FIG minified {method}: mip on vs level-3 emulation {e3:.2e}, off vs level 0 {e0:.2e}; "
           f"levels 3 and 0 differ by {rel_rmse(want3, want0):.3f}")
@@ -211,10 +213,7 @@ def test_minified_atlas_and_clustered_factors_read_their_mip_level(shaders, tmp_
     assert rel_rmse(want3, want0) > 0.05          # the two levels really differ here
     # magnified (2 px per texel): level 0, with MIP on as well
     big, _ = _render(shaders, scn, obj, str(d), (2 * n, 2 * n), 1, tmp_path, fresh=True, mip=True)
-    c = (np.arange(2 * n) + 0.5) / (2 * n)
-    uv = np.stack(np.meshgrid(c, 1 - c), -1).reshape(-1, 2)
-    up = np.tile([[0.0, 0.0, 1.0]], (len(uv), 1))
-    assert rel_rmse(big, lf.decode_points(up, up, uv, level=0).reshape(2 * n, 2 * n, 3)) < 5e-3
+    assert rel_rmse(big, emulated(2 * n, 0)) < 5e-3
     if method != "pcmf":
         blocks = base.reshape(px, n // px, px, n // px).mean(axis=(1, 3))
         assert rel_rmse(imgs[True][..., 0], blocks) < 5e-3

@@ -120,6 +120,14 @@ def closure_value(albedo, ks, n, rough, v, l):
     return albedo * ci[..., None] + (ks * ggx_lobe(n, v, l, rough))[..., None]
 
 
+def params_value(a, nr, v, l):
+    """Model value (..., 3) of parameter arrays as stored: ``a`` (..., 4) = ρ, k_s and ``nr``
+    (..., 4) = normal, roughness; the normal renormalised first, as the closures do with the
+    (half-float, filtered or blended) normal the group gives them."""
+    n = nr[..., :3] / np.maximum(np.linalg.norm(nr[..., :3], axis=-1, keepdims=True), 1e-12)
+    return closure_value(a[..., :3], a[..., 3], n, nr[..., 3], v, l)
+
+
 def _normal_from_xy(nx, ny, v=None):
     """Unit normals from (n_x, n_y), tilt ≤ MAX_TILT_DEG; with a view ``v`` also keep the
     mirror direction of v above the surface (R·z ≥ 0.05), where Cycles would bend the normal."""
@@ -402,10 +410,7 @@ class ClosureFit(Compressed):
         for u in np.unique(iv):
             sel = np.nonzero(iv == u)[0]
             a, nr = self._params(u, tx)
-            # the shader renormalises the (half-float) normal; so does the decode
-            n = nr[None, :, :3] / np.maximum(np.linalg.norm(nr[None, :, :3], axis=-1, keepdims=True), 1e-12)
-            vals = closure_value(a[None, :, :3], a[None, :, 3], n, nr[None, :, 3],
-                                 V[u][None, None], Lv[il[sel]][:, None, :])
+            vals = params_value(a[None], nr[None], V[u][None, None], Lv[il[sel]][:, None, :])
             if not self.cosine_included:
                 vals = vals / np.maximum(Lv[il[sel], 2], 1e-3)[:, None, None]
             out[sel] = vals
@@ -458,11 +463,6 @@ class ClosureFit(Compressed):
         tex = rows * self.width + cols                         # (N, 4)
         alb, nrm = self.params_all()
 
-        def closures(A, Nr):
-            Nr = Nr.copy()
-            Nr[:, :3] /= np.maximum(np.linalg.norm(Nr[:, :3], axis=1, keepdims=True), 1e-12)
-            return closure_value(A[:, :3], A[:, 3], Nr[:, :3], Nr[:, 3], v, l)
-
         per_view = []
         for k in range(3):
             A = np.zeros((len(v), 4))
@@ -472,10 +472,10 @@ class ClosureFit(Compressed):
                 Nr += wts[:, t, None] * nrm[idx[:, k], tex[:, t]]
             per_view.append((A, Nr))
         if views == "stochastic":
-            vals = sum(w[:, k, None] * closures(*per_view[k]) for k in range(3))
+            vals = sum(w[:, k, None] * params_value(*per_view[k], v, l) for k in range(3))
         else:
-            vals = closures(sum(w[:, k, None] * per_view[k][0] for k in range(3)),
-                            sum(w[:, k, None] * per_view[k][1] for k in range(3)))
+            vals = params_value(sum(w[:, k, None] * per_view[k][0] for k in range(3)),
+                                sum(w[:, k, None] * per_view[k][1] for k in range(3)), v, l)
         if not self.cosine_included:
             vals = vals / np.maximum(l[:, 2:3], 1e-3)
         return vals.astype(np.float32)
@@ -490,17 +490,12 @@ class ClosureFit(Compressed):
         """
         v, l = paired_dirs(view_dirs, light_dirs)
         if check_views(views) == "blend":
-            A, Nr = self.interp_params(v, texels)
-            vals = closure_value(A[..., :3], A[..., 3], Nr[..., :3], Nr[..., 3], v[:, None, :], l[:, None, :])
+            vals = params_value(*self.interp_params(v, texels), v[:, None, :], l[:, None, :])
         else:
             idx, w = self.views.interp_weights(v)
             tx = None if texels is None else np.asarray(texels, dtype=np.int64)
-            vals = 0.0
-            for k in range(3):
-                a, nr = self._params(idx[:, k], tx)
-                n = nr[..., :3] / np.maximum(np.linalg.norm(nr[..., :3], axis=-1, keepdims=True), 1e-12)
-                vals = vals + w[:, k, None, None] * closure_value(a[..., :3], a[..., 3], n, nr[..., 3],
-                                                                  v[:, None, :], l[:, None, :])
+            vals = sum(w[:, k, None, None] * params_value(*self._params(idx[:, k], tx), v[:, None, :], l[:, None, :])
+                       for k in range(3))
         if not self.cosine_included:
             vals = vals / np.maximum(l[:, 2], 1e-3)[:, None, None]
         return np.asarray(vals, dtype=np.float32)
