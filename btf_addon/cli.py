@@ -7,24 +7,27 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import sys
 
 from .errors import BTFError
 
-# each module has ``register(subparsers)`` adding its commands with set_defaults(func=...)
-COMMAND_MODULES = ["btf_addon.cli_core", "btf_addon.demo", "btf_addon.compress.cli", "btf_addon.render.cli"]
+# each module has ``register(subparsers)`` adding its commands with set_defaults(func=...). Relative to this
+# package: installed, the core is ``bl_ext.<repo>.btf_material.btf_addon``, and no module ``btf_addon`` exists.
+COMMAND_MODULES = [".cli_core", ".demo", ".compress.cli", ".render.cli"]
 
 
 def build_parser():
     p = argparse.ArgumentParser(prog="btf", description="BTF material pipeline (Bonn BTF report design)")
     sub = p.add_subparsers(dest="command", required=True)
     for m in COMMAND_MODULES:
+        name = importlib.util.resolve_name(m, __package__)
         try:
-            mod = importlib.import_module(m)
+            mod = importlib.import_module(name)
         except ModuleNotFoundError as e:
-            if e.name and m.startswith(e.name):
-                continue   # that part of the pipeline is not installed in this build
+            if e.name == name:
+                continue   # that part of the pipeline is not in this build (a missing dependency still raises)
             raise
         mod.register(sub)
     return p

@@ -13,12 +13,13 @@ from ..errors import BTFError
 
 # order matters: most specific first
 READERS = ["native", "compressed", "bonn", "lp", "folders"]
+# module names relative to this package (installed, the core is bl_ext.<repo>.btf_material.btf_addon)
 WRITERS = {
-    "native": ("btf_addon.btf", "write_native"),
-    "dfmf": ("btf_addon.formats.bonn", "write_dfmf"),
-    "utia-png": ("btf_addon.formats.folders", "write_utia_png"),
-    "utia-exr": ("btf_addon.formats.folders", "write_utia_exr"),
-    "lp": ("btf_addon.formats.lp", "write_lp"),
+    "native": ("..btf", "write_native"),
+    "dfmf": (".bonn", "write_dfmf"),
+    "utia-png": (".folders", "write_utia_png"),
+    "utia-exr": (".folders", "write_utia_exr"),
+    "lp": (".lp", "write_lp"),
 }
 
 
@@ -54,4 +55,4 @@ def write_btf(obj, path, to):
     if to not in WRITERS:
         raise BTFError(f"unknown output format {to!r}; choose from {', '.join(WRITERS)}")
     modname, fn = WRITERS[to]
-    return getattr(importlib.import_module(modname), fn)(obj, path)
+    return getattr(importlib.import_module(modname, __package__), fn)(obj, path)
