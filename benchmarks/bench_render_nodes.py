@@ -70,7 +70,7 @@ def main(argv=None):
                   (f"principled {len(ffiles)} tex", "sun", principled(ffiles), "eevee", None)]
 
     print(f"BTF {args.texels}² leather: closure fit {clo.encode_s:.1f} s (rel RMSE "
-          f"{clo.info_['fit_rel_rmse']:.4f}), FMF {args.components}; sphere + floor, {args.size}² px, "
+          f"{clo.info_['fit_rel']:.4f}), FMF {args.components}; sphere + floor, {args.size}² px, "
           f"{args.samples} spp, {os.cpu_count()} CPUs; each Principled reads as many textures as the row it "
           f"is the baseline of")
     rows = [{"case": label, "lighting": light, "engine": engine, "baseline": base or label}

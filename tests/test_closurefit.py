@@ -53,7 +53,7 @@ def test_fit_recovers_known_closure_parameters():
     # grazing views (a sharp lobe between sparse light samples); measured: 1 of 208 (view, texel) off
     assert ok.mean() >= 0.95, ok.mean()
     assert np.all(ok[0]), "the normal-incidence view is always recovered"
-    assert comp.info_["fit_rel_rmse"] < 0.01
+    assert comp.info_["fit_rel"] < 0.01
     # decode at measured views is the model; decode at an unmeasured view interpolates parameters
     d = comp.decode_all()
     ref = btf.data.reshape(d.shape)
@@ -142,7 +142,7 @@ def test_worker_processes_match_serial():
     two = encode(btf, "closure", iterations=6, quant="f32", workers=2)
     for k in one.arrays:
         np.testing.assert_allclose(two.arrays[k], one.arrays[k], rtol=1e-6, atol=1e-7)
-    assert abs(two.info_["fit_rel_rmse"] - one.info_["fit_rel_rmse"]) < 1e-9
+    assert abs(two.info_["fit_rel"] - one.info_["fit_rel"]) < 1e-9
     with pytest.raises(BTFError, match="workers"):
         encode(btf, "closure", iterations=1, workers=-1)
 

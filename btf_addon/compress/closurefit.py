@@ -52,7 +52,8 @@ ROUGH_GRID = (0.15, 0.25, 0.35, 0.5, 0.7, 0.9)
 LUM = np.array([0.2126, 0.7152, 0.0722])
 HALF_MAX = 60000.0        # albedo / k_s beyond this need float32 (and a float32 texture)
 HALF_MIN = 1e-2           # a view peaking below this would put its darker texels among half subnormals
-QUANT_MODES = ("f16", "f32", "u8")   # f16 = what the half-float textures hold
+QUANT_MODES = ("f16", "f32", "u16", "u8")   # f16 = what the half-float textures hold
+_LEVELS = {"u8": (255.0, np.uint8), "u16": (65535.0, np.uint16)}
 PARALLEL_MIN_MEASUREMENTS = 1 << 24   # views × lights × texels below which workers=0 fits in this process
 
 
@@ -69,11 +70,13 @@ def _store(albedo, normal, quant, path=None):
         scale = np.maximum(np.abs(albedo).max(axis=1), 1e-30).astype(np.float32)
         return {"albedo": (albedo / scale[:, None, :]).astype(np.float16), "albedo_scale": scale,
                 "normal": normal.astype(np.float16)}
-    scale = np.maximum(albedo.max(axis=1), 1e-30).astype(np.float32)          # (V, 4), per view
-    qa = np.round(np.clip(albedo / scale[:, None, :], 0, 1) * 255).astype(np.uint8)
+    levels, dtype = _LEVELS[quant]
+    # per view and channel; a scale-free floor so that a BTF scaled by 1e-30 keeps its levels
+    scale = np.maximum(albedo.max(axis=1), np.finfo(np.float32).tiny).astype(np.float32)   # (V, 4)
+    qa = np.round(np.clip(albedo / scale[:, None, :], 0, 1) * levels).astype(dtype)
     n = normal.astype(np.float64)
     qn = np.concatenate([(n[..., :3] + 1.0) * 0.5, n[..., 3:]], axis=-1)
-    qn = np.round(np.clip(qn, 0, 1) * 255).astype(np.uint8)
+    qn = np.round(np.clip(qn, 0, 1) * levels).astype(dtype)
     return {"albedo": qa, "albedo_scale": scale, "normal": qn}
 
 STIFF_PARAMS = {"closure": {"iterations": 4}}
@@ -339,7 +342,7 @@ class ClosureFit(Compressed):
     Arrays: ``albedo`` (V, T, 4) = ρ_R, ρ_G, ρ_B, k_s; ``normal`` (V, T, 4) = n_x,
     n_y, n_z (local frame), roughness r. ``quant``: "f16" (default: what the
     half-float textures hold, so decode sees what the shader sees), "f32", or
-    "u8" (8 bits with a per-view ``albedo_scale`` (V, 4); normals mapped from [−1, 1]).
+    "u8"/"u16" (8/16 bits with a per-view ``albedo_scale`` (V, 4); normals mapped from [−1, 1]).
     """
 
     @classmethod
@@ -358,33 +361,35 @@ class ClosureFit(Compressed):
         cosl = np.maximum(L[:, 2], 1e-3)
         albedo = np.zeros((V, T, 4), dtype=np.float32)
         normal = np.zeros((V, T, 4), dtype=np.float32)
-        sse_tot, ss_tot = 0.0, 0.0
         from .. import parallel
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 0 <= workers <= 256:
             raise BTFError(f"workers must be an integer 0..256, got {workers!r}", btf.meta.get("path"))
         nw = 1 if not workers and V * T * btf.n_lights < PARALLEL_MIN_MEASUREMENTS else \
             parallel.n_workers(workers, V)
-        tasks = ((btf.views.vectors[iv], L, btf.to_linear(btf.data[iv]).reshape(btf.n_lights, T, 3),
+        tasks = ((btf.views.vectors[iv], L, btf.matrix_rows(iv * btf.n_lights, (iv + 1) * btf.n_lights).reshape(btf.n_lights, T, 3),
                   None if btf.cosine_included else cosl, iterations) for iv in range(V))
-        for iv, (alb, nrm, sse, ss) in enumerate(parallel.ordered_map(_fit_one_view, tasks, nw)):
+        for iv, (alb, nrm, _, _) in enumerate(parallel.ordered_map(_fit_one_view, tasks, nw)):
             albedo[iv], normal[iv] = alb, nrm
-            sse_tot += sse
-            ss_tot += ss
         arrays = _store(albedo, normal, quant, btf.meta.get("path"))
-        info = {"fit_rel_rmse": math.sqrt(sse_tot / max(ss_tot, 1e-300)), "iterations": int(iterations)}
-        return cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
-                   {"iterations": int(iterations), "quant": quant}, arrays, info)
+        info = {"iterations": int(iterations)}      # fit_* / quant_*: measured on the decode by encode()
+        make = lambda arr: cls(btf.views, btf.lights, btf.width, btf.height, btf.channels,  # noqa: E731
+                               btf.cosine_included, {"iterations": int(iterations), "quant": quant}, arr, info)
+        comp = make(arrays)
+        if quant != "f32":
+            comp._exact = make(_store(albedo, normal, "f32"))
+        return comp
 
     # -- parameters ------------------------------------------------------------
     def params_all(self):
         """Dequantized parameters: albedo (V, T, 4) and normal+roughness (V, T, 4), float64."""
         a = np.asarray(self.arrays["albedo"])
         nr = np.asarray(self.arrays["normal"])
+        levels = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
         if "albedo_scale" in self.arrays:
-            a = a.astype(np.float64) / (255.0 if a.dtype == np.uint8 else 1.0)
+            a = a.astype(np.float64) / levels.get(a.dtype, 1.0)
             a = a * np.asarray(self.arrays["albedo_scale"], np.float64)[:, None, :]
-        if nr.dtype == np.uint8:
-            nr = nr.astype(np.float64) / 255.0
+        if nr.dtype in levels:
+            nr = nr.astype(np.float64) / levels[nr.dtype]
             nr = np.concatenate([nr[..., :3] * 2.0 - 1.0, nr[..., 3:]], axis=-1)
         return np.asarray(a, dtype=np.float64), np.asarray(nr, dtype=np.float64)
 

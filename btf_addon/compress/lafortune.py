@@ -135,7 +135,7 @@ def _store(comp, arrays, mode):
     exact = copy.copy(comp)
     exact.__dict__.pop("_deq", None)
     exact.arrays = {k: a.astype(np.float32) for k, a in arrays.items()}
-    comp.info_.update(quant.quant_error(exact, comp))
+    comp._exact = exact          # encode() measures fit_* and quant_* on both decodes
 
 
 def _array(comp, name):

@@ -565,5 +565,5 @@ def summarize(results, n_meas):
             "iterations_max": int(it.max()) if len(it) else 0,
             "final_cost_mean": float(cost.mean()) if len(cost) else 0.0,
             "final_cost_max": float(cost.max()) if len(cost) else 0.0,
-            "fit_rmse_mean": float(rms.mean()) if len(rms) else 0.0,
-            "fit_rmse_max": float(rms.max()) if len(rms) else 0.0}
+            "lm_rmse_mean": float(rms.mean()) if len(rms) else 0.0,
+            "lm_rmse_max": float(rms.max()) if len(rms) else 0.0}

@@ -236,6 +236,9 @@ def _pos_quant(p, md):
     return np.rint(q * lv).astype(np.uint8 if md == "u8" else np.uint16), span
 
 
+HF_NOISE_FLOOR = 1e-3    # negative values down to this fraction of the peak are clamped to 0 (measurement noise)
+
+
 @register_method("hf")
 class Homomorphic(Compressed):
     """Homomorphic factorization, eq. 9: ``B_x(v, l) ≈ p_{x,1}(v) · p_{x,2}(l) · p_{x,3}(θ_h) − ε``.
@@ -258,15 +261,21 @@ class Homomorphic(Compressed):
         n = btf.n_texels * C
         K, info = _clusters_param(clusters, n, path)
         lo, hi = btf.value_range()
+        # a dark-frame-subtracted capture dips slightly below zero; that noise floor is clamped to 0 (and
+        # reported), anything deeper is data the log model cannot represent
+        if lo < -HF_NOISE_FLOOR * max(hi, 0.0) or (lo < 0 and hi <= 0):
+            raise BTFError(f"hf needs non-negative values (minimum {lo:g}, below the noise floor "
+                           f"{-HF_NOISE_FLOOR * max(hi, 0.0):g} = -{HF_NOISE_FLOOR:g} × peak); log space is "
+                           "undefined", path)
         if lo < 0:
-            raise BTFError(f"hf needs non-negative values (minimum {lo:g}); log space is undefined", path)
+            info["clamped_negative_min"] = float(lo)
         eps = max(eps_rel * hi, 1e-300)
         D, hb = _hf_design(btf.views, btf.lights, nh)
         Dp = np.linalg.pinv(D)
         theta = np.zeros((n, D.shape[1]))
         wc = btf.width * C
         for y0, y1, xb in column_blocks(btf):
-            theta[y0 * wc:y1 * wc] = (Dp @ np.log(xb.astype(np.float64) + eps)).T
+            theta[y0 * wc:y1 * wc] = (Dp @ np.log(np.maximum(xb.astype(np.float64), 0.0) + eps)).T
         tv, tl, th = theta[:, :nv], theta[:, nv:nv + nl], theta[:, nv + nl:]
         if K is None:
             labels = np.arange(n)
@@ -279,7 +288,7 @@ class Homomorphic(Compressed):
             il = np.arange(nv * nl) % nl
             for y0, y1, xb in column_blocks(btf):
                 lab = labels[y0 * wc:y1 * wc]
-                y = np.log(xb.astype(np.float64) + eps) - atlas[lab][:, il].T
+                y = np.log(np.maximum(xb.astype(np.float64), 0.0) + eps) - atlas[lab][:, il].T
                 t2 = (Drp @ y).T
                 tv[y0 * wc:y1 * wc], th[y0 * wc:y1 * wc] = t2[:, :nv], t2[:, nv:]
             info["atlas_size"] = int(len(atlas))
