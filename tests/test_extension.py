@@ -1,4 +1,7 @@
-"""The repo root is a Blender extension: it validates, builds with Blender's own CLI, installs and enables."""
+"""The repo root is a Blender extension: it validates, builds with Blender's own CLI, installs and enables,
+and the installed zip (not this checkout) runs the CLI, the operator and a render."""
+import glob
+import json
 import os
 import subprocess
 import sys
@@ -10,11 +13,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _blender_ext():
+    """Blender's extension CLI of the bpy this interpreter imports (bpy/<major.minor>/scripts/…)."""
     import importlib.util
     spec = importlib.util.find_spec("bpy")
-    p = os.path.join(os.path.dirname(spec.origin), "5.0", "scripts", "addons_core", "bl_pkg", "cli", "blender_ext.py")
-    assert os.path.isfile(p), p
-    return p
+    found = glob.glob(os.path.join(os.path.dirname(spec.origin), "[0-9]*.[0-9]*", "scripts", "addons_core",
+                                   "bl_pkg", "cli", "blender_ext.py"))
+    assert len(found) == 1, found
+    return found[0]
 
 
 def _wheels():
@@ -42,35 +47,134 @@ def test_manifest_validates_and_never_bundles_numpy():
         assert any(w.split("/")[-1].lower().startswith(pkg.lower()) for w in m["wheels"]), pkg
 
 
-@pytest.mark.bpy
-def test_build_install_enable(tmp_path):
+@pytest.fixture(scope="module")
+def extension_zip(tmp_path_factory):
+    """The extension zip, built once per module as `make extension` builds it (wheels cached in ./wheels)."""
     wheels = _wheels()
-    out = tmp_path / "build"
-    out.mkdir()
+    out = tmp_path_factory.mktemp("build")
     r = subprocess.run([sys.executable, _blender_ext(), "build", "--source-dir", ROOT, "--output-dir", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     zips = list(out.glob("*.zip"))
     assert len(zips) == 1
-    names = zipfile.ZipFile(zips[0]).namelist()
+    return zips[0], wheels
+
+
+# Runs in a fresh Python with a temp user folder: installs the zip, enables it and uses only the installed
+# package bl_ext.user_default.btf_material (this checkout is not importable there: cwd and sys.path exclude it).
+INSTALLED_SCRIPT = r"""
+import contextlib, importlib, io, json, os, sys
+import bpy
+zip_path, work = sys.argv[1], sys.argv[2]
+ext_dir = os.environ["BLENDER_USER_EXTENSIONS"]
+res = {}
+r = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+assert r == {"FINISHED"}, r
+mod = "bl_ext.user_default.btf_material"
+res["enabled"] = mod in bpy.context.preferences.addons.keys()
+ext = importlib.import_module(mod)
+res["ext_file"] = ext.__file__
+try:
+    import btf_addon
+    res["repo_importable"] = btf_addon.__file__
+except ModuleNotFoundError:
+    res["repo_importable"] = None
+
+# the operator, on a plane of the start-up scene
+S = importlib.import_module(mod + ".shaders.scene")
+scene = bpy.context.scene
+for o in list(scene.objects):
+    o.select_set(False)
+plane = S.build_plane(scene, 16, 16)
+bpy.context.view_layer.objects.active = plane
+plane.select_set(True)
+r = bpy.ops.btf.apply_material(path="REALTIME", directory=os.path.join(work, "fmf"), max_lights=1)
+mat = plane.material_slots[0].material
+res["operator"] = {"result": sorted(r), "path": mat.get("btf_path"), "source": mat.get("btf_source")}
+# then the CLI (its render resets to factory settings, which drops the add-on's operators)
+cc = importlib.import_module(mod + ".operators.cli_command")
+res["cli_registered"] = cc._handle is not None
+
+
+def cli(*argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = cc.btf_command(list(argv))
+        except SystemExit as e:          # argparse: usage error
+            rc = e.code
+    return {"rc": rc, "out": out.getvalue(), "err": err.getvalue()}
+
+
+res["info"] = cli("info", os.path.join(work, "leather"), "--json")
+res["info_missing"] = cli("info", os.path.join(work, "missing"))
+res["convert"] = cli("convert", os.path.join(work, "leather"), os.path.join(work, "leather-utia"), "--to", "utia-exr")
+common = ["render", "--btf", os.path.join(work, "leather"), "--scene", "plane", "--camera", "top-ortho",
+          "--light", "sun:30,60", "--samples", "2", "--size", "16", "16", "--json"]
+res["render"] = cli(*common, "--path", "osl", "--out", os.path.join(work, "osl.exr"))
+res["reference"] = cli(*common, "--reference", "--out", os.path.join(work, "ref.exr"))
+
+print("RESULT " + json.dumps(res))
+"""
+
+
+def _isolated_blender_env(tmp_path):
+    """Environment for a child bpy whose user folders (extensions, config, scripts) are all temporary."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    for var, sub in (("BLENDER_USER_EXTENSIONS", "ext"), ("BLENDER_USER_RESOURCES", "user"),
+                     ("BLENDER_USER_CONFIG", "user/config"), ("BLENDER_USER_SCRIPTS", "user/scripts"),
+                     ("BLENDER_USER_DATAFILES", "user/datafiles")):
+        env[var] = str(tmp_path / sub)
+    return env
+
+
+@pytest.mark.bpy
+def test_installed_zip_runs_cli_operator_and_render(extension_zip, tmp_path):
+    """The built zip, installed and enabled in a clean user folder: `blender -c btf` subcommands, the
+    apply operator and a Cycles OSL render run from bl_ext.user_default.btf_material alone."""
+    from btf_addon import gonio
+    from btf_addon.btf import write_native
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.imageio import read_exr
+    from btf_addon.metrics import relative_rmse
+    from btf_addon.render import factor_images as fi
+
+    zip_path, wheels = extension_zip
+    names = zipfile.ZipFile(zip_path).namelist()
     assert "blender_manifest.toml" in names and "btf_addon/btf.py" in names
     assert all(w.lstrip("./") in names for w in wheels)
-    assert not any(n.startswith(("tests/", ".venv/", "benchmarks/")) for n in names)
-    code = f"""
-import bpy, sys
-r = bpy.ops.extensions.package_install_files(filepath={str(zips[0])!r}, repo='user_default', enable_on_install=True)
-assert r == {{'FINISHED'}}, r
-mod = 'bl_ext.user_default.btf_material'
-assert mod in bpy.context.preferences.addons.keys(), list(bpy.context.preferences.addons.keys())
-import importlib
-ext = importlib.import_module(mod)
-core = importlib.import_module(mod + '.btf_addon')
-s = core.Sampling.ubo2003()
-assert len(s) == 81
-print('OK', ext.__file__)
-"""
-    env = dict(os.environ, BLENDER_USER_EXTENSIONS=str(tmp_path / "ext"))
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env,
-                       cwd=str(tmp_path))
-    assert r.returncode == 0 and "OK" in r.stdout, r.stdout[-2000:] + r.stderr[-4000:]
-    assert str(tmp_path / "ext") in r.stdout
+    assert not any(n.startswith(("tests/", ".venv", "benchmarks/", "build/")) for n in names)
+
+    work = tmp_path / "work"
+    work.mkdir()
+    btf = gonio.make_sample("leather", texels=16, seed=3)
+    write_native(btf, work / "leather")
+    load_methods()
+    fi.write_factor_images(encode(btf, "fmf", components=4), work / "fmf")
+    run_dir = tmp_path / "cwd"
+    run_dir.mkdir()
+    r = subprocess.run([sys.executable, "-c", INSTALLED_SCRIPT, str(zip_path), str(work)], capture_output=True,
+                       text=True, timeout=600, env=_isolated_blender_env(tmp_path), cwd=str(run_dir))
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert r.returncode == 0 and lines, r.stdout[-3000:] + r.stderr[-4000:]
+    res = json.loads(lines[-1][len("RESULT "):])
+
+    assert res["enabled"] and res["cli_registered"]
+    assert res["ext_file"].startswith(str(tmp_path / "ext")), res["ext_file"]
+    assert res["repo_importable"] is None             # only the installed copy can have run
+    info = res["info"]
+    assert info["rc"] == 0, info
+    assert json.loads(info["out"])["width"] == 16
+    assert res["info_missing"]["rc"] == 2 and "missing" in res["info_missing"]["err"]
+    assert res["convert"]["rc"] == 0, res["convert"]
+    assert os.path.isdir(work / "leather-utia")
+    for key in ("render", "reference"):
+        assert res[key]["rc"] == 0, res[key]
+    osl = json.loads(res["render"]["out"])
+    assert osl["engine"] == "cycles" and osl["shading_system"] == "osl"
+    img, ref_img = read_exr(work / "osl.exr")[..., :3], read_exr(work / "ref.exr")[..., :3]
+    assert img.shape == ref_img.shape == (16, 16, 3)
+    err = relative_rmse(ref_img, img)
+    print(f"FIG installed zip: Cycles OSL vs --reference {err:.4f}")
+    assert err < 0.05
+    assert res["operator"] == {"result": ["FINISHED"], "path": "realtime", "source": str(work / "fmf")}
