@@ -322,53 +322,47 @@ def _replace_dir(tmp, path):
         os.replace(tmp, path)
 
 
-def read_manifest(folder, filename, what):
-    """The JSON object ``folder/filename`` and its path; one BTFError if it is missing, corrupt or not an object."""
+def read_manifest(folder, filename, what, validate=None):
+    """The JSON object ``folder/filename`` and its path; one BTFError if it is missing, corrupt or not an object.
+
+    The file must be a regular file of at most ``schema.MAX_MANIFEST_BYTES``
+    whose nesting is checked before parsing; ``validate(m, mpath)`` (one of
+    the :mod:`.schema` validators) then checks types, ranges and counts and
+    returns the manifest with defaults filled in.
+    """
+    from . import schema
     mpath = os.path.join(os.fspath(folder), filename)
-    try:
-        with open(mpath) as f:
-            m = json.load(f)
-    except FileNotFoundError:
-        raise BTFError(f"not a {what} (no {filename})", os.fspath(folder)) from None
-    except (OSError, ValueError) as e:
-        raise BTFError(f"corrupt manifest ({e})", mpath) from None
+    if not os.path.lexists(mpath):
+        raise BTFError(f"not a {what} (no {filename})", os.fspath(folder))
+    m = schema.load_json(mpath, "manifest")
     if not isinstance(m, dict):
         raise BTFError(f"corrupt manifest (a JSON {type(m).__name__}, not an object)", mpath)
+    if validate is not None:
+        m = validate(m, mpath)
     return m, mpath
 
 
 def read_native(path, mode="r"):
     """Open a native container directory; the data is memmapped (``mode`` 'r' or 'r+')."""
+    from . import schema
     path = os.fspath(path)
-    m, mpath = read_manifest(path, NATIVE_MANIFEST, "native BTF container")
-    if m.get("format") != NATIVE_FORMAT or m.get("kind") != "btf":
-        raise BTFError(f"manifest is not a {NATIVE_FORMAT} BTF (format={m.get('format')!r}, "
-                       f"kind={m.get('kind')!r})", mpath)
-    try:
-        shape = tuple(int(s) for s in m["shape"])
-        dtype = DTYPES[m["dtype"]]
-        views = Sampling.from_json(m["views"], source=mpath)
-        lights = Sampling.from_json(m["lights"], source=mpath)
-    except (KeyError, TypeError, ValueError) as e:
-        raise BTFError(f"manifest field missing or malformed ({e})", mpath) from None
-    if len(shape) != 5:
-        raise BTFError(f"shape must have 5 entries, got {shape}", mpath)
-    nv, nl, h, w, c = shape
-    check_dims(mpath, n_views=nv, n_lights=nl, height=h, width=w, channels=c)
-    dpath = os.path.join(path, m.get("data", "data.raw"))
+    m, mpath = read_manifest(path, NATIVE_MANIFEST, "native BTF container", validate=schema.native)
+    shape = tuple(m["shape"])
+    dtype = DTYPES[m["dtype"]]
+    views = Sampling.from_json(m["views"], source=mpath)
+    lights = Sampling.from_json(m["lights"], source=mpath)
+    dpath = schema.confined(path, m["data"], mpath, "data")
     need = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
     check_alloc(need, dpath, "the BTF data", on_disk=True)
-    if not os.path.isfile(dpath):
-        raise BTFError("data file missing", dpath)
-    have = os.path.getsize(dpath)
+    from .safeio import regular_file
+    have = regular_file(dpath, "data file").st_size
     if have != need:
         raise BTFError(f"data file has {have} bytes but the manifest shape {shape} "
                        f"{m['dtype']} needs {need}", dpath)
     data = np.memmap(dpath, dtype=np.dtype(dtype).newbyteorder("<"), mode=mode, shape=shape)
-    meta = dict(m.get("meta", {}))
+    meta = dict(m["meta"])
     meta.update(format="native", path=path)
-    return BTF(data, views, lights, float(m.get("scale", 1.0)), m.get("transfer", "linear"),
-               bool(m.get("cosine_included", True)), tuple(m.get("channels", "RGB")), meta)
+    return BTF(data, views, lights, m["scale"], m["transfer"], m["cosine_included"], tuple(m["channels"]), meta)
 
 
 def _jsonable(d):

@@ -32,6 +32,8 @@ def cmd_convert(args):
     from .cli import emit
     from .formats import open_btf, write_btf
     obj = open_btf(args.input)
+    # what info refuses, convert refuses: NaN/Inf values (a model's decode included) are never copied
+    obj.check_finite()
     r = write_btf(obj, args.output, args.to)
     res = {"input": args.input, "output": args.output, "to": args.to}
     if isinstance(r, dict):

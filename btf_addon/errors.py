@@ -24,6 +24,8 @@ MAX_DIM = 1 << 16                 # texels per side
 MAX_DIRECTIONS = 1 << 14          # views or lights
 MAX_IN_MEMORY_BYTES = 8 << 30     # a single in-RAM float array
 MAX_ON_DISK_BYTES = 1 << 40       # a memmapped array
+MAX_IMAGE_PIXELS = 1 << 28        # one decoded image (16384²): checked from its header, before decoding
+MAX_IMAGE_FILE_BYTES = 1 << 30    # one image file (or zip member) read into memory
 
 
 def check_dims(path, **dims):
@@ -47,3 +49,13 @@ def check_alloc(nbytes: int, path=None, what="array", on_disk=False):
     if nbytes < 0 or nbytes > limit:
         raise BTFError(f"refusing to allocate {nbytes / 2**30:.1f} GiB for {what} "
                        f"(limit {limit / 2**30:.0f} GiB)", path)
+
+
+def check_image_size(path, width, height, channels=1, bytes_per_sample=1, what="image"):
+    """Raise BTFError for an image header declaring absurd dimensions (before anything is decoded)."""
+    check_dims(path, height=height, width=width)
+    px = int(width) * int(height)
+    if px > MAX_IMAGE_PIXELS:
+        raise BTFError(f"{what} header declares {width}×{height} = {px:,} pixels (at most "
+                       f"{MAX_IMAGE_PIXELS:,}); refusing to decode it", path)
+    check_alloc(px * max(1, int(channels)) * max(1, int(bytes_per_sample)), path, f"the decoded {what}")

@@ -259,7 +259,8 @@ def test_hdr_absurd_dimensions_refused_before_allocating(tmp_path):
 
 def test_hdr_header_promises_more_than_the_file_holds(tmp_path):
     p = tmp_path / "short.hdr"
-    p.write_bytes(hdr_bytes(b"-Y 20000 +X 20000", b"\x02\x02\x4e\x20" + b"\x00" * 100))
+    # 12000² is below the pixel limit: refused because the data cannot hold it
+    p.write_bytes(hdr_bytes(b"-Y 12000 +X 12000", b"\x02\x02\x2e\xe0" + b"\x00" * 100))
     tracemalloc.start()
     with pytest.raises(BTFError) as ei:
         radiance.read_hdr(p)

@@ -227,28 +227,47 @@ def is_compressed_dir(path):
 
 
 def load_compressed(path):
-    """Open a directory written by ``Compressed.save``."""
+    """Open a directory written by ``Compressed.save``.
+
+    The manifest is validated against :data:`btf_addon.schema.COMPRESSED`,
+    array files must be regular files inside the folder whose ``.npy`` header
+    matches the manifest, and one probe decode at the first and last
+    (view, light, texel) proves that the arrays fit the declared counts.
+    """
+    from .. import schema
+    from ..safeio import regular_file
     path = os.fspath(path)
-    m, mpath = read_manifest(path, COMPRESSED_MANIFEST, "compressed BTF container")
-    if m.get("format") != NATIVE_FORMAT or m.get("kind") != "compressed":
-        raise BTFError("manifest is not a compressed BTF", mpath)
+    m, mpath = read_manifest(path, COMPRESSED_MANIFEST, "compressed BTF container", validate=schema.compressed)
     from . import load_methods
     load_methods()
-    cls = METHODS.get(m.get("method"))
+    cls = METHODS.get(m["method"])
     if cls is None:
-        raise BTFError(f"unknown compression method {m.get('method')!r}", mpath)
+        raise BTFError(f"method: unknown compression method {m['method']!r}", mpath)
     arrays = {}
-    for name, spec in m.get("arrays", {}).items():
-        fp = os.path.join(path, spec["file"])
+    for name, spec in m["arrays"].items():
+        fp = schema.confined(path, spec["file"], mpath, f"arrays.{name}.file")
+        regular_file(fp, "array file")
         try:
             a = np.load(fp, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError) as e:
             raise BTFError(f"unreadable array ({e})", fp) from None
-        if list(a.shape) != list(spec["shape"]) or a.dtype.name != spec["dtype"]:
-            raise BTFError(f"array is {a.dtype}{a.shape}, manifest says {spec['dtype']}{spec['shape']}", fp)
+        if not isinstance(a, np.ndarray) or list(a.shape) != list(spec["shape"]) or a.dtype.name != spec["dtype"]:
+            raise BTFError(f"array is {getattr(a, 'dtype', '?')}{getattr(a, 'shape', '')}, manifest says "
+                           f"{spec['dtype']}{spec['shape']}", fp)
         arrays[name] = np.asarray(a)
-    comp = cls.from_state(Sampling.from_json(m["views"], mpath), Sampling.from_json(m["lights"], mpath),
-                          m["width"], m["height"], m["channels"], m["cosine_included"], m["params"],
-                          arrays, m.get("info", {}))
-    comp.encode_s = float(m.get("encode_s", float("nan")))
+    views, lights = Sampling.from_json(m["views"], mpath), Sampling.from_json(m["lights"], mpath)
+    try:
+        comp = cls.from_state(views, lights, m["width"], m["height"], m["channels"], m["cosine_included"],
+                              m["params"], arrays, m["info"])
+        last = (len(views) - 1, len(lights) - 1, m["width"] * m["height"] - 1)
+        for iv, il, t in ((0, 0, 0), last):
+            comp.decode_measured(np.array([iv]), np.array([il]), np.array([t]))
+    except BTFError as e:
+        raise BTFError(f"{e.problem} (arrays do not fit the manifest)", e.path or mpath) from None
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, ZeroDivisionError) as e:
+        raise BTFError(f"arrays or params do not fit method {m['method']!r} with {len(views)} views, "
+                       f"{len(lights)} lights, {m['width']}×{m['height']} texels and {len(m['channels'])} "
+                       f"channels ({type(e).__name__}: {e})", mpath) from None
+    e = m["encode_s"]
+    comp.encode_s = float(e) if isinstance(e, (int, float)) and not isinstance(e, bool) else float("nan")
     return comp

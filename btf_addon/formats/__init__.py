@@ -33,6 +33,9 @@ def open_btf(path, **kw):
     path = os.fspath(path)
     if not os.path.exists(path):
         raise BTFError("no such file or directory", path)
+    if not os.path.isdir(path):
+        from ..safeio import regular_file
+        regular_file(path, "input")         # a pipe or a device is refused before any reader opens it
     if _native_sniff(path):
         from ..btf import read_native
         return read_native(path)

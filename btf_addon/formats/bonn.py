@@ -64,6 +64,7 @@ from ..btf import BTF, abort_native, empty_native, finalize_native, read_native,
 from ..compress.base import Compressed, register_method
 from ..errors import BTFError, check_alloc, check_dims
 from ..imageio import atomic_path
+from ..safeio import regular_file
 from ..sampling import Sampling
 
 EPS = 1e-5
@@ -122,10 +123,8 @@ def sniff(path) -> bool:
 class _Cursor:
     def __init__(self, path):
         self.path = path
-        try:
-            self.size = os.path.getsize(path)
-        except OSError as e:
-            raise BTFError(f"cannot read ({e.strerror})", path) from None
+        # a regular file only: a pipe or a device (a symlink to /dev/zero) is refused, never mapped
+        self.size = regular_file(path, "Bonn .btf file").st_size
         if self.size == 0:
             raise BTFError("empty file", path)
         try:
@@ -766,6 +765,8 @@ def _read_bdi(cur, sig, cache_dir, memory_limit):
     per_chunk = w * spc                        # ABRDFs per chunk
     stored = np.flatnonzero(mask.ravel()) if comp == 2 else None
     n_stored = w * h if stored is None else int(stored.size)
+    if n_stored == 0:
+        cur.fail(f"the sparse ABRDF mask ({w}×{h}) marks no texel: the file holds no data")
     n_chunks = -(-n_stored // per_chunk)
     chunks = []                                # (offset of data, stored bytes, ABRDFs in chunk)
     for j in range(n_chunks):
@@ -777,6 +778,7 @@ def _read_bdi(cur, sig, cache_dir, memory_limit):
         cur.need(size, f"chunk {j} data")
         chunks.append((cur.pos, size, n_in))
         cur.pos += size
+    _check_end(cur, f"last of {n_chunks} ABRDF chunks")
     shape = (nv, nl, h, w, nc)
     nbytes = int(np.prod(shape, dtype=np.int64)) * 2
     meta = {"format": "bonn-bdi", "path": path, "bonn": dict(_hdr_info(hdr, sig, path)["bonn"],
@@ -818,6 +820,18 @@ def _fill_bdi(cur, data, chunks, comp, stored, per_chunk, abrdf, spc):
             if len(raw) != n_in * abrdf * 2:
                 raise BTFError(f"chunk {j}: bzip2 data holds {len(raw)} bytes, {n_in} ABRDFs need "
                                f"{n_in * abrdf * 2}", cur.path)
+            # never inflate more than the chunk declares: data beyond it means a corrupt (or hostile) chunk
+            if not dec.eof:
+                try:
+                    more = dec.decompress(b"", max_length=1)
+                except (OSError, ValueError, EOFError):
+                    more = b""
+                if more or not dec.eof:
+                    raise BTFError(f"chunk {j}: bzip2 data holds more than the {n_in * abrdf * 2} bytes that "
+                                   f"{n_in} ABRDFs take (or its stream does not end)", cur.path)
+            if dec.unused_data:
+                raise BTFError(f"chunk {j}: bzip2 data holds more than the {n_in * abrdf * 2} bytes that "
+                               f"{n_in} ABRDFs take", cur.path)
             a = np.frombuffer(raw, dtype="<f2")
         else:
             a = np.frombuffer(cur.buf, dtype="<f2", count=n_in * abrdf, offset=off)

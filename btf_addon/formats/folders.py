@@ -51,19 +51,22 @@ import contextlib
 import csv
 import hashlib
 import io
-import json
 import math
 import os
 import re
 import shutil
 import tempfile
 import zipfile
+import zlib
 
 import numpy as np
 
 from ..btf import BTF, _replace_dir, abort_native, empty_native, finalize_native, read_native
-from ..errors import BTFError, check_alloc, check_dims
-from ..imageio import SRGB_TO_XYZ, XYZ_TO_SRGB, linear_to_srgb, srgb_to_linear
+from .. import schema
+from ..errors import MAX_IMAGE_FILE_BYTES, BTFError, check_dims
+from ..imageio import (EXT_KIND, SRGB_TO_XYZ, XYZ_TO_SRGB, check_exr_header, content_kind, decode_cv2,
+                       linear_to_srgb, open_exr_channels, srgb_to_linear)
+from ..safeio import read_head, read_regular, regular_file
 from ..sampling import DUPLICATE_TOL, Sampling
 
 READER_VERSION = 1
@@ -76,6 +79,7 @@ _BONN = re.compile(r"tv(\d+\.?\d*)_pv(\d+\.?\d*)_tl(\d+\.?\d*)_pl(\d+\.?\d*).*\.
 TABLES = ("angles.csv", "angles.json")
 TABLE_COLUMNS = ("file", "theta_v", "phi_v", "theta_l", "phi_l")
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".exr", ".hdr", ".pic", ".tif", ".tiff", ".bmp")
+MAX_ZIP_RATIO = 200           # inflated / stored bytes of one member above this (and > 1 MiB): a zip bomb
 
 SCHEMES = {
     "ubo": "UBO2003/ATRIUM ('… tl015 pl060 tv030 pv120.jpg')",
@@ -97,15 +101,14 @@ class FileSource:
         self.ext = os.path.splitext(self.path)[1].lower()
 
     def read(self):
-        try:
-            size = os.path.getsize(self.path)
-            check_alloc(size, self.name, "reading the image file")
-            with open(self.path, "rb") as f:
-                return f.read()
-        except FileNotFoundError:
-            raise BTFError("image file not found", self.name) from None
-        except OSError as e:
-            raise BTFError(f"cannot read file ({e.strerror or e})", self.name) from None
+        # regular files only (a symlink to /dev/zero or a named pipe would never end), size-bounded
+        return read_regular(self.path, MAX_IMAGE_FILE_BYTES, "image file")
+
+    def head(self, nbytes):
+        return read_head(self.path, nbytes, "image file")[0]
+
+    def size(self):
+        return regular_file(self.path, "image file").st_size
 
     @contextlib.contextmanager
     def local_path(self):
@@ -127,13 +130,38 @@ class ZipSource:
         self.name = os.path.join(archive, info.filename)
         self.ext = os.path.splitext(info.filename)[1].lower()
 
-    def read(self):
-        check_alloc(self.info.file_size, self.name, "the zip member")
+    def check_declared(self):
+        """Refuse a member whose declared size or compression ratio is absurd, before inflating anything."""
+        i = self.info
+        if i.file_size > MAX_IMAGE_FILE_BYTES:
+            raise BTFError(f"zip member declares {i.file_size:,} bytes (at most {MAX_IMAGE_FILE_BYTES:,} "
+                           "per image)", self.name)
+        if i.file_size > MAX_ZIP_RATIO * max(i.compress_size, 1) and i.file_size > (1 << 20):
+            raise BTFError(f"zip member inflates {i.compress_size:,} bytes to {i.file_size:,} (ratio over "
+                           f"{MAX_ZIP_RATIO}:1): refused as a zip bomb", self.name)
+
+    def read(self, nbytes=None):
+        """The member's bytes (or its first ``nbytes``); never more than the declared size."""
+        self.check_declared()
+        want = self.info.file_size if nbytes is None else min(nbytes, self.info.file_size)
         try:
-            return self.zf.read(self.info)
+            with self.zf.open(self.info) as f:
+                data = f.read(want)
+                if nbytes is None and f.read(1):
+                    raise BTFError("zip member holds more data than its declared size", self.name)
         except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError,
-                NotImplementedError, RuntimeError) as e:
+                NotImplementedError, RuntimeError, zlib.error) as e:
             raise BTFError(f"corrupt zip member ({e})", self.name) from None
+        if nbytes is None and len(data) != self.info.file_size:
+            raise BTFError(f"corrupt zip member (holds {len(data)} of its declared {self.info.file_size} bytes)",
+                           self.name)
+        return data
+
+    def head(self, nbytes):
+        return self.read(nbytes)
+
+    def size(self):
+        return self.info.file_size
 
     @contextlib.contextmanager
     def local_path(self):
@@ -153,17 +181,8 @@ class ZipSource:
 # image decoding: native storage, no float blow-up for 8-bit data
 # ---------------------------------------------------------------------------
 
-_MAGIC = [(b"\xff\xd8\xff", "JPEG"), (b"\x89PNG\r\n\x1a\n", "PNG"), (b"v/1\x01", "OpenEXR"),
-          (b"#?", "Radiance HDR"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"), (b"BM", "BMP")]
-_EXT_KIND = {".jpg": "JPEG", ".jpeg": "JPEG", ".png": "PNG", ".exr": "OpenEXR", ".hdr": "Radiance HDR",
-             ".pic": "Radiance HDR", ".tif": "TIFF", ".tiff": "TIFF", ".bmp": "BMP"}
-
-
-def _content_kind(head):
-    for magic, kind in _MAGIC:
-        if head.startswith(magic):
-            return kind
-    return None
+_EXT_KIND = EXT_KIND
+_content_kind = content_kind
 
 
 def load_image(src, xyz=False):
@@ -188,31 +207,18 @@ def load_image(src, xyz=False):
     if want is None:
         raise BTFError(f"unsupported image extension {src.ext!r}", src.name)
     if want == "OpenEXR":
+        # magic and header (dimensions) checked before the member is even copied out of a zip
+        head = src.head(1 << 20)
+        _check_magic(head[:16], want, src)
+        check_exr_header(head, src.size(), src.name)
         with src.local_path() as p:
-            with open(p, "rb") as f:
-                head = f.read(16)
-            _check_magic(head, want, src)
             return _load_exr(p, src.name, xyz)
     data = src.read()
     _check_magic(data[:16], want, src)
     if want == "Radiance HDR":
         from .radiance import decode_hdr
         return decode_hdr(data, src.name), "RGBE"
-    if want == "JPEG":
-        # libjpeg fills a truncated JPEG with grey and only warns: require the end-of-image
-        # marker after the last start-of-scan (0xFF is byte-stuffed inside scan data)
-        sos = data.rfind(b"\xff\xda")
-        if sos < 0 or data.rfind(b"\xff\xd9") < sos:
-            raise BTFError("truncated or corrupt JPEG (no end-of-image marker after the scan data)", src.name)
-    if want == "PNG" and b"IEND" not in data[-16:]:
-        raise BTFError("truncated or corrupt PNG (no IEND chunk at the end)", src.name)
-    import cv2
-    try:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except Exception as e:
-        raise BTFError(f"unreadable {want} image ({e})", src.name) from None
-    if img is None:
-        raise BTFError(f"unreadable or corrupt {want} image", src.name)
+    img = decode_cv2(data, want, src.name)
     if img.ndim == 2:
         img = img[:, :, None]
     c = img.shape[2]
@@ -246,37 +252,11 @@ def _check_finite(img, name):
         raise BTFError(f"image contains NaN/Inf values ({int(bad.sum())} of {img.size} samples)", name)
 
 
-def _exr_data_window(path, name):
-    """(xMin, yMin, xMax, yMax) from the first header of an OpenEXR file, parsed directly."""
-    with open(path, "rb") as f:
-        head = f.read(1 << 20)
-    pos = 8
-    while pos < len(head) and head[pos] != 0:
-        end_name = head.find(b"\0", pos, pos + 256)
-        end_type = head.find(b"\0", end_name + 1, end_name + 257) if end_name >= 0 else -1
-        if end_type < 0 or end_type + 5 > len(head):
-            break
-        attr = head[pos:end_name]
-        size = int.from_bytes(head[end_type + 1:end_type + 5], "little", signed=True)
-        vpos = end_type + 5
-        if size < 0 or vpos + size > len(head):
-            break
-        if attr == b"dataWindow" and size == 16:
-            return tuple(int(v) for v in np.frombuffer(head, dtype="<i4", count=4, offset=vpos))
-        pos = vpos + size
-    raise BTFError("truncated or corrupt OpenEXR header (no dataWindow attribute)", name)
-
-
 def _load_exr(path, name, xyz):
-    import OpenEXR
-    x0, y0, x1, y1 = _exr_data_window(path, name)
-    # OpenEXR allocates whatever the header says: refuse absurd sizes first
-    check_dims(name, height=y1 - y0 + 1, width=x1 - x0 + 1)
-    try:
-        with OpenEXR.File(path, separate_channels=True) as f:
-            chans = {k: v.pixels for k, v in f.channels().items()}
-    except Exception as e:
-        raise BTFError(f"unreadable or corrupt OpenEXR file ({e})", name) from None
+    # OpenEXR allocates whatever the header says: open_exr_channels refuses absurd sizes first
+    head, size = read_head(path, 1 << 20, "OpenEXR file")
+    x0, y0, x1, y1 = check_exr_header(head, size, name)[2]["data_window"]
+    chans = open_exr_channels(path, name)
     if all(c in chans for c in "RGB"):
         order, is_xyz = ["R", "G", "B"], xyz
     elif all(c in chans for c in "XYZ"):
@@ -575,25 +555,19 @@ def _table(items, path):
     if len(tables) > 1:
         raise BTFError("several angle tables: " + ", ".join(r for r, _ in tables) + "; keep one", path)
     rel, src = tables[0]
-    text = src.read()
-    try:
-        text = text.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise BTFError("angle table is not UTF-8 text", src.name) from None
+    if src.size() > schema.MAX_MANIFEST_BYTES:
+        raise BTFError(f"angle table is {src.size():,} bytes (at most {schema.MAX_MANIFEST_BYTES:,})", src.name)
+    raw = src.read()
     rows = []
     if rel.lower().endswith(".json"):
-        try:
-            data = json.loads(text)
-        except ValueError as e:
-            raise BTFError(f"angle table is not valid JSON ({e})", src.name) from None
-        if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
-            raise BTFError("angles.json must be a list of objects with keys " + ", ".join(TABLE_COLUMNS), src.name)
-        for i, r in enumerate(data):
-            miss = [c for c in TABLE_COLUMNS if c not in r]
-            if miss:
-                raise BTFError(f"entry {i} lacks {', '.join(miss)}", src.name)
-            rows.append((f"entry {i}", r))
+        # one schema for every JSON manifest: nesting checked before parsing, then types and ranges
+        data = schema.angles(schema.parse_json(raw, src.name, what="angle table"), src.name)
+        rows = [(f"entry {i}", r) for i, r in enumerate(data)]
     else:
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise BTFError("angle table is not UTF-8 text", src.name) from None
         reader = csv.DictReader(io.StringIO(text))
         cols = [c.strip() for c in (reader.fieldnames or [])]
         miss = [c for c in TABLE_COLUMNS if c not in cols]

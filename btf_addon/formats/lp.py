@@ -26,10 +26,12 @@ import numpy as np
 from ..btf import BTF
 from ..errors import BTFError
 from ..btf import _replace_dir
+from ..safeio import open_regular
 from ..sampling import DUPLICATE_TOL, Sampling
 from .folders import FileSource, _writer_image, build_btf, output_dir
 
 MAX_IMAGES = 1000
+MAX_LP_BYTES = 1 << 20
 UNIT_TOL = 0.01
 
 
@@ -53,13 +55,13 @@ def sniff(path):
 def parse_lp(path):
     """Parse an ``.lp`` file -> (list of image paths, float64 unit directions (N, 3))."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(1 << 20)
-            if f.read(1):
-                raise BTFError("file is too large for a light-position list (over 1 MiB)", path)
-    except OSError as e:
-        raise BTFError(f"cannot read file ({e.strerror or e})", path) from None
+    with open_regular(path, "light-position file") as (f, size):   # never a pipe or a device
+        if size > MAX_LP_BYTES:
+            raise BTFError(f"file is too large for a light-position list ({size:,} bytes, at most 1 MiB)", path)
+        try:
+            raw = f.read(size)
+        except OSError as e:
+            raise BTFError(f"cannot read file ({e.strerror or e})", path) from None
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:

@@ -28,7 +28,8 @@ import re
 
 import numpy as np
 
-from ..errors import BTFError, check_alloc, check_dims
+from ..errors import MAX_IMAGE_FILE_BYTES, BTFError, check_alloc, check_image_size
+from ..safeio import read_regular
 from ..imageio import XYZ_TO_SRGB
 
 MAX_HEADER = 64 << 10
@@ -38,14 +39,8 @@ _RES = re.compile(rb"^([+-])([XY]) +(\d+) +([+-])([XY]) +(\d+)\s*$")
 def read_hdr(path):
     """Read a Radiance ``.hdr`` file as linear float32 ``(H, W, 3)``, row 0 = top."""
     path = os.fspath(path)
-    try:
-        size = os.path.getsize(path)
-        check_alloc(size, path, "reading the HDR file")
-        with open(path, "rb") as f:
-            buf = f.read()
-    except OSError as e:
-        raise BTFError(f"cannot read file ({e.strerror or e})", path) from None
-    return decode_hdr(buf, path)
+    # regular files only (never a pipe or /dev/zero), bounded before reading
+    return decode_hdr(read_regular(path, MAX_IMAGE_FILE_BYTES, "HDR file"), path)
 
 
 def parse_header(buf, name=None):
@@ -87,7 +82,7 @@ def parse_header(buf, name=None):
     s1, a1, n1, s2, a2, n2 = (g.decode() for g in m.groups())
     n1, n2 = int(n1), int(n2)
     height, width = (n1, n2) if a1 == "Y" else (n2, n1)
-    check_dims(name, height=height, width=width)
+    check_image_size(name, width, height, 3, 4, "HDR image")
     return {"format": fmt, "exposure": exposure, "order": (s1, a1, s2, a2),
             "height": height, "width": width, "offset": nl + 1}
 

@@ -116,6 +116,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import schema
 from ..btf import BTF, atomic_dir, read_manifest
 from ..errors import BTFError, check_alloc
 from ..imageio import read_exr, write_exr
@@ -788,56 +789,62 @@ class LoadedFactors:
 
     def __init__(self, path):
         self.path = os.fspath(path)
-        m, mpath = read_manifest(self.path, MANIFEST, "factor-image folder")
-        if m.get("format") != FORMAT:
-            raise BTFError(f"manifest format is {m.get('format')!r}, not {FORMAT}", mpath)
-        try:
-            self.manifest = m
-            self.views = Sampling.from_json(m["views"], mpath)
-            self.lights = Sampling.from_json(m["lights"], mpath)
-            md = m["model"]
-            self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
-            self.D = int(md["n_model_channels"])
-            self.set_mode = md["set_mode"]
-            self.color = md["color"]
-            self.width, self.height = int(m["width"]), int(m["height"])
-            sp, an = m["spatial"], m["angular"]
-            self.P, self.Q = int(sp["n_scalars"]), int(an["n_scalars"])
-            self.tiles_x = int(sp["tiles_x"])
-            self.filter = sp["filter"]
-            self.levels = []
-            for lv in sp["levels"]:
-                imgs = [self._read(fn, 4) for fn in lv["files"]]
-                g = np.concatenate(imgs, axis=-1)
-                k = None
-                if "cluster_file" in lv:
-                    k = self._read(lv["cluster_file"], 3)[..., 0]
-                    if np.any(k != np.round(k)) or k.min() < 0:
-                        raise BTFError("cluster map holds non-integer ids", os.path.join(self.path, lv["cluster_file"]))
-                    k = k.astype(np.int64)
-                self.levels.append((int(lv["tile_w"]), int(lv["tile_h"]), g, k))
-            self.ang = self._read(an["file"], 4)
-            self.n_agroups, self.bpr = int(an["n_groups"]), int(an["blocks_per_row"])
-            self.NV, self.NL = int(an["block_rows"]), int(an["block_cols"])
-            lk = m["lookup"]
-            self.lookup_size = int(lk["size"])
-            self.lk = {name: (self._read(lk[name]["index"], 3), self._read(lk[name]["weight"], 3))
-                       for name in ("view", "light")}
-        except KeyError as e:
-            raise BTFError(f"manifest field missing ({e})", mpath) from None
-        if self.NV != len(self.views) or self.NL != len(self.lights):
-            raise BTFError("angular table does not match the samplings", mpath)
-        need_h = -(-self.n_agroups * int(md["n_clusters"]) // self.bpr) * self.NV
-        if self.ang.shape[0] < need_h or self.ang.shape[1] < self.bpr * self.NL:
-            raise BTFError(f"angular.exr is {self.ang.shape[1]}×{self.ang.shape[0]}, the manifest needs "
-                           f"{self.bpr * self.NL}×{need_h}", os.path.join(self.path, an["file"]))
+        # one schema (types, ranges, counts that must agree, file names inside the folder), then every
+        # image is checked against the size the manifest declares, for NaN/Inf and for valid indices
+        m, mpath = read_manifest(self.path, MANIFEST, "factor-image folder", validate=schema.factors)
+        if m["format"] != FORMAT:
+            raise BTFError(f"format: {m['format']!r} is not {FORMAT}", mpath)
+        self.mpath = mpath
+        self.manifest = m
+        self.views = Sampling.from_json(m["views"], mpath)
+        self.lights = Sampling.from_json(m["lights"], mpath)
+        md = m["model"]
+        self.J, self.sg, self.sa = md["n_terms"], md["spatial_channels"], md["angular_channels"]
+        self.D = md["n_model_channels"]
+        self.set_mode = md["set_mode"]
+        self.color = md["color"]
+        self.width, self.height = m["width"], m["height"]
+        sp, an = m["spatial"], m["angular"]
+        self.P, self.Q = sp["n_scalars"], an["n_scalars"]
+        self.tiles_x = sp["tiles_x"]
+        self.filter = sp["filter"]
+        self.n_agroups, self.bpr = an["n_groups"], an["blocks_per_row"]
+        self.NV, self.NL = an["block_rows"], an["block_cols"]
+        K = md["n_clusters"]
+        self.levels = []
+        for i, lv in enumerate(sp["levels"]):
+            where = f"spatial.levels[{i}]"
+            imgs = [self._read(fn, 4, (lv["height"], lv["width"]), f"{where}.files[{j}]")
+                    for j, fn in enumerate(lv["files"])]
+            g = np.concatenate(imgs, axis=-1)
+            k = None
+            if lv["cluster_file"] is not None:
+                k = self._read(lv["cluster_file"], 3, (lv["tile_h"], lv["tile_w"]), f"{where}.cluster_file",
+                               ids=K)[..., 0].astype(np.int64)
+            self.levels.append((lv["tile_w"], lv["tile_h"], g, k))
+        self.ang = self._read(an["file"], 4, (an["height"], an["width"]), "angular.file")
+        lk = m["lookup"]
+        self.lookup_size = n = lk["size"]
+        self.lk = {name: (self._read(lk[name]["index"], 3, (n, n), f"lookup.{name}.index", ids=count),
+                          self._read(lk[name]["weight"], 3, (n, n), f"lookup.{name}.weight", lo=0.0))
+                   for name, count in (("view", self.NV), ("light", self.NL))}
 
-    def _read(self, fn, nch):
-        p = os.path.join(self.path, fn)
-        img = read_exr(p)
+    def _read(self, fn, nch, shape, where, ids=None, lo=None):
+        """Image ``fn`` of the manifest field ``where``: its declared (H, W), ≥ ``nch`` channels, finite;
+        with ``ids`` whole numbers in 0..ids-1, with ``lo`` values ≥ lo."""
+        p = schema.confined(self.path, fn, self.mpath, where)
+        img = read_exr(p, finite=True)
+        if img.shape[:2] != tuple(shape):
+            raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, {MANIFEST} ({where}) declares "
+                           f"{shape[1]}×{shape[0]}", p)
         if img.shape[-1] < nch:
             raise BTFError(f"expected {nch} channels, found {img.shape[-1]}", p)
-        return img[..., :nch].astype(np.float32)
+        img = img[..., :nch].astype(np.float32)
+        if ids is not None and (np.any(img != np.round(img)) or img.min() < 0 or img.max() > ids - 1):
+            raise BTFError(f"holds values that are not indices 0..{ids - 1} (range {img.min():g}..{img.max():g})", p)
+        if lo is not None and img.min() < lo:
+            raise BTFError(f"holds values below {lo:g} (minimum {img.min():g})", p)
+        return img
 
     @property
     def cosine_included(self):
