@@ -269,8 +269,46 @@ def _mix_vec(t, fac, a, b):
     return n.outputs[1]
 
 
-def build_closure_group(name, closure_dir, views="stochastic"):
+CLOSURE_FILTERS = ("linear", "bilinear")
+
+
+def _bilinear_closest(t, imgs, auv, size):
+    """Bilinear filtering of the atlas images ``imgs`` at atlas UV ``auv``, from 4 Closest fetches
+    each with the weights computed here: [(colour, alpha)] per image.
+
+    Blender's Linear lookups are MIP-mapped on the GPU (EEVEE): the level follows the screen-space
+    derivative of the coordinate, and the coordinate jumps by whole tiles wherever neighbouring
+    pixels use different views (a lookup-texel border; every pixel with the stochastic choice), so
+    those 2×2 pixel quads read a coarse level that averages neighbouring tiles (measured on a
+    sphere in EEVEE: bright specks with ``blend``, stripes and blotches with ``stochastic``, 24 %
+    and 10 % relative RMSE from the model, 3 % with unfiltered lookups). Closest lookups are not
+    MIP-mapped. Both taps stay inside the view's tile: its 1-texel periodic padding holds the
+    neighbours of its edge texels.
+    """
+    wa, ha = float(size[0]), float(size[1])
+    f = t.vmath("SUBTRACT", t.vmath("MULTIPLY", auv, (wa, ha, 0.0)), (0.5, 0.5, 0.0))
+    f0 = t.vmath("FLOOR", f)
+    tx, ty, _ = t.separate(t.vmath("SUBTRACT", f, f0))
+    base = _vmadd(t, f0, (1.0 / wa, 1.0 / ha, 0.0), (0.5 / wa, 0.5 / ha, 0.0))
+    taps = [base, t.vmath("ADD", base, (1.0 / wa, 0.0, 0.0)), t.vmath("ADD", base, (0.0, 1.0 / ha, 0.0)),
+            t.vmath("ADD", base, (1.0 / wa, 1.0 / ha, 0.0))]
+    out = []
+    for img in imgs:
+        got = [t.image(img, tap, "Closest", "EXTEND") for tap in taps]
+        col = _mix_vec(t, ty, _mix_vec(t, tx, got[0][0], got[1][0]), _mix_vec(t, tx, got[2][0], got[3][0]))
+        lo = t.math("MULTIPLY_ADD", t.math("SUBTRACT", got[1][1], got[0][1]), tx, got[0][1])
+        hi = t.math("MULTIPLY_ADD", t.math("SUBTRACT", got[3][1], got[2][1]), tx, got[2][1])
+        out.append((col, t.math("MULTIPLY_ADD", t.math("SUBTRACT", hi, lo), ty, lo)))
+    return out
+
+
+def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear"):
     """The node group (output ``BSDF``) of a directory written by ``write_closure_images``.
+
+    ``texture_filter``: how the parameter atlases are filtered, bilinearly either way:
+    ``"linear"`` by Blender's Linear lookups (Cycles, which does not MIP-map image nodes), or
+    ``"bilinear"`` from 4 Closest lookups weighted in the group (EEVEE, whose Linear lookups
+    MIP-map across the atlas tiles, ``_bilinear_closest``).
 
     ``views``: how the 3 nearest measured views (lookup weights w_k) are combined.
 
@@ -285,6 +323,8 @@ def build_closure_group(name, closure_dir, views="stochastic"):
     """
     from ..btf_addon.compress.closurefit import check_views, read_closure_manifest
     check_views(views)
+    if texture_filter not in CLOSURE_FILTERS:
+        raise BTFError(f"unknown closure texture filter {texture_filter!r} ({', '.join(CLOSURE_FILTERS)})")
     closure_dir = os.path.abspath(os.fspath(closure_dir))
     m = read_closure_manifest(closure_dir)
     lay = m["atlas"]
@@ -311,6 +351,10 @@ def build_closure_group(name, closure_dir, views="stochastic"):
 
     def params(origin):
         auv = t.vmath("ADD", fuv, origin)
+        if texture_filter == "bilinear":
+            (ca, aa), (cn, an) = _bilinear_closest(t, (imgs["albedo"], imgs["normal"]), auv,
+                                                   (lay["width"], lay["height"]))
+            return ca, aa, cn, an
         ca, aa = t.image(imgs["albedo"], auv, "Linear", "EXTEND")
         cn, an = t.image(imgs["normal"], auv, "Linear", "EXTEND")
         return ca, aa, cn, an
@@ -354,6 +398,7 @@ def build_closure_group(name, closure_dir, views="stochastic"):
     t.link(add.outputs[0], gout.inputs["BSDF"])
     ng["btf_closure_dir"] = closure_dir
     ng["btf_closure_views"] = views
+    ng["btf_closure_filter"] = texture_filter
     return ng
 
 
@@ -388,10 +433,24 @@ def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic"):
     """
     cdir = ensure_closure_dir(closure_dir_or_btf_dir)
     mat = _fresh_material(name)
-    grp = mat.node_tree.nodes.new("ShaderNodeGroup")
-    grp.node_tree = build_closure_group(f"BTF Closures {name}", cdir, views)
-    grp.label = f"BTF (native closures, {views} views)"
-    _set_output(mat, grp.outputs["BSDF"])
+    nt = mat.node_tree
+    # one group per engine (the material output's target): Cycles filters the atlases with its
+    # Linear lookups, EEVEE must not (its Linear lookups MIP-map across tiles, _bilinear_closest)
+    for target, filt, y in (("CYCLES", "linear", 0.0), ("EEVEE", "bilinear", -300.0)):
+        grp = nt.nodes.new("ShaderNodeGroup")
+        grp.node_tree = build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt)
+        grp.label = f"BTF (native closures, {views} views, {target.title()})"
+        grp.location = (0.0, y)
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        out.target = target
+        out.location = (400.0, y)
+        nt.links.new(grp.outputs["BSDF"], out.inputs["Surface"])
+    # the fitted normals are part of the reflectance model, not a bump map: Cycles' bump-map
+    # correction (a GGX shadowing factor on diffuse closures whose normal departs from the smooth
+    # one, growing towards the smooth normal's horizon) would darken every curved surface towards
+    # its terminator, which the BTF does not do (measured: 15 % relative RMSE on a sphere)
+    if hasattr(mat.cycles, "use_bump_map_correction"):
+        mat.cycles.use_bump_map_correction = False
     mat[PATH_PROP] = "closures"
     mat[DIR_PROP] = cdir
     mat["btf_closure_views"] = views

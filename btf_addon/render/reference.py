@@ -18,7 +18,10 @@ scene):
 * Texture lookups: the BTF's 3 nearest views × 3 nearest lights, barycentric
   (``Sampling.interp_weights``), bilinear in space with periodic wrap
   (``factor_images.bilinear_taps``) — the same interpolation as ``BTF.slice``
-  plus Blender's Linear/Repeat texture filtering.
+  plus Blender's Linear/Repeat texture filtering. A closure model
+  (``compress --method closure``) is evaluated at the true view and light
+  (``ClosureFit.eval_points``): that is its definition, and what Blender's
+  closures compute.
 
 Units
 -----
@@ -70,8 +73,9 @@ ENV_TABLE_SIZE = 256
 class PointEvaluator:
     """``eval(view_loc (N,3), light_loc (N,3), uv (N,2)) -> (N, C)`` for a BTF, Compressed or LoadedFactors."""
 
-    def __init__(self, obj):
+    def __init__(self, obj, closure_views="stochastic"):
         self.obj = obj
+        self.closure_views = closure_views
         if isinstance(obj, LoadedFactors):
             self.width, self.height = obj.width, obj.height
             self.views, self.lights = obj.views, obj.lights
@@ -94,6 +98,12 @@ class PointEvaluator:
             return np.zeros((0, self.n_channels), np.float32)
         if isinstance(self.obj, LoadedFactors):
             return self.obj.decode_points(v, l, uv)
+        if getattr(self.obj, "method", None) == "closure":
+            # a closure model is defined at every direction: its closures at the true view and
+            # light (what Blender evaluates), not its values at the measured pairs interpolated
+            # over the 3 nearest lights, which departs from it wherever a light lies between (or,
+            # towards a curved surface's terminator, beyond) the measured directions
+            return self.obj.eval_points(v, l, uv, views=self.closure_views)
         iv, wv = self.views.interp_weights(v)
         il, wl = self.lights.interp_weights(l)
         rows, cols, wts = bilinear_taps(uv, self.width, self.height)
@@ -273,7 +283,8 @@ def _light_samples(light, P, area_strata):
 # ---------------------------------------------------------------------------
 
 def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=None, ambient=0.0,
-           occluder=None, env_mode="exact", env_lights=64, area_strata=REFERENCE_AREA_STRATA):
+           occluder=None, env_mode="exact", env_lights=64, area_strata=REFERENCE_AREA_STRATA,
+           closure_views="stochastic"):
     """Render direct lighting of ``obj`` (BTF, Compressed or LoadedFactors).
 
     Parameters
@@ -286,13 +297,15 @@ def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=Non
     occluder : None or {"center": (x, y, z), "size": s} (casts shadows only)
     env_mode : "exact" (binned over the measured light directions, every env pixel) or
         "median-cut" (``env_lights`` directional lights, as the shader does)
+    closure_views : for a closure model, how its 3 nearest views combine ("stochastic":
+        the expectation of the node group's per-sample choice, or "blend"; ``ClosureFit.eval_points``)
 
     Returns
     -------
     float32 (H, W, 3) linear radiance.
     """
     from .cli import parse_camera, parse_light
-    ev = PointEvaluator(obj)
+    ev = PointEvaluator(obj, closure_views)
     cam = parse_camera(camera) if isinstance(camera, str) else dict(camera)
     specs = [parse_light(s) if isinstance(s, str) else dict(s) for s in lights]
     W, H = (ev.width, ev.height) if size is None else (int(size[0]), int(size[1]))
@@ -416,4 +429,5 @@ def render_cli(obj, args):
     size = tuple(args.size) if args.size else None
     return render(obj, scene, cam, lights, size=size, ambient=float(getattr(args, "ambient", 0.0) or 0.0),
                   occluder=parse_occluder(getattr(args, "occluder", None)), env_mode="exact", env_lights=int(getattr(args, "env_lights", 64)),
-                  area_strata=max(REFERENCE_AREA_STRATA, int(getattr(args, "area_samples", 1))))
+                  area_strata=max(REFERENCE_AREA_STRATA, int(getattr(args, "area_samples", 1))),
+                  closure_views=getattr(args, "closure_views", "stochastic"))
