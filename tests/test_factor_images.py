@@ -134,7 +134,9 @@ def _texture_space_mean(comp, iv, il, groups):
             g, o = qz.spatial(comp.arrays, f"c{c}_")
             ch.append(h @ g.T + (0 if o is None else o))
         z = np.stack(ch, -1)                               # (N, T, 3)
-        return undecorrelate(z[:, groups].mean(axis=2), 11)
+        eps, off = comp._log_model()                       # the scale-relative ε and log-channel offset
+        z[..., 0] += off
+        return undecorrelate(z[:, groups].mean(axis=2), 11, eps)
     full = comp.decode_measured(iv, il)
     return full[:, groups].mean(axis=2)
 

@@ -306,3 +306,175 @@ def test_stiff(name, method):
     rel = err / float(np.sqrt(np.mean(ref ** 2)))
     bound = EXACT.get(name, {}).get(method, c["bound"])
     assert rel <= bound, f"{method} on {name}: relative rmse {rel:.3g} > {bound}"
+
+
+# ---------------------------------------------------------------------------
+# Issue 14: wrong decodes that reported zero error. Every figure below is measured here, independently of
+# the project's own measurement (compress/measure.py), from decode_all() against the input table.
+# ---------------------------------------------------------------------------
+
+SCALES = (1e-30, 1e-4, 1.0, 1e4, 1e20)
+# capacity sweeps (parameter, values) per method: more than the data needs must never raise the error
+CAPACITY = {"fmf": ("components", [1, 2, 4, 8]), "dfmf": ("components", [1, 2, 4, 8]),
+            "pvmf": ("components", [1, 2, 4, 8]), "tensor": ("components", [1, 2, 4, 8]),
+            "pcmf": ("clusters", [1, 2, 4, 8]), "svd": ("components", [1, 2, 3]), "cmf": ("components", [1, 2, 3]),
+            "hf": ("n_half", [2, 4, 8]), "laf": ("lobes", [1, 2, 3]), "slaf": ("lobes", [1, 2]),
+            "rf-laf": ("lobes", [1, 2, 3]), "rfp": ("degree", [1, 2, 3]), "closure": ("iterations", [2, 4, 8])}
+NO_CAPACITY = {"raw", "rf-ptm"}      # a fixed model: nothing to spare
+
+
+def _rel(dec, ref):
+    dec, ref = np.asarray(dec, np.float64), np.asarray(ref, np.float64)
+    return float(np.sqrt(np.sum((dec - ref) ** 2) / np.sum(ref ** 2)))
+
+
+def _table(btf):
+    return btf.to_linear(np.asarray(btf.data)).reshape(btf.n_views, btf.n_lights, -1, btf.n_channels)
+
+
+def _rank1_hdr():
+    """Rank 1 in every mode, values 1e-4 … 1e4: view 10^U(−1, 1) × light 10^U(−1, 1) × texel 10^U(−2, 2)."""
+    rng = np.random.default_rng(11)
+    f = np.outer(10.0 ** rng.uniform(-1, 1, len(S)), 10.0 ** rng.uniform(-1, 1, len(S)))
+    g = 10.0 ** rng.uniform(-2, 2, (4, 4, 3))
+    return BTF((f[:, :, None, None, None] * g).astype(np.float32), S, S)
+
+
+def test_capacity_table_covers_every_method():
+    assert set(CAPACITY) | NO_CAPACITY == set(ALL), set(ALL) ^ (set(CAPACITY) | NO_CAPACITY)
+
+
+@pytest.mark.parametrize("method", ALL)
+def test_scale_invariance_property(method):
+    """compress(s · BTF) decodes as s · decode(BTF) for s from 1e-30 to 1e20 (f32, and u8 storage)."""
+    base = _smooth(S, S)
+    for quant in ("f32", "u8"):
+        p = dict(PARAMS.get(method, {}), quant=quant)
+        d1 = encode(BTF(base, S, S), method, **p).decode_all().astype(np.float64)
+        for s in SCALES:
+            ds = encode(BTF(base * np.float32(s), S, S), method, **p).decode_all().astype(np.float64)
+            assert np.all(np.isfinite(ds)), (method, quant, s)
+            assert _rel(ds / s, d1) <= 1e-3, (method, quant, s, _rel(ds / s, d1))
+
+
+@pytest.mark.parametrize("s", SCALES)
+def test_dfmf_log_model_scale_invariant(s):
+    """The Ylog model's ε follows the data's scale (an absolute ε made 1e-30 data decode as noise)."""
+    base = _smooth(S, S)
+    p = dict(components=2, color_model=11)
+    d1 = encode(BTF(base, S, S), "dfmf", **p)
+    ds = encode(BTF(base * np.float32(s), S, S), "dfmf", **p)
+    fit = d1.info_["fit_rel"]
+    assert 1e-3 < fit < 0.2
+    assert _rel(ds.decode_all().astype(np.float64) / s, d1.decode_all()) <= 1e-3
+    assert abs(ds.info_["fit_rel"] - fit) <= 1e-3 * fit
+    # the Bonn export carries that ε and reproduces the decode
+    f = ds.dfmf_factors()
+    assert f["epsilon"] == pytest.approx(1e-5 * s * float(base.max()), rel=1e-5)   # ε = 1e-5 × the peak
+
+
+@pytest.mark.parametrize("quant", ["f32", "u8"])
+@pytest.mark.parametrize("method", ALL)
+def test_reported_error_is_measured_error(method, quant):
+    """fit_*, quant_* and error_* equal the error of the decode against the input (1 % or 1e-12)."""
+    btf = BTF(_smooth(S, S), S, S)
+    ref = _table(btf)
+    p = dict(PARAMS.get(method, {}))
+    comp = encode(btf, method, **p, quant=quant)
+    f32 = encode(btf, method, **p, quant="f32")
+    dec, dec32 = comp.decode_all(), f32.decode_all()
+    truth = {"error_rel": _rel(dec, ref), "fit_rel": _rel(dec32, ref),
+             "quant_rel": _rel(dec, dec32) if quant != "f32" else 0.0,
+             "error_rmse": float(np.sqrt(np.mean((dec.astype(np.float64) - ref) ** 2)))}
+    for k, v in truth.items():
+        assert abs(comp.info_[k] - v) <= max(0.01 * v, 1e-12), (method, quant, k, comp.info_[k], v)
+
+
+def _capacity_errors(method, btf):
+    k, values = CAPACITY[method]
+    out = []
+    for v in values:
+        p = dict(PARAMS.get(method, {}), **{k: v})
+        dec = encode(btf, method, **p).decode_all()
+        out.append(_rel(dec, _table(btf)))
+    return values, out
+
+
+@pytest.mark.parametrize("method", sorted(CAPACITY))
+def test_spare_capacity_is_harmless(method):
+    """More components, clusters, lobes (or iterations) never raise the error."""
+    values, errs = _capacity_errors(method, BTF(_smooth(S, S), S, S))
+    for (a, ea), (b, eb) in zip(zip(values, errs), zip(values[1:], errs[1:])):
+        assert eb <= ea * 1.001 + 1e-6, (method, CAPACITY[method][0], a, ea, b, eb)
+
+
+LINEAR_BASES = ["fmf", "dfmf", "pvmf", "pcmf", "tensor"]
+
+
+@pytest.mark.parametrize("quant", ["f32", "f16", "u16", "u8"])
+@pytest.mark.parametrize("method", LINEAR_BASES)
+def test_spare_component_on_constant_btf(method, quant):
+    """A constant 0.3 decodes 0.3 with any number of components (it decoded 0.2616 with FMF-1)."""
+    btf = BTF(np.full((len(S), len(S), 4, 4, 3), 0.3, np.float32), S, S)
+    for c in (1, 2, 5):
+        p = {"components": c, "quant": quant}
+        if method == "pcmf":
+            p.update(clusters=2, iterations=4)
+        comp = encode(btf, method, **p)
+        dec = comp.decode_all()
+        assert np.abs(dec - 0.3).max() <= 3e-4, (method, quant, c, float(dec.min()), float(dec.max()))
+        assert comp.info_["error_rel"] <= 1e-3
+
+
+@pytest.mark.parametrize("method", LINEAR_BASES)
+def test_spare_component_on_rank1_hdr(method):
+    """Rank 1 with values 1e-4 … 1e4: exact with 1, 2 or 5 components (1e4 decoded as 2.67e7 before)."""
+    btf = _rank1_hdr()
+    ref = _table(btf)
+    for c in (1, 2, 5):
+        p = {"components": c}
+        if method == "pcmf":
+            p.update(clusters=2, iterations=4)
+        dec = encode(btf, method, **p).decode_all().astype(np.float64)
+        assert np.abs(dec - ref).max() <= 1e-3 * ref.max(), (method, c, float(np.abs(dec - ref).max()))
+
+
+def test_raw_f16_keeps_tiny_values():
+    """Half floats underflow below 6e-8: the raw table's f16 storage scales each image (§5.4.5)."""
+    btf = BTF(_smooth(S, S) * np.float32(1e-30), S, S)
+    comp = encode(btf, "raw", quant="f16")
+    dec, ref = comp.decode_all(), _table(btf)
+    assert _rel(dec, ref) <= 1e-3
+    assert comp.info_["quant_rel"] == pytest.approx(_rel(dec, ref), rel=0.01)
+
+
+def test_quantization_that_would_dominate_is_refused():
+    """u8 storage of a near-exact polynomial fit of HDR data would add 40 % error: refused, saying so."""
+    rng = np.random.default_rng(1)
+    a = 10.0 ** rng.uniform(-4, 4, (len(S), len(S)))        # per pair 1e-4 … 1e4, one spatial pattern
+    btf = BTF((a[:, :, None, None, None] * rng.uniform(0.5, 1, (4, 4, 3))).astype(np.float32), S, S)
+    exact = encode(btf, "rfp", degree=2, iterations=20)
+    assert exact.info_["fit_rel"] < 0.01
+    with pytest.raises(BTFError, match="quantization would dominate.*u16 or f32"):
+        encode(btf, "rfp", degree=2, iterations=20, quant="u8")
+    ok = encode(btf, "rfp", degree=2, iterations=20, quant="u16")      # the wider storage it suggests
+    assert ok.info_["error_rel"] < 0.05
+
+
+def test_closure_u16():
+    btf = BTF(_smooth(S, S), S, S)
+    q16, q8, f32 = (encode(btf, "closure", iterations=4, quant=q) for q in ("u16", "u8", "f32"))
+    assert q8.nbytes < q16.nbytes < f32.nbytes
+    assert q16.info_["quant_rel"] < q8.info_["quant_rel"]
+    assert q16.info_["quant_rel"] < 1e-3
+
+
+def test_hf_clamps_a_noise_floor_and_refuses_deeper_negatives():
+    d = _smooth(S, S)
+    d[0, 0, 0, 0, 0] = -1e-6
+    comp = encode(BTF(d, S, S), "hf", n_half=4)
+    assert comp.info_["clamped_negative_min"] == pytest.approx(-1e-6, rel=1e-3)
+    assert np.all(comp.decode_all() >= 0)
+    d[0, 0, 0, 0, 0] = -0.1
+    with pytest.raises(BTFError, match="non-negative.*noise floor"):
+        encode(BTF(d, S, S), "hf", n_half=4)

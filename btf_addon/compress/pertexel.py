@@ -169,22 +169,6 @@ def _svd_arrays(atlas, labels, G, md):
     return a
 
 
-def _residual_info(comp, btf):
-    """Fit error of a per-texel model over the whole BTF (streamed by pairs)."""
-    nv, nl = btf.n_views, btf.n_lights
-    se, ss = 0.0, 0.0
-    step = max(1, (32 << 20) // max(1, btf.n_texels * btf.n_channels * 4))
-    for r0 in range(0, nv * nl, step):
-        r1 = min(nv * nl, r0 + step)
-        p = np.arange(r0, r1)
-        ref = btf.matrix_rows(r0, r1).reshape(r1 - r0, btf.n_texels, btf.n_channels).astype(np.float64)
-        d = comp.decode_measured(p // nl, p % nl).astype(np.float64)
-        se += float(((d - ref) ** 2).sum())
-        ss += float((ref ** 2).sum())
-    n = nv * nl * btf.n_texels * btf.n_channels
-    return {"fit_rmse": float(np.sqrt(se / n)), "fit_rel": float(np.sqrt(se / ss)) if ss > 0 else 0.0}
-
-
 @register_method("svd")
 class PerTexelSVD(_AtlasSVD):
     """Per-texel SVD, eq. 8: ``B_x(v, l) ≈ Σ_j g_{x,j}(v) h_{x,j}(l)`` (g RGB, h grey)."""
@@ -195,14 +179,12 @@ class PerTexelSVD(_AtlasSVD):
         c = min(int_param("components", components, 1, 1 << 16, path), btf.n_lights, btf.n_views * btf.n_channels)
         mode = qz.check_mode(quant)
         K, info = _clusters_param(clusters, btf.n_texels, path)
-        ref_btf = btf
         btf, gain = scaled_view(btf)
         atlas, labels, G, inf2 = _fit_svd_atlas(btf, c, K, np.random.default_rng(seed))
         G *= gain
         info.update(inf2)
         params = {"components": int(components), "clusters": K, "quant": mode, "seed": int(seed)}
         comp = _quant_report(cls, btf, params, info, lambda md: _svd_arrays(atlas, labels, G, md), mode)
-        comp.info_.update(_residual_info(comp, ref_btf))
         return comp
 
 
@@ -305,7 +287,6 @@ class Homomorphic(Compressed):
             return a
 
         comp = _quant_report(cls, btf, params, info, arrays, mode)
-        comp.info_.update(_residual_info(comp, btf))
         return comp
 
     def decode_measured(self, iv, il, texels=None):
@@ -325,6 +306,54 @@ class Homomorphic(Compressed):
 # ---------------------------------------------------------------------------
 # Chained matrix factorization (eq. 10)
 # ---------------------------------------------------------------------------
+
+def _cmf_link2(f1, ref, onehot, nh, nd, c2):
+    """Link 2 of the chain for link-1 values ``f1`` (T, C, P): rank-c2 factors p (T, C, nh, c2), q (T, C, nd, c2)."""
+    T, C = f1.shape[:2]
+    # per (θ_h, θ_d) cell the least-squares factor min Σ (F1·F2 − B)², so pairs where link 1 is dark carry
+    # little weight (a plain ratio would explode there)
+    num = (f1 * ref) @ onehot
+    den = (f1 * f1) @ onehot
+    R = np.where(den > 1e-30, num / np.where(den > 1e-30, den, 1.0), 1.0).reshape(T, C, nh, nd)
+    Wt = den.reshape(T, C, nh, nd)
+    gram = np.matmul(R.transpose(0, 1, 3, 2), R)
+    _, U = np.linalg.eigh(gram)
+    q = U[..., ::-1][..., :c2]                                                       # (T, C, nd, c2)
+    p = np.matmul(R, q)
+    # Σ (F1·F2 − B)² = Σ_cells den · (F2 − R)² + const: fit the rank-c2 factors in that weighted norm
+    p, q = _weighted_lowrank(R, Wt, p, q)
+    # and keep link 2 only where it beats no correction (F2 = 1) in that norm
+    e2 = (Wt * (np.matmul(p, q.transpose(0, 1, 3, 2)) - R) ** 2).sum(axis=(2, 3))
+    e1 = (Wt * (1.0 - R) ** 2).sum(axis=(2, 3))
+    worse = e2 > e1
+    if np.any(worse):
+        p[worse], q[worse] = 0.0, 0.0
+        p[worse, :, 0], q[worse, :, 0] = np.sqrt(nd), 1.0 / np.sqrt(nd)
+    q, p = _sign_fix(q, p)
+    return p, q
+
+
+def _weighted_lowrank(R, W, p, q, iters=6):
+    """Weighted rank-k fit ``min Σ W (p qᵀ − R)²`` by alternating least squares, batched.
+
+    R, W : (..., n_h, n_d) target and non-negative weights; p (..., n_h, k), q (..., n_d, k) the start.
+    Cells of zero weight are pulled (by a ridge of 1e-9 × the mean weight) towards R, so that an empty
+    row or column stays determined. Returns (p, q).
+    """
+    lam = 1e-9 * np.maximum(W.mean(axis=(-2, -1), keepdims=True), 1e-300)
+    Wr = W + lam
+    k = p.shape[-1]
+    eye = np.eye(k)
+    for _ in range(iters):
+        # rows: (Qᵀ diag(w_h) Q) p_h = Qᵀ diag(w_h) r_h
+        A = np.einsum("...hd,...dk,...dj->...hkj", Wr, q, q) + 1e-12 * eye
+        b = np.einsum("...hd,...dk->...hk", Wr * R, q)
+        p = np.linalg.solve(A, b[..., None])[..., 0]
+        A = np.einsum("...hd,...hk,...hj->...dkj", Wr, p, p) + 1e-12 * eye
+        b = np.einsum("...hd,...hk->...dk", Wr * R, p)
+        q = np.linalg.solve(A, b[..., None])[..., 0]
+    return p, q
+
 
 @register_method("cmf")
 class ChainedMF(_AtlasSVD):
@@ -353,7 +382,6 @@ class ChainedMF(_AtlasSVD):
         mode = qz.check_mode(quant)
         K, info = _clusters_param(clusters, btf.n_texels, path)
         nt, nv, nl, C = btf.n_texels, btf.n_views, btf.n_lights, btf.n_channels
-        ref_btf = btf
         btf, gain = scaled_view(btf)
         atlas, labels, G, inf2 = _fit_svd_atlas(btf, c, K, np.random.default_rng(seed))
         info.update(inf2)
@@ -367,20 +395,28 @@ class ChainedMF(_AtlasSVD):
         for t0, t1, A in _texel_blocks(btf):
             T = t1 - t0
             h = atlas[labels[t0:t1]]                                                  # (T, nl, c)
-            f1 = np.maximum(np.matmul(G[t0:t1].reshape(T, nv * C, c), h.transpose(0, 2, 1)), 0.0)
-            f1 = f1.reshape(T, nv, C, nl).transpose(0, 2, 1, 3).reshape(T, C, nv * nl)
             ref = A.transpose(0, 2, 1, 3).reshape(T, C, nv * nl)
-            # link 2 per (θ_h, θ_d) cell: the least-squares factor min Σ (F1·F2 − B)², so pairs
-            # where link 1 is dark carry little weight (a plain ratio would explode there)
-            num = (f1 * ref) @ onehot
-            den = (f1 * f1) @ onehot
-            R = np.where(den > 1e-30, num / np.where(den > 1e-30, den, 1.0), 1.0).reshape(T, C, nh, nd)
-            gram = np.matmul(R.transpose(0, 1, 3, 2), R)
-            _, U = np.linalg.eigh(gram)
-            q = U[..., ::-1][..., :c2]                                               # (T, C, nd, c2)
-            p = np.matmul(R, q)
-            q, p = _sign_fix(q, p)
-            P2[t0:t1], Q2[t0:t1] = p, q
+            # the per-texel SVD is nested (its first c' components are the rank-c' fit), so each texel and
+            # channel keeps the link-1 rank c' ≤ c whose chain fits best: more components never hurt
+            best = None
+            for cc in range(1, c + 1):
+                f1 = np.maximum(np.matmul(G[t0:t1, ..., :cc].reshape(T, nv * C, cc),
+                                          h[..., :cc].transpose(0, 2, 1)), 0.0)
+                f1 = f1.reshape(T, nv, C, nl).transpose(0, 2, 1, 3).reshape(T, C, nv * nl)
+                p, q = _cmf_link2(f1, ref, onehot, nh, nd, c2)
+                f2 = np.maximum(np.matmul(p, q.transpose(0, 1, 3, 2)).reshape(T, C, nh * nd)[..., cell], 0.0)
+                err = ((f1 * f2 - ref) ** 2).sum(axis=-1)                                # (T, C)
+                if best is None:
+                    best = [err, p, q, np.ones((T, C), np.int64)]
+                else:
+                    better = err < best[0]
+                    best[0] = np.where(better, err, best[0])
+                    best[1][better], best[2][better] = p[better], q[better]
+                    best[3][better] = cc
+            for cc in range(1, c):
+                ti, ci = np.nonzero(best[3] == cc)
+                G[t0 + ti, :, ci, cc:] = 0.0
+            P2[t0:t1], Q2[t0:t1] = best[1], best[2]
         G *= gain
         params = {"components": int(components), "components2": c2, "n_half": nh, "n_diff": nd, "clusters": K,
                   "quant": mode, "seed": int(seed)}
@@ -394,7 +430,6 @@ class ChainedMF(_AtlasSVD):
             return a
 
         comp = _quant_report(cls, btf, params, info, arrays, mode)
-        comp.info_.update(_residual_info(comp, ref_btf))
         return comp
 
     def _link2(self, name, t, idx):
