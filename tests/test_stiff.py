@@ -478,3 +478,22 @@ def test_hf_clamps_a_noise_floor_and_refuses_deeper_negatives():
     d[0, 0, 0, 0, 0] = -0.1
     with pytest.raises(BTFError, match="non-negative.*noise floor"):
         encode(BTF(d, S, S), "hf", n_half=4)
+
+
+def test_cli_json_and_container_report_the_measured_error(tmp_path, capsys):
+    """`compress --json` and the saved container carry the figures measured on the decode."""
+    import json
+    from btf_addon.btf import write_native
+    from btf_addon.cli import main
+    from btf_addon.formats import open_btf
+    btf = BTF(np.full((len(S), len(S), 4, 4, 3), 0.3, np.float32), S, S)
+    write_native(btf, tmp_path / "in")
+    assert main(["compress", str(tmp_path / "in"), "--method", "fmf", "--components", "1", "--quant", "u8",
+                 "--out", str(tmp_path / "c"), "--json"]) == 0
+    fit = json.loads(capsys.readouterr().out)["fit"]
+    dec = open_btf(tmp_path / "c").decode_all()
+    assert np.abs(dec - 0.3).max() <= 3e-4
+    truth = _rel(dec, _table(btf))
+    assert abs(fit["error_rel"] - truth) <= max(0.01 * truth, 1e-12)
+    saved = json.loads((tmp_path / "c" / "compressed.json").read_text())
+    assert saved["info"]["error_rel"] == pytest.approx(fit["error_rel"], rel=1e-12, abs=1e-15)
