@@ -149,27 +149,6 @@ def spatial(arrays, prefix, index=None):
     return g, o
 
 
-def quant_error(exact, quantized, max_pairs=256):
-    """Error added by quantization: decode both models on a fixed subset of pairs.
-
-    Returns a dict with ``quant_rmse`` (linear units) and ``quant_rel``
-    (relative to the RMS of the unquantized decode).
-    """
-    nv, nl = len(exact.views), len(exact.lights)
-    m = nv * nl
-    pairs = np.unique(np.linspace(0, m - 1, min(m, max_pairs)).round().astype(np.int64))
-    se, ss, n = 0.0, 0.0, 0
-    for s in range(0, len(pairs), 32):
-        p = pairs[s:s + 32]
-        a = exact.decode_measured(p // nl, p % nl).astype(np.float64)
-        b = quantized.decode_measured(p // nl, p % nl).astype(np.float64)
-        se += float(((a - b) ** 2).sum())
-        ss += float((a ** 2).sum())
-        n += a.size
-    rmse = float(np.sqrt(se / max(n, 1)))
-    return {"quant_rmse": rmse, "quant_rel": float(np.sqrt(se / ss)) if ss > 0 else 0.0}
-
-
 # ---------------------------------------------------------------------------
 # whole-array quantization for parameter maps (Lafortune family, per-texel tables)
 # ---------------------------------------------------------------------------
