@@ -26,25 +26,108 @@ CLOSURE_VIEWS = (
 PATH_LABEL = {PATH_VALUE[k]: label for k, label, _ in PATHS}
 
 
-def factor_dir_for(source):
-    """A factor-image folder for ``source``: itself, or written beside it (``<source>.factors``) from a compressed
-    BTF (any method with a factor-image adapter: FMF, DFMF, PVMF, PCMF, tensor, Bonn) or a tiny BTF (its raw
-    table, which the OSL path evaluates and the real-time group refuses)."""
+# a measured BTF has no factor images of its own: the real-time group (and OSL, when the raw table is too
+# large) gets them from an FMF compression made beside it, as `compress --method fmf --components 8` would
+REALTIME_FROM_MEASURED = {"method": "fmf", "components": 8}
+
+
+def describe_source(source):
+    """What a chosen folder is, read from its manifest only (cheap: the panel asks on every redraw).
+
+    Returns ``{"kind": "factors" | "closure" | "compressed" | "measured", "method": str | None,
+    "raw": bool}``; ``raw`` is a factor-image folder holding the raw table (set mode "pair").
+    """
+    from ..btf_addon.btf import read_manifest
+    from ..btf_addon.compress import closurefit
+    from ..btf_addon.compress.base import COMPRESSED_MANIFEST
+    from ..btf_addon.render import factor_images as fi
+    source = os.fspath(source)
+    if os.path.isfile(os.path.join(source, fi.MANIFEST)):
+        m, _ = read_manifest(source, fi.MANIFEST, "factor-image folder")
+        model = m.get("model") if isinstance(m.get("model"), dict) else {}
+        return {"kind": "factors", "method": m.get("method"), "raw": model.get("set_mode") == "pair"}
+    if os.path.isfile(os.path.join(source, closurefit.CLOSURE_MANIFEST)):
+        return {"kind": "closure", "method": "closure", "raw": False}
+    if os.path.isfile(os.path.join(source, COMPRESSED_MANIFEST)):
+        m, _ = read_manifest(source, COMPRESSED_MANIFEST, "compressed BTF container")
+        return {"kind": "compressed", "method": m.get("method"), "raw": False}
+    return {"kind": "measured", "method": None, "raw": False}
+
+
+def unavailable_reason(path, info):
+    """Why reconstruction ``path`` cannot be made from a source described by ``info`` (describe_source),
+    or None when it can (directly, or from what is made beside the source)."""
+    from ..btf_addon.render import factor_images as fi
+    kind = info["kind"]
+    if path == "closures":
+        if kind == "factors":
+            return "a factor-image folder holds no BTF to fit closures to: apply from the BTF or compressed BTF"
+        return None
+    # osl and realtime read factor images
+    if kind == "closure":
+        return "a closure-image folder holds only the closure fit: apply from the BTF it was fitted to"
+    if kind == "compressed" and info["method"] not in fi.ADAPTERS and info["method"] != "raw":
+        if path == "realtime":
+            return f"method {info['method']!r} has no factor images for the real-time group (FMF, DFMF, PCMF, " \
+                   "PVMF, tensor have)"
+        return None                                   # OSL evaluates its decode as the raw table
+    if path == "realtime" and kind == "factors" and info["raw"]:
+        return "these factor images are the raw table: the real-time group needs a compressed BTF's"
+    return None
+
+
+def factor_dir_for(source, path="osl"):
+    """A factor-image folder for ``source`` and reconstruction ``path`` ("osl" | "realtime"), checked
+    against the sizes and checksums its factors.json records.
+
+    A factor-image folder is used as it is. From a compressed BTF with a factor-image layout (FMF, DFMF,
+    PVMF, PCMF, tensor, Bonn) its factors are written beside it (``<source>.factors``). From a measured
+    BTF (or a model without a layout) OSL gets the raw table when it fits, and the real-time group (or
+    OSL, for a large BTF) an FMF compression (``<source>.fmf8.factors``).
+    """
     from ..btf_addon.render import factor_images as fi
     source = os.path.abspath(os.fspath(source))
-    if os.path.isfile(os.path.join(source, fi.MANIFEST)):
+    info = describe_source(source)
+    reason = unavailable_reason(path, info)
+    if reason:
+        raise BTFError(reason, source)
+    if info["kind"] == "factors":
+        fi.check_factor_files(source)
         return source
-    out = source.rstrip(os.sep) + ".factors"
-    if os.path.isfile(os.path.join(out, fi.MANIFEST)):
-        return out
-    from ..btf_addon.compress import is_compressed_dir, load_compressed
-    if is_compressed_dir(source):
-        obj = load_compressed(source)
+    direct = info["kind"] == "compressed" and (info["method"] in fi.ADAPTERS or info["method"] == "raw")
+    base = source.rstrip(os.sep)
+    # (folder, how to make it), first choice first
+    if direct:
+        plans = [(base + ".factors", "factors")]
     else:
-        from ..btf_addon.formats import open_btf
-        obj = open_btf(source)
-    fi.write_factor_images(obj, out)
-    return out
+        plans = ([(base + ".factors", "raw")] if path == "osl" else []) + [(base + ".fmf8.factors", "fmf")]
+    obj = None
+    for out, how in plans:
+        if os.path.isfile(os.path.join(out, fi.MANIFEST)):
+            try:
+                fi.check_factor_files(out)
+                return out
+            except BTFError:
+                pass        # made by us from the source and damaged since: made again
+        if obj is None:
+            from ..btf_addon.formats import open_btf
+            obj = open_btf(source)
+        if how == "factors":
+            fi.write_factor_images(obj, out)
+        elif how == "raw":
+            try:
+                fi.write_factor_images(obj, out, raw=True)
+            except BTFError as e:
+                if "tiny" not in str(e):
+                    raise
+                continue    # too large for the raw table: the FMF below
+        else:
+            from ..btf_addon.compress import encode, load_methods
+            load_methods()
+            params = dict(REALTIME_FROM_MEASURED)
+            fi.write_factor_images(encode(obj, params.pop("method"), **params), out)
+        return out
+    raise BTFError("no factor images could be made", source)   # unreachable: the FMF plan always returns
 
 
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic"):
@@ -52,23 +135,45 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
     ``closure_views``: how the closures path combines views ("stochastic" | "blend")."""
     from ..shaders import nodegroups
     if path == "closures":
+        reason = unavailable_reason(path, describe_source(source))
+        if reason:
+            raise BTFError(reason, source)
         return nodegroups.build_closure_material(name, source, views=closure_views)
     if path == "realtime":
-        return nodegroups.build_realtime_material(name, factor_dir_for(source), max_lights, scene)
+        return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime"), max_lights, scene)
     if path == "osl":
         from ..shaders import osl_material
-        mat = osl_material.build_osl_material(name, factor_dir_for(source), scene)
+        mat = osl_material.build_osl_material(name, factor_dir_for(source, "osl"), scene)
         mat[nodegroups.PATH_PROP] = "osl"
         return mat
     raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")
 
 
+# the datablocks a material build creates: removed again when the build fails
+_BUILT_COLLECTIONS = ("materials", "node_groups", "images", "texts")
+
+
+def _snapshot():
+    return {c: set(getattr(bpy.data, c)[:]) for c in _BUILT_COLLECTIONS}
+
+
+def _remove_new(before):
+    """Remove what was created since ``before`` (a failed build leaves no orphan material or group)."""
+    for c in _BUILT_COLLECTIONS:
+        coll = getattr(bpy.data, c)
+        for block in [b for b in coll[:] if b not in before[c]]:
+            coll.remove(block)
+
+
 def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic"):
     """Give every mesh in ``objects`` one new BTF material (replacing its first slot); returns the material.
 
-    The material records its path in ``material["btf_path"]`` and its source in
-    ``material["btf_source"]``; OSL needs Cycles' OSL shading system, which this switches on.
+    The material records its path in ``material["btf_path"]`` and the folder the user chose in
+    ``material["btf_source"]`` (the BTF or compressed BTF every path is made from); OSL needs Cycles'
+    OSL shading system, which this switches on. On failure nothing is created or assigned.
     """
+    if source is None or not os.fspath(source).strip():
+        raise BTFError("choose a BTF: the BTF folder field is empty")
     meshes = [o for o in objects if o.type == "MESH"]
     if not meshes:
         raise BTFError("no mesh object selected")
@@ -78,8 +183,13 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
     source = os.path.abspath(bpy.path.abspath(os.fspath(source)))
     if not os.path.isdir(source):
         raise BTFError("BTF source folder not found", source)
-    mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}", max_lights,
-                         closure_views)
+    before = _snapshot()
+    try:
+        mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}",
+                             max_lights, closure_views)
+    except BaseException:
+        _remove_new(before)
+        raise
     mat["btf_source"] = source
     if path == "osl":
         scene.cycles.shading_system = True
@@ -89,6 +199,21 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
         else:
             o.data.materials.append(mat)
     return mat
+
+
+def path_availability(mat):
+    """``{path: None | reason}`` for the panel's path buttons: which paths the material's recorded source
+    can give (None) and why not the others. A material without a source: every path needs one chosen."""
+    src = None if mat is None else mat.get("btf_source")
+    if not src:
+        return {p: None for p in PATH_VALUE.values()}
+    if not os.path.isdir(src):
+        return {p: "the source folder is gone" for p in PATH_VALUE.values()}
+    try:
+        info = describe_source(src)
+    except BTFError as e:
+        return {p: str(e) for p in PATH_VALUE.values()}
+    return {p: unavailable_reason(p, info) for p in PATH_VALUE.values()}
 
 
 def active_path(mat):

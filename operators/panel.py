@@ -4,7 +4,7 @@ from __future__ import annotations
 import bpy
 
 from ..shaders.nodegroups import SVM_STACK_SAFE
-from .apply_material import PATH_LABEL, PATH_VALUE, active_path
+from .apply_material import PATH_LABEL, PATH_VALUE, active_path, path_availability
 
 
 def cycles_warning(mat, scene):
@@ -49,13 +49,20 @@ class BTF_PT_material(bpy.types.Panel):
             if warning:
                 layout.label(text=warning, icon="ERROR")
         row = layout.row(align=True)
-        if mat is not None and "btf_source" in mat:
+        has_source = mat is not None and "btf_source" in mat
+        if has_source:
             row.operator_context = "EXEC_DEFAULT"    # switching keeps the source: no file browser
+        reasons = path_availability(mat)
         for key, value in PATH_VALUE.items():
-            op = row.operator("btf.apply_material", text=PATH_LABEL[value], depress=(value == path))
+            cell = row.row(align=True)
+            cell.enabled = reasons[value] is None    # greyed out, with the reason below
+            op = cell.operator("btf.apply_material", text=PATH_LABEL[value], depress=(value == path))
             op.path = key
-            if mat is not None and "btf_source" in mat:
+            if has_source:
                 op.directory = mat["btf_source"]
+        for value, reason in reasons.items():
+            if reason:
+                layout.label(text=f"{PATH_LABEL[value]}: {reason}", icon="INFO")
 
 
 classes = (BTF_PT_material,)

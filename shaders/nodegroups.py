@@ -239,7 +239,8 @@ def _set_output(mat, shader_socket):
 
 
 def _fresh_material(name):
-    mat = bpy.data.materials.new(name)
+    from .compat import new_material
+    mat = new_material(name)
     nt = mat.node_tree
     for n in list(nt.nodes):
         nt.nodes.remove(n)

@@ -108,6 +108,48 @@ float btf_rand(point p, float salt)
 {
     return noise("hash", p, salt);
 }
+
+// How far the smooth surface lies above the flat triangle at P, along the smooth normal nn: the
+// sphere through the triangle's 3 vertices whose centre lies on the line P - t nn (least squares
+// over the 3 vertex pairs) stands in for the vertex normals OSL cannot read. Exact on a sphere
+// mesh with radial vertex normals; 0 on flat or concave geometry, and at most half the longest
+// vertex distance.
+float btf_smooth_height(point P, vector nn)
+{
+    point tv[3];
+    if (!getattribute("geom:trianglevertices", tv)) return 0;
+    vector d0 = tv[0] - P, d1 = tv[1] - P, d2 = tv[2] - P;
+    float q0 = dot(d0, d0), q1 = dot(d1, d1), q2 = dot(d2, d2);
+    float e0 = dot(d0, nn), e1 = dot(d1, nn), e2 = dot(d2, nn);
+    // |p_i - C|^2 = q_i + 2 t e_i + t^2 equal for all i: (q_i - q_j) + 2 t (e_i - e_j) = 0
+    float a01 = q0 - q1, a12 = q1 - q2, a20 = q2 - q0;
+    float b01 = 2 * (e0 - e1), b12 = 2 * (e1 - e2), b20 = 2 * (e2 - e0);
+    float bb = b01 * b01 + b12 * b12 + b20 * b20;
+    float qm = max(q0, max(q1, q2));
+    if (!(bb > 1e-10 * qm)) return 0;
+    float t = -(a01 * b01 + a12 * b12 + a20 * b20) / bb;
+    if (!(t > 0) || t > 1e4 * sqrt(qm)) return 0;
+    float R = sqrt(max((q0 + q1 + q2 + 2 * t * (e0 + e1 + e2)) / 3 + t * t, 0.0));
+    return clamp(R - t, 0.0, 0.5 * sqrt(qm));
+}
+
+// Shadow-ray origin for light direction wi, as Cycles offsets its own shadow rays on smooth-shaded
+// triangles (object setting "shadow terminator geometry offset", default 0.1): near the
+// terminator (N.wi or Ng.wi below the cutoff) the ray starts on the smooth surface, lifted by
+// sh along nn, blended in over the cutoff; elsewhere a hair off the triangle. Without it, a ray
+// from the flat triangle shadows every facet that faces away from the light however the smooth
+// normal shades it: a stair-stepped terminator along the facets.
+point btf_shadow_origin(point P, vector nn, vector ngn, vector Ngo, float sh, vector wi)
+{
+    float cut = 0.1;
+    float NL = dot(nn, wi), NgL = dot(ngn, wi);
+    float amount = NL < cut ? clamp(2 - (NgL + NL) / cut, 0.0, 1.0) : clamp(1 - NgL / cut, 0.0, 1.0);
+    point o = P + (amount * sh) * nn;
+    if (NgL > 0) return o + Ngo;
+    // towards the back of the triangle: from the lifted point the ray may rightly hit this
+    // triangle; from the triangle itself it starts below it
+    return amount * sh > 0 ? o : o - Ngo;
+}
 """
 
 
@@ -377,7 +419,7 @@ def _light_block(gen, i, kind, shape, area_n):
 
     def lit(weight_expr, trace_args):
         return ([f"{ind}float cn = dot(wi, nn);",
-                 f"{ind}if (cn > 0 && !trace(Po + (dot(wi, Ngo) > 0 ? 1 : -1) * Ngo, wi{trace_args})) {{",
+                 f"{ind}if (cn > 0 && !trace(btf_shadow_origin(Po, nn, ngn, Ngo, smooth_h, wi), wi{trace_args})) {{",
                  f"{ind}    vector lv = vector(dot(wi, tx_), dot(wi, ty_), cn);"]
                 + body_eval + [f"{ind}    Lo += ({weight_expr}) * val;", f"{ind}}}"])
 
@@ -467,7 +509,9 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
             "    vector wo = normalize(I);",
             # shadow rays start a hair off the surface: from P itself they hit the triangle next door
             "    point Po = P;",
-            "    vector Ngo = normalize(Ng) * 1e-5 * max(1.0, max(fabs(P[0]), max(fabs(P[1]), fabs(P[2]))));",
+            "    vector ngn = normalize(Ng);",
+            "    vector Ngo = ngn * 1e-5 * max(1.0, max(fabs(P[0]), max(fabs(P[1]), fabs(P[2]))));",
+            "    float smooth_h = btf_smooth_height(P, nn);",
             "    vector vloc = vector(dot(wo, tx_), dot(wo, ty_), dot(wo, nn));",
             "    float ivs[3], wvs[3];",
             "    btf_lookup(f_lvi, f_lvw, vloc, ivs, wvs);"]
@@ -487,7 +531,7 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
                  f"{ind}color ec = btf_fetch(f_env, s_, 0.75, al);",
                  f"{ind}vector wi = normalize(vector(dc[0], dc[1], dc[2]));",
                  f"{ind}float cn = dot(wi, nn);",
-                 f"{ind}if (cn > 0 && !trace(Po + (dot(wi, Ngo) > 0 ? 1 : -1) * Ngo, wi)) {{",
+                 f"{ind}if (cn > 0 && !trace(btf_shadow_origin(Po, nn, ngn, Ngo, smooth_h, wi), wi)) {{",
                  f"{ind}    vector lv = vector(dot(wi, tx_), dot(wi, ty_), cn);"]
         body += gen.evaluate(ind + "    ")
         body += [f"{ind}    Lo += (env_strength * env_count / {int(env_samples)}.0) * ec * val;",
@@ -662,7 +706,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     factor_dir = os.path.abspath(os.fspath(factor_dir))
     manifest = _manifest(factor_dir)
     _file_inputs(manifest, factor_dir)
-    mat = bpy.data.materials.new(name)
+    from .compat import new_material
+    mat = new_material(name)
     nt = mat.node_tree
     for n in list(nt.nodes):
         nt.nodes.remove(n)

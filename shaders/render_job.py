@@ -33,15 +33,24 @@ def _stamp(path):
 def factor_cache_dir(btf_path, out_path):
     """``<out dir>/.btf-cache/<key>``: factor images reused while the BTF is unchanged."""
     from ..btf_addon.render import factor_images as fi
-    key = hashlib.sha1("\n".join(_stamp(btf_path) + [fi.FORMAT, "1"]).encode()).hexdigest()[:16]
+    # "2": factors.json records each image's size and sha256 (older caches are not reused)
+    key = hashlib.sha1("\n".join(_stamp(btf_path) + [fi.FORMAT, "2"]).encode()).hexdigest()[:16]
     return os.path.join(os.path.dirname(os.path.abspath(out_path)), ".btf-cache", key)
 
 
-def ensure_factor_images(obj, factor_dir):
-    """Write the factor images unless ``factor_dir`` already holds them."""
+def ensure_factor_images(obj, factor_dir, rewrite_damaged=False):
+    """Write the factor images unless ``factor_dir`` already holds them; images that differ from the sizes
+    and checksums factors.json records are refused (BTFError), or written again with ``rewrite_damaged``
+    (the render cache, which is ours to remake)."""
     from ..btf_addon.render import factor_images as fi
-    if not os.path.isfile(os.path.join(factor_dir, fi.MANIFEST)):
-        fi.write_factor_images(obj, factor_dir)
+    if os.path.isfile(os.path.join(factor_dir, fi.MANIFEST)):
+        try:
+            fi.check_factor_files(factor_dir)
+            return factor_dir
+        except BTFError:
+            if not rewrite_damaged:
+                raise
+    fi.write_factor_images(obj, factor_dir)
     return factor_dir
 
 
@@ -92,7 +101,7 @@ def run(argv):
     bw, bh = int(obj.width), int(obj.height)
     size = tuple(args.size) if args.size else (bw, bh)
     factor_dir = os.path.abspath(args.factors) if args.factors else factor_cache_dir(args.btf, args.out)
-    ensure_factor_images(obj, factor_dir)
+    ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors)
 
     if args.scene in ("plane", "sphere"):
         scene = S.reset()

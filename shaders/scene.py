@@ -258,7 +258,8 @@ def set_world_env(scene, path, strength=1.0):
     path = os.path.abspath(os.fspath(path))
     if not os.path.isfile(path):
         raise BTFError("environment map not found", path)
-    world = bpy.data.worlds.new("BTF World")
+    from .compat import new_world
+    world = new_world("BTF World")
     nt = world.node_tree
     for n in list(nt.nodes):
         nt.nodes.remove(n)
@@ -324,7 +325,8 @@ def setup_render(scene, engine="cycles", samples=16, size=(32, 32), filter_width
         c.seed = int(seed)
         c.use_light_tree = True
     elif engine == "eevee":
-        r.engine = "BLENDER_EEVEE"
+        from .compat import EEVEE_ENGINE
+        r.engine = EEVEE_ENGINE
         scene.eevee.taa_render_samples = int(samples)
         r.filter_size = max(0.0, float(filter_width))
     else:

@@ -6,6 +6,7 @@ import pytest
 
 from btf_addon import gonio
 from btf_addon.btf import write_native
+from btf_addon.errors import BTFError
 from btf_addon.compress import encode, load_methods
 from btf_addon.render import factor_images as fi
 
@@ -103,3 +104,118 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     with pytest.raises(RuntimeError, match="missing-folder"):
         bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "missing-folder"))
     assert plane.material_slots[0].material == mat3
+
+
+def _selected_plane(bpy, ext, w=4, h=4):
+    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
+    plane = S.build_plane(bpy.context.scene, w, h)
+    bpy.context.view_layer.objects.active = plane
+    plane.select_set(True)
+    return plane
+
+
+def test_empty_folder_field_asks_for_a_btf(registered, ext, tmp_path, monkeypatch):
+    """An empty directory field is "choose a BTF", never the working directory read as a BTF."""
+    bpy = registered
+    plane = _selected_plane(bpy, ext)
+    monkeypatch.chdir(tmp_path)
+    for directory in ("", "  "):
+        with pytest.raises(RuntimeError, match="choose a BTF") as e:
+            bpy.ops.btf.apply_material(path="CLOSURES", directory=directory)
+        assert "not a" not in str(e.value) and str(tmp_path) not in str(e.value)
+    assert not plane.material_slots or plane.material_slots[0].material is None
+    assert len(bpy.data.materials) == 0
+
+
+def test_path_buttons_make_what_each_path_needs_or_say_why_not(registered, ext, tmp_path):
+    """From a measured BTF every path works (closures fitted, OSL from the raw table, real-time from an FMF
+    made beside it); from derived folders the paths they cannot give are refused with the reason the panel
+    shows, and a failed apply leaves no material, group or image behind."""
+    bpy = registered
+    AM = importlib.import_module(f"{ext.__name__}.operators.apply_material")
+    load_methods()
+    btf = gonio.make_sample("plaster", texels=4, seed=2)
+    write_native(btf, tmp_path / "plaster")
+    plane = _selected_plane(bpy, ext)
+    src = str(tmp_path / "plaster")
+
+    for key in ("REALTIME", "OSL", "CLOSURES"):
+        assert bpy.ops.btf.apply_material(path=key, directory=src, max_lights=1) == {"FINISHED"}, key
+        mat = plane.material_slots[0].material
+        assert AM.active_path(mat) == AM.PATH_VALUE[key] and mat["btf_source"] == src
+        assert AM.path_availability(mat) == {"osl": None, "closures": None, "realtime": None}
+    assert (tmp_path / "plaster.fmf8.factors" / fi.MANIFEST).is_file()       # the real-time group's FMF
+    lf = fi.load_factor_images(tmp_path / "plaster.fmf8.factors")
+    assert lf.manifest["method"] == "fmf" and lf.set_mode == "shared"
+    assert fi.load_factor_images(tmp_path / "plaster.factors").set_mode == "pair"   # OSL: the exact raw table
+
+    # derived folders: what each cannot give is greyed out with the reason, and refused the same way
+    cases = {str(tmp_path / "plaster.fmf8.factors"): {"closures": "no BTF to fit"},
+             str(tmp_path / "plaster.factors"): {"closures": "no BTF to fit", "realtime": "raw table"},
+             str(tmp_path / "plaster.closure"): {"osl": "only the closure fit", "realtime": "only the closure fit"}}
+    for folder, refused in cases.items():
+        ok = next(p for p in ("osl", "realtime", "closures") if p not in refused)
+        key = {v: k for k, v in AM.PATH_VALUE.items()}
+        assert bpy.ops.btf.apply_material(path=key[ok], directory=folder, max_lights=1) == {"FINISHED"}
+        mat = plane.material_slots[0].material
+        reasons = AM.path_availability(mat)
+        for p, why in reasons.items():
+            assert (why is None) == (p not in refused), (folder, p, why)
+            if why:
+                assert refused[p] in why
+        counts = {c: len(getattr(bpy.data, c)) for c in ("materials", "node_groups", "images")}
+        for p in refused:
+            with pytest.raises(RuntimeError, match=refused[p]):
+                bpy.ops.btf.apply_material(path=key[p], directory=folder, max_lights=1)
+            assert plane.material_slots[0].material == mat
+            assert {c: len(getattr(bpy.data, c)) for c in counts} == counts
+
+    # a build that fails half way (an atlas of the closure folder gone) removes what it had made
+    os.remove(tmp_path / "plaster.closure" / "closure_normal.exr")
+    before = {c: set(getattr(bpy.data, c).keys()) for c in ("materials", "node_groups", "images")}
+    mat = plane.material_slots[0].material
+    with pytest.raises(RuntimeError, match="closure_normal"):
+        bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "plaster.closure"))
+    assert plane.material_slots[0].material == mat
+    assert {c: set(getattr(bpy.data, c).keys()) for c in before} == before
+
+
+def test_damaged_factor_image_is_refused_at_apply_and_render(registered, ext, tmp_path):
+    """factors.json records each image's size and sha256: a truncated angular.exr is refused on every load
+    (size), a same-size corruption at apply and at render (checksum), each naming the file."""
+    bpy = registered
+    load_methods()
+    btf = gonio.make_sample("plaster", texels=4, seed=2)
+    write_native(btf, tmp_path / "plaster")
+    d = tmp_path / "fmf"
+    m = fi.write_factor_images(encode(btf, "fmf", components=2), d)
+    assert set(m["files"]) == set(fi.factor_files(m)) and "angular.exr" in m["files"]
+    assert all(r["bytes"] == os.path.getsize(d / fn) for fn, r in m["files"].items())
+    fi.load_factor_images(d)
+    plane = _selected_plane(bpy, ext)
+    ang = d / "angular.exr"
+    good = ang.read_bytes()
+
+    ang.write_bytes(good[: len(good) // 2])                # truncated
+    with pytest.raises(BTFError, match=r"angular\.exr.*truncated"):
+        fi.load_factor_images(d)
+    for key in ("OSL", "REALTIME"):
+        with pytest.raises(RuntimeError, match=r"angular\.exr.*truncated"):
+            bpy.ops.btf.apply_material(path=key, directory=str(d), max_lights=1)
+    assert len(bpy.data.materials) == 0
+
+    bad = bytearray(good)                                    # same size, one byte flipped in the pixel data
+    bad[-10] ^= 0xFF
+    ang.write_bytes(bytes(bad))
+    with pytest.raises(RuntimeError, match=r"angular\.exr.*sha256"):    # apply reads every byte
+        bpy.ops.btf.apply_material(path="OSL", directory=str(d))
+    assert len(bpy.data.materials) == 0
+
+    RJ = importlib.import_module(f"{ext.__name__}.shaders.render_job")
+    argv = ["--btf", str(tmp_path / "plaster"), "--factors", str(d), "--path", "osl", "--size", "8", "8",
+            "--samples", "1", "--out", str(tmp_path / "r.exr")]
+    with pytest.raises(BTFError, match=r"angular\.exr.*sha256"):
+        RJ.run(argv)
+    assert not (tmp_path / "r.exr").exists()
+    ang.write_bytes(good)
+    assert bpy.ops.btf.apply_material(path="OSL", directory=str(d)) == {"FINISHED"}

@@ -16,6 +16,7 @@ Error budget used in the bounds (measured on these samples, printed as FIG lines
   factor images against the reference from the uncompressed BTF;
 * Monte Carlo: env and area lights only (∝ 1/√(samples · draws)).
 """
+import importlib
 import json
 import math
 import os
@@ -104,7 +105,8 @@ def test_generated_source_compiles_for_every_layout_and_light_kind(shaders, samp
         src = om.generate_source(om._manifest(d), kinds, env=True, ambient=True)
         text = bpy.data.texts.new(f"{name}.osl")
         text.write(src)
-        node = bpy.data.materials.new(name).node_tree.nodes.new("ShaderNodeScript")
+        compat = importlib.import_module(f"{shaders.__name__}.shaders.compat")   # node tree before 5.0
+        node = compat.new_material(name).node_tree.nodes.new("ShaderNodeScript")
         node.mode = "INTERNAL"
         node.script = text
         om.compile_node(node)

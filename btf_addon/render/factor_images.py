@@ -109,9 +109,11 @@ multiplies by it).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import stat
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -748,8 +750,71 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
                         "dtype": "float32", "filter": "closest"},
             "lookup": lookup,
         }
+        # size + sha256 of every image: a truncated or corrupt file is refused at load, never rendered
+        manifest["files"] = {fn: file_record(os.path.join(tmp, fn)) for fn in factor_files(manifest)}
         with open(os.path.join(tmp, MANIFEST), "w") as f:
             json.dump(manifest, f, indent=1)
+    return manifest
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_record(path):
+    """``{"bytes": size, "sha256": hex digest}`` of one written image (factors.json ``files``)."""
+    return {"bytes": os.path.getsize(path), "sha256": _sha256(path)}
+
+
+def factor_files(manifest):
+    """Every image a factors.json names: spatial levels, cluster maps, angular table, direction lookups."""
+    try:
+        names = []
+        for lv in manifest["spatial"]["levels"]:
+            names += list(lv["files"])
+            if lv.get("cluster_file"):
+                names.append(lv["cluster_file"])
+        names.append(manifest["angular"]["file"])
+        for which in ("view", "light"):
+            names += [manifest["lookup"][which]["index"], manifest["lookup"][which]["weight"]]
+    except (KeyError, TypeError) as e:
+        raise BTFError(f"manifest field missing or malformed ({e})") from None
+    return names
+
+
+def check_factor_files(folder, manifest=None, checksum=True):
+    """Refuse a factor-image folder whose images are not the ones written: each named image must be a
+    regular file of the size recorded in factors.json (always; one stat) and, with ``checksum``, of the
+    recorded sha256 (reads every byte: at apply and render). Raises BTFError naming the file."""
+    folder = os.fspath(folder)
+    mpath = os.path.join(folder, MANIFEST)
+    if manifest is None:
+        manifest, mpath = read_manifest(folder, MANIFEST, "factor-image folder")
+    rec = manifest.get("files")
+    if not isinstance(rec, dict):
+        raise BTFError("records no size and checksum per image (written by an older version): "
+                       "write the factor images again", mpath)
+    for fn in factor_files(manifest):
+        r = rec.get(fn)
+        if not (isinstance(r, dict) and isinstance(r.get("bytes"), int) and isinstance(r.get("sha256"), str)):
+            raise BTFError(f"no size and checksum recorded for {fn!r}", mpath)
+        p = os.path.join(folder, fn)
+        try:
+            st = os.stat(p)
+        except OSError:
+            raise BTFError("factor image missing", p) from None
+        if not stat.S_ISREG(st.st_mode):
+            raise BTFError("factor image is not a regular file", p)
+        if st.st_size != r["bytes"]:
+            raise BTFError(f"factor image is {st.st_size:,} bytes, {MANIFEST} records {r['bytes']:,} "
+                           "(truncated or replaced): write the factor images again", p)
+        if checksum and _sha256(p) != r["sha256"]:
+            raise BTFError(f"factor image does not match the sha256 in {MANIFEST} (corrupt): "
+                           "write the factor images again", p)
     return manifest
 
 
@@ -794,6 +859,7 @@ class LoadedFactors:
         m, mpath = read_manifest(self.path, MANIFEST, "factor-image folder", validate=schema.factors)
         if m["format"] != FORMAT:
             raise BTFError(f"format: {m['format']!r} is not {FORMAT}", mpath)
+        check_factor_files(self.path, m, checksum=False)     # recorded sizes only: cheap on every load
         self.mpath = mpath
         self.manifest = m
         self.views = Sampling.from_json(m["views"], mpath)
