@@ -21,8 +21,27 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m btf_addon demo --out $(DEMO_OUT)
 
+# `make test BPY=4.2.23` (or 4.5.17, …): the Blender-side tests (marker bpy) against that bpy from PyPI,
+# in its own venv .venv-bpy-<version>; plain `make test` runs everything on bpy 5.0.1 (requirements-dev.txt)
+BPY ?=
+BPY_VENV  := .venv-bpy-$(BPY)
+BPY_STAMP := $(BPY_VENV)/.installed-$(shell cat $(REQS) | sha1sum | cut -c1-12)
+
+ifeq ($(BPY),)
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
+else
+test: $(BPY_STAMP)
+	$(BPY_VENV)/bin/python -m pytest -q -n 2 -m bpy tests
+endif
+
+$(BPY_STAMP): $(REQS)
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "bpy 4.2-5.0 need Python 3.11, found " + sys.version'
+	@test -x $(BPY_VENV)/bin/python || $(PYTHON) -m venv $(BPY_VENV)
+	$(BPY_VENV)/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt \
+	  $$(grep -E '^pytest' requirements-dev.txt) bpy==$(BPY)
+	@rm -f $(BPY_VENV)/.installed-*
+	@touch $@
 
 # The extension zip: wheels (never numpy) downloaded into ./wheels, built with Blender's own CLI.
 extension: $(STAMP)
