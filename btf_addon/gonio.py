@@ -27,6 +27,7 @@ import numpy as np
 from .btf import BTF, empty_native, finalize_native, abort_native, read_native
 from .errors import BTFError, check_alloc, check_dims
 from .imageio import linear_to_srgb
+from .progress import Progress
 from .sampling import Sampling
 
 KINDS = ("corduroy", "plaster", "stone", "leather")
@@ -263,45 +264,106 @@ def make_sample(kind=DEFAULT_KIND, texels=64, views=None, lights=None, seed=0):
 
 
 def _iter_views(kind, texels, views, lights, seed):
+    return _iter_views_from(kind, texels, views, lights, seed, skip=())
+
+
+def _iter_views_from(kind, texels, views, lights, seed, skip):
+    """``_iter_views`` without rendering the views in ``skip`` (a resumed generation)."""
     h, albedo, rough, f0 = material_maps(kind, texels, seed)
     nrm = _normals(h)
     vis = shadow_maps(h, lights)
     for iv in range(len(views)):
-        img = _render_view(h, nrm, albedo, rough, f0, vis, iv, views, lights)
-        yield iv, img[:, ::-1].astype(np.float32)        # y-up grid -> row 0 = top
+        if iv not in skip:
+            img = _render_view(h, nrm, albedo, rough, f0, vis, iv, views, lights)
+            yield iv, img[:, ::-1].astype(np.float32)
 
 
-def write_sample(kind, texels, out, views=None, lights=None, seed=0, dtype="uint8"):
+PARTIAL_SUFFIX = ".partial"
+PARTIAL_STATE = "progress.json"
+
+
+def write_sample(kind, texels, out, views=None, lights=None, seed=0, dtype="uint8", resume=True, progress=False):
     """Simulate a BTF straight into a native container at ``out`` (view by view, bounded memory).
 
     ``dtype="uint8"`` stores sRGB-encoded 8-bit values with a scale, like
     measured photos (a 256² × 81×81 sample is 1.29 GB); "float16"/"float32"
     store linear values.
+
+    The views go into ``out + ".partial"`` and the container appears under ``out`` only when every view
+    is written (atomic rename). With ``resume`` an interrupted run of the same sample (kind, size,
+    directions, seed, dtype) continues from the views it finished (``progress.json`` lists them), so a
+    22 GB UBO2014-size sample that took an hour is not restarted from zero; without it a partial run is
+    removed. ``progress`` prints a line with an ETA on stderr.
     """
+    import json
+    import shutil
     views = views or Sampling.ubo2003()
     lights = lights or Sampling.ubo2003()
     if dtype not in ("uint8", "float16", "float32"):
         raise BTFError(f"unsupported sample dtype {dtype!r}")
     shape = (len(views), len(lights), texels, texels, 3)
-    # peak of the simulated values, from a cheap low-resolution pass, sets the 8-bit scale
-    scale = 1.0
-    if dtype == "uint8":
-        probe = make_sample(kind, min(texels, 32), views, lights, seed)
-        scale = float(max(1.0, 1.25 * float(probe.data.max())))
-    kw = dict(scale=scale, transfer="srgb" if dtype == "uint8" else "linear", cosine_included=True,
-              meta={"format": "gonio", "kind": kind, "seed": seed, "gen_version": GEN_VERSION})
-    btf = empty_native(out, shape, np.dtype(dtype), views, lights, **kw)
+    key = hashlib.sha1(json.dumps([kind, texels, views.to_json(), lights.to_json(), seed, dtype, GEN_VERSION],
+                                  sort_keys=True).encode()).hexdigest()
+    partial = os.fspath(out) + PARTIAL_SUFFIX
+    state_path = os.path.join(partial, PARTIAL_STATE)
+    done, btf = set(), None
+    if os.path.isdir(partial):
+        try:
+            with open(state_path) as f:
+                st = json.load(f)
+            if resume and st.get("key") == key:
+                btf = read_native(partial, mode="r+")
+                done = {int(v) for v in st["done"]}
+        except (OSError, ValueError, KeyError, TypeError, BTFError):
+            btf = None
+        if btf is None:
+            shutil.rmtree(partial, ignore_errors=True)
+            done = set()
+    if btf is None:
+        # peak of the simulated values, from a cheap low-resolution pass, sets the 8-bit scale
+        scale = 1.0
+        if dtype == "uint8":
+            probe = make_sample(kind, min(texels, 32), views, lights, seed)
+            scale = float(max(1.0, 1.25 * float(probe.data.max())))
+        kw = dict(scale=scale, transfer="srgb" if dtype == "uint8" else "linear", cosine_included=True,
+                  meta={"format": "gonio", "kind": kind, "seed": seed, "gen_version": GEN_VERSION})
+        tmp = empty_native(out, shape, np.dtype(dtype), views, lights, **kw)
+        tmp_path = tmp.meta["_tmp_path"]
+        del tmp
+        os.replace(tmp_path, partial)
+        btf = read_native(partial, mode="r+")
+    btf.meta["_final_path"], btf.meta["_tmp_path"] = os.fspath(out), partial
+    scale = float(btf.scale)
+    bar = Progress(len(views), f"sample {kind} {texels}² × {len(views)}×{len(lights)}", start=len(done),
+                   unit=" views") if progress else None
+
+    def save_state():
+        tmp_state = state_path + ".tmp"
+        with open(tmp_state, "w") as f:
+            json.dump({"key": key, "done": sorted(done)}, f)
+        os.replace(tmp_state, state_path)
+
     try:
-        for iv, img in _iter_views(kind, texels, views, lights, seed):
+        for iv, img in _iter_views_from(kind, texels, views, lights, seed, done):
             if dtype == "uint8":
                 btf.data[iv] = np.round(linear_to_srgb(img / scale) * 255).astype(np.uint8)
             else:
                 if dtype == "float16" and np.abs(img).max() > 65504:
                     raise BTFError("sample exceeds the half range")
                 btf.data[iv] = img.astype(dtype)
-        return finalize_native(btf)
+            btf.data.flush()            # the view is on disk before it is listed as done
+            done.add(iv)
+            save_state()
+            if bar:
+                bar.advance()
+        os.remove(state_path)
+        out_btf = finalize_native(btf)
+        if bar:
+            bar.done()
+        return out_btf
     except BaseException:
-        abort_native(btf)
+        if not resume:
+            abort_native(btf)
         raise
 
 

@@ -1,0 +1,59 @@
+"""A progress line with an ETA on stderr, for the long out-of-core jobs (sample generation, streamed passes).
+
+Jobs report work done in their own units (views, bytes read); the line is printed at most every
+``interval`` seconds, so a job of a million small steps does not flood the terminal.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+
+def fmt_seconds(s):
+    s = max(0.0, float(s))
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
+
+
+class Progress:
+    """``Progress(total, label)``; ``advance(n)`` after each step, ``done()`` at the end.
+
+    ``start`` work units already done (a resumed job) count neither for the rate nor for the ETA.
+    """
+
+    def __init__(self, total, label, stream=None, interval=2.0, start=0, unit=""):
+        self.total, self.label, self.unit = float(total), label, unit
+        self.stream = sys.stderr if stream is None else stream
+        self.interval = float(interval)
+        self.done_units = float(start)
+        self._base = float(start)
+        self._t0 = time.perf_counter()
+        self._last = -1e9
+
+    def eta(self):
+        """Seconds left at the rate so far (None before the first step)."""
+        run = self.done_units - self._base
+        if run <= 0:
+            return None
+        rate = run / max(time.perf_counter() - self._t0, 1e-9)
+        return max(0.0, self.total - self.done_units) / rate
+
+    def line(self):
+        frac = self.done_units / self.total if self.total > 0 else 1.0
+        eta = self.eta()
+        return (f"{self.label}: {self.done_units:.0f}/{self.total:.0f}{self.unit} ({100 * frac:.0f} %), "
+                f"elapsed {fmt_seconds(time.perf_counter() - self._t0)}, "
+                f"ETA {'?' if eta is None else fmt_seconds(eta)}")
+
+    def advance(self, n=1):
+        self.done_units += n
+        now = time.perf_counter()
+        if now - self._last >= self.interval or self.done_units >= self.total:
+            self._last = now
+            print(self.line(), file=self.stream, flush=True)
+
+    def done(self):
+        print(f"{self.label}: done in {fmt_seconds(time.perf_counter() - self._t0)}", file=self.stream, flush=True)
