@@ -16,7 +16,10 @@ spatial factors bilinearly filtered (per corner for clustered methods).
 Local frame: ``z`` = the shading normal ``N``, ``x`` = the UV tangent (a
 Tangent node on the UV map) made orthogonal to it, ``y = z × x``; the view is
 Cycles' ``I``, which points from ``P`` towards the viewer. Shadow rays start
-1e-5 (relative) off the geometric normal. Shared, unclustered spatial
+1e-5 (relative) off the geometric normal and, near the shadow terminator of a
+smooth-shaded mesh, on the smooth surface above the flat triangle, as Cycles
+offsets its own shadow rays there (``btf_shadow_origin``; without it the
+terminator is stair-stepped along the facets). Shared, unclustered spatial
 factors (FMF, DFMF) are MIP-filtered by the ray footprint (``mip``, on by
 default: OIIO's automatic MIP chain of the level-0 file, the same 2×2 box
 levels as the factor images' own). Clustered, per-view and per-pair factors,
@@ -29,7 +32,7 @@ The source is *generated* (:func:`generate_source`): the layout constants of
 the manifest are baked in, and there is exactly one code block per scene
 light (a light the scene does not have costs nothing); the light parameters
 are input sockets driven by ``shaders/lights.py``. The environment (a world
-HDRI) is a table of median-cut directional lights from
+HDRI, or a plain world colour as a uniform one) is a table of median-cut directional lights from
 ``btf_addon/render/envmap.py``; each shading sample draws ``env_samples`` of
 them at random (a hash of the jittered hit point), weighted by their count,
 so its cost does not grow with the number of directions. The script is
@@ -609,12 +612,16 @@ def options(node):
 
 
 def _env_key(node, scene):
-    from .scene import world_env
-    we = world_env(scene)
+    from .scene import world_color, world_env
     n = int(options(node)["env_lights"])
-    if we is None or n < 1:
+    if n < 1:
         return ""
-    return json.dumps([_stamp(we[0]), float(we[1]), n])
+    we = world_env(scene)
+    if we is not None:
+        return json.dumps([_stamp(we[0]), float(we[1]), n])
+    # a plain world colour lights the BTF as it lights Blender's closures: a constant environment
+    rgb = world_color(scene)
+    return "" if rgb is None else json.dumps(["color", [float(f"{c:.7g}") for c in rgb], n])
 
 
 def _stamp(path):
@@ -643,6 +650,26 @@ def env_table(env_path, strength, n_lights, folder):
     return path, read_exr(path).shape[1]
 
 
+CONSTANT_ENV_SIZE = (32, 64)    # equirect rows × columns the median cut of a uniform world runs on
+
+
+def env_table_constant(rgb, n_lights, folder):
+    """The env light table of a uniform world of radiance ``rgb`` (a plain world colour): the median
+    cut of a constant equirect map, cached in ``folder``: (table, count)."""
+    import hashlib
+    import numpy as np
+    from ..btf_addon.imageio import read_exr
+    from ..btf_addon.render import envmap
+    rgb = [float(c) for c in rgb]
+    key = hashlib.sha1(f"color|{rgb!r}|{int(n_lights)}".encode()).hexdigest()[:12]
+    path = os.path.join(folder, f"env_{key}.exr")
+    if not os.path.isfile(path):
+        env = np.broadcast_to(np.asarray(rgb, np.float32), CONSTANT_ENV_SIZE + (3,)).copy()
+        dirs, power = envmap.median_cut(env, int(n_lights))
+        write_env_table(path, dirs, power)
+    return path, read_exr(path).shape[1]
+
+
 def sync_environment(node, scene):
     """Point the node's env block at the scene's world (median-cut table); True if it changed."""
     key = _env_key(node, scene)
@@ -650,10 +677,14 @@ def sync_environment(node, scene):
         return False
     opts = options(node)
     if key:
-        from .scene import world_env
-        path, strength = world_env(scene)
-        opts["env_file"], opts["env_count"] = env_table(path, strength, opts["env_lights"],
-                                                        node["btf_factor_dir"])
+        from .scene import world_color, world_env
+        we = world_env(scene)
+        if we is not None:
+            opts["env_file"], opts["env_count"] = env_table(we[0], we[1], opts["env_lights"],
+                                                            node["btf_factor_dir"])
+        else:
+            opts["env_file"], opts["env_count"] = env_table_constant(world_color(scene), opts["env_lights"],
+                                                                     node["btf_factor_dir"])
     else:
         opts["env_file"], opts["env_count"] = "", 0
     node[OPTIONS_PROP] = json.dumps(opts)

@@ -298,6 +298,34 @@ def world_env(scene):
     return bpy.path.abspath(texs[0].image.filepath), strength
 
 
+def world_color(scene):
+    """RGB radiance of a plain-colour world (no environment texture): the World Output's Background
+    with unlinked Color and Strength (colour × strength), or ``world.color`` for a world without
+    nodes. None for no world, a black one, or a world whose colour comes from other nodes (a sky
+    texture, …), which only Blender's own closures can sample."""
+    w = scene.world
+    if w is None:
+        return None
+    # before 5.0 a world with use_nodes off renders world.color (5.0 always uses its nodes)
+    nt = w.node_tree if bpy.app.version >= (5, 0, 0) or w.use_nodes else None
+    if nt is None:
+        rgb = tuple(float(c) for c in w.color[:3])
+    else:
+        outs = [n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputWorld"
+                and n.inputs["Surface"].is_linked and n.target in ("ALL", "CYCLES")]
+        out = next((n for n in outs if n.is_active_output), outs[0] if outs else None)
+        if out is None:
+            return None
+        bg = out.inputs["Surface"].links[0].from_node
+        if bg.bl_idname != "ShaderNodeBackground" or bg.inputs["Color"].is_linked or bg.inputs["Strength"].is_linked:
+            return None
+        k = float(bg.inputs["Strength"].default_value)
+        rgb = tuple(float(c) * k for c in bg.inputs["Color"].default_value[:3])
+    if not all(c >= 0 for c in rgb) or max(rgb) <= 0:
+        return None
+    return rgb
+
+
 def setup_render(scene, engine="cycles", samples=16, size=(32, 32), filter_width=0.01, seed=0):
     """Render settings: linear output, no denoising, CPU, OSL on for Cycles."""
     w, h = int(size[0]), int(size[1])
