@@ -26,6 +26,14 @@ def register(subparsers):
     r.add_argument("--methods", help="comma-separated specs, e.g. fmf:c=8,pcmf:k=32:c=8,laf:k=2 "
                                      "(c components, k clusters or lobes, q quant); default: every family")
     r.add_argument("--max-pairs", type=int, help="evaluate on this many (view, light) pairs (deterministic subset)")
+    r.add_argument("--quick", action="store_true",
+                   help="the fast methods only, evaluated on 512 pairs (under a minute on the 64² default sample)")
+    r.add_argument("--budget", type=float, metavar="SECONDS",
+                   help="skip the runs whose estimated time would end past this many seconds (each skip is reported)")
+    r.add_argument("--byte-budgets", metavar="LIST",
+                   help="byte budgets of the equal-budget table, e.g. 500k,2M,8M (decimal; default: automatic)")
+    r.add_argument("--time-budgets", metavar="LIST",
+                   help="encode-time budgets in seconds of the equal-budget table, e.g. 5,60 (default: automatic)")
     r.add_argument("--out", required=True)
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_report)
@@ -65,11 +73,17 @@ def cmd_compress(args):
 
 def cmd_report(args):
     from .. import cli
-    from .report import default_methods, parse_methods, run_report
+    from .report import QUICK_MAX_PAIRS, default_methods, parse_budgets, parse_methods, quick_methods, run_report
     btf = _open_reference(args.input)
-    methods = parse_methods(args.methods) if args.methods else default_methods()
+    quick = getattr(args, "quick", False)
+    methods = parse_methods(args.methods) if args.methods else (quick_methods() if quick else default_methods())
+    max_pairs = args.max_pairs if args.max_pairs is not None or not quick else QUICK_MAX_PAIRS
+    if args.budget is not None and not args.budget > 0:
+        raise BTFError(f"--budget must be a positive number of seconds, got {args.budget}")
     quiet = getattr(args, "json", False)
-    rows = run_report(btf, methods, args.out, max_pairs=args.max_pairs, log=None if quiet else print)
+    rows = run_report(btf, methods, args.out, max_pairs=max_pairs, log=None if quiet else print,
+                      budget_s=args.budget, quick=quick, byte_budgets=parse_budgets(args.byte_budgets, "bytes"),
+                      time_budgets=parse_budgets(args.time_budgets, "seconds"))
     cli.emit(args, {"out": os.path.abspath(args.out), "rows": rows},
              text=f"report of {len(rows)} runs -> {os.path.join(args.out, 'report.md')}")
     return 0

@@ -1,0 +1,203 @@
+"""How long a report will take: a per-method cost model, and the progress/ETA line.
+
+Cost model of one run (encode, evaluate, write the error maps)::
+
+    t = encode_s(method) · N / N_REF · Π_p (p / p_ref)^e_p
+      + (EVAL_S_PER_VALUE + decode_s(method) / N_REF) · T·C·P
+      + DE_S_PER_VALUE · T·C·min(P, 512) + RUN_OVERHEAD_S
+
+with N = texels · views · lights · channels of the BTF, P the evaluated
+(view, light) pairs (``max_pairs`` or all), T·C texels × channels.
+
+The constants were measured on the default sample (``python -m btf_addon
+sample corduroy`` / ``gonio.cached_sample("corduroy", 64)``: 64² texels × 81
+views × 81 lights × 3 channels = N_REF = 80 621 568 values, uint8) with one
+``report`` run of the default set (``report.DEFAULT_SPECS`` + closure, all
+6561 pairs) on the 2-core development machine on 2026-12-15 (other jobs
+sharing it); ``encode_s`` and ``decode_s`` are that run's measured encode and
+decode times, the evaluation constants are fitted to its per-run wall time
+minus those (see ``benchmarks/bench_report_eta.py``, which prints estimate
+against measured time). The parameter exponents ``e_p`` are rough: they were
+not swept, only chosen from the algorithms' cost (e.g. the randomized SVD of
+fmf costs ∝ components + oversampling). A faster or slower machine is
+absorbed while the report runs: the ETA scales the remaining estimates by the
+ratio of measured to estimated time of the runs finished so far.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+from .report import fmt_seconds
+
+N_REF = 64 * 64 * 81 * 81 * 3
+DE_PAIRS = 512               # metrics.evaluate's default delta_e_pairs
+# evaluation of all N_REF values: reference conversion, the error sums, tone-mapped PSNR (per value), and
+# CIEDE2000 on ≤ 512 pairs (per value of those)
+EVAL_S_PER_VALUE = 3.0 / N_REF
+DE_S_PER_VALUE = 1.1 / (64 * 64 * 3 * DE_PAIRS)
+RUN_OVERHEAD_S = 0.3         # error maps (EXR + PNG) and bookkeeping
+
+# method -> (encode s, decode s) on the default sample at the reference parameters ``ref``;
+# ``exp``: exponent per parameter (offset form (p + o)/(p_ref + o) where ``off`` gives o)
+COST = {
+    "raw": {"encode": 0.0, "decode": 0.43},
+    "fmf": {"encode": 3.4, "decode": 0.12, "ref": {"components": 8}, "exp": {"components": 1.0},
+            "off": {"components": 48}},
+    "dfmf": {"encode": 4.1, "decode": 0.93, "ref": {"components": 8}, "exp": {"components": 1.0},
+             "off": {"components": 10}},
+    "pvmf": {"encode": 0.8, "decode": 0.15, "ref": {"components": 4}, "exp": {"components": 0.5}},
+    "pcmf": {"encode": 6.1, "decode": 1.8, "ref": {"clusters": 32, "components": 8},
+             "exp": {"clusters": 0.5, "components": 0.5}},
+    "tensor": {"encode": 2.4, "decode": 0.26, "ref": {"components": 8}, "exp": {"components": 0.5}},
+    "svd": {"encode": 9.4, "decode": 3.2, "ref": {"components": 2}, "exp": {"components": 0.3}},
+    "hf": {"encode": 6.6, "decode": 1.2},
+    "cmf": {"encode": 35.0, "decode": 8.2},
+    "laf": {"encode": 89.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
+            "exp": {"lobes": 1.3, "iterations": 0.5}},
+    "slaf": {"encode": 259.0, "decode": 2.6, "ref": {"lobes": 2, "iterations": 60, "rounds": 4},
+             "exp": {"lobes": 1.3, "iterations": 0.5, "rounds": 1.0}},
+    "rf-ptm": {"encode": 1.9, "decode": 2.6},
+    "rf-laf": {"encode": 148.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
+               "exp": {"lobes": 1.3, "iterations": 0.5}},
+    "rfp": {"encode": 75.0, "decode": 4.9, "ref": {"degree": 3, "iterations": 60},
+            "exp": {"degree": 0.5, "iterations": 0.5}},
+    "closure": {"encode": 560.0, "decode": 4.1, "ref": {"iterations": 8}, "exp": {"iterations": 1.0}},
+}
+UNKNOWN_METHOD = {"encode": 30.0, "decode": 3.0}   # a method without a measured cost
+
+
+def _param_factor(cost, params):
+    f = 1.0
+    for name, e in cost.get("exp", {}).items():
+        ref = cost["ref"][name]
+        p = params.get(name, ref)
+        if not isinstance(p, (int, float)) or isinstance(p, bool) or p is None or p <= 0:
+            continue
+        o = cost.get("off", {}).get(name, 0.0)
+        f *= ((p + o) / (ref + o)) ** e
+    return f
+
+
+def estimate_run(btf, method, params, max_pairs=None):
+    """Estimated seconds of one report run (encode + evaluate + maps) of ``method`` with ``params`` on ``btf``."""
+    cost = COST.get(method, UNKNOWN_METHOD)
+    tc = btf.n_texels * btf.n_channels
+    n = tc * btf.n_views * btf.n_lights
+    m = btf.n_views * btf.n_lights
+    pairs = m if max_pairs is None else min(int(max_pairs), m)
+    enc = cost["encode"] * n / N_REF * _param_factor(cost, params)
+    ev = (EVAL_S_PER_VALUE + cost["decode"] / N_REF) * tc * pairs + DE_S_PER_VALUE * tc * min(pairs, DE_PAIRS)
+    return float(enc + ev + RUN_OVERHEAD_S)
+
+
+class Progress:
+    """The up-front estimate, a progress line with ETA (stderr), and the ``--budget`` decision.
+
+    ``specs``/``ests``: the runs and their estimated seconds. The ETA scales
+    the remaining estimates by (measured + 10 s) / (estimated + 10 s) of the
+    finished runs (the 10 s keep one early outlier from swinging it). On a
+    terminal the line is rewritten every second; otherwise one line is
+    written when each run starts.
+    """
+
+    def __init__(self, specs, ests, stream=sys.stderr, budget_s=None):
+        self.specs, self.ests = list(specs), [float(e) for e in ests]
+        self.stream, self.budget_s = stream, budget_s
+        self.t0 = time.perf_counter()
+        self.done_est = self.done_meas = 0.0
+        self.skipped = set()
+        self.finished = set()
+        self.current = None
+        self._cur_t0 = None
+        self._stop = threading.Event()
+        self._thread = None
+        self._tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self._lock = threading.Lock()
+
+    @property
+    def total_estimate(self):
+        return float(sum(self.ests))
+
+    def elapsed(self):
+        return time.perf_counter() - self.t0
+
+    def speed(self):
+        return (self.done_meas + 10.0) / (self.done_est + 10.0)
+
+    def _write(self, text, newline=True):
+        if self.stream is None:
+            return
+        with self._lock:
+            if self._tty:
+                self.stream.write("\r\x1b[K" + text + ("\n" if newline else ""))
+            else:
+                self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def announce(self, btf):
+        big = sorted(zip(self.ests, self.specs), reverse=True)[:3]
+        self._write(f"report: {len(self.specs)} runs on {btf.width}×{btf.height} texels × {btf.n_views} views × "
+                    f"{btf.n_lights} lights ({btf.nbytes / 1e6:.1f} MB): estimated {fmt_seconds(self.total_estimate)}"
+                    f" (longest: {', '.join(f'{s} {fmt_seconds(e)}' for e, s in big)})"
+                    + (f"; budget {fmt_seconds(self.budget_s)}: runs that would end past it are skipped"
+                       if self.budget_s else ""))
+
+    def remaining(self, i, cur_elapsed=0.0):
+        """Estimated seconds left from run ``i`` on (run ``i`` already ``cur_elapsed`` in)."""
+        s = self.speed()
+        cur = max(s * self.ests[i] - cur_elapsed, 0.0)
+        rest = sum(s * self.ests[j] for j in range(i + 1, len(self.ests)) if j not in self.skipped)
+        left = cur + rest
+        if self.budget_s:
+            left = min(left, max(self.budget_s - self.elapsed(), 0.0))
+        return left
+
+    def should_skip(self, i):
+        """None, or why run ``i`` is skipped (its estimate would end past the budget)."""
+        if not self.budget_s:
+            return None
+        need = self.speed() * self.ests[i]
+        left = self.budget_s - self.elapsed()
+        if need <= left:
+            return None
+        self.skipped.add(i)
+        why = (f"estimated {fmt_seconds(need)}, only {fmt_seconds(max(left, 0.0))} left of the "
+               f"{fmt_seconds(self.budget_s)} budget")
+        self._write(f"[{i + 1:>2}/{len(self.specs)}] {self.specs[i]}: skipped ({why})")
+        return why
+
+    def _line(self, i):
+        cur = time.perf_counter() - self._cur_t0
+        return (f"[{i + 1:>2}/{len(self.specs)}] {self.specs[i]}: {fmt_seconds(cur)} of ≈{fmt_seconds(self.speed() * self.ests[i])}"
+                f" | elapsed {fmt_seconds(self.elapsed())} | ETA {fmt_seconds(self.remaining(i, cur))} left")
+
+    def start(self, i):
+        self.current, self._cur_t0 = i, time.perf_counter()
+        self._write(self._line(i), newline=not self._tty)
+        if self._tty and self._thread is None:
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+
+    def _tick(self):
+        while not self._stop.wait(1.0):
+            if self.current is not None:
+                self._write(self._line(self.current), newline=False)
+
+    def finish(self, i, wall_s):
+        self.current = None
+        self.finished.add(i)
+        self.done_est += self.ests[i]
+        self.done_meas += float(wall_s)
+        if self._tty:
+            self._write("", newline=False)
+
+    def close(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        n = len(self.finished)
+        self._write(f"report: {n} runs in {fmt_seconds(self.elapsed())} (estimated "
+                    f"{fmt_seconds(sum(self.ests[j] for j in self.finished))} for them"
+                    + (f"; {len(self.skipped)} skipped for the budget" if self.skipped else "") + ")")
