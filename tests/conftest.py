@@ -21,6 +21,14 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "bpy: needs bpy (Blender as a Python module)")
 
 
+def pytest_collection_modifyitems(config, items):
+    """A test that asks for the ``bpy`` fixture is a Blender-side test (``-m bpy``, ``make test BPY=…``)
+    even where its module forgot the marker."""
+    for item in items:
+        if "bpy" in getattr(item, "fixturenames", ()) and item.get_closest_marker("bpy") is None:
+            item.add_marker(pytest.mark.bpy)
+
+
 @pytest.fixture
 def bpy():
     """bpy with factory settings and an empty scene, fresh for each test."""
