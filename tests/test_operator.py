@@ -20,9 +20,9 @@ def registered(bpy, ext):
     ext.unregister()
 
 
-def _images(mat):
-    """The image nodes of a material, nested node groups included."""
-    out, trees, seen = [], [mat.node_tree], set()
+def _images(mat_or_group_node):
+    """The image nodes of a material (or of a group node), nested node groups included."""
+    out, trees, seen = [], [mat_or_group_node.node_tree], set()
     while trees:
         tree = trees.pop()
         if tree.name in seen:
@@ -58,14 +58,19 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     assert PN.active_label(mat) == "Native closures (stochastic views)"
 
     def check_closure_images(mat, n_views):
-        texs = _images(mat)
-        # the 2 view lookups (Closest), then albedo and normal atlases (Linear) of each view fetched
-        names = sorted(os.path.basename(n.image.filepath) for n in texs)
-        assert names == sorted(["view_lookup_a.exr", "view_lookup_b.exr"]
-                               + ["closure_albedo.exr", "closure_normal.exr"] * n_views)
-        for n in texs:
-            assert n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED"
-            assert n.interpolation == ("Closest" if "lookup" in n.image.name else "Linear")
+        # one group per engine output; each fetches the 2 view lookups (Closest), then per view used the
+        # albedo and normal atlases: Cycles with Linear lookups, EEVEE with 4 Closest taps it weights itself
+        groups = {n.label.rsplit(", ", 1)[-1].rstrip(")"): n for n in mat.node_tree.nodes
+                  if n.bl_idname == "ShaderNodeGroup"}
+        assert sorted(groups) == ["Cycles", "Eevee"]
+        for engine, taps, interp in (("Cycles", 1, "Linear"), ("Eevee", 4, "Closest")):
+            texs = _images(groups[engine])
+            names = sorted(os.path.basename(n.image.filepath) for n in texs)
+            assert names == sorted(["view_lookup_a.exr", "view_lookup_b.exr"]
+                                   + ["closure_albedo.exr", "closure_normal.exr"] * n_views * taps), engine
+            for n in texs:
+                assert n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED"
+                assert n.interpolation == ("Closest" if "lookup" in n.image.name else interp)
     check_closure_images(mat, 1)             # one view drawn per sample
     # the blended views: 3 views' parameters per shading point
     assert bpy.ops.btf.apply_material(path="CLOSURES", directory=str(tmp_path / "plaster"),
