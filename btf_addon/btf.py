@@ -37,9 +37,309 @@ NATIVE_MANIFEST = "btf.json"
 NATIVE_FORMAT = "btf_addon-native"
 
 
+class BTFSource:
+    """The one read interface of every BTF: a measured table (:class:`BTF`) or a model that decodes one
+    (:class:`~btf_addon.compress.base.Compressed`, the Bonn DFMF/FMF/PVF files).
+
+    A source has ``views`` / ``lights`` (:class:`Sampling`), ``width``, ``height``, ``channels``,
+    ``cosine_included`` and ``meta`` (provenance: ``format``, ``path``), and implements
+    ``decode_measured``. Everything else is built on those here, streamed in blocks so that a
+    consumer never needs the whole table in memory:
+
+    ======================================  ============================================================
+    ``n_views n_lights height width``       shape (``n_texels = H·W``, ``n_channels = C``)
+    ``decode_measured(iv, il, texels)``     float32 ``(N, T, C)`` at measured pairs (texels flat ``y·W+x``)
+    ``decode(view_dirs, light_dirs, tx)``   float32 ``(N, T, C)`` at any directions (barycentric 3×3)
+    ``image(iv, il)``                       float32 ``(H, W, C)``
+    ``matrix_rows(r0, r1)``                 float32 ``(r1-r0, H·W·C)``: rows ``v·n_lights + l`` of X
+    ``iter_row_blocks(max_bytes)``          ``(r0, r1)`` ranges whose float32 rows fit ``max_bytes``
+    ``stored_rows(r0, r1)``                 the same rows as stored (``dtype``, ``transfer``, ``scale``)
+    ``column_block(y0, y1)``                float32 ``(n_pairs, (y1-y0)·W·C)``: texel rows y0:y1 of X
+    ``rows(y0, y1)`` / ``texels(idx)``      ``(nV, nL, rows, W, C)`` / ``(T, nV, nL, C)``
+    ``values_at(iv, il, texel)``            float32 ``(N, C)``: one value per (pair, texel) point
+    ``value_range()`` / ``check_finite()``  streamed (min, max); BTFError naming the source on NaN/Inf
+    ``slice(view_dir, light_dir)``          ``(H, W, C)`` at any direction pair
+    ``as_table()``                          a :class:`BTF` (itself, or the decode in memory if it fits)
+    ``scaled(factor)``                      the same source reading values × factor
+    ``info()``                              the CLI's ``info`` dictionary
+    ======================================  ============================================================
+
+    All values are linear float32 in the units of :class:`BTF`. ``method`` is None for a
+    measured table, else the name of the model; ``nbytes`` counts the bytes as stored.
+    """
+
+    method = None
+    dtype = "float32"          # storage of the values (a model decodes to float32)
+    READ_BLOCK_BYTES = 64 << 20    # float32 bytes per block of the streamed reads here (value_range)
+    transfer = "linear"
+    scale = 1.0
+
+    # -- shape ------------------------------------------------------------------
+    @property
+    def n_views(self):
+        return len(self.views)
+
+    @property
+    def n_lights(self):
+        return len(self.lights)
+
+    @property
+    def n_texels(self):
+        return self.width * self.height
+
+    @property
+    def n_channels(self):
+        return len(self.channels)
+
+    @property
+    def n_pairs(self):
+        return self.n_views * self.n_lights
+
+    @property
+    def decoded_nbytes(self):
+        """Bytes of the whole table as linear float32."""
+        return self.n_pairs * self.n_texels * self.n_channels * 4
+
+    @property
+    def path(self):
+        """The file or folder the source was read from (None for one made in memory)."""
+        return self.meta.get("path")
+
+    @path.setter
+    def path(self, value):
+        self.meta["path"] = value
+
+    # -- the primitive ----------------------------------------------------------
+    def decode_measured(self, iv, il, texels=None):
+        """Values at measured (view, light) index pairs.
+
+        Parameters
+        ----------
+        iv, il : int arrays, shape (N,)
+        texels : int array (T,) of flat texel indices ``y * width + x``, or None for all
+
+        Returns
+        -------
+        float32 array (N, T, C), linear values.
+        """
+        raise TypeError(f"{type(self).__name__} must implement decode_measured")
+
+    # -- derived access (generic: decode in blocks) ------------------------------
+    def _pairs_step(self, n_texels, max_bytes):
+        return max(1, int(max_bytes // max(1, n_texels * self.n_channels * 4)))
+
+    def image(self, iv, il):
+        """Linear float32 image ``(H, W, C)`` of measured view ``iv`` and light ``il``."""
+        return self.decode_measured(np.array([iv]), np.array([il]))[0].reshape(self.height, self.width, -1)
+
+    def decode_image(self, iv, il):
+        """Alias of :meth:`image`."""
+        return self.image(iv, il)
+
+    def matrix_rows(self, r0, r1):
+        """Rows ``r0:r1`` of the BTF matrix X, float32 ``(r1-r0, H*W*C)``.
+
+        Row ``r = v * n_lights + l`` is the image T(v, l) flattened in (y, x, c) order.
+        """
+        p = np.arange(r0, r1)
+        nl = self.n_lights
+        return self.decode_measured(p // nl, p % nl).reshape(len(p), -1)
+
+    def stored_rows(self, r0, r1):
+        """Rows ``r0:r1`` of X as stored: here (a model) the float32 decode, ``dtype`` "float32"."""
+        return self.matrix_rows(r0, r1)
+
+    def to_linear(self, stored):
+        """Stored values -> linear float32 (identity for a model: it stores linear float32)."""
+        return np.asarray(stored, dtype=np.float32)
+
+    def iter_row_blocks(self, max_bytes=256 << 20):
+        """Yield ``(r0, r1)`` row ranges of X whose float32 block fits ``max_bytes``."""
+        m = self.n_pairs
+        step = max(1, min(m, self._pairs_step(self.n_texels, max_bytes)))
+        for r0 in range(0, m, step):
+            yield r0, min(m, r0 + step)
+
+    def rows(self, y0, y1):
+        """Linear float32 texel rows ``(n_views, n_lights, y1-y0, W, C)``."""
+        tex = np.arange(y0 * self.width, y1 * self.width)
+        p = np.arange(self.n_pairs)
+        nl = self.n_lights
+        out = self.decode_measured(p // nl, p % nl, tex)
+        return out.reshape(self.n_views, nl, y1 - y0, self.width, self.n_channels)
+
+    def column_block(self, y0, y1):
+        """Texel rows y0:y1 of X: float32 ``(n_pairs, (y1-y0)·W·C)``, C-contiguous (may be read-only)."""
+        return np.ascontiguousarray(self.rows(y0, y1), dtype=np.float32).reshape(self.n_pairs, -1)
+
+    def texels(self, flat_idx):
+        """ABRDFs of flattened texels (``y * W + x``): float32 ``(T, n_views, n_lights, C)``."""
+        idx = np.asarray(flat_idx, dtype=np.int64).ravel()
+        p = np.arange(self.n_pairs)
+        nl = self.n_lights
+        out = self.decode_measured(p // nl, p % nl, idx)
+        return np.moveaxis(out, 1, 0).reshape(len(idx), self.n_views, nl, self.n_channels)
+
+    def abrdf(self, y, x):
+        """Linear float32 apparent BRDF ``(n_views, n_lights, C)`` of texel (y, x)."""
+        return self.texels([int(y) * self.width + int(x)])[0]
+
+    def values_at(self, iv, il, texel):
+        """One value per point: measured pair ``(iv, il)`` at flat texel ``texel`` (all (N,)); float32 (N, C).
+
+        Decodes each distinct pair once, over the texels that pair needs.
+        """
+        iv = np.asarray(iv, dtype=np.int64).ravel()
+        il = np.asarray(il, dtype=np.int64).ravel()
+        tex = np.asarray(texel, dtype=np.int64).ravel()
+        out = np.zeros((len(iv), self.n_channels), np.float32)
+        if not len(iv):
+            return out
+        nl = self.n_lights
+        key = iv * nl + il
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        bounds = np.flatnonzero(np.diff(ks)) + 1
+        for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(ks)]):
+            sel = order[s:e]
+            ut, inv = np.unique(tex[sel], return_inverse=True)
+            k = int(ks[s])
+            out[sel] = self.decode_measured(np.array([k // nl]), np.array([k % nl]), ut)[0][inv]
+        return out
+
+    def decode_all(self, texels=None, max_bytes=256 << 20):
+        """Every measured pair: float32 ``(n_views, n_lights, T, C)`` (refused above the in-memory limit)."""
+        nv, nl = self.n_views, self.n_lights
+        T = self.n_texels if texels is None else len(np.asarray(texels).ravel())
+        check_alloc(nv * nl * T * self.n_channels * 4, self.path, "the decoded BTF")
+        out = np.empty((nv * nl, T, self.n_channels), dtype=np.float32)
+        step = self._pairs_step(T, max_bytes)
+        pairs = np.arange(nv * nl)
+        for s in range(0, nv * nl, step):
+            p = pairs[s:s + step]
+            out[s:s + step] = self.decode_measured(p // nl, p % nl, texels)
+        return out.reshape(nv, nl, T, self.n_channels)
+
+    def decode(self, view_dirs, light_dirs, texels=None):
+        """Values at arbitrary directions ``(N, 3)`` each; float32 ``(N, T, C)``.
+
+        Barycentric interpolation over the 3 nearest measured views × 3 nearest
+        lights; sources that are continuous in angle override this.
+        """
+        v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+        l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
+        if len(v) != len(l):
+            raise BTFError("decode needs as many view as light directions")
+        iv, wv = self.views.interp_weights(v)
+        il, wl = self.lights.interp_weights(l)
+        n = len(v)
+        T = self.n_texels if texels is None else len(np.asarray(texels))
+        # 9 (view, light) pairs per query; decode the unique pairs once
+        piv = np.repeat(iv, 3, axis=1).reshape(n, 9)
+        pil = np.tile(il, (1, 3)).reshape(n, 9)
+        pw = (wv[:, :, None] * wl[:, None, :]).reshape(n, 9)
+        keys = piv * len(self.lights) + pil
+        uk, inv = np.unique(keys[pw > 0], return_inverse=True)
+        vals = self.decode_measured(uk // len(self.lights), uk % len(self.lights), texels)
+        out = np.zeros((n, T, self.n_channels), dtype=np.float32)
+        qi = np.nonzero(pw > 0)[0]
+        np.add.at(out, qi, vals[inv] * pw[pw > 0][:, None, None].astype(np.float32))
+        return out
+
+    def slice(self, view_dir, light_dir):
+        """Linear image ``(H, W, C)`` for any view and light direction.
+
+        Directions are unit vectors (3,) or (θ, φ) pairs in radians.
+        """
+        v = _as_vec(view_dir)[None]
+        l = _as_vec(light_dir)[None]
+        return self.decode(v, l)[0].reshape(self.height, self.width, self.n_channels)
+
+    def value_range(self):
+        """(min, max) of the values at every measured pair, streamed.
+
+        Raises BTFError naming the source if any value is NaN/Inf.
+        """
+        lo, hi = np.inf, -np.inf
+        nl = self.n_lights
+        for r0, r1 in self.iter_row_blocks(self.READ_BLOCK_BYTES):
+            d = self.matrix_rows(r0, r1)
+            if not np.all(np.isfinite(d)):
+                bad = r0 + int(np.nonzero(~np.all(np.isfinite(d), axis=1))[0][0])
+                raise BTFError(f"decoded values contain NaN/Inf (first at view {bad // nl}, light {bad % nl}): "
+                               "the factors are corrupt", self.path)
+            lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
+        return lo, hi
+
+    def check_finite(self):
+        """Raise BTFError naming the source if any value is NaN/Inf."""
+        self.value_range()
+
+    # -- conversions --------------------------------------------------------------
+    def as_table(self):
+        """A :class:`BTF` of these values: the decode as float32 in memory (refused above the limit)."""
+        nv, nl, h, w, c = self.n_views, self.n_lights, self.height, self.width, self.n_channels
+        data = self.decode_all().reshape(nv, nl, h, w, c)
+        meta = dict(self.meta, decoded_from=self.meta.get("format", self.method))
+        return BTF(data, self.views, self.lights, cosine_included=self.cosine_included,
+                   channels=self.channels, meta=meta)
+
+    def to_float32(self):
+        """An in-memory float32 linear :class:`BTF` copy (refused above the in-memory limit)."""
+        return self.as_table()
+
+    def scaled(self, factor):
+        """The same source reading every value × ``factor`` (a view: nothing is decoded here)."""
+        return ScaledSource(self, factor)
+
+    def info(self):
+        """The ``info`` dictionary of the CLI (streams the values once for their range)."""
+        lo, hi = self.value_range()
+        return {"format": self.meta.get("format", self.method or "memory"), "method": self.method,
+                "width": self.width, "height": self.height, "n_views": self.n_views, "n_lights": self.n_lights,
+                "channels": list(self.channels), "dtype": self.dtype,
+                "cosine_included": bool(self.cosine_included), "value_min": lo, "value_max": hi,
+                "view_sampling": self.views.name, "light_sampling": self.lights.name, "bytes": self.nbytes}
+
+
+class ScaledSource(BTFSource):
+    """Another source's values × ``factor`` (see :meth:`BTFSource.scaled`)."""
+
+    def __init__(self, src, factor):
+        self.src = src
+        self.factor = np.float32(factor)
+        self.views, self.lights = src.views, src.lights
+        self.width, self.height, self.channels = src.width, src.height, src.channels
+        self.cosine_included = src.cosine_included
+        self.meta = src.meta
+        self.method = src.method
+
+    @property
+    def nbytes(self):
+        return self.src.nbytes
+
+    def decode_measured(self, iv, il, texels=None):
+        return self.src.decode_measured(iv, il, texels) * self.factor
+
+    def matrix_rows(self, r0, r1):
+        return self.src.matrix_rows(r0, r1) * self.factor
+
+    def column_block(self, y0, y1):
+        return self.src.column_block(y0, y1) * self.factor
+
+    def rows(self, y0, y1):
+        return self.src.rows(y0, y1) * self.factor
+
+    def values_at(self, iv, il, texel):
+        return self.src.values_at(iv, il, texel) * self.factor
+
+    def scaled(self, factor):
+        return self.src.scaled(float(self.factor) * float(factor))
+
+
 @dataclass
-class BTF:
-    """A measured or synthetic BTF.
+class BTF(BTFSource):
+    """A measured or synthetic BTF: the table of values as stored.
 
     Attributes
     ----------
@@ -124,6 +424,11 @@ class BTF:
     # -- value access ------------------------------------------------------------
     def to_linear(self, stored):
         """Stored values (any shape) -> float32 linear values."""
+        if self.data.dtype == np.uint8 and np.ndim(stored) >= 1 and np.size(stored) >= 4096:
+            # OpenCV's table lookup: an order of magnitude faster than fancy indexing on large blocks
+            import cv2
+            a = np.ascontiguousarray(stored)
+            return cv2.LUT(a.reshape(-1, a.shape[-1]), self._lut8()).reshape(a.shape)
         if self.transfer == "srgb":
             out = SRGB8_LUT[stored]
         elif self.data.dtype == np.uint8:
@@ -136,6 +441,35 @@ class BTF:
             out = out * np.float32(self.scale)
         return out
 
+    def _lut8(self):
+        """float32 (1, 256): 8-bit stored value -> linear value (transfer and scale folded in)."""
+        base = SRGB8_LUT if self.transfer == "srgb" else np.arange(256, dtype=np.float32) / np.float32(255.0)
+        return (base.astype(np.float64) * float(self.scale)).astype(np.float32).reshape(1, 256)
+
+    def decode_measured(self, iv, il, texels=None):
+        """Linear float32 ``(N, T, C)`` at measured pairs ``(iv[i], il[i])``; texels flat ``y·W + x`` or None."""
+        iv = np.asarray(iv, dtype=np.int64).ravel()
+        il = np.asarray(il, dtype=np.int64).ravel()
+        if iv.shape != il.shape:
+            raise BTFError("decode_measured needs as many view as light indices", self.path)
+        if iv.size and (iv.min() < 0 or iv.max() >= self.n_views or il.min() < 0 or il.max() >= self.n_lights):
+            raise BTFError(f"view/light index out of range (views 0..{self.n_views - 1}, "
+                           f"lights 0..{self.n_lights - 1})", self.path)
+        if texels is None:
+            check_alloc(iv.size * self.n_texels * self.n_channels * 4, self.path, "the decoded values")
+            return self.to_linear(self.data[iv, il]).reshape(iv.size, self.n_texels, self.n_channels)
+        t = np.asarray(texels, dtype=np.int64).ravel()
+        if t.size and (t.min() < 0 or t.max() >= self.n_texels):
+            raise BTFError(f"texel index out of range (0..{self.n_texels - 1})", self.path)
+        check_alloc(iv.size * t.size * self.n_channels * 4, self.path, "the decoded values")
+        y, x = np.divmod(t, self.width)
+        return self.to_linear(self.data[iv[:, None], il[:, None], y[None, :], x[None, :]])
+
+    def values_at(self, iv, il, texel):
+        """One linear value per point (pair ``(iv, il)``, flat texel), float32 ``(N, C)``."""
+        y, x = np.divmod(np.asarray(texel, dtype=np.int64), self.width)
+        return self.to_linear(self.data[np.asarray(iv), np.asarray(il), y, x, :])
+
     def image(self, iv, il):
         """Linear float32 image ``(H, W, C)`` of measured view ``iv`` and light ``il``."""
         return self.to_linear(self.data[iv, il])
@@ -147,6 +481,12 @@ class BTF:
     def rows(self, y0, y1):
         """Linear float32 texel rows ``(n_views, n_lights, y1-y0, W, C)``."""
         return self.to_linear(self.data[:, :, y0:y1])
+
+    def column_block(self, y0, y1):
+        """Texel rows y0:y1 of X, float32 ``(n_pairs, (y1-y0)·W·C)``: one strided copy of the stored block."""
+        raw = np.ascontiguousarray(self.data[:, :, y0:y1]).reshape(self.n_pairs, -1)
+        release_pages(self.data)
+        return np.ascontiguousarray(self.to_linear(raw), dtype=np.float32)
 
     def texels(self, flat_idx):
         """ABRDFs of flattened texels (``y * W + x``): float32 ``(T, n_views, n_lights, C)``."""
@@ -161,20 +501,17 @@ class BTF:
         (y, x, c) order. Rows are contiguous in storage, so streaming over
         row blocks reads the file once, sequentially.
         """
-        nv, nl, h, w, c = self.data.shape
-        flat = self.data.reshape(nv * nl, h * w * c)
-        return self.to_linear(flat[r0:r1])
+        return self.to_linear(self.stored_rows(r0, r1))
 
-    def iter_row_blocks(self, max_bytes=256 << 20):
-        """Yield ``(r0, r1)`` row ranges of X whose float32 block fits ``max_bytes``."""
-        m = self.n_views * self.n_lights
-        per_row = self.n_texels * self.n_channels * 4
-        step = max(1, min(m, max_bytes // max(per_row, 1)))
-        for r0 in range(0, m, step):
-            yield r0, min(m, r0 + step)
+    def stored_rows(self, r0, r1):
+        """Rows ``r0:r1`` of X as stored (``dtype``; linear = ``to_linear`` of them)."""
+        if self.data.flags.c_contiguous:
+            return self.data.reshape(self.n_pairs, -1)[r0:r1]
+        p = np.arange(r0, r1)          # a cropped view: copy only these images
+        return np.ascontiguousarray(self.data[p // self.n_lights, p % self.n_lights]).reshape(len(p), -1)
 
     def value_range(self):
-        """(min, max) of the linear values, streamed."""
+        """(min, max) of the linear values, streamed over the stored values."""
         lo, hi = np.inf, -np.inf
         for r0, r1 in self.iter_row_blocks():
             raw = self.data.reshape(self.n_views * self.n_lights, -1)[r0:r1]
@@ -191,27 +528,6 @@ class BTF:
         """Raise BTFError if any value is NaN/Inf (float storage only)."""
         if self.data.dtype.kind == "f":
             self.value_range()
-
-    # -- directions --------------------------------------------------------------
-    def slice(self, view_dir, light_dir):
-        """Linear image ``(H, W, C)`` for any view and light direction.
-
-        Directions are unit vectors (3,) or (θ, φ) pairs in radians; unmeasured
-        ones are interpolated barycentrically in both view and light (9 images).
-        """
-        v = _as_vec(view_dir)
-        l = _as_vec(light_dir)
-        iv, wv = self.views.interp_weights(v)
-        il, wl = self.lights.interp_weights(l)
-        out = np.zeros((self.height, self.width, self.n_channels), dtype=np.float32)
-        for a in range(3):
-            if wv[a] == 0:
-                continue
-            for b in range(3):
-                if wl[b] == 0:
-                    continue
-                out += np.float32(wv[a] * wl[b]) * self.image(iv[a], il[b])
-        return out
 
     # -- sub-BTFs (views where basic slicing allows) ------------------------------
     def crop(self, views=None, lights=None, y=None, x=None):
@@ -236,11 +552,20 @@ class BTF:
         return BTF(self.to_linear(self.data).astype(np.float32), self.views, self.lights, 1.0, "linear",
                    self.cosine_included, self.channels, dict(self.meta))
 
+    def as_table(self):
+        """The table itself (as stored)."""
+        return self
+
+    def scaled(self, factor):
+        """The same stored table reading values × ``factor`` (no copy)."""
+        return BTF(self.data, self.views, self.lights, self.scale * float(factor), self.transfer,
+                   self.cosine_included, self.channels, self.meta)
+
     def info(self):
         """The ``info`` dictionary of the CLI."""
         lo, hi = self.value_range()
         return {
-            "format": self.meta.get("format", "memory"),
+            "format": self.meta.get("format", "memory"), "method": None,
             "width": self.width, "height": self.height,
             "n_views": self.n_views, "n_lights": self.n_lights,
             "channels": list(self.channels), "dtype": self.dtype,
@@ -250,6 +575,32 @@ class BTF:
             "view_sampling": self.views.name, "light_sampling": self.lights.name,
             "bytes": self.nbytes,
         }
+
+
+def _file_mapping(a):
+    """The ``mmap`` object behind a (view of a) numpy memmap, or None."""
+    while a is not None:
+        mm = getattr(a, "_mmap", None)
+        if mm is not None:
+            return mm
+        a = getattr(a, "base", None)
+    return None
+
+
+def release_pages(data):
+    """Drop the file pages of a memmapped array from this process's resident set.
+
+    Streaming reads touch the whole file once per pass; without this the
+    clean, file-backed pages stay mapped and count as resident memory. The
+    page cache keeps them, so the next pass does not go back to the disk.
+    """
+    import mmap
+    mm = _file_mapping(data)
+    if mm is not None and hasattr(mmap, "MADV_DONTNEED"):
+        try:
+            mm.madvise(mmap.MADV_DONTNEED)
+        except (OSError, ValueError):
+            pass
 
 
 def _as_vec(d):
@@ -265,32 +616,36 @@ def _as_vec(d):
 # Native container: a directory with btf.json + data.raw (C-order, memmap-able)
 # ---------------------------------------------------------------------------
 
-def write_native(btf: BTF, path, chunk_bytes=256 << 20):
-    """Write ``btf`` as a native container directory, atomically.
+def write_native(btf: BTFSource, path, chunk_bytes=256 << 20):
+    """Write any BTF source as a native container directory, atomically.
 
-    The raw array is copied in chunks, so a memmapped BTF of any size is
-    written without loading it whole.
+    The values are copied in row blocks of ``chunk_bytes`` as stored
+    (``stored_rows``): a memmapped table of any size keeps its dtype, transfer
+    and scale bit for bit; a model (compressed container, Bonn DFMF/FMF/PVF) is
+    decoded block by block to float32. Nothing is held whole in memory.
     """
     path = os.fspath(path)
+    shape = (btf.n_views, btf.n_lights, btf.height, btf.width, btf.n_channels)
+    dtype = np.dtype(DTYPES[btf.dtype])
     with atomic_dir(path, prefix=".tmp-btf-") as tmp:
         manifest = {
             "format": NATIVE_FORMAT, "version": 1, "kind": "btf",
-            "shape": list(btf.data.shape), "dtype": btf.dtype, "layout": "view,light,y,x,c",
+            "shape": list(shape), "dtype": btf.dtype, "layout": "view,light,y,x,c",
             "row0": "top", "data": "data.raw", "byteorder": "little",
             "scale": float(btf.scale), "transfer": btf.transfer,
             "cosine_included": bool(btf.cosine_included), "channels": list(btf.channels),
             "color_space": "linear-srgb", "views": btf.views.to_json(), "lights": btf.lights.to_json(),
-            "meta": _jsonable(btf.meta),
+            "meta": _jsonable({k: v for k, v in btf.meta.items() if not k.startswith("_")}),
         }
-        mm = np.memmap(os.path.join(tmp, "data.raw"), dtype=btf.data.dtype.newbyteorder("<"),
-                       mode="w+", shape=btf.data.shape)
-        nv = btf.n_views
-        per_view = max(1, btf.data[0].nbytes)
-        step = max(1, chunk_bytes // per_view)
-        for v0 in range(0, nv, step):
-            mm[v0:v0 + step] = btf.data[v0:v0 + step]
+        mm = np.memmap(os.path.join(tmp, "data.raw"), dtype=dtype.newbyteorder("<"), mode="w+", shape=shape)
+        flat = mm.reshape(btf.n_pairs, -1)
+        per_row = max(1, btf.n_texels * btf.n_channels * max(dtype.itemsize, 4))
+        step = max(1, chunk_bytes // per_row)
+        for r0 in range(0, btf.n_pairs, step):
+            r1 = min(btf.n_pairs, r0 + step)
+            flat[r0:r1] = btf.stored_rows(r0, r1)
         mm.flush()
-        del mm
+        del flat, mm
         with open(os.path.join(tmp, NATIVE_MANIFEST), "w") as f:
             json.dump(manifest, f, indent=1)
 

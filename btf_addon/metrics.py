@@ -131,14 +131,12 @@ def _pairs(m, max_pairs):
 
 
 def _ref_rows(btf, rows):
-    """Reference float32 rows ``(len(rows), H·W·C)`` of the BTF matrix."""
-    from .compress.linear import linear_block
-    flat = btf.data.reshape(btf.n_views * btf.n_lights, -1)
+    """Reference float32 rows ``(len(rows), H·W·C)`` of the BTF matrix (any BTF source)."""
+    rows = np.asarray(rows, dtype=np.int64)
     if len(rows) and rows[-1] - rows[0] == len(rows) - 1:
-        raw = np.ascontiguousarray(flat[rows[0]:rows[-1] + 1])
-    else:
-        raw = np.ascontiguousarray(flat[rows])
-    return linear_block(btf, raw)
+        return np.asarray(btf.matrix_rows(int(rows[0]), int(rows[-1]) + 1), dtype=np.float32)
+    nl = btf.n_lights
+    return btf.decode_measured(rows // nl, rows % nl).reshape(len(rows), -1)
 
 
 def evaluate(btf, comp, max_pairs=None, delta_e_pairs=512, chunk_bytes=32 << 20):
@@ -146,7 +144,7 @@ def evaluate(btf, comp, max_pairs=None, delta_e_pairs=512, chunk_bytes=32 << 20)
 
     Parameters
     ----------
-    btf : BTF (reference)
+    btf : BTF source (reference: a measured table, or a decoded model such as a Bonn DFMF file)
     comp : Compressed (same size and samplings)
     max_pairs : int or None
         Evaluate on this many pairs spread evenly over the pair index (a

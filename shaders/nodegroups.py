@@ -408,21 +408,18 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
 
     ``out_dir`` defaults to ``<src>.closure`` beside it.
     """
-    from ..btf_addon.compress import closurefit, encode, is_compressed_dir, load_compressed
+    from ..btf_addon.compress import closurefit, encode
     src = os.path.abspath(os.fspath(src))
     if os.path.isfile(os.path.join(src, closurefit.CLOSURE_MANIFEST)):
         return src
     out_dir = out_dir or src.rstrip(os.sep) + ".closure"
     if os.path.isfile(os.path.join(out_dir, closurefit.CLOSURE_MANIFEST)):
         return out_dir
-    if is_compressed_dir(src):
-        comp = load_compressed(src)
-        if comp.method != "closure":
-            raise BTFError(f"a {comp.method!r} compressed BTF has no closure parameters; give the BTF itself",
-                           src)
-    else:
-        from ..btf_addon.formats import open_btf
-        comp = encode(open_btf(src), "closure", iterations=iterations)
+    from ..btf_addon.formats import open_btf
+    source = open_btf(src)
+    # a closure container (compress --method closure) is used as it is; any other source (a measured
+    # table, a Bonn file, another model's decode) is fitted
+    comp = source if source.method == "closure" else encode(source, "closure", iterations=iterations)
     closurefit.write_closure_images(comp, out_dir)
     return out_dir
 

@@ -40,12 +40,17 @@ def register(subparsers):
 
 
 def _open_reference(path):
-    from ..btf import BTF
+    """Any BTF source: a measured table, or a model (Bonn DFMF/FMF/PVF file, compressed container) whose
+    decode is the reference, read in row and texel blocks like a table."""
     from ..formats import open_btf
-    obj = open_btf(path)
-    if not isinstance(obj, BTF):
-        raise BTFError("input is already compressed; compress the measured BTF", path)
-    return obj
+    return open_btf(path)
+
+
+def _reference_note(src):
+    """How the reference was obtained, for the outputs (None for a measured table)."""
+    if src.method is None:
+        return None
+    return f"the decoded {src.meta.get('format', src.method)} file (method {src.method}) is the reference"
 
 
 def cmd_compress(args):
@@ -65,9 +70,12 @@ def cmd_compress(args):
     comp.save(args.out)
     out = {"method": comp.method, "params": comp.params, "out": os.path.abspath(args.out), "bytes": comp.nbytes,
            "input_bytes": btf.nbytes, "ratio": btf.nbytes / max(comp.nbytes, 1), "encode_s": comp.encode_s,
+           "reference": _reference_note(btf) or "the measured table",
            "fit": {k: v for k, v in comp.info_.items() if isinstance(v, (int, float, str, bool))}}
+    note = _reference_note(btf)
     cli.emit(args, out, text=(f"{comp.method} {comp.params}: {comp.nbytes} bytes "
-                              f"(ratio {out['ratio']:.1f}), encoded in {comp.encode_s:.2f} s -> {args.out}"))
+                              f"(ratio {out['ratio']:.1f}), encoded in {comp.encode_s:.2f} s -> {args.out}"
+                              + (f"\n{note}" if note else "")))
     return 0
 
 
@@ -83,7 +91,8 @@ def cmd_report(args):
     quiet = getattr(args, "json", False)
     rows = run_report(btf, methods, args.out, max_pairs=max_pairs, log=None if quiet else print,
                       budget_s=args.budget, quick=quick, byte_budgets=parse_budgets(args.byte_budgets, "bytes"),
-                      time_budgets=parse_budgets(args.time_budgets, "seconds"))
+                      time_budgets=parse_budgets(args.time_budgets, "seconds"),
+                      reference_note=_reference_note(btf))
     cli.emit(args, {"out": os.path.abspath(args.out), "rows": rows},
              text=f"report of {len(rows)} runs -> {os.path.join(args.out, 'report.md')}")
     return 0

@@ -34,7 +34,6 @@ with ``power_iters = q`` reads the data q times.
 """
 from __future__ import annotations
 
-import mmap
 
 import numpy as np
 
@@ -106,55 +105,10 @@ def pair_rows(comp, iv, il):
     return iv, il, iv * nl + il
 
 
-def _lut8(btf):
-    """float32 (1, 256) table: 8-bit stored value -> linear value (transfer and scale folded in)."""
-    base = SRGB8_LUT if btf.transfer == "srgb" else np.arange(256, dtype=np.float32) / np.float32(255.0)
-    return (base.astype(np.float64) * float(btf.scale)).astype(np.float32).reshape(1, 256)
-
-
-def linear_block(btf, raw):
-    """Stored values ``(rows, cols)`` (contiguous) -> float32 linear, like ``btf.to_linear``.
-
-    8-bit data goes through OpenCV's table lookup, an order of magnitude
-    faster than numpy fancy indexing on the large blocks the streamed
-    factorizations read.
-    """
-    if raw.dtype == np.uint8 and raw.ndim == 2 and raw.size:
-        import cv2
-        return cv2.LUT(raw, _lut8(btf))
-    return np.ascontiguousarray(btf.to_linear(raw), dtype=np.float32)
-
-
-def _file_mapping(a):
-    """The ``mmap`` object behind a (view of a) numpy memmap, or None."""
-    while a is not None:
-        mm = getattr(a, "_mmap", None)
-        if mm is not None:
-            return mm
-        a = getattr(a, "base", None)
-    return None
-
-
-def release_pages(data):
-    """Drop the file pages of a memmapped array from this process's resident set.
-
-    Streaming reads touch the whole file once per pass; without this the
-    clean, file-backed pages stay mapped and count as resident memory. The
-    page cache keeps them, so the next pass does not go back to the disk.
-    """
-    mm = _file_mapping(data)
-    if mm is not None and hasattr(mmap, "MADV_DONTNEED"):
-        try:
-            mm.madvise(mmap.MADV_DONTNEED)
-        except (OSError, ValueError):
-            pass
-
-
 def _read_block(btf, y0, y1):
-    m = btf.n_views * btf.n_lights
-    raw = np.ascontiguousarray(btf.data[:, :, y0:y1]).reshape(m, -1)
-    release_pages(btf.data)
-    return linear_block(btf, raw)
+    # any BTF source: a measured table copies its stored block (8-bit through a table lookup), a
+    # model (compressed container, Bonn DFMF/FMF/PVF file) decodes just these texel rows
+    return btf.column_block(y0, y1)
 
 
 def column_blocks(btf, max_bytes=BLOCK_BYTES, prefetch=True):
@@ -374,16 +328,14 @@ def scaled_view(btf):
     methods fit ``btf'`` and multiply their spatial factors by ``gain``
     (exact: a power of two). Integer BTFs are already bounded (gain 1).
     """
-    from ..btf import BTF
-    if btf.data.dtype.kind != "f":
+    if np.dtype(btf.dtype).kind != "f":
         return btf, 1.0
     lo, hi = btf.value_range()
     a = max(abs(lo), abs(hi))
     if a == 0 or 2.0 ** -8 <= a <= 2.0 ** 8:
         return btf, 1.0
     gain = float(2.0 ** np.round(np.log2(a)))
-    return BTF(btf.data, btf.views, btf.lights, btf.scale / gain, btf.transfer, btf.cosine_included,
-               btf.channels, btf.meta), gain
+    return btf.scaled(1.0 / gain), gain
 
 
 def _fit_info(res, n_values, gain=1.0):
@@ -1006,6 +958,7 @@ class Raw(Compressed):
     @classmethod
     def encode(cls, btf, quant=None):
         path = btf.meta.get("path")
+        btf = btf.as_table()       # the raw table of a model is its decode (in memory: refused if too large)
         info = {}
         if quant is None:
             arrays = {"data": btf.data}

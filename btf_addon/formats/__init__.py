@@ -1,8 +1,10 @@
 """Readers and writers of real BTF formats; ``open_btf`` picks the reader.
 
 Each reader module exposes ``sniff(path) -> bool`` and ``read(path, **kw)``
-returning a :class:`~btf_addon.btf.BTF` (or, for factorized Bonn files, a
-:class:`~btf_addon.compress.base.Compressed`). Writers are ``write(obj, path)``.
+returning a :class:`~btf_addon.btf.BTFSource`: a measured table
+(:class:`~btf_addon.btf.BTF`) or a model (:class:`~btf_addon.model.Compressed`:
+the factorized Bonn files, compressed containers). Every consumer reads either
+through the same interface. Writers are ``write(source, path)`` and take any source.
 """
 from __future__ import annotations
 
@@ -54,7 +56,7 @@ def open_btf(path, **kw):
 
 
 def write_btf(obj, path, to):
-    """Write ``obj`` (BTF or Compressed) in format ``to`` (a key of WRITERS)."""
+    """Write ``obj`` (any BTF source) in format ``to`` (a key of WRITERS)."""
     if to not in WRITERS:
         raise BTFError(f"unknown output format {to!r}; choose from {', '.join(WRITERS)}")
     modname, fn = WRITERS[to]

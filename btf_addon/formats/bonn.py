@@ -61,7 +61,7 @@ import struct
 import numpy as np
 
 from ..btf import BTF, abort_native, empty_native, finalize_native, read_native, NATIVE_MANIFEST
-from ..compress.base import Compressed, register_method
+from ..model import Compressed, register_method
 from ..errors import BTFError, check_alloc, check_dims
 from ..imageio import atomic_path
 from ..safeio import regular_file
@@ -376,7 +376,9 @@ class _BonnCompressed(Compressed):
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
-        self.path = self.info_.get("path")
+        self.meta.update(format=self.format_name, path=self.info_.get("path"))
+        if isinstance(self.info_.get("bonn"), dict):
+            self.meta["bonn"] = self.info_["bonn"]      # the file's header: kept by write_dfmf
         self._tcache = {}
 
     def _cached(self, key, arr, dtype):
@@ -389,34 +391,20 @@ class _BonnCompressed(Compressed):
             self._tcache[key] = out
         return out
 
-    def check_finite(self):
-        """Raise BTFError naming the file if any decoded value is NaN/Inf; returns (min, max)."""
-        return self.value_range()
-
     def info(self):
-        lo, hi = self.check_finite()
+        out = super().info()
         b = self.info_.get("bonn", {})
-        return {"format": self.format_name, "method": self.method, "path": self.path,
-                "signature": b.get("signature"), "params": self.params,
-                "width": self.width, "height": self.height,
-                "n_views": len(self.views), "n_lights": len(self.lights),
-                "channels": list(self.channels), "dtype": "float32",
-                "cosine_included": self.cosine_included, "value_min": lo, "value_max": hi,
-                "view_sampling": self.views.name, "light_sampling": self.lights.name,
-                "bytes": self.nbytes, "file_bytes": self.info_.get("file_bytes")}
+        out.update(format=self.format_name, path=self.path, signature=b.get("signature"),
+                   file_bytes=self.info_.get("file_bytes"))
+        out.pop("encode_s", None)
+        out.pop("fit", None)
+        return out
 
     @classmethod
     def encode(cls, btf, **params):
         raise BTFError(f"{cls.method} is the reader of Bonn .btf files, not a compressor: use method "
                        f"'dfmf' (or write_dfmf) to compress a BTF")
 
-    def _header_for_write(self):
-        b = dict(self.info_.get("bonn", {}))
-        out = {k: b[k] for k in ("measurement_setup", "image_sensor", "light_source", "ppmm", "rgb_scale",
-                                 "xml") if k in b}
-        if "rotations" in self.arrays:
-            out["rotations"] = self.arrays["rotations"]
-        return out
 
 
 class _BonnFactorized(_BonnCompressed):
@@ -974,14 +962,14 @@ def write_dfmf_factors(path, views: Sampling, lights: Sampling, width, height, U
             "bytes": total, "color_model": int(color_model)}
 
 
-def _svd_dfmf(btf: BTF, components=16, oversample=8, power_iters=2, seed=0, max_bytes=128 << 20):
-    """DFMF factors of a BTF by a streamed randomized SVD per YUV channel.
+def _svd_dfmf(btf, components=16, oversample=8, power_iters=2, seed=0, max_bytes=128 << 20):
+    """DFMF factors of any BTF source by a streamed randomized SVD per YUV channel.
 
     Used only while no 'dfmf' compression method is registered. Reads the BTF
     matrix in row blocks (2 + 2·power_iters passes); memory is
     O((n_views·n_lights + W·H) · (components + oversample)) per channel.
     """
-    nv, nl, h, w, nc = btf.data.shape
+    nv, nl, h, w, nc = btf.n_views, btf.n_lights, btf.height, btf.width, btf.n_channels
     m, n = nv * nl, h * w
     k = int(max(1, min(components, m, n)))
     p = int(min(k + oversample, m, n))
@@ -1029,56 +1017,50 @@ def _svd_dfmf(btf: BTF, components=16, oversample=8, power_iters=2, seed=0, max_
             "SxV": SxVs, "cosine_included": btf.cosine_included}
 
 
-def _btf_factors(btf: BTF, components):
-    from ..compress import METHODS, encode, load_methods
+def _source_factors(src, components):
+    """DFMF factors of any BTF source: its own (a DFMF/FMF model), else a 'dfmf' fit streamed over its rows."""
+    if hasattr(src, "dfmf_factors"):
+        return src.dfmf_factors()
+    from ..compress import METHODS, encode, load_methods   # the higher layer, only when a fit is needed
     load_methods()
     if "dfmf" in METHODS:
-        comp = encode(btf, "dfmf", components=components)
+        comp = encode(src, "dfmf", components=components)
         if hasattr(comp, "dfmf_factors"):
             return comp.dfmf_factors()
-    btf.check_finite()
-    return _svd_dfmf(btf, components)
+    src.check_finite()
+    return _svd_dfmf(src, components)
+
+
+HEADER_KEYS = ("measurement_setup", "image_sensor", "light_source", "ppmm", "rgb_scale", "xml")
 
 
 def write_dfmf(obj, path, components=16, precision="half", xml=None):
-    """Write ``obj`` as a Bonn DFMF file (``!DFMF08FCR``), atomically.
+    """Write any BTF source as a Bonn DFMF file (``!DFMF08FCR``), atomically.
 
-    ``obj`` is a :class:`BonnDFMF` / :class:`BonnFMF` read from a file, any
-    :class:`~btf_addon.compress.base.Compressed` with ``dfmf_factors()``, any
-    other Compressed (decoded, then factorized) or a :class:`~btf_addon.btf.BTF`
-    (factorized by the registered 'dfmf' method with ``components``, or by a
-    streamed SVD while that method is not available). Returns the summary of
-    :func:`write_dfmf_factors`.
+    A source with ``dfmf_factors()`` (a :class:`BonnDFMF` / :class:`BonnFMF`
+    read from a file, the 'dfmf' method's model) is written with its own
+    factors; any other (a measured table, another model, a PVF file) is
+    factorized by the registered 'dfmf' method with ``components`` — or by a
+    streamed SVD while that method is not available — reading it in row
+    blocks. A Bonn source keeps its header strings and rotations. Returns the
+    summary of :func:`write_dfmf_factors`.
     """
     path = os.fspath(path)
-    header = {}
-    if isinstance(obj, Compressed):
-        if hasattr(obj, "dfmf_factors"):
-            f = obj.dfmf_factors()
-            if isinstance(obj, _BonnCompressed):
-                header = obj._header_for_write()
-        else:
-            nv, nl = len(obj.views), len(obj.lights)
-            check_alloc(nv * nl * obj.n_texels * obj.n_channels * 4, path, "the decoded BTF")
-            data = obj.decode_all().reshape(nv, nl, obj.height, obj.width, obj.n_channels)
-            btf = BTF(data, obj.views, obj.lights, cosine_included=obj.cosine_included, channels=obj.channels)
-            f = _btf_factors(btf, components)
-        views, lights, width, height, channels = obj.views, obj.lights, obj.width, obj.height, obj.channels
-    elif isinstance(obj, BTF):
-        f = _btf_factors(obj, components)
-        views, lights, width, height, channels = obj.views, obj.lights, obj.width, obj.height, obj.channels
-        b = obj.meta.get("bonn") if isinstance(obj.meta, dict) else None
-        if isinstance(b, dict):
-            header = {k: b[k] for k in ("measurement_setup", "image_sensor", "light_source", "ppmm", "rgb_scale",
-                                        "xml") if k in b}
-    else:
-        raise BTFError(f"cannot write a {type(obj).__name__} as DFMF (need a BTF or a compressed BTF)", path)
+    for attr in ("views", "lights", "width", "height", "channels", "decode_measured"):
+        if not hasattr(obj, attr):
+            raise BTFError(f"cannot write a {type(obj).__name__} as DFMF (need a BTF source)", path)
+    f = _source_factors(obj, components)
+    b = obj.meta.get("bonn")
+    header = {k: b[k] for k in HEADER_KEYS if k in b} if isinstance(b, dict) else {}
+    rot = getattr(obj, "arrays", {}).get("rotations")
+    if rot is not None:
+        header["rotations"] = rot
     if xml is not None:
         header["xml"] = xml
     header.setdefault("xml", '<?xml version="1.0"?><btf generator="btf_addon"/>')
-    return write_dfmf_factors(path, views, lights, width, height, list(f["U"]), list(f["SxV"]),
+    return write_dfmf_factors(path, obj.views, obj.lights, obj.width, obj.height, list(f["U"]), list(f["SxV"]),
                               color_model=int(f.get("color_model", 0)),
                               color_mean=f.get("color_mean", (0.0, 0.0, 0.0)),
                               color_transform=f.get("color_transform"),
                               cosine_included=bool(f.get("cosine_included", True)),
-                              channels=tuple(channels), precision=precision, **header)
+                              channels=tuple(obj.channels), precision=precision, **header)

@@ -746,7 +746,8 @@ def write_utia_png(btf: BTF, path):
             os.makedirs(os.path.join(tmp, names[iv][0].split("/")[0]))
             for il in range(btf.n_lights):
                 if exact:
-                    q = np.asarray(btf.data[iv, il])
+                    q = np.asarray(btf.stored_rows(r := iv * btf.n_lights + il, r + 1)).reshape(
+                        btf.height, btf.width, btf.n_channels)
                 else:
                     lin = _writer_image(btf, iv, il, path)
                     clipped += int(np.count_nonzero((lin > 1.0) | (lin < 0.0)))

@@ -119,7 +119,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import schema
-from ..btf import BTF, atomic_dir, read_manifest
+from ..btf import atomic_dir, read_manifest
 from ..errors import BTFError, check_alloc
 from ..imageio import read_exr, write_exr
 from ..sampling import Sampling
@@ -269,29 +269,21 @@ def register_adapter(method):
 RAW_MAX_BYTES = 256 << 20
 
 
-def raw_model(btf_or_comp):
-    """The raw table: every measured image is its own spatial set ("pair" mode)."""
-    nv, nl = len(btf_or_comp.views), len(btf_or_comp.lights)
-    if isinstance(btf_or_comp, BTF):
-        h, w, c = btf_or_comp.height, btf_or_comp.width, btf_or_comp.n_channels
-        need = nv * nl * h * w * c * 4
-        if need > RAW_MAX_BYTES:
-            raise BTFError(f"the raw table is for tiny BTFs ({need >> 20} MiB as float32); compress it first",
-                           btf_or_comp.meta.get("path"))
-        sp = btf_or_comp.to_linear(np.asarray(btf_or_comp.data)).reshape(nv * nl, h, w, c)
-        cos, chans, method, params = btf_or_comp.cosine_included, btf_or_comp.channels, "raw", {}
-    else:
-        h, w, c = btf_or_comp.height, btf_or_comp.width, btf_or_comp.n_channels
-        need = nv * nl * h * w * c * 4
-        if need > RAW_MAX_BYTES:
-            raise BTFError(f"the raw table is for tiny BTFs ({need >> 20} MiB as float32)")
-        sp = btf_or_comp.decode_all().reshape(nv * nl, h, w, c)
-        cos, chans = btf_or_comp.cosine_included, btf_or_comp.channels
-        method, params = btf_or_comp.method, dict(btf_or_comp.params)
+def raw_model(src):
+    """The raw table of any BTF source: every measured image is its own spatial set ("pair" mode)."""
+    nv, nl = src.n_views, src.n_lights
+    h, w, c = src.height, src.width, src.n_channels
+    need = nv * nl * h * w * c * 4
+    if need > RAW_MAX_BYTES:
+        raise BTFError(f"the raw table is for tiny BTFs ({need >> 20} MiB as float32); compress it first",
+                       src.meta.get("path"))
+    sp = src.decode_all().reshape(nv * nl, h, w, c)
+    method = src.method or "raw"
+    params = dict(src.params) if src.method else {}
     return FactorModel(np.asarray(sp, dtype=np.float32), np.ones((1, nv, nl, 1), np.float32),
-                       n_terms=1, sg=c, sa=1, n_model_channels=c, views=btf_or_comp.views,
-                       lights=btf_or_comp.lights, set_mode="pair", channels=tuple(chans),
-                       cosine_included=cos, method=method, params=params)
+                       n_terms=1, sg=c, sa=1, n_model_channels=c, views=src.views,
+                       lights=src.lights, set_mode="pair", channels=tuple(src.channels),
+                       cosine_included=src.cosine_included, method=method, params=params)
 
 
 def _common(comp):
@@ -422,10 +414,8 @@ def to_factor_model(obj, raw=False):
     """A FactorModel for a BTF (raw table), a Compressed with an adapter, or a FactorModel."""
     if isinstance(obj, FactorModel):
         return obj
-    if isinstance(obj, BTF):
-        return raw_model(obj)
     method = getattr(obj, "method", None)
-    if raw or method == "raw":
+    if raw or method in (None, "raw"):      # a measured table (method None) or the raw method
         return raw_model(obj)
     fn = ADAPTERS.get(method)
     if fn is None:

@@ -44,7 +44,6 @@ import math
 
 import numpy as np
 
-from ..btf import BTF
 from ..errors import BTFError
 from . import envmap
 from .factor_images import LoadedFactors, bilinear_taps
@@ -118,22 +117,9 @@ class PointEvaluator:
         ivs, ils = iv[pi, a], il[pi, b]
         ys, xs = rows[pi, c], cols[pi, c]
         out = np.zeros((n, self.n_channels), np.float32)
-        if isinstance(self.obj, BTF):
-            vals = self.obj.to_linear(self.obj.data[ivs, ils, ys, xs, :])
-            np.add.at(out, pi, vals * w[:, None])
-            return out
-        # a Compressed: one decode_measured per measured pair, over the texels that pair needs
-        nl = len(self.lights)
-        key = ivs * nl + ils
-        tex = ys * self.width + xs
-        order = np.argsort(key, kind="stable")
-        key, tex, pi, w = key[order], tex[order], pi[order], w[order]
-        bounds = np.flatnonzero(np.diff(key)) + 1
-        for s, e in zip(np.r_[0, bounds], np.r_[bounds, len(key)]):
-            ut, inv = np.unique(tex[s:e], return_inverse=True)
-            k = int(key[s])
-            vals = self.obj.decode_measured(np.array([k // nl]), np.array([k % nl]), ut)[0]
-            np.add.at(out, pi[s:e], vals[inv] * w[s:e, None])
+        # any BTF source: a table gathers the points, a model decodes each pair once over its texels
+        vals = self.obj.values_at(ivs, ils, ys * self.width + xs)
+        np.add.at(out, pi, vals * w[:, None])
         return out
 
 
