@@ -81,8 +81,11 @@ def build_material(path, name, args, factor_dir, scene):
     if fn is None:
         raise BTFError(f"--path {path}: shaders/nodegroups.py has no builder for it")
     if path == "closures":
-        # lit by Blender's own closures: nothing to wire
-        return fn(name, args.btf, views=args.closure_views)
+        # lit by Blender's own closures: nothing to wire. A closure container (``compress --method
+        # closure``) gives its images directly, no fit; any other source is fitted once. Either way
+        # the images live in the cache beside the output, never beside the input.
+        cdir = nodegroups.ensure_closure_dir(args.btf, out_dir=factor_dir + ".closure")
+        return fn(name, cdir, views=args.closure_views)
     return fn(name, factor_dir, scene=scene)
 
 
@@ -101,11 +104,12 @@ def run(argv):
     bw, bh = int(obj.width), int(obj.height)
     size = tuple(args.size) if args.size else (bw, bh)
     factor_dir = os.path.abspath(args.factors) if args.factors else factor_cache_dir(args.btf, args.out)
-    ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors)
+    if args.path != "closures":     # the closure group reads closure images (build_material), not factors
+        ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors)
 
-    if args.scene in ("plane", "sphere"):
+    if args.scene in ("plane", "sphere", "sphere+floor"):
         scene = S.reset()
-        targets = [S.build_plane(scene, bw, bh) if args.scene == "plane" else S.build_sphere(scene)]
+        targets = S.build_scene_objects(scene, args.scene, bw, bh)
         cam = cam or {"kind": "top-ortho"}
         lights = lights or [render_cli.parse_light("sun:0,0")]
     else:
