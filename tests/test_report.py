@@ -312,7 +312,8 @@ def test_quick_end_to_end_cli(tmp_path):
     rep = json.loads((tmp_path / "q" / "report.json").read_text())
     assert rep["quick"] and rep["max_pairs"] == rp.QUICK_MAX_PAIRS
     assert [x["spec"] for x in rep["rows"]] == rp.QUICK_SPECS
-    assert all(x["measured"] and x["n_pairs"] == rp.QUICK_MAX_PAIRS for x in rep["rows"])
+    assert all(x["measured"] and x["n_pairs"] == rp.QUICK_MAX_PAIRS and x["delta_e_pairs"] == rp.QUICK_DE_PAIRS
+               for x in rep["rows"])
     assert [t["budget"] for t in rep["budgets"]["rmse"][:2]] == [1e5, 1e6]
     assert "estimated" in r.stderr.splitlines()[0] and "ETA" in r.stderr
     assert "## Equal budget" in (tmp_path / "q" / "report.md").read_text()

@@ -51,6 +51,8 @@ DEFAULT_SPECS = [
 QUICK_SPECS = ["raw", "fmf:c=8", "fmf:c=32", "fmf:c=8:q=u8", "dfmf:c=8", "pvmf:c=4", "pcmf:k=8:c=4",
                "tensor:c=8", "rf-ptm"]
 QUICK_MAX_PAIRS = 512
+QUICK_DE_PAIRS = 128      # ΔE2000 (the costly metric) on 128 of those: 0.5 M texel colours per run
+DE_PAIRS = 512            # otherwise (metrics.evaluate's default)
 ROW_KEYS = ["method", "params", "bytes", "ratio", "encode_s", "decode_s", "rmse", "rel_rmse", "psnr_db",
             "psnr_srgb_db", "delta_e2000_mean", "delta_e2000_p95"]
 ERROR_MEASURES = {"rmse": "RMSE", "delta_e2000_mean": "ΔE00 mean", "delta_e2000_p95": "ΔE00 p95"}
@@ -407,6 +409,7 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     progress : text stream for the up-front estimate and the progress/ETA line, or None
     byte_budgets, time_budgets : budgets of the equal-budget tables (bytes; encode seconds), or None = automatic
     reference_note : text stating what the reference is (shown in the reports)
+    quick : mark the report as a --quick one and compute ΔE2000 on QUICK_DE_PAIRS pairs (else DE_PAIRS)
 
     Returns the list of rows: dicts with ``index`` (1-based), ``spec``,
     ``method``, ``family``, ``est_s`` and, when measured (``measured``
@@ -417,7 +420,8 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     from ..metrics import evaluate, save_error_maps
     from .report_eta import Progress, estimate_run
     os.makedirs(out_dir, exist_ok=True)
-    ests = [estimate_run(btf, m, p, max_pairs) for m, p, _ in methods]
+    de_pairs = QUICK_DE_PAIRS if quick else DE_PAIRS
+    ests = [estimate_run(btf, m, p, max_pairs, de_pairs) for m, p, _ in methods]
     prog = Progress([s for _, _, s in methods], ests, stream=progress, budget_s=budget_s)
     prog.announce(btf)
     rows = []
@@ -435,7 +439,7 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
         t0 = time.perf_counter()
         try:
             comp = encode(btf, method, **params)
-            ev = evaluate(btf, comp, max_pairs=max_pairs)
+            ev = evaluate(btf, comp, max_pairs=max_pairs, delta_e_pairs=de_pairs)
         except BTFError as e:
             row["error"] = str(e)
             row["wall_s"] = time.perf_counter() - t0
@@ -444,7 +448,7 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
             if log:
                 log(f"{spec}: refused: {e}")
             continue
-        prefix = map_prefix(spec)
+        prefix = f"{i + 1:02d}_{map_prefix(spec)}"     # the number keeps repeated specs apart
         save_error_maps(ev, os.path.join(out_dir, "maps"), prefix=prefix)
         fit = comp.info_.get("fit")
         row.update(params=comp.params, bytes=int(comp.nbytes), ratio=float(btf.nbytes / max(comp.nbytes, 1)),
@@ -452,9 +456,10 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
                    rel_rmse=ev["rel_rmse"], psnr_db=_finite(ev["psnr_db"]), psnr_srgb_db=_finite(ev["psnr_srgb_db"]),
                    delta_e2000_mean=_finite(ev["delta_e2000_mean"]), delta_e2000_p95=_finite(ev["delta_e2000_p95"]),
                    psnr_peak=ev["psnr_peak"], tone_white=ev["tone_white"], n_pairs=ev["n_pairs"],
+                   delta_e_pairs=ev["delta_e_pairs"],
                    nonfinite=ev["nonfinite"], quant_rel=comp.info_.get("quant_rel"),
                    fit=fit if isinstance(fit, dict) else None, measured=True,
-                   maps={k: f"maps/{prefix}_{k}.{ext}" for k in ("texel", "view_light") for ext in ("png",)},
+                   maps={k: f"maps/{prefix}_{k}.png" for k in ("texel", "view_light")},
                    maps_exr={k: f"maps/{prefix}_{k}.exr" for k in ("texel", "view_light")})
         row["lossless"] = is_lossless(row)
         row["flags"] = run_flags(row, btf.nbytes)
@@ -467,17 +472,17 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
                 f"rmse {row['rmse']:.5f}, ΔE00 {_fmt(row['delta_e2000_mean'])}  ({row['wall_s']:.1f} s, "
                 f"estimated {est:.1f} s){flags}")
     prog.close()
-    write_reports(rows, out_dir, _meta(btf, max_pairs, budget_s, reference_note, quick, prog),
+    write_reports(rows, out_dir, _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog),
                   byte_budgets, time_budgets)
     return rows
 
 
-def _meta(btf, max_pairs, budget_s, reference_note, quick, prog):
+def _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog):
     return {"input": btf.meta.get("path"), "reference": reference_note, "size": [btf.width, btf.height],
             "n_views": btf.n_views, "n_lights": btf.n_lights, "input_bytes": btf.nbytes,
             "ratio_base": "stored input bytes / compressed bytes",
             "psnr": "linear, peak = max reference value; psnr_srgb: tone-mapped (÷ tone_white, clip, sRGB), peak 1",
-            "max_pairs": max_pairs, "budget_s": budget_s, "quick": bool(quick),
+            "max_pairs": max_pairs, "delta_e_pairs": de_pairs, "budget_s": budget_s, "quick": bool(quick),
             "estimated_total_s": prog.total_estimate, "wall_total_s": prog.elapsed()}
 
 
@@ -538,7 +543,8 @@ def markdown_table(rows, meta=None, tables=None):
             lines.append(f"Estimated total {fmt_seconds(meta['estimated_total_s'])}, measured "
                          f"{fmt_seconds(meta.get('wall_total_s'))}"
                          + (f"; budget {fmt_seconds(meta['budget_s'])}" if meta.get("budget_s") else "")
-                         + (f"; quick (evaluated on {meta['max_pairs']} pairs)" if meta.get("quick") else "")
+                         + (f"; quick (evaluated on {meta['max_pairs']} pairs, ΔE2000 on {meta.get('delta_e_pairs')})"
+                            if meta.get("quick") else "")
                          + ".\n")
     hdr = ["#", "spec", "bytes", "ratio", "encode_s", "decode_s", "rmse", "rel_rmse", "psnr_db", "psnr_srgb_db",
            "ΔE00 mean", "ΔE00 p95", "flags"]
@@ -552,7 +558,7 @@ def markdown_table(rows, meta=None, tables=None):
             continue
         vals = [idx, r["spec"], r["bytes"], r["ratio"], r["encode_s"], r["decode_s"], r["rmse"], r["rel_rmse"],
                 r["psnr_db"], r["psnr_srgb_db"], r["delta_e2000_mean"], r["delta_e2000_p95"]]
-        flags = "; ".join(flag_notes(r)) + ("lossless" if r.get("lossless") else "")
+        flags = "; ".join((["lossless"] if r.get("lossless") else []) + flag_notes(r))
         lines.append("| " + " | ".join(_fmt(v) for v in vals) + f" | {flags} |")
     if tables:
         lines.append("\n## Equal budget\n")

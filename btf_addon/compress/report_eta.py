@@ -4,10 +4,11 @@ Cost model of one run (encode, evaluate, write the error maps)::
 
     t = encode_s(method) · N / N_REF · Π_p (p / p_ref)^e_p
       + (EVAL_S_PER_VALUE + decode_s(method) / N_REF) · T·C·P
-      + DE_S_PER_VALUE · T·C·min(P, 512) + RUN_OVERHEAD_S
+      + DE_S_PER_VALUE · T·C·min(P, P_ΔE) + RUN_OVERHEAD_S
 
 with N = texels · views · lights · channels of the BTF, P the evaluated
-(view, light) pairs (``max_pairs`` or all), T·C texels × channels.
+(view, light) pairs (``max_pairs`` or all), P_ΔE the pairs with CIEDE2000 (512, or 128 for ``--quick``),
+T·C texels × channels.
 
 The constants were measured on the default sample (``python -m btf_addon
 sample corduroy`` / ``gonio.cached_sample("corduroy", 64)``: 64² texels × 81
@@ -35,9 +36,10 @@ N_REF = 64 * 64 * 81 * 81 * 3
 DE_PAIRS = 512               # metrics.evaluate's default delta_e_pairs
 # evaluation of all N_REF values: reference conversion, the error sums, tone-mapped PSNR (per value), and
 # CIEDE2000 on ≤ 512 pairs (per value of those)
-EVAL_S_PER_VALUE = 3.0 / N_REF
-DE_S_PER_VALUE = 1.1 / (64 * 64 * 3 * DE_PAIRS)
+EVAL_S_PER_VALUE = 2.6 / N_REF
+DE_S_PER_VALUE = 2.0 / (64 * 64 * 3 * DE_PAIRS)
 RUN_OVERHEAD_S = 0.3         # error maps (EXR + PNG) and bookkeeping
+REPORT_FILES_S = 5.0         # the three figures (≈ 1.1 s CPU each), report.html/json/md
 
 # method -> (encode s, decode s) on the default sample at the reference parameters ``ref``;
 # ``exp``: exponent per parameter (offset form (p + o)/(p_ref + o) where ``off`` gives o)
@@ -80,15 +82,17 @@ def _param_factor(cost, params):
     return f
 
 
-def estimate_run(btf, method, params, max_pairs=None):
-    """Estimated seconds of one report run (encode + evaluate + maps) of ``method`` with ``params`` on ``btf``."""
+def estimate_run(btf, method, params, max_pairs=None, de_pairs=DE_PAIRS):
+    """Estimated seconds of one report run (encode + evaluate + maps) of ``method`` with ``params`` on ``btf``.
+
+    ``max_pairs``: evaluated pairs (None: all); ``de_pairs``: of those, the ones with CIEDE2000."""
     cost = COST.get(method, UNKNOWN_METHOD)
     tc = btf.n_texels * btf.n_channels
     n = tc * btf.n_views * btf.n_lights
     m = btf.n_views * btf.n_lights
     pairs = m if max_pairs is None else min(int(max_pairs), m)
     enc = cost["encode"] * n / N_REF * _param_factor(cost, params)
-    ev = (EVAL_S_PER_VALUE + cost["decode"] / N_REF) * tc * pairs + DE_S_PER_VALUE * tc * min(pairs, DE_PAIRS)
+    ev = (EVAL_S_PER_VALUE + cost["decode"] / N_REF) * tc * pairs + DE_S_PER_VALUE * tc * min(pairs, de_pairs)
     return float(enc + ev + RUN_OVERHEAD_S)
 
 
@@ -118,7 +122,8 @@ class Progress:
 
     @property
     def total_estimate(self):
-        return float(sum(self.ests))
+        """Seconds for every run and the report files."""
+        return float(sum(self.ests)) + REPORT_FILES_S
 
     def elapsed(self):
         return time.perf_counter() - self.t0
@@ -149,7 +154,7 @@ class Progress:
         s = self.speed()
         cur = max(s * self.ests[i] - cur_elapsed, 0.0)
         rest = sum(s * self.ests[j] for j in range(i + 1, len(self.ests)) if j not in self.skipped)
-        left = cur + rest
+        left = cur + rest + REPORT_FILES_S
         if self.budget_s:
             left = min(left, max(self.budget_s - self.elapsed(), 0.0))
         return left

@@ -156,7 +156,8 @@ def render_html(rows, meta, tables, plots, out_dir):
         h.append(f" Estimated total {fmt_seconds(meta['estimated_total_s'])}, measured "
                  f"{fmt_seconds(meta.get('wall_total_s'))}"
                  + (f", budget {fmt_seconds(meta['budget_s'])}" if meta.get("budget_s") else "")
-                 + (f", quick: evaluated on {meta['max_pairs']} pairs" if meta.get("quick") else "") + ".")
+                 + (f", quick: evaluated on {meta['max_pairs']} pairs (ΔE2000 on {meta.get('delta_e_pairs')})"
+                    if meta.get("quick") else "") + ".")
     h.append("</p>")
     # figures, one tab per error measure
     h.append('<h2>Error against run time and size</h2><div class="tabs">')
