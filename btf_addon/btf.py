@@ -258,8 +258,12 @@ class BTFSource:
     def value_range(self):
         """(min, max) of the values at every measured pair, streamed.
 
-        Raises BTFError naming the source if any value is NaN/Inf.
+        Raises BTFError naming the source if any value is NaN/Inf. A model does not change, so
+        its range is computed once (``encode`` checks it, then a method's scaling asks again).
         """
+        hit = self.__dict__.get("_value_range")
+        if hit is not None:
+            return hit
         lo, hi = np.inf, -np.inf
         nl = self.n_lights
         for r0, r1 in self.iter_row_blocks(self.READ_BLOCK_BYTES):
@@ -269,6 +273,7 @@ class BTFSource:
                 raise BTFError(f"decoded values contain NaN/Inf (first at view {bad // nl}, light {bad % nl}): "
                                "the factors are corrupt", self.path)
             lo, hi = min(lo, float(d.min())), max(hi, float(d.max()))
+        self.__dict__["_value_range"] = (lo, hi)
         return lo, hi
 
     def check_finite(self):
