@@ -83,21 +83,19 @@ def run(out, kind="corduroy", texels=64, render=True):
 
     if render:
         _step("5. render: Cycles OSL path vs the numpy reference (plane, top-ortho camera, sun at 45°)")
-        import subprocess
-        import sys
+        from .cli import main as cli_main
         from .imageio import read_exr
         common = ["--btf", os.path.join(out, "compressed_fmf"), "--scene", "plane", "--camera", "top-ortho",
                   "--light", "sun:45,30", "--size", "64", "64", "--samples", "16"]
         ref = os.path.join(out, "render_reference.exr")
         img = os.path.join(out, "render_cycles_osl.exr")
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         for extra, path in ((["--reference"], ref), (["--engine", "cycles", "--path", "osl"], img)):
+            # the render command itself: in Blender (blender -c btf demo, the installed extension) it renders
+            # in-process, outside it starts the child Python with bpy; no `python -m btf_addon` needed
             t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "btf_addon", "render", *common, *extra, "--out", path],
-                               cwd=root, capture_output=True, text=True)
-            if r.returncode != 0:
-                raise BTFError(f"render failed: {r.stderr.strip()[-2000:]}")
-            print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
+            if cli_main(["render", *common, *extra, "--out", path]) != 0:
+                raise BTFError("render failed (see the error above)", path)
+            print(f"({time.perf_counter() - t0:.1f} s in all)")
         a, b = read_exr(img), read_exr(ref)
         rel = float(np.sqrt(((a - b) ** 2).mean()) / max(np.sqrt((b ** 2).mean()), 1e-12))
         print(f"Cycles OSL vs numpy reference: relative RMSE {rel:.3f}")
