@@ -448,3 +448,418 @@ def test_cli_info_bad_input_exits_2(tmp_path, case):
     assert len(err) == 1 and err[0].startswith(f"error: {bad}: "), r.stderr
     assert r.stdout == ""
     assert leftovers(tmp_path) == []
+
+
+# =============================================================================
+# Issue 10 §5: one test class per defect class, through the CLI (btf_addon.cli.main)
+# =============================================================================
+
+import bz2
+import json
+import signal
+import struct
+import zlib
+
+from btf_addon.cli import main as cli_main
+from btf_addon.compress import encode, load_methods
+from btf_addon.render.factor_images import LoadedFactors, write_factor_images
+
+import test_bonn as tb
+
+
+def run_cli(capfd, *argv):
+    """(exit code, stdout, stderr) of the CLI in this process; C-library output on fd 2 is captured too."""
+    capfd.readouterr()
+    rc = cli_main([str(a) for a in argv])
+    out, err = capfd.readouterr()
+    return rc, out, err
+
+
+def expect_cli_error(capfd, offending, *argv, words=(), output=None, seconds=30):
+    """The CLI exits 2 with exactly one line ``error: <offending>: …`` (no traceback, no chatter before it),
+    within ``seconds`` (a read that blocks on a pipe or /dev/zero fails the test instead of hanging it)."""
+    def too_slow(*_):
+        raise TimeoutError(f"the CLI did not return within {seconds} s")
+    old = signal.signal(signal.SIGALRM, too_slow)
+    signal.alarm(seconds)
+    try:
+        rc, out, err = run_cli(capfd, *argv)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    lines = err.strip().splitlines()
+    assert rc == 2, (rc, out, err)
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"error: {offending}: "), err
+    for w in words:
+        assert w.lower() in lines[0].lower(), lines[0]
+    if output is not None:
+        assert not os.path.exists(output), f"{output} was written"
+    return lines[0]
+
+
+def tiny_btf(dtype=np.float32, seed=0):
+    v = Sampling.from_degrees([0, 30, 30], [0, 0, 120])
+    l = Sampling.from_degrees([0, 45, 45], [0, 90, 200])
+    rng = np.random.default_rng(seed)
+    return BTF(rng.random((3, 3, 4, 4, 3)).astype(dtype), v, l)
+
+
+def native_dir(tmp_path, name="n.btf", btf=None):
+    from btf_addon.btf import write_native
+    d = tmp_path / name
+    write_native(btf if btf is not None else tiny_btf(), d)
+    return d
+
+
+def edit_json(path, fn):
+    m = json.loads(path.read_text())
+    fn(m)
+    path.write_text(json.dumps(m))
+
+
+def compressed_dir(tmp_path, name="c"):
+    load_methods()
+    d = tmp_path / name
+    encode(tiny_btf(), "fmf", components=2).save(d)
+    return d
+
+
+class TestManifestSchema:
+    """btf.json / compressed.json / angles.json: missing keys, wrong types, NaN/Inf, ranges, counts."""
+
+    @pytest.mark.parametrize("edit,words", [
+        (lambda m: m.pop("shape"), ["shape", "missing"]),
+        (lambda m: m.pop("views"), ["views", "missing"]),
+        (lambda m: m.update(shape="3x3"), ["shape", "must be a list"]),
+        (lambda m: m.update(shape=[3, 3, 4, 4]), ["shape", "5 entries"]),
+        (lambda m: m.update(shape=[3, 3, 4, "four", 3]), ["shape[3]", "integer"]),
+        (lambda m: m.update(dtype="float64"), ["dtype", "one of"]),
+        (lambda m: m.update(scale="1.5"), ["scale", "number"]),
+        (lambda m: m.update(scale=float("nan")), ["scale", "finite"]),
+        (lambda m: m.update(scale=float("inf")), ["scale", "finite"]),
+        (lambda m: m.update(scale=-1.0), ["scale", "> 0"]),
+        (lambda m: m.update(cosine_included="yes"), ["cosine_included", "true or false"]),
+        (lambda m: m["views"].update(theta_phi_deg=[[0, 0], [30, 0]]), ["views", "2 directions", "shape[0] = 3"]),
+        (lambda m: m["lights"].update(theta_phi_deg=[[0, 0], [45, "x"], [45, 200]]), ["lights", "number"]),
+        (lambda m: m["views"].update(theta_phi_deg=[[0, 0], [30, 0], [130, 0]]), ["θ = 130", "0..90"]),
+        (lambda m: m.update(channels=["R", "G"]), ["channels", "2 names"]),
+        (lambda m: m.update(transfer="srgb"), ["transfer", "uint8"]),
+        (lambda m: m.update(meta=[1, 2]), ["meta", "object"]),
+    ])
+    def test_native_manifest(self, tmp_path, capfd, edit, words):
+        d = native_dir(tmp_path)
+        edit_json(d / "btf.json", edit)
+        expect_cli_error(capfd, d / "btf.json", "info", d, words=words)
+
+    @pytest.mark.parametrize("data", ["../x.raw", "/etc/passwd", "sub/../../x.raw"])
+    def test_native_data_outside_the_container(self, tmp_path, capfd, data):
+        d = native_dir(tmp_path)
+        os.replace(d / "data.raw", tmp_path / "x.raw")
+        edit_json(d / "btf.json", lambda m: m.update(data=data))
+        expect_cli_error(capfd, d / "btf.json", "info", d, words=["data", "container folder"])
+
+    def test_native_data_symlink_leaving_the_container(self, tmp_path, capfd):
+        d = native_dir(tmp_path)
+        os.replace(d / "data.raw", tmp_path / "x.raw")
+        os.symlink(tmp_path / "x.raw", d / "data.raw")
+        expect_cli_error(capfd, d / "btf.json", "info", d, words=["resolves outside"])
+
+    def test_deeply_nested_manifests_never_recurse(self, tmp_path, capfd):
+        d = native_dir(tmp_path)
+        (d / "btf.json").write_text('{"meta": ' + "[" * 100000 + "]" * 100000 + "}")
+        expect_cli_error(capfd, d / "btf.json", "info", d, words=["nests 100001 levels"])
+        t = tmp_path / "t"
+        png(t / "a.png", np.zeros((2, 2, 3), np.uint8))
+        (t / "angles.json").write_text("[" * 50000 + "]" * 50000)
+        expect_cli_error(capfd, t / "angles.json", "info", t, words=["nests 50000 levels"])
+
+    @pytest.mark.parametrize("rows,words", [
+        ({"file": "a.png", "theta_v": "0", "phi_v": 0, "theta_l": 0, "phi_l": 0}, ["[0].theta_v", "number"]),
+        ({"file": "a.png", "theta_v": 0, "phi_v": 0, "theta_l": 0}, ["[0].phi_l", "missing"]),
+        ({"file": 7, "theta_v": 0, "phi_v": 0, "theta_l": 0, "phi_l": 0}, ["[0].file", "string"]),
+        ({"file": "a.png", "theta_v": 0, "phi_v": 0, "theta_l": 95, "phi_l": 0}, ["theta_l", "≤ 90"]),
+        ({"file": "../a.png", "theta_v": 0, "phi_v": 0, "theta_l": 0, "phi_l": 0}, ["inside the folder"]),
+        ("not a list", ["must be a list"]),
+    ])
+    def test_angles_json(self, tmp_path, capfd, rows, words):
+        t = tmp_path / "t"
+        png(t / "a.png", np.zeros((2, 2, 3), np.uint8))
+        (t / "angles.json").write_text(json.dumps([rows] if isinstance(rows, dict) else rows))
+        expect_cli_error(capfd, t / "angles.json", "info", t, words=words)
+
+    @pytest.mark.parametrize("edit,words", [
+        (lambda m: m.pop("width"), ["width", "missing"]),
+        (lambda m: m.update(width="4"), ["width", "integer"]),
+        (lambda m: m.update(height=0), ["height", "≥ 1"]),
+        (lambda m: m.update(arrays=[]), ["arrays", "object"]),
+        (lambda m: m["arrays"][next(iter(m["arrays"]))].update(file="../x.npy"), ["outside the container"]),
+        (lambda m: m["arrays"][next(iter(m["arrays"]))].update(shape="big"), ["shape", "list"]),
+        (lambda m: m["views"].update(theta_phi_deg=[[0, 0], [30, 0], [30, 120], [60, 0]]),
+         ["do not fit", "4 views"]),
+        (lambda m: m.update(width=5), ["do not fit", "5×4 texels"]),
+        (lambda m: m.update(method=["fmf"]), ["method", "string"]),
+    ])
+    def test_compressed_manifest(self, tmp_path, capfd, edit, words):
+        d = compressed_dir(tmp_path)
+        edit_json(d / "compressed.json", edit)
+        expect_cli_error(capfd, d / "compressed.json", "info", d, words=words)
+
+    def test_manifest_that_is_not_an_object(self, tmp_path, capfd):
+        d = compressed_dir(tmp_path)
+        (d / "compressed.json").write_text("[1, 2, 3]")
+        expect_cli_error(capfd, d / "compressed.json", "info", d, words=["not an object"])
+
+
+class TestRegularFilesOnly:
+    """A symlink to /dev/zero or a named pipe is refused at once, never read (no hang)."""
+
+    @pytest.mark.parametrize("kind", ["dev-zero", "fifo"])
+    def test_image_in_a_folder(self, tmp_path, capfd, kind):
+        p = utia_tree(tmp_path / "u")[LAST]
+        os.unlink(p)
+        os.symlink("/dev/zero", p) if kind == "dev-zero" else os.mkfifo(p)
+        expect_cli_error(capfd, p, "info", tmp_path / "u", words=["not a regular file"])
+        assert leftovers(tmp_path) == []
+
+    @pytest.mark.parametrize("kind", ["dev-zero", "fifo"])
+    def test_manifest_and_data(self, tmp_path, capfd, kind):
+        d = native_dir(tmp_path)
+        for name in ("data.raw", "btf.json"):
+            backup = (d / name).read_bytes()
+            os.unlink(d / name)
+            os.symlink("/dev/zero", d / name) if kind == "dev-zero" else os.mkfifo(d / name)
+            msg = expect_cli_error(capfd, d / ("btf.json" if kind == "dev-zero" else name), "info", d)
+            assert "not a regular file" in msg or "resolves outside the container folder (/dev/zero)" in msg, msg
+            os.unlink(d / name)
+            (d / name).write_bytes(backup)
+
+    @pytest.mark.parametrize("name", ["x.btf", "set.lp", "a.zip", "hdr.hdr"])
+    def test_input_file_itself(self, tmp_path, capfd, name):
+        p = tmp_path / name
+        os.mkfifo(p)
+        expect_cli_error(capfd, p, "info", p, words=["named pipe", "not a regular file"])
+
+    def test_image_named_by_an_lp_file(self, tmp_path, capfd):
+        lp = lp_set(tmp_path / "l", GOOD_LINES)
+        os.unlink(tmp_path / "l" / "i2.png")
+        os.symlink("/dev/zero", tmp_path / "l" / "i2.png")
+        expect_cli_error(capfd, tmp_path / "l" / "i2.png", "info", lp, words=["character device"])
+
+
+class TestBoundedReads:
+    """Zip members: declared size and ratio checked before anything is inflated; reads stop at the declared size."""
+
+    def test_zip_bomb_member_refused_before_inflating(self, tmp_path, capfd):
+        z = tmp_path / "bomb.zip"
+        with zipfile.ZipFile(z, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for k, ((tv, pv), (tl, pl)) in enumerate((v, l) for v in VIEWS for l in LIGHTS):
+                name = f"tv{tv:03}_pv{pv:03}/tl{tl:03}_pl{pl:03}_tv{tv:03}_pv{pv:03}.png"
+                zf.writestr(name, b"\x89PNG\r\n\x1a\n" + b"\0" * (64 << 20) if (tv, pv, tl, pl) == LAST
+                            else cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes())
+        assert z.stat().st_size < 1 << 20
+        tracemalloc.start()
+        msg = expect_cli_error(capfd, os.path.join(z, "tv030_pv090/tl045_pl120_tv030_pv090.png"), "info", z,
+                               words=["zip bomb"])
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peak < 16 << 20, (peak, msg)
+
+    def test_zip_member_declaring_gigabytes(self, tmp_path, capfd):
+        z = tmp_path / "big.zip"
+        with zipfile.ZipFile(z, "w", compression=zipfile.ZIP_STORED) as zf:
+            zf.writestr("tl000 pl000 tv000 pv000.jpg", cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
+        raw = bytearray(z.read_bytes())
+        cd = raw.rfind(b"PK\x01\x02")
+        struct.pack_into("<I", raw, cd + 24, 3 << 30)           # central directory: uncompressed size 3 GiB
+        z.write_bytes(bytes(raw))
+        expect_cli_error(capfd, os.path.join(z, "tl000 pl000 tv000 pv000.jpg"), "info", z,
+                         words=["declares 3,221,225,472 bytes"])
+
+
+def _png_with_size(w, h):
+    """A tiny valid-looking PNG whose IHDR declares w × h (CRC fixed)."""
+    good = cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes()
+    raw = bytearray(good)
+    struct.pack_into(">II", raw, 16, w, h)
+    struct.pack_into(">I", raw, 29, zlib.crc32(bytes(raw[12:29])))
+    return bytes(raw)
+
+
+def _jpeg_with_size(w, h):
+    raw = bytearray(cv2.imencode(".jpg", np.full((16, 16, 3), 128, np.uint8))[1].tobytes())
+    sof = raw.find(b"\xff\xc0")
+    struct.pack_into(">HH", raw, sof + 5, h, w)
+    return bytes(raw)
+
+
+class TestImageHeadersBeforeDecoding:
+    """Headers declaring 30000² pixels are refused from the header, before the decoder allocates."""
+
+    @pytest.mark.parametrize("kind", ["jpeg", "png"])
+    def test_absurd_declared_size(self, tmp_path, capfd, kind):
+        paths = ubo_folder(tmp_path / "j") if kind == "jpeg" else utia_tree(tmp_path / "j")
+        p = paths[LAST]
+        p.write_bytes(_jpeg_with_size(30000, 30000) if kind == "jpeg" else _png_with_size(30000, 30000))
+        assert p.stat().st_size < 4096
+        import resource
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        expect_cli_error(capfd, p, "info", tmp_path / "j", words=["30000×30000", "900,000,000 pixels"])
+        grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+        assert grown_kib < 200 << 10, f"peak memory grew by {grown_kib} KiB"     # 2.7 GB if decoded
+
+    @pytest.mark.parametrize("kind", ["jpeg", "png"])
+    def test_size_the_data_cannot_hold(self, tmp_path, capfd, kind):
+        # 12000² is below the pixel limit; a few hundred bytes of data cannot hold it
+        paths = ubo_folder(tmp_path / "j") if kind == "jpeg" else utia_tree(tmp_path / "j")
+        p = paths[LAST]
+        p.write_bytes(_jpeg_with_size(12000, 12000) if kind == "jpeg" else _png_with_size(12000, 12000))
+        expect_cli_error(capfd, p, "info", tmp_path / "j", words=["12000×12000", "cannot be held"])
+
+    def test_envmap_reader_checks_headers_too(self, tmp_path):
+        from btf_addon.imageio import read_image
+        p = tmp_path / "sky.png"
+        p.write_bytes(_png_with_size(30000, 30000))
+        with pytest.raises(BTFError, match="30000×30000") as ei:
+            read_image(p)
+        assert str(p) in str(ei.value)
+
+
+class TestCorruptImagesAndChatter:
+    """A corrupt JPEG (end marker intact) is not read as grey; libjpeg/libpng/OpenEXR print nothing of their own."""
+
+    def test_corrupt_jpeg_scan_data_refused(self, tmp_path, capfd):
+        p = ubo_folder(tmp_path / "j")[LAST]
+        raw = bytearray(p.read_bytes())
+        sos = raw.find(b"\xff\xda")
+        rng = np.random.default_rng(3)
+        for i in range(sos + 20, len(raw) - 2, 5):
+            raw[i] = int(rng.integers(0, 256))
+        raw[-2:] = b"\xff\xd9"
+        p.write_bytes(bytes(raw))
+        msg = expect_cli_error(capfd, p, "info", tmp_path / "j", words=["corrupt JPEG data"])
+        assert leftovers(tmp_path) == [], msg
+
+    def test_png_crc_error_one_line(self, tmp_path, capfd):
+        p = utia_tree(tmp_path / "u")[LAST]
+        raw = bytearray(p.read_bytes())
+        raw[raw.find(b"IDAT") + 6] ^= 0xFF
+        p.write_bytes(bytes(raw))
+        expect_cli_error(capfd, p, "info", tmp_path / "u", words=["corrupt PNG", "CRC"])
+
+    def test_corrupt_exr_one_line(self, tmp_path, capfd):
+        from btf_addon.imageio import exr_header
+        p = bonn_folder(tmp_path / "b")[LAST]
+        raw = bytearray(p.read_bytes())
+        first_chunk = struct.unpack_from("<Q", raw, exr_header(bytes(raw), p)["header_end"])[0]
+        struct.pack_into("<i", raw, first_chunk + 4, 1 << 30)    # the chunk's packed size: far beyond the file
+        p.write_bytes(bytes(raw))
+        expect_cli_error(capfd, p, "info", tmp_path / "b", words=["corrupt OpenEXR", "chunk"])
+
+
+class TestNonFiniteValues:
+    """NaN/Inf is refused by info and by convert (nothing written), a model's decode included."""
+
+    def test_convert_native_with_nan_writes_nothing(self, tmp_path, capfd):
+        b = tiny_btf()
+        b.data[1, 2, 0, 0, 1] = np.inf
+        d = native_dir(tmp_path, btf=b)
+        expect_cli_error(capfd, d, "info", d, words=["NaN/Inf"])
+        for to in ("native", "dfmf", "utia-exr"):
+            out = tmp_path / f"out-{to}"
+            expect_cli_error(capfd, d, "convert", d, out, "--to", to, words=["NaN/Inf"], output=out)
+        assert leftovers(tmp_path) == []
+
+    def test_dfmf_whose_decode_is_inf(self, tmp_path, capfd):
+        # log-RGB colour model: value = exp(U·SxV) − ε; finite factors, exp(200) overflows float32
+        U = [np.full((tb.NV * tb.NL, 1), 10.0) for _ in range(3)]
+        S = [np.full((tb.W * tb.H, 1), 20.0) for _ in range(3)]
+        p = tmp_path / "inf.btf"
+        p.write_bytes(tb.mini_dfmf(U, S, model=12, size=4))
+        expect_cli_error(capfd, p, "info", p, words=["NaN/Inf"])
+        out = tmp_path / "copy.btf"
+        expect_cli_error(capfd, p, "convert", p, out, "--to", "dfmf", words=["NaN/Inf"], output=out)
+
+
+class TestBonnBDI:
+    """BDI files: trailing bytes, an all-zero sparse mask and a bzip2 chunk holding more than declared."""
+
+    def test_trailing_bytes(self, tmp_path, capfd):
+        p = tmp_path / "t.btf"
+        p.write_bytes(tb.mini_bdi() + b"\0" * 9)
+        expect_cli_error(capfd, p, "info", p, words=["9 unexpected bytes"])
+
+    def test_all_zero_sparse_mask(self, tmp_path, capfd):
+        p = tmp_path / "z.btf"
+        p.write_bytes(tb.mini_bdi(compression=2, mask=np.zeros((tb.H, tb.W), np.uint8)))
+        expect_cli_error(capfd, p, "info", p, words=["marks no texel"])
+
+    def test_oversized_bzip2_chunk(self, tmp_path, capfd):
+        good = tb.mini_bdi(compression=1)
+        first = good.find(b"BZh")
+        n = struct.unpack_from("<I", good, first - 4)[0]
+        payload = bz2.decompress(good[first:first + n])
+        bigger = bz2.compress(payload + b"\0" * 4096)           # inflates to 4 KiB more than the chunk declares
+        bad = good[:first - 4] + struct.pack("<I", len(bigger)) + bigger + good[first + n:]
+        p = tmp_path / "b.btf"
+        p.write_bytes(bad)
+        expect_cli_error(capfd, p, "info", p, words=["chunk 0", "more than"])
+
+
+def factor_dir(tmp_path):
+    load_methods()
+    d = tmp_path / "f"
+    write_factor_images(encode(tiny_btf(), "fmf", components=2), d, mips=False)
+    return d
+
+
+def _rewrite_exr(p, fn):
+    """Write a changed image and, if factors.json records sizes and checksums, record the new one
+    (a writer that wrote bad values: the reader's own checks must refuse it)."""
+    import hashlib
+    from btf_addon.imageio import read_exr
+    img = np.ascontiguousarray(fn(read_exr(p)), dtype=np.float32)
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(hdr, {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate("RGBA"[:img.shape[2]])}) as f:
+        f.write(str(p))
+    mp = p.parent / "factors.json"
+    m = json.loads(mp.read_text())
+    if isinstance(m.get("files"), dict) and p.name in m["files"]:
+        m["files"][p.name] = {"bytes": p.stat().st_size, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
+        mp.write_text(json.dumps(m))
+
+
+class TestFactorFolders:
+    """factors.json with wrong types or counts, images of the wrong size, NaN, or indices out of range."""
+
+    @pytest.mark.parametrize("edit,words", [
+        (lambda m: m["model"].update(n_terms="2"), ["model.n_terms", "integer"]),
+        (lambda m: m["angular"].pop("block_rows"), ["angular.block_rows", "missing"]),
+        (lambda m: m["angular"].update(block_rows=2), ["3 directions", "block_rows = 2"]),
+        (lambda m: m["spatial"].update(levels=[]), ["spatial.levels", "1..64"]),
+        (lambda m: m["angular"].update(file="../angular.exr"), ["outside the container"]),
+        (lambda m: m["lookup"].update(size=-3), ["lookup.size", "≥ 1"]),
+        (lambda m: m.update(width=5), ["spatial.levels[0]", "5×4"]),
+    ])
+    def test_manifest(self, tmp_path, edit, words):
+        d = factor_dir(tmp_path)
+        edit_json(d / "factors.json", edit)
+        msg = expect_error(tmp_path, d, d / "factors.json", *words, fn=LoadedFactors)
+        assert "Traceback" not in msg
+
+    @pytest.mark.parametrize("image,change,words", [
+        ("angular.exr", lambda a: np.where(np.arange(a.shape[1])[None, :, None] == 1, np.nan, a), ["NaN/Inf"]),
+        ("angular.exr", lambda a: a[:-1], ["declares"]),
+        ("lookup_view_index.exr", lambda a: a + 7, ["not indices 0..2"]),
+        ("lookup_light_weight.exr", lambda a: a - 2, ["below 0"]),
+    ])
+    def test_images(self, tmp_path, image, change, words):
+        d = factor_dir(tmp_path)
+        _rewrite_exr(d / image, change)
+        expect_error(tmp_path, d, d / image, *words, fn=LoadedFactors)
+
+    def test_image_that_is_a_fifo(self, tmp_path):
+        d = factor_dir(tmp_path)
+        os.unlink(d / "angular.exr")
+        os.mkfifo(d / "angular.exr")
+        expect_error(tmp_path, d, d / "angular.exr", "not a regular file", fn=LoadedFactors)

@@ -62,7 +62,7 @@ def paired_dirs(view_dirs, light_dirs):
 
 
 def is_compressed_dir(path):
-    return os.path.isfile(os.path.join(os.fspath(path), COMPRESSED_MANIFEST))
+    return os.path.lexists(os.path.join(os.fspath(path), COMPRESSED_MANIFEST))
 
 
 def load_compressed(path):

@@ -27,7 +27,8 @@ WRITERS = {
 
 def _native_sniff(path):
     from ..btf import NATIVE_MANIFEST
-    return os.path.isfile(os.path.join(path, NATIVE_MANIFEST))
+    # lexists: a btf.json that is a pipe or a dangling link is this reader's to refuse, with its own message
+    return os.path.isdir(path) and os.path.lexists(os.path.join(path, NATIVE_MANIFEST))
 
 
 def open_btf(path, **kw):

@@ -103,9 +103,10 @@ def parse_lp(path):
                            "horizon (z < 0)", path)
         name = tok[0]
         full = os.path.join(base, name)
-        if not os.path.isfile(full):
+        # lexists: an entry that is a pipe or a device is found here and refused (by name) when read
+        if not os.path.lexists(full):
             alt = os.path.join(base, re.split(r"[\\/]", name)[-1])
-            if os.path.isfile(alt):
+            if os.path.lexists(alt):
                 full = alt
             else:
                 raise BTFError(f"image file listed on line {lineno} of {os.path.basename(path)} not found", full)
