@@ -276,7 +276,7 @@ class BTFSource:
         self.__dict__["_value_range"] = (lo, hi)
         return lo, hi
 
-    def check_finite(self):
+    def check_finite(self, what=None):
         """Raise BTFError naming the source if any value is NaN/Inf."""
         self.value_range()
 

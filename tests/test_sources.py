@@ -19,6 +19,7 @@ import pytest
 from btf_addon import cli, gonio
 from btf_addon.btf import BTF, BTFSource, write_native
 from btf_addon.compress import encode, linear, load_methods
+from btf_addon.errors import BTFError
 from btf_addon.formats import open_btf
 from btf_addon.imageio import linear_to_srgb, read_exr
 from btf_addon.metrics import evaluate, relative_rmse
@@ -209,7 +210,7 @@ def test_a_nan_factor_is_one_error_naming_the_file(tmp_path):
     blob = bytearray(dfmf_bytes(known))
     blob[-4:] = np.array([np.nan], "<f4").tobytes()        # the last SxV entry of the last channel
     f = write(tmp_path / "nan.btf", bytes(blob))
-    with pytest.raises(Exception) as e:
+    with pytest.raises(BTFError) as e:
         open_btf(f).check_finite()
     assert "NaN/Inf" in str(e.value) and f in str(e.value)
     assert cli.main(["compress", f, "--method", "fmf", "--components", "2", "--out", str(tmp_path / "c")]) == 2

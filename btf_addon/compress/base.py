@@ -12,13 +12,12 @@ are continuous in angle (Lafortune lobes) override ``decode``.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 
 import numpy as np
 
-from ..btf import NATIVE_FORMAT, read_manifest
+from ..btf import read_manifest
 from ..errors import BTFError
 from ..model import COMPRESSED_MANIFEST, METHODS, Compressed, register_method  # noqa: F401 (the public names)
 from ..sampling import Sampling
