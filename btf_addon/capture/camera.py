@@ -1,0 +1,307 @@
+"""The virtual camera of the simulated rig, and the sample holder it looks at.
+
+The scene: the virtual gonioreflectometer's sample (:mod:`..gonio`, so its true BTF is known)
+sits in the middle of a square **holder** plate (Lambertian grey of known albedo) with four ArUco
+markers at its corners, on the turntable. The camera looks at the holder's centre from the
+commanded pose, with perspective, radial lens distortion, shot and read noise, an exposure time,
+saturation and an 8-bit sRGB output (as a JPEG from a camera would be).
+
+What it sees comes from the **physical** state of the simulated rig (where the axes really are,
+which LED is really lit), never from what the host believes.
+
+Radiometry: a point of the plate reads ``albedo · cos θ_l`` (reflectance units, cosine
+included, like the BTF); the sample reads its BTF value at the (physical) view and light
+directions. The linear sensor signal is ``value · gain · t``; the BTF values for one view/light
+pair are the rectified images of :mod:`..gonio` (their parallax and masking are already in the
+reference-plane images), looked up bilinearly where the pixel's ray meets the plane. The whole
+sample is seen under the central view direction (the camera is far: 8 sample widths).
+
+Units: millimetres on the holder, pixels on the sensor, seconds of exposure.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import BTFError
+
+ARUCO_DICT = "DICT_4X4_50"
+MARKER_IDS = (0, 1, 2, 3)            # top, right, bottom, left side of the holder (y up)
+
+
+@dataclass
+class Holder:
+    """Sample holder geometry in mm (holder frame: x right, y up = texture v, origin at the centre)."""
+
+    sample_mm: float = 40.0          # sample side
+    plate_mm: float = 100.0          # plate side
+    marker_mm: float = 12.0          # marker side (black border included)
+    margin_mm: float = 4.0           # plate edge → marker
+    albedo: float = 0.5              # the plate's grey (the white reference of the normalisation)
+    marker_dark: float = 0.03
+    marker_light: float = 0.85
+    background: float = 0.02
+
+    def marker_corners(self):
+        """{id: (4, 2) mm} in ArUco's corner order (TL, TR, BR, BL as seen with y up).
+
+        The markers sit at the middles of the plate's sides (not its corners), so they stay in a
+        small frame at every turntable angle."""
+        h = self.plate_mm / 2 - self.margin_mm - self.marker_mm / 2
+        centres = {0: (0.0, h), 1: (h, 0.0), 2: (0.0, -h), 3: (-h, 0.0)}
+        s = self.marker_mm / 2
+        return {i: np.array([[cx - s, cy + s], [cx + s, cy + s], [cx + s, cy - s], [cx - s, cy - s]])
+                for i, (cx, cy) in centres.items()}
+
+    def reference_ring(self):
+        """(inner, outer) half-widths (mm) of the plate region used as the grey reference."""
+        return self.sample_mm / 2 + 2.0, self.plate_mm / 2 - self.margin_mm - self.marker_mm - 1.5
+
+
+def aruco_dictionary():
+    import cv2
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, ARUCO_DICT))
+
+
+def _marker_bits(marker_id):
+    """(6, 6) bool: True = white cell (4×4 bits + the black border)."""
+    import cv2
+    img = cv2.aruco.generateImageMarker(aruco_dictionary(), marker_id, 6)
+    return img > 127
+
+
+@dataclass
+class CameraModel:
+    """Pinhole + radial distortion (OpenCV model, k1 k2 p1 p2 k3), pixel size W×H."""
+
+    width: int = 224
+    height: int = 224
+    f_px: float = 640.0
+    dist: tuple = (-0.12, 0.03, 0.0, 0.0, 0.0)
+    distance_mm: float = 320.0       # camera → holder centre
+
+    @property
+    def K(self):
+        return np.array([[self.f_px, 0, (self.width - 1) / 2 + 0.7], [0, self.f_px, (self.height - 1) / 2 - 0.4],
+                         [0, 0, 1.0]])
+
+    def to_json(self):
+        return {"width": self.width, "height": self.height, "K": self.K.tolist(), "dist": list(self.dist),
+                "distance_mm": self.distance_mm}
+
+
+def camera_frame(theta_v_deg):
+    """World→camera rotation (3, 3) and camera centre (3,) (mm / distance) for the camera arm at θ_v
+    in the world xz-plane (azimuth 0), looking at the origin; OpenCV axes (x right, y down, z forward)."""
+    t = math.radians(theta_v_deg)
+    d = np.array([math.sin(t), 0.0, math.cos(t)])
+    z = -d
+    x = np.array([0.0, -1.0, 0.0])
+    y = np.cross(z, x)
+    return np.stack([x, y, z]), d
+
+
+def rot_z(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+@dataclass
+class SensorModel:
+    gain: float = 0.7                # linear signal per unit value per second
+    full_well: float = 4000.0        # electrons at saturation (shot noise)
+    read_noise: float = 0.002        # in units of full scale
+    black: float = 0.0
+
+
+class VirtualCamera:
+    """Renders what the camera sees at a physical rig state.
+
+    Parameters
+    ----------
+    kind, texels, seed : the gonio sample (``texels`` per side of ``holder.sample_mm``).
+    holder, model, sensor : geometry and sensor.
+    supersample : rays per pixel side (anti-aliasing; 3 → 9 rays per pixel).
+    """
+
+    def __init__(self, kind="corduroy", texels=64, seed=0, holder=None, model=None, sensor=None,
+                 supersample=3, noise_seed=0):
+        self.kind = kind
+        self.texels = int(texels)
+        self.seed = seed
+        self.holder = holder or Holder()
+        self.model = model or CameraModel()
+        self.sensor = sensor or SensorModel()
+        self.ss = int(supersample)
+        self.noise_seed = noise_seed
+        self._maps = {}
+        self._bits = {i: _marker_bits(i) for i in MARKER_IDS}
+        self._rays = None
+        self.frames = 0
+
+    # -- geometry ---------------------------------------------------------------
+    def _camera_rays(self):
+        """Unit-less ray directions (camera frame) of every sub-pixel: (H*ss, W*ss, 3)."""
+        if self._rays is None:
+            import cv2
+            m = self.model
+            s = self.ss
+            u = (np.arange(m.width * s) + 0.5) / s - 0.5
+            v = (np.arange(m.height * s) + 0.5) / s - 0.5
+            U, V = np.meshgrid(u, v)
+            pts = np.stack([U.ravel(), V.ravel()], -1).astype(np.float64)[:, None, :]
+            und = cv2.undistortPointsIter(pts, m.K, np.array(m.dist), None, None,
+                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
+            und = und.reshape(m.height * s, m.width * s, 2)
+            self._rays = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
+        return self._rays
+
+    def plane_coords(self, theta_v_deg, rho_deg):
+        """Holder-frame (x, y) mm where each sub-pixel ray meets the plate plane, NaN where it misses."""
+        key = (round(theta_v_deg, 6), round(rho_deg, 6))
+        hit = self._maps.get(key)
+        if hit is not None:
+            return hit
+        R, d = camera_frame(theta_v_deg)
+        C = d * self.model.distance_mm
+        rays = self._camera_rays() @ R                  # camera → world: R^T applied to row vectors
+        t = -C[2] / np.where(rays[..., 2] < -1e-9, rays[..., 2], np.nan)
+        P = C[None, None, :] + t[..., None] * rays
+        # world → holder: undo the turntable rotation
+        Q = P @ rot_z(rho_deg)                           # (rot_z(-ρ) @ p) for row vectors
+        hit = Q[..., :2]
+        if len(self._maps) > 8:
+            self._maps.pop(next(iter(self._maps)))
+        self._maps[key] = hit
+        return hit
+
+    def project_holder_points(self, pts_mm, theta_v_deg, rho_deg):
+        """True pixel positions (N, 2) of holder points (N, 2) mm: the ground truth of registration."""
+        import cv2
+        R, d = camera_frame(theta_v_deg)
+        C = d * self.model.distance_mm
+        Pw = np.c_[np.asarray(pts_mm, float), np.zeros(len(pts_mm))] @ rot_z(rho_deg).T
+        rvec, _ = cv2.Rodrigues(R)
+        tvec = -R @ C
+        px, _ = cv2.projectPoints(Pw, rvec, tvec, self.model.K, np.array(self.model.dist))
+        return px.reshape(-1, 2)
+
+    # -- radiometry ---------------------------------------------------------------
+    def sample_values(self, view, light):
+        """True BTF image (T, T, 3) at view/light (θ, φ) radians in the sample frame."""
+        from ..gonio import make_sample
+        from ..sampling import Sampling
+        v = Sampling([view[0]], [view[1]], name="pose")
+        l = Sampling([light[0]], [light[1]], name="pose")
+        return make_sample(self.kind, self.texels, v, l, self.seed).data[0, 0]
+
+    def _layout(self, theta_v_deg, rho_deg):
+        """What each pixel sees at one camera pose, independent of the light (cached):
+        ``const`` (H, W): the mean albedo of its holder/marker/background sub-pixels (× cos θ_l
+        later), and for its sample sub-pixels the texel bilinear corners, weights and pixel index."""
+        key = ("layout", round(theta_v_deg, 6), round(rho_deg, 6))
+        lay = self._maps.get(key)
+        if lay is not None:
+            return lay
+        xy = self.plane_coords(theta_v_deg, rho_deg)
+        h = self.holder
+        m = self.model
+        ss = self.ss
+        x, y = xy[..., 0], xy[..., 1]
+        alb = np.full(x.shape, h.background, dtype=np.float64)
+        inside = np.isfinite(x) & (np.abs(x) <= h.plate_mm / 2) & (np.abs(y) <= h.plate_mm / 2)
+        alb[inside] = h.albedo
+        for i, corners in h.marker_corners().items():
+            x0, y1 = corners[0]
+            sel = inside & (x >= x0) & (x < x0 + h.marker_mm) & (y <= y1) & (y > y1 - h.marker_mm)
+            if not sel.any():
+                continue
+            col = np.clip(((x[sel] - x0) / h.marker_mm * 6).astype(int), 0, 5)
+            row = np.clip(((y1 - y[sel]) / h.marker_mm * 6).astype(int), 0, 5)
+            alb[sel] = np.where(self._bits[i][row, col], h.marker_light, h.marker_dark)
+        half = h.sample_mm / 2
+        samp = inside & (np.abs(x) < half) & (np.abs(y) < half)
+        alb[samp] = 0.0
+        const = alb.reshape(m.height, ss, m.width, ss).mean(axis=(1, 3))
+        T = self.texels
+        # texel (r, c) centre at x = -S/2 + (c + .5) S/T, y = S/2 - (r + .5) S/T
+        c = np.clip((x[samp] + half) / h.sample_mm * T - 0.5, 0, T - 1)
+        r = np.clip((half - y[samp]) / h.sample_mm * T - 0.5, 0, T - 1)
+        r0 = np.minimum(np.floor(r).astype(np.int64), T - 2)
+        c0 = np.minimum(np.floor(c).astype(np.int64), T - 2)
+        fr, fc = r - r0, c - c0
+        idx = np.stack([r0 * T + c0, r0 * T + c0 + 1, (r0 + 1) * T + c0, (r0 + 1) * T + c0 + 1])
+        wts = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc]) / (ss * ss)
+        yy, xx = np.nonzero(samp)
+        pix = (yy // ss) * m.width + (xx // ss)
+        lay = (const, idx, wts, pix)
+        self._maps[key] = lay
+        return lay
+
+    def radiance(self, theta_v, rho, theta_l, beta):
+        """Noise-free linear value image (H, W, 3) at physical axes (degrees) of the gonio rig."""
+        from .rig import gonio_directions
+        tv, pv, tl, pl = gonio_directions([[theta_v, rho, theta_l, beta]])
+        btf_img = self.sample_values((tv[0], pv[0]), (tl[0], pl[0]))
+        const, idx, wts, pix = self._layout(theta_v, rho)
+        m = self.model
+        out = np.repeat((const * math.cos(math.radians(theta_l)))[..., None], 3, -1).reshape(-1, 3)
+        flat = btf_img.reshape(-1, 3).astype(np.float64)
+        sub = (flat[idx] * wts[..., None]).sum(axis=0)              # (n_sub, 3)
+        for ch in range(3):
+            out[:, ch] += np.bincount(pix, sub[:, ch], minlength=out.shape[0])
+        return out.reshape(m.height, m.width, 3)
+
+    def expose(self, radiance, exposure_s, frame_seed):
+        """8-bit sRGB image (H, W, 3) of ``radiance`` at ``exposure_s``: shot + read noise, clipping."""
+        from ..imageio import linear_to_srgb
+        rng = np.random.default_rng([self.noise_seed, *np.atleast_1d(frame_seed)])
+        sig = np.clip(radiance * self.sensor.gain * exposure_s, 0, None).astype(np.float32)
+        # shot noise (Poisson, Gaussian approximation) and read noise in one draw
+        sd = np.sqrt(sig / self.sensor.full_well + self.sensor.read_noise ** 2)
+        noisy = sig + sd * rng.standard_normal(sig.shape, dtype=np.float32) + self.sensor.black
+        enc = linear_to_srgb(np.clip(noisy, 0.0, 1.0))
+        return np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8)
+
+    def capture(self, physical_axes, exposures, frame_seed):
+        """Bracketed 8-bit images [(H, W, 3) uint8] at the physical gonio axes (X, Y, Z, A)."""
+        rad = self.radiance(*[float(a) for a in physical_axes[:4]])
+        self.frames += len(exposures)
+        return [self.expose(rad, t, (int(frame_seed), k)) for k, t in enumerate(exposures)]
+
+    def render_board(self, board_img, board_mm, theta_v, rho, exposure_s=1.0, frame_seed=0):
+        """8-bit image of a calibration board (``board_img`` uint8 (h, w), ``board_mm`` wide, centred)
+        lying on the turntable, lit from the normal — for lens calibration."""
+        xy = self.plane_coords(theta_v, rho)
+        x, y = xy[..., 0], xy[..., 1]
+        bh, bw = board_img.shape
+        mm_per_px = board_mm / bw
+        c = x / mm_per_px + bw / 2 - 0.5
+        r = -y / mm_per_px + bh / 2 - 0.5
+        inside = np.isfinite(c) & (c >= -0.5) & (c < bw - 0.5) & (r >= -0.5) & (r < bh - 0.5)
+        val = np.full(x.shape, self.holder.background)
+        ci = np.clip(np.round(c[inside]).astype(int), 0, bw - 1)
+        ri = np.clip(np.round(r[inside]).astype(int), 0, bh - 1)
+        val[inside] = np.where(board_img[ri, ci] > 127, 0.85, 0.03)
+        m = self.model
+        s = self.ss
+        rad = val.reshape(m.height, s, m.width, s).mean(axis=(1, 3))
+        return self.expose(np.repeat(rad[..., None], 3, -1), exposure_s, 1_000_000 + int(frame_seed))
+
+
+@dataclass
+class SimCamera:
+    """Camera backend of the simulated gonio rig: images from the physical state of its firmware."""
+
+    device: object                    # sim.SimGrbl
+    virtual: VirtualCamera
+    exposures: tuple = (0.25, 1.0, 4.0)
+    info: dict = field(default_factory=dict)
+
+    def capture(self, index):
+        axes, moving = self.device.physical()
+        if moving:
+            raise BTFError("the camera fired while the rig was moving (motion blur)")
+        return self.virtual.capture(axes, self.exposures, index), [float(a) for a in axes]

@@ -1,0 +1,320 @@
+"""Acquisition postprocessing (OpenCV 4.11 contrib): lens calibration, marker registration,
+rectification to the sample plane, HDR merge, normalisation to reflectance units.
+
+Per image (seed §2.2.1, the Bonn pipeline):
+
+1. **HDR merge** of the exposure bracket: ``cv2.createMergeDebevec`` with the camera's response
+   (known for an sRGB-encoding camera; else estimated with ``cv2.createCalibrateDebevec``).
+2. **Marker detection** with ``cv2.aruco.ArucoDetector`` (sub-pixel corner refinement) on the
+   best-exposed frame; the corners are undistorted with the lens calibration.
+3. **Homography** holder plane (mm) → undistorted pixels (``cv2.findHomography``) from every
+   detected marker corner; its RMS residual is the image's **registration error** (px).
+4. **Rectification**: every output texel centre is mapped plane → homography → lens distortion →
+   raw pixel and sampled with ``cv2.remap`` (one resampling of the raw image, not two).
+5. **Normalisation**: the holder's grey plate (known albedo, Lambertian) around the sample gives
+   the white level of that light: value = sample / plate × albedo × cos θ_l (cosine included, as
+   the BTFs of this project).
+
+Lens calibration: ``cv2.aruco.CharucoDetector`` on images of a ChArUco board, then
+``cv2.calibrateCamera`` (k1, k2, p1, p2; k3 fixed).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import BTFError
+from .camera import MARKER_IDS, Holder, aruco_dictionary
+
+BOARD_SQUARES = (9, 9)
+BOARD_SQUARE_MM = 11.0
+BOARD_MARKER_MM = 8.0
+BOARD_DICT = "DICT_5X5_100"
+MIN_MARKERS = 2                  # fewer: the homography would extrapolate from one small square
+
+
+def charuco_board():
+    import cv2
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, BOARD_DICT))
+    return cv2.aruco.CharucoBoard(BOARD_SQUARES, BOARD_SQUARE_MM, BOARD_MARKER_MM, d)
+
+
+def board_image(px_per_square=60):
+    """The board as a uint8 image (h, w) and its width in mm."""
+    b = charuco_board()
+    w = BOARD_SQUARES[0] * px_per_square
+    h = BOARD_SQUARES[1] * px_per_square
+    return b.generateImage((w, h), marginSize=0, borderBits=1), BOARD_SQUARES[0] * BOARD_SQUARE_MM
+
+
+def calibrate_lens(images, min_corners=12):
+    """Intrinsics from ChArUco board images (list of (H, W[, 3]) uint8).
+
+    Returns dict ``K`` (3, 3), ``dist`` (5,), ``rms`` (px), ``views`` (images used).
+    Raises BTFError if fewer than 3 images show the board.
+    """
+    import cv2
+    board = charuco_board()
+    det = cv2.aruco.CharucoDetector(board)
+    obj, img = [], []
+    size = None
+    for im in images:
+        gray = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) if im.ndim == 3 else im
+        size = gray.shape[::-1]
+        ch_corners, ch_ids, _, _ = det.detectBoard(gray)
+        if ch_ids is None or len(ch_ids) < min_corners:
+            continue
+        o, i = board.matchImagePoints(ch_corners, ch_ids)
+        if o is None or len(o) < min_corners:
+            continue
+        obj.append(o.astype(np.float32))
+        img.append(i.astype(np.float32))
+    if len(obj) < 3:
+        raise BTFError(f"lens calibration needs ≥ 3 images showing the ChArUco board, {len(obj)} do")
+    flags = cv2.CALIB_FIX_K3
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
+    return {"K": K, "dist": dist.ravel()[:5], "rms": float(rms), "views": len(obj)}
+
+
+def srgb_response():
+    """The response of an sRGB-encoding 8-bit camera as MergeDebevec wants it: (256, 1, 3) float32."""
+    from ..imageio import srgb_to_linear
+    r = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
+    r[0] = r[1] * 0.5                  # Debevec takes logarithms
+    return np.repeat(r[:, None, None], 3, axis=2)
+
+
+def merge_hdr(images, exposures, response=None):
+    """Radiance (H, W, 3) float32 (RGB, per second of exposure) from 8-bit RGB frames.
+
+    ``response`` (256, 1, 3): the camera curve; None estimates it (CalibrateDebevec).
+    A pixel saturated in every frame keeps the shortest frame's value (a lower bound).
+    """
+    import cv2
+    times = np.asarray(exposures, dtype=np.float32)
+    bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
+    if response is None:
+        response = cv2.createCalibrateDebevec().process(bgr, times)
+    hdr = cv2.createMergeDebevec().process(bgr, times, response)[..., ::-1]
+    bad = ~np.isfinite(hdr)
+    if bad.any():
+        lin = response[np.asarray(images[0]), 0, [0, 1, 2]] / times[0]
+        hdr = np.where(bad, lin, hdr)
+    return np.ascontiguousarray(hdr, dtype=np.float32)
+
+
+def _detector():
+    import cv2
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    p.cornerRefinementWinSize = 3
+    p.cornerRefinementMaxIterations = 50
+    p.cornerRefinementMinAccuracy = 0.01
+    p.minMarkerPerimeterRate = 0.02
+    p.relativeCornerRefinmentWinSize = 0.5      # 4.11 caps the window at 0.3 module: 1 px here
+    return cv2.aruco.ArucoDetector(aruco_dictionary(), p)
+
+
+def detect_markers(image):
+    """{marker id: (4, 2) float corners (raw pixels)} of the holder's markers in an 8-bit image."""
+    import cv2
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    corners, ids, _ = _detector().detectMarkers(gray)
+    out = {}
+    if ids is None:
+        return out
+    for c, i in zip(corners, ids.ravel()):
+        if int(i) in MARKER_IDS and int(i) not in out:
+            out[int(i)] = c.reshape(4, 2).astype(np.float64)
+    return out
+
+
+def refine_corners(lum, markers, K, dist, n_per_side=14):
+    """Sub-pixel marker corners in **undistorted** pixels from the marker borders' straight edges.
+
+    ``lum`` (H, W) float32: linear luminance (the HDR image; an edge is found at the mid level
+    between the black border and the grey plate, which is where a box-filtered step is, in linear
+    units — not in gamma-encoded ones). Along every side, points at the mid level are found on
+    normals to the coarse side, undistorted, and a line is fitted (total least squares) through
+    them; the corners are the intersections of adjacent lines. Returns {id: (4, 2)}.
+    """
+    import cv2
+    out = {}
+    s = np.arange(-2.5, 2.51, 0.1)
+    for mid, c in markers.items():
+        centre = c.mean(axis=0)
+        lines = []
+        for j in range(4):
+            a, b = c[j], c[(j + 1) % 4]
+            t = np.linspace(0.15, 0.85, n_per_side)
+            p = a[None] + t[:, None] * (b - a)[None]
+            d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+            nrm = np.array([d[1], -d[0]])
+            if np.dot(nrm, (a + b) / 2 - centre) < 0:
+                nrm = -nrm                                     # outward
+            q = p[:, None, :] + s[None, :, None] * nrm[None, None, :]
+            prof = cv2.remap(lum, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            inner = prof[:, np.searchsorted(s, -0.8)]
+            outer = prof[:, -1]
+            level = 0.5 * (inner + outer)
+            mask = (prof >= level[:, None]) & (s > -0.8)[None, :]
+            i = np.argmax(mask, axis=1)
+            ok = mask.any(axis=1) & (i > 0) & (outer > inner * 1.5)   # a clear dark → grey step
+            rows = np.nonzero(ok)[0]
+            i = i[rows]
+            lo, hi = prof[rows, i - 1], prof[rows, i]
+            f = (level[rows] - lo) / np.maximum(hi - lo, 1e-12)
+            pts = p[rows] + (s[i - 1] + f * (s[i] - s[i - 1]))[:, None] * nrm[None, :]
+            if len(pts) < 4:
+                break
+            und = undistort_px(pts, K, dist)
+            m = und.mean(axis=0)
+            _, _, vt = np.linalg.svd(und - m)
+            lines.append((m, vt[0]))
+        if len(lines) != 4:
+            continue
+        corners = []
+        for j in range(4):
+            (p1, d1), (p2, d2) = lines[(j - 1) % 4], lines[j]
+            A = np.array([d1, -d2]).T
+            if abs(np.linalg.det(A)) < 1e-9:
+                break
+            u = np.linalg.solve(A, p2 - p1)
+            corners.append(p1 + u[0] * d1)
+        if len(corners) == 4:
+            out[mid] = np.array(corners)
+    return out
+
+
+def undistort_px(px, K, dist):
+    import cv2
+    return cv2.undistortPointsIter(np.asarray(px, np.float64).reshape(-1, 1, 2), K, np.asarray(dist, float),
+                                   None, K, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)).reshape(-1, 2)
+
+
+def distort_px(und_px, K, dist):
+    """Undistorted pixels → raw pixels (the lens model applied): (N, 2)."""
+    import cv2
+    und = np.asarray(und_px, np.float64).reshape(-1, 2)
+    n = np.c_[(und[:, 0] - K[0, 2]) / K[0, 0], (und[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(und))]
+    px, _ = cv2.projectPoints(n, np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
+    return px.reshape(-1, 2)
+
+
+def register(markers, K, dist, holder=None, undistorted=False):
+    """Homography holder plane (mm) → undistorted pixels from the detected markers.
+
+    ``markers``: {id: (4, 2)} corners, raw pixels (or undistorted ones with ``undistorted``).
+    Returns (H (3, 3), rms residual px, number of markers) or None if < MIN_MARKERS markers.
+    """
+    import cv2
+    holder = holder or Holder()
+    ref = holder.marker_corners()
+    ids = sorted(i for i in markers if i in ref)
+    if len(ids) < MIN_MARKERS:
+        return None
+    src = np.concatenate([ref[i] for i in ids])
+    dst = np.concatenate([markers[i] for i in ids])
+    if not undistorted:
+        dst = undistort_px(dst, K, dist)
+    H, _ = cv2.findHomography(src, dst, 0)
+    if H is None:
+        return None
+    proj = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
+    rms = float(np.sqrt(np.mean(np.sum((proj - dst) ** 2, axis=1))))
+    return H, rms, len(ids)
+
+
+def model_homography(K, theta_v, rho, distance_mm):
+    """Plane (mm) → undistorted pixels from the rig model (camera arm at θ_v, turntable ρ, degrees):
+    the fallback where the markers are too foreshortened to detect."""
+    from .camera import camera_frame, rot_z
+    R, d = camera_frame(theta_v)
+    C = d * distance_mm
+    Rw = R @ rot_z(rho)                      # holder → camera rotation
+    t = -R @ C
+    return K @ np.c_[Rw[:, 0], Rw[:, 1], t]
+
+
+def plane_to_raw(H, K, dist, xy_mm):
+    import cv2
+    und = cv2.perspectiveTransform(np.asarray(xy_mm, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
+    return distort_px(und, K, dist)
+
+
+def texel_centres_mm(texels, holder, sub=2):
+    """Holder-frame (x, y) mm of ``sub × sub`` sample points in every texel: (T*sub, T*sub, 2), row 0 = top."""
+    S = holder.sample_mm
+    g = (np.arange(texels * sub) + 0.5) / (texels * sub) * S - S / 2
+    X, Y = np.meshgrid(g, -g)
+    return np.stack([X, Y], -1)
+
+
+def rectify(hdr, H, K, dist, texels, holder=None, sub=2):
+    """The sample's frontal view (T, T, 3) float32 from the raw HDR image via the registration."""
+    import cv2
+    holder = holder or Holder()
+    pts = texel_centres_mm(texels, holder, sub)
+    raw = plane_to_raw(H, K, dist, pts.reshape(-1, 2)).reshape(pts.shape).astype(np.float32)
+    img = cv2.remap(hdr, raw[..., 0], raw[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return img.reshape(texels, sub, texels, sub, 3).mean(axis=(1, 3))
+
+
+def plate_level(hdr, H, K, dist, holder=None, n=24):
+    """Median radiance (3,) of the grey reference ring around the sample."""
+    import cv2
+    holder = holder or Holder()
+    a, b = holder.reference_ring()
+    g = np.linspace(-b, b, n)
+    X, Y = np.meshgrid(g, g)
+    ring = np.maximum(np.abs(X), np.abs(Y))
+    sel = (ring >= a) & (ring <= b)
+    pts = np.stack([X[sel], Y[sel]], -1)
+    raw = plane_to_raw(H, K, dist, pts).astype(np.float32)
+    vals = cv2.remap(hdr, raw[:, 0:1], raw[:, 1:2], cv2.INTER_LINEAR).reshape(-1, 3)
+    h, w = hdr.shape[:2]
+    ok = (raw[:, 0] >= 2) & (raw[:, 0] < w - 3) & (raw[:, 1] >= 2) & (raw[:, 1] < h - 3)
+    if ok.sum() < 10:
+        raise BTFError("the grey reference around the sample is out of frame")
+    return np.median(vals[ok], axis=0)
+
+
+def best_exposure(images):
+    """Index of the longest frame with < 1 % saturated pixels (the shortest if none)."""
+    best = 0
+    for k, im in enumerate(images):
+        if (im.max(axis=-1) >= 250).mean() < 0.01:
+            best = k
+    return best
+
+
+def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, holder=None, response=None):
+    """One pose: bracket → (texels² × 3 BTF image in reflectance units, registration info dict).
+
+    ``model``: (θ_v, ρ, distance_mm) for the fallback homography when markers are not found.
+    """
+    holder = holder or Holder()
+    hdr = merge_hdr(images, exposures, srgb_response() if response is None else response)
+    k = best_exposure(images)
+    markers = detect_markers(images[k])
+    fine = refine_corners(hdr.mean(axis=-1), markers, K, dist)
+    reg = register(fine, K, dist, holder, undistorted=True)
+    if reg is not None:
+        H, rms, n = reg
+        info = {"registration": "markers", "registration_px": rms, "markers": n}
+    elif model is not None:
+        H = model_homography(K, *model)
+        info = {"registration": "model", "registration_px": None, "markers": len(markers)}
+    else:
+        raise BTFError(f"only {len(markers)} holder marker(s) found; cannot register the image")
+    ref = plate_level(hdr, H, K, dist, holder)
+    if np.any(ref <= 0):
+        raise BTFError("the grey reference is black (light off?)")
+    img = rectify(hdr, H, K, dist, texels, holder)
+    cos_l = math.cos(math.radians(theta_l_deg))
+    value = img / ref[None, None, :] * holder.albedo * cos_l
+    info["H"] = H.tolist()
+    info["plate"] = [float(v) for v in ref]
+    return value.astype(np.float32), info
