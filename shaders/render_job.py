@@ -107,9 +107,9 @@ def run(argv):
     if args.path != "closures":     # the closure group reads closure images (build_material), not factors
         ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors)
 
-    if args.scene in ("plane", "sphere"):
+    if args.scene in ("plane", "sphere", "sphere+floor"):
         scene = S.reset()
-        targets = [S.build_plane(scene, bw, bh) if args.scene == "plane" else S.build_sphere(scene)]
+        targets = S.build_scene_objects(scene, args.scene, bw, bh)
         cam = cam or {"kind": "top-ortho"}
         lights = lights or [render_cli.parse_light("sun:0,0")]
     else:

@@ -29,6 +29,11 @@ Scenes
     has ``u = ψ / 2π``, ``v = 1 - ϑ / π`` (``v = 1`` at the north pole ``+Z``);
     tangent ``x = (-sin ψ, cos ψ, 0)``, normal = the radial direction,
     ``y = z × x`` points north. The BTF covers the sphere once.
+``sphere+floor``
+    That sphere on a ``3 × 3`` m floor square in ``z = -0.5`` centred under it
+    (normal ``+Z``, the local frame is the world frame as on the plane), UV
+    ``((x + 1.5)/sx, (y + 1.5)/sy)``: the BTF repeated, one tile per plane's
+    ``sx × sy``. Both carry the BTF material and shadow each other.
 ``FILE.blend``
     Its objects whose material is named ``BTF`` get the BTF material; its own
     lights and camera are used unless ``--light`` / ``--camera`` are given.
@@ -97,6 +102,8 @@ ORBIT_TAN_HALF_FOV = 0.36        # 50 mm lens, 36 mm sensor, horizontal fit
 SPHERE_SEGMENTS = (96, 48)
 PLANE_OBJECT = "BTF Plane"
 SPHERE_OBJECT = "BTF Sphere"
+FLOOR_OBJECT = "BTF Floor"
+FLOOR_Z, FLOOR_SIZE = -0.5, 3.0
 
 
 def reset():
@@ -157,6 +164,32 @@ def build_sphere(scene, radius=0.5, segments=SPHERE_SEGMENTS):
     me.update()
     # one shared vertex per pole position would be cleaner, but merging them breaks the per-loop UVs
     return _link(scene, bpy.data.objects.new(SPHERE_OBJECT, me))
+
+
+def build_floor(scene, width=1, height=1, z=FLOOR_Z, size=FLOOR_SIZE):
+    """The floor of ``sphere+floor``: a ``size`` square in ``z``, UVs in plane tiles (module docstring)."""
+    m = max(width, height)
+    sx, sy = width / m, height / m
+    h = size / 2
+    corners = [(-h, -h), (h, -h), (h, h), (-h, h)]
+    me = bpy.data.meshes.new(FLOOR_OBJECT)
+    me.from_pydata([(x, y, z) for x, y in corners], [], [(0, 1, 2, 3)])
+    uv = me.uv_layers.new(name="UVMap")
+    for loop, (x, y) in zip(me.loops, corners):
+        uv.data[loop.index].uv = ((x + h) / sx, (y + h) / sy)
+    me.update()
+    return _link(scene, bpy.data.objects.new(FLOOR_OBJECT, me))
+
+
+def build_scene_objects(scene, kind, width=1, height=1):
+    """The objects of a built-in scene ``plane`` | ``sphere`` | ``sphere+floor`` (they take the BTF)."""
+    if kind == "plane":
+        return [build_plane(scene, width, height)]
+    if kind == "sphere":
+        return [build_sphere(scene)]
+    if kind == "sphere+floor":
+        return [build_sphere(scene), build_floor(scene, width, height)]
+    raise BTFError(f"unknown scene {kind!r} (plane, sphere, sphere+floor or a .blend file)")
 
 
 def load_blend(path):

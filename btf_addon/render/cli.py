@@ -97,7 +97,7 @@ def parse_light(spec):
 def add_render_args(p):
     """The ``render`` options, shared by this CLI and ``shaders/render_job.py``."""
     p.add_argument("--btf", required=True, help="native BTF or compressed container (any format open_btf reads)")
-    p.add_argument("--scene", default="plane", help="plane | sphere | FILE.blend")
+    p.add_argument("--scene", default="plane", help="plane | sphere | sphere+floor | FILE.blend")
     p.add_argument("--camera", default=None, help=f"{CAMERA_HELP} (default top-ortho; a .blend's own camera)")
     p.add_argument("--light", action="append", default=None, help=LIGHT_HELP + " (default sun:0,0)")
     p.add_argument("--engine", default="cycles", choices=("cycles", "eevee"))
@@ -129,9 +129,9 @@ def validate(args):
     """Parse the specs once, early, so bad input fails before Blender starts."""
     if not os.path.exists(args.btf):
         raise BTFError("no such file or directory", args.btf)
-    if args.scene not in ("plane", "sphere"):
+    if args.scene not in ("plane", "sphere", "sphere+floor"):
         if not args.scene.endswith(".blend"):
-            raise BTFError(f"unknown scene {args.scene!r} (plane, sphere or a .blend file)")
+            raise BTFError(f"unknown scene {args.scene!r} (plane, sphere, sphere+floor or a .blend file)")
         if not os.path.isfile(args.scene):
             raise BTFError("scene file not found", args.scene)
     cams = parse_camera(args.camera) if args.camera else None

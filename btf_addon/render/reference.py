@@ -9,6 +9,10 @@ scene):
 * ``sphere`` — radius 0.5 at the origin (analytic here; a 96 × 48 smooth mesh in
   Blender): ``u = ψ/2π`` (ψ = atan2(y, x) mod 2π), ``v = 1 − ϑ/π``; tangent
   x = (−sin ψ, cos ψ, 0), z = radial, y = z × x (north).
+* ``sphere+floor`` — that sphere on a 3 × 3 m floor square in z = −0.5 centred
+  under it, normal +Z, local frame = world frame, UV ``(x + 1.5) / sx``,
+  ``(y + 1.5) / sy`` (the BTF repeated, one tile per ``sx × sy`` as on the plane).
+  The two shadow each other: shadow rays test the sphere and the floor.
 * ``top-ortho`` — orthographic from (0, 0, 2) looking down, ortho scale 1 on the
   larger image side: frames the plane's UV square exactly for an image in the
   BTF's aspect, row 0 = v = 1 = BTF row 0, every pixel at its centre.
@@ -57,6 +61,9 @@ SUN_RADIANCE_FACTOR = 1.0 / math.pi
 ORBIT_TAN_HALF_FOV = 0.36
 PLANE_Z = 0.0
 SPHERE_RADIUS = 0.5
+FLOOR_Z = -0.5
+FLOOR_SIZE = 3.0
+SCENES = ("plane", "sphere", "sphere+floor")
 TOP_ORTHO_HEIGHT = 2.0
 REFERENCE_AREA_STRATA = 8       # per side; the truth needs more than the shader's default 2
 # exact env binning calls interp_weights for every (frame, env pixel); beyond this many a 256²
@@ -171,6 +178,21 @@ def intersect(scene, o, d, btf_w, btf_h):
         hit = (t > 0) & (np.abs(P[:, 0]) <= sx / 2) & (np.abs(P[:, 1]) <= sy / 2) & np.isfinite(t)
         uv = np.stack([(P[:, 0] + sx / 2) / sx, (P[:, 1] + sy / 2) / sy], axis=1)
         return hit, P, uv, F
+    if scene == "sphere+floor":
+        hs, Ps, uvs, Fs = intersect("sphere", o, d, btf_w, btf_h)
+        m = max(btf_w, btf_h)
+        sx, sy = btf_w / m, btf_h / m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tf = (FLOOR_Z - o[:, 2]) / d[:, 2]
+        Pf = o + tf[:, None] * d
+        hf = (tf > 0) & np.isfinite(tf) & (np.abs(Pf[:, 0]) <= FLOOR_SIZE / 2) & (np.abs(Pf[:, 1]) <= FLOOR_SIZE / 2)
+        ts = np.where(hs, np.einsum("ni,ni->n", Ps - o, d), np.inf)
+        floor = hf & ~(hs & (ts <= np.where(hf, tf, np.inf)))
+        uvf = np.stack([(Pf[:, 0] + FLOOR_SIZE / 2) / sx, (Pf[:, 1] + FLOOR_SIZE / 2) / sy], axis=1)
+        P = np.where(floor[:, None], Pf, Ps)
+        uv = np.where(floor[:, None], uvf, uvs)
+        F = np.where(floor[:, None, None], np.eye(3)[None], Fs)
+        return hs | hf, P, uv, F
     if scene == "sphere":
         R = SPHERE_RADIUS
         bq = (o * d).sum(1)
@@ -190,7 +212,33 @@ def intersect(scene, o, d, btf_w, btf_h):
         ty = np.cross(nrm, tx)
         F = np.stack([tx, ty, nrm], axis=1)
         return hit, P, uv, F
-    raise BTFError(f"the reference renders the plane and sphere scenes only, not {scene!r}")
+    raise BTFError(f"the reference renders the {', '.join(SCENES)} scenes only, not {scene!r}")
+
+
+def scene_occluded(scene, P, to_light, dist):
+    """Shadow rays against the scene's own geometry: ``(N,)`` bool, True where the segment from
+    ``P`` along the unit ``to_light`` (N, 3) up to ``dist`` (N,) meets the sphere or the floor of
+    ``sphere+floor`` (the plane and the lone sphere shadow nothing but themselves, which the
+    light cosine already does)."""
+    n = len(P)
+    if scene != "sphere+floor":
+        return np.zeros(n, bool)
+    w = np.broadcast_to(to_light, (n, 3))
+    dist = np.broadcast_to(dist, (n,))
+    eps = 1e-7
+    bq = np.einsum("ni,ni->n", P, w)
+    cq = np.einsum("ni,ni->n", P, P) - SPHERE_RADIUS ** 2
+    disc = bq * bq - cq
+    sq = np.sqrt(np.maximum(disc, 0))
+    # the entry point: a point on the lit side of the sphere has its roots at 0 and behind it
+    t1, t2 = -bq - sq, -bq + sq
+    sphere = (disc > 0) & (t1 > eps) & (t1 < dist) & (t2 - t1 > eps)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tf = (FLOOR_Z - P[:, 2]) / w[:, 2]
+    q = P + tf[:, None] * w
+    floor = ((tf > eps) & (tf < dist) & np.isfinite(tf)
+             & (np.abs(q[:, 0]) <= FLOOR_SIZE / 2) & (np.abs(q[:, 1]) <= FLOOR_SIZE / 2))
+    return sphere | floor
 
 
 def occluded(P, to_light, dist, occluder):
@@ -317,7 +365,8 @@ def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=Non
         for wdir, dist, E in _light_samples(spec, Ph, area_strata):
             lloc = np.einsum("nij,nj->ni", Fh, wdir)
             up = lloc[:, 2] > 0
-            vis = up & ~occluded(Ph, np.asarray(wdir), dist, occluder)
+            vis = up & ~occluded(Ph, np.asarray(wdir), dist, occluder) \
+                & ~scene_occluded(scene, Ph, np.asarray(wdir), dist)
             if not np.any(vis):
                 continue
             sel = np.flatnonzero(vis)
@@ -328,7 +377,7 @@ def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=Non
                 scale = scale * np.maximum(lloc[:, 2], 0)
             add(vals, scale)
     for env in envs:
-        _add_env(ev, env, env_mode, env_lights, Ph, Fh, vloc, uvh, occluder, add)
+        _add_env(ev, env, env_mode, env_lights, Ph, Fh, vloc, uvh, occluder, add, scene)
     if ambient:
         vals = ev.eval(vloc, np.broadcast_to([0.0, 0.0, 1.0], vloc.shape), uvh)
         add(vals, np.full(len(idx), float(ambient)))
@@ -339,14 +388,15 @@ def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=Non
     return img.reshape(H, W, 3)
 
 
-def _add_env(ev, env, mode, k, Ph, Fh, vloc, uvh, occluder, add):
+def _add_env(ev, env, mode, k, Ph, Fh, vloc, uvh, occluder, add, scene="plane"):
     n, C = len(Ph), ev.n_channels
     if mode == "median-cut":
         dirs, power = envmap.median_cut(env, k)
         for wd, pw in zip(dirs, power):
             wdir = np.broadcast_to(wd, (n, 3))
             lloc = np.einsum("nij,nj->ni", Fh, wdir)
-            vis = (lloc[:, 2] > 0) & ~occluded(Ph, wdir, np.full(n, np.inf), occluder)
+            vis = (lloc[:, 2] > 0) & ~occluded(Ph, wdir, np.full(n, np.inf), occluder) \
+                & ~scene_occluded(scene, Ph, wdir, np.full(n, np.inf))
             if not np.any(vis):
                 continue
             vals = ev.eval(vloc, lloc, uvh)
@@ -374,9 +424,11 @@ def _add_env(ev, env, mode, k, Ph, Fh, vloc, uvh, occluder, add):
         pts = np.flatnonzero(inv == g)
         R = uf[g].reshape(3, 3)
         vis = None
-        if occluder is not None:
-            vis = np.stack([~occluded(np.broadcast_to(Ph[p], (len(wdirs), 3)), wdirs,
-                                      np.full(len(wdirs), np.inf), occluder) for p in pts]).reshape(-1, h, w)
+        if occluder is not None or scene == "sphere+floor":
+            far = np.full(len(wdirs), np.inf)
+            vis = np.stack([~occluded(np.broadcast_to(Ph[p], (len(wdirs), 3)), wdirs, far, occluder)
+                            & ~scene_occluded(scene, np.broadcast_to(Ph[p], (len(wdirs), 3)), wdirs, far)
+                            for p in pts]).reshape(-1, h, w)
         E = envmap.binned_env(env, lights, R, mode="interp", cosine=not ev.cosine_included,
                               visibility=vis, table=table)           # (nl, 3) or (P, nl, 3)
         if E.ndim == 2:
@@ -408,8 +460,8 @@ def render_cli(obj, args):
     """``btf render --reference``: the CLI's parsed args -> image."""
     from .cli import parse_camera
     scene = args.scene
-    if scene not in ("plane", "sphere"):
-        raise BTFError(f"--reference renders --scene plane or sphere, not {scene!r}")
+    if scene not in SCENES:
+        raise BTFError(f"--reference renders --scene {', '.join(SCENES)}, not {scene!r}")
     cam = parse_camera(args.camera or "top-ortho")
     lights = args.light or ["sun:0,0"]
     size = tuple(args.size) if args.size else None
