@@ -24,7 +24,11 @@ from ..sampling import Sampling
 
 
 def encode(btf, method, **params):
-    """Compress ``btf`` with ``method`` (a key of METHODS); records ``encode_s``."""
+    """Compress ``btf`` with ``method`` (a key of METHODS); records ``encode_s`` and the measured error.
+
+    ``comp.info_`` gets ``fit_*``, ``quant_*`` and ``error_*`` (RMSE and relative RMSE, linear units)
+    computed from the decode against ``btf`` (``measure.measure``), whatever the method reports itself.
+    """
     try:
         cls = METHODS[method]
     except KeyError:
@@ -34,6 +38,18 @@ def encode(btf, method, **params):
     t0 = time.perf_counter()
     comp = cls.encode(btf, **params)
     comp.encode_s = time.perf_counter() - t0
+    # methods that quantize leave their float32 model in ``_exact`` (or the input itself, for the raw
+    # table); the figures the user sees are measured on the decode (measure.py says why)
+    from .measure import measure
+    exact = comp.__dict__.pop("_exact", None)
+    m = measure(comp, btf, exact=btf if exact == "input" else exact)
+    if m.pop("quant_dominates"):
+        q = comp.params.get("quant") or comp.info_.get("quant")
+        wider = "u16 or f32" if q == "u8" else "f32"
+        raise BTFError(f"{method} with quant={q}: the quantization would dominate the error (it adds a relative "
+                       f"RMSE of {m['quant_rel']:.3g}, the fit itself {m['fit_rel']:.3g}); choose a wider storage "
+                       f"({wider})", btf.meta.get("path"))
+    comp.info_.update(m)
     return comp
 
 
@@ -87,8 +103,8 @@ def load_compressed(path):
         regular_file(fp, "array file")
         try:
             a = np.load(fp, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError, EOFError) as e:
-            raise BTFError(f"unreadable array ({e})", fp) from None
+        except Exception as e:     # noqa: BLE001 (numpy parses an untrusted .npy header: any failure = unreadable)
+            raise BTFError(f"unreadable array ({type(e).__name__}: {e})", fp) from None
         if not isinstance(a, np.ndarray) or list(a.shape) != list(spec["shape"]) or a.dtype.name != spec["dtype"]:
             raise BTFError(f"array is {getattr(a, 'dtype', '?')}{getattr(a, 'shape', '')}, manifest says "
                            f"{spec['dtype']}{spec['shape']}", fp)

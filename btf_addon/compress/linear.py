@@ -44,6 +44,9 @@ from .base import Compressed, register_method
 
 BLOCK_BYTES = 512 << 20
 KRYLOV_TOL = 1e-3   # row-space Rayleigh–Ritz keeps directions above this (float32 X Z; see rsvd_streamed)
+# … and above this fraction of ‖X‖_F (uncentred): X Z is summed in float32 next to the mean, so its rounding
+# scales with ‖X‖, not with the centred spectrum; a direction this weak is noise once divided by its σ
+KRYLOV_ABS_TOL = 1e-4
 
 
 # ---------------------------------------------------------------------------
@@ -279,7 +282,11 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
         order = np.argsort(w)[::-1]
         sr = np.sqrt(np.maximum(w[order], 0.0))
         vrt = vz[:, order].T
-        keep = sr > (sr[0] * KRYLOV_TOL if sr.size and sr[0] > 0 else np.inf)
+        # a relative tolerance alone keeps rounding noise when X_c is (numerically) rank-deficient: the
+        # largest "direction" of a constant BTF's centred matrix is itself noise, and dividing X Z by its σ
+        # turns the noise into a spare factor of the data's own size (constant 0.3 decoded as 0.2526)
+        floor = max(sr[0] * KRYLOV_TOL if sr.size else 0.0, KRYLOV_ABS_TOL * float(np.sqrt(max(total, 0.0))))
+        keep = sr > floor if floor > 0 else np.zeros(sr.shape, bool)
         r = int(keep.sum())
 
         def zbasis(mat):
@@ -289,7 +296,7 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
             for c0 in range(0, len(zall), 65536):
                 out[c0:c0 + 65536] = zall[c0:c0 + 65536].astype(np.float64) @ proj
             return out
-        if r == 0:
+        if not np.any(sr > 0):
             # X (centred) is zero: nothing beyond the mean to represent
             h = np.zeros((m, 0))
             g = np.zeros((n_cols[p], 0), dtype=np.float32)
@@ -366,10 +373,7 @@ def _quant_report(cls, btf, params, info, make_arrays, mode):
     """Build the model in ``mode``; when quantized, also in f32 to measure the quantization error."""
     comp = cls(arrays=make_arrays(mode), **base_kwargs(btf, params, info))
     if mode != "f32":
-        exact = cls(arrays=make_arrays("f32"), **base_kwargs(btf, params, {}))
-        comp.info_.update(qz.quant_error(exact, comp))
-    else:
-        comp.info_.update(quant_rmse=0.0, quant_rel=0.0)
+        comp._exact = cls(arrays=make_arrays("f32"), **base_kwargs(btf, params, {}))   # measured by encode()
     return comp
 
 
@@ -448,23 +452,23 @@ DFMF_EPS = 1e-5
 COLOR_MODELS = {1: "YUV", 11: "Ylog-U/Y-V/Y"}
 
 
-def decorrelate(rgb, color_model):
-    """Linear RGB ``(..., 3)`` -> decorrelated channels ``(..., 3)`` (model 1 or 11)."""
+def decorrelate(rgb, color_model, eps=DFMF_EPS):
+    """Linear RGB ``(..., 3)`` -> decorrelated channels ``(..., 3)`` (model 1 or 11; ``eps`` in value units)."""
     yuv = np.asarray(rgb, dtype=np.float32) @ RGB_TO_YUV.T.astype(np.float32)
     if color_model == 1:
         return yuv
-    y = np.maximum(yuv[..., 0], 0.0) + np.float32(DFMF_EPS)
+    y = np.maximum(yuv[..., 0], 0.0) + np.float32(eps)
     return np.stack([np.log(y), yuv[..., 1] / y, yuv[..., 2] / y], axis=-1)
 
 
-def undecorrelate(ch, color_model):
+def undecorrelate(ch, color_model, eps=DFMF_EPS):
     """Decorrelated channels ``(..., 3)`` -> linear RGB ``(..., 3)`` float32 (finite for any finite input)."""
     ch = np.asarray(ch, dtype=np.float32)
     if color_model == 1:
         yuv = ch
     else:
         ye = np.exp(np.clip(ch[..., 0], -80.0, 80.0))
-        yuv = np.stack([ye - np.float32(DFMF_EPS), ch[..., 1] * ye, ch[..., 2] * ye], axis=-1)
+        yuv = np.stack([ye - np.float32(eps), ch[..., 1] * ye, ch[..., 2] * ye], axis=-1)
     rgb = yuv @ YUV_TO_RGB.T.astype(np.float32)
     return np.nan_to_num(rgb, nan=0.0, posinf=3e38, neginf=-3e38).astype(np.float32)
 
@@ -493,19 +497,33 @@ class DFMF(Compressed):
         m, n = btf.n_views * btf.n_lights, btf.n_texels
         kw = _rsvd_args(oversample, power_iters, seed)
         ranks = [min(c, m, n), min(cc, m, n), min(cc, m, n)]
-        # the log model is not scale invariant (its ε is absolute); the linear YUV model is
-        btf, gain = scaled_view(btf) if cm == 1 else (btf, 1.0)
+        if cm == 1:
+            btf, gain = scaled_view(btf)
+            norm = None
+        else:
+            # the log model's ε is in value units, so it must follow the data's scale or a BTF scaled by
+            # 1e-30 decodes as ε-dominated noise. The channels are fitted on btf / peak with ε' = DFMF_EPS;
+            # since log(y/p + ε') = log(y + ε'p) − log p and the ratio channels are unchanged, the model of
+            # the data itself is channel 0 + log p with ε = DFMF_EPS · p: s · BTF fits exactly as BTF does
+            lo, hi = btf.value_range()
+            peak = max(abs(lo), abs(hi))
+            gain, norm = 1.0, (np.float32(1.0 / peak) if peak > 0 else None)
+        log_offset = float(np.log(1.0 / norm)) if norm is not None else 0.0
+        eps = DFMF_EPS * (float(1.0 / norm) if norm is not None else 1.0)
 
         def blocks():
             for y0, y1, xb in column_blocks(btf):
+                if norm is not None:
+                    xb = xb * norm
                 d = decorrelate(xb.reshape(m, -1, 3), cm)
                 sl = slice(y0 * btf.width, y1 * btf.width)
                 for ch in range(3):
                     yield ch, sl, np.ascontiguousarray(d[..., ch])
 
         res = rsvd_streamed(blocks, m, [n] * 3, ranks, center=False, **kw)
-        hg = [(h, g * gain) for h, g in (_with_mean(r, n, False) for r in res)]
-        info = {f"fit_rel_c{ch}": _fit_info(r, m * n)["fit_rel"] for ch, r in enumerate(res)}
+        hg = [(h, g * gain if cm == 1 else g) for h, g in (_with_mean(r, n, False) for r in res)]
+        # the SVD's own residual per decorrelated channel (a diagnostic; encode() measures fit_* on the decode)
+        info = {f"svd_rel_c{ch}": _fit_info(r, m * n)["fit_rel"] for ch, r in enumerate(res)}
         info["components_effective"] = [int(r["h"].shape[1]) for r in res]
 
         def arrays(md):
@@ -515,7 +533,13 @@ class DFMF(Compressed):
             return a
 
         params = {"components": c, "chroma_components": cc, "color_model": cm, "quant": mode, **kw}
+        if cm == 11:
+            params.update(eps=eps, log_offset=log_offset)
         return _quant_report(cls, btf, params, info, arrays, mode)
+
+    def _log_model(self):
+        """(ε, offset of channel 0) of the log model; containers before the scale-relative ε have neither."""
+        return float(self.params.get("eps", DFMF_EPS)), float(self.params.get("log_offset", 0.0))
 
     def decode_measured(self, iv, il, texels=None):
         _, _, r = pair_rows(self, iv, il)
@@ -528,7 +552,12 @@ class DFMF(Compressed):
             if o is not None:
                 v += o
             chans.append(v)
-        return undecorrelate(np.stack(chans, axis=-1), self.params["color_model"])
+        cm = self.params["color_model"]
+        if cm != 11:
+            return undecorrelate(np.stack(chans, axis=-1), cm)
+        eps, off = self._log_model()
+        chans[0] = chans[0] + np.float32(off)
+        return undecorrelate(np.stack(chans, axis=-1), cm, eps)
 
     def dfmf_factors(self):
         """The factors as the Bonn DFMF writer wants them.
@@ -542,10 +571,13 @@ class DFMF(Compressed):
         ``U @ SxV.T`` reproduces this model's channels exactly.
         """
         U, SxV = [], []
+        eps, off = self._log_model() if self.params["color_model"] == 11 else (DFMF_EPS, 0.0)
         for ch in range(3):
             p = f"c{ch}_"
             h = qz.angular(self.arrays, p)
             g, o = qz.spatial(self.arrays, p)
+            if ch == 0 and off != 0.0:
+                o = (np.zeros(len(g), np.float32) if o is None else o) + np.float32(off)
             if o is not None:
                 h = np.concatenate([h, np.ones((h.shape[0], 1), np.float32)], axis=1)
                 g = np.concatenate([g, o[:, None]], axis=1)
@@ -553,7 +585,7 @@ class DFMF(Compressed):
             SxV.append(np.ascontiguousarray(g, dtype=np.float32))
         return {"color_model": int(self.params["color_model"]), "color_mean": np.zeros(3, np.float32),
                 "color_transform": RGB_TO_YUV.astype(np.float32), "U": U, "SxV": SxV,
-                "cosine_included": self.cosine_included, "epsilon": DFMF_EPS}
+                "cosine_included": self.cosine_included, "epsilon": eps}
 
 
 # ---------------------------------------------------------------------------
@@ -963,7 +995,6 @@ class Raw(Compressed):
         if quant is None:
             arrays = {"data": btf.data}
             params = {"quant": None, "transfer": btf.transfer, "scale": float(btf.scale)}
-            info.update(quant_rmse=0.0, quant_rel=0.0)
             return cls(arrays=arrays, **base_kwargs(btf, params, info))
         mode = qz.check_mode(quant)
         check_alloc(btf.data.size * 4, path, "a float copy of the BTF")
@@ -973,23 +1004,25 @@ class Raw(Compressed):
         flat = lin.reshape(nv * nl, -1)
         if mode in ("u8", "u16"):
             levels = 255.0 if mode == "u8" else 65535.0
-            mx = np.maximum(np.abs(flat).max(axis=1), 1e-30)
+            tiny = np.finfo(np.float32).tiny     # a scale-free floor: 1e-30 data must keep its own levels
+            mx = np.maximum(np.abs(flat).max(axis=1), tiny)
             lo = np.minimum(flat.min(axis=1), 0.0)
-            span = np.maximum(mx - lo, 1e-30)
+            span = np.maximum(mx - lo, tiny)
             q = np.rint((flat - lo[:, None]) / span[:, None] * levels).astype(np.uint8 if mode == "u8" else np.uint16)
             arrays = {"data": q.reshape(lin.shape), "img_scale": (span / levels).astype(np.float32),
                       "img_lo": lo.astype(np.float32)}
         elif mode == "f16":
-            amax = float(np.abs(flat).max()) if flat.size else 0.0
-            s = float(np.exp2(max(0.0, np.ceil(np.log2(max(amax, 1e-30) / 32768.0)))))
-            params["scale"] = s
-            arrays = {"data": (lin / np.float32(s)).astype(np.float16)}
+            # one power-of-two scale per image (§5.4.5's per-factor scale), up as well as down: half floats
+            # underflow below 6e-8, so a BTF scaled by 1e-30 would otherwise store zeros
+            amax = np.abs(flat).max(axis=1) if flat.size else np.zeros(nv * nl)
+            e = np.where(amax > 0, np.ceil(np.log2(np.maximum(amax, np.finfo(np.float32).tiny))), 0.0)
+            img_scale = np.exp2(e - np.log2(qz.HALF_SAFE)).astype(np.float32)
+            arrays = {"data": (flat / img_scale[:, None]).astype(np.float16).reshape(lin.shape),
+                      "img_scale": img_scale, "img_lo": np.zeros(nv * nl, np.float32)}
         else:
             arrays = {"data": lin}
         comp = cls(arrays=arrays, **base_kwargs(btf, params, info))
-        d = comp.decode_all().reshape(lin.shape) - lin
-        comp.info_.update(quant_rmse=float(np.sqrt(np.mean(d.astype(np.float64) ** 2))),
-                          quant_rel=float(np.linalg.norm(d) / max(np.linalg.norm(lin), 1e-300)))
+        comp._exact = "input"      # encode() measures the quantization against the input itself
         return comp
 
     def decode_measured(self, iv, il, texels=None):
