@@ -51,8 +51,10 @@ def worker(path, spec):
     load_methods()
     btf = open_btf(path)
     name, params = _parse_spec(spec)
+    from btf_addon.progress import reporting
     c0, t0 = _cpu(), time.perf_counter()
-    comp = encode(btf, name, **params)
+    with reporting(spec):                     # pass-by-pass progress with an ETA on stderr
+        comp = encode(btf, name, **params)
     wall = time.perf_counter() - t0
     info = comp.info_
     print(json.dumps({"spec": spec, "wall_s": wall, "encode_s": comp.encode_s, "measure_s": info.get("measure_s"),

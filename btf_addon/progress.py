@@ -57,3 +57,70 @@ class Progress:
 
     def done(self):
         print(f"{self.label}: done in {fmt_seconds(time.perf_counter() - self._t0)}", file=self.stream, flush=True)
+
+
+# ---------------------------------------------------------------------------
+# passes over the data of a streamed factorization
+# ---------------------------------------------------------------------------
+
+class PassMeter:
+    """Counts the passes a streamed job makes over its data; each pass reports blocks with an ETA.
+
+    ``passes`` (if known) is how many passes the job will make: the ETA then covers the passes still to
+    come at the mean time of the finished ones.
+    """
+
+    def __init__(self, label, passes=None, stream=None, interval=2.0):
+        self.label, self.passes, self.stream, self.interval = label, passes, stream, interval
+        self.k = 0
+        self.pass_times = []
+
+    def new_pass(self, n_blocks):
+        self.k += 1
+        total = f"/{self.passes}" if self.passes else ""
+        return _Pass(self, n_blocks, f"{self.label}: pass {self.k}{total}")
+
+
+class _Pass(Progress):
+    def __init__(self, meter, n_blocks, label):
+        super().__init__(n_blocks, label, stream=meter.stream, interval=meter.interval, unit=" blocks")
+        self.meter = meter
+
+    def eta(self):
+        e = super().eta()
+        m = self.meter
+        if e is None or not m.passes:
+            return e
+        per_pass = (sum(m.pass_times) / len(m.pass_times)) if m.pass_times else \
+            (time.perf_counter() - self._t0) * self.total / max(self.done_units, 1)
+        return e + max(0, m.passes - m.k) * per_pass
+
+    def advance(self, n=1):
+        super().advance(n)
+        if self.done_units >= self.total:
+            self.meter.pass_times.append(time.perf_counter() - self._t0)
+
+
+_meter = None
+
+
+class reporting:
+    """``with reporting("fmf", passes=3): encode(…)``: the streamed passes inside print progress lines."""
+
+    def __init__(self, label, passes=None, stream=None, interval=2.0):
+        self.meter = PassMeter(label, passes, stream, interval)
+
+    def __enter__(self):
+        global _meter
+        self._prev, _meter = _meter, self.meter
+        return self.meter
+
+    def __exit__(self, *exc):
+        global _meter
+        _meter = self._prev
+        return False
+
+
+def pass_progress(n_blocks):
+    """A progress line for one pass of ``n_blocks`` blocks, or None when nobody asked for progress."""
+    return _meter.new_pass(n_blocks) if _meter is not None else None

@@ -75,3 +75,27 @@ def test_progress_eta_from_the_rate():
     finally:
         pm.time = orig
     assert "job: 2/4 (50 %)" in buf.getvalue() and "ETA 20 s" in buf.getvalue()
+
+
+def test_streamed_passes_report_progress():
+    """Inside ``progress.reporting`` each pass over the data prints its blocks with an ETA (stderr)."""
+    from btf_addon import BTF
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.compress import linear
+    from btf_addon.progress import reporting
+    load_methods()
+    btf = BTF(np.random.default_rng(0).random((len(S), len(S), 8, 8, 3)).astype(np.float32), S, S)
+    buf = io.StringIO()
+    orig = linear.BLOCK_BYTES
+    try:
+        linear.BLOCK_BYTES = len(S) ** 2 * 8 * 3 * 4 * 2    # two texel rows a block: 4 blocks a pass
+        with reporting("fmf", passes=3, stream=buf, interval=0.0):
+            encode(btf, "fmf", components=2, power_iters=3)
+    finally:
+        linear.BLOCK_BYTES = orig
+    lines = buf.getvalue().splitlines()
+    for k in (1, 2, 3):
+        assert any(ln.startswith(f"fmf: pass {k}/3: 4/4 blocks (100 %)") for ln in lines), lines
+    assert all("ETA" in ln for ln in lines)
+    from btf_addon import progress
+    assert progress.pass_progress(4) is None          # outside ``reporting`` nobody asked: no lines

@@ -6,6 +6,8 @@ import os
 from ..errors import BTFError
 from .quant import MODES
 
+PROGRESS_MIN_BYTES = 256 << 20     # inputs this large stream for long enough to want a progress line
+
 
 def register(subparsers):
     p = subparsers.add_parser("compress", help="compress a BTF with one method (§3 of the seed)")
@@ -66,7 +68,13 @@ def cmd_compress(args):
             raise BTFError(f"--param {kv!r} is not KEY=VALUE")
         k, v = kv.split("=", 1)
         params[k.strip()] = _value(v.strip())
-    comp = encode(btf, args.method, **params)
+    from ..progress import reporting
+    # streamed passes print a progress line with an ETA on stderr for inputs too large to be quick
+    if btf.nbytes < PROGRESS_MIN_BYTES:
+        comp = encode(btf, args.method, **params)
+    else:
+        with reporting(args.method):
+            comp = encode(btf, args.method, **params)
     comp.save(args.out)
     out = {"method": comp.method, "params": comp.params, "out": os.path.abspath(args.out), "bytes": comp.nbytes,
            "input_bytes": btf.nbytes, "ratio": btf.nbytes / max(comp.nbytes, 1), "encode_s": comp.encode_s,

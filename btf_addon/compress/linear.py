@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import progress
 from ..errors import BTFError, check_alloc
 from ..imageio import SRGB8_LUT
 from . import quant as qz
@@ -114,7 +115,7 @@ def _read_block(btf, y0, y1):
     return btf.column_block(y0, y1)
 
 
-def column_blocks(btf, max_bytes=BLOCK_BYTES, prefetch=True):
+def column_blocks(btf, max_bytes=None, prefetch=True):
     """Yield ``(y0, y1, X_b)`` with ``X_b`` the float32 columns of texel rows y0:y1, ``(n_pairs, rows·W·C)``.
 
     With ``prefetch`` the next block is read and converted in a helper
@@ -126,11 +127,15 @@ def column_blocks(btf, max_bytes=BLOCK_BYTES, prefetch=True):
     """
     m = btf.n_views * btf.n_lights
     per_row = m * btf.width * btf.n_channels * 4
+    max_bytes = BLOCK_BYTES if max_bytes is None else max_bytes
     step = max(1, min(btf.height, max_bytes // max(per_row, 1)))
     ranges = [(y0, min(btf.height, y0 + step)) for y0 in range(0, btf.height, step)]
+    bar = progress.pass_progress(len(ranges))        # None unless a caller asked for progress lines
     if not prefetch or len(ranges) < 2:
         for y0, y1 in ranges:
             yield y0, y1, _read_block(btf, y0, y1)
+            if bar:
+                bar.advance()
         return
     from concurrent.futures import ThreadPoolExecutor
     with ThreadPoolExecutor(max_workers=1) as ex:
@@ -140,6 +145,8 @@ def column_blocks(btf, max_bytes=BLOCK_BYTES, prefetch=True):
             if i + 1 < len(ranges):
                 nxt = ex.submit(_read_block, btf, *ranges[i + 1])
             yield y0, y1, cur
+            if bar:
+                bar.advance()
 
 
 # ---------------------------------------------------------------------------
