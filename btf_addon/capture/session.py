@@ -1,0 +1,491 @@
+"""Capture sessions: the journal on disk, the capture loop, and postprocessing to a BTF.
+
+A session is a directory::
+
+    SESSION/manifest.json   the plan, the rig, the camera, the exposures and every captured image
+                            (pose, view, light, measured angles, files with sha256 and exposure)
+    SESSION/journal.jsonl   one line per completed pose, appended and fsync'ed after its images
+    SESSION/img/            v{iv:03d}_l{il:03d}_e{k}.png (8-bit sRGB frames of the bracket)
+    SESSION/calib/          lens calibration frames (ChArUco board)
+    SESSION/capture.lp      dome plans: the captured images with their light directions (RTI .lp)
+    SESSION/unlisted/       images found on resume that no journal line lists (kept, never deleted)
+
+The journal is the truth: ``manifest.json`` is rewritten (atomically) every few poses and at the
+end. On ``--resume`` the journal is replayed, every listed file is checked (size and sha256: a
+session that disagrees with its files is refused, naming the file), images of a pose interrupted
+before its journal line are moved to ``unlisted/``, and only the poses not done are captured. An
+image file is created with O_EXCL semantics (a hard link of a temp file): nothing is overwritten.
+"""
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import math
+import os
+import shutil
+import threading
+import time
+
+import numpy as np
+
+from ..errors import BTFError
+from . import rig as rigmod
+
+SESSION_FORMAT = "btf-capture-session"
+MANIFEST = "manifest.json"
+JOURNAL = "journal.jsonl"
+MANIFEST_EVERY = 25
+MAX_MANIFEST_BYTES = 256 << 20
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_json(path, obj):
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def encode_png(img):
+    import cv2
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img)
+    if not ok:
+        raise BTFError("PNG encoding failed")
+    return buf.tobytes()
+
+
+class Session:
+    """A capture session directory (see the module docstring)."""
+
+    def __init__(self, path, manifest, records):
+        self.path = os.fspath(path)
+        self.manifest = manifest
+        self.records = records                     # journal records in capture order
+        self._journal = None
+        self._since_manifest = 0
+
+    # -- creation / opening ------------------------------------------------------------
+    @classmethod
+    def create(cls, path, plan, order, port, camera_info, exposures, texels, extra=None):
+        path = os.fspath(path)
+        if os.path.exists(os.path.join(path, MANIFEST)) or os.path.exists(os.path.join(path, JOURNAL)):
+            raise BTFError("a capture session exists here already (use --resume, or another --out)", path)
+        os.makedirs(os.path.join(path, "img"), exist_ok=True)
+        manifest = {
+            "format": SESSION_FORMAT, "version": 1,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "port": port, "camera": camera_info, "exposures": [float(e) for e in exposures],
+            "texels": int(texels), "plan": plan.to_json(), "order": [int(k) for k in order],
+            "status": "capturing", "images": [], **(extra or {}),
+        }
+        _atomic_json(os.path.join(path, MANIFEST), manifest)
+        open(os.path.join(path, JOURNAL), "a").close()
+        return cls(path, manifest, [])
+
+    @classmethod
+    def open(cls, path, verify=True):
+        """Open a session; replays the journal; BTFError if anything disagrees with the files."""
+        from .. import schema
+        path = os.fspath(path)
+        mpath = os.path.join(path, MANIFEST)
+        if not os.path.isfile(mpath):
+            raise BTFError("not a capture session (no manifest.json)", path)
+        m = schema.load_json(mpath, "capture manifest", max_bytes=MAX_MANIFEST_BYTES)
+        if not isinstance(m, dict) or m.get("format") != SESSION_FORMAT:
+            raise BTFError(f"not a capture session manifest (format {m.get('format') if isinstance(m, dict) else None!r})",
+                           mpath)
+        for key, typ in (("plan", dict), ("order", list), ("exposures", list), ("texels", int), ("images", list)):
+            if not isinstance(m.get(key), typ):
+                raise BTFError(f"manifest field {key!r} is missing or not a {typ.__name__}", mpath)
+        records = cls._replay(path, m)
+        s = cls(path, m, records)
+        if verify:
+            s.verify()
+        return s
+
+    @staticmethod
+    def _replay(path, manifest):
+        jpath = os.path.join(path, JOURNAL)
+        records = []
+        if os.path.isfile(jpath):
+            with open(jpath, "rb") as f:
+                raw = f.read()
+            good = 0
+            for line in raw.split(b"\n"):
+                if not line.strip():
+                    good += len(line) + 1
+                    continue
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    break                          # a torn last line (crash mid-append): dropped below
+                records.append(rec)
+                good += len(line) + 1
+            if good < len(raw):
+                with open(jpath, "r+b") as f:
+                    f.truncate(min(good, len(raw)))
+        else:
+            records = list(manifest.get("images", []))
+        # the manifest snapshot must be a prefix of the journal
+        listed = [r.get("pose") for r in manifest.get("images", [])]
+        if listed != [r.get("pose") for r in records[:len(listed)]]:
+            raise BTFError("the manifest lists images the journal does not (session edited by hand?)",
+                           os.path.join(path, MANIFEST))
+        return records
+
+    def verify(self):
+        """Every listed file exists with its recorded size and sha256; no pose twice."""
+        seen = set()
+        for rec in self.records:
+            k = rec.get("pose")
+            if k in seen:
+                raise BTFError(f"pose {k} is listed twice", os.path.join(self.path, JOURNAL))
+            seen.add(k)
+            for fi in rec.get("files", []):
+                name = fi.get("name", "")
+                if os.path.isabs(name) or ".." in name.split("/"):
+                    raise BTFError(f"file name {name!r} leaves the session folder", os.path.join(self.path, JOURNAL))
+                p = os.path.join(self.path, name)
+                if not os.path.isfile(p):
+                    raise BTFError(f"the session lists {name} but the file is missing", p)
+                if os.path.getsize(p) != fi.get("bytes") or _sha256(p) != fi.get("sha256"):
+                    raise BTFError("the file differs from the session manifest (size or sha256)", p)
+
+    def done(self):
+        return {int(r["pose"]) for r in self.records}
+
+    def set_unlisted_aside(self):
+        """Move image files no record lists to ``unlisted/`` (a pose interrupted before its journal line)."""
+        listed = {fi["name"] for r in self.records for fi in r.get("files", [])}
+        img = os.path.join(self.path, "img")
+        moved = []
+        if not os.path.isdir(img):
+            return moved
+        for f in sorted(os.listdir(img)):
+            rel = f"img/{f}"
+            if rel in listed:
+                continue
+            dst_dir = os.path.join(self.path, "unlisted")
+            os.makedirs(dst_dir, exist_ok=True)
+            dst = os.path.join(dst_dir, f)
+            n = 1
+            while os.path.exists(dst):
+                dst = os.path.join(dst_dir, f"{n}-{f}")
+                n += 1
+            os.replace(os.path.join(img, f), dst)
+            moved.append(os.path.relpath(dst, self.path))
+        return moved
+
+    # -- writing -----------------------------------------------------------------------------
+    def write_file(self, rel, data):
+        """Create ``rel`` with ``data``; never overwrites (BTFError if it exists). Returns the file record."""
+        final = os.path.join(self.path, rel)
+        os.makedirs(os.path.dirname(final), exist_ok=True)
+        tmp = f"{final}.part-{os.getpid()}-{threading.get_ident()}"
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        try:
+            os.link(tmp, final)                    # fails if the name exists: nothing is overwritten
+        except FileExistsError:
+            raise BTFError("refusing to overwrite a captured image", final) from None
+        finally:
+            os.unlink(tmp)
+        return {"name": rel, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+    def add(self, record):
+        """Append one completed pose to the journal (fsync), then maybe refresh the manifest."""
+        line = json.dumps(record, separators=(",", ":")) + "\n"
+        with open(os.path.join(self.path, JOURNAL), "a") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+        self.records.append(record)
+        self._since_manifest += 1
+        if self._since_manifest >= MANIFEST_EVERY:
+            self.write_manifest()
+
+    def write_manifest(self, status=None):
+        self.manifest["images"] = list(self.records)
+        if status:
+            self.manifest["status"] = status
+        _atomic_json(os.path.join(self.path, MANIFEST), self.manifest)
+        self._since_manifest = 0
+
+    def plan(self):
+        return plan_from_json(self.manifest["plan"])
+
+
+def plan_from_json(d):
+    """The Plan stored in a manifest (directions, pairs and poses as recorded)."""
+    from ..sampling import Sampling
+    try:
+        v = np.radians(np.asarray(d["views_deg"], float).reshape(-1, 2))
+        l = np.radians(np.asarray(d["lights_deg"], float).reshape(-1, 2))
+        pairs = np.asarray(d["pairs"], np.int64).reshape(-1, 2)
+        poses = np.asarray(d["poses"], float)
+        name = str(d["name"])
+        prof_name = str(d["profile"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFError(f"the session's plan is damaged ({e})") from None
+    views = Sampling(v[:, 0], v[:, 1], name="views")
+    lights = Sampling(l[:, 0], l[:, 1], name="lights")
+    if len(pairs) != len(poses) or pairs.min(initial=0) < 0 or pairs[:, 0].max(initial=0) >= len(views) \
+            or pairs[:, 1].max(initial=0) >= len(lights):
+        raise BTFError("the session's plan pairs do not match its directions")
+    if prof_name == "gonio":
+        prof = rigmod.gonio_profile()
+    elif prof_name == "array":
+        prof = rigmod.RigProfile(name="array", kind="line", leds=lights.vectors, cameras=views.vectors)
+    else:
+        prof = rigmod.RigProfile(name=prof_name, kind="line", leds=lights.vectors)
+    return rigmod.Plan(name, views, lights, pairs, poses, prof, d.get("meta", {}))
+
+
+# ---------------------------------------------------------------------------
+# cameras of the simulated rigs
+# ---------------------------------------------------------------------------
+
+class SimRigCamera:
+    """Frames of the virtual camera at the **physical** state of a simulated device.
+
+    GRBL rigs: the physical axes. Line rigs: the LED really lit and the camera really selected,
+    at the dome's/array's directions (rendered through the same camera model).
+    """
+
+    def __init__(self, device, virtual, exposures, profile):
+        self.device = device
+        self.virtual = virtual
+        self.exposures = tuple(float(e) for e in exposures)
+        self.profile = profile
+
+    def info(self):
+        return {"kind": "sim", "sample": self.virtual.kind, "texels": self.virtual.texels,
+                "model": self.virtual.model.to_json()}
+
+    def capture(self, frame_seed):
+        state, moving = self.device.physical()
+        if moving:
+            raise BTFError("the camera fired while the rig was moving")
+        if self.profile.kind == "grbl":
+            axes = [float(a) for a in state]
+        else:
+            if state["led"] is None:
+                return [], None                     # nothing lit: the camera "returns nothing"
+            led = self.profile.leds[state["led"]]
+            cam = self.profile.cameras[state["cam"]] if self.profile.cameras is not None else np.array([0, 0, 1.0])
+            from ..sampling import vec_to_sph
+            tv, pv = vec_to_sph(cam)
+            tl, pl = vec_to_sph(led)
+            axes = [float(a) for a in rigmod.gonio_pose([tv], [pv], [tl], [pl])[0]]
+        return self.virtual.capture(axes, self.exposures, frame_seed), axes
+
+
+# ---------------------------------------------------------------------------
+# the capture loop
+# ---------------------------------------------------------------------------
+
+def _measured_deg(profile, position, plan, k):
+    """(view θ, φ), (light θ, φ) in degrees where the rig reported being."""
+    if profile.kind == "grbl" and position is not None:
+        tv, pv, tl, pl = rigmod.gonio_directions([position])
+        return [math.degrees(tv[0]), math.degrees(pv[0])], [math.degrees(tl[0]), math.degrees(pl[0])]
+    iv, il = plan.pairs[k]
+    return ([math.degrees(plan.views.theta[iv]), math.degrees(plan.views.phi[iv])],
+            [math.degrees(plan.lights.theta[il]), math.degrees(plan.lights.phi[il])])
+
+
+def run_capture(session, rig, camera, progress=None, pause=None, abort=None, log=None):
+    """Capture every pose of the session's plan not yet done, in the session's order.
+
+    ``progress(dict)`` gets ``done``, ``total``, ``eta_s``, ``elapsed_s``, ``last`` (the last
+    frame, uint8) after every pose. ``pause``/``abort``: threading.Event. Returns a summary dict.
+    """
+    log = log or (lambda m: None)
+    plan = session.plan()
+    order = [int(k) for k in session.manifest["order"]]
+    done = session.done()
+    todo = [k for k in order if k not in done]
+    n_exp = len(session.manifest["exposures"])
+    eta = rigmod.Eta(rigmod.plan_seconds(plan, todo, images_per_pose=n_exp))
+    log(f"{len(done)} of {len(plan)} poses done; {len(todo)} to go, ETA {rigmod.format_seconds(eta.total())}")
+    t0 = time.monotonic()
+    paused_for = 0.0
+    for n, k in enumerate(todo):
+        if pause is not None and pause.is_set():
+            tp = time.monotonic()
+            log("paused")
+            while pause.is_set() and not (abort is not None and abort.is_set()):
+                time.sleep(0.05)
+            paused_for += time.monotonic() - tp
+            log("resumed")
+        if abort is not None and abort.is_set():
+            rig.abort()
+            session.write_manifest()
+            from .rigctl import CaptureAborted
+            raise CaptureAborted(f"capture aborted after {len(session.records)} of {len(plan)} poses; "
+                                 "resume with --resume", session.path)
+        iv, il = (int(x) for x in plan.pairs[k])
+        position = rig.goto(plan.poses[k], abort)
+        frames, physical = camera.capture(k)
+        if not frames or any(f is None or getattr(f, "size", 0) == 0 for f in frames):
+            session.write_manifest()
+            raise BTFError(f"the camera returned no image for pose {k} (view {iv}, light {il}); "
+                           "the session is kept, resume with --resume", session.path)
+        files = []
+        for e, (frame, t) in enumerate(zip(frames, session.manifest["exposures"])):
+            fi = session.write_file(f"img/v{iv:03d}_l{il:03d}_e{e}.png", encode_png(frame))
+            fi["exposure"] = float(t)
+            files.append(fi)
+        mv, ml = _measured_deg(plan.profile, position, plan, k)
+        rec = {"pose": k, "iv": iv, "il": il,
+               "view_deg": [round(math.degrees(plan.views.theta[iv]), 6), round(math.degrees(plan.views.phi[iv]), 6)],
+               "light_deg": [round(math.degrees(plan.lights.theta[il]), 6), round(math.degrees(plan.lights.phi[il]), 6)],
+               "position": [float(p) for p in position] if position is not None else None,
+               "measured_view_deg": mv, "measured_light_deg": ml, "files": files,
+               "time": round(time.time(), 3)}
+        session.add(rec)
+        elapsed = time.monotonic() - t0 - paused_for
+        eta.update(n + 1, elapsed)
+        if progress is not None:
+            progress({"done": len(session.records), "total": len(plan), "eta_s": eta.remaining(),
+                      "elapsed_s": elapsed, "last": frames[len(frames) // 2], "pose": k})
+    session.write_manifest(status="complete")
+    if plan.profile.name == "dome":
+        write_capture_lp(session)
+    return {"poses": len(session.records), "captured_now": len(todo),
+            "seconds": time.monotonic() - t0, "predicted_s": eta.total()}
+
+
+def write_capture_lp(session):
+    """``capture.lp`` for a dome session: the middle exposure of each pose with its light direction
+    (x right, y up, z towards the camera = the sample frame for a camera at the normal)."""
+    lines = []
+    for rec in session.records:
+        th, ph = (math.radians(a) for a in rec["measured_light_deg"])
+        f = rec["files"][len(rec["files"]) // 2]["name"]
+        lines.append(f"{f} {math.sin(th) * math.cos(ph):.6f} {math.sin(th) * math.sin(ph):.6f} {math.cos(th):.6f}")
+    path = os.path.join(session.path, "capture.lp")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(f"{len(lines)}\n" + "\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def capture_calibration(session, rig, camera, poses=((0, 0), (25, 0), (25, 60), (40, 30), (40, 120),
+                                                     (50, -45), (35, -120), (15, 90))):
+    """Lens calibration frames: the ChArUco board on the turntable, seen from a few camera-arm and
+    turntable positions (GRBL rigs; the board replaces the sample holder for these frames)."""
+    from .postprocess import board_image
+    board, board_mm = board_image()
+    names = []
+    for j, (tv, rho) in enumerate(poses):
+        pos = rig.goto([tv, rho, 0.0, 0.0])
+        img = camera.virtual.render_board(board, board_mm, pos[0], pos[1], exposure_s=1.0, frame_seed=j)
+        fi = session.write_file(f"calib/board_{j:02d}.png", encode_png(img))
+        names.append(fi)
+    session.manifest["calibration"] = {"kind": "charuco", "files": names}
+    session.write_manifest()
+    return names
+
+
+# ---------------------------------------------------------------------------
+# postprocessing
+# ---------------------------------------------------------------------------
+
+def _read_u8(session, fi):
+    from ..imageio import read_image
+    p = os.path.join(session.path, fi["name"])
+    img = read_image(p, linearize=False)
+    if img.ndim != 3 or img.shape[2] < 3:
+        raise BTFError("a capture frame must be an RGB image", p)
+    return np.clip(np.round(img[..., :3] * 255), 0, 255).astype(np.uint8)
+
+
+def lens_calibration(session):
+    """K, dist of the session: from its ChArUco frames, or the camera model recorded by a simulated
+    line rig (a fixed camera at the normal cannot see the board at the tilts calibration needs)."""
+    from .postprocess import calibrate_lens
+    cal = session.manifest.get("calibration")
+    if cal and cal.get("kind") == "charuco":
+        frames = [_read_u8(session, fi) for fi in cal["files"]]
+        c = calibrate_lens(frames)
+        return np.asarray(c["K"]), np.asarray(c["dist"]), {"source": "charuco", "rms_px": c["rms"], "views": c["views"]}
+    model = (session.manifest.get("camera") or {}).get("model")
+    if model:
+        return np.asarray(model["K"]), np.asarray(model["dist"]), {"source": "camera model"}
+    raise BTFError("the session has no lens calibration (no ChArUco frames, no camera model)", session.path)
+
+
+def postprocess(session_path, out, progress=None):
+    """Session → native BTF at ``out`` with per-image registration error and measured angles."""
+    from ..btf import BTF, write_native
+    from .postprocess import process_image
+    session = Session.open(session_path)
+    plan = session.plan()
+    recs = {int(r["pose"]): r for r in session.records}
+    missing = [k for k in range(len(plan)) if k not in recs]
+    if missing:
+        raise BTFError(f"the session is incomplete: {len(missing)} of {len(plan)} poses not captured "
+                       f"(first: pose {missing[0]}); resume the capture first", session.path)
+    K, dist, cal = lens_calibration(session)
+    T = int(session.manifest["texels"])
+    distance = ((session.manifest.get("camera") or {}).get("model") or {}).get("distance_mm")
+    nv, nl = len(plan.views), len(plan.lights)
+    data = np.zeros((nv, nl, T, T, 3), np.float32)
+    reg_px = np.full((nv, nl), np.nan)
+    how = [["" for _ in range(nl)] for _ in range(nv)]
+    measured = np.zeros((nv, nl, 4))
+    t0 = time.monotonic()
+    for n, k in enumerate(sorted(recs)):
+        r = recs[k]
+        iv, il = int(r["iv"]), int(r["il"])
+        frames = [_read_u8(session, fi) for fi in r["files"]]
+        exposures = [float(fi["exposure"]) for fi in r["files"]]
+        pos = r.get("position")
+        model = None
+        if distance is not None and pos is not None and plan.profile.kind == "grbl":
+            model = (pos[0], pos[1], distance)
+        elif distance is not None:
+            tv, pv = (math.radians(a) for a in r["measured_view_deg"])
+            tl, pl = (math.radians(a) for a in r["measured_light_deg"])
+            ax = rigmod.gonio_pose([tv], [pv], [tl], [pl])[0]
+            model = (ax[0], ax[1], distance)
+        try:
+            img, info = process_image(frames, exposures, K, dist, T, r["measured_light_deg"][0], model=model)
+        except BTFError as e:
+            raise BTFError(f"pose {k} ({r['files'][0]['name']}): {e.problem}", session.path) from None
+        data[iv, il] = img
+        reg_px[iv, il] = np.nan if info["registration_px"] is None else info["registration_px"]
+        how[iv][il] = info["registration"]
+        measured[iv, il] = r["measured_view_deg"] + r["measured_light_deg"]
+        if progress:
+            progress(n + 1, len(recs))
+    seconds = time.monotonic() - t0
+    # flat lists of numbers (the container's meta keeps flat lists): view-major, light-minor;
+    # registration -1 = registered from the rig model (markers too foreshortened to detect)
+    meta = {"format": "capture", "session": os.path.abspath(session.path), "plan": plan.name,
+            "lens": {k: v for k, v in cal.items()}, "layout": "view-major, light-minor",
+            "registration_px": [round(float(v), 4) if np.isfinite(v) else -1.0 for v in reg_px.ravel()],
+            "registration_model_images": int(sum(h == "model" for row in how for h in row)),
+            "measured_angles_deg": [round(float(v), 4) for v in measured.ravel()],
+            "postprocess_s_per_image": seconds / max(1, len(recs))}
+    btf = BTF(data, plan.views, plan.lights, cosine_included=True, meta=meta)
+    write_native(btf, out)
+    finite = reg_px[np.isfinite(reg_px)]
+    return {"out": out, "images": len(recs), "registration_px_max": float(finite.max()) if finite.size else None,
+            "registration_px_mean": float(finite.mean()) if finite.size else None,
+            "model_registered": int(sum(h == "model" for row in how for h in row)),
+            "lens": cal, "seconds_per_image": seconds / max(1, len(recs))}
