@@ -99,3 +99,37 @@ def test_streamed_passes_report_progress():
     assert all("ETA" in ln for ln in lines)
     from btf_addon import progress
     assert progress.pass_progress(4) is None          # outside ``reporting`` nobody asked: no lines
+
+
+def test_interrupted_factorization_resumes_from_its_last_pass(tmp_path, monkeypatch):
+    """Inside ``checkpoint.resumable`` a rerun after an interruption skips the passes already made."""
+    from btf_addon import BTF
+    from btf_addon.compress import encode, linear, load_methods
+    from btf_addon.compress.checkpoint import resumable
+    load_methods()
+    btf = BTF(np.random.default_rng(3).random((len(S), len(S), 8, 8, 3)).astype(np.float32), S, S)
+    whole = encode(btf, "fmf", components=3, power_iters=4)
+    reads = []
+    orig = linear.column_blocks
+
+    def counting(*a, **kw):
+        reads.append(len(reads) + 1)
+        if stop[0] is not None and len(reads) == stop[0]:
+            raise _Stop
+        return orig(*a, **kw)
+    monkeypatch.setattr(linear, "column_blocks", counting)
+    stop = [3]                       # the third pass is interrupted
+    with pytest.raises(_Stop), resumable(tmp_path, "job"):
+        encode(btf, "fmf", components=3, power_iters=4)
+    assert os.listdir(tmp_path / "job")                      # the state of passes 1–2 is on disk
+    reads.clear()
+    stop[0] = None
+    with resumable(tmp_path, "job"):
+        again = encode(btf, "fmf", components=3, power_iters=4)
+    assert len(reads) == 2                                   # passes 3 and 4 only
+    assert not os.path.exists(tmp_path / "job")              # removed when the job finished
+    assert np.array_equal(again.decode_all(), whole.decode_all())
+    with resumable(tmp_path, "other"):                       # another job does not take that state
+        reads.clear()
+        encode(btf, "fmf", components=3, power_iters=4)
+    assert len(reads) == 4

@@ -68,12 +68,17 @@ def cmd_compress(args):
             raise BTFError(f"--param {kv!r} is not KEY=VALUE")
         k, v = kv.split("=", 1)
         params[k.strip()] = _value(v.strip())
-    from ..progress import reporting
-    # streamed passes print a progress line with an ETA on stderr for inputs too large to be quick
-    if btf.nbytes < PROGRESS_MIN_BYTES:
+    # inputs too large to be quick: the streamed passes print a progress line with an ETA on stderr, and
+    # save their state after each pass (an interrupted run of the same job continues from there)
+    src = btf.meta.get("path")
+    if btf.nbytes < PROGRESS_MIN_BYTES or not src or not os.path.exists(src):
         comp = encode(btf, args.method, **params)
     else:
-        with reporting(args.method):
+        from ..gonio import cache_dir
+        from ..progress import reporting
+        from .checkpoint import job_key, resumable
+        with reporting(args.method), resumable(os.path.join(cache_dir(), "checkpoints"),
+                                               job_key(src, args.method, params)):
             comp = encode(btf, args.method, **params)
     comp.save(args.out)
     out = {"method": comp.method, "params": comp.params, "out": os.path.abspath(args.out), "bytes": comp.nbytes,

@@ -40,6 +40,7 @@ import numpy as np
 from .. import progress
 from ..errors import BTFError, check_alloc
 from ..imageio import SRGB8_LUT
+from . import checkpoint
 from . import quant as qz
 from .base import Compressed, register_method
 
@@ -228,7 +229,15 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
     Zs = [[] for _ in range(P)]
     XZs = [[] for _ in range(P)]
     done = [False] * P
-    for it in range(passes):
+    start = 0
+    # inside checkpoint.resumable the state after each pass is saved, and a rerun continues from it
+    slot = checkpoint.next_slot([m, list(map(int, n_cols)), list(map(int, ranks)), bool(center), int(oversample),
+                                 passes, int(seed)]) if omega is None else None
+    saved = slot.load() if slot else None
+    if saved is not None:
+        last, Q, Qall, Zs, XZs, s, ss, mean, have_mean, done = checkpoint.unpack_state(saved)
+        start = last + 1
+    for it in range(start, passes):
         first = not have_mean
         Z = [np.empty((n_cols[p], Q[p].shape[1]), dtype=np.float32) for p in range(P)]
         q32 = [q.astype(np.float32) for q in Q]
@@ -270,6 +279,8 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
                 Qall[p] = np.concatenate([Qall[p], Q[p]], axis=1)
         have_mean = True
         del Z
+        if slot and it < passes - 1:
+            slot.save(checkpoint.pack_state(it, Q, Qall, Zs, XZs, s, ss, mean, have_mean, done))
     out = []
     for p in range(P):
         total = ss[p]
