@@ -33,7 +33,11 @@ Two groups (seed §5.3–5.4):
     The native-closure BTF (``btf_addon.compress.closurefit``): the parameter atlases of
     the 3 nearest measured views (view lookup image) are interpolated and feed one
     Diffuse BSDF and one GGX Glossy BSDF with a shared shading normal, so Blender
-    lights it natively (every light, shadows, world, GI) in Cycles and EEVEE.
+    lights it natively (every light, shadows, world, GI) in Cycles and EEVEE. One group per
+    engine (material outputs targeted Cycles / EEVEE): EEVEE's Linear image lookups are
+    MIP-mapped by screen-space derivatives, which jump across atlas tiles where neighbouring
+    pixels use different views, so its group filters the atlases itself from Closest lookups.
+    Cycles' bump-map correction is off on the material (the fitted normals are the model).
 
 Factor and parameter images are loaded as data (Non-Color, alpha Channel Packed);
 index and lookup images use Closest interpolation. In Cycles render the groups with
@@ -42,7 +46,7 @@ MIP-filters even Closest lookups and so blends neighbouring view indices.
 
 Measured (tests/test_nodegroups.py, 8² texels, 16² px, orbit camera): the closure group in
 Cycles is 0.1 % (top-ortho) / 0.03 % (orbit) relative RMSE from ``ClosureFit.eval_points``,
-in EEVEE 6 %. The real-time group in Cycles (a sun and a point light) against
+in EEVEE 6 %; on a sphere on a floor (tests/test_sphere_renders.py) 0.1–0.2 % in Cycles, 1.7 % in EEVEE. The real-time group in Cycles (a sun and a point light) against
 ``LoadedFactors.decode_points``: FMF 0.05 %, PCMF 0.05 %, PVMF 0.04 %, view sets with
 clusters 0.08 %, DFMF (ylog-ratio) 0.04 %, log-RGB ("exp") 0.04 %; in EEVEE (one sun)
 FMF 2.1 % (GPU bilinear filtering of the spatial factors), PCMF 0.04 % (Closest fetches,
