@@ -72,7 +72,8 @@ def unavailable_reason(path, info):
                    "PVMF, tensor have)"
         return None                                   # OSL evaluates its decode as the raw table
     if path == "realtime" and kind == "factors" and info["raw"]:
-        return "these factor images are the raw table: the real-time group needs a compressed BTF's"
+        return "these factor images are the raw table, which the real-time group does not evaluate: apply " \
+               "from the BTF or a compressed BTF"
     return None
 
 
