@@ -240,6 +240,14 @@ class BTF_OT_apply_material(bpy.types.Operator):
     def poll(cls, context):
         return any(o.type == "MESH" for o in context.selected_objects)
 
+    @classmethod
+    def description(cls, context, properties):
+        """The path's tooltip; on a greyed-out panel button it says why the material's source cannot give it."""
+        text = next(d for k, _, d in PATHS if k == properties.path)
+        obj = getattr(context, "object", None)
+        reason = path_availability(getattr(obj, "active_material", None)).get(PATH_VALUE[properties.path])
+        return f"{text}.\nNot available: {reason}" if reason else text
+
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}

@@ -1,6 +1,7 @@
 """The "Apply BTF material" operator (operators/apply_material.py) on a selected object, in bpy."""
 import importlib
 import os
+import types
 
 import pytest
 
@@ -168,6 +169,9 @@ def test_path_buttons_make_what_each_path_needs_or_say_why_not(registered, ext, 
             assert (why is None) == (p not in refused), (folder, p, why)
             if why:
                 assert refused[p] in why
+        for p, why in reasons.items():                       # the greyed-out button's tooltip says why
+            tip = AM.BTF_OT_apply_material.description(bpy.context, types.SimpleNamespace(path=key[p]))
+            assert (why in tip) if why else "Not available" not in tip
         counts = {c: len(getattr(bpy.data, c)) for c in ("materials", "node_groups", "images")}
         for p in refused:
             with pytest.raises(RuntimeError, match=refused[p]):
