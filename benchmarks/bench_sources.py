@@ -24,8 +24,12 @@ input                 wall s   peak RSS MiB  traced MiB
 
 (* decoded as float32.) The memory is set by the methods' block sizes
 (512 MiB column blocks, two alive with prefetch; ``measure``'s float64 error of
-64 MiB blocks), the same for both inputs, not by the table: it stays flat as
-the table grows past them. The decode costs about 1.5–2.4× the table's read.
+64 MiB blocks), the same for both inputs — but at these sizes the blocks are as
+large as the table, so these figures do not show the bound itself (not run
+here on a table much larger than the blocks); the test
+``tests/test_sources.py::test_encoders_stream_a_model_in_blocks`` shows it with
+4 MiB blocks (traced peak 32 MiB for a 77 MiB decode). The decode costs about
+1.5–2.4× the table's read.
 """
 from __future__ import annotations
 
