@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed-$(shell cat $(REQS) | sha1sum | cut -c1-12)
 BLENDER_EXT = $(VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
 DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test extension bench clean
+.PHONY: venv demo test extension bench fuzz clean
 
 $(STAMP): $(REQS)
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "bpy 5.0.1 needs Python 3.11, found " + sys.version' 
@@ -54,6 +54,13 @@ extension: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pip install -q -r requirements-bench.txt
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+# Fuzz every binary reader for FUZZ_SECONDS each (not part of `make test` or CI); findings in fuzz/findings/.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS ?= bonn bdi native compressed factors lp images zip
+fuzz: $(STAMP)
+	$(PY) -m pip install -q -r requirements-fuzz.txt || echo "atheris not installed: using the seeded mutation loop"
+	@rc=0; for t in $(FUZZ_TARGETS); do $(PY) fuzz/fuzz_readers.py $$t --seconds $(FUZZ_SECONDS) || rc=1; done; exit $$rc
 
 clean:
 	rm -rf build out .pytest_cache

@@ -10,6 +10,7 @@ import importlib
 import importlib.util
 import json
 import sys
+import warnings
 
 from .errors import BTFError
 
@@ -48,7 +49,11 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        rc = args.func(args)
+        with warnings.catch_warnings():
+            # numpy's overflow/invalid warnings on corrupt data would print before our one error line;
+            # the readers check finiteness themselves and say so in that line
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rc = args.func(args)
     except BTFError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -406,6 +406,10 @@ def factors(m, name):
     if an["n_blocks"] != md["n_clusters"] * an["n_groups"]:
         fail(name, "angular.n_blocks", f"{an['n_blocks']} but n_clusters × n_groups = "
              f"{md['n_clusters'] * an['n_groups']}")
+    per_corner = sp["filter"] == "bilinear-per-corner"
+    if sp["filter"] not in ("bilinear", "bilinear-per-corner") or per_corner != (m["cluster"] is not None):
+        fail(name, "spatial.filter", f"{sp['filter']!r}: must be 'bilinear-per-corner' with a cluster map, "
+             "else 'bilinear'")
     lv0 = sp["levels"][0]
     if (lv0["tile_w"], lv0["tile_h"]) != (m["width"], m["height"]):
         fail(name, "spatial.levels[0]", f"tile {lv0['tile_w']}×{lv0['tile_h']} but the texture is "

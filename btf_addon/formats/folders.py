@@ -499,11 +499,11 @@ def _members(path):
         return None, items, None
     try:
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        raise BTFError(f"not a readable zip archive ({e})", path) from None
+    except Exception as e:     # noqa: BLE001 (the stdlib parser of an untrusted file: any failure means unreadable)
+        raise BTFError(f"not a readable zip archive ({type(e).__name__}: {e})", path) from None
     st = os.stat(path)
     items = [(i.filename, ZipSource(zf, i, path)) for i in zf.infolist()
-             if not i.is_dir() and not _is_junk(i.filename)]
+             if i.filename and not i.is_dir() and not _is_junk(i.filename)]
     return zf, items, f"zip|{st.st_size}|{st.st_mtime_ns}"
 
 
