@@ -92,18 +92,25 @@ def fmf_bytes(btf):
     return out + s.astype("<f4").tobytes() + u.astype("<f4").tobytes() + sv.astype("<f4").tobytes()
 
 
-def pvf_bytes(btf):
-    """A ``!PVF06FCR`` file: per view an exact PCA (float32); value = W·C + M, dim = light·nC + channel."""
+def pvf_bytes(btf, layout="lights"):
+    """A ``!PVF06FCR`` file: per view an exact PCA (float32), value = W·C + M.
+
+    ``layout`` "lights": dim = light·nC + channel, one weight row per texel; "texels": dim = texel·nC +
+    channel, one weight row per light.
+    """
     d = np.asarray(btf.data, dtype=np.float64)
     nl, nc, n = btf.n_lights, btf.n_channels, btf.n_texels
-    k = min(n, nl * nc)
+    k = min(n, nl * nc) if layout == "lights" else min(nl, n * nc)
     out = _common(b"!PVF06FCR", btf) + struct.pack("<II", k, btf.n_views)
     for v in range(btf.n_views):
-        y = np.moveaxis(d[v], 3, 1).reshape(nl * nc, n).T          # (texels, dim)
+        if layout == "lights":
+            y = np.moveaxis(d[v], 3, 1).reshape(nl * nc, n).T      # (texels, light·nC + c)
+        else:
+            y = d[v].reshape(nl, n * nc)                            # (lights, texel·nC + c)
         mean = y.mean(axis=0)
         uu, s, vt = np.linalg.svd(y - mean, full_matrices=False)
-        C, W = vt[:k].T, uu[:, :k] * s[:k]                          # (dim, k), (texels, k)
-        out += struct.pack("<BIII", 4, k, n, nl * nc)
+        C, W = vt[:k].T, uu[:, :k] * s[:k]                          # (dim, k), (weights, k)
+        out += struct.pack("<BIII", 4, k, W.shape[0], C.shape[0])
         out += (s[:k] ** 2).astype("<f4").tobytes() + mean.astype("<f4").tobytes()
         out += C.astype("<f4").tobytes() + W.astype("<f4").tobytes()
     return out
@@ -149,7 +156,7 @@ def leather(tmp_path_factory):
     btf = gonio.make_sample("leather", texels=8, seed=3)
     write_native(btf, d / "leather")
     return {"btf": btf, "dir": d, "native": str(d / "leather"),
-            "dfmf": write(d / "leather.btf", dfmf_bytes(btf))}
+            "dfmf": write(d / "leather.btf", dfmf_bytes(btf)), "pvf": write(d / "leather-pvf.btf", pvf_bytes(btf))}
 
 
 def aligned(out, known):
@@ -267,6 +274,28 @@ def test_info_and_slice_of_a_bonn_file(tmp_path, leather, capsys):
     assert np.abs(read_exr(out)[..., :3] - want).max() < 1e-4
 
 
+@pytest.mark.parametrize("layout", ["lights", "texels"])
+def test_a_pvf_file_has_factor_images(tmp_path, layout):
+    """The renderers' factor model of a Bonn PVF (per-view sets) decodes to the known BTF."""
+    from btf_addon.render import factor_images as fi
+    known = small_btf(seed=2)
+    src = open_btf(write(tmp_path / "p.btf", pvf_bytes(known, layout)))
+    assert src.params["layout"] == [layout] * 3
+    model = fi.to_factor_model(src)
+    assert model.set_mode == "view"
+    p = np.arange(known.n_pairs)
+    got = model.decode_measured(p // 4, p % 4).reshape(known.data.shape)
+    assert np.abs(got - known.data).max() < 1e-5
+    fi.write_factor_images(src, tmp_path / "f")
+    lf = fi.load_factor_images(tmp_path / "f")
+    uv = fi.texel_uv(known.width, known.height)
+    for iv, il in ((0, 0), (1, 2), (2, 3)):
+        v = np.repeat(known.views.vectors[iv][None], len(uv), 0)
+        l = np.repeat(known.lights.vectors[il][None], len(uv), 0)
+        want = known.data[iv, il].reshape(-1, 3)
+        assert np.abs(lf.decode_points(v, l, uv) - want).max() < 2e-3     # half-float images
+
+
 # ---------------------------------------------------------------------------
 # compress and report: the decoded file is the reference, streamed
 # ---------------------------------------------------------------------------
@@ -344,17 +373,18 @@ def test_report_takes_a_bonn_file_and_says_the_reference_is_its_decode(tmp_path,
 # render
 # ---------------------------------------------------------------------------
 
-def test_render_the_dfmf_in_cycles_matches_the_reference_of_the_known_btf(tmp_path, leather):
-    """The full-rank DFMF through the render CLI (OSL, Cycles, child Python) against the numpy
-    reference renderer of the known table."""
+@pytest.mark.parametrize("fmt", ["dfmf", "pvf"])
+def test_render_a_bonn_file_in_cycles_matches_the_reference_of_the_known_btf(tmp_path, leather, fmt):
+    """The full-rank DFMF (and an exact PVF) through the render CLI (OSL, Cycles, child Python) against
+    the numpy reference renderer of the known table."""
     common = ["render", "--scene", "plane", "--camera", "top-ortho", "--light", "sun:30,60",
               "--samples", "2", "--size", "16", "16"]
     c, r = str(tmp_path / "c.exr"), str(tmp_path / "r.exr")
-    assert cli.main(common + ["--btf", leather["dfmf"], "--out", c]) == 0
+    assert cli.main(common + ["--btf", leather[fmt], "--out", c]) == 0
     assert cli.main(common + ["--btf", leather["native"], "--out", r, "--reference"]) == 0
     img, ref = read_exr(c)[..., :3], read_exr(r)[..., :3]
     e = relative_rmse(ref, img)
-    print(f"FIG Cycles OSL render of the DFMF vs reference of the known BTF: {e:.4f}")
+    print(f"FIG Cycles OSL render of the {fmt} file vs reference of the known BTF: {e:.4f}")
     assert e < 0.02                       # measured 0.05 %: lookup tables at the unmeasured 30°/60°, noise
 
 

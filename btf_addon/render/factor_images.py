@@ -410,6 +410,44 @@ for _m in ("dfmf", "bonn-dfmf", "bonn-fmf"):
     register_adapter(_m)(_from_dfmf_factors)
 
 
+@register_adapter("bonn-pvf")
+def _bonn_pvf(comp):
+    """A Bonn PVF file (per view v: value = W_v · C_vᵀ + M_v) as per-view spatial sets.
+
+    Layout "lights" (C_v rows light·nC + channel, W_v per texel): grey spatial W_v, per-channel angular
+    C_v (sg 1, sa C). Layout "texels" (C_v rows texel·nC + channel, W_v per light): per-channel spatial,
+    grey angular (sg C, sa 1). The mean M_v is one more term (its other factor ≡ 1). Views with fewer
+    components are padded with zero terms; a file mixing both layouts keeps per-channel factors on both sides.
+    """
+    nv, nl, C = len(comp.views), len(comp.lights), comp.n_channels
+    H, W = comp.height, comp.width
+    T = H * W
+    layouts = comp.params["layout"]
+    sg = C if "texels" in layouts else 1
+    sa = C if "lights" in layouts else 1
+    J = max(int(comp.arrays[f"C{v}"].shape[1]) for v in range(nv)) + 1
+    check_alloc((nv * T * J * sg + nv * nl * J * sa) * 4, getattr(comp, "path", None), "the PVF factor images")
+    G = np.zeros((nv, T, J, sg), np.float32)
+    A = np.zeros((1, nv, nl, J, sa), np.float32)
+    for v in range(nv):
+        Cv = np.asarray(comp.arrays[f"C{v}"], np.float32)
+        Wv = np.asarray(comp.arrays[f"W{v}"], np.float32)
+        Mv = np.asarray(comp.arrays[f"M{v}"], np.float32)
+        k = Cv.shape[1]
+        if layouts[v] == "lights":
+            G[v, :, :k, :] = Wv[:, :, None]
+            A[0, v, :, :k, :] = Cv.reshape(nl, C, k).transpose(0, 2, 1)
+            G[v, :, J - 1, :] = 1.0
+            A[0, v, :, J - 1, :] = Mv.reshape(nl, C)
+        else:
+            G[v, :, :k, :] = Cv.reshape(T, C, k).transpose(0, 2, 1)
+            A[0, v, :, :k, :] = Wv[:, :, None]
+            G[v, :, J - 1, :] = Mv.reshape(T, C)
+            A[0, v, :, J - 1, :] = 1.0
+    return FactorModel(G.reshape(nv, H, W, J * sg), A.reshape(1, nv, nl, J * sa), n_terms=J, sg=sg, sa=sa,
+                       n_model_channels=C, set_mode="view", **_common(comp))
+
+
 def to_factor_model(obj, raw=False):
     """A FactorModel for a BTF (raw table), a Compressed with an adapter, or a FactorModel."""
     if isinstance(obj, FactorModel):
