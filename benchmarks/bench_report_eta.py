@@ -3,6 +3,7 @@
     python benchmarks/bench_report_eta.py                 # --quick set (512 evaluated pairs)
     python benchmarks/bench_report_eta.py --set default   # the default set, all pairs (≈ 20+ min on 2 cores)
     python benchmarks/bench_report_eta.py --methods fmf:c=8,laf:k=2
+    python benchmarks/bench_report_eta.py --calibrate --set default   # measure the cost-model constants
 
 Runs ``report.run_report`` on ``gonio.cached_sample("corduroy", 64)`` (the
 default sample, generated and cached on first use) and prints, per run and
@@ -10,8 +11,14 @@ in total, the estimate (``report_eta.estimate_run``, made before the run)
 beside the measured wall time (encode + evaluate + error maps), their ratio,
 and whether the total is within 2× (the target). The cost-model constants in
 ``report_eta.COST`` were calibrated on this sample; this benchmark is how to
-check (or re-calibrate) them on another machine. The report files go to
-``--out`` (default: a temporary folder).
+check them on another machine. The report files go to ``--out`` (default: a
+temporary folder).
+
+``--calibrate`` measures the constants instead: each method is encoded and
+evaluated on its own between two speed probes, and its encode, decode and
+evaluation seconds are printed divided by the machine factor measured
+around it (``report_eta.machine_factor``), i.e. in the reference state the
+COST table is written in.
 """
 from __future__ import annotations
 
@@ -33,6 +40,7 @@ def main(argv=None):
     ap.add_argument("--kind", default="corduroy")
     ap.add_argument("--texels", type=int, default=64)
     ap.add_argument("--out", help="report folder (default: temporary)")
+    ap.add_argument("--calibrate", action="store_true", help="measure the cost-model constants (see above)")
     args = ap.parse_args(argv)
 
     from btf_addon import gonio
@@ -49,6 +57,8 @@ def main(argv=None):
     if max_pairs is None and args.set == "quick" and not args.methods:
         max_pairs = rp.QUICK_MAX_PAIRS
     out = args.out or tempfile.mkdtemp(prefix="bench-report-eta-")
+    if args.calibrate:
+        return calibrate(btf, methods, max_pairs, out)
     cpu0 = time.process_time()
     w0 = time.perf_counter()
     rows = rp.run_report(btf, methods, out, max_pairs=max_pairs, progress=sys.stderr, quick=args.set == "quick")
@@ -72,6 +82,28 @@ def main(argv=None):
     ok = 0.5 <= wall / est_total <= 2.0
     print(f"estimate within 2× of the measured time: {'yes' if ok else 'NO'} "
           f"(target: 0.5 ≤ measured/estimated ≤ 2)")
+    return 0
+
+
+def calibrate(btf, methods, max_pairs, out):
+    """Per method: encode, evaluate (timed) between two speed probes; print reference-state seconds."""
+    from btf_addon.compress import encode
+    from btf_addon.compress.report_eta import PROBE_REF_S, probe_seconds
+    from btf_addon.metrics import evaluate, save_error_maps
+    print(f"{'spec':28s} {'factor':>7s} {'encode s':>9s} {'decode s':>9s} {'eval-dec s':>10s}   "
+          "(reference-state seconds = measured / factor)")
+    for method, params, spec in methods:
+        p0 = probe_seconds()
+        comp = encode(btf, method, **params)
+        t0 = time.perf_counter()
+        ev = evaluate(btf, comp, max_pairs=max_pairs)
+        save_error_maps(ev, os.path.join(out, "maps"), prefix="calib")
+        ev_s = time.perf_counter() - t0
+        p1 = probe_seconds()
+        f = (p0 + p1) / 2 / PROBE_REF_S
+        print(f"{spec:28s} {f:7.2f} {comp.encode_s / f:9.2f} {ev['decode_s'] / f:9.2f} "
+              f"{(ev_s - ev['decode_s']) / f:10.2f}   (measured {comp.encode_s:.1f} / {ev['decode_s']:.1f} / "
+              f"{ev_s - ev['decode_s']:.1f})", flush=True)
     return 0
 
 

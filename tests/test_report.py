@@ -84,6 +84,24 @@ def test_figure_axes_exclude_lossless_rows(tmp_path):
         assert len(res["areas"]) == 3 * len(lossy)
 
 
+def test_image_map_areas_sit_on_the_drawn_points(tmp_path):
+    """The pixel circles the HTML links are where the PNG shows each point (its family's colour)."""
+    import cv2
+    from btf_addon.compress.report_plot import family_style
+    rows = [_row(1, "raw", 8e7, 0.0, lossless=True)]
+    rows += [_row(i + 2, f"{f}:c=1", 10 ** (5 + 0.6 * i), 10 ** (-2.5 + 0.35 * i), enc=10 ** (0.4 * i),
+                  dec=10 ** (-1 + 0.3 * i)) for i, f in enumerate(["fmf", "pcmf", "laf", "tensor", "closure"])]
+    res = plot_measure(rows, str(tmp_path / "f.png"), "rmse", "RMSE", input_bytes=8e7)
+    img = cv2.imread(str(tmp_path / "f.png"))[:, :, ::-1].astype(int)
+    assert img.shape[:2] == (1000, 1900)
+    fam = {r["index"]: r["family"] for r in rows}
+    assert len(res["areas"]) == 15
+    for idx, px, py, _ in res["areas"]:
+        want = np.array([int(family_style(fam[idx])[0][k:k + 2], 16) for k in (1, 3, 5)])
+        # the marker's fill (anti-aliasing against its thin black edge shifts it by a few levels)
+        assert np.abs(img[int(round(py)), int(round(px))] - want).max() <= 10, (idx, px, py)
+
+
 def test_label_placement_avoids_points_and_reports_crowding():
     pts = np.array([[100.0, 100.0], [112.0, 100.0], [100.0, 112.0], [300.0, 300.0]])
     placed = place_labels(pts, ["1", "2", "3", "4"], avoid_r=4, font_px=10)
@@ -299,6 +317,28 @@ def test_report_files_and_html_self_contained(small_report):
     assert err.startswith("report: 7 runs") and "estimated" in err.splitlines()[0]
     assert sum("ETA" in ln for ln in err.splitlines()) == len(rows)
     assert any("LM fits ran out of iterations" in ln for ln in lines)
+
+
+def test_a_crashing_method_does_not_lose_the_other_runs(tmp_path):
+    from btf_addon.compress.base import METHODS, Compressed, register_method
+
+    @register_method("test-crash")
+    class Crash(Compressed):
+        @classmethod
+        def encode(cls, btf):
+            raise RuntimeError("bug in the method")
+
+    try:
+        btf = write_sample("plaster", 8, str(tmp_path / "in"), SMALL, SMALL, seed=1)
+        methods = [("test-crash", {}, "test-crash"), ("fmf", {"components": 2}, "fmf:c=2")]
+        err = io.StringIO()
+        rows = rp.run_report(btf, methods, str(tmp_path / "out"), progress=err, machine_speed=1.0)
+    finally:
+        del METHODS["test-crash"]
+    assert rows[0]["error"] == "crashed: RuntimeError: bug in the method" and "Traceback" in rows[0]["crashed"]
+    assert rows[1]["measured"] and "Traceback" in err.getvalue()
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["rows"][0]["error"].startswith("crashed") and (tmp_path / "out" / "report.html").is_file()
 
 
 def test_quick_end_to_end_cli(tmp_path):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 from ..errors import BTFError
 from .quant import MODES
@@ -108,4 +109,9 @@ def cmd_report(args):
                       reference_note=_reference_note(btf))
     cli.emit(args, {"out": os.path.abspath(args.out), "rows": rows},
              text=f"report of {len(rows)} runs -> {os.path.join(args.out, 'report.md')}")
+    crashed = [r["spec"] for r in rows if r.get("crashed")]
+    if crashed:     # the report is complete, but a method has a bug: say so in the exit status
+        print(f"error: {len(crashed)} run(s) crashed: {', '.join(crashed)} (tracebacks in report.json)",
+              file=sys.stderr)
+        return 1
     return 0

@@ -396,7 +396,7 @@ def budget_plot_lines(table, families):
 # ---------------------------------------------------------------------------
 
 def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, progress=sys.stderr,
-               byte_budgets=None, time_budgets=None, reference_note=None, quick=False):
+               byte_budgets=None, time_budgets=None, reference_note=None, quick=False, machine_speed=None):
     """Compress ``btf`` with every (method, params, spec) and write the report files.
 
     Parameters
@@ -410,6 +410,7 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     byte_budgets, time_budgets : budgets of the equal-budget tables (bytes; encode seconds), or None = automatic
     reference_note : text stating what the reference is (shown in the reports)
     quick : mark the report as a --quick one and compute ΔE2000 on QUICK_DE_PAIRS pairs (else DE_PAIRS)
+    machine_speed : the estimates' machine factor (``report_eta.machine_factor``; None: probe it now)
 
     Returns the list of rows: dicts with ``index`` (1-based), ``spec``,
     ``method``, ``family``, ``est_s`` and, when measured (``measured``
@@ -418,16 +419,17 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     ``skipped`` (the reason).
     """
     from ..metrics import evaluate, save_error_maps
-    from .report_eta import Progress, estimate_run
+    from .report_eta import Progress, estimate_run, machine_factor
     os.makedirs(out_dir, exist_ok=True)
     de_pairs = QUICK_DE_PAIRS if quick else DE_PAIRS
     ests = [estimate_run(btf, m, p, max_pairs, de_pairs) for m, p, _ in methods]
-    prog = Progress([s for _, _, s in methods], ests, stream=progress, budget_s=budget_s)
+    factor = machine_factor() if machine_speed is None else float(machine_speed)
+    prog = Progress([s for _, _, s in methods], ests, stream=progress, budget_s=budget_s, factor=factor)
     prog.announce(btf)
     rows = []
     for i, ((method, params, spec), est) in enumerate(zip(methods, ests)):
         row = {"index": i + 1, "spec": spec, "method": method, "family": method, "params": params,
-               "est_s": est, "measured": False}
+               "est_s": prog.estimate(i), "est_ref_s": est, "measured": False}
         skip = prog.should_skip(i)
         if skip:
             row["skipped"] = skip
@@ -447,6 +449,18 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
             rows.append(row)
             if log:
                 log(f"{spec}: refused: {e}")
+            continue
+        except Exception as e:      # a bug in one method must not lose the other runs of a long report
+            import traceback
+            row["error"] = f"crashed: {type(e).__name__}: {e}"
+            row["crashed"] = traceback.format_exc()
+            row["wall_s"] = time.perf_counter() - t0
+            prog.finish(i, row["wall_s"])
+            rows.append(row)
+            if progress is not None:
+                progress.write(f"{spec}: crashed:\n{row['crashed']}")
+            if log:
+                log(f"{spec}: crashed: {type(e).__name__}: {e}")
             continue
         prefix = f"{i + 1:02d}_{map_prefix(spec)}"     # the number keeps repeated specs apart
         save_error_maps(ev, os.path.join(out_dir, "maps"), prefix=prefix)
@@ -470,7 +484,7 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
             flags = f"  [{'; '.join(flag_notes(row))}]" if row["flags"] else ""
             log(f"{spec}: {row['bytes']} B, encode {row['encode_s']:.2f} s, decode {row['decode_s']:.2f} s, "
                 f"rmse {row['rmse']:.5f}, ΔE00 {_fmt(row['delta_e2000_mean'])}  ({row['wall_s']:.1f} s, "
-                f"estimated {est:.1f} s){flags}")
+                f"estimated {prog.estimate(i):.1f} s){flags}")
     prog.close()
     write_reports(rows, out_dir, _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog),
                   byte_budgets, time_budgets)
@@ -483,7 +497,7 @@ def _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog):
             "ratio_base": "stored input bytes / compressed bytes",
             "psnr": "linear, peak = max reference value; psnr_srgb: tone-mapped (÷ tone_white, clip, sRGB), peak 1",
             "max_pairs": max_pairs, "delta_e_pairs": de_pairs, "budget_s": budget_s, "quick": bool(quick),
-            "estimated_total_s": prog.total_estimate, "wall_total_s": prog.elapsed()}
+            "estimated_total_s": prog.total_estimate, "machine_factor": prog.factor, "wall_total_s": prog.elapsed()}
 
 
 def write_reports(rows, out_dir, meta, byte_budgets=None, time_budgets=None):

@@ -8,27 +8,39 @@ Cost model of one run (encode, evaluate, write the error maps)::
 
 with N = texels · views · lights · channels of the BTF, P the evaluated
 (view, light) pairs (``max_pairs`` or all), P_ΔE the pairs with CIEDE2000 (512, or 128 for ``--quick``),
-T·C texels × channels.
+T·C texels × channels; the report announces and uses ``machine_factor() · t``.
 
 The constants were measured on the default sample (``python -m btf_addon
 sample corduroy`` / ``gonio.cached_sample("corduroy", 64)``: 64² texels × 81
-views × 81 lights × 3 channels = N_REF = 80 621 568 values, uint8) with one
-``report`` run of the default set (``report.DEFAULT_SPECS`` + closure, all
-6561 pairs) on the 2-core development machine on 2026-12-15 (other jobs
-sharing it); ``encode_s`` and ``decode_s`` are that run's measured encode and
-decode times, the evaluation constants are fitted to its per-run wall time
-minus those (see ``benchmarks/bench_report_eta.py``, which prints estimate
-against measured time). The parameter exponents ``e_p`` are rough: they were
-not swept, only chosen from the algorithms' cost (e.g. the randomized SVD of
-fmf costs ∝ components + oversampling). A faster or slower machine is
-absorbed while the report runs: the ETA scales the remaining estimates by the
-ratio of measured to estimated time of the runs finished so far.
+views × 81 lights × 3 channels = N_REF = 80 621 568 values, uint8), all 6561
+pairs, on the 2-core development machine, and are written for its *reference
+state* (no other job running, speed probe ≈ PROBE_REF_S):
+
+* raw … cmf (encode and decode): one ``report`` run of the default set on
+  2026-12-15 at 20:36–20:42 UTC while the machine was near idle (load 1–3);
+* laf, slaf, rf-laf, rfp, closure: the encode/decode times of the README's
+  method table (the same code, measured on this machine at low load); the
+  same 2026-12-15 run measured laf within 11 % of it and slaf at 2.9× under
+  a load of ≈ 10 (other test suites), which the machine factor accounts for;
+* the evaluation constants: that run's per-run wall time minus encode and
+  decode (≈ 4.5 s at all pairs), split between the per-value part and
+  CIEDE2000 by evaluating with and without ΔE pairs.
+
+The parameter exponents ``e_p`` are rough: they were not swept, only chosen
+from the algorithms' cost (e.g. the randomized SVD of fmf costs ∝ components
++ oversampling). ``benchmarks/bench_report_eta.py`` prints estimate against
+measured time (``--calibrate``: the constants, divided by the machine factor
+measured around each run). While a report runs, the ETA rescales the
+remaining estimates by the ratio of measured to estimated time of the runs
+finished so far.
 """
 from __future__ import annotations
 
 import sys
 import threading
 import time
+
+import numpy as np
 
 from .report import fmt_seconds
 
@@ -41,21 +53,22 @@ DE_S_PER_VALUE = 2.0 / (64 * 64 * 3 * DE_PAIRS)
 RUN_OVERHEAD_S = 0.3         # error maps (EXR + PNG) and bookkeeping
 REPORT_FILES_S = 5.0         # the three figures (≈ 1.1 s CPU each), report.html/json/md
 
-# method -> (encode s, decode s) on the default sample at the reference parameters ``ref``;
-# ``exp``: exponent per parameter (offset form (p + o)/(p_ref + o) where ``off`` gives o)
+# method -> encode and decode seconds (all 6561 pairs) on the default sample at the reference parameters
+# ``ref``; ``exp``: exponent per numeric parameter, in the offset form ((p + o) / (p_ref + o))^e with o from
+# ``off`` (0 if absent); ``mult``: factor per parameter value ("set": any value but None)
 COST = {
     "raw": {"encode": 0.0, "decode": 0.43},
     "fmf": {"encode": 3.4, "decode": 0.12, "ref": {"components": 8}, "exp": {"components": 1.0},
             "off": {"components": 48}},
     "dfmf": {"encode": 4.1, "decode": 0.93, "ref": {"components": 8}, "exp": {"components": 1.0},
-             "off": {"components": 10}},
+             "off": {"components": 10}, "mult": {"color_model": {11: 2.3}}},
     "pvmf": {"encode": 0.8, "decode": 0.15, "ref": {"components": 4}, "exp": {"components": 0.5}},
     "pcmf": {"encode": 6.1, "decode": 1.8, "ref": {"clusters": 32, "components": 8},
              "exp": {"clusters": 0.5, "components": 0.5}},
     "tensor": {"encode": 2.4, "decode": 0.26, "ref": {"components": 8}, "exp": {"components": 0.5}},
     "svd": {"encode": 9.4, "decode": 3.2, "ref": {"components": 2}, "exp": {"components": 0.3}},
     "hf": {"encode": 6.6, "decode": 1.2},
-    "cmf": {"encode": 35.0, "decode": 8.2},
+    "cmf": {"encode": 35.3, "decode": 8.2, "mult": {"clusters": {"set": 0.63}}},
     "laf": {"encode": 89.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
             "exp": {"lobes": 1.3, "iterations": 0.5}},
     "slaf": {"encode": 259.0, "decode": 2.6, "ref": {"lobes": 2, "iterations": 60, "rounds": 4},
@@ -69,9 +82,43 @@ COST = {
 }
 UNKNOWN_METHOD = {"encode": 30.0, "decode": 3.0}   # a method without a measured cost
 
+# the speed probe: a fixed ≈ 0.1 s mix of a BLAS product and elementwise passes (what the methods spend their
+# time on). Its median time now over PROBE_REF_S scales every estimate: on a machine shared with other jobs
+# (or a faster one) the estimate follows the CPU share this process gets. The COST seconds above are
+# reference-state seconds: each measured time divided by (probe time during its measurement / PROBE_REF_S).
+PROBE_REF_S = 0.05
+
+
+def _probe_once(A, B, X):
+    t0 = time.perf_counter()
+    for _ in range(4):
+        C = A @ B
+        Y = np.exp(-np.sqrt(X * X + 1.0))
+        float(C.sum() + Y.sum())
+    return time.perf_counter() - t0
+
+
+def probe_seconds(repeats=3):
+    """Median wall seconds of the fixed probe workload (``repeats`` runs)."""
+    rng = np.random.default_rng(0)
+    A = rng.random((256, 256), dtype=np.float32)
+    B = rng.random((256, 4096), dtype=np.float32)
+    X = rng.random(1 << 20, dtype=np.float32)
+    ts = sorted(_probe_once(A, B, X) for _ in range(max(1, int(repeats))))
+    return ts[len(ts) // 2]
+
+
+def machine_factor(repeats=5):
+    """How much slower than the reference state this machine runs now (probe time / PROBE_REF_S), ≥ 0.1."""
+    return max(probe_seconds(repeats) / PROBE_REF_S, 0.1)
+
 
 def _param_factor(cost, params):
     f = 1.0
+    for name, table in cost.get("mult", {}).items():
+        p = params.get(name)
+        if p is not None:
+            f *= table.get(p, table.get("set", 1.0))
     for name, e in cost.get("exp", {}).items():
         ref = cost["ref"][name]
         p = params.get(name, ref)
@@ -99,16 +146,19 @@ def estimate_run(btf, method, params, max_pairs=None, de_pairs=DE_PAIRS):
 class Progress:
     """The up-front estimate, a progress line with ETA (stderr), and the ``--budget`` decision.
 
-    ``specs``/``ests``: the runs and their estimated seconds. The ETA scales
-    the remaining estimates by (measured + 10 s) / (estimated + 10 s) of the
-    finished runs (the 10 s keep one early outlier from swinging it). On a
-    terminal the line is rewritten every second; otherwise one line is
-    written when each run starts.
+    ``specs``/``ests``: the runs and their estimated seconds in the reference
+    state (``estimate_run``); ``factor``: the machine factor now
+    (``machine_factor``), which scales them up front. Once runs finish, the
+    scale becomes (measured + 10 s · factor) / (estimated + 10 s) of the
+    finished runs (the 10 s of prior keep one early outlier from swinging
+    it). On a terminal the line is rewritten every second; otherwise one line
+    is written when each run starts.
     """
 
-    def __init__(self, specs, ests, stream=sys.stderr, budget_s=None):
+    def __init__(self, specs, ests, stream=sys.stderr, budget_s=None, factor=1.0):
         self.specs, self.ests = list(specs), [float(e) for e in ests]
         self.stream, self.budget_s = stream, budget_s
+        self.factor = float(factor)
         self.t0 = time.perf_counter()
         self.done_est = self.done_meas = 0.0
         self.skipped = set()
@@ -122,14 +172,18 @@ class Progress:
 
     @property
     def total_estimate(self):
-        """Seconds for every run and the report files."""
-        return float(sum(self.ests)) + REPORT_FILES_S
+        """Up-front seconds for every run and the report files (machine factor applied)."""
+        return self.factor * (float(sum(self.ests)) + REPORT_FILES_S)
+
+    def estimate(self, i):
+        """Up-front seconds of run ``i``."""
+        return self.factor * self.ests[i]
 
     def elapsed(self):
         return time.perf_counter() - self.t0
 
     def speed(self):
-        return (self.done_meas + 10.0) / (self.done_est + 10.0)
+        return (self.done_meas + 10.0 * self.factor) / (self.done_est + 10.0)
 
     def _write(self, text, newline=True):
         if self.stream is None:
@@ -145,7 +199,8 @@ class Progress:
         big = sorted(zip(self.ests, self.specs), reverse=True)[:3]
         self._write(f"report: {len(self.specs)} runs on {btf.width}×{btf.height} texels × {btf.n_views} views × "
                     f"{btf.n_lights} lights ({btf.nbytes / 1e6:.1f} MB): estimated {fmt_seconds(self.total_estimate)}"
-                    f" (longest: {', '.join(f'{s} {fmt_seconds(e)}' for e, s in big)})"
+                    f" (longest: {', '.join(f'{s} {fmt_seconds(self.factor * e)}' for e, s in big)}; "
+                    f"machine speed factor {self.factor:.2g})"
                     + (f"; budget {fmt_seconds(self.budget_s)}: runs that would end past it are skipped"
                        if self.budget_s else ""))
 
@@ -154,7 +209,7 @@ class Progress:
         s = self.speed()
         cur = max(s * self.ests[i] - cur_elapsed, 0.0)
         rest = sum(s * self.ests[j] for j in range(i + 1, len(self.ests)) if j not in self.skipped)
-        left = cur + rest + REPORT_FILES_S
+        left = cur + rest + s * REPORT_FILES_S
         if self.budget_s:
             left = min(left, max(self.budget_s - self.elapsed(), 0.0))
         return left
@@ -204,5 +259,5 @@ class Progress:
             self._thread.join(timeout=2.0)
         n = len(self.finished)
         self._write(f"report: {n} runs in {fmt_seconds(self.elapsed())} (estimated "
-                    f"{fmt_seconds(sum(self.ests[j] for j in self.finished))} for them"
+                    f"{fmt_seconds(sum(self.estimate(j) for j in self.finished))} for them up front"
                     + (f"; {len(self.skipped)} skipped for the budget" if self.skipped else "") + ")")
