@@ -205,7 +205,8 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
     ss = np.zeros(P)
     mean = [np.zeros(m) for _ in range(P)]
     have_mean = False
-    if omega is not None:
+    sketched = omega is not None
+    if sketched:
         # sketch pass: Y = X_c Ω, with the column sums it also yields the mean
         Y = [np.zeros((m, o.shape[1])) for o in omega]
         osum = [np.zeros(o.shape[1]) for o in omega]
@@ -232,7 +233,7 @@ def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_it
     start = 0
     # inside checkpoint.resumable the state after each pass is saved, and a rerun continues from it
     slot = checkpoint.next_slot([m, list(map(int, n_cols)), list(map(int, ranks)), bool(center), int(oversample),
-                                 passes, int(seed)]) if omega is None else None
+                                 passes, int(seed)]) if not sketched else None
     saved = slot.load() if slot else None
     if saved is not None:
         last, Q, Qall, Zs, XZs, s, ss, mean, have_mean, done = checkpoint.unpack_state(saved)
