@@ -35,7 +35,8 @@ MARKER_IDS = (0, 1, 2, 3)            # top, right, bottom, left side of the hold
 class Holder:
     """Sample holder geometry in mm (holder frame: x right, y up = texture v, origin at the centre)."""
 
-    sample_mm: float = 40.0          # sample side
+    sample_mm: float = 40.0          # the measured area (the BTF's extent), centred on the holder
+    sample_extent_mm: float = 48.0   # the physical sample: larger, so the crop keeps no edge
     plate_mm: float = 100.0          # plate side
     marker_mm: float = 12.0          # marker side (black border included)
     margin_mm: float = 4.0           # plate edge → marker
@@ -57,7 +58,7 @@ class Holder:
 
     def reference_ring(self):
         """(inner, outer) half-widths (mm) of the plate region used as the grey reference."""
-        return self.sample_mm / 2 + 2.0, self.plate_mm / 2 - self.margin_mm - self.marker_mm - 1.5
+        return self.sample_extent_mm / 2 + 2.0, self.plate_mm / 2 - self.margin_mm - self.marker_mm - 1.5
 
 
 def aruco_dictionary():
@@ -160,10 +161,6 @@ class VirtualCamera:
 
     def plane_coords(self, theta_v_deg, rho_deg):
         """Holder-frame (x, y) mm where each sub-pixel ray meets the plate plane, NaN where it misses."""
-        key = (round(theta_v_deg, 6), round(rho_deg, 6))
-        hit = self._maps.get(key)
-        if hit is not None:
-            return hit
         R, d = camera_frame(theta_v_deg)
         C = d * self.model.distance_mm
         rays = self._camera_rays() @ R                  # camera → world: R^T applied to row vectors
@@ -171,11 +168,7 @@ class VirtualCamera:
         P = C[None, None, :] + t[..., None] * rays
         # world → holder: undo the turntable rotation
         Q = P @ rot_z(rho_deg)                           # (rot_z(-ρ) @ p) for row vectors
-        hit = Q[..., :2]
-        if len(self._maps) > 8:
-            self._maps.pop(next(iter(self._maps)))
-        self._maps[key] = hit
-        return hit
+        return Q[..., :2]
 
     def project_holder_points(self, pts_mm, theta_v_deg, rho_deg):
         """True pixel positions (N, 2) of holder points (N, 2) mm: the ground truth of registration."""
@@ -222,21 +215,27 @@ class VirtualCamera:
             row = np.clip(((y1 - y[sel]) / h.marker_mm * 6).astype(int), 0, 5)
             alb[sel] = np.where(self._bits[i][row, col], h.marker_light, h.marker_dark)
         half = h.sample_mm / 2
-        samp = inside & (np.abs(x) < half) & (np.abs(y) < half)
+        ext = h.sample_extent_mm / 2
+        samp = inside & (np.abs(x) < ext) & (np.abs(y) < ext)
         alb[samp] = 0.0
         const = alb.reshape(m.height, ss, m.width, ss).mean(axis=(1, 3))
         T = self.texels
-        # texel (r, c) centre at x = -S/2 + (c + .5) S/T, y = S/2 - (r + .5) S/T
-        c = np.clip((x[samp] + half) / h.sample_mm * T - 0.5, 0, T - 1)
-        r = np.clip((half - y[samp]) / h.sample_mm * T - 0.5, 0, T - 1)
-        r0 = np.minimum(np.floor(r).astype(np.int64), T - 2)
-        c0 = np.minimum(np.floor(c).astype(np.int64), T - 2)
-        fr, fc = r - r0, c - c0
-        idx = np.stack([r0 * T + c0, r0 * T + c0 + 1, (r0 + 1) * T + c0, (r0 + 1) * T + c0 + 1])
+        # texel (r, c) centre at x = -S/2 + (c + .5) S/T, y = S/2 - (r + .5) S/T; the gonio samples
+        # are tileable, so the physical sample beyond the measured area continues periodically
+        c = (x[samp] + half) / h.sample_mm * T - 0.5
+        r = (half - y[samp]) / h.sample_mm * T - 0.5
+        r0f, c0f = np.floor(r), np.floor(c)
+        fr, fc = r - r0f, c - c0f
+        r0 = r0f.astype(np.int64) % T
+        c0 = c0f.astype(np.int64) % T
+        r1, c1 = (r0 + 1) % T, (c0 + 1) % T
+        idx = np.stack([r0 * T + c0, r0 * T + c1, r1 * T + c0, r1 * T + c1])
         wts = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc]) / (ss * ss)
         yy, xx = np.nonzero(samp)
         pix = (yy // ss) * m.width + (xx // ss)
         lay = (const, idx, wts, pix)
+        if len(self._maps) >= 48:                 # a few MB per camera pose
+            self._maps.pop(next(iter(self._maps)))
         self._maps[key] = lay
         return lay
 

@@ -13,7 +13,7 @@ import time
 from ..errors import BTFError
 
 
-def make_camera(spec, port, plan, exposures, texels, kind, seed):
+def make_camera(spec, port, plan, exposures, texels, kind, seed, supersample=3):
     """The camera backend for ``spec`` (``sim``: the simulated rig's virtual camera)."""
     if spec == "sim":
         if not port.lower().startswith("sim://"):
@@ -21,7 +21,8 @@ def make_camera(spec, port, plan, exposures, texels, kind, seed):
         from .camera import VirtualCamera
         from .session import SimRigCamera
         from .sim import device_for_url
-        return SimRigCamera(device_for_url(port), VirtualCamera(kind=kind, texels=texels, seed=seed, noise_seed=seed),
+        return SimRigCamera(device_for_url(port), VirtualCamera(kind=kind, texels=texels, seed=seed, noise_seed=seed,
+                                                                  supersample=supersample),
                             exposures, plan.profile)
     raise BTFError(f"camera backend {spec!r} is not available in this build (only 'sim'; watch folder, "
                    "OpenCV VideoCapture and gphoto2 are not implemented yet)")
@@ -29,7 +30,7 @@ def make_camera(spec, port, plan, exposures, texels, kind, seed):
 
 def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1.0, 4.0), texels=64,
             kind="corduroy", seed=0, fast=None, log=None, progress=None, pause=None, abort=None,
-            calibrate=True):
+            calibrate=True, supersample=3):
     """Run (or resume) a capture session. Returns the summary dict of :func:`.session.run_capture`.
 
     ``fast`` (default: for sim:// ports) uses short timeouts and no Arduino wake-up wait.
@@ -54,13 +55,15 @@ def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1
     else:
         plan = rigmod.plan_from_spec(plan_spec)
         order = rigmod.travel_order(plan)
-    cam = make_camera(camera, port, plan, exposures, texels, kind, seed)
-    if not resume:
-        session = Session.create(out, plan, order, port, cam.info(), exposures, texels)
-        pred = rigmod.plan_seconds(plan, order, images_per_pose=len(exposures)).sum()
-        log(f"plan {plan.name}: {len(plan)} poses, ETA {rigmod.format_seconds(pred)}")
-    rig = open_rig(port, plan.profile, fast=fast, log=log)
+    if not resume and os.path.exists(os.path.join(out, "manifest.json")):
+        raise BTFError("a capture session exists here already (use --resume, or another --out)", out)
+    rig = open_rig(port, plan.profile, fast=fast, log=log)      # a port that does not open: nothing written
     try:
+        cam = make_camera(camera, port, plan, exposures, texels, kind, seed, supersample)
+        if not resume:
+            session = Session.create(out, plan, order, port, cam.info(), exposures, texels)
+            pred = rigmod.plan_seconds(plan, order, images_per_pose=len(exposures)).sum()
+            log(f"plan {plan.name}: {len(plan)} poses, ETA {rigmod.format_seconds(pred)}")
         if calibrate and plan.profile.kind == "grbl" and camera == "sim" and "calibration" not in session.manifest:
             capture_calibration(session, rig, cam)
         summary = run_capture(session, rig, cam, progress=progress, pause=pause, abort=abort, log=log)

@@ -247,6 +247,8 @@ class GrblDriver:
         self._buf = bytearray()
         self._last_poll = 0.0
         self._reset_seen = False
+        self._inflight = None
+        self._ok_seen = False
         self.stats = {"timeouts": 0, "resyncs": 0, "reconnects": 0, "alarms": 0, "garbage": 0,
                       "errors": 0, "lines": 0}
 
@@ -377,9 +379,12 @@ class GrblDriver:
                 else self.needs_homing
         return st
 
-    def send(self, line, timeout=None):
+    def send(self, line, timeout=None, watch=False):
         """Send one line and wait for its ``ok``.
 
+        ``watch``: while waiting (a ``G4`` behind a long move), poll ``?`` at ≤ poll_hz; once the
+        machine has been Idle for ``self.timeout`` without the ``ok``, the response was lost
+        (GrblTimeout) — no need to wait out the whole move timeout.
         Raises GrblError on ``error:N``, GrblAlarm if an ALARM arrives first, GrblReset if the
         controller rebooted, GrblTimeout if nothing answers within ``timeout``.
         """
@@ -390,22 +395,45 @@ class GrblDriver:
         self._write(line.encode("ascii") + b"\n")
         self.stats["lines"] += 1
         deadline = time.monotonic() + timeout
-        while True:
-            resp = self._read_line(deadline)
-            if resp is None:
-                self.stats["timeouts"] += 1
-                raise GrblTimeout(f"no response to {line!r} within {timeout:g} s", self.url)
-            kind = classify(resp)
-            if kind == "ok":
-                return
-            if kind == "error":
-                self.stats["errors"] += 1
-                raise GrblError(parse_code(resp), line, self.url)
-            self._push(resp, kind)
-            if kind == "alarm":
-                raise GrblAlarm(self.alarm, self.url)
-            if kind == "welcome":
-                raise GrblReset(f"the controller reset while {line!r} was pending", self.url)
+        self._inflight, self._ok_seen = line, False
+        idle_since = None
+        try:
+            while True:
+                if self._ok_seen:
+                    return
+                now = time.monotonic()
+                resp = self._read_line(min(deadline, now + self.poll_interval) if watch else deadline)
+                if resp is None:
+                    if time.monotonic() >= deadline:
+                        self.stats["timeouts"] += 1
+                        raise GrblTimeout(f"no response to {line!r} within {timeout:g} s", self.url)
+                    self._last_poll = time.monotonic()
+                    st = self.status()                   # an ok arriving meanwhile sets _ok_seen
+                    if self._ok_seen:
+                        return
+                    if st["state"] == "Alarm":
+                        raise GrblAlarm(self.alarm or 0, self.url)
+                    if st["state"] == "Idle":
+                        idle_since = idle_since or time.monotonic()
+                        if time.monotonic() - idle_since > self.timeout:
+                            self.stats["timeouts"] += 1
+                            raise GrblTimeout(f"Idle but no response to {line!r}: the ok was lost", self.url)
+                    else:
+                        idle_since = None
+                    continue
+                kind = classify(resp)
+                if kind == "ok":
+                    return
+                if kind == "error":
+                    self.stats["errors"] += 1
+                    raise GrblError(parse_code(resp), line, self.url)
+                self._push(resp, kind)
+                if kind == "alarm":
+                    raise GrblAlarm(self.alarm, self.url)
+                if kind == "welcome":
+                    raise GrblReset(f"the controller reset while {line!r} was pending", self.url)
+        finally:
+            self._inflight = None
 
     def status(self, timeout=None):
         """Send ``?`` once and return the parsed report (see :meth:`wait_idle` for the rate)."""
@@ -419,6 +447,11 @@ class GrblDriver:
                 self.stats["timeouts"] += 1
                 raise GrblTimeout(f"no status report within {timeout:g} s", self.url)
             kind = classify(resp)
+            if kind == "ok" and self._inflight is not None:
+                self._ok_seen = True      # the answer to the line being watched (send(watch=True))
+                continue
+            if kind == "error" and self._inflight is not None:
+                raise GrblError(parse_code(resp), self._inflight, self.url)
             if kind in ("ok", "error"):
                 continue      # a straggler from an earlier line (after a timeout): already accounted
             self._push(resp, kind)
@@ -456,7 +489,7 @@ class GrblDriver:
 
     def sync(self, timeout=None):
         """``G4 P0.01``: its ``ok`` arrives once every queued motion has finished."""
-        self.send("G4 P0.01", timeout)
+        self.send("G4 P0.01", timeout, watch=True)
 
     def resync(self, settle=None):
         """After a timeout: discard late responses, then send ``$G`` and wait for its ``[GC:…]`` + ``ok``.
@@ -464,7 +497,7 @@ class GrblDriver:
         A stale ``ok`` cannot pass for the answer: only an ``ok`` after the ``[GC:…]`` report counts.
         """
         self.stats["resyncs"] += 1
-        settle = min(self.timeout, 0.5) if settle is None else settle
+        settle = min(0.5 * self.timeout, 0.5) if settle is None else settle
         end = time.monotonic() + settle
         while self._read_line(end) is not None:
             pass

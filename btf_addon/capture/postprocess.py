@@ -85,23 +85,39 @@ def srgb_response():
     return np.repeat(r[:, None, None], 3, axis=2)
 
 
+SATURATED = 250                  # 8-bit codes at or above: clipped by the sensor, never averaged in
+
+
 def merge_hdr(images, exposures, response=None):
     """Radiance (H, W, 3) float32 (RGB, per second of exposure) from 8-bit RGB frames.
 
-    ``response`` (256, 1, 3): the camera curve; None estimates it (CalibrateDebevec).
+    With a known ``response`` (256, 1, 3) — an sRGB camera's, :func:`srgb_response` — the frames
+    are averaged in the linear domain with Debevec's hat weights, except that codes ≥ SATURATED
+    get weight 0: OpenCV's MergeDebevec averages logarithms and keeps near-clipped codes, which
+    biases bright pixels low by a few per cent. ``response=None`` estimates the curve with
+    ``cv2.createCalibrateDebevec`` and merges with ``cv2.createMergeDebevec`` (unknown cameras).
     A pixel saturated in every frame keeps the shortest frame's value (a lower bound).
     """
     import cv2
     times = np.asarray(exposures, dtype=np.float32)
-    bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
     if response is None:
+        bgr = [np.ascontiguousarray(im[..., ::-1]) for im in images]
         response = cv2.createCalibrateDebevec().process(bgr, times)
-    hdr = cv2.createMergeDebevec().process(bgr, times, response)[..., ::-1]
-    bad = ~np.isfinite(hdr)
-    if bad.any():
-        lin = response[np.asarray(images[0]), 0, [0, 1, 2]] / times[0]
-        hdr = np.where(bad, lin, hdr)
-    return np.ascontiguousarray(hdr, dtype=np.float32)
+        hdr = cv2.createMergeDebevec().process(bgr, times, response)[..., ::-1]
+        return np.ascontiguousarray(np.nan_to_num(hdr), dtype=np.float32)
+    lut = np.asarray(response, np.float32).reshape(256, -1)[:, 0]
+    z = np.arange(256, dtype=np.float32)
+    hat = np.minimum(z + 1, 256 - z).astype(np.float32)
+    hat[SATURATED:] = 0.0
+    num = np.zeros(images[0].shape, np.float32)
+    den = np.zeros(images[0].shape, np.float32)
+    for im, t in zip(images, times):
+        w = hat[im]
+        num += w * lut[im] / t
+        den += w
+    k = int(np.argmin(times))
+    fallback = lut[images[k]] / times[k]
+    return np.where(den > 0, num / np.maximum(den, 1e-12), fallback).astype(np.float32)
 
 
 def _detector():

@@ -241,7 +241,7 @@ class LineDriver:
 
     def resync(self):
         """Drop stragglers, then ``ID?`` until its distinctive ``OK <kind> …`` reply arrives."""
-        end = time.monotonic() + min(0.3, self.timeout)
+        end = time.monotonic() + min(0.3, 0.5 * self.timeout)
         while self._read_line(end) is not None:
             pass
         for _ in range(4):
@@ -345,7 +345,7 @@ class LineRig:
 def open_rig(url, profile, fast=False, log=None):
     """The controller for ``profile`` on ``url``, opened. ``fast``: short timeouts (simulator/tests)."""
     if profile.kind == "grbl":
-        kw = dict(timeout=0.6, wake_delay=0.05, reconnect_delay=0.05) if fast else {}
+        kw = dict(timeout=0.4, wake_delay=0.05, reconnect_delay=0.05) if fast else {}
         return GrblRig(url, profile, log=log, **kw).open()
-    kw = dict(timeout=0.6, reconnect_delay=0.05) if fast else {}
+    kw = dict(timeout=0.4, reconnect_delay=0.05) if fast else {}
     return LineRig(url, profile, log=log, **kw).open()

@@ -429,8 +429,12 @@ def lens_calibration(session):
     raise BTFError("the session has no lens calibration (no ChArUco frames, no camera model)", session.path)
 
 
-def postprocess(session_path, out, progress=None):
-    """Session → native BTF at ``out`` with per-image registration error and measured angles."""
+def postprocess(session_path, out, progress=None, details=None):
+    """Session → native BTF at ``out`` with per-image registration error and measured angles.
+
+    ``details``: a list that receives, per image, the pose record and the registration (the
+    homography ``H`` plane mm → undistorted px, residual, markers found) — for checks against truth.
+    """
     from ..btf import BTF, write_native
     from .postprocess import process_image
     session = Session.open(session_path)
@@ -468,6 +472,8 @@ def postprocess(session_path, out, progress=None):
         except BTFError as e:
             raise BTFError(f"pose {k} ({r['files'][0]['name']}): {e.problem}", session.path) from None
         data[iv, il] = img
+        if details is not None:
+            details.append({"pose": k, "iv": iv, "il": il, "position": pos, **info, "K": K, "dist": dist})
         reg_px[iv, il] = np.nan if info["registration_px"] is None else info["registration_px"]
         how[iv][il] = info["registration"]
         measured[iv, il] = r["measured_view_deg"] + r["measured_light_deg"]
