@@ -166,6 +166,11 @@ def test_time_budget_table_and_summary_line():
     assert tab[0]["families"]["pcmf"] is None
     line = rp.budget_summary(rp.budget_table(rows, [2e6], "bytes", "rmse"))[0]
     assert line == "at ≤ 2 MB: fmf ≈0.0141, pcmf ≈0.0187"
+    # the report's tables leave the lossless baseline out (it would top every time budget with error 0)
+    tabs = rp.budget_tables(rows, byte_budgets=[1e8], time_budgets=[10.0])
+    for t in tabs["rmse"]:
+        assert "raw" not in t["families"] and t["best_family"] == "fmf"
+    assert tabs["rmse"][1]["families"]["fmf"]["best"] == "fmf:c=32"
 
 
 def test_nice_and_parsed_budgets():

@@ -46,10 +46,10 @@ DEFAULT_SPECS = [
     "pcmf:k=32:c=8", "tensor:c=8", "svd:c=2", "svd:c=2:k=64", "hf", "hf:k=64", "cmf", "cmf:k=64",
     "laf:k=2", "slaf", "rf-ptm", "rf-laf", "rfp",
 ]
-# --quick: the fast methods (encode ≲ 5 s each on the 64² default sample, see report_eta.COST) and a
-# deterministic subset of QUICK_MAX_PAIRS evaluated pairs
-QUICK_SPECS = ["raw", "fmf:c=8", "fmf:c=32", "fmf:c=8:q=u8", "dfmf:c=8", "pvmf:c=4", "pcmf:k=8:c=4",
-               "tensor:c=8", "rf-ptm"]
+# --quick: fast methods of six families (encode ≲ 5 s each on the idle 2-core machine and the 64² default
+# sample, see report_eta.COST; an fmf sweep and a quantized run), evaluated on a deterministic subset of
+# QUICK_MAX_PAIRS pairs
+QUICK_SPECS = ["raw", "fmf:c=8", "fmf:c=32", "fmf:c=8:q=u8", "pvmf:c=4", "pcmf:k=8:c=4", "tensor:c=8", "rf-ptm"]
 QUICK_MAX_PAIRS = 512
 QUICK_DE_PAIRS = 128      # ΔE2000 (the costly metric) on 128 of those: 0.5 M texel colours per run
 DE_PAIRS = 512            # otherwise (metrics.evaluate's default)
@@ -354,9 +354,12 @@ def budget_label(b, x_key):
 def budget_tables(rows, byte_budgets=None, time_budgets=None):
     """Equal-budget tables for every error measure: measure -> list (``budget_table`` rows, bytes then time).
 
-    Budgets default to ``nice_budgets`` over the lossy runs' bytes and encode times.
+    Budgets default to ``nice_budgets`` over the lossy runs' bytes and encode times. Lossless runs take no
+    part: with an error of 0 they would top every time budget (and every byte budget ≥ the input) and
+    say nothing about the trade-off; the tables' readers see them as the baseline in the figures.
     """
     lossy = [r for r in rows if r.get("measured") and not r.get("lossless")]
+    rows = lossy
     if byte_budgets is None:
         byte_budgets = nice_budgets([r["bytes"] for r in lossy])
     if time_budgets is None:

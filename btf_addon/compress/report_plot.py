@@ -156,7 +156,7 @@ def plot_measure(rows, path, measure, measure_label, input_bytes=None, budget_li
     on_base = [r for r in with_y if r not in on_log]
 
     fig = plt.figure(figsize=(FIG_W, FIG_H), dpi=DPI)
-    left, gap, right_end = 0.045, 0.05, 0.765
+    left, gap, right_end = 0.055, 0.045, 0.765
     pw = (right_end - left - 2 * gap) / 3
     main_y0, main_h, strip_h = 0.43, 0.47, 0.045
     strip_y0 = main_y0 - strip_h - 0.005
@@ -279,7 +279,7 @@ SHORT_FLAG = {"larger_than_input": "> input", "not_converged": "LM not converged
 
 def _budget_table(fig, lines):
     """Draw the equal-budget table (first line = header) in the lower part of the figure."""
-    ax = fig.add_axes([0.045, 0.02, 0.72, 0.27])
+    ax = fig.add_axes([0.055, 0.02, 0.71, 0.27])
     ax.axis("off")
     (title, header), body = lines[0], lines[1:]
     if not body:
