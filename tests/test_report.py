@@ -239,6 +239,26 @@ def test_budget_skips_what_would_not_finish():
     assert "slow: skipped" in text and "1 skipped for the budget" in text
 
 
+def test_progress_line_is_rewritten_on_a_terminal():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    out = Tty()
+    prog = Progress(["a", "b"], [2.0, 4.0], stream=out, factor=2.0)
+    assert prog.total_estimate == pytest.approx(2.0 * (6.0 + 5.0))     # runs + report files, machine factor 2
+    prog.start(0)
+    import time
+    time.sleep(1.3)                      # the ticker rewrites the line once a second
+    prog.finish(0, 4.0)
+    prog.close()
+    text = out.getvalue()
+    lines = [s for s in text.split("\r\x1b[K") if s.startswith("[ 1/2] a")]
+    assert len(lines) >= 2 and all("ETA" in s for s in lines)
+    # after a run that took its estimate, the speed stays at the machine factor
+    assert prog.speed() == pytest.approx(2.0)
+
+
 @pytest.fixture(scope="module")
 def small_report(tmp_path_factory):
     """A real report on an 8² × 15 × 15 uint8 sample, with runs that trip every flag."""
