@@ -104,6 +104,11 @@ def camera_frame(theta_v_deg):
     return np.stack([x, y, z]), d
 
 
+def rot_x(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
 def rot_z(deg):
     c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -159,15 +164,19 @@ class VirtualCamera:
             self._rays = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
         return self._rays
 
-    def plane_coords(self, theta_v_deg, rho_deg):
-        """Holder-frame (x, y) mm where each sub-pixel ray meets the plate plane, NaN where it misses."""
+    def plane_coords(self, theta_v_deg, rho_deg, tilt_deg=0.0):
+        """Holder-frame (x, y) mm where each sub-pixel ray meets the plate plane, NaN where it misses.
+
+        ``tilt_deg``: the plane tilted about its own x axis (a calibration board on a wedge)."""
         R, d = camera_frame(theta_v_deg)
         C = d * self.model.distance_mm
         rays = self._camera_rays() @ R                  # camera → world: R^T applied to row vectors
-        t = -C[2] / np.where(rays[..., 2] < -1e-9, rays[..., 2], np.nan)
+        M = rot_z(rho_deg) @ rot_x(tilt_deg)            # plane frame → world
+        n = M[:, 2]
+        denom = rays @ n
+        t = -(C @ n) / np.where(denom < -1e-9, denom, np.nan)
         P = C[None, None, :] + t[..., None] * rays
-        # world → holder: undo the turntable rotation
-        Q = P @ rot_z(rho_deg)                           # (rot_z(-ρ) @ p) for row vectors
+        Q = P @ M                                        # world → plane frame (M^T p, row vectors)
         return Q[..., :2]
 
     def project_holder_points(self, pts_mm, theta_v_deg, rho_deg):
@@ -270,10 +279,10 @@ class VirtualCamera:
         self.frames += len(exposures)
         return [self.expose(rad, t, (int(frame_seed), k)) for k, t in enumerate(exposures)]
 
-    def render_board(self, board_img, board_mm, theta_v, rho, exposure_s=1.0, frame_seed=0):
+    def render_board(self, board_img, board_mm, theta_v, rho, exposure_s=1.0, frame_seed=0, tilt=0.0):
         """8-bit image of a calibration board (``board_img`` uint8 (h, w), ``board_mm`` wide, centred)
-        lying on the turntable, lit from the normal — for lens calibration."""
-        xy = self.plane_coords(theta_v, rho)
+        on the turntable (on a wedge of ``tilt`` degrees), evenly lit — for lens calibration."""
+        xy = self.plane_coords(theta_v, rho, tilt)
         x, y = xy[..., 0], xy[..., 1]
         bh, bw = board_img.shape
         mm_per_px = board_mm / bw

@@ -87,7 +87,7 @@ def cmd_capture(args):
     log = (lambda m: None) if args.json else (lambda m: print(m, flush=True))
     s = capture(args.port, args.plan, args.out, camera=args.camera, resume=args.resume,
                 exposures=tuple(float(t) for t in args.exposures.split(",")), texels=args.texels,
-                kind=args.kind, seed=args.seed, log=log, progress=progress)
+                kind=args.kind, seed=args.seed, log=log, progress=progress, supersample=args.supersample)
     s["recoveries"] = len(s["recoveries"])
     s["wall_s"] = time.monotonic() - t0
     emit(args, s, f"captured {s['poses']} poses into {args.out} ({s['recoveries']} recoveries, "
@@ -114,6 +114,7 @@ def register(sub):
     p.add_argument("--texels", type=int, default=64, help="rectified sample size (texels per side)")
     p.add_argument("--kind", default=DEFAULT_KIND, choices=KINDS, help="simulated sample")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--supersample", type=int, default=3, help="simulated camera: rays per pixel side")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_capture)
 

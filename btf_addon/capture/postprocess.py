@@ -7,8 +7,9 @@ Per image (seed §2.2.1, the Bonn pipeline):
    (known for an sRGB-encoding camera; else estimated with ``cv2.createCalibrateDebevec``).
 2. **Marker detection** with ``cv2.aruco.ArucoDetector`` (sub-pixel corner refinement) on the
    best-exposed frame; the corners are undistorted with the lens calibration.
-3. **Homography** holder plane (mm) → undistorted pixels (``cv2.findHomography``) from every
-   detected marker corner; its RMS residual is the image's **registration error** (px).
+3. **Registration**: the camera pose from every detected marker corner (``cv2.solvePnP``, IPPE
+   then Levenberg–Marquardt, with the calibrated intrinsics), i.e. the homography holder plane
+   (mm) → undistorted pixels; its RMS reprojection residual is the image's **registration error**.
 4. **Rectification**: every output texel centre is mapped plane → homography → lens distortion →
    raw pixel and sampled with ``cv2.remap`` (one resampling of the raw image, not two).
 5. **Normalisation**: the holder's grey plate (known albedo, Lambertian) around the sample gives
@@ -16,7 +17,8 @@ Per image (seed §2.2.1, the Bonn pipeline):
    the BTFs of this project).
 
 Lens calibration: ``cv2.aruco.CharucoDetector`` on images of a ChArUco board, then
-``cv2.calibrateCamera`` (k1, k2, p1, p2; k3 fixed).
+``cv2.calibrateCamera`` (focal length and k1; the principal point stays at the image centre, see
+:func:`calibrate_lens`).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ BOARD_SQUARES = (9, 9)
 BOARD_SQUARE_MM = 11.0
 BOARD_MARKER_MM = 8.0
 BOARD_DICT = "DICT_5X5_100"
-MIN_MARKERS = 2                  # fewer: the homography would extrapolate from one small square
+MIN_MARKERS = 3                  # fewer: two small squares side by side leave the pose ill-determined (0.5 px off elsewhere)
 
 
 def charuco_board():
@@ -72,8 +74,18 @@ def calibrate_lens(images, min_corners=12):
         img.append(i.astype(np.float32))
     if len(obj) < 3:
         raise BTFError(f"lens calibration needs ≥ 3 images showing the ChArUco board, {len(obj)} do")
-    flags = cv2.CALIB_FIX_K3
-    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
+    # k1 only: a lens with small distortion seen by a board that does not reach the frame corners
+    # cannot tell k1, k2, k3 and p1, p2 apart (k2 came out at −7 for a true 0.03), and a wrong
+    # high-order term bends the mapping exactly where the grazing views are
+    # likewise the principal point (it wandered 4–5 px with these few, mildly tilted views): kept at
+    # the image centre, square pixels; f and k1 are what the registration fallback needs
+    flags = (cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_PRINCIPAL_POINT
+             | cv2.CALIB_FIX_ASPECT_RATIO)
+    w, h = size
+    K0 = cv2.initCameraMatrix2D(obj, img, size)       # f from the board homographies
+    f0 = float(np.sqrt(K0[0, 0] * K0[1, 1]))
+    K0 = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, K0, np.zeros(5), flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
     return {"K": K, "dist": dist.ravel()[:5], "rms": float(rms), "views": len(obj)}
 
 
@@ -235,9 +247,16 @@ def register(markers, K, dist, holder=None, undistorted=False):
     dst = np.concatenate([markers[i] for i in ids])
     if not undistorted:
         dst = undistort_px(dst, K, dist)
-    H, _ = cv2.findHomography(src, dst, 0)
-    if H is None:
+    # the camera pose (6 DOF, the intrinsics are calibrated) rather than a free 8-DOF homography:
+    # with two markers side by side a homography fits them and extrapolates pixels off elsewhere
+    obj = np.c_[src, np.zeros(len(src))]
+    ok, rvec, tvec = cv2.solvePnP(obj, dst, K, None, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
         return None
+    rvec, tvec = cv2.solvePnPRefineLM(obj, dst, K, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    H = K @ np.c_[R[:, 0], R[:, 1], tvec.ravel()]
+    H = H / H[2, 2]
     proj = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
     rms = float(np.sqrt(np.mean(np.sum((proj - dst) ** 2, axis=1))))
     return H, rms, len(ids)

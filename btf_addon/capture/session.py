@@ -384,16 +384,23 @@ def write_capture_lp(session):
     return path
 
 
-def capture_calibration(session, rig, camera, poses=((0, 0), (25, 0), (25, 60), (40, 30), (40, 120),
-                                                     (50, -45), (35, -120), (15, 90))):
-    """Lens calibration frames: the ChArUco board on the turntable, seen from a few camera-arm and
-    turntable positions (GRBL rigs; the board replaces the sample holder for these frames)."""
+# (camera arm θ, turntable ρ, board wedge tilt) in degrees: the arm only tilts the board about the
+# image x axis; the 20° wedge turned by the turntable tilts it about other axes too, without which
+# the principal point's x is not determined (it came out 4 px off)
+CALIBRATION_POSES = ((0, 0, 0), (30, 0, 0), (40, 60, 0), (20, 0, 20), (20, 90, 20), (20, 180, 20),
+                     (20, -90, 20), (0, 45, 20), (0, 135, 20), (35, -60, 20))
+
+
+def capture_calibration(session, rig, camera, poses=CALIBRATION_POSES):
+    """Lens calibration frames: the ChArUco board on the turntable (flat, then on a 20° wedge), seen
+    from a few camera-arm and turntable positions (GRBL rigs; the board replaces the sample holder)."""
     from .postprocess import board_image
     board, board_mm = board_image()
     names = []
-    for j, (tv, rho) in enumerate(poses):
+    for j, (tv, rho, tilt) in enumerate(poses):
         pos = rig.goto([tv, rho, 0.0, 0.0])
-        img = camera.virtual.render_board(board, board_mm, pos[0], pos[1], exposure_s=1.0, frame_seed=j)
+        img = camera.virtual.render_board(board, board_mm, pos[0], pos[1], exposure_s=1.0, frame_seed=j,
+                                          tilt=tilt)
         fi = session.write_file(f"calib/board_{j:02d}.png", encode_png(img))
         names.append(fi)
     session.manifest["calibration"] = {"kind": "charuco", "files": names}

@@ -1,0 +1,97 @@
+"""End to end on the simulated gonioreflectometer: a 13 views × 13 lights capture at 64² texels
+through the CLI (GRBL over the sim:// port, virtual camera, journal), postprocessed (ChArUco lens
+calibration, ArUco registration, HDR merge, rectification, grey-plate normalisation) and compared
+with the virtual sample's true BTF (btf_addon.gonio at the same directions).
+
+Stated bounds (the camera sees the 64-texel sample on ~80 px at the normal, fewer at grazing
+views, so texel-level detail is partly below its resolution):
+
+* registration: every marker-registered image (≥ 3 markers found) has a fit residual ≤ 0.3 px,
+  and its plane → pixel mapping is within 0.3 px of the true projection (sample corners and
+  marker corners, from the simulator's ground truth); images registered from the rig model
+  (grazing views) within 1.5 px;
+* values, views θ_v ≤ 60°: mean of each image within 10 % of the truth (measured ≤ 7.8 %); relative RMS error after a
+  1-texel Gaussian (the camera's resolution) ≤ 0.16 per image, ≤ 0.07 on average;
+* grazing views (θ_v > 60°, where the markers are too foreshortened and the rig model registers):
+  image means within 12 %.
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from btf_addon.capture import sim
+from btf_addon.cli import main as cli_main
+
+
+@pytest.fixture(autouse=True)
+def _fresh_devices():
+    yield
+    sim.forget_devices()
+
+
+def test_capture_postprocess_matches_true_btf(tmp_path, capsys):
+    import cv2
+    from btf_addon.btf import read_native
+    from btf_addon.capture.camera import Holder, VirtualCamera
+    from btf_addon.capture.postprocess import plane_to_raw
+    from btf_addon.capture.session import postprocess
+    from btf_addon.gonio import make_sample
+
+    session = str(tmp_path / "session")
+    out = str(tmp_path / "btf")
+    rc = cli_main(["capture", "--port", "sim://grbl?speed=300&seed=3&rig=e2e", "--plan", "grid:13,13",
+                   "--camera", "sim", "--out", session, "--texels", "64", "--supersample", "2", "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["poses"] == 169 and summary["recoveries"] == 0
+    details = []
+    r = postprocess(session, out, details=details)
+    assert r["lens"]["source"] == "charuco" and r["lens"]["rms_px"] < 1.0
+    from btf_addon.capture.camera import CameraModel
+    true_f = CameraModel().f_px
+    assert abs(details[0]["K"][0, 0] / true_f - 1) < 0.01            # the calibrated focal length
+    assert cli_main(["info", out, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_views"] == 13 and info["n_lights"] == 13 and info["width"] == 64
+
+    b = read_native(out)
+    assert len(b.meta["registration_px"]) == 169 and len(b.meta["measured_angles_deg"]) == 169 * 4
+    truth = make_sample("corduroy", 64, b.views, b.lights, 0).data
+    data = np.asarray(b.data)
+
+    # registration against the simulator's ground truth
+    cam = VirtualCamera(texels=64)
+    holder = Holder()
+    pts = np.concatenate(list(holder.marker_corners().values()) +
+                         [np.array([[-20, 20], [20, 20], [20, -20], [-20, -20]], float)])
+    worst_fit, worst_true, worst_model, n_markers = 0.0, 0.0, 0.0, 0
+    for d in details:
+        tv, rho = d["position"][0], d["position"][1]
+        true_px = cam.project_holder_points(pts, tv, rho)
+        est_px = plane_to_raw(np.array(d["H"]), d["K"], d["dist"], pts)
+        err = float(np.sqrt(((true_px - est_px) ** 2).sum(1)).max())
+        if d["registration"] != "markers":
+            worst_model = max(worst_model, err)
+            continue
+        n_markers += 1
+        worst_fit = max(worst_fit, d["registration_px"])
+        worst_true = max(worst_true, err)
+    print("registration: fit", worst_fit, "true", worst_true, "model-registered", worst_model)
+    assert n_markers >= 120
+    assert worst_fit <= 0.3 and worst_true <= 0.3, (worst_fit, worst_true)
+    # grazing views registered from the rig model + lens calibration (principal point assumed central)
+    assert worst_model <= 1.5, worst_model
+
+    # values against the true BTF
+    tv = np.degrees(b.views.theta)
+    ratio = data.mean(axis=(2, 3, 4)) / truth.mean(axis=(2, 3, 4))
+    blur = lambda a: cv2.GaussianBlur(a, (0, 0), 1.0)
+    rel = np.array([[np.sqrt(((blur(data[i, j]) - blur(truth[i, j])) ** 2).mean() / (truth[i, j] ** 2).mean())
+                     for j in range(13)] for i in range(13)])
+    frontal = tv <= 60
+    print("mean ratio", ratio.min(), ratio.max(), "rel frontal max", rel[frontal].max(), "mean", rel[frontal].mean())
+    assert np.all(np.abs(ratio[frontal] - 1) <= 0.10), ratio[frontal]
+    assert rel[frontal].max() <= 0.16 and rel[frontal].mean() <= 0.07
+    assert np.all(np.abs(ratio[~frontal] - 1) <= 0.12), ratio[~frontal]
