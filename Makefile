@@ -57,7 +57,7 @@ bench: $(STAMP)
 
 # Fuzz every binary reader for FUZZ_SECONDS each (not part of `make test` or CI); findings in fuzz/findings/.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS ?= bonn bdi native compressed factors lp images zip
+FUZZ_TARGETS ?= bonn bdi native compressed factors lp images zip table
 fuzz: $(STAMP)
 	$(PY) -m pip install -q -r requirements-fuzz.txt || echo "atheris not installed: using the seeded mutation loop"
 	@rc=0; for t in $(FUZZ_TARGETS); do $(PY) fuzz/fuzz_readers.py $$t --seconds $(FUZZ_SECONDS) || rc=1; done; exit $$rc

@@ -12,7 +12,7 @@ import tempfile
 
 import numpy as np
 
-from .errors import MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS, BTFError, check_alloc, check_image_size
+from .errors import MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS, BTFError, check_image_size
 from .safeio import captured_stderr, first_message, read_head, read_regular
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "0")

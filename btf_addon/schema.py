@@ -406,6 +406,7 @@ def factors(m, name):
     if an["n_blocks"] != md["n_clusters"] * an["n_groups"]:
         fail(name, "angular.n_blocks", f"{an['n_blocks']} but n_clusters × n_groups = "
              f"{md['n_clusters'] * an['n_groups']}")
+    _factor_color(md, len(m["channels"]), name)
     per_corner = sp["filter"] == "bilinear-per-corner"
     if sp["filter"] not in ("bilinear", "bilinear-per-corner") or per_corner != (m["cluster"] is not None):
         fail(name, "spatial.filter", f"{sp['filter']!r}: must be 'bilinear-per-corner' with a cluster map, "
@@ -431,6 +432,30 @@ def factors(m, name):
     if (an["width"], an["height"]) != need:
         fail(name, "angular", f"table {an['width']}×{an['height']} but blocks need {need[0]}×{need[1]}")
     return m
+
+
+COLOR = Obj({"model": Str(("rgb", "linear", "ylog-ratio", "exp"))},
+            optional={"matrix": (List(List(Num(), 1, 16), 1, 16), None), "offset": (List(Num(), 1, 16), None),
+                      "eps": (Num(0.0, 1e30), 1e-5)})
+
+
+def _factor_color(md, n_out, name):
+    """model.color: the colour model and, where it needs one, a matrix (output × model channels)."""
+    c = check(md["color"], COLOR, name, "model.color")      # validated, kept as written (apply_color reads it)
+    d = md["n_model_channels"]
+    if c["model"] in ("rgb", "exp") and d != n_out:
+        fail(name, "model.n_model_channels", f"{d} model channels but {n_out} output channels for "
+             f"colour model {c['model']!r}")
+    if c["model"] in ("linear", "ylog-ratio"):
+        if c["matrix"] is None:
+            fail(name, "model.color.matrix", f"colour model {c['model']!r} needs a matrix")
+        rows = c["matrix"]
+        if len(rows) != n_out or any(len(r) != d for r in rows):
+            fail(name, "model.color.matrix", f"must be {n_out}×{d} (output × model channels)")
+        if c["model"] == "ylog-ratio" and d != 3:
+            fail(name, "model.n_model_channels", "colour model 'ylog-ratio' needs 3 model channels")
+        if c["offset"] is not None and len(c["offset"]) != n_out:
+            fail(name, "model.color.offset", f"must have {n_out} entries")
 
 
 # ---------------------------------------------------------------------------

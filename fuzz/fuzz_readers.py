@@ -6,7 +6,8 @@
 
 Targets: ``bonn`` (DFMF/FMF/PVF .btf), ``bdi`` (BDI .btf), ``native`` (btf.json + data.raw),
 ``compressed`` (compressed.json + .npy), ``factors`` (factors.json + EXRs), ``lp`` (RTI .lp +
-images), ``images`` (PNG/JPEG/EXR/HDR/BMP/TIFF through the folder reader), ``zip`` (a UTIA zip).
+images), ``images`` (PNG/JPEG/EXR/HDR/BMP/TIFF through the folder reader), ``zip`` (a UTIA zip),
+``table`` (a folder with angles.csv or angles.json).
 
 Engines: ``atheris`` (coverage-guided libFuzzer, ``pip install atheris``) when it imports, else
 ``mutate``: a seeded loop of byte/word/chunk mutations and splices of the seed inputs. Both feed
@@ -69,7 +70,7 @@ def _tiny_btf(nv=3, nl=3, h=4, w=4, dtype=np.float32, seed=0):
 
 def _meta_block(channels=(b"R", b"G", b"B")):
     body = struct.pack("<I", 4) + b"fuzz".ljust(80, b"\0") + b"\0" * 160 + struct.pack("<4f", 0, 1, 1, 1)
-    body += struct.pack("<II", 1, 3) + b"<m/>" + struct.pack("<I", len(channels))
+    body += struct.pack("<II", 1, 4) + b"<m/>" + struct.pack("<I", len(channels))
     for c in channels:
         body += struct.pack("<I", len(c)) + c
     return struct.pack("<I", 4 + len(body)) + body
@@ -204,6 +205,13 @@ def seeds_zip(tmp):
     return [buf.getvalue()]
 
 
+def seeds_table(tmp):
+    rows = [("a.png", 0, 0, 0, 0), ("b.png", 0, 0, 45, 90), ("c.png", 30, 0, 0, 0), ("d.png", 30, 0, 45, 90)]
+    csv_text = "file,theta_v,phi_v,theta_l,phi_l\n" + "".join(",".join(map(str, r)) + "\n" for r in rows)
+    js = json.dumps([dict(zip(("file", "theta_v", "phi_v", "theta_l", "phi_l"), r)) for r in rows])
+    return [b"c" + csv_text.encode(), b"j" + js.encode()]
+
+
 def _pack_dir(d):
     """A folder as one byte string: name\\0size\\0bytes … (so the fuzzer mutates names, sizes and contents)."""
     out = b""
@@ -307,6 +315,17 @@ def run_images(data, tmp):
     load_image(FileSource(p), xyz=False)
 
 
+def run_table(data, tmp):
+    import cv2
+    d = os.path.join(tmp, "t")
+    os.makedirs(d)
+    for n in "abcd":
+        cv2.imwrite(os.path.join(d, f"{n}.png"), np.full((2, 2, 3), 9, np.uint8))
+    with open(os.path.join(d, "angles.json" if data[:1] == b"j" else "angles.csv"), "wb") as f:
+        f.write(data[1:])
+    _open_and_info(d)
+
+
 def run_zip(data, tmp):
     p = os.path.join(tmp, "u.zip")
     with open(p, "wb") as f:
@@ -315,7 +334,7 @@ def run_zip(data, tmp):
 
 
 TARGETS = {name: (globals()[f"seeds_{name.split('_')[0]}"], globals()[f"run_{name}"])
-           for name in ("bonn", "bdi", "native", "compressed", "factors", "lp", "images", "zip")}
+           for name in ("bonn", "bdi", "native", "compressed", "factors", "lp", "images", "zip", "table")}
 
 
 # ---------------------------------------------------------------------------
@@ -401,10 +420,11 @@ def mutate_loop(name, seconds, seed, scratch):
     rng = random.Random(seed)
     findings = {}
     execs = 0
-    for s in seeds:                                  # the seeds themselves must read
-        f = judge(run, s, scratch)
-        if f:
-            findings.setdefault(("seed-" + f[0], f[1]), (f[2], s))
+    for i, s in enumerate(seeds):                    # the seeds themselves must read, without any error
+        try:
+            run(s, tempfile.mkdtemp(dir=scratch))
+        except Exception as e:                       # noqa: BLE001
+            raise SystemExit(f"{name}: seed {i} does not read ({type(e).__name__}: {e}): fix the seed first")
     pool = list(seeds)
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
@@ -473,7 +493,7 @@ def main(argv=None):
     engine = args.engine
     if engine == "auto":
         try:
-            import atheris  # noqa: F401
+            import atheris  # noqa: F401 (only whether it imports)
             engine = "atheris" if len(args.targets) == 1 else "mutate"
         except ImportError:
             engine = "mutate"

@@ -605,6 +605,12 @@ class TestManifestSchema:
         edit_json(d / "compressed.json", edit)
         expect_cli_error(capfd, d / "compressed.json", "info", d, words=words)
 
+    def test_angles_csv_with_a_field_over_the_csv_limit(self, tmp_path, capfd):
+        t = tmp_path / "t"
+        png(t / "a.png", np.zeros((2, 2, 3), np.uint8))
+        (t / "angles.csv").write_text('file,theta_v,phi_v,theta_l,phi_l\n"' + "x" * 200000 + '",0,0,0,0\n')
+        expect_cli_error(capfd, t / "angles.csv", "info", t, words=["not readable CSV", "field limit"])
+
     def test_manifest_that_is_not_an_object(self, tmp_path, capfd):
         d = compressed_dir(tmp_path)
         (d / "compressed.json").write_text("[1, 2, 3]")
@@ -840,6 +846,9 @@ class TestFactorFolders:
         (lambda m: m["angular"].update(file="../angular.exr"), ["outside the container"]),
         (lambda m: m["lookup"].update(size=-3), ["lookup.size", "≥ 1"]),
         (lambda m: m.update(width=5), ["spatial.levels[0]", "5×4"]),
+        (lambda m: m["model"].update(color={"model": "linear"}), ["model.color.matrix", "needs a matrix"]),
+        (lambda m: m["model"].update(color={"model": "hsv"}), ["model.color.model", "one of"]),
+        (lambda m: m["spatial"].update(filter="bilinear-per-corner"), ["spatial.filter", "cluster map"]),
     ])
     def test_manifest(self, tmp_path, edit, words):
         d = factor_dir(tmp_path)

@@ -568,17 +568,21 @@ def _table(items, path):
             text = raw.decode("utf-8-sig")
         except UnicodeDecodeError:
             raise BTFError("angle table is not UTF-8 text", src.name) from None
-        reader = csv.DictReader(io.StringIO(text))
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        miss = [c for c in TABLE_COLUMNS if c not in cols]
-        if miss:
-            raise BTFError(f"angle table lacks column(s) {', '.join(miss)} (header must name "
-                           f"{', '.join(TABLE_COLUMNS)})", src.name)
-        for i, r in enumerate(reader):
-            r = {(k or "").strip(): v for k, v in r.items()}
-            if all((v is None or str(v).strip() == "") for v in r.values()):
-                continue
-            rows.append((f"line {i + 2}", r))
+        try:
+            reader = csv.DictReader(io.StringIO(text))
+            cols = [c.strip() for c in (reader.fieldnames or [])]
+            miss = [c for c in TABLE_COLUMNS if c not in cols]
+            if miss:
+                raise BTFError(f"angle table lacks column(s) {', '.join(miss)} (header must name "
+                               f"{', '.join(TABLE_COLUMNS)})", src.name)
+            for i, r in enumerate(reader):
+                r = {(k or "").strip(): v for k, v in r.items()}
+                if all((v is None or str(v).strip() == "" if not isinstance(v, list) else not any(v))
+                       for v in r.values()):
+                    continue
+                rows.append((f"line {reader.line_num}", r))
+        except csv.Error as e:        # e.g. a field over the csv module's limit (128 KiB)
+            raise BTFError(f"angle table is not readable CSV ({e})", src.name) from None
     if not rows:
         raise BTFError("angle table has no rows", src.name)
     base_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
