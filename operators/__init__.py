@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-_modules = ("apply_material", "panel", "cli_command")
+_modules = ("apply_material", "panel", "cli_command", "capture_panel")
 
 
 def _subs():
