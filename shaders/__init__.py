@@ -7,7 +7,7 @@ from __future__ import annotations
 
 
 def register():
-    from . import lights
+    from . import lights, osl_material  # noqa: F401 (osl_material installs its light hooks)
     lights.register()
 
 

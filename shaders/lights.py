@@ -149,6 +149,23 @@ def slot_count(node):
     return n
 
 
+# An OSL BTF node regenerates its source when the lights or the world change. osl_material (above this
+# module: it builds on wire_lights) installs how at import; shaders.register() imports it.
+_osl_hooks = {}
+
+
+def set_osl_hooks(sync_environment, regenerate, env_stale):
+    """Install the OSL node's callbacks: ``sync_environment(node, scene) -> bool`` (the world changed),
+    ``regenerate(node, lights)`` (new source for these lights), ``env_stale(node, scene) -> bool``."""
+    _osl_hooks.update(sync_environment=sync_environment, regenerate=regenerate, env_stale=env_stale)
+
+
+def _osl():
+    if not _osl_hooks:     # an OSL BTF node exists only where osl_material was imported (or registered)
+        raise RuntimeError("shaders.osl_material is not loaded: call shaders.register() first")
+    return _osl_hooks
+
+
 def _is_btf_osl(node):
     return node.bl_idname == "ShaderNodeScript" and bool(node.get("btf_osl"))
 
@@ -172,10 +189,10 @@ def wire_lights(material_or_node, scene, max_lights=None):
     sig = light_signature(lights)
     for node in _targets(material_or_node):
         if _is_btf_osl(node):
-            from . import osl_material
-            env_changed = osl_material.sync_environment(node, scene)
+            osl = _osl()
+            env_changed = osl["sync_environment"](node, scene)
             if node.get(SIGNATURE_PROP) != sig or env_changed:
-                osl_material.regenerate(node, lights)
+                osl["regenerate"](node, lights)
                 node[SIGNATURE_PROP] = sig
             use = lights
         else:
@@ -200,8 +217,7 @@ def _on_depsgraph_update(scene, depsgraph=None):
         lights = scene_lights(scene, None if ml < 0 else ml)
         stale = light_signature(lights) != mat[SIGNATURE_PROP]
         if not stale and mat.node_tree is not None:
-            from . import osl_material
-            stale = any(osl_material.env_stale(n, scene) for n in mat.node_tree.nodes if _is_btf_osl(n))
+            stale = any(_osl()["env_stale"](n, scene) for n in mat.node_tree.nodes if _is_btf_osl(n))
         if stale:
             wire_lights(mat, scene, None if ml < 0 else ml)
 

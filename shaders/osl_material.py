@@ -783,3 +783,11 @@ def write_env_table(path, dirs, irradiance):
     img[0], img[1] = dirs, e[:, :3]
     write_exr(path, img)
     return len(dirs)
+
+
+def _install_light_hooks():
+    from . import lights
+    lights.set_osl_hooks(sync_environment, regenerate, env_stale)
+
+
+_install_light_hooks()

@@ -2,7 +2,7 @@
 
 Everything the numpy reference renderer (``btf_addon/render/reference.py``)
 must reproduce is fixed here, in world units (metres) and radians/degrees as
-stated. The CLI specs are parsed by ``btf_addon.render.cli.parse_camera`` /
+stated. The CLI specs are parsed by ``btf_addon.render.specs.parse_camera`` /
 ``parse_light`` (no bpy), into the plain dicts these builders take.
 
 Texture space and local frame

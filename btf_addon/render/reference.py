@@ -338,7 +338,7 @@ def render(obj, scene="plane", camera="top-ortho", lights=("sun:0,0",), size=Non
     -------
     float32 (H, W, 3) linear radiance.
     """
-    from .cli import parse_camera, parse_light
+    from .specs import parse_camera, parse_light
     ev = PointEvaluator(obj, closure_views)
     cam = parse_camera(camera) if isinstance(camera, str) else dict(camera)
     specs = [parse_light(s) if isinstance(s, str) else dict(s) for s in lights]
@@ -458,7 +458,7 @@ def parse_occluder(spec):
 
 def render_cli(obj, args):
     """``btf render --reference``: the CLI's parsed args -> image."""
-    from .cli import parse_camera
+    from .specs import parse_camera
     scene = args.scene
     if scene not in SCENES:
         raise BTFError(f"--reference renders --scene {', '.join(SCENES)}, not {scene!r}")
