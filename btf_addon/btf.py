@@ -526,7 +526,10 @@ class BTF(BTFSource):
                     raise BTFError("BTF values contain NaN/Inf", self.meta.get("path"))
             lo = min(lo, float(raw.min()))
             hi = max(hi, float(raw.max()))
-        f = self.to_linear(np.array([lo, hi]).astype(self.data.dtype))
+        with np.errstate(over="ignore"):
+            f = self.to_linear(np.array([lo, hi]).astype(self.data.dtype))
+        if not np.all(np.isfinite(f)):
+            raise BTFError(f"BTF values times the scale {self.scale:g} overflow to Inf", self.meta.get("path"))
         return float(f[0]), float(f[1])
 
     def check_finite(self, what=None):

@@ -34,12 +34,15 @@ _STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
 
 def json_depth(raw: bytes) -> int:
     """Deepest ``[``/``{`` nesting of JSON text (strings skipped), without parsing it."""
-    body = _STRINGS.sub(b'""', raw)
-    a = np.frombuffer(body, dtype=np.uint8)
-    step = np.zeros(a.shape, dtype=np.int32)
-    step[(a == ord("[")) | (a == ord("{"))] = 1
-    step[(a == ord("]")) | (a == ord("}"))] = -1
-    return int(np.cumsum(step).max(initial=0))
+    body = np.frombuffer(_STRINGS.sub(b'""', raw), dtype=np.uint8)
+    deepest, level = 0, 0
+    for i in range(0, len(body), 1 << 20):          # in 1 MiB pieces: memory stays small for any size
+        a = body[i:i + (1 << 20)]
+        step = ((a == ord("[")) | (a == ord("{"))).astype(np.int32) - ((a == ord("]")) | (a == ord("}")))
+        run = np.cumsum(step) + level
+        deepest = max(deepest, int(run.max(initial=level)))
+        level = int(run[-1]) if len(run) else level
+    return deepest
 
 
 def parse_json(raw: bytes, name, max_depth=MAX_JSON_DEPTH, what="manifest"):

@@ -776,6 +776,15 @@ class TestNonFiniteValues:
             expect_cli_error(capfd, d, "convert", d, out, "--to", to, words=["NaN/Inf"], output=out)
         assert leftovers(tmp_path) == []
 
+    def test_scale_that_overflows_the_values(self, tmp_path, capfd):
+        b = tiny_btf()
+        b.data[0, 0, 0, 0, 0] = 3e38
+        d = native_dir(tmp_path, btf=b)
+        edit_json(d / "btf.json", lambda m: m.update(scale=10.0))
+        expect_cli_error(capfd, d, "info", d, words=["scale 10", "overflow"])
+        out = tmp_path / "o"
+        expect_cli_error(capfd, d, "convert", d, out, "--to", "native", words=["overflow"], output=out)
+
     def test_dfmf_whose_decode_is_inf(self, tmp_path, capfd):
         # log-RGB colour model: value = exp(U·SxV) − ε; finite factors, exp(200) overflows float32
         U = [np.full((tb.NV * tb.NL, 1), 10.0) for _ in range(3)]
