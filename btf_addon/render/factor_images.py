@@ -122,7 +122,7 @@ from .. import schema
 from ..btf import atomic_dir, read_manifest
 from ..errors import BTFError, check_alloc
 from ..imageio import read_exr, write_exr
-from ..sampling import Sampling
+from ..sampling import Sampling, octa_encode, octa_texel, octa_texel_dirs  # noqa: F401 (this module's public names too)
 
 FORMAT = "btf_addon-factor-images"
 MANIFEST = "factors.json"
@@ -582,35 +582,6 @@ def _mip_chain(model, levels):
 # ---------------------------------------------------------------------------
 # direction lookup (hemi-octahedral map)
 # ---------------------------------------------------------------------------
-
-def octa_encode(dirs):
-    """Local directions ``(..., 3)`` -> map coordinates (u, v) in [0, 1]² (Blender UV, v up)."""
-    d = np.asarray(dirs, dtype=np.float64)
-    z = np.maximum(d[..., 2], 0.0)
-    s = np.abs(d[..., 0]) + np.abs(d[..., 1]) + z
-    s = np.where(s == 0, 1.0, s)
-    px, py = d[..., 0] / s, d[..., 1] / s
-    return (px + py + 1) * 0.5, (px - py + 1) * 0.5
-
-
-def octa_texel(dirs, n):
-    """Local directions -> (row, col) of the n×n lookup image (row 0 = top)."""
-    u, v = octa_encode(dirs)
-    col = np.clip(np.floor(u * n), 0, n - 1).astype(np.int64)
-    row = np.clip(np.floor((1 - v) * n), 0, n - 1).astype(np.int64)
-    return row, col
-
-
-def octa_texel_dirs(n):
-    """Unit directions ``(n, n, 3)`` at the lookup texel centres."""
-    c = np.arange(n) + 0.5
-    a = (2 * c / n - 1)[None, :]
-    b = (1 - 2 * c / n)[:, None]
-    px, py = (a + b) / 2, (a - b) / 2
-    z = np.maximum(1 - np.abs(px) - np.abs(py), 0.0)
-    d = np.stack(np.broadcast_arrays(px, py, z), axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
 
 def lookup_tables(sampling: Sampling, n=LOOKUP_SIZE):
     """Index and weight images ``(n, n, 3)`` float32 for ``sampling``."""
