@@ -320,7 +320,7 @@ def test_binned_env_conserves_hemisphere_energy():
 
 def test_bad_inputs(tmp_path):
     b = lambert_btf()
-    with pytest.raises(BTFError, match="plane, sphere, sphere\+floor"):
+    with pytest.raises(BTFError, match=r"plane, sphere, sphere\+floor"):
         reference.render(b, "cube", "top-ortho", ["sun:0,0"])
     with pytest.raises(BTFError, match="environment map not found"):
         reference.render(b, "plane", "top-ortho", [f"env:{tmp_path / 'missing.exr'}"])
