@@ -237,3 +237,13 @@ def test_camera_that_returns_nothing(tmp_path):
     finally:
         rig.close()
     assert Session.open(out).records == []
+
+
+def test_sparse_plan_is_refused_by_postprocess(tmp_path):
+    pf = tmp_path / "plan.txt"
+    pf.write_text("0 0 30 0\n40 60 45 120\n")                       # 2 of the 2 × 2 pairs
+    plan = rigmod.custom_plan(str(pf))
+    s = Session.create(str(tmp_path / "s"), plan, [0, 1], "sim://grbl", {}, (1.0,), 16)
+    with pytest.raises(BTFError, match="measures 2 of the 2 × 2 view/light pairs"):
+        postprocess(s.path, str(tmp_path / "b"))
+    assert not os.path.exists(tmp_path / "b")

@@ -24,8 +24,8 @@ def make_camera(spec, port, plan, exposures, texels, kind, seed, supersample=3):
         return SimRigCamera(device_for_url(port), VirtualCamera(kind=kind, texels=texels, seed=seed, noise_seed=seed,
                                                                   supersample=supersample),
                             exposures, plan.profile)
-    raise BTFError(f"camera backend {spec!r} is not available in this build (only 'sim'; watch folder, "
-                   "OpenCV VideoCapture and gphoto2 are not implemented yet)")
+    from .backends import make_backend
+    return make_backend(spec, exposures)
 
 
 def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1.0, 4.0), texels=64,
@@ -97,7 +97,7 @@ def cmd_capture(args):
 def cmd_postprocess(args):
     from ..cli import emit
     from .session import postprocess
-    r = postprocess(args.session, args.out)
+    r = postprocess(args.session, args.out, calibration_dir=args.calibration)
     emit(args, r, f"wrote {args.out}: {r['images']} images, registration max "
                   f"{r['registration_px_max'] if r['registration_px_max'] is None else round(r['registration_px_max'], 3)} px")
 
@@ -107,7 +107,7 @@ def register(sub):
     p = sub.add_parser("capture", help="capture a BTF on a rig (GRBL or line protocol; sim:// for the simulator)")
     p.add_argument("--port", required=True, help="serial port, socket://HOST:PORT or sim://grbl?faults=…&seed=N")
     p.add_argument("--plan", required=True, help="bonn81 | dome[:FILE.lp] | array | custom:FILE | grid:NV,NL")
-    p.add_argument("--camera", default="sim", help="sim (the simulated rig's camera)")
+    p.add_argument("--camera", default="sim", help="sim | folder:DIR | opencv:N | gphoto2")
     p.add_argument("--out", required=True, help="session directory")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--exposures", default="0.25,1,4", help="bracket, seconds")
@@ -121,5 +121,6 @@ def register(sub):
     p = sub.add_parser("postprocess", help="capture session -> BTF (calibration, registration, HDR, rectification)")
     p.add_argument("session")
     p.add_argument("--out", required=True)
+    p.add_argument("--calibration", help="folder of ChArUco board images (sessions without calib/ frames)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_postprocess)

@@ -421,10 +421,19 @@ def _read_u8(session, fi):
     return np.clip(np.round(img[..., :3] * 255), 0, 255).astype(np.uint8)
 
 
-def lens_calibration(session):
-    """K, dist of the session: from its ChArUco frames, or the camera model recorded by a simulated
-    line rig (a fixed camera at the normal cannot see the board at the tilts calibration needs)."""
+def lens_calibration(session, calibration_dir=None):
+    """K, dist of the session: from ``calibration_dir`` (ChArUco board images), its own ChArUco
+    frames, or the camera model recorded by a simulated line rig (a fixed camera at the normal
+    cannot see the board at the tilts calibration needs)."""
     from .postprocess import calibrate_lens
+    if calibration_dir is not None:
+        from .backends import IMAGE_EXT, _read_u8
+        if not os.path.isdir(calibration_dir):
+            raise BTFError("the calibration folder does not exist", calibration_dir)
+        names = sorted(f for f in os.listdir(calibration_dir) if f.lower().endswith(IMAGE_EXT))
+        c = calibrate_lens([_read_u8(os.path.join(calibration_dir, f)) for f in names])
+        return np.asarray(c["K"]), np.asarray(c["dist"]), {"source": "charuco", "rms_px": c["rms"],
+                                                            "views": c["views"], "folder": calibration_dir}
     cal = session.manifest.get("calibration")
     if cal and cal.get("kind") == "charuco":
         frames = [_read_u8(session, fi) for fi in cal["files"]]
@@ -436,7 +445,7 @@ def lens_calibration(session):
     raise BTFError("the session has no lens calibration (no ChArUco frames, no camera model)", session.path)
 
 
-def postprocess(session_path, out, progress=None, details=None):
+def postprocess(session_path, out, progress=None, details=None, calibration_dir=None):
     """Session → native BTF at ``out`` with per-image registration error and measured angles.
 
     ``details``: a list that receives, per image, the pose record and the registration (the
@@ -446,12 +455,16 @@ def postprocess(session_path, out, progress=None, details=None):
     from .postprocess import process_image
     session = Session.open(session_path)
     plan = session.plan()
+    nv, nl = len(plan.views), len(plan.lights)
+    if len({(int(a), int(b)) for a, b in plan.pairs}) != nv * nl:
+        raise BTFError(f"the plan measures {len(plan.pairs)} of the {nv} × {nl} view/light pairs; a BTF "
+                       "needs every light at every view (the images stay in the session)", session.path)
     recs = {int(r["pose"]): r for r in session.records}
     missing = [k for k in range(len(plan)) if k not in recs]
     if missing:
         raise BTFError(f"the session is incomplete: {len(missing)} of {len(plan)} poses not captured "
                        f"(first: pose {missing[0]}); resume the capture first", session.path)
-    K, dist, cal = lens_calibration(session)
+    K, dist, cal = lens_calibration(session, calibration_dir)
     T = int(session.manifest["texels"])
     distance = ((session.manifest.get("camera") or {}).get("model") or {}).get("distance_mm")
     nv, nl = len(plan.views), len(plan.lights)
