@@ -247,3 +247,24 @@ def test_sparse_plan_is_refused_by_postprocess(tmp_path):
     with pytest.raises(BTFError, match="measures 2 of the 2 × 2 view/light pairs"):
         postprocess(s.path, str(tmp_path / "b"))
     assert not os.path.exists(tmp_path / "b")
+
+
+def test_camera_array_on_the_line_protocol(tmp_path):
+    """A 4-camera × 4-flash array (the 151 × 151 Bonn Dome II plan, scaled down): nothing moves,
+    the line protocol selects camera and flash; the images match the true BTF."""
+    from btf_addon.capture.camera import VirtualCamera
+    from btf_addon.capture.rigctl import open_rig
+    from btf_addon.capture.session import SimRigCamera, run_capture
+    plan = rigmod.array_plan(4)
+    url = "sim://array?cams=4&leds=4&faults=lost,garbage&every=13&speed=100&rig=array"
+    cam = SimRigCamera(sim.device_for_url(url), VirtualCamera(texels=16, supersample=2), (0.25, 1, 4), plan.profile)
+    info = cam.info()
+    s = Session.create(str(tmp_path / "s"), plan, rigmod.travel_order(plan), url, info, (0.25, 1, 4), 16)
+    rig = open_rig(url, plan.profile, fast=True)
+    try:
+        res = run_capture(s, rig, cam)
+    finally:
+        rig.close()
+    assert res["poses"] == 16 and {k for k, _, _ in sim.device_for_url(url).fault_log} == {"lost", "garbage"}
+    ratio, _ = _truth_check(s.path, str(tmp_path / "b"), 16)
+    assert np.all(np.abs(ratio - 1) < 0.08), ratio
