@@ -427,11 +427,11 @@ def lens_calibration(session, calibration_dir=None):
     cannot see the board at the tilts calibration needs)."""
     from .postprocess import calibrate_lens
     if calibration_dir is not None:
-        from .backends import IMAGE_EXT, _read_u8
+        from .backends import IMAGE_EXT, _read_u8 as read_frame
         if not os.path.isdir(calibration_dir):
             raise BTFError("the calibration folder does not exist", calibration_dir)
         names = sorted(f for f in os.listdir(calibration_dir) if f.lower().endswith(IMAGE_EXT))
-        c = calibrate_lens([_read_u8(os.path.join(calibration_dir, f)) for f in names])
+        c = calibrate_lens([read_frame(os.path.join(calibration_dir, f)) for f in names])
         return np.asarray(c["K"]), np.asarray(c["dist"]), {"source": "charuco", "rms_px": c["rms"],
                                                             "views": c["views"], "folder": calibration_dir}
     cal = session.manifest.get("calibration")
