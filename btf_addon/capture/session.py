@@ -121,19 +121,24 @@ class Session:
             with open(jpath, "rb") as f:
                 raw = f.read()
             good = 0
-            for line in raw.split(b"\n"):
+            lines = raw.split(b"\n")
+            # only newline-terminated lines are complete: what follows the last newline was torn by
+            # a crash mid-append (even if it happens to parse) and is dropped below
+            for line in lines[:-1]:
                 if not line.strip():
                     good += len(line) + 1
                     continue
                 try:
                     rec = json.loads(line)
                 except ValueError:
-                    break                          # a torn last line (crash mid-append): dropped below
+                    raise BTFError(f"journal line {len(records) + 1} is not JSON (edited by hand?)", jpath) from None
+                if not (isinstance(rec, dict) and isinstance(rec.get("pose"), int) and rec.get("files")):
+                    raise BTFError(f"journal line {len(records) + 1} is not a pose record", jpath)
                 records.append(rec)
                 good += len(line) + 1
             if good < len(raw):
                 with open(jpath, "r+b") as f:
-                    f.truncate(min(good, len(raw)))
+                    f.truncate(good)
         else:
             records = list(manifest.get("images", []))
         # the manifest snapshot must be a prefix of the journal
