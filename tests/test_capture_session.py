@@ -268,3 +268,28 @@ def test_camera_array_on_the_line_protocol(tmp_path):
     assert res["poses"] == 16 and {k for k, _, _ in sim.device_for_url(url).fault_log} == {"lost", "garbage"}
     ratio, _ = _truth_check(s.path, str(tmp_path / "b"), 16)
     assert np.all(np.abs(ratio - 1) < 0.08), ratio
+
+
+def test_colorchecker_colour_correction(tmp_path):
+    """The virtual camera's filters mix the channels (crosstalk); the ColorChecker frame of the
+    session (cv2.mcc + cv2.ccm) undoes it: per-channel image means near the true BTF with it, far
+    without it."""
+    from btf_addon.btf import read_native
+    from btf_addon.gonio import make_sample
+    out = str(tmp_path / "s")
+    capture("sim://grbl?speed=300&rig=cc", "grid:2,2", out, texels=16, supersample=2)
+    r = postprocess(out, str(tmp_path / "b1"))
+    assert len(r["lens"]["ccm"]) == 9 and r["lens"]["ccm_loss_deltaE"] < 2.0
+
+    def channel_error(path):
+        b = read_native(path)
+        t = make_sample("corduroy", 16, b.views, b.lights, 0).data
+        return np.abs(np.asarray(b.data).mean(axis=(2, 3)) / t.mean(axis=(2, 3)) - 1).max(axis=(0, 1))
+    with_ccm = channel_error(str(tmp_path / "b1"))
+    m = json.load(open(os.path.join(out, "manifest.json")))
+    del m["calibration"]["colorchecker"]
+    json.dump(m, open(os.path.join(out, "manifest.json"), "w"))
+    postprocess(out, str(tmp_path / "b2"))
+    without = channel_error(str(tmp_path / "b2"))
+    assert with_ccm.max() <= 0.10, with_ccm          # the blue of the red corduroy is small and noisy
+    assert without[2] >= 3 * with_ccm[2] and without.max() >= 0.2, (with_ccm, without)

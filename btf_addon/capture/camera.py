@@ -120,6 +120,17 @@ class SensorModel:
     full_well: float = 4000.0        # electrons at saturation (shot noise)
     read_noise: float = 0.002        # in units of full scale
     black: float = 0.0
+    # camera RGB = crosstalk @ scene linear sRGB: the filters' overlap, which a ColorChecker and a
+    # 3×3 colour correction undo (doubly stochastic: greys stay grey, the channel sum is kept)
+    crosstalk: tuple = ((0.86, 0.10, 0.04), (0.08, 0.84, 0.08), (0.06, 0.06, 0.88))
+
+
+# ColorChecker Classic (24 patches, row by row) in 8-bit sRGB (BabelColor averages, D65)
+COLORCHECKER_SRGB8 = np.array([
+    (115, 82, 68), (194, 150, 130), (98, 122, 157), (87, 108, 67), (133, 128, 177), (103, 189, 170),
+    (214, 126, 44), (80, 91, 166), (193, 90, 99), (94, 60, 108), (157, 188, 64), (224, 163, 46),
+    (56, 61, 150), (70, 148, 73), (175, 54, 60), (231, 199, 31), (187, 86, 149), (8, 133, 161),
+    (243, 243, 242), (200, 200, 200), (160, 160, 160), (122, 122, 121), (85, 85, 85), (52, 52, 52)])
 
 
 class VirtualCamera:
@@ -266,7 +277,8 @@ class VirtualCamera:
         """8-bit sRGB image (H, W, 3) of ``radiance`` at ``exposure_s``: shot + read noise, clipping."""
         from ..imageio import linear_to_srgb
         rng = np.random.default_rng([self.noise_seed, *np.atleast_1d(frame_seed)])
-        sig = np.clip(radiance * self.sensor.gain * exposure_s, 0, None).astype(np.float32)
+        cam_rgb = radiance @ np.asarray(self.sensor.crosstalk, float).T
+        sig = np.clip(cam_rgb * self.sensor.gain * exposure_s, 0, None).astype(np.float32)
         # shot noise (Poisson, Gaussian approximation) and read noise in one draw
         sd = np.sqrt(sig / self.sensor.full_well + self.sensor.read_noise ** 2)
         noisy = sig + sd * rng.standard_normal(sig.shape, dtype=np.float32) + self.sensor.black
@@ -297,6 +309,29 @@ class VirtualCamera:
         s = self.ss
         rad = val.reshape(m.height, s, m.width, s).mean(axis=(1, 3))
         return self.expose(np.repeat(rad[..., None], 3, -1), exposure_s, 1_000_000 + int(frame_seed))
+
+
+    def render_colorchecker(self, exposure_s=1.0, frame_seed=0, patch_mm=11.0, gap_mm=2.5):
+        """8-bit frame of a ColorChecker (6 × 4 patches, ``patch_mm``) lying on the turntable, camera
+        at the normal, lit from the normal: for the colour calibration."""
+        from ..imageio import srgb_to_linear
+        xy = self.plane_coords(0.0, 0.0)
+        x, y = xy[..., 0], xy[..., 1]
+        pitch = patch_mm + gap_mm
+        w, h = 6 * pitch + gap_mm, 4 * pitch + gap_mm
+        val = np.full(x.shape + (3,), self.holder.albedo)
+        inside = (np.abs(x) <= w / 2) & (np.abs(y) <= h / 2)
+        val[inside] = 0.03                                         # the chart's black frame
+        cx = (x + w / 2 - gap_mm) / pitch
+        cy = (h / 2 - gap_mm - y) / pitch
+        col, row = np.floor(cx), np.floor(cy)
+        patch = inside & (col >= 0) & (col < 6) & (row >= 0) & (row < 4) & \
+            ((cx - col) * pitch < patch_mm) & ((cy - row) * pitch < patch_mm)
+        k = (row[patch] * 6 + col[patch]).astype(int)
+        val[patch] = srgb_to_linear(COLORCHECKER_SRGB8 / 255.0)[k]
+        m = self.model
+        rad = val.reshape(m.height, self.ss, m.width, self.ss, 3).mean(axis=(1, 3))
+        return self.expose(rad, exposure_s, 2_000_000 + int(frame_seed))
 
 
 @dataclass

@@ -3,6 +3,8 @@ rectification to the sample plane, HDR merge, normalisation to reflectance units
 
 Per image (seed §2.2.1, the Bonn pipeline):
 
+0. **Colour correction** (sessions with a ColorChecker frame): ``cv2.mcc`` finds the chart,
+   ``cv2.ccm`` fits a 3×3 matrix, applied to every merged image.
 1. **HDR merge** of the exposure bracket: ``cv2.createMergeDebevec`` with the camera's response
    (known for an sRGB-encoding camera; else estimated with ``cv2.createCalibrateDebevec``).
 2. **Marker detection** with ``cv2.aruco.ArucoDetector`` (sub-pixel corner refinement) on the
@@ -87,6 +89,31 @@ def calibrate_lens(images, min_corners=12):
     K0 = np.array([[f0, 0, (w - 1) / 2], [0, f0, (h - 1) / 2], [0, 0, 1.0]])
     rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, size, K0, np.zeros(5), flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS)
     return {"K": K, "dist": dist.ravel()[:5], "rms": float(rms), "views": len(obj)}
+
+
+def colour_correction(image, reference_srgb8=None):
+    """3×3 colour correction (row vectors: corrected = linear @ M) from one 8-bit RGB frame of a
+    ColorChecker Classic: ``cv2.mcc`` finds the chart and its 24 patch means, ``cv2.ccm`` fits the
+    matrix (linear input: the frame is linearised first) against the chart's reference values —
+    ``reference_srgb8`` (24, 3), the chart's published sRGB values (default: the BabelColor averages
+    of :data:`.camera.COLORCHECKER_SRGB8`; None of OpenCV's built-in Macbeth data is used, as it
+    differs from a given chart by ~1 ΔE, a few per cent in a channel).
+    Returns (M (3, 3), loss ΔE). Raises BTFError if no chart is found."""
+    import cv2
+    from ..imageio import srgb_to_linear
+    from .camera import COLORCHECKER_SRGB8
+    ref = np.asarray(COLORCHECKER_SRGB8 if reference_srgb8 is None else reference_srgb8, np.float64)
+    det = cv2.mcc.CCheckerDetector_create()
+    if not det.process(np.ascontiguousarray(image[..., ::-1]), cv2.mcc.MCC24):
+        raise BTFError("no ColorChecker found in the colour calibration frame")
+    rgb = det.getBestColorChecker().getChartsRGB()[:, 1].reshape(24, 3)
+    src = srgb_to_linear(rgb / 255.0).astype(np.float64).reshape(24, 1, 3)
+    model = cv2.ccm_ColorCorrectionModel(src, (ref / 255.0).reshape(24, 1, 3), cv2.ccm.COLOR_SPACE_sRGB)
+    model.setColorSpace(cv2.ccm.COLOR_SPACE_sRGB)
+    model.setCCM_TYPE(cv2.ccm.CCM_3x3)
+    model.setLinear(cv2.ccm.LINEARIZATION_IDENTITY)
+    model.run()
+    return np.asarray(model.getCCM(), np.float64), float(model.getLoss())
 
 
 def srgb_response():
@@ -325,13 +352,18 @@ def best_exposure(images):
     return best
 
 
-def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, holder=None, response=None):
+def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, holder=None, response=None,
+                  ccm=None):
     """One pose: bracket → (texels² × 3 BTF image in reflectance units, registration info dict).
 
     ``model``: (θ_v, ρ, distance_mm) for the fallback homography when markers are not found.
+    ``ccm``: 3×3 colour correction applied to the merged linear image (row vectors).
     """
     holder = holder or Holder()
     hdr = merge_hdr(images, exposures, srgb_response() if response is None else response)
+    if ccm is not None:
+        hdr = np.ascontiguousarray((hdr.reshape(-1, 3) @ np.asarray(ccm, np.float32)).reshape(hdr.shape),
+                                   dtype=np.float32)
     k = best_exposure(images)
     markers = detect_markers(images[k])
     fine = refine_corners(hdr.mean(axis=-1), markers, K, dist)

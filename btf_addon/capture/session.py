@@ -409,6 +409,10 @@ def capture_calibration(session, rig, camera, poses=CALIBRATION_POSES):
         fi = session.write_file(f"calib/board_{j:02d}.png", encode_png(img))
         names.append(fi)
     session.manifest["calibration"] = {"kind": "charuco", "files": names}
+    if hasattr(camera.virtual, "render_colorchecker"):
+        rig.goto([0.0, 0.0, 0.0, 0.0])
+        fi = session.write_file("calib/colorchecker.png", encode_png(camera.virtual.render_colorchecker(1.0)))
+        session.manifest["calibration"]["colorchecker"] = fi
     session.write_manifest()
     return names
 
@@ -470,6 +474,12 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
         raise BTFError(f"the session is incomplete: {len(missing)} of {len(plan)} poses not captured "
                        f"(first: pose {missing[0]}); resume the capture first", session.path)
     K, dist, cal = lens_calibration(session, calibration_dir)
+    ccm = None
+    cc = (session.manifest.get("calibration") or {}).get("colorchecker")
+    if cc:
+        from .postprocess import colour_correction
+        ccm, loss = colour_correction(_read_u8(session, cc))
+        cal = {**cal, "ccm": np.round(ccm, 6).ravel().tolist(), "ccm_loss_deltaE": round(loss, 4)}
     T = int(session.manifest["texels"])
     distance = ((session.manifest.get("camera") or {}).get("model") or {}).get("distance_mm")
     nv, nl = len(plan.views), len(plan.lights)
@@ -493,7 +503,8 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
             ax = rigmod.gonio_pose([tv], [pv], [tl], [pl])[0]
             model = (ax[0], ax[1], distance)
         try:
-            img, info = process_image(frames, exposures, K, dist, T, r["measured_light_deg"][0], model=model)
+            img, info = process_image(frames, exposures, K, dist, T, r["measured_light_deg"][0], model=model,
+                                      ccm=ccm)
         except BTFError as e:
             raise BTFError(f"pose {k} ({r['files'][0]['name']}): {e.problem}", session.path) from None
         data[iv, il] = img
