@@ -52,6 +52,8 @@ def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1
         texels = session.manifest["texels"]
         cam_info = session.manifest.get("camera") or {}
         kind = cam_info.get("sample", kind)
+        seed = cam_info.get("seed", seed)
+        supersample = cam_info.get("supersample", supersample)
     else:
         plan = rigmod.plan_from_spec(plan_spec)
         order = rigmod.travel_order(plan)

@@ -277,7 +277,7 @@ class SimRigCamera:
 
     def info(self):
         return {"kind": "sim", "sample": self.virtual.kind, "texels": self.virtual.texels,
-                "model": self.virtual.model.to_json()}
+                "seed": self.virtual.seed, "supersample": self.virtual.ss, "model": self.virtual.model.to_json()}
 
     def capture(self, frame_seed):
         state, moving = self.device.physical()
