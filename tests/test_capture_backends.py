@@ -1,6 +1,5 @@
 """Camera backends for real rigs: watch folder, OpenCV VideoCapture, gphoto2 — each bracketing —
 and a capture with a watch-folder camera postprocessed with a separate calibration folder."""
-import os
 import stat
 import sys
 import threading

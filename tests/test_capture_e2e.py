@@ -16,7 +16,6 @@ views, so texel-level detail is partly below its resolution):
   image means within 12 %.
 """
 import json
-import os
 
 import numpy as np
 import pytest

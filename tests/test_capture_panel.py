@@ -1,7 +1,6 @@
 """The capture panel (operators/capture_panel.py) in bpy: registers without pyserial/OpenCV, runs a
 small simulated capture in background mode, and pause/abort/resume a threaded one."""
 import json
-import os
 import sys
 import time
 
