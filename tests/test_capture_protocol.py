@@ -224,3 +224,21 @@ def test_line_protocol_dome():
         assert sim.device_for_url(url).physical()[0]["led"] is None
     finally:
         d.close()
+
+
+def test_rig_without_homing_switches_unlocks():
+    from btf_addon.capture.rigctl import GrblRig
+    url = "sim://grbl?speed=100&rig=nohome"
+    dev = sim.device_for_url(url)
+    dev.homing_enabled = False                 # $22=0: $H answers error:5
+    logs = []
+    rig = GrblRig(url, gonio_profile(), timeout=1.0, wake_delay=0.05, log=logs.append).open()
+    try:
+        rig.driver.send("G90 G0 X10")
+        rig.driver.sync()
+        rig.driver.soft_reset()                # no alarm: Idle, position kept
+        rig.driver.needs_homing = True         # as after an alarm
+        assert rig.goto([20.0, 0.0, 10.0, 0.0]) == (20.0, 0.0, 10.0, 0.0)
+        assert any("$22=0" in m for m in logs)
+    finally:
+        rig.close()

@@ -72,7 +72,15 @@ class GrblRig:
         st = self.driver.status()
         if st["state"] == "Alarm" or self.driver.needs_homing:
             self.log("position unknown: homing")
-            self.driver.home()
+            try:
+                self.driver.home()
+            except g.GrblError as e:
+                if e.code != 5:
+                    raise
+                # a machine without homing switches ($22=0): unlock and trust its position
+                self.log("homing is disabled on this controller ($22=0): $X, position assumed")
+                self.driver.unlock()
+                self.driver.needs_homing = False
         st = self.driver.status()
         if st["state"] != "Idle":
             self.driver.wait_idle(self.driver.home_timeout)
