@@ -26,6 +26,13 @@ state* (no other job running, speed probe ≈ PROBE_REF_S):
   decode (≈ 4.5 s at all pairs), split between the per-value part and
   CIEDE2000 by evaluating with and without ΔE pairs.
 
+Check (``benchmarks/bench_report_eta.py``, 2026-12-15, the same machine at
+load ≈ 7–8 from other jobs, machine factor 4.0–4.5): --quick set estimated
+128 s, measured 155 s (1.21×); 12 runs of the default set at all pairs
+(raw … cmf, rf-ptm, laf) estimated 8:04 min with the probe alone (factor
+2.1), measured 14:57 min (1.86×) — the reason the load average joined the
+probe.
+
 The parameter exponents ``e_p`` are rough: they were not swept, only chosen
 from the algorithms' cost (e.g. the randomized SVD of fmf costs ∝ components
 + oversampling). ``benchmarks/bench_report_eta.py`` prints estimate against
@@ -82,10 +89,10 @@ COST = {
 }
 UNKNOWN_METHOD = {"encode": 30.0, "decode": 3.0}   # a method without a measured cost
 
-# the speed probe: a fixed ≈ 0.1 s mix of a BLAS product and elementwise passes (what the methods spend their
-# time on). Its median time now over PROBE_REF_S scales every estimate: on a machine shared with other jobs
-# (or a faster one) the estimate follows the CPU share this process gets. The COST seconds above are
-# reference-state seconds: each measured time divided by (probe time during its measurement / PROBE_REF_S).
+# the speed probe: a fixed ≈ 0.05 s (idle machine) mix of a BLAS product and elementwise passes (what the
+# methods spend their time on); its median time now over PROBE_REF_S says how much slower (or faster) this
+# CPU is than the reference state. ``machine_factor`` takes the larger of that and the contention factor
+# from the load average, and scales every estimate by it.
 PROBE_REF_S = 0.05
 
 
@@ -108,9 +115,31 @@ def probe_seconds(repeats=3):
     return ts[len(ts) // 2]
 
 
+def contention_factor():
+    """(runnable processes + this one) / CPUs from the 1-minute load average; None where there is none.
+
+    A short probe under-reads a busy machine: the scheduler runs a process that has just woken almost at
+    once, while a run of minutes gets only its fair share. On the 2-core development machine at load ≈ 8
+    the probe read 2.1 and the runs took ≈ 4–6× their reference times; (8 + 1) / 2 = 4.5.
+    """
+    import os
+    try:
+        load = os.getloadavg()[0]
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    except (OSError, AttributeError):
+        return None
+    return (load + 1.0) / max(cpus or 1, 1)
+
+
 def machine_factor(repeats=5):
-    """How much slower than the reference state this machine runs now (probe time / PROBE_REF_S), ≥ 0.1."""
-    return max(probe_seconds(repeats) / PROBE_REF_S, 0.1)
+    """How much slower than the reference state this machine runs now, ≥ 0.1.
+
+    The larger of the speed probe (probe time / PROBE_REF_S: a slower or faster CPU) and the contention
+    factor (other jobs sharing the CPUs).
+    """
+    f = probe_seconds(repeats) / PROBE_REF_S
+    c = contention_factor()
+    return max(f, c if c is not None else 0.0, 0.1)
 
 
 def _param_factor(cost, params):
