@@ -232,6 +232,8 @@ class LineDriver:
 
     def send(self, cmd, timeout=None):
         """Send ``cmd``; return the text after ``OK``. Raises LineError / GrblTimeout / GrblDisconnected."""
+        if len(cmd) > 64 or "\n" in cmd or "\r" in cmd or not cmd.isascii():
+            raise BTFError(f"not one line-protocol command (ASCII, ≤ 64 characters): {cmd[:70]!r}")
         self._write(cmd)
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
         while True:
