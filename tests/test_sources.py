@@ -56,22 +56,30 @@ def _common(sig, btf, cosine=True, rotations=True):
 def _channels(btf):
     """Per channel the BTF matrix X_c (n_views·n_lights, W·H), float64, row v·nL + l, col y·W + x."""
     d = np.asarray(btf.data, dtype=np.float64)
-    return [d[..., c].reshape(btf.n_views * btf.n_lights, -1) for c in range(btf.n_channels)]
+    return [np.ascontiguousarray(d[..., c]).reshape(btf.n_views * btf.n_lights, -1) for c in range(btf.n_channels)]
 
 
 def _svd(x, rank=None):
-    u, s, vt = np.linalg.svd(x, full_matrices=False)
-    k = len(s) if rank is None else rank
-    return s[:k], u[:, :k], (s[:k, None] * vt[:k]).T
+    """(S, U, SxV) of ``x``: the exact SVD, or with ``rank`` its leading part from the Gram matrix (cheaper)."""
+    if rank is None:
+        u, s, vt = np.linalg.svd(x, full_matrices=False)
+        return s, u, (s[:, None] * vt).T
+    w, v = np.linalg.eigh(x.T @ x)
+    v = v[:, ::-1][:, :rank]
+    sv = np.sqrt(np.maximum(w[::-1][:rank], 0.0))
+    return sv, (x @ v) / sv, v * sv
 
 
-def dfmf_bytes(btf, model=0, rank=None):
-    """A ``!DFMF08FCR`` file: full-rank (or ``rank``) float32 SVD per channel; model 0 RGB or 1 YUV."""
+def dfmf_bytes(btf, model=0, rank=None, facs=None):
+    """A ``!DFMF08FCR`` file: full-rank (or ``rank``) float32 SVD per channel; model 0 RGB or 1 YUV.
+
+    ``facs``: the per-channel (S, U, SxV) to store instead (model 0).
+    """
     xs = _channels(btf)
     if model == 1:       # store YUV, the decoder maps back with YUV2RGB
         inv = np.linalg.inv(YUV2RGB)
         xs = [sum(inv[c, j] * xs[j] for j in range(3)) for c in range(3)]
-    facs = [_svd(x, rank) for x in xs]
+    facs = facs or [_svd(x, rank) for x in xs]
     out = _common(b"!DFMF08FCR", btf)
     out += struct.pack("<Ii", max(len(s) for s, _, _ in facs), model)
     out += np.zeros(3, "<f4").tobytes() + np.eye(3, dtype="<f4").tobytes()
@@ -319,7 +327,8 @@ def test_encoders_stream_a_model_in_blocks(tmp_path, monkeypatch):
     """A decoded Bonn file feeds the streamed methods block by block: nothing decodes it whole, and with
     small blocks the traced peak of ``encode`` stays far under the table's float32 size."""
     known = gonio.make_sample("leather", texels=32, seed=3)          # 81² pairs × 32² texels: 77 MiB float32
-    src = open_btf(write(tmp_path / "r.btf", dfmf_bytes(known, rank=6)))
+    facs = [_svd(x, 6) for x in _channels(known)]
+    src = open_btf(write(tmp_path / "r.btf", dfmf_bytes(known, facs=facs)))
     table = src.decoded_nbytes
 
     def refuse(*a, **k):
@@ -353,7 +362,7 @@ def test_encoders_stream_a_model_in_blocks(tmp_path, monkeypatch):
     assert peak < 10 * (4 << 20) < 0.55 * table
     assert max(calls) <= 8 << 20
     # the truth: the file's values, rank 6 per channel (numpy here), so rank ≤ 18 with colour in columns
-    trunc = [u * 1.0 @ sv.T for _, u, sv in (_svd(x, 6) for x in _channels(known))]
+    trunc = [u @ sv.T for _, u, sv in facs]
     truth = BTF(np.stack(trunc, axis=-1).reshape(known.data.shape).astype(np.float32), known.views, known.lights)
     err = evaluate(truth, comp, max_pairs=200)["rel_rmse"]
     assert err < 1e-3          # rank 18 of a rank-18 matrix: exact up to float32
