@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-BLOCK_BYTES = 64 << 20
+BLOCK_BYTES = 16 << 20      # float32 pairs a block; the float64 sums take about 8× that at once
 # quantization "dominates" when it adds more error than the fit and more than this fraction of the input's RMS
 # (u8 typically adds 0.2–1.5 %; the refusals this aims at add 30 % to over 100 %)
 QUANT_DOMINANT_REL = 0.05
@@ -23,15 +23,6 @@ def _pair_blocks(n_pairs, n_values_per_pair, max_bytes):
         yield r0, min(n_pairs, r0 + step)
 
 
-def _input_rows(src, r0, r1):
-    """Rows ``r0:r1`` of the input's BTF matrix, float32 ``(r1-r0, T·C)``, from any source."""
-    if hasattr(src, "matrix_rows"):
-        return np.asarray(src.matrix_rows(r0, r1), dtype=np.float32)
-    nl = len(src.lights)
-    p = np.arange(r0, r1)
-    return src.decode_measured(p // nl, p % nl).reshape(r1 - r0, -1)
-
-
 def measure(comp, src, exact=None, max_bytes=BLOCK_BYTES):
     """Measured error of ``comp`` against its input ``src``, streamed.
 
@@ -39,7 +30,7 @@ def measure(comp, src, exact=None, max_bytes=BLOCK_BYTES):
     ----------
     comp : Compressed
         The model as stored (quantized or not).
-    src : BTF or any source with ``matrix_rows`` (or ``decode_measured``)
+    src : any BTF source (``btf.BTFSource``: a measured table or a model)
         The input it was encoded from (same views, lights, texels, channels).
     exact : Compressed, ``src`` itself, or None
         The same model before quantization (float32 factors); ``src`` when the unquantized model *is*
@@ -66,7 +57,7 @@ def measure(comp, src, exact=None, max_bytes=BLOCK_BYTES):
     se_err = se_fit = se_q = ss_in = ss_ex = 0.0
     for r0, r1 in _pair_blocks(m, per_pair, max_bytes):
         p = np.arange(r0, r1)
-        ref = _input_rows(src, r0, r1).astype(np.float64)
+        ref = np.asarray(src.matrix_rows(r0, r1), dtype=np.float64)
         dec = comp.decode_measured(p // nl, p % nl).reshape(r1 - r0, -1).astype(np.float64)
         se_err += float(np.square(dec - ref).sum())
         ss_in += float(np.square(ref).sum())
