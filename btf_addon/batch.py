@@ -68,7 +68,7 @@ MODES = ("variants", "together")
 DEFAULT_RESOLUTION = (160, 120)
 DEFAULT_SAMPLES = 16
 # three views of a product at the origin: front, three-quarter, high
-DEFAULT_SHOTS = (("front", "orbit:72,-90,3.1"), ("three_quarter", "orbit:62,-50,3.1"), ("top", "orbit:35,-120,3.3"))
+DEFAULT_SHOTS = (("front", "orbit:72,-90,2.7"), ("three_quarter", "orbit:62,-50,2.7"), ("top", "orbit:35,-120,2.9"))
 DEFAULT_SUN = "sun:50,-35,3"
 DEFAULT_WORLD = ((0.45, 0.55, 0.7), 0.5)
 MAX_TURNTABLE_FRAMES = 720
