@@ -1,0 +1,115 @@
+"""``synth`` subcommand: synthesize an ID map covering W × H texels from any BTF the project opens.
+
+    python -m btf_addon synth IN --method tile|pixel|quilt|wang --size W H [--tileable] [--seed N] --out DIR
+
+Writes, atomically (a temp folder renamed into place), ``DIR/idmap.exr`` (float R = source texel x,
+G = source texel y; row 0 = top), ``DIR/preview.png`` (the view and light nearest the normal through the
+map), ``DIR/compare.png`` (the tiling baseline, left, beside the method, right) and ``DIR/synth.json``
+(method, parameters, time, figures of the method and of the tiling baseline).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from ..errors import BTFError
+
+
+def frontal_image(src):
+    """Linear float32 ``(H, W, C)`` image of the measured view and light nearest the surface normal."""
+    n = np.array([[0.0, 0.0, 1.0]])
+    iv = int(src.views.nearest(n)[0])
+    il = int(src.lights.nearest(n)[0])
+    img = src.decode_measured(np.array([iv]), np.array([il]))[0]
+    return np.asarray(img, dtype=np.float32).reshape(src.height, src.width, -1), (iv, il)
+
+
+def _display(img, white):
+    img = np.clip(np.nan_to_num(img / white, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    return img[..., :3]
+
+
+def run_synth(path, method, width, height, tileable=False, seed=0, out=None, components=8, params=None,
+              log=None):
+    """Synthesize and write ``out``; returns the ``synth.json`` dict. One BTFError naming the file on bad input."""
+    from .. import synth
+    from ..btf import atomic_dir
+    from ..formats import open_btf
+    from ..imageio import write_exr, write_png
+    log = log or (lambda m: None)
+    params = dict(params or {})
+    if method not in synth.METHODS:
+        raise BTFError(f"unknown synthesis method {method!r}; choose from {', '.join(synth.METHODS)}", path)
+    src = open_btf(path)
+    h, w = int(src.height), int(src.width)
+    p = dict(synth.default_params(method, h, w))
+    p.update({k: v for k, v in params.items() if v is not None})
+    # everything refusable is refused here, before the appearance space costs anything
+    synth.check_request(h, w, width, height, method, p, path)
+    t0 = time.perf_counter()
+    E, space = synth.appearance_space(src, components=components)
+    t_space = time.perf_counter() - t0
+    log(f"appearance space: {space['dims']} dims ({t_space:.1f} s)")
+    res = synth.synthesize(E, method, width, height, tileable=tileable, seed=seed, path=path, **p)
+    base = synth.synthesize(E, "tile", width, height)
+    figs = synth.figures(E, res["idmap"], tileable)
+    figs_tile = synth.figures(E, base["idmap"], tileable)
+    img, (iv, il) = frontal_image(src)
+    white = max(float(np.percentile(img, 99.5)), 1e-6)
+    prev = _display(synth.lookup(img, res["idmap"]), white)
+    tile_prev = _display(synth.lookup(img, base["idmap"]), white)
+    gap = np.ones((height, max(2, width // 64), 3), dtype=np.float32)
+    report = {"input": os.fspath(path), "method": method, "size": [int(width), int(height)],
+              "tileable": bool(tileable), "seed": int(seed), "params": res["params"],
+              "appearance_space": space, "appearance_seconds": t_space, "seconds": res["seconds"],
+              "figures": figs, "tile_figures": figs_tile, "tile_seconds": base["seconds"],
+              "preview": {"view": iv, "light": il, "white": white},
+              "idmap": {"file": "idmap.exr", "channels": {"R": "source x", "G": "source y"}, "origin": "top-left",
+                        "source_size": [w, h]}}
+    if method == "wang":
+        tiles = res["tiles"]
+        from .wang import HASH_PERIOD
+        report["wang"] = {"tiles": 16, "tile": tiles.size, "hash_period": HASH_PERIOD,
+                          "index": "N + 2E + 4S + 8W"}
+    with atomic_dir(out) as tmp:
+        write_exr(os.path.join(tmp, "idmap.exr"), res["idmap"].astype(np.float32))
+        write_png(os.path.join(tmp, "preview.png"), prev)
+        write_png(os.path.join(tmp, "compare.png"), np.concatenate([tile_prev, gap, prev], axis=1))
+        with open(os.path.join(tmp, "synth.json"), "w") as f:
+            json.dump(report, f, indent=1)
+    return report
+
+
+def cmd_synth(args):
+    from ..cli import emit
+    params = {"patch": args.patch, "overlap": args.overlap, "tile": args.tile}
+    r = run_synth(args.input, args.method, args.size[0], args.size[1], tileable=args.tileable, seed=args.seed,
+                  out=args.out, components=args.components, params=params)
+    f, t = r["figures"], r["tile_figures"]
+    lines = [f"{r['method']} {r['size'][0]}×{r['size'][1]} in {r['seconds']:.2f} s -> {args.out}",
+             f"{'figure':<18}{'tile':>10}{r['method']:>10}"]
+    for k in ("coherence", "seam_energy", "wrap_energy", "wrap_seam_energy", "repetition"):
+        lines.append(f"{k:<18}{t[k]:>10.4f}{f[k]:>10.4f}")
+    emit(args, r, "\n".join(lines))
+    return 0
+
+
+def register(sub):
+    p = sub.add_parser("synth", help="synthesize an ID map (tile, pixel, quilt, wang) covering W×H texels")
+    p.add_argument("input", help="any BTF the project opens (measured or compressed)")
+    p.add_argument("--method", required=True, choices=("tile", "pixel", "quilt", "wang"))
+    p.add_argument("--size", required=True, type=int, nargs=2, metavar=("W", "H"), help="output texels")
+    p.add_argument("--tileable", action="store_true", help="toroidal output: seamless when repeated")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--components", type=int, default=8, help="FMF components of the appearance space")
+    p.add_argument("--patch", type=int, default=None, help="quilt: patch side (default exemplar/2, ≤ 32)")
+    p.add_argument("--overlap", type=int, default=None, help="quilt: overlap (default patch/4)")
+    p.add_argument("--tile", type=int, default=None, help="wang: tile side, even (default exemplar/2, ≤ 32)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_synth)

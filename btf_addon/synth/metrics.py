@@ -1,0 +1,135 @@
+"""Quality figures of an ID map, all in appearance space (seed §4, issue 9 §5).
+
+``F = E[S]`` is the output appearance image. Every figure is dimensionless or in the appearance space's
+units (RMS ABRDF difference, linear reflectance, see ``appearance.py``):
+
+- ``coherence``: mean over output texels of the distance from the output's 5×5 neighbourhood to the
+  nearest exemplar 5×5 neighbourhood (exhaustive search, RMS per neighbourhood element). 0 means every
+  output neighbourhood occurs verbatim in the sample. Tileable outputs use wrapped neighbourhoods.
+- ``seam_energy``: mean squared appearance difference across output neighbour pairs (right and down)
+  whose sources are *not* exemplar neighbours (the seams), divided by the exemplar's own mean squared
+  neighbour difference. ≈ 1: seams are as smooth as the sample itself; ≫ 1: visible seams.
+  ``seam_fraction`` is the share of neighbour pairs that are seams.
+- ``inside_energy`` / ``wrap_energy``: the same ratio over *all* neighbour pairs inside the image, and over
+  the pairs that join the last column to the first and the last row to the first (what a renderer shows
+  when it repeats the output). ``wrap_seam_energy`` / ``wrap_seam_fraction``: the seam figures of those
+  wrap pairs alone. For a seamless tileable output the wrap figures are about the inside ones.
+- ``repetition``: the largest normalised circular autocorrelation of ``F`` (mean removed, all channels)
+  at lags with Chebyshev length ≥ half the exemplar's smaller side; 1 means an exact repeat.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def appearance_of(E, S):
+    """``F = E[S]``: ``E`` ``(h, w, D)``, ``S`` int ``(H, W, 2)`` source (y, x) -> ``(H, W, D)``."""
+    return E[S[..., 0], S[..., 1]]
+
+
+def _neigh_diff(E):
+    dx = ((E[:, 1:] - E[:, :-1]) ** 2).sum(-1).mean()
+    dy = ((E[1:] - E[:-1]) ** 2).sum(-1).mean()
+    return float(dx), float(dy)
+
+
+def seam_figures(E, S):
+    """Seam figures of ID map ``S`` (source (y, x)) over exemplar ``E`` (see module docstring)."""
+    E = np.asarray(E, dtype=np.float64)
+    F = appearance_of(E, S)
+    ex, ey = _neigh_diff(E)
+    ex, ey = max(ex, 1e-30), max(ey, 1e-30)
+    ddx = ((F[:, 1:] - F[:, :-1]) ** 2).sum(-1) / ex           # (H, W-1)
+    ddy = ((F[1:] - F[:-1]) ** 2).sum(-1) / ey                 # (H-1, W)
+    coh_x = (S[:, 1:, 0] == S[:, :-1, 0]) & (S[:, 1:, 1] == S[:, :-1, 1] + 1)
+    coh_y = (S[1:, :, 1] == S[:-1, :, 1]) & (S[1:, :, 0] == S[:-1, :, 0] + 1)
+    seams = np.concatenate([ddx[~coh_x], ddy[~coh_y]])
+    n_pairs = ddx.size + ddy.size
+    wx = ((F[:, 0] - F[:, -1]) ** 2).sum(-1) / ex
+    wy = ((F[0] - F[-1]) ** 2).sum(-1) / ey
+    wcx = (S[:, 0, 0] == S[:, -1, 0]) & (S[:, 0, 1] == S[:, -1, 1] + 1)
+    wcy = (S[0, :, 1] == S[-1, :, 1]) & (S[0, :, 0] == S[-1, :, 0] + 1)
+    wseams = np.concatenate([wx[~wcx], wy[~wcy]])
+    return {"seam_energy": float(seams.mean()) if seams.size else 0.0,
+            "wrap_seam_energy": float(wseams.mean()) if wseams.size else 0.0,
+            "wrap_seam_fraction": float(wseams.size / (wx.size + wy.size)),
+            "seam_fraction": float(seams.size / max(n_pairs, 1)),
+            "inside_energy": float((ddx.sum() + ddy.sum()) / max(n_pairs, 1)),
+            "wrap_energy": float((wx.sum() + wy.sum()) / (wx.size + wy.size))}
+
+
+def line_energies(E, S):
+    """Mean energy ratio (as ``inside_energy``) of every column boundary and every row boundary.
+
+    Returns ``(inside, wrap)``: ``inside`` ``(W-1 + H-1,)`` for the boundaries between columns x|x+1 and
+    rows y|y+1, ``wrap`` ``(2,)`` for the boundaries last|first column and last|first row. A seamless
+    tileable output has its wrap lines within the spread of its inside lines.
+    """
+    E = np.asarray(E, dtype=np.float64)
+    F = appearance_of(E, S)
+    ex, ey = (max(v, 1e-30) for v in _neigh_diff(E))
+    cols = ((F[:, 1:] - F[:, :-1]) ** 2).sum(-1).mean(axis=0) / ex
+    rows = ((F[1:] - F[:-1]) ** 2).sum(-1).mean(axis=1) / ey
+    wrap = np.array([((F[:, 0] - F[:, -1]) ** 2).sum(-1).mean() / ex, ((F[0] - F[-1]) ** 2).sum(-1).mean() / ey])
+    return np.concatenate([cols, rows]), wrap
+
+
+def neighbourhoods(F, radius=2, wrap=False):
+    """``(n, (2r+1)²·D)`` flattened neighbourhoods of every texel (wrapped) or of interior texels."""
+    H, W, D = F.shape
+    k = 2 * radius + 1
+    if wrap:
+        P = np.pad(F, ((radius, radius), (radius, radius), (0, 0)), mode="wrap")
+    else:
+        P = F
+    oh, ow = P.shape[0] - k + 1, P.shape[1] - k + 1
+    out = np.empty((oh, ow, k, k, D), dtype=F.dtype)
+    for i in range(k):
+        for j in range(k):
+            out[:, :, i, j] = P[i:i + oh, j:j + ow]
+    return out.reshape(oh * ow, k * k * D)
+
+
+def coherence(E, S, wrap=False, radius=2, max_samples=4096, seed=0):
+    """Mean RMS distance from output neighbourhoods to their nearest exemplar neighbourhood.
+
+    Exhaustive nearest-neighbour search over all interior exemplar neighbourhoods; at most
+    ``max_samples`` output texels (a fixed random subset) are scored.
+    """
+    E = np.asarray(E, dtype=np.float32)
+    F = appearance_of(E, S)
+    Nx = neighbourhoods(E, radius)
+    No = neighbourhoods(F, radius, wrap)
+    if len(No) > max_samples:
+        No = No[np.random.default_rng(seed).choice(len(No), max_samples, replace=False)]
+    xx = (Nx.astype(np.float64) ** 2).sum(1)
+    best = np.empty(len(No))
+    for a in range(0, len(No), 1024):
+        q = No[a:a + 1024]
+        d2 = (q.astype(np.float64) ** 2).sum(1)[:, None] + xx[None, :] - 2.0 * (q @ Nx.T)
+        best[a:a + 1024] = np.maximum(d2.min(axis=1), 0.0)
+    return float(np.sqrt(best / Nx.shape[1]).mean())
+
+
+def repetition(F, min_lag):
+    """Largest normalised circular autocorrelation of ``F`` ``(H, W, D)`` at Chebyshev lag ≥ ``min_lag``."""
+    F = np.asarray(F, dtype=np.float64)
+    F = F - F.reshape(-1, F.shape[2]).mean(axis=0)
+    Ff = np.fft.rfft2(F, axes=(0, 1))
+    ac = np.fft.irfft2((Ff * np.conj(Ff)).real.sum(axis=2), s=F.shape[:2])
+    if ac[0, 0] <= 0:
+        return 0.0
+    ac /= ac[0, 0]
+    H, W = ac.shape
+    ly = np.minimum(np.arange(H), H - np.arange(H))[:, None]
+    lx = np.minimum(np.arange(W), W - np.arange(W))[None, :]
+    far = np.maximum(ly, lx) >= min_lag
+    return float(ac[far].max()) if far.any() else 0.0
+
+
+def all_figures(E, S, wrap=False):
+    """Every figure of the module docstring for ID map ``S`` (source (y, x)) over exemplar ``E``."""
+    out = seam_figures(E, S)
+    out["coherence"] = coherence(E, S, wrap=wrap)
+    out["repetition"] = repetition(appearance_of(E, S), max(1, min(E.shape[:2]) // 2))
+    return out
