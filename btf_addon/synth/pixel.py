@@ -96,8 +96,10 @@ def _causal_scan(El, K, sh, sw, r, tileable, rng):
     """
     eh, ew = El.shape[:2]
     S = np.full((sh, sw, 2), -1, dtype=np.int64)
-    causal = [(dy, dx) for dy in range(-r, 1) for dx in range(-r, r + 1) if dy < 0 or dx < 0]
-    cand_offs = [(-1, -1), (-1, 0), (-1, 1), (0, -1)]
+    # every already-synthesized texel of the neighbourhood counts: in raster order that is the causal
+    # L-shape, and for a toroidal output also what wraps around onto the first rows and columns
+    causal = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
+    cand_offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
     off = np.array(causal)
     for y in range(sh):
         for x in range(sw):
