@@ -31,6 +31,7 @@ Job file (JSON object; relative paths are relative to the job file)::
                     "pivot": [0, 0, 0]},
       "resolution": [160, 120],          # default 160 × 120
       "samples": 16,                     # Cycles samples per pixel (default 16)
+      "denoise": false,                  # OpenImageDenoise on the shots (default off)
       "sun": "sun:50,-35,3",             # built-in scene only: its sun (a --light sun spec)
       "world_color": [0.45, 0.55, 0.7],  # built-in scene only: world background colour
       "world_strength": 0.5
@@ -74,7 +75,7 @@ DEFAULT_WORLD = ((0.45, 0.55, 0.7), 0.5)
 MAX_TURNTABLE_FRAMES = 720
 MAX_SHOTS = 1000
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-_JOB_KEYS = {"scene", "out", "mode", "materials", "shots", "turntable", "resolution", "samples", "sun",
+_JOB_KEYS = {"scene", "out", "mode", "materials", "shots", "turntable", "resolution", "samples", "denoise", "sun",
              "world_color", "world_strength"}
 _MATERIAL_KEYS = {"name", "source", "factors", "method", "params", "path", "objects"}
 _SHOT_KEYS = {"name", "camera", "object"}
@@ -231,6 +232,9 @@ def load_job(job_path, scene_override=None):
         raise BTFError(f"resolution must be [width, height] in 1..8192 pixels, got {res!r}", job_path)
     out["resolution"] = res
     out["samples"] = _int(job.get("samples", DEFAULT_SAMPLES), "samples", job_path, 1, 1 << 16)
+    out["denoise"] = job.get("denoise", False)
+    if not isinstance(out["denoise"], bool):
+        raise BTFError(f"denoise must be true or false, got {out['denoise']!r}", job_path)
     try:
         sun = parse_light(job.get("sun", DEFAULT_SUN)) if isinstance(job.get("sun", DEFAULT_SUN), str) else None
     except BTFError as e:

@@ -3,8 +3,11 @@
 1. simulate (or take from the cache) the default sample — 64² texels × 81 views × 81 lights, 8-bit sRGB;
 2. write it in two real formats (UTIA EXR folder, Bonn DFMF ``.btf``), read both back, print ``info``;
 3. compress it (FMF, PCMF), report error and time;
+   and run the compression report on a quick sweep: the error-vs-time plot ``report/report.png``;
 4. write the factor images; 5. render it in Cycles through the OSL shader and compare with the numpy
-   reference renderer.
+   reference renderer;
+6. a product-visualization shot (``btf batch``): the BTF on a cushion on a floor, sun and world colour,
+   Cycles, ``product.png`` (plus ``product/`` with every shot, the contact sheet and batch.json).
 """
 from __future__ import annotations
 
@@ -75,6 +78,16 @@ def run(out, kind="corduroy", texels=64, render=True):
               f"ΔE2000 mean {m['delta_e2000_mean']:.2f}")
         summary[name] = {k: m[k] for k in ("rmse", "psnr_db", "delta_e2000_mean")} | {"encode_s": comp.encode_s}
 
+    _step("3b. compression report: error against time on a quick sweep (report/report.png)")
+    from .compress.report import QUICK_DE_PAIRS, QUICK_MAX_PAIRS, parse_methods, run_report
+    t0 = time.perf_counter()
+    rdir = os.path.join(out, "report")
+    rows = run_report(btf, parse_methods(DEMO_REPORT_SPECS), rdir, max_pairs=QUICK_MAX_PAIRS, log=print,
+                      progress=None, quick=True)
+    print(f"{rdir}: report.png, report.html, report.md ({time.perf_counter() - t0:.1f} s, "
+          f"{sum(1 for r in rows if r.get('measured'))} runs, ΔE2000 on {QUICK_DE_PAIRS} pairs)")
+    summary["report_png"] = os.path.join(rdir, "report.png")
+
     _step("4. factor images (OpenEXR, half, MIP levels) + manifest")
     from .render.factor_images import write_factor_images
     fdir = os.path.join(out, "factors_fmf")
@@ -101,10 +114,43 @@ def run(out, kind="corduroy", texels=64, render=True):
         print(f"Cycles OSL vs numpy reference: relative RMSE {rel:.3f}")
         summary["render_rel_rmse"] = rel
 
+        _step("6. product shot: the BTF on a cushion, floor, sun, world colour (Cycles, btf batch)")
+        t0 = time.perf_counter()
+        shot = product_shot(out, fdir, kind)
+        print(f"{shot} ({time.perf_counter() - t0:.1f} s)")
+        summary["product_png"] = shot
+
     with open(os.path.join(out, "demo_summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=float)
     _step(f"done: {out}")
     return summary
+
+
+# the demo's quick sweep: four families, one sweep; ≈ 30 s on the 64² sample (the report's --quick has more)
+DEMO_REPORT_SPECS = "fmf:c=4,fmf:c=8,fmf:c=16,fmf:c=32,pvmf:c=4,pcmf:k=8:c=4,tensor:c=8"
+PRODUCT_SHOT = {"name": "hero", "camera": "orbit:62,-50,2.6"}
+PRODUCT_SIZE, PRODUCT_SAMPLES = (480, 320), 32
+
+
+def product_shot(out, factor_dir, name="btf"):
+    """Render the product-visualization shot of ``factor_dir`` with ``btf batch`` (its default product scene);
+    returns the path of ``<out>/product.png``."""
+    import shutil
+    from .batch import run_batch
+    pdir = os.path.join(out, "product")
+    job = {"materials": [{"name": name, "factors": os.path.abspath(factor_dir)}], "shots": [PRODUCT_SHOT],
+           "resolution": list(PRODUCT_SIZE), "samples": PRODUCT_SAMPLES, "out": os.path.abspath(pdir)}
+    os.makedirs(pdir, exist_ok=True)
+    job_path = os.path.join(pdir, "job.json")
+    with open(job_path, "w") as f:
+        json.dump(job, f, indent=1)
+    res = run_batch(job_path)
+    if not res["ok"]:
+        bad = [e for e in res["materials"] + res["shots"] if e["status"] != "ok"]
+        raise BTFError(f"the product shot failed: {bad[0]['error']}", job_path)
+    dest = os.path.join(out, "product.png")
+    shutil.copyfile(res["shots"][0]["png"], dest)
+    return dest
 
 
 DEFAULT_RECIPE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "samples", "default.json")

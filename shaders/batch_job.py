@@ -23,21 +23,36 @@ PRODUCT_OBJECT = "BTF Cushion"
 PRODUCT_FLOOR = "Batch Floor"
 CUSHION_SIZE = (0.55, 0.55, 0.2)          # half extents (m): a 1.1 m square seat cushion, 0.4 m thick
 CUSHION_SEGMENTS = (96, 48)
-CUSHION_UV_TILES = (4, 2)                 # the BTF repeats 4× around, 2× from bottom to top
+CUSHION_UV_TILE = 0.5                     # box-projected UVs: one BTF tile per 0.5 m
 
 
 def _spow(x, e):
     return math.copysign(abs(x) ** e, x)
 
 
+def _box_uv(co, n, tile):
+    """Box projection of point ``co`` on a face of normal ``n``: the plane of the dominant axis, oriented
+    so that no face sees the texture mirrored, ``tile`` metres per UV unit."""
+    x, y, z = co
+    a = max(range(3), key=lambda i: abs(n[i]))
+    if a == 2:
+        u, v = (x, y) if n[2] > 0 else (x, -y)
+    elif a == 0:
+        u, v = (y, z) if n[0] > 0 else (-y, z)
+    else:
+        u, v = (-x, z) if n[1] > 0 else (x, z)
+    return u / tile, v / tile
+
+
 def build_cushion(scene, half=CUSHION_SIZE, segments=CUSHION_SEGMENTS, roundness=0.3, pillow=0.45,
-                  uv_tiles=CUSHION_UV_TILES):
+                  uv_tile=CUSHION_UV_TILE):
     """A cushion: a superellipsoid (exponent ``roundness``: 1 = ellipsoid, → 0 = box) whose top and bottom
     bulge (thickness × (1 - ``pillow`` · r²) towards the edge). Centred at the origin, bottom at
-    ``-half[2]``. UVs as the ``sphere`` scene's (u around, v from the bottom), times ``uv_tiles``."""
+    ``-half[2]``. UVs box-projected per face (``_box_uv``), as an artist maps a fabric on a cushion: the
+    texture keeps its scale and direction over each side; the seams lie on the rounded edges."""
     ns, nr = segments
     a, b, c = half
-    verts, uvs = [], []
+    verts = []
     for k in range(nr + 1):
         th = math.pi * k / nr
         st, ct = _spow(math.sin(th), roundness), _spow(math.cos(th), roundness)
@@ -46,7 +61,6 @@ def build_cushion(scene, half=CUSHION_SIZE, segments=CUSHION_SEGMENTS, roundness
             cx, sy = _spow(math.cos(ps), roundness), _spow(math.sin(ps), roundness)
             r = max(abs(cx), abs(sy)) * st
             verts.append((a * st * cx, b * st * sy, c * ct * (1 - pillow * r * r)))
-            uvs.append((uv_tiles[0] * j / ns, uv_tiles[1] * (1 - k / nr)))
     faces = []
     for k in range(nr):
         for j in range(ns):
@@ -59,7 +73,7 @@ def build_cushion(scene, half=CUSHION_SIZE, segments=CUSHION_SEGMENTS, roundness
     for poly in me.polygons:
         poly.use_smooth = True
         for li in poly.loop_indices:
-            uv.data[li].uv = uvs[me.loops[li].vertex_index]
+            uv.data[li].uv = _box_uv(verts[me.loops[li].vertex_index], poly.normal, uv_tile)
     me.update()
     obj = bpy.data.objects.new(PRODUCT_OBJECT, me)
     scene.collection.objects.link(obj)
@@ -94,10 +108,17 @@ def build_product_scene(sun, world_color, world_strength):
     return scene, [product]
 
 
-def setup_png(scene, engine_samples, size):
-    """Cycles at ``engine_samples`` spp, ``size`` (w, h), 8-bit sRGB PNG through the AgX view transform."""
+def setup_png(scene, engine_samples, size, denoise=False):
+    """Cycles at ``engine_samples`` spp, ``size`` (w, h), 8-bit sRGB PNG through the AgX view transform;
+    ``denoise``: OpenImageDenoise where this Blender build has it."""
     from . import scene as S
     S.setup_render(scene, "cycles", engine_samples, size, filter_width=1.5)
+    if denoise:
+        scene.cycles.use_denoising = True
+        try:
+            scene.cycles.denoiser = "OPENIMAGEDENOISE"
+        except TypeError:
+            pass
     s = scene.render.image_settings
     s.file_format = "PNG"
     s.color_mode = "RGB"
@@ -255,7 +276,7 @@ def run(job):
             s.material is not None and s.material.name == S.BTF_MATERIAL_NAME for s in o.material_slots)]
     else:
         scene, default_targets = build_product_scene(job["sun"], job["world_color"], job["world_strength"])
-    setup_png(scene, job["samples"], job["resolution"])
+    setup_png(scene, job["samples"], job["resolution"], job["denoise"])
     cameras = _cameras(scene, job)
     summary = B.new_summary(job, [s for s, _ in cameras])
     B.write_summary(summary, out_dir)

@@ -41,7 +41,7 @@ def test_batch_one_corrupt_material_finishes_the_others(tmp_path):
                          {"name": "broken", "source": "corrupt"}],
            "shots": [{"name": "front", "camera": "orbit:72,-90,2.6"},
                      {"name": "missing", "object": "No Such Camera"}],
-           "turntable": {"frames": 2, "camera": "orbit:60,-60,2.6"},
+           "turntable": {"frames": 3, "camera": "orbit:60,-60,2.6"},
            "resolution": [40, 32], "samples": 4, "out": "shots"}
     (tmp_path / "job.json").write_text(json.dumps(job))
     r = _run(tmp_path / "job.json")
@@ -53,17 +53,17 @@ def test_batch_one_corrupt_material_finishes_the_others(tmp_path):
     assert mats["broken"]["status"] == "failed" and str(tmp_path / "corrupt") in mats["broken"]["error"]
     shots = {(s["material"], s["shot"]): s for s in summary["shots"]}
     assert sorted(shots) == sorted((m, s) for m in ("plaster", "broken")
-                                   for s in ("front", "missing", "turn000", "turn001"))
+                                   for s in ("front", "missing", "turn000", "turn001", "turn002"))
     # the broken material's shots and the shot without a camera failed, with the reason; the rest rendered
-    for s in ("front", "missing", "turn000", "turn001"):
+    for s in ("front", "missing", "turn000", "turn001", "turn002"):
         assert shots["broken", s]["status"] == "failed" and "broken" in shots["broken", s]["error"]
     assert shots["plaster", "missing"]["status"] == "failed"
     assert "No Such Camera" in shots["plaster", "missing"]["error"]
-    good = [shots["plaster", s] for s in ("front", "turn000", "turn001")]
+    good = [shots["plaster", s] for s in ("front", "turn000", "turn001", "turn002")]
     assert all(s["status"] == "ok" for s in good)
-    assert summary["ok"] is False and summary["n_failed"] == 1 + 4 + 1
+    assert summary["ok"] is False and summary["n_failed"] == 1 + 5 + 1
     # progress and the summary on stdout
-    assert "[shot" in r.stdout and "broken" in r.stdout and "6 failed" in r.stdout
+    assert "[shot" in r.stdout and "broken" in r.stdout and "7 failed" in r.stdout
 
     imgs = {s["shot"]: _png(s["png"]) for s in good}
     for name, im in imgs.items():
@@ -72,11 +72,13 @@ def test_batch_one_corrupt_material_finishes_the_others(tmp_path):
         # far away / sky)
         assert im.std() > 8, name
         assert abs(im[12:22, 14:26].mean() - im[:4].mean()) > 5, name
-    # a turntable frame is the product rotated: 180° apart differ (UV tiles and seam move), the same camera
+    # a turntable frame is the product rotated (120° steps: the square cushion's silhouette turns), the camera
+    # stays
     assert np.abs(imgs["turn000"] - imgs["turn001"]).mean() > 1.0
+    assert np.abs(imgs["turn001"] - imgs["turn002"]).mean() > 1.0
     assert np.abs(imgs["front"] - imgs["turn000"]).mean() > 1.0
     sheet = _png(summary["contact_sheet"])
-    assert sheet.shape[0] > 2 * 32 and sheet.shape[1] > 4 * 40
+    assert sheet.shape[0] > 2 * 32 and sheet.shape[1] > 5 * 40
     # the sheet holds the renders themselves: the front shot appears in it verbatim
     hit = [(y, x) for y in range(sheet.shape[0] - 31) for x in range(sheet.shape[1] - 39)
            if np.array_equal(sheet[y:y + 32, x:x + 40], imgs["front"])]
