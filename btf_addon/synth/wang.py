@@ -12,7 +12,8 @@ exemplar, centred on the edge, so the half-tile on either side of an edge of tha
 same patch and the edge joins coherently (every pair across it is an exemplar neighbour pair, corners
 excepted). Inside a tile the four half-tiles meet in its quadrants; each quadrant's boundary between its
 two patches is a minimum-error cut (``quilt.min_error_cut``) constrained to keep the tile's border rows and
-columns on their own colour's patch.
+columns on their own colour's patch. The patches' positions are chosen where they agree best along the
+quadrant diagonals (coordinate descent over every exemplar position).
 
 Hash (float-exact, so a Blender math-node tree or OSL evaluates it identically with 32-bit floats): the
 permutation polynomial ``perm(x) = ((34x + 1)·x) mod 289`` (floored mod; all intermediates < 2²⁴),
@@ -69,6 +70,62 @@ def _quadrant_cut(err, first_row_split):
     return min_error_cut(e) + 1
 
 
+def _bands(T):
+    """Tile texels within one texel of each quadrant's diagonal: {quadrant: (ys, xs)}."""
+    q = T // 2
+    y, x = np.mgrid[0:T, 0:T]
+    sel = {"TR": (y < q) & (x >= q) & (np.abs((x - q) - (q - 1 - y)) <= 1),
+           "TL": (y < q) & (x < q) & (np.abs(x - y) <= 1),
+           "BR": (y >= q) & (x >= q) & (np.abs(x - y) <= 1),
+           "BL": (y >= q) & (x < q) & (np.abs(x - (T - 1 - y)) <= 1)}
+    return {k: (y[m], x[m]) for k, m in sel.items()}
+
+
+# quadrant -> (role of the horizontal-edge patch, role of the vertical-edge patch)
+_QUAD_ROLES = {"TR": ("N", "E"), "TL": ("N", "W"), "BR": ("S", "E"), "BL": ("S", "W")}
+
+
+def _role_shift(role, q):
+    """Tile texel (y, x) -> patch texel (y, x) + shift, for the half-tile of edge ``role``."""
+    return {"N": (q, 0), "S": (-q, 0), "W": (0, q), "E": (0, -q)}[role]
+
+
+def _choose_origins(E, T, org, rounds=3):
+    """Coordinate descent on the 4 colour patches' origins ``org`` ``(4, 2)`` (horizontal colours 0, 1,
+    vertical colours 0, 1): each in turn moves to the exemplar position minimising the squared appearance
+    difference, summed over all 16 tiles, along the diagonals where its half-tiles meet the other patches
+    (where the quadrant cuts will run). Origins stay at least T/2 apart (less only where the exemplar is
+    too small for that), so the two colours of an edge really differ."""
+    h, w = E.shape[:2]
+    q = T // 2
+    bands = _bands(T)
+    py, px = np.mgrid[0:h - T + 1, 0:w - T + 1]
+    P = np.stack([py.ravel(), px.ravel()], -1)                       # every patch origin
+    org = org.copy()
+    for _ in range(rounds):
+        for a in range(4):
+            horizontal = a < 2
+            cost = np.zeros(len(P))
+            for quad, (rh, rv) in _QUAD_ROLES.items():
+                ys, xs = bands[quad]
+                mine, other = (rh, rv) if horizontal else (rv, rh)
+                dm, do = _role_shift(mine, q), _role_shift(other, q)
+                for b in ((2, 3) if horizontal else (0, 1)):
+                    fixed = E[org[b, 0] + ys + do[0], org[b, 1] + xs + do[1]]           # (n, D)
+                    moving = E[P[:, None, 0] + ys + dm[0], P[:, None, 1] + xs + dm[1]]  # (nP, n, D)
+                    cost += ((moving - fixed[None]) ** 2).sum(axis=(1, 2))
+            # distinct colours must come from distinct places, or the tiles collapse into one (a period);
+            # keep each origin away from the others (as far as the exemplar allows)
+            others = np.delete(org, a, axis=0)
+            gap = np.abs(P[:, None, :] - others[None]).max(axis=2).min(axis=1)
+            for min_gap in (q, q // 2, 1):
+                if (gap >= min_gap).any():
+                    break
+            cost[gap < min_gap] = np.inf
+            org[a] = P[int(np.argmin(cost))]
+    return org
+
+
 class WangTiles:
     """16 Wang tiles as source maps ``tiles`` int32 ``(16, T, T, 2)`` (source (y, x)), index N+2E+4S+8W."""
 
@@ -85,11 +142,12 @@ class WangTiles:
         return self.tiles[t, yy % T, xx % T]
 
 
-def build_wang_tiles(E, size, rng=None, trials=8):
+def build_wang_tiles(E, size, rng=None, trials=3):
     """Quilt the 16 tiles of side ``size`` (even, ≤ exemplar side) from appearance image ``E`` ``(h, w, D)``.
 
-    The four colour patches (2 horizontal, 2 vertical) are drawn at random ``trials`` times; the draw with
-    the smallest total cut error over all 16 tiles is kept.
+    The four colour patches (2 horizontal, 2 vertical) start at random positions and move by coordinate
+    descent to where they agree along the quadrant diagonals (``_choose_origins``); of ``trials`` such
+    starts, the one with the smallest total cut error over all 16 tiles is kept.
     """
     rng = np.random.default_rng(rng)
     h, w = E.shape[:2]
@@ -102,6 +160,7 @@ def build_wang_tiles(E, size, rng=None, trials=8):
     best = None
     for _ in range(max(1, trials)):
         org = rng.integers(0, [h - T + 1, w - T + 1], size=(4, 2))   # hedge colour 0, 1, vedge colour 0, 1
+        org = _choose_origins(E, T, org)
         # source map of each half-tile over the whole tile: north/south use the horizontal patches shifted by
         # ±T/2 rows, west/east the vertical ones shifted by ±T/2 columns (valid where that half lies)
         def src(o, dy, dx):
