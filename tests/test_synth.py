@@ -199,3 +199,28 @@ def test_cli_refuses_a_file_that_is_not_a_btf(tmp_path, capsys):
     assert main(["synth", str(bad), "--method", "tile", "--size", "8", "8", "--out", str(tmp_path / "o")]) == 2
     assert str(bad) in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_reference_render_through_an_idmap_matches_the_materialised_coverage(tmp_path):
+    """The reference renderer reading a BTF through an ID map (dependent lookup) gives the render of the
+    table materialised texel by texel through that map; for a measured table and for its FMF model."""
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.formats import open_btf
+    from btf_addon.render.reference import render
+    from btf_addon.synth import appearance_space
+    from btf_addon.synth.coverage import Coverage
+    load_methods()
+    src = open_btf(_tiny_btf(tmp_path / "in"))
+    E, _ = appearance_space(src)
+    m = synthesize(E, "quilt", 28, 24, seed=1, patch=8, overlap=2)["idmap"]
+    fmf = encode(src, "fmf", components=3)
+    for s in (src, fmf):
+        full = s.decode_all()                                      # (nV, nL, H·W, C)
+        mat = full[:, :, m[..., 1] * s.width + m[..., 0]]           # (nV, nL, 24, 28, C)
+        truth = render(BTF(np.ascontiguousarray(mat), s.views, s.lights, cosine_included=s.cosine_included),
+                       lights=("sun:30,40",))
+        got = render(Coverage(s, m), lights=("sun:30,40",))
+        assert got.shape == (24, 28, 3)
+        np.testing.assert_allclose(got, truth, rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match="outside"):
+        Coverage(src, np.full((4, 4, 2), 20, np.int32))
