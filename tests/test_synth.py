@@ -181,6 +181,8 @@ def test_cli_writes_the_four_files(tmp_path):
     (["--method", "pixel", "--size", "100000", "100000"], "output"),
     (["--method", "wang", "--size", "64", "64", "--tile", "30"], "Wang tile"),
     (["--method", "tile", "--size", "0", "64"], "output_width"),
+    (["--method", "quilt", "--size", "6", "6", "--tileable"], "at least one patch"),
+    (["--method", "wang", "--size", "30", "30", "--tile", "8", "--tileable"], "multiple of the tile"),
 ])
 def test_cli_refuses_bad_input_with_exit_2_and_writes_nothing(tmp_path, capsys, argv, match):
     from btf_addon.cli import main

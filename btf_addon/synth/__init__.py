@@ -49,7 +49,7 @@ def default_params(method, h, w):
     return {}
 
 
-def check_request(h, w, out_w, out_h, method, params, path=None):
+def check_request(h, w, out_w, out_h, method, params, path=None, tileable=False):
     """Refuse an impossible request (bad sizes, exemplar too small for the method) before any work."""
     if method not in METHODS:
         raise BTFError(f"unknown synthesis method {method!r}; choose from {', '.join(METHODS)}", path)
@@ -63,6 +63,9 @@ def check_request(h, w, out_w, out_h, method, params, path=None):
         if p > side or p < 2 or not 0 < ov < p:
             raise BTFError(f"the exemplar ({w}×{h}) is smaller than the {p}-texel quilting patch (or the "
                            f"overlap {ov} is not within 1..patch-1)", path)
+        if tileable and min(int(out_w), int(out_h)) < p:
+            raise BTFError(f"a tileable quilt needs an output of at least one patch ({p}) per side, "
+                           f"got {out_w}×{out_h}", path)
     elif method == "pixel":
         nb = 2 * int(params["radius"]) + 1
         if side < nb + 2:
@@ -76,6 +79,9 @@ def check_request(h, w, out_w, out_h, method, params, path=None):
         if t > side or t < 4 or t % 2:
             raise BTFError(f"the exemplar ({w}×{h}) is smaller than the {t}-texel Wang tile (tiles need an "
                            f"even side ≥ 4)", path)
+        if tileable and (int(out_w) % t or int(out_h) % t):
+            raise BTFError(f"a tileable Wang output needs a size that is a multiple of the tile ({t}), got "
+                           f"{out_w}×{out_h}", path)
 
 
 def synthesize(E, method, out_w, out_h, tileable=False, seed=0, path=None, **params):
@@ -87,7 +93,7 @@ def synthesize(E, method, out_w, out_h, tileable=False, seed=0, path=None, **par
     h, w = E.shape[:2]
     p = dict(default_params(method, h, w))
     p.update({k: v for k, v in params.items() if v is not None})
-    check_request(h, w, out_w, out_h, method, p, path)
+    check_request(h, w, out_w, out_h, method, p, path, tileable)
     out = {"params": p}
     t0 = time.perf_counter()
     if method == "tile":

@@ -50,7 +50,7 @@ def run_synth(path, method, width, height, tileable=False, seed=0, out=None, com
     p = dict(synth.default_params(method, h, w))
     p.update({k: v for k, v in params.items() if v is not None})
     # everything refusable is refused here, before the appearance space costs anything
-    synth.check_request(h, w, width, height, method, p, path)
+    synth.check_request(h, w, width, height, method, p, path, tileable)
     t0 = time.perf_counter()
     E, space = synth.appearance_space(src, components=components)
     t_space = time.perf_counter() - t0

@@ -117,7 +117,8 @@ def _grid(size, patch, ov, wrap):
     """Patch origins along one axis and each patch's extent (extents differ by ≤ 1 when wrapping)."""
     step = patch - ov
     if wrap:
-        n = max(1, int(round(size / step)))
+        # steps of at most patch - overlap, so every patch (step + overlap) fits the exemplar's patch size
+        n = max(1, int(np.ceil(size / step)))
         starts = [int(round(i * size / n)) for i in range(n + 1)]
         return [(starts[i], starts[i + 1] - starts[i] + ov) for i in range(n)], size
     n = max(1, int(np.ceil((size - ov) / step)))
@@ -142,6 +143,9 @@ def quilt(E, out_h, out_w, patch=24, overlap=None, tileable=False, tolerance=0.1
     if patch > min(h, w) or patch < 2 or not 0 < ov < patch:
         raise BTFError(f"quilting needs 2 ≤ patch ≤ the exemplar side {min(h, w)} and 0 < overlap < patch "
                        f"(patch {patch}, overlap {ov})")
+    if tileable and min(out_h, out_w) < patch:
+        raise BTFError(f"a tileable quilt needs an output of at least one patch ({patch}) per side, "
+                       f"got {out_w}×{out_h}")
     ys, canvas_h = _grid(out_h, patch, ov, tileable)
     xs, canvas_w = _grid(out_w, patch, ov, tileable)
     maxp = max(max(e for _, e in ys), max(e for _, e in xs))
