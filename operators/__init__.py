@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-_modules = ("apply_material", "panel", "cli_command", "capture_panel")
+_modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect")
 
 
 def _subs():

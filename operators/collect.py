@@ -1,0 +1,206 @@
+"""Portable .blend files: "Collect BTF Files" copies every BTF image a scene uses next to the .blend.
+
+A render-farm node has the .blend and its folder, nothing else. After collecting:
+
+* node-group paths (real-time, native closures): their image datablocks point at ``//btf/<folder>/…``,
+  relative paths Blender resolves itself;
+* OSL path: the script is INTERNAL already (a text datablock in the .blend); the factor folder is
+  recorded relative (``node["btf_factor_dir_rel"] = "//btf/<folder>"``) and a ``load_post`` handler of
+  this add-on points the shader's file inputs (absolute strings, which OIIO needs) at that folder wherever
+  the .blend now lies, before anything renders. The farm node needs the add-on installed for this.
+
+Thin: the work is in :func:`collect_btf_files` and :func:`resolve_relative_factor_dirs`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import bpy
+from bpy.app.handlers import persistent
+
+from ..btf_addon.errors import BTFError
+
+COLLECT_DIR = "btf"
+REL_PROP = "btf_factor_dir_rel"
+
+
+def _trees(mat):
+    """The node trees of a material, nested groups included (each once)."""
+    out, todo, seen = [], [mat.node_tree] if mat.node_tree else [], set()
+    while todo:
+        t = todo.pop()
+        if t.name in seen:
+            continue
+        seen.add(t.name)
+        out.append(t)
+        todo += [n.node_tree for n in t.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree]
+    return out
+
+
+def scene_materials(scene):
+    """Materials on the scene's objects (every slot), each once."""
+    mats = []
+    for o in scene.objects:
+        for s in getattr(o, "material_slots", []):
+            if s.material is not None and s.material not in mats:
+                mats.append(s.material)
+    return mats
+
+
+def _osl_nodes(mat):
+    return [n for t in _trees(mat) for n in t.nodes if n.bl_idname == "ShaderNodeScript" and "btf_factor_dir" in n]
+
+
+def _btf_images(mat):
+    """Image datablocks of a BTF material's trees (file images only)."""
+    return [n.image for t in _trees(mat) for n in t.nodes
+            if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE"
+            and not n.image.packed_file]
+
+
+def _is_btf(mat):
+    return bool(mat.get("btf_path")) or bool(_osl_nodes(mat))
+
+
+def _retarget_node(node, old_dir, new_dir):
+    """Point an OSL BTF node's folder and every file input under ``old_dir`` at ``new_dir``."""
+    old_dir, new_dir = os.path.abspath(old_dir), os.path.abspath(new_dir)
+
+    def move(p):
+        p = os.path.abspath(p)
+        return os.path.join(new_dir, os.path.relpath(p, old_dir)) if p.startswith(old_dir + os.sep) else p
+    for sock in node.inputs:
+        if sock.type == "STRING" and sock.default_value:
+            sock.default_value = move(sock.default_value)
+    from ..shaders.osl_material import OPTIONS_PROP
+    opts = json.loads(node.get(OPTIONS_PROP, "{}"))
+    if opts.get("env_file"):
+        opts["env_file"] = move(opts["env_file"])
+        node[OPTIONS_PROP] = json.dumps(opts)
+    node["btf_factor_dir"] = new_dir
+
+
+def collect_btf_files(scene, blend_path=None):
+    """Copy every folder of BTF images the scene's materials read into ``<blend dir>/btf/`` and point the
+    materials there (relative). ``blend_path``: the .blend the scene will be saved as (default: the open file).
+
+    Returns ``{source folder: collected folder}``. Raises BTFError for an unsaved file or a missing folder;
+    copies go through a temp folder and rename, so a failed copy leaves no half folder behind.
+    """
+    blend_path = blend_path or bpy.data.filepath
+    if not blend_path:
+        raise BTFError("save the .blend first: BTF files are collected next to it")
+    dest_root = os.path.join(os.path.dirname(os.path.abspath(blend_path)), COLLECT_DIR)
+    mats = [m for m in scene_materials(scene) if _is_btf(m)]
+    folders = []
+    for m in mats:
+        for n in _osl_nodes(m):
+            folders.append(os.path.abspath(n["btf_factor_dir"]))
+        for img in _btf_images(m):
+            folders.append(os.path.dirname(os.path.abspath(bpy.path.abspath(img.filepath))))
+    mapping = {}
+    for src in dict.fromkeys(folders):
+        if src.startswith(dest_root + os.sep):
+            mapping[src] = src                 # collected already
+            continue
+        if not os.path.isdir(src):
+            raise BTFError("BTF image folder not found (cannot collect it)", src)
+        base = os.path.basename(src.rstrip(os.sep)) or "btf"
+        dest, k = os.path.join(dest_root, base), 1
+        while dest in mapping.values() or (os.path.exists(dest) and not _same_tree(src, dest)):
+            k += 1
+            dest = os.path.join(dest_root, f"{base}-{k}")
+        if not os.path.exists(dest):
+            os.makedirs(dest_root, exist_ok=True)
+            tmp = dest + ".tmp-collect"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(src, tmp)
+            os.replace(tmp, dest)
+        mapping[src] = dest
+    rel_start = os.path.dirname(os.path.abspath(blend_path))
+    for m in mats:
+        for n in _osl_nodes(m):
+            src = os.path.abspath(n["btf_factor_dir"])
+            _retarget_node(n, src, mapping[src])
+            n[REL_PROP] = "//" + os.path.relpath(mapping[src], rel_start).replace(os.sep, "/")
+        for key in ("btf_factor_dir", "btf_source"):     # the source too, when it was a collected folder
+            if isinstance(m.get(key), str) and os.path.abspath(m[key]) in mapping:
+                m[key] = mapping[os.path.abspath(m[key])]
+        for img in _btf_images(m):
+            p = os.path.abspath(bpy.path.abspath(img.filepath))
+            src = os.path.dirname(p)
+            if src in mapping:
+                new = os.path.join(mapping[src], os.path.basename(p))
+                img.filepath = "//" + os.path.relpath(new, rel_start).replace(os.sep, "/")
+    return mapping
+
+
+def _same_tree(a, b):
+    """Whether folder ``b`` holds the same files (names and sizes) as ``a``: a collected copy to reuse."""
+    def listing(d):
+        return sorted((os.path.relpath(os.path.join(r, f), d), os.path.getsize(os.path.join(r, f)))
+                      for r, _, fs in os.walk(d) for f in fs)
+    try:
+        return listing(a) == listing(b)
+    except OSError:
+        return False
+
+
+def resolve_relative_factor_dirs():
+    """Point every collected OSL BTF node at its folder relative to the open .blend (wherever it now is).
+    Returns the number of nodes changed."""
+    changed = 0
+    for mat in bpy.data.materials:
+        for n in _osl_nodes(mat):
+            rel = n.get(REL_PROP)
+            if not rel:
+                continue
+            new = os.path.abspath(bpy.path.abspath(rel))
+            old = n["btf_factor_dir"]
+            if os.path.abspath(old) != new:
+                _retarget_node(n, old, new)
+                if "btf_factor_dir" in mat:
+                    mat["btf_factor_dir"] = new
+                changed += 1
+    return changed
+
+
+@persistent
+def _on_load_post(*_args):
+    resolve_relative_factor_dirs()
+
+
+class BTF_OT_collect_files(bpy.types.Operator):
+    """Copy every BTF image folder the scene uses next to the .blend (btf/) and make the paths relative"""
+
+    bl_idname = "btf.collect_files"
+    bl_label = "Collect BTF Files"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        try:
+            mapping = collect_btf_files(context.scene)
+        except (BTFError, OSError) as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        n = sum(1 for s, d in mapping.items() if s != d)
+        self.report({"INFO"}, f"collected {n} BTF folder(s) into //{COLLECT_DIR}/; save the .blend to keep the paths")
+        return {"FINISHED"}
+
+
+classes = (BTF_OT_collect_files,)
+_register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register()
+    if _on_load_post not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_on_load_post)
+
+
+def unregister():
+    if _on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_on_load_post)
+    _unregister()

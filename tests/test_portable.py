@@ -1,0 +1,88 @@
+"""Portable .blend files (operators/collect.py): collect, move the folder, remove the sources, render afresh."""
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from btf_addon import gonio
+from btf_addon.compress import encode, load_methods
+from btf_addon.render import factor_images as fi
+
+pytestmark = pytest.mark.bpy
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+RENDER = """
+import sys
+import bpy
+from btf_addon.extension import load_extension
+load_extension().register()
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+scene = bpy.context.scene
+scene.render.filepath = sys.argv[2]
+bpy.ops.render.render(write_still=True, scene=scene.name)
+"""
+
+
+def _render_fresh(blend, out):
+    """Render ``blend`` in a new Python process with the add-on registered (what a farm node runs)."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    r = subprocess.run([sys.executable, "-c", RENDER, str(blend), str(out)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and os.path.isfile(out), r.stdout[-2000:] + r.stderr[-2000:]
+    from btf_addon.imageio import read_exr
+    return read_exr(out)[..., :3]
+
+
+def test_collect_move_render_identical(bpy, ext, tmp_path):
+    import importlib
+    ext.register()
+    try:
+        load_methods()
+        src, proj = tmp_path / "sources", tmp_path / "project"
+        proj.mkdir()
+        fi.write_factor_images(encode(gonio.make_sample("corduroy", texels=8, seed=5), "fmf", components=2),
+                               src / "cord.factors")
+        fi.write_factor_images(encode(gonio.make_sample("plaster", texels=8, seed=6), "fmf", components=2),
+                               src / "plaster.factors")
+        S = importlib.import_module("btf_material.shaders.scene")
+        AM = importlib.import_module("btf_material.operators.apply_material")
+        C = importlib.import_module("btf_material.operators.collect")
+        scene = S.reset()
+        sphere, floor = S.build_scene_objects(scene, "sphere+floor", 8, 8)
+        S.add_light(scene, {"kind": "sun", "theta": 45.0, "phi": 30.0, "strength": 3.0})
+        S.add_camera(scene, {"kind": "orbit", "theta": 60.0, "phi": -90.0, "dist": 2.2})
+        S.setup_render(scene, "cycles", 4, (40, 32))
+        AM.apply_btf_material([floor], "realtime", str(src / "plaster.factors"), scene)   # node-group path
+        AM.apply_btf_material([sphere], "osl", str(src / "cord.factors"), scene)        # OSL path
+        blend = proj / "scene.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+        before = _render_fresh(blend, tmp_path / "before.exr")
+
+        mapping = C.collect_btf_files(bpy.context.scene)
+        assert sorted(os.path.relpath(d, proj) for d in mapping.values()) == \
+            [os.path.join("btf", "cord.factors"), os.path.join("btf", "plaster.factors")]
+        bpy.ops.wm.save_mainfile()
+        shutil.move(str(proj), str(tmp_path / "elsewhere"))
+        shutil.rmtree(src)
+        moved = tmp_path / "elsewhere" / "scene.blend"
+        assert str(src).encode() not in moved.read_bytes()        # nothing in the file points at the sources
+        after = _render_fresh(moved, tmp_path / "after.exr")
+    finally:
+        ext.unregister()
+    # both materials render (not black) and the moved file renders what the original did (same seed: the
+    # same samples; "within noise" allows only float noise here)
+    h, w = before.shape[:2]
+    assert before[h // 2 - 3:h // 2 + 3, w // 2 - 3:w // 2 + 3].mean() > 0.01       # the sphere (OSL)
+    assert before[-4:].mean() > 0.01                                               # the floor (node group)
+    assert np.abs(after - before).max() <= 1e-4 * max(before.max(), 1e-6), np.abs(after - before).max()
+
+
+def test_collect_refuses_unsaved_file(bpy, ext):
+    import importlib
+    from btf_addon.errors import BTFError
+    C = importlib.import_module("btf_material.operators.collect")
+    with pytest.raises(BTFError, match="save the .blend first"):
+        C.collect_btf_files(bpy.context.scene)
