@@ -226,3 +226,19 @@ def test_reference_render_through_an_idmap_matches_the_materialised_coverage(tmp
         np.testing.assert_allclose(got, truth, rtol=1e-5, atol=1e-6)
     with pytest.raises(Exception, match="outside"):
         Coverage(src, np.full((4, 4, 2), 20, np.int32))
+
+
+def test_appearance_distance_is_the_rms_abrdf_difference(tmp_path):
+    """On a BTF the FMF reproduces exactly (rank 2 + mean), the appearance-space distance of two texels
+    is the RMS over measured pairs (channels summed) of the difference of their ABRDFs in the table."""
+    from btf_addon.formats import open_btf
+    from btf_addon.synth import appearance_space
+    src = open_btf(_tiny_btf(tmp_path / "in"))
+    E, info = appearance_space(src, components=4)
+    assert info["dims"] == 12 and info["fit_rel"] < 1e-4
+    X = src.decode_all().reshape(src.n_pairs, src.height, src.width, -1)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        (ya, xa), (yb, xb) = rng.integers(0, 20, (2, 2))
+        truth = np.sqrt(((X[:, ya, xa] - X[:, yb, xb]) ** 2).sum(-1).mean())
+        assert np.linalg.norm(E[ya, xa] - E[yb, xb]) == pytest.approx(truth, rel=1e-3, abs=1e-7)

@@ -20,6 +20,13 @@ from ..errors import BTFError, check_alloc, check_dims
 DEFAULT_COMPONENTS = 8
 
 
+def _float_or_none(v):
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
 def appearance_space(src, components=DEFAULT_COMPONENTS, whiten=False):
     """Per-texel appearance vectors of any BTF source.
 
@@ -62,6 +69,5 @@ def appearance_space(src, components=DEFAULT_COMPONENTS, whiten=False):
     f = f - f.reshape(-1, C * k).mean(axis=0)
     info = {"space": "fmf", "components": int(k), "channels": C, "dims": int(C * k), "whiten": bool(whiten),
             "metric": "per-channel unit variance" if whiten else "RMS ABRDF difference (linear reflectance)",
-            "fit_rel": float(comp.info.get("fit_rel", float("nan"))) if hasattr(comp, "info") and
-            isinstance(comp.info, dict) else None}
+            "fit_rel": _float_or_none(getattr(comp, "info_", {}).get("fit_rel"))}
     return np.ascontiguousarray(f, dtype=np.float32), info

@@ -35,7 +35,7 @@ def _display(img, white):
 
 
 def run_synth(path, method, width, height, tileable=False, seed=0, out=None, components=8, params=None,
-              log=None):
+              whiten=False, log=None):
     """Synthesize and write ``out``; returns the ``synth.json`` dict. One BTFError naming the file on bad input."""
     from .. import synth
     from ..btf import atomic_dir
@@ -52,7 +52,7 @@ def run_synth(path, method, width, height, tileable=False, seed=0, out=None, com
     # everything refusable is refused here, before the appearance space costs anything
     synth.check_request(h, w, width, height, method, p, path, tileable)
     t0 = time.perf_counter()
-    E, space = synth.appearance_space(src, components=components)
+    E, space = synth.appearance_space(src, components=components, whiten=whiten)
     t_space = time.perf_counter() - t0
     log(f"appearance space: {space['dims']} dims ({t_space:.1f} s)")
     res = synth.synthesize(E, method, width, height, tileable=tileable, seed=seed, path=path, **p)
@@ -89,7 +89,7 @@ def cmd_synth(args):
     from ..cli import emit
     params = {"patch": args.patch, "overlap": args.overlap, "tile": args.tile}
     r = run_synth(args.input, args.method, args.size[0], args.size[1], tileable=args.tileable, seed=args.seed,
-                  out=args.out, components=args.components, params=params)
+                  out=args.out, components=args.components, params=params, whiten=args.whiten)
     f, t = r["figures"], r["tile_figures"]
     lines = [f"{r['method']} {r['size'][0]}×{r['size'][1]} in {r['seconds']:.2f} s -> {args.out}",
              f"{'figure':<18}{'tile':>10}{r['method']:>10}"]
@@ -107,6 +107,8 @@ def register(sub):
     p.add_argument("--tileable", action="store_true", help="toroidal output: seamless when repeated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--components", type=int, default=8, help="FMF components of the appearance space")
+    p.add_argument("--whiten", action="store_true",
+                   help="appearance channels at unit variance (default: the ABRDF metric)")
     p.add_argument("--patch", type=int, default=None, help="quilt: patch side (default exemplar/2, ≤ 32)")
     p.add_argument("--overlap", type=int, default=None, help="quilt: overlap (default patch/4)")
     p.add_argument("--tile", type=int, default=None, help="wang: tile side, even (default exemplar/2, ≤ 32)")
