@@ -31,7 +31,9 @@ load ≈ 7–8 from other jobs, machine factor 4.0–4.5): --quick set estimated
 128 s, measured 155 s (1.21×); 12 runs of the default set at all pairs
 (raw … cmf, rf-ptm, laf) estimated 8:04 min with the probe alone (factor
 2.1), measured 14:57 min (1.86×) — the reason the load average joined the
-probe.
+probe; the other 7 runs but slaf and closure (fmf u8, dfmf model 11, svd
+k=64, hf, cmf, rfp, rf-laf) at load ≈ 5–7, factor 3.1: estimated 17:42 min,
+measured 11:25 min (0.64×).
 
 The parameter exponents ``e_p`` are rough: they were not swept, only chosen
 from the algorithms' cost (e.g. the randomized SVD of fmf costs ∝ components
