@@ -179,6 +179,7 @@ def test_cli_writes_the_four_files(tmp_path):
 @pytest.mark.parametrize("argv,match", [
     (["--method", "quilt", "--size", "64", "64", "--patch", "32"], "smaller than the 32-texel quilting patch"),
     (["--method", "pixel", "--size", "100000", "100000"], "output"),
+    (["--method", "pixel", "--size", "4096", "4096"], "use quilt or wang"),
     (["--method", "wang", "--size", "64", "64", "--tile", "30"], "Wang tile"),
     (["--method", "tile", "--size", "0", "64"], "output_width"),
     (["--method", "quilt", "--size", "6", "6", "--tileable"], "at least one patch"),

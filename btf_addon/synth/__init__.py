@@ -28,6 +28,7 @@ from .appearance import appearance_space  # noqa: F401
 
 METHODS = ("tile", "quilt", "pixel", "wang")
 MAX_OUTPUT_TEXELS = 1 << 26        # 8192²: an ID map of 512 MiB; beyond it refuse before allocating
+MAX_PIXEL_OUTPUT_TEXELS = 1 << 22  # 2048²: pixel synthesis's sequential coarse scan grows with the output
 
 
 def tile_map(h, w, out_h, out_w):
@@ -71,6 +72,9 @@ def check_request(h, w, out_w, out_h, method, params, path=None, tileable=False)
         if side < nb + 2:
             raise BTFError(f"the exemplar ({w}×{h}) is smaller than pixel synthesis needs for {nb}×{nb} "
                            f"neighbourhoods ({nb + 2}×{nb + 2})", path)
+        if int(out_w) * int(out_h) > MAX_PIXEL_OUTPUT_TEXELS:
+            raise BTFError(f"pixel synthesis scans its coarsest level texel by texel: an output of {out_w}×{out_h} "
+                           f"is beyond its {MAX_PIXEL_OUTPUT_TEXELS:,} texels (2048²); use quilt or wang", path)
         if int(h) * int(w) > 256 * 256:
             raise BTFError(f"pixel synthesis precomputes k-coherence over all exemplar pairs (O(n²)); an "
                            f"exemplar of {w}×{h} is too large (at most 256² texels: crop it)", path)

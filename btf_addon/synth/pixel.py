@@ -129,8 +129,43 @@ def _causal_scan(El, K, sh, sw, r, tileable, rng):
     return S
 
 
+def _best_candidates(El, Nx, K, S, YY, XX, r, nmu, nbasis, tileable, offs):
+    """The best k-coherence candidate ``(n, 2)`` for output texels ``(YY, XX)`` given the ID map ``S``."""
+    sh, sw = S.shape[:2]
+    eh, ew = El.shape[:2]
+
+    def neighbour(dy, dx):
+        qy, qx = YY + dy, XX + dx
+        if tileable:
+            return qy % sh, qx % sw
+        return np.clip(qy, 0, sh - 1), np.clip(qx, 0, sw - 1)
+
+    # the output neighbourhood, in the layout of ``_stack`` (row-major offsets, then channels), projected
+    cols = []
+    for i in range(-r, r + 1):
+        for j in range(-r, r + 1):
+            qy, qx = neighbour(i, j)
+            cols.append(El[S[qy, qx, 0], S[qy, qx, 1]])
+    No = ((np.concatenate(cols, axis=1) - nmu) @ nbasis).astype(np.float32)
+    cands = []
+    for dy, dx in offs:
+        qy, qx = neighbour(dy, dx)
+        c = K[S[qy, qx, 0], S[qy, qx, 1]]                        # (n, k, 2)
+        # Tong et al.: q's source's similar texels, shifted back by q - p; one that falls off the exemplar
+        # is replaced by p's own current source
+        cy = c[..., 0] - (dy if tileable else (qy - YY)[:, None])
+        cx = c[..., 1] - (dx if tileable else (qx - XX)[:, None])
+        bad = (cy < 0) | (cy >= eh) | (cx < 0) | (cx >= ew)
+        cy = np.where(bad, S[YY, XX, 0][:, None], cy)
+        cx = np.where(bad, S[YY, XX, 1][:, None], cx)
+        cands.append(np.stack([cy, cx], -1))
+    C = np.concatenate(cands, axis=1)                           # (n, 9k, 2)
+    d = ((Nx[C[..., 0], C[..., 1]] - No[:, None, :]) ** 2).sum(-1)
+    return C[np.arange(len(C)), d.argmin(axis=1)]
+
+
 def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tileable=False, texel_dims=6,
-                    neigh_dims=24, rng=None):
+                    neigh_dims=24, rng=None, chunk=16384):
     """Synthesize an ID map ``(out_h, out_w, 2)`` int32 (source (y, x)) from appearance image ``E`` ``(h, w, D)``.
 
     ``levels`` (default: as many as keep the coarsest exemplar ≥ 16 texels and, when ``tileable``, the
@@ -178,30 +213,11 @@ def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tilea
                     xs = np.arange(px, sw, 2)
                     if not len(ys) or not len(xs):
                         continue
-                    F = El[S[..., 0], S[..., 1]]
-                    No = _stack(F, radius, tileable)[np.ix_(ys, xs)]
-                    No = ((No.reshape(-1, No.shape[-1]) - nmu) @ nbasis).astype(np.float32)
                     YY, XX = np.meshgrid(ys, xs, indexing="ij")
                     YY, XX = YY.ravel(), XX.ravel()
-                    cands = []
-                    for dy, dx in offs:
-                        qy, qx = YY + dy, XX + dx
-                        if tileable:
-                            qy, qx = qy % sh, qx % sw
-                        else:
-                            qy, qx = np.clip(qy, 0, sh - 1), np.clip(qx, 0, sw - 1)
-                        dy_e, dx_e = qy - YY, qx - XX
-                        c = K[S[qy, qx, 0], S[qy, qx, 1]]                        # (n, k, 2)
-                        # Tong et al.: q's source's similar texels, shifted back by q - p; one that falls off
-                        # the exemplar is replaced by p's own current source
-                        cy = c[..., 0] - (dy if tileable else dy_e[:, None])
-                        cx = c[..., 1] - (dx if tileable else dx_e[:, None])
-                        bad = (cy < 0) | (cy >= eh) | (cx < 0) | (cx >= ew)
-                        cy = np.where(bad, S[YY, XX, 0][:, None], cy)
-                        cx = np.where(bad, S[YY, XX, 1][:, None], cx)
-                        cands.append(np.stack([cy, cx], -1))
-                    C = np.concatenate(cands, axis=1)               # (n, 9k, 2)
-                    d = ((Nx[C[..., 0], C[..., 1]] - No[:, None, :]) ** 2).sum(-1)
-                    best = C[np.arange(len(C)), d.argmin(axis=1)]
-                    S[YY, XX] = best
+                    best = np.empty((len(YY), 2), dtype=np.int64)
+                    for a in range(0, len(YY), chunk):
+                        best[a:a + chunk] = _best_candidates(El, Nx, K, S, YY[a:a + chunk], XX[a:a + chunk],
+                                                             radius, nmu, nbasis, tileable, offs)
+                    S[YY, XX] = best          # a sub-pass reads the sources as they were when it began
     return np.ascontiguousarray(S[:out_h, :out_w].astype(np.int32))
