@@ -38,6 +38,8 @@ import numpy as np
 from ..errors import BTFError
 from ..imageio import atomic_path
 from .base import METHODS, encode
+from .report_rows import (ERROR_MEASURES, FLAG_TEXT, budget_label, flag_notes,  # noqa: F401 (public names)
+                          fmt_bytes, fmt_seconds, pareto_front)
 
 # method specs "name:key=value:…"; short keys c (components), k (clusters, or lobes for methods
 # without clusters), q (quant)
@@ -55,7 +57,6 @@ QUICK_DE_PAIRS = 128      # ΔE2000 (the costly metric) on 128 of those: 0.5 M t
 DE_PAIRS = 512            # otherwise (metrics.evaluate's default)
 ROW_KEYS = ["method", "params", "bytes", "ratio", "encode_s", "decode_s", "rmse", "rel_rmse", "psnr_db",
             "psnr_srgb_db", "delta_e2000_mean", "delta_e2000_p95"]
-ERROR_MEASURES = {"rmse": "RMSE", "delta_e2000_mean": "ΔE00 mean", "delta_e2000_p95": "ΔE00 p95"}
 
 # a run whose relative RMSE is at or below this is lossless (float32 rounding of the linear
 # conversion gives ~1e-8; any real compression is far above 1e-4)
@@ -65,12 +66,6 @@ NOT_CONVERGED_FRACTION = 0.10
 # quantization error and model error add in quadrature (independent): flag when quantization
 # carries more than this share of the squared relative error
 QUANT_DOMINATED_SHARE = 0.5
-FLAG_TEXT = {
-    "larger_than_input": "compressed output larger than the input",
-    "not_converged": "LM fits ran out of iterations",
-    "quantization_dominated": "error dominated by quantization",
-    "nonfinite": "decoded NaN/Inf values (counted as 0)",
-}
 
 
 def compressors():
@@ -190,23 +185,6 @@ def run_flags(row, input_bytes):
     return flags
 
 
-def flag_notes(row):
-    """Human-readable text of a row's flags, with the numbers behind them."""
-    notes = []
-    for f in row.get("flags") or []:
-        t = FLAG_TEXT.get(f, f)
-        if f == "larger_than_input" and row.get("ratio"):
-            t += f" (ratio {row['ratio']:.2g})"
-        elif f == "not_converged":
-            t += f" ({100 * row['fit']['max_iterations_fraction']:.0f} % of the fits)"
-        elif f == "quantization_dominated":
-            t += f" (quantization {row['quant_rel']:.3g} of a relative RMSE {row['rel_rmse']:.3g})"
-        elif f == "nonfinite":
-            t += f" ({row['nonfinite']} values)"
-        notes.append(t)
-    return notes
-
-
 # ---------------------------------------------------------------------------
 # equal-budget comparison
 # ---------------------------------------------------------------------------
@@ -324,31 +302,6 @@ def parse_budgets(text, unit):
     if not out:
         raise BTFError(f"no {unit} budgets in {text!r}")
     return sorted(out)
-
-
-def fmt_bytes(b):
-    """Decimal megabytes/kilobytes, as in "2 MB"."""
-    if b >= 1e6:
-        return f"{b / 1e6:.3g} MB"
-    if b >= 1e3:
-        return f"{b / 1e3:.3g} kB"
-    return f"{b:.0f} B"
-
-
-def fmt_seconds(s):
-    if s is None or not np.isfinite(s):
-        return "?"
-    if s < 60:
-        return f"{s:.0f} s" if s >= 10 else f"{s:.1f} s"
-    m, sec = divmod(int(round(s)), 60)
-    if m < 60:
-        return f"{m}:{sec:02d} min"
-    h, m = divmod(m, 60)
-    return f"{h}:{m:02d}:{sec:02d} h"
-
-
-def budget_label(b, x_key):
-    return f"≤ {fmt_bytes(b)}" if x_key == "bytes" else f"≤ {fmt_seconds(b)} encode"
 
 
 def budget_tables(rows, byte_budgets=None, time_budgets=None):
@@ -586,15 +539,3 @@ def markdown_table(rows, meta=None, tables=None):
             lines += [f"- {s}" for s in budget_summary(t)]
             lines.append("")
     return "\n".join(lines) + "\n"
-
-
-def pareto_front(x, y):
-    """Indices of the points not dominated in (x, y) (both minimized), sorted by x."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    order = np.lexsort((y, x))
-    front, best = [], np.inf
-    for i in order:
-        if y[i] < best:
-            front.append(int(i))
-            best = y[i]
-    return front

@@ -51,7 +51,7 @@ import time
 
 import numpy as np
 
-from .report import fmt_seconds
+from .report_rows import fmt_seconds
 
 N_REF = 64 * 64 * 81 * 81 * 3
 DE_PAIRS = 512               # metrics.evaluate's default delta_e_pairs

@@ -103,7 +103,7 @@ def _status(row):
         return "refused: " + row["error"]
     if "skipped" in row:
         return "skipped: " + row["skipped"]
-    from .report import flag_notes
+    from .report_rows import flag_notes
     notes = flag_notes(row)
     if row.get("lossless"):
         notes = ["lossless"] + notes
@@ -111,7 +111,7 @@ def _status(row):
 
 
 def _budget_html(table, measure_name):
-    from .report import budget_label
+    from .report_rows import budget_label
     fams = []
     for t in table:
         for f in t["families"]:
@@ -142,7 +142,7 @@ def _budget_html(table, measure_name):
 
 def render_html(rows, meta, tables, plots, out_dir):
     """The page as a string (see module docstring). ``plots``: ``report_plot.plot_report``'s results."""
-    from .report import ERROR_MEASURES, fmt_seconds
+    from .report_rows import ERROR_MEASURES, fmt_seconds
     title = f"Compression report: {meta.get('input')}"
     h = ["<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">",
          f"<title>{html.escape(title)}</title><style>{CSS}</style><script>{SCRIPT}</script></head><body>",

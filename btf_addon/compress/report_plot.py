@@ -148,7 +148,7 @@ def plot_measure(rows, path, measure, measure_label, input_bytes=None, budget_li
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
-    from .report import pareto_front
+    from .report_rows import pareto_front
 
     done = [r for r in rows if r.get("measured")]
     with_y = [r for r in done if r.get(measure) is not None and np.isfinite(r[measure])]
