@@ -57,7 +57,8 @@ def check_request(h, w, out_w, out_h, method, params, path=None, tileable=False)
     check_dims(path, output_width=out_w, output_height=out_h)
     if int(out_w) * int(out_h) > MAX_OUTPUT_TEXELS:
         raise BTFError(f"output {out_w}×{out_h} exceeds {MAX_OUTPUT_TEXELS:,} texels", path)
-    check_alloc(int(out_w) * int(out_h) * 2 * 4 * 16, path, "the ID map and its working arrays")
+    # the ID map, its float copy for the EXR, the preview and the side-by-side comparison (float32 RGB)
+    check_alloc(int(out_w) * int(out_h) * 64, path, "the ID map, its preview and comparison")
     side = min(h, w)
     if method == "quilt":
         p, ov = int(params["patch"]), int(params["overlap"])

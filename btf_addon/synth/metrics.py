@@ -33,8 +33,30 @@ def _neigh_diff(E):
     return float(dx), float(dy)
 
 
-def seam_figures(E, S):
-    """Seam figures of ID map ``S`` (source (y, x)) over exemplar ``E`` (see module docstring)."""
+def _wrap_figures(E, S, ex, ey):
+    """Wrap figures from the output's first/last columns and rows only (never the whole image)."""
+    def pairs(a_src, b_src, e, step):
+        # a|b neighbours along the axis of ``step`` (0: x, 1: y in (y, x) order): b should be a + step
+        fa, fb = E[a_src[:, 0], a_src[:, 1]], E[b_src[:, 0], b_src[:, 1]]
+        d = ((fb - fa) ** 2).sum(-1) / e
+        other = 1 - step
+        coh = (b_src[:, other] == a_src[:, other]) & (b_src[:, step] == a_src[:, step] + 1)
+        return d, coh
+    wx, cx = pairs(S[:, -1], S[:, 0], ex, 1)
+    wy, cy = pairs(S[-1], S[0], ey, 0)
+    seams = np.concatenate([wx[~cx], wy[~cy]])
+    n = wx.size + wy.size
+    return {"wrap_energy": float((wx.sum() + wy.sum()) / n),
+            "wrap_seam_energy": float(seams.mean()) if seams.size else 0.0,
+            "wrap_seam_fraction": float(seams.size / n)}
+
+
+def seam_figures(E, S, wrap_S=None):
+    """Seam figures of ID map ``S`` (source (y, x)) over exemplar ``E`` (see module docstring).
+
+    ``wrap_S``: the ID map whose first/last rows and columns give the wrap figures (default ``S``; a
+    caller measuring a window of a large output passes the whole output).
+    """
     E = np.asarray(E, dtype=np.float64)
     F = appearance_of(E, S)
     ex, ey = _neigh_diff(E)
@@ -45,17 +67,11 @@ def seam_figures(E, S):
     coh_y = (S[1:, :, 1] == S[:-1, :, 1]) & (S[1:, :, 0] == S[:-1, :, 0] + 1)
     seams = np.concatenate([ddx[~coh_x], ddy[~coh_y]])
     n_pairs = ddx.size + ddy.size
-    wx = ((F[:, 0] - F[:, -1]) ** 2).sum(-1) / ex
-    wy = ((F[0] - F[-1]) ** 2).sum(-1) / ey
-    wcx = (S[:, 0, 0] == S[:, -1, 0]) & (S[:, 0, 1] == S[:, -1, 1] + 1)
-    wcy = (S[0, :, 1] == S[-1, :, 1]) & (S[0, :, 0] == S[-1, :, 0] + 1)
-    wseams = np.concatenate([wx[~wcx], wy[~wcy]])
-    return {"seam_energy": float(seams.mean()) if seams.size else 0.0,
-            "wrap_seam_energy": float(wseams.mean()) if wseams.size else 0.0,
-            "wrap_seam_fraction": float(wseams.size / (wx.size + wy.size)),
-            "seam_fraction": float(seams.size / max(n_pairs, 1)),
-            "inside_energy": float((ddx.sum() + ddy.sum()) / max(n_pairs, 1)),
-            "wrap_energy": float((wx.sum() + wy.sum()) / (wx.size + wy.size))}
+    out = {"seam_energy": float(seams.mean()) if seams.size else 0.0,
+           "seam_fraction": float(seams.size / max(n_pairs, 1)),
+           "inside_energy": float((ddx.sum() + ddy.sum()) / max(n_pairs, 1))}
+    out.update(_wrap_figures(E, S if wrap_S is None else wrap_S, ex, ey))
+    return out
 
 
 def line_energies(E, S):
@@ -127,9 +143,21 @@ def repetition(F, min_lag):
     return float(ac[far].max()) if far.any() else 0.0
 
 
+MAX_FIGURE_SIDE = 1024
+
+
 def all_figures(E, S, wrap=False):
-    """Every figure of the module docstring for ID map ``S`` (source (y, x)) over exemplar ``E``."""
-    out = seam_figures(E, S)
-    out["coherence"] = coherence(E, S, wrap=wrap)
-    out["repetition"] = repetition(appearance_of(E, S), max(1, min(E.shape[:2]) // 2))
+    """Every figure of the module docstring for ID map ``S`` (source (y, x)) over exemplar ``E``.
+
+    An output larger than ``MAX_FIGURE_SIDE``² is measured on its top-left ``MAX_FIGURE_SIDE``² window
+    (``measured_on`` gives its size; the wrap figures still use the whole output's first and last rows
+    and columns, and the window's neighbourhoods are not wrapped).
+    """
+    H, W = S.shape[:2]
+    win = S[:MAX_FIGURE_SIDE, :MAX_FIGURE_SIDE]
+    whole = win.shape[:2] == (H, W)
+    out = seam_figures(E, win, wrap_S=S)
+    out["coherence"] = coherence(E, win, wrap=wrap and whole)
+    out["repetition"] = repetition(appearance_of(E, win), max(1, min(E.shape[:2]) // 2))
+    out["measured_on"] = [int(win.shape[1]), int(win.shape[0])]
     return out
