@@ -12,7 +12,7 @@ import pytest
 
 from btf_addon import BTF, Sampling
 from btf_addon.synth import figures, lookup, synthesize, tile_map
-from btf_addon.synth.metrics import appearance_of, line_energies, seam_figures
+from btf_addon.synth.metrics import appearance_of, line_energies
 from btf_addon.synth.quilt import min_error_cut, path_cost
 from btf_addon.synth.wang import build_wang_tiles, cell_tiles, edge_colour
 

@@ -24,7 +24,10 @@ import numpy as np
 
 from ..errors import BTFError, check_alloc, check_dims
 from . import metrics
-from .appearance import appearance_space  # noqa: F401
+from .appearance import appearance_space
+
+__all__ = ["METHODS", "appearance_space", "check_request", "default_params", "figures", "lookup", "synthesize",
+           "tile_map"]
 
 METHODS = ("tile", "quilt", "pixel", "wang")
 MAX_OUTPUT_TEXELS = 1 << 26        # 8192²: an ID map of 512 MiB; beyond it refuse before allocating
