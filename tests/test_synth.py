@@ -243,3 +243,22 @@ def test_appearance_distance_is_the_rms_abrdf_difference(tmp_path):
         (ya, xa), (yb, xb) = rng.integers(0, 20, (2, 2))
         truth = np.sqrt(((X[:, ya, xa] - X[:, yb, xb]) ** 2).sum(-1).mean())
         assert np.linalg.norm(E[ya, xa] - E[yb, xb]) == pytest.approx(truth, rel=1e-3, abs=1e-7)
+
+
+def test_synth_sits_below_render_and_shaders():
+    """Importing and running the synthesis core loads neither render/ nor shaders/ (nor bpy)."""
+    import subprocess
+    import sys
+    code = r"""
+import sys, numpy as np
+import btf_addon.synth as s
+from btf_addon.synth import cli, coverage, pixel, quilt, wang, metrics, appearance
+E = np.random.default_rng(0).random((16, 16, 3)).astype(np.float32)
+for m in s.METHODS:
+    s.figures(E, s.synthesize(E, m, 20, 20, **({"tile": 8} if m == "wang" else {}))["idmap"])
+bad = [m for m in sys.modules if m.startswith(("btf_addon.render", "shaders", "bpy"))]
+assert not bad, bad
+"""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
