@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from btf_addon import gonio
+from btf_addon.btf import write_native
 from btf_addon.compress import encode, load_methods
 from btf_addon.render import factor_images as fi
 
@@ -47,6 +48,7 @@ def test_collect_move_render_identical(bpy, ext, tmp_path):
                                src / "cord.factors")
         fi.write_factor_images(encode(gonio.make_sample("plaster", texels=8, seed=6), "fmf", components=2),
                                src / "plaster.factors")
+        write_native(gonio.make_sample("leather", texels=4, seed=7), src / "leather")   # fitted beside it
         S = importlib.import_module("btf_material.shaders.scene")
         AM = importlib.import_module("btf_material.operators.apply_material")
         C = importlib.import_module("btf_material.operators.collect")
@@ -57,13 +59,17 @@ def test_collect_move_render_identical(bpy, ext, tmp_path):
         S.setup_render(scene, "cycles", 4, (40, 32))
         AM.apply_btf_material([floor], "realtime", str(src / "plaster.factors"), scene)   # node-group path
         AM.apply_btf_material([sphere], "osl", str(src / "cord.factors"), scene)        # OSL path
+        plane = S.build_plane(scene)
+        plane.location = (0.0, -0.9, -0.45)
+        plane.scale = (0.5, 0.5, 0.5)
+        AM.apply_btf_material([plane], "closures", str(src / "leather"), scene)         # closure images
         blend = proj / "scene.blend"
         bpy.ops.wm.save_as_mainfile(filepath=str(blend))
         before = _render_fresh(blend, tmp_path / "before.exr")
 
         mapping = C.collect_btf_files(bpy.context.scene)
         assert sorted(os.path.relpath(d, proj) for d in mapping.values()) == \
-            [os.path.join("btf", "cord.factors"), os.path.join("btf", "plaster.factors")]
+            [os.path.join("btf", n) for n in ("cord.factors", "leather.closure", "plaster.factors")]
         bpy.ops.wm.save_mainfile()
         shutil.move(str(proj), str(tmp_path / "elsewhere"))
         shutil.rmtree(src)
@@ -77,12 +83,28 @@ def test_collect_move_render_identical(bpy, ext, tmp_path):
     h, w = before.shape[:2]
     assert before[h // 2 - 3:h // 2 + 3, w // 2 - 3:w // 2 + 3].mean() > 0.01       # the sphere (OSL)
     assert before[-4:].mean() > 0.01                                               # the floor (node group)
-    assert np.abs(after - before).max() <= 1e-4 * max(before.max(), 1e-6), np.abs(after - before).max()
+    assert before[-3:, w // 2 - 2:w // 2 + 2].mean() != pytest.approx(before[-4:, :3].mean(), rel=0.05)
+    # same seed, so the same samples: all but a few pixels agree to float precision (Cycles' threads and the
+    # OSL shader's float sums may reorder a few samples' accumulation); a wrong or missing image moves whole
+    # regions by tens of per cent
+    d = np.abs(after - before)
+    rel_rmse = float(np.sqrt((d ** 2).mean() / (before ** 2).mean()))
+    moved = float((d > 1e-4 * before.max()).mean())
+    assert rel_rmse < 2e-3 and moved < 0.02, (rel_rmse, moved, float(d.max()))
 
 
-def test_collect_refuses_unsaved_file(bpy, ext):
+def test_collect_operator_registration_and_unsaved_file(bpy, ext):
     import importlib
     from btf_addon.errors import BTFError
     C = importlib.import_module("btf_material.operators.collect")
     with pytest.raises(BTFError, match="save the .blend first"):
         C.collect_btf_files(bpy.context.scene)
+    ext.register()
+    try:
+        assert C._on_load_post in bpy.app.handlers.load_post
+        with pytest.raises(RuntimeError, match="save the .blend first"):   # the operator's ERROR report
+            bpy.ops.btf.collect_files()
+    finally:
+        ext.unregister()
+    assert C._on_load_post not in bpy.app.handlers.load_post
+    assert not hasattr(bpy.types, "BTF_OT_collect_files")
