@@ -190,17 +190,29 @@ class BTF_OT_collect_files(bpy.types.Operator):
         return {"FINISHED"}
 
 
+def _menu(self, context):
+    self.layout.operator(BTF_OT_collect_files.bl_idname, icon="FILE_FOLDER")
+
+
 classes = (BTF_OT_collect_files,)
 _register, _unregister = bpy.utils.register_classes_factory(classes)
+# File › External Data, beside Blender's own Pack Resources / Make Paths Relative
+_MENU = "TOPBAR_MT_file_external_data"
 
 
 def register():
     _register()
     if _on_load_post not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(_on_load_post)
+    menu = getattr(bpy.types, _MENU, None)
+    if menu is not None:
+        menu.append(_menu)
 
 
 def unregister():
+    menu = getattr(bpy.types, _MENU, None)
+    if menu is not None:
+        menu.remove(_menu)
     if _on_load_post in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_on_load_post)
     _unregister()

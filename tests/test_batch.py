@@ -151,30 +151,39 @@ def test_contact_sheet_marks_failed_tiles(tmp_path):
 
 @pytest.mark.bpy
 def test_batch_in_blender_on_a_blend_with_its_cameras(bpy, ext, tmp_path):
-    """What ``blender -b -c btf batch JOB.json`` runs: the registered CLI command, in-process, on a .blend
-    whose mesh carries a material named BTF and whose two cameras are the shot set."""
+    """What ``blender -c btf batch JOB.json`` runs: the registered CLI command, in-process, on a .blend
+    whose mesh carries a material named BTF and whose two cameras are the shot set; "together" mode puts a
+    second material on a named object in the same shots."""
     import importlib
     from btf_addon.compress import encode, load_methods
     from btf_addon.render import factor_images as fi
     load_methods()
     fi.write_factor_images(encode(gonio.make_sample("plaster", texels=8, seed=4), "fmf", components=2),
                            tmp_path / "p.factors")
+    fi.write_factor_images(encode(gonio.make_sample("corduroy", texels=8, seed=4), "fmf", components=2),
+                           tmp_path / "c.factors")
     S = importlib.import_module("btf_material.shaders.scene")
     scene = S.reset()
     sphere = S.build_sphere(scene)
+    S.build_floor(scene)
     sphere.data.materials.append(bpy.data.materials.new("BTF"))
     S.add_light(scene, {"kind": "sun", "theta": 40.0, "phi": 20.0, "strength": 3.0})
     for th in (30, 70):
         S.add_camera(scene, {"kind": "orbit", "theta": th, "phi": -90.0, "dist": 2.5})
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "product.blend"))
-    job = {"scene": "product.blend", "materials": [{"name": "p", "factors": "p.factors", "path": "realtime"}],
+    job = {"scene": "product.blend", "mode": "together",
+           "materials": [{"name": "p", "factors": "p.factors", "path": "realtime"},
+                         {"name": "c", "factors": "c.factors", "path": "realtime", "objects": [S.FLOOR_OBJECT]}],
            "resolution": [32, 24], "samples": 2, "out": "o"}
     (tmp_path / "job.json").write_text(json.dumps(job))
     CLI = importlib.import_module("btf_material.operators.cli_command")
     assert CLI.btf_command(["batch", str(tmp_path / "job.json")]) == 0
     summary = json.loads((tmp_path / "o" / "batch.json").read_text())
-    assert summary["ok"]
-    assert sorted(s["shot"] for s in summary["shots"]) == ["BTF_Camera", "BTF_Camera.001"]
+    assert summary["ok"] and [m["status"] for m in summary["materials"]] == ["ok", "ok"]
+    assert sorted((s["material"], s["shot"]) for s in summary["shots"]) == [("all", "BTF_Camera"),
+                                                                            ("all", "BTF_Camera.001")]
     a, b = (_png(s["png"]) for s in summary["shots"])
     assert a.std() > 5 and np.abs(a - b).mean() > 1.0          # two different cameras
-    assert bpy.data.objects[S.SPHERE_OBJECT].material_slots[0].material.name == "BTF p"   # the file reopened
+    # the file was reopened: look the objects up again
+    assert bpy.data.objects[S.SPHERE_OBJECT].material_slots[0].material.name == "BTF p"
+    assert bpy.data.objects[S.FLOOR_OBJECT].material_slots[0].material.name == "BTF c"

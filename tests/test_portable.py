@@ -102,9 +102,11 @@ def test_collect_operator_registration_and_unsaved_file(bpy, ext):
     ext.register()
     try:
         assert C._on_load_post in bpy.app.handlers.load_post
+        assert C._menu in bpy.types.TOPBAR_MT_file_external_data._dyn_ui_initialize()
         with pytest.raises(RuntimeError, match="save the .blend first"):   # the operator's ERROR report
             bpy.ops.btf.collect_files()
     finally:
         ext.unregister()
     assert C._on_load_post not in bpy.app.handlers.load_post
+    assert C._menu not in bpy.types.TOPBAR_MT_file_external_data._dyn_ui_initialize()
     assert not hasattr(bpy.types, "BTF_OT_collect_files")
