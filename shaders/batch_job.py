@@ -343,6 +343,8 @@ def run(job):
         for e in summary["shots"]:
             if e["material"] == row and e["status"] == "pending":
                 e.update(status="failed", error=why)
+                B.progress(f"[shot {summary['shots'].index(e) + 1}/{n_shots}] {row}/{e['shot']}: failed: {why}")
+        B.write_summary(summary, out_dir)
 
     if job["mode"] == "variants":
         for m in job["materials"]:
