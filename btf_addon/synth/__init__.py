@@ -47,7 +47,7 @@ def default_params(method, h, w):
         p = max(4, min(32, side // 2))
         return {"patch": p, "overlap": max(1, p // 4)}
     if method == "pixel":
-        return {"radius": 2, "k": 4, "passes": 2}
+        return {"radius": 2, "k": 4, "passes": 2, "kappa": 1.0}
     if method == "wang":
         return {"tile": max(4, min(32, side // 2) // 2 * 2)}
     return {}
@@ -112,7 +112,7 @@ def synthesize(E, method, out_w, out_h, tileable=False, seed=0, path=None, **par
     elif method == "pixel":
         from .pixel import pixel_synthesis
         S = pixel_synthesis(E, out_h, out_w, radius=p["radius"], k=p["k"], passes=p["passes"],
-                            tileable=tileable, rng=seed)
+                            kappa=p["kappa"], tileable=tileable, rng=seed)
     else:
         from .wang import build_wang_tiles
         T = int(p["tile"])
