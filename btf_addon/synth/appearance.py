@@ -5,7 +5,7 @@ The BTF matrix ``X`` (rows: view·light pairs, columns: texel·channel) is facto
 Factor 0 (the mean ABRDF over all texels, spatially constant) is dropped: it is the same for every texel,
 so it never tells two texels apart. What remains is, per texel, ``k × C`` numbers ``g_j(x, c)``.
 
-They are mapped through the Cholesky factor of the angular Gram matrix ``HᵀH / n_pairs`` so that the
+They are mapped through a square-root factor (eigen-split) of the angular Gram matrix ``HᵀH / n_pairs`` so that the
 Euclidean distance between two texels' feature vectors equals the RMS (over all measured view·light pairs
 and channels summed) difference of their reconstructed ABRDFs — distances are in the BTF's own linear
 reflectance units, whatever the quantisation or the scaling of the stored factors. ``whiten=True`` instead
