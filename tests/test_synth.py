@@ -166,7 +166,7 @@ def test_cli_writes_the_four_files(tmp_path):
     assert main(["synth", str(src), "--method", "quilt", "--size", "40", "36", "--tileable",
                  "--seed", "3", "--out", str(out)]) == 0
     assert sorted(os.listdir(out)) == ["compare.png", "idmap.exr", "preview.png", "synth.json"]
-    m = np.asarray(read_exr(out / "idmap.exr"))
+    m = np.asarray(read_exr(out / "idmap.exr", channels=["R", "G"]))     # by name: R = x, G = y
     assert m.shape[:2] == (36, 40) and m[..., 0].max() <= 19 and m[..., 1].max() <= 19 and m.min() >= 0
     assert np.array_equal(m[..., :2], np.round(m[..., :2]))
     rep = json.loads((out / "synth.json").read_text())
@@ -174,6 +174,17 @@ def test_cli_writes_the_four_files(tmp_path):
     for k in ("coherence", "seam_energy", "wrap_energy", "repetition"):
         assert np.isfinite(rep["figures"][k]) and np.isfinite(rep["tile_figures"][k])
     assert rep["seconds"] > 0 and rep["appearance_space"]["dims"] > 0
+    # the preview is the frontal view and light read through the written ID map (as a BTF source)
+    import cv2
+    from btf_addon.formats import open_btf
+    from btf_addon.imageio import linear_to_srgb
+    from btf_addon.synth.coverage import Coverage
+    cov = Coverage(open_btf(src), m)
+    iv, il = rep["preview"]["view"], rep["preview"]["light"]
+    assert np.degrees(cov.views.theta[iv]) == 0 and np.degrees(cov.lights.theta[il]) == 0
+    want = np.round(linear_to_srgb(np.clip(cov.image(iv, il) / rep["preview"]["white"], 0, 1)) * 255)
+    got = cv2.imread(str(out / "preview.png"), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(float)
+    assert np.abs(got - want).max() <= 1
 
 
 @pytest.mark.parametrize("argv,match", [

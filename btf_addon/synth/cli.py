@@ -3,7 +3,8 @@
     python -m btf_addon synth IN --method tile|pixel|quilt|wang --size W H [--tileable] [--seed N] --out DIR
 
 Writes, atomically (a temp folder renamed into place), ``DIR/idmap.exr`` (float R = source texel x,
-G = source texel y; row 0 = top), ``DIR/preview.png`` (the view and light nearest the normal through the
+G = source texel y; row 0 = top; read it with ``read_exr(path, channels=['R', 'G'])``: without a
+B channel the reader's default order is by name, G before R), ``DIR/preview.png`` (the view and light nearest the normal through the
 map), ``DIR/compare.png`` (the tiling baseline, left, beside the method, right) and ``DIR/synth.json``
 (method, parameters, time, figures of the method and of the tiling baseline).
 """
