@@ -166,7 +166,8 @@ def test_socket_transport_on_loopback():
     url, stop = sim.serve_tcp(dev)
     try:
         assert url.startswith("socket://127.0.0.1:")
-        with _driver(url) as d:
+        # the TCP server's threads deliver the welcome later than the in-process sim://: a real wake-up wait
+        with g.GrblDriver(url, axes="XYZA", wake_delay=1.0, timeout=2.0) as d:
             assert d.version == "1.1h"
             d.home()
             assert d.move([20, 90, 30, -90], timeout=5) == (20.0, 90.0, 30.0, -90.0)
