@@ -147,3 +147,13 @@ def first_message(text, limit=160):
         if line:
             return line[:limit]
     return ""
+
+
+def sha256_file(path):
+    """Hex SHA-256 of a file, read in 1 MiB blocks (factor-image and capture-session checksums)."""
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

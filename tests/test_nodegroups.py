@@ -30,24 +30,14 @@ from btf_addon import BTFError, gonio
 from btf_addon.compress import encode, load_methods
 from btf_addon.compress.closurefit import write_closure_images
 from btf_addon.imageio import read_exr
-from btf_addon.metrics import relative_rmse
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
+from render_helpers import blender_module as _mod, rel_rmse
 
 pytestmark = pytest.mark.bpy
 N = 8
 ORBIT = "orbit:40,30,2.2"
-
-
-def _mod(name):
-    import importlib
-    return importlib.import_module(f"btf_material.shaders.{name}")
-
-
-def rel_rmse(a, b, mask=None):
-    """Relative RMSE of ``a`` against the truth ``b``."""
-    return relative_rmse(b, a, mask)
 
 
 @pytest.fixture(scope="module")

@@ -30,20 +30,15 @@ from btf_addon import gonio
 from btf_addon.btf import write_native
 from btf_addon.compress import encode, load_methods
 from btf_addon.imageio import read_exr, write_exr
-from btf_addon.metrics import relative_rmse
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera
+from render_helpers import rel_rmse
 
 pytestmark = pytest.mark.bpy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N = 16
-
-
-def rel_rmse(a, b, mask=None):
-    """Relative RMSE of ``a`` against the truth ``b``."""
-    return relative_rmse(b, a, mask)
 
 
 @pytest.fixture(scope="module")

@@ -37,10 +37,10 @@ from btf_addon import gonio
 from btf_addon.compress import encode, load_methods
 from btf_addon.compress.closurefit import write_closure_images
 from btf_addon.imageio import read_exr, write_exr
-from btf_addon.metrics import relative_rmse
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
+from render_helpers import blender_module as _mod, rel_rmse
 
 pytestmark = pytest.mark.bpy
 
@@ -49,16 +49,6 @@ SIZE = (40, 40)
 CAM = "orbit:60,-90,2.4"
 SUN = "sun:40,0,3.14159265"        # strength π: radiance = the BTF value × cos where unshadowed
 SEGMENTS = (16, 8)
-
-
-def _mod(name):
-    import importlib
-    return importlib.import_module(f"btf_material.shaders.{name}")
-
-
-def rel_rmse(a, b, mask=None):
-    """Relative RMSE of ``a`` against the truth ``b``."""
-    return relative_rmse(b, a, mask)
 
 
 @pytest.fixture(scope="module")

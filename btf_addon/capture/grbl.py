@@ -18,6 +18,7 @@ import re
 import time
 
 from ..errors import BTFError
+from .ports import pop_line
 
 # grbl/grbl doc/csv/error_codes_en_US.csv (1.1)
 ERROR_CODES = {
@@ -289,22 +290,14 @@ class GrblDriver:
         """The next non-empty line (str) or None at the deadline; handles push messages."""
         import serial
         while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                raw = bytes(self._buf[:nl]).strip(b"\r \t")
-                del self._buf[:nl + 1]
-                if not raw:
-                    continue
-                try:
-                    line = raw.decode("ascii")
-                    if not line.isprintable():
-                        raise UnicodeDecodeError("ascii", raw, 0, 1, "control bytes")
-                except UnicodeDecodeError:
-                    # line noise (a cable, a board booting): never a response, never fatal
-                    self.stats["garbage"] += 1
-                    self.log(f"ignored {len(raw)} garbage bytes")
-                    continue
+            line, noise = pop_line(self._buf)
+            if noise:
+                self.stats["garbage"] += 1
+                self.log(f"ignored {noise} garbage bytes")
+            if line:
                 return line
+            if line is not None:
+                continue
             if time.monotonic() >= deadline:
                 return None
             if self.ser is None:

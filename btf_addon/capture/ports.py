@@ -30,3 +30,24 @@ def open_port(url, baudrate=115200, timeout=0.05):
         return serial.serial_for_url(url, baudrate=baudrate, timeout=timeout, write_timeout=2.0)
     except (serial.SerialException, OSError, ValueError) as e:
         raise BTFError(f"the port does not open ({e})", url) from None
+
+
+def pop_line(buf):
+    """Take the next line off ``buf`` (a bytearray of received bytes).
+
+    Returns ``None`` when no complete line is there yet, ``""`` for a blank line or line noise (bytes that
+    are not printable ASCII: a cable, a board booting; never a response, never fatal), else the line
+    without its ``\r``/blanks. ``(text, garbage)``: ``garbage`` is how many noise bytes were dropped.
+    """
+    nl = buf.find(b"\n")
+    if nl < 0:
+        return None, 0
+    raw = bytes(buf[:nl]).strip(b"\r \t")
+    del buf[:nl + 1]
+    try:
+        line = raw.decode("ascii")
+    except UnicodeDecodeError:
+        return "", len(raw)
+    if not line.isprintable():
+        return "", len(raw)
+    return line, 0

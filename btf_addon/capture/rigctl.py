@@ -19,6 +19,7 @@ import time
 
 from ..errors import BTFError
 from . import grbl as g
+from .ports import pop_line
 
 
 class CaptureAborted(BTFError):
@@ -191,18 +192,11 @@ class LineDriver:
     def _read_line(self, deadline):
         import serial
         while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                raw = bytes(self._buf[:nl]).strip()
-                del self._buf[:nl + 1]
-                if not raw:
-                    continue
-                try:
-                    line = raw.decode("ascii")
-                    if not line.isprintable():
-                        raise UnicodeDecodeError("ascii", raw, 0, 1, "control")
-                except UnicodeDecodeError:
-                    self.stats["garbage"] += 1
+            line, noise = pop_line(self._buf)
+            if noise:
+                self.stats["garbage"] += 1
+            if line is not None:
+                if not line:
                     continue
                 if line.startswith("#"):
                     self.log(f"device: {line[1:].strip()}")

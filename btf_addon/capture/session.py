@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from ..errors import BTFError
+from ..safeio import sha256_file as _sha256
 from . import rig as rigmod
 
 SESSION_FORMAT = "btf-capture-session"
@@ -36,14 +37,6 @@ MANIFEST = "manifest.json"
 JOURNAL = "journal.jsonl"
 MANIFEST_EVERY = 25
 MAX_MANIFEST_BYTES = 256 << 20
-
-
-def _sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _atomic_json(path, obj):

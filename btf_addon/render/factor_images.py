@@ -109,7 +109,6 @@ multiplies by it).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -121,6 +120,7 @@ import numpy as np
 from .. import schema
 from ..btf import atomic_dir, read_manifest
 from ..errors import BTFError, check_alloc
+from ..safeio import sha256_file as _sha256
 from ..imageio import read_exr, write_exr
 from ..sampling import Sampling, octa_encode, octa_texel, octa_texel_dirs  # noqa: F401 (this module's public names too)
 
@@ -754,14 +754,6 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
         with open(os.path.join(tmp, MANIFEST), "w") as f:
             json.dump(manifest, f, indent=1)
     return manifest
-
-
-def _sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def file_record(path):
