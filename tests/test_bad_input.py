@@ -881,3 +881,26 @@ class TestFactorFolders:
         os.unlink(d / "angular.exr")
         os.mkfifo(d / "angular.exr")
         expect_error(tmp_path, d, d / "angular.exr", "not a regular file", fn=LoadedFactors)
+
+
+class TestCompressedArraysAgainstTheManifest:
+    """A compressed.json declaring fewer views, lights or texels than its arrays hold is refused (the probe
+    decode only proves the arrays are large enough), for every method with per-view/light/texel arrays."""
+
+    @pytest.mark.parametrize("method,params", [
+        ("fmf", {"components": 2}), ("dfmf", {"components": 2}), ("pvmf", {"components": 2}),
+        ("pcmf", {"clusters": 2, "components": 2, "iterations": 2}), ("tensor", {"components": 2}),
+        ("raw", {}), ("svd", {"components": 1}), ("hf", {"n_half": 4}), ("closure", {"iterations": 2}),
+        ("rf-ptm", {}), ("rfp", {"degree": 2, "iterations": 5}), ("rf-laf", {"lobes": 1, "iterations": 5}),
+    ])
+    def test_fewer_views_than_the_arrays_hold(self, tmp_path, capfd, method, params):
+        load_methods()
+        d = tmp_path / "c"
+        encode(tiny_btf(), method, **params).save(d)
+        edit_json(d / "compressed.json", lambda m: m["views"].update(theta_phi_deg=m["views"]["theta_phi_deg"][:-1]))
+        expect_cli_error(capfd, d / "compressed.json", "info", d, words=["axis", "views", "declares"])
+
+    def test_fewer_texels_than_the_arrays_hold(self, tmp_path, capfd):
+        d = compressed_dir(tmp_path)
+        edit_json(d / "compressed.json", lambda m: m.update(height=m["height"] - 1))
+        expect_cli_error(capfd, d / "compressed.json", "info", d, words=["texel values", "declares"])

@@ -80,6 +80,49 @@ def is_compressed_dir(path):
     return os.path.lexists(os.path.join(os.fspath(path), COMPRESSED_MANIFEST))
 
 
+# Which axes of each method's arrays count the declared views (V), lights (L), pairs (P = V·L), texels (T),
+# texel values (X = T·C) or channels (C); "." is free (components, clusters, lobes…). The probe decode in
+# load_compressed proves arrays are large enough; this proves they are not larger than the manifest says
+# (a compressed.json declaring fewer views than its arrays hold decodes the wrong rows without an error).
+# Quantized parameter maps are stored as NAME_q with the shape of NAME.
+ARRAY_AXES = {
+    "fmf": {"h": "P.", "g": "X.", "o": "X"},
+    "dfmf": {f"c{c}_{k}": v for c in range(3) for k, v in (("h", "P."), ("g", "T."), ("o", "T"))},
+    "pvmf": {"h": "VL.", "g": "XV.", "o": "XV"},
+    "pcmf": {"h": ".P.", "g": "TC.", "labels": "T", "o": "TC"},
+    "tensor": {"uv": "V.", "ul": "L.", "ut": "X."},
+    "raw": {"data": "VL..C", "img_scale": "P", "img_lo": "P"},
+    "svd": {"h": ".L.", "g": "TVC.", "labels": "T"},
+    "cmf": {"h": ".L.", "g": "TVC.", "labels": "T", "hbin": "P", "dbin": "P", "p2": "TC..", "q2": "TC.."},
+    "hf": {"labels": "X", "hbin": "P", "pv": "XV", "pl": ".L", "ph": "X.", "scale": "X"},
+    "closure": {"albedo": "VT.", "normal": "VT.", "albedo_scale": "V."},
+    "laf": {"rho_d": "TC", "rho_s": "T.C", "C": "T.C", "log_n": "T."},
+    "slaf": {"rho_d": "TC", "rho_s": "T.C", "C": "T.C", "log_n": "T.", "T": "TV"},
+    "rf-laf": {"rho_d": "VTC", "rho_s": "VTC", "a": "VT.C", "log_n": "VT.", "w": "VT."},
+    "rf-ptm": {"coef": "VT.C"},
+    "rfp": {"a": "VTC", "log_n": "VT", "rho_d": "VTC", "rho_s": "VTC", "poly": "VL.C", "zmax": "VLC"},
+}
+
+
+def check_array_axes(method, arrays, n_views, n_lights, n_texels, n_channels, path=None):
+    """BTFError naming the array when an axis that counts views, lights, pairs or texels disagrees."""
+    count = {"V": n_views, "L": n_lights, "P": n_views * n_lights, "T": n_texels, "X": n_texels * n_channels,
+             "C": n_channels}
+    what = {"V": "views", "L": "lights", "P": "view × light pairs", "T": "texels", "X": "texel values",
+            "C": "channels"}
+    for name, roles in ARRAY_AXES.get(method, {}).items():
+        for stored in (name, name + "_q"):
+            a = arrays.get(stored)
+            if a is None:
+                continue
+            if a.ndim != len(roles):
+                raise BTFError(f"array {stored!r} has {a.ndim} axes, method {method!r} stores {len(roles)}", path)
+            for ax, r in enumerate(roles):
+                if r != "." and a.shape[ax] != count[r]:
+                    raise BTFError(f"array {stored!r} axis {ax} holds {a.shape[ax]} {what[r]}, the manifest "
+                                   f"declares {count[r]}", path)
+
+
 def load_compressed(path):
     """Open a directory written by ``Compressed.save``.
 
@@ -110,6 +153,8 @@ def load_compressed(path):
                            f"{spec['dtype']}{spec['shape']}", fp)
         arrays[name] = np.asarray(a)
     views, lights = Sampling.from_json(m["views"], mpath), Sampling.from_json(m["lights"], mpath)
+    check_array_axes(m["method"], arrays, len(views), len(lights), m["width"] * m["height"], len(m["channels"]),
+                     mpath)
     try:
         comp = cls.from_state(views, lights, m["width"], m["height"], m["channels"], m["cosine_included"],
                               m["params"], arrays, m["info"])
