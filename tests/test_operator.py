@@ -3,6 +3,7 @@ import importlib
 import os
 import types
 
+import numpy as np
 import pytest
 
 from btf_addon import gonio
@@ -228,3 +229,56 @@ def test_damaged_factor_image_is_refused_at_apply_and_render(registered, ext, tm
     assert not (tmp_path / "r.exr").exists()
     ang.write_bytes(good)
     assert bpy.ops.btf.apply_material(path="OSL", directory=str(d)) == {"FINISHED"}
+
+
+def test_render_from_blender_shows_damaged_factor_images(registered, ext, tmp_path, capfd):
+    """F12 / ``blender -b -f`` go through no apply: the render_pre guard checks the scene's factor folders,
+    renders a damaged material magenta with one error line naming the file, and restores it once whole."""
+    bpy = registered
+    load_methods()
+    btf = gonio.make_sample("plaster", texels=4, seed=2)
+    d = tmp_path / "fmf"
+    fi.write_factor_images(encode(btf, "fmf", components=2), d)
+    plane = _selected_plane(bpy, ext)
+    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
+    from btf_addon.render.specs import parse_camera, parse_light
+    scn = bpy.context.scene
+    S.add_camera(scn, parse_camera("top-ortho"))
+    S.add_light(scn, parse_light("sun:0,0"))
+    assert bpy.ops.btf.apply_material(path="OSL", directory=str(d), max_lights=1) == {"FINISHED"}
+    mat = plane.active_material
+    scn.render.resolution_x = scn.render.resolution_y = 8
+    scn.cycles.samples = 1
+    scn.view_settings.view_transform = "Standard"        # emission (1, 0, 1) is written as (1, 0, 1)
+
+    def render():
+        out = tmp_path / "f12.png"
+        scn.render.filepath = str(out)
+        scn.render.image_settings.file_format = "PNG"
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(str(out), check_existing=False)
+        px = np.array(img.pixels[:]).reshape(8, 8, 4)[..., :3]
+        bpy.data.images.remove(img)
+        return px
+
+    def surface_node():
+        out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        return out.inputs["Surface"].links[0].from_node
+
+    good_px = render()
+    assert surface_node().bl_idname == "ShaderNodeScript"
+    ang = d / "angular.exr"
+    good = ang.read_bytes()
+    bad = bytearray(good)
+    bad[-10] ^= 0xFF                                        # same size: only the checksum sees it
+    ang.write_bytes(bytes(bad))
+    capfd.readouterr()
+    px = render()
+    err = capfd.readouterr().err
+    assert "error:" in err and "angular.exr" in err and "sha256" in err, err
+    assert surface_node().name == "BTF damaged factor images"
+    assert np.allclose(px.mean(axis=(0, 1)), [1.0, 0.0, 1.0], atol=0.02), px.mean(axis=(0, 1))
+    ang.write_bytes(good)
+    px = render()
+    assert surface_node().bl_idname == "ShaderNodeScript"    # whole again: the BTF renders
+    assert np.allclose(px, good_px, atol=1e-3)
