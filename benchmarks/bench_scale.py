@@ -90,19 +90,22 @@ def main():
     ap.add_argument("--texels", type=int, default=400)
     ap.add_argument("--dtype", default="uint8", choices=("uint8", "float16"))
     ap.add_argument("--methods", default="fmf:c=32,dfmf:c=16,pcmf:k=32:c=8")
-    ap.add_argument("--baseline-texels", type=int, default=256)
+    ap.add_argument("--baseline-texels", type=int, default=256, help="0 = no baseline run")
     ap.add_argument("--grow", default="64,128", help="smaller dome sizes for the growth series ('' = none)")
     ap.add_argument("--skip-big", action="store_true", help="only the baseline and the growth series")
+    ap.add_argument("--big-first", action="store_true", help="run the UBO2014-size case before the others")
     a = ap.parse_args()
     if a.worker:
         return worker(*a.worker)
     specs = a.methods.split(",")
-    cases = [(f"{a.baseline_texels}² × 81×81 (baseline)", a.baseline_texels, "ubo2003", "uint8")]
+    cases = [(f"{a.baseline_texels}² × 81×81 (baseline)", a.baseline_texels, "ubo2003", "uint8")] \
+        if a.baseline_texels else []
     for t in [int(x) for x in a.grow.split(",") if x]:
         cases.append((f"{t}² × 81×81", t, "ubo2003", "uint8"))
         cases.append((f"{t}² × 151×151", t, "ubo2014", "uint8"))
     if not a.skip_big:
-        cases.append((f"{a.texels}² × 151×151 ({a.dtype}, UBO2014 size)", a.texels, "ubo2014", a.dtype))
+        big = (f"{a.texels}² × 151×151 ({a.dtype}, UBO2014 size)", a.texels, "ubo2014", a.dtype)
+        cases = [big] + cases if a.big_first else cases + [big]
     rows = []
     for label, texels, sampling, dtype in cases:
         path = _sample(texels, sampling, dtype)

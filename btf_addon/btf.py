@@ -506,7 +506,9 @@ class BTF(BTFSource):
         (y, x, c) order. Rows are contiguous in storage, so streaming over
         row blocks reads the file once, sequentially.
         """
-        return self.to_linear(self.stored_rows(r0, r1))
+        out = self.to_linear(self.stored_rows(r0, r1))
+        release_pages(self.data)        # a streamed pass must not keep the whole file resident
+        return out
 
     def stored_rows(self, r0, r1):
         """Rows ``r0:r1`` of X as stored (``dtype``; linear = ``to_linear`` of them)."""
@@ -526,6 +528,7 @@ class BTF(BTFSource):
                     raise BTFError("BTF values contain NaN/Inf", self.meta.get("path"))
             lo = min(lo, float(raw.min()))
             hi = max(hi, float(raw.max()))
+            release_pages(self.data)
         with np.errstate(over="ignore"):
             f = self.to_linear(np.array([lo, hi]).astype(self.data.dtype))
         if not np.all(np.isfinite(f)):

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-BLOCK_BYTES = 16 << 20      # float32 pairs a block; the float64 sums take about 8× that at once
+BLOCK_BYTES = 32 << 20      # float32 values a block; about 4× that is alive at once
 # quantization "dominates" when it adds more error than the fit and more than this fraction of the input's RMS
 # (u8 typically adds 0.2–1.5 %; the refusals this aims at add 30 % to over 100 %)
 QUANT_DOMINANT_REL = 0.05
@@ -21,6 +21,12 @@ def _pair_blocks(n_pairs, n_values_per_pair, max_bytes):
     step = max(1, int(max_bytes // max(1, n_values_per_pair * 4)))
     for r0 in range(0, n_pairs, step):
         yield r0, min(n_pairs, r0 + step)
+
+
+def _sumsq(a):
+    """Σ a² in float64 over float32 values (einsum squares without a float32 temporary of a²)."""
+    a = a.reshape(a.shape[0], -1)
+    return float(np.einsum("ij,ij->i", a, a, dtype=np.float64).sum())
 
 
 def measure(comp, src, exact=None, max_bytes=BLOCK_BYTES):
@@ -57,15 +63,16 @@ def measure(comp, src, exact=None, max_bytes=BLOCK_BYTES):
     se_err = se_fit = se_q = ss_in = ss_ex = 0.0
     for r0, r1 in _pair_blocks(m, per_pair, max_bytes):
         p = np.arange(r0, r1)
-        ref = np.asarray(src.matrix_rows(r0, r1), dtype=np.float64)
-        dec = comp.decode_measured(p // nl, p % nl).reshape(r1 - r0, -1).astype(np.float64)
-        se_err += float(np.square(dec - ref).sum())
-        ss_in += float(np.square(ref).sum())
+        # differences and squares in float32 (exact enough: relative 6e-8 each), sums in float64
+        ref = np.asarray(src.matrix_rows(r0, r1), dtype=np.float32)
+        dec = np.asarray(comp.decode_measured(p // nl, p % nl), dtype=np.float32).reshape(r1 - r0, -1)
+        se_err += _sumsq(dec - ref)
+        ss_in += _sumsq(ref)
         if exact is not None:
-            ex = exact.decode_measured(p // nl, p % nl).reshape(r1 - r0, -1).astype(np.float64)
-            se_fit += float(np.square(ex - ref).sum())
-            se_q += float(np.square(dec - ex).sum())
-            ss_ex += float(np.square(ex).sum())
+            ex = np.asarray(exact.decode_measured(p // nl, p % nl), dtype=np.float32).reshape(r1 - r0, -1)
+            se_fit += _sumsq(ex - ref)
+            se_q += _sumsq(dec - ex)
+            ss_ex += _sumsq(ex)
     n = max(1, m * per_pair)
 
     def rel(se, ss):
