@@ -488,10 +488,37 @@ class BTF(BTFSource):
         return self.to_linear(self.data[:, :, y0:y1])
 
     def column_block(self, y0, y1):
-        """Texel rows y0:y1 of X, float32 ``(n_pairs, (y1-y0)·W·C)``: one strided copy of the stored block."""
-        raw = np.ascontiguousarray(self.data[:, :, y0:y1]).reshape(self.n_pairs, -1)
-        release_pages(self.data)
+        """Texel rows y0:y1 of X, float32 ``(n_pairs, (y1-y0)·W·C)``: one strided read of the stored block."""
+        raw = self._pread_rows(y0, y1)
+        if raw is None:
+            raw = np.ascontiguousarray(self.data[:, :, y0:y1]).reshape(self.n_pairs, -1)
+            release_pages(self.data)
         return np.ascontiguousarray(self.to_linear(raw), dtype=np.float32)
+
+    def _pread_rows(self, y0, y1):
+        """Rows y0:y1 of every image read with pread from the file behind a memmap, or None (not a file).
+
+        Touching a few rows of each image through the mapping maps whole page-cache folios: on this
+        machine's kernel a pass over a 400² × 151 × 151 file kept 10 GB of it resident between the
+        blocks' releases. pread copies just the rows and maps nothing (the page cache stays reclaimable).
+        """
+        d = self.data
+        fn = getattr(d, "filename", None)
+        if fn is None or not d.flags.c_contiguous or getattr(d, "_mmap", None) is None:
+            return None
+        nv, nl, h, w, c = d.shape
+        item = d.dtype.itemsize
+        row = w * c * item
+        seg = (y1 - y0) * row
+        out = np.empty((nv * nl, (y1 - y0) * w * c), dtype=d.dtype)
+        buf = memoryview(out.reshape(-1).view(np.uint8))
+        base = int(getattr(d, "offset", 0)) + y0 * row
+        with open(fn, "rb", buffering=0) as f:
+            fd = f.fileno()
+            for i in range(nv * nl):
+                if os.preadv(fd, [buf[i * seg:(i + 1) * seg]], base + i * h * row) != seg:
+                    raise BTFError(f"short read at image {i} (file changed while reading)", fn)
+        return out
 
     def texels(self, flat_idx):
         """ABRDFs of flattened texels (``y * W + x``): float32 ``(T, n_views, n_lights, C)``."""
