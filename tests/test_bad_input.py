@@ -596,8 +596,8 @@ class TestManifestSchema:
         (lambda m: m["arrays"][next(iter(m["arrays"]))].update(file="../x.npy"), ["outside the container"]),
         (lambda m: m["arrays"][next(iter(m["arrays"]))].update(shape="big"), ["shape", "list"]),
         (lambda m: m["views"].update(theta_phi_deg=[[0, 0], [30, 0], [30, 120], [60, 0]]),
-         ["do not fit", "4 views"]),
-        (lambda m: m.update(width=5), ["do not fit", "5×4 texels"]),
+         ["array 'h'", "view × light pairs", "declares 12"]),
+        (lambda m: m.update(width=5), ["array 'g'", "texel values", "declares 60"]),
         (lambda m: m.update(method=["fmf"]), ["method", "string"]),
     ])
     def test_compressed_manifest(self, tmp_path, capfd, edit, words):
