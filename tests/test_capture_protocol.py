@@ -166,8 +166,9 @@ def test_socket_transport_on_loopback():
     url, stop = sim.serve_tcp(dev)
     try:
         assert url.startswith("socket://127.0.0.1:")
-        # the TCP server's threads deliver the welcome later than the in-process sim://: a real wake-up wait
-        with g.GrblDriver(url, axes="XYZA", wake_delay=1.0, timeout=2.0) as d:
+        # over TCP the welcome comes later than this 50 ms wake-up (as from a serial bridge that does not
+        # reset the board): the driver asks $I for the version instead
+        with _driver(url) as d:
             assert d.version == "1.1h"
             d.home()
             assert d.move([20, 90, 30, -90], timeout=5) == (20.0, 90.0, 30.0, -90.0)

@@ -80,6 +80,7 @@ RT_RESUME = b"~"
 RT_HOLD = b"!"
 RT_RESET = b"\x18"
 WELCOME_RE = re.compile(r"^Grbl (\d+\.\d+[a-z]?) \['\$' for help\]")
+VER_RE = re.compile(r"^\[VER:([0-9][0-9.]*[a-z]?)[.:]")
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)"
 
 
@@ -366,6 +367,18 @@ class GrblDriver:
             pass
         self._buf.clear()
         self._reset_seen = False
+        if self.version is None:
+            # no welcome: a serial-to-TCP bridge does not reset the board on connect (or the welcome came
+            # late); GRBL 1.1 names itself in reply to $I ("[VER:1.1h.20190825:]")
+            n = len(self.messages)
+            try:
+                self.send("$I")
+            except (GrblError, GrblAlarm, GrblTimeout):
+                pass
+            for m in self.messages[n:]:
+                v = VER_RE.match(m)
+                if v:
+                    self.version = v.group(1)
         st = self.status()
         if st["state"] == "Alarm":
             self.needs_homing = True if self.alarm is None or self.alarm in POSITION_LOST_ALARMS \
