@@ -1,4 +1,4 @@
-"""Damaged factor images are refused at render time too: F12, ``blender -b file.blend -f 1``, a farm node.
+"""Damaged factor (or closure) images are refused at render time too: F12, ``blender -b file.blend -f 1``, a farm node.
 
 Apply and the render CLI check each factor image against the size and sha256 that ``factors.json``
 records. A render started from Blender itself goes through no such step, and the OSL shader would read a
@@ -37,8 +37,12 @@ def folder_error(folder):
     hit = _checked.get(folder)
     if hit is not None and hit[0] == st and st is not None:
         return hit[1]
+    from ..btf_addon.compress import closurefit
     try:
-        fi.check_factor_files(folder)
+        if os.path.isfile(os.path.join(folder, closurefit.CLOSURE_MANIFEST)):
+            closurefit.read_closure_manifest(folder, checksum=True)
+        else:
+            fi.check_factor_files(folder)
         err = None
     except BTFError as e:
         err = str(e)
@@ -89,6 +93,7 @@ def factor_folders(mat):
     """The factor-image folders a material reads at render time: its OSL BTF nodes' folder, and the folders
     (holding a factors.json) of the image files its node groups load. Paths as the render resolves them
     (after ``Collect BTF files`` and a move, the load handler has pointed them at the new place)."""
+    from ..btf_addon.compress.closurefit import CLOSURE_MANIFEST
     from ..btf_addon.render.factor_images import MANIFEST
     out, trees, seen = set(), [mat.node_tree] if mat.node_tree else [], set()
     while trees:
@@ -104,7 +109,8 @@ def factor_folders(mat):
             elif n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE" \
                     and n.image.packed_file is None:
                 folder = os.path.dirname(os.path.abspath(bpy.path.abspath(n.image.filepath)))
-                if os.path.isfile(os.path.join(folder, MANIFEST)):
+                if os.path.isfile(os.path.join(folder, MANIFEST)) or \
+                        os.path.isfile(os.path.join(folder, CLOSURE_MANIFEST)):
                     out.add(folder)
     return sorted(out)
 

@@ -413,12 +413,18 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
     ``out_dir`` defaults to ``<src>.closure`` beside it.
     """
     from ..btf_addon.compress import closurefit, encode
+    from ..btf_addon.errors import BTFError
     src = os.path.abspath(os.fspath(src))
     if os.path.isfile(os.path.join(src, closurefit.CLOSURE_MANIFEST)):
+        closurefit.read_closure_manifest(src, checksum=True)      # the user's folder: refused if damaged
         return src
     out_dir = out_dir or src.rstrip(os.sep) + ".closure"
     if os.path.isfile(os.path.join(out_dir, closurefit.CLOSURE_MANIFEST)):
-        return out_dir
+        try:
+            closurefit.read_closure_manifest(out_dir, checksum=True)
+            return out_dir
+        except BTFError:
+            pass                                                     # ours: written again below
     from ..btf_addon.formats import open_btf
     source = open_btf(src)
     # a closure container (compress --method closure) is used as it is; any other source (a measured

@@ -184,3 +184,24 @@ def test_bad_input_is_one_clear_error(tmp_path):
     os.remove(tmp_path / "cl" / "view_weight.exr")
     with pytest.raises(BTFError, match="view_weight.exr"):
         cf.read_closure_manifest(tmp_path / "cl")
+
+
+def test_damaged_closure_image_is_refused(tmp_path):
+    """closure.json records each texture's size and sha256: a truncated one is refused on every read, a
+    same-size corruption when checked (apply, render, the F12 guard), each naming the file."""
+    btf, _ = _synthetic()
+    comp = encode(btf, "closure", iterations=1)
+    m = cf.write_closure_images(comp, tmp_path / "cl")
+    assert set(m["files"]) == set(m["images"].values())
+    cf.read_closure_manifest(tmp_path / "cl", checksum=True)
+    alb = tmp_path / "cl" / m["images"]["albedo"]
+    good = alb.read_bytes()
+    bad = bytearray(good)
+    bad[-10] ^= 0xFF
+    alb.write_bytes(bytes(bad))
+    cf.read_closure_manifest(tmp_path / "cl")                 # size only: same size passes
+    with pytest.raises(BTFError, match=r"closure_albedo\.exr.*sha256"):
+        cf.read_closure_manifest(tmp_path / "cl", checksum=True)
+    alb.write_bytes(good[: len(good) // 2])
+    with pytest.raises(BTFError, match=r"closure_albedo\.exr.*truncated"):
+        cf.read_closure_manifest(tmp_path / "cl")

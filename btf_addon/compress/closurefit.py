@@ -622,13 +622,20 @@ def write_closure_images(comp, out_dir, lookup_size=None):
                           "filter": "closest"},
                "colorspace": "Non-Color", "alpha": "CHANNEL_PACKED",
                "views": comp.views.to_json()}
+        from ..safeio import sha256_file
+        man["files"] = {fn: {"bytes": os.path.getsize(os.path.join(tmp, fn)),
+                             "sha256": sha256_file(os.path.join(tmp, fn))} for fn in man["images"].values()}
         with open(os.path.join(tmp, CLOSURE_MANIFEST), "w") as f:
             json.dump(man, f, indent=1)
     return man
 
 
-def read_closure_manifest(path):
-    """The manifest of a directory written by ``write_closure_images``; BTFError if it is not one."""
+def read_closure_manifest(path, checksum=False):
+    """The manifest of a directory written by ``write_closure_images``; BTFError if it is not one.
+
+    Each image must have the size ``closure.json`` records and, with ``checksum`` (at apply and render),
+    its sha256: a truncated or corrupt texture is refused naming the file, never rendered.
+    """
     from ..btf import read_manifest
     path = os.fspath(path)
     m, mp = read_manifest(path, CLOSURE_MANIFEST, "closure-image directory")
@@ -642,7 +649,22 @@ def read_closure_manifest(path):
     if missing:
         raise BTFError(f"manifest names no image for {', '.join(missing)} (version {m.get('version')}; "
                        f"rewrite the folder with write_closure_images)", mp)
+    rec = m.get("files")
+    if not isinstance(rec, dict):
+        raise BTFError("records no size and checksum per image (written by an older version): write the "
+                       "closure images again", mp)
+    from ..safeio import sha256_file
     for fn in m["images"].values():
-        if not os.path.isfile(os.path.join(path, fn)):
+        p = os.path.join(path, fn)
+        if not os.path.isfile(p):
             raise BTFError(f"image {fn!r} named by the manifest is missing", path)
+        r = rec.get(fn)
+        if not (isinstance(r, dict) and isinstance(r.get("bytes"), int) and isinstance(r.get("sha256"), str)):
+            raise BTFError(f"no size and checksum recorded for {fn!r}", mp)
+        if os.path.getsize(p) != r["bytes"]:
+            raise BTFError(f"closure image is {os.path.getsize(p):,} bytes, {CLOSURE_MANIFEST} records "
+                           f"{r['bytes']:,} (truncated or replaced): write the closure images again", p)
+        if checksum and sha256_file(p) != r["sha256"]:
+            raise BTFError(f"closure image does not match the sha256 in {CLOSURE_MANIFEST} (corrupt): write "
+                           "the closure images again", p)
     return m
