@@ -351,7 +351,7 @@ def budget_plot_lines(table, families):
 # the run
 # ---------------------------------------------------------------------------
 
-def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, progress=sys.stderr,
+def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, progress="stderr",
                byte_budgets=None, time_budgets=None, reference_note=None, quick=False, machine_speed=None):
     """Compress ``btf`` with every (method, params, spec) and write the report files.
 
@@ -362,7 +362,8 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     max_pairs : evaluate on this many (view, light) pairs (deterministic subset) or all
     log : callable for one line per finished run (stdout of the CLI), or None
     budget_s : seconds; a run whose estimated time would end past the budget is skipped (a row says so)
-    progress : text stream for the up-front estimate and the progress/ETA line, or None
+    progress : text stream for the up-front estimate and the progress/ETA line, "stderr" (the current
+               ``sys.stderr``), or None (silent)
     byte_budgets, time_budgets : budgets of the equal-budget tables (bytes; encode seconds), or None = automatic
     reference_note : text stating what the reference is (shown in the reports)
     quick : mark the report as a --quick one and compute ΔE2000 on QUICK_DE_PAIRS pairs (else DE_PAIRS)
@@ -380,6 +381,9 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     de_pairs = QUICK_DE_PAIRS if quick else DE_PAIRS
     ests = [estimate_run(btf, m, p, max_pairs, de_pairs) for m, p, _ in methods]
     factor = machine_factor() if machine_speed is None else float(machine_speed)
+    # looked up per call: a default bound at import time outlives a replaced (closed) sys.stderr
+    if progress == "stderr":
+        progress = sys.stderr
     prog = Progress([s for _, _, s in methods], ests, stream=progress, budget_s=budget_s, factor=factor)
     prog.announce(btf)
     rows = []
