@@ -12,16 +12,13 @@ import tempfile
 
 import numpy as np
 
+from .colour import SRGB_TO_XYZ, XYZ_TO_SRGB  # noqa: F401 (re-exported for the formats)
 from .errors import MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS, BTFError, check_image_size
+from .radiance import parse_header as parse_hdr_header, read_hdr
 from .safeio import captured_stderr, first_message, read_head, read_regular
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "0")
 
-# XYZ (D65) -> linear sRGB (IEC 61966-2-1)
-XYZ_TO_SRGB = np.array([[3.2404542, -1.5371385, -0.4985314],
-                        [-0.9692660, 1.8760108, 0.0415560],
-                        [0.0556434, -0.2040259, 1.0572252]])
-SRGB_TO_XYZ = np.linalg.inv(XYZ_TO_SRGB)
 
 
 def srgb_to_linear(v):
@@ -247,8 +244,7 @@ def check_header(data, kind, name):
         hh, ww, hdr = check_exr_header(data, len(data), name)
         return ww, hh, len(hdr["channels"])
     if kind == "Radiance HDR":
-        from .formats.radiance import parse_header
-        hdr = parse_header(data, name)
+        hdr = parse_hdr_header(data, name)
         return hdr["width"], hdr["height"], 3
     raise BTFError(f"unsupported image type {kind}", name)
 
@@ -301,7 +297,6 @@ def read_image(path, linearize=True, xyz=False):
     if ext == ".exr":
         return read_exr(path, xyz=xyz)
     if ext in (".hdr", ".pic"):
-        from .formats.radiance import read_hdr
         return read_hdr(path)
     kind = EXT_KIND.get(ext)
     if kind is None:

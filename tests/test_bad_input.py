@@ -19,7 +19,7 @@ import pytest
 from btf_addon.btf import BTF
 from btf_addon.errors import BTFError
 from btf_addon.formats import open_btf, write_btf
-from btf_addon.formats import radiance
+from btf_addon import radiance
 from btf_addon.sampling import Sampling
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

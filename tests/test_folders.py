@@ -17,7 +17,7 @@ import pytest
 from btf_addon.btf import BTF
 from btf_addon.formats import open_btf, write_btf
 from btf_addon.errors import BTFError
-from btf_addon.formats import radiance
+from btf_addon import radiance
 from btf_addon.sampling import Sampling
 
 # IEC 61966-2-1 (sRGB) matrices as published (4 decimals)

@@ -216,7 +216,7 @@ def load_image(src, xyz=False):
     data = src.read()
     _check_magic(data[:16], want, src)
     if want == "Radiance HDR":
-        from .radiance import decode_hdr
+        from ..radiance import decode_hdr
         return decode_hdr(data, src.name), "RGBE"
     img = decode_cv2(data, want, src.name)
     if img.ndim == 2:
