@@ -35,6 +35,17 @@ def _display(img, white):
     return img[..., :3]
 
 
+def _wang_atlas(tiles):
+    """The 16 tiles ``(16, T, T, 2)`` source (y, x) as a float32 ``(4T, 4T, 3)`` image: R = x, G = y, B = 0."""
+    T = tiles.size
+    img = np.zeros((4 * T, 4 * T, 3), np.float32)
+    for t in range(16):
+        r, c = divmod(t, 4)
+        img[r * T:(r + 1) * T, c * T:(c + 1) * T, 0] = tiles.tiles[t][..., 1]
+        img[r * T:(r + 1) * T, c * T:(c + 1) * T, 1] = tiles.tiles[t][..., 0]
+    return img
+
+
 def run_synth(path, method, width, height, tileable=False, seed=0, out=None, components=8, params=None,
               whiten=False, log=None):
     """Synthesize and write ``out``; returns the ``synth.json`` dict. One BTFError naming the file on bad input."""
@@ -76,9 +87,14 @@ def run_synth(path, method, width, height, tileable=False, seed=0, out=None, com
         tiles = res["tiles"]
         from .wang import HASH_PERIOD
         report["wang"] = {"tiles": 16, "tile": tiles.size, "hash_period": HASH_PERIOD,
-                          "index": "N + 2E + 4S + 8W"}
+                          "index": "N + 2E + 4S + 8W", "file": "wang_tiles.exr",
+                          "layout": "4×4 atlas of T×T tiles, tile t at column t % 4, row t // 4 (row 0 = top); "
+                                    "R = source x, G = source y",
+                          "period": [int(width) // tiles.size, int(height) // tiles.size] if tileable else None}
     with atomic_dir(out) as tmp:
         write_exr(os.path.join(tmp, "idmap.exr"), res["idmap"].astype(np.float32))
+        if method == "wang":    # the tile set itself: the renderers pick tiles per cell (render/coverage_images)
+            write_exr(os.path.join(tmp, "wang_tiles.exr"), _wang_atlas(res["tiles"]))
         write_png(os.path.join(tmp, "preview.png"), prev)
         write_png(os.path.join(tmp, "compare.png"), np.concatenate([tile_prev, gap, prev], axis=1))
         with open(os.path.join(tmp, "synth.json"), "w") as f:
