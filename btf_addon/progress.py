@@ -53,10 +53,19 @@ class Progress:
         now = time.perf_counter()
         if now - self._last >= self.interval or self.done_units >= self.total:
             self._last = now
-            print(self.line(), file=self.stream, flush=True)
+            self._emit(self.line())
 
     def done(self):
-        print(f"{self.label}: done in {fmt_seconds(time.perf_counter() - self._t0)}", file=self.stream, flush=True)
+        self._emit(f"{self.label}: done in {fmt_seconds(time.perf_counter() - self._t0)}")
+
+    def _emit(self, text):
+        # a stream with ``progress_event(progress, text)`` (jobs.JSONProgressStream: the worker's JSON lines
+        # for Blender) gets the numbers, not only the text
+        hook = getattr(self.stream, "progress_event", None)
+        if hook is not None:
+            hook(self, text)
+        else:
+            print(text, file=self.stream, flush=True)
 
 
 # ---------------------------------------------------------------------------

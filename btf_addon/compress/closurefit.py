@@ -368,8 +368,12 @@ class ClosureFit(Compressed):
             parallel.n_workers(workers, V)
         tasks = ((btf.views.vectors[iv], L, btf.matrix_rows(iv * btf.n_lights, (iv + 1) * btf.n_lights).reshape(btf.n_lights, T, 3),
                   None if btf.cosine_included else cosl, iterations) for iv in range(V))
+        from .. import progress
+        bar = progress.pass_progress(V)          # None unless a caller asked for progress (the worker job)
         for iv, (alb, nrm, _, _) in enumerate(parallel.ordered_map(_fit_one_view, tasks, nw)):
             albedo[iv], normal[iv] = alb, nrm
+            if bar:
+                bar.advance()
         arrays = _store(albedo, normal, quant, btf.meta.get("path"))
         info = {"iterations": int(iterations)}      # fit_* / quant_*: measured on the decode by encode()
         make = lambda arr: cls(btf.views, btf.lights, btf.width, btf.height, btf.channels,  # noqa: E731
