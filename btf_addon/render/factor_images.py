@@ -123,6 +123,7 @@ from ..errors import BTFError, check_alloc
 from ..safeio import sha256_file as _sha256
 from ..imageio import read_exr, write_exr
 from ..sampling import Sampling, octa_encode, octa_texel, octa_texel_dirs  # noqa: F401 (this module's public names too)
+from . import coverage_images
 
 FORMAT = "btf_addon-factor-images"
 MANIFEST = "factors.json"
@@ -655,7 +656,8 @@ def _cl_name(level):
     return "cluster.exr" if level == 0 else f"cluster_mip{level}.exr"
 
 
-def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=LOOKUP_SIZE, raw=False):
+def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=LOOKUP_SIZE, raw=False,
+                        coverage=None):
     """Write ``comp_or_btf`` as factor images + ``factors.json`` into ``out_dir``, atomically.
 
     Parameters
@@ -665,6 +667,7 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
     half : spatial factors as half floats (else float32); angular tables are always float32
     mips : also write the MIP levels of the spatial factors (and cluster map)
     raw : write a tiny Compressed as its decoded raw table instead of its factors
+    coverage : a ``synth`` output folder: its ID map becomes part of the images (``coverage_images``)
 
     Returns
     -------
@@ -672,6 +675,10 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
     """
     model = to_factor_model(comp_or_btf, raw=raw)
     S, H, W, P = model.spatial.shape
+    cov = None
+    if coverage is not None:         # read and checked before anything is computed or written
+        cov = coverage_images.read_synth_dir(coverage)
+        coverage_images._check_source(cov, W, H, coverage, getattr(comp_or_btf, "meta", {}).get("path"))
     K, NV, NL, Q = model.angular.shape
     J, sg, sa = model.n_terms, model.sg, model.sa
     if not (np.all(np.isfinite(model.spatial)) and np.all(np.isfinite(model.angular))):
@@ -748,6 +755,7 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
                         "block_cols": int(NL), "width": int(ang.shape[1]), "height": int(ang.shape[0]),
                         "dtype": "float32", "filter": "closest"},
             "lookup": lookup,
+            "coverage": None if cov is None else coverage_images.write_coverage_files(tmp, cov, (W, H), levels),
         }
         # size + sha256 of every image: a truncated or corrupt file is refused at load, never rendered
         manifest["files"] = {fn: file_record(os.path.join(tmp, fn)) for fn in factor_files(manifest)}
@@ -762,7 +770,8 @@ def file_record(path):
 
 
 def factor_files(manifest):
-    """Every image a factors.json names: spatial levels, cluster maps, angular table, direction lookups."""
+    """Every image a factors.json names: spatial levels, cluster maps, angular table, direction lookups,
+    the coverage ID map."""
     try:
         names = []
         for lv in manifest["spatial"]["levels"]:
@@ -772,6 +781,8 @@ def factor_files(manifest):
         names.append(manifest["angular"]["file"])
         for which in ("view", "light"):
             names += [manifest["lookup"][which]["index"], manifest["lookup"][which]["weight"]]
+        if manifest.get("coverage") is not None:
+            names.append(manifest["coverage"]["file"])
     except (KeyError, TypeError) as e:
         raise BTFError(f"manifest field missing or malformed ({e})") from None
     return names
@@ -885,6 +896,8 @@ class LoadedFactors:
         self.lk = {name: (self._read(lk[name]["index"], 3, (n, n), f"lookup.{name}.index", ids=count),
                           self._read(lk[name]["weight"], 3, (n, n), f"lookup.{name}.weight", lo=0.0))
                    for name, count in (("view", self.NV), ("light", self.NL))}
+        # synthesized coverage: the dependent lookup through the ID map (coverage_images.CoverageMap)
+        self.coverage = coverage_images.load_map(self.path, m.get("coverage"), mpath, (self.width, self.height))
 
     def _read(self, fn, nch, shape, where, ids=None, lo=None):
         """Image ``fn`` of the manifest field ``where``: its declared (H, W), ≥ ``nch`` channels, finite;
@@ -906,6 +919,16 @@ class LoadedFactors:
     @property
     def cosine_included(self):
         return bool(self.manifest["cosine_included"])
+
+    @property
+    def n_levels(self):
+        """MIP levels ``decode_points`` (and the shaders) can read: the factors', limited by the coverage's."""
+        return len(self.levels) if self.coverage is None else min(len(self.levels), self.coverage.levels)
+
+    @property
+    def surface_size(self):
+        """(W, H) texels the UV square covers: the coverage's output grid, else the texture."""
+        return (self.width, self.height) if self.coverage is None else (self.coverage.width, self.coverage.height)
 
     # -- the fetches the shader makes ------------------------------------------
     def lookup(self, which, dirs):
@@ -949,12 +972,17 @@ class LoadedFactors:
         n = len(v)
         if len(l) != n or len(uv) != n:
             raise BTFError("decode_points needs as many view, light and UV entries")
-        if not 0 <= level < len(self.levels):
-            raise BTFError(f"MIP level {level} not in 0..{len(self.levels) - 1}", self.path)
+        if not 0 <= level < self.n_levels:
+            raise BTFError(f"MIP level {level} not in 0..{self.n_levels - 1}", self.path)
         iv, wv = self.lookup("view", v)
         il, wl = self.lookup("light", l)
         tw, th, _, kmap = self.levels[level]
-        rows, cols, wts = bilinear_taps(uv, tw, th)
+        if self.coverage is None:
+            rows, cols, wts = bilinear_taps(uv, tw, th)
+        else:
+            # taps on the output grid, each corner through the ID map to its source texel (blend per corner)
+            rows, cols, wts = self.coverage.output_taps(uv, level)
+            rows, cols = self.coverage.source_texels(rows, cols, level)
         out = None
         if self.filter == "bilinear" and self.set_mode == "shared":
             g = sum(wts[:, c, None] * self.spatial(level, np.zeros(n, np.int64), rows[:, c], cols[:, c])

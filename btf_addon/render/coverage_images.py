@@ -1,0 +1,380 @@
+"""Synthesized coverage (an ID map) inside factor-image and closure-image folders, and the dependent lookup.
+
+A ``synth`` output folder (``python -m btf_addon synth``: ``idmap.exr`` + ``synth.json``, and for
+``--method wang`` ``wang_tiles.exr``) becomes part of a folder the renderers read with
+:func:`attach_coverage` (or ``write_factor_images(..., coverage=DIR)``): the map is copied in and
+``factors.json`` / ``closure.json`` names it under ``"coverage"`` (with its size and sha256 in ``files``,
+so the load, apply, render and F12 checks refuse a damaged map like any other image).
+
+Files (float32 OpenEXR RGB, R = source texel x, G = source texel y, B = 0, row 0 = top; Closest only)
+    ``coverage_idmap.exr``  the output grid ``W_out × H_out``: output texel (col, row) reads source texel
+                            (R, G) of the sample (``tile``, ``quilt``, ``pixel``);
+    ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
+                            row ``t // 4``), never an output-sized map; the renderer picks the tile of
+                            each cell itself (below).
+
+The dependent lookup (what every path computes; :class:`CoverageMap` is its numpy form)
+    The surface UV addresses the OUTPUT grid: ``fx = u·W_out − 0.5``, ``fy = (1 − v)·H_out − 0.5`` (rows
+    from the top), taps ``⌊f⌋`` and ``⌊f⌋ + 1`` with the bilinear weights. Each of the 4 taps is fetched
+    through the map (Closest) to a source texel, the factors are read there (Closest), and the 4
+    reconstructions are blended with the weights — a *blend per corner*: ID values are never
+    interpolated and source texels of two patches are never blended with each other's neighbours (for a
+    linear model blending the 4 corners' G equals blending their values; clustered models reconstruct
+    each corner with its own cluster as before).
+
+    Wrap: a plain map repeats over UV (periodic; seamless when ``tileable``). Wang: output texel
+    (col, row) lies in cell ``(⌊col/T⌋, ⌊row/T⌋)`` (``cy`` grows downward); the cell's tile is
+    ``synth.wang.cell_tiles`` (a float-exact integer hash, period 289 cells, or the output's own cell
+    count when ``tileable``) and the source texel is that tile's texel ``(col mod T, row mod T)``. Without
+    ``tileable`` the cells go on beyond UV 0..1, so a surface with UVs over many units is covered with no
+    period shorter than 289 tiles.
+
+    MIP (minification): level ``L`` uses the output grid ``W_out/2^L × H_out/2^L``; its texel (c, r)
+    reads the map at its block's top-left level-0 texel ``(2^L·c, 2^L·r)`` and takes the factors' level-L
+    texel ``(x // 2^L, y // 2^L)`` there (a 2×2-box level of the factors, so it averages the 2^L × 2^L
+    source block the corner texel falls in). The level is chosen from the UV footprint in OUTPUT texels
+    (the longer ray-differential axis, log2, rounded), as the un-mapped atlas layouts already do. Inside a
+    patch at least 2^L texels wide this is the box-filtered source; at patch seams a block takes one
+    patch's source, so minification never blends unrelated texels and never aliases beyond the map's
+    own patch structure. Levels stop where the output or the factor levels would be odd.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+
+from ..errors import BTFError, check_alloc, check_dims
+
+SYNTH_MANIFEST = "synth.json"
+SYNTH_IDMAP = "idmap.exr"
+SYNTH_WANG = "wang_tiles.exr"
+COVERAGE_FILE = "coverage_idmap.exr"
+COVERAGE_WANG_FILE = "coverage_wang.exr"
+COVERAGE_FILES = (COVERAGE_FILE, COVERAGE_WANG_FILE)
+WANG_TILES = 16
+WANG_ATLAS_COLS = 4
+
+
+def _n_levels(w, h):
+    n = 1
+    while w % 2 == 0 and h % 2 == 0 and (w > 1 or h > 1):
+        w //= 2
+        h //= 2
+        n += 1
+    return n
+
+
+def _whole_in_range(img, w, h, path):
+    """float (H, W, ≥2) R = x, G = y -> int64 (H, W, 2); BTFError unless whole numbers inside the sample."""
+    xy = np.asarray(img[..., :2], dtype=np.float64)
+    if not np.all(np.isfinite(xy)):
+        raise BTFError("the ID map holds NaN/Inf", path)
+    if np.any(xy != np.round(xy)):
+        raise BTFError("the ID map holds source coordinates that are not whole texels", path)
+    x, y = xy[..., 0], xy[..., 1]
+    if xy.size and (x.min() < 0 or y.min() < 0 or x.max() > w - 1 or y.max() > h - 1):
+        raise BTFError(f"the ID map points outside the {w}×{h} sample (x {x.min():g}..{x.max():g}, "
+                       f"y {y.min():g}..{y.max():g})", path)
+    return xy.astype(np.int64)
+
+
+# ---------------------------------------------------------------------------
+# a synth output folder
+# ---------------------------------------------------------------------------
+
+def read_synth_dir(coverage_dir):
+    """A ``synth`` output folder -> dict ``method``, ``tileable``, ``size`` (W_out, H_out),
+    ``source_size`` (w, h), ``idmap`` int64 ``(H_out, W_out, 2)`` source (x, y), and for Wang
+    ``wang`` = {``tile`` T, ``period`` (px, py) | None, ``tiles`` int64 ``(16, T, T, 2)`` source (x, y)}.
+    One BTFError naming the file for anything malformed or out of range."""
+    from .. import schema
+    from ..btf import read_manifest
+    from ..imageio import read_exr
+    d = os.fspath(coverage_dir)
+    m, mpath = read_manifest(d, SYNTH_MANIFEST, "synth output folder (python -m btf_addon synth)")
+    try:
+        method = str(m["method"])
+        size = [int(v) for v in m["size"]]
+        src = [int(v) for v in m["idmap"]["source_size"]]
+        tileable = bool(m.get("tileable", False))
+        fname = m["idmap"].get("file", SYNTH_IDMAP)
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFError(f"synth.json field missing or malformed ({e!r})", mpath) from None
+    if len(size) != 2 or len(src) != 2:
+        raise BTFError("synth.json: size and idmap.source_size must be [W, H]", mpath)
+    check_dims(mpath, output_width=size[0], output_height=size[1], source_width=src[0], source_height=src[1])
+    check_alloc(size[0] * size[1] * 2 * 8 * 3, mpath, "the ID map")
+    p = schema.confined(d, fname, mpath, "idmap.file")
+    img = read_exr(p, channels=["R", "G"], finite=True)
+    if img.shape[:2] != (size[1], size[0]):
+        raise BTFError(f"ID map is {img.shape[1]}×{img.shape[0]}, synth.json declares {size[0]}×{size[1]}", p)
+    out = {"method": method, "tileable": tileable, "size": tuple(size), "source_size": tuple(src),
+           "idmap": _whole_in_range(img, src[0], src[1], p), "wang": None, "path": d}
+    if method == "wang":
+        w = m.get("wang") or {}
+        try:
+            T = int(w["tile"])
+            period = w.get("period")
+            period = None if period is None else (int(period[0]), int(period[1]))
+            wfile = w.get("file", SYNTH_WANG)
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise BTFError(f"synth.json: wang field missing or malformed ({e!r})", mpath) from None
+        if T < 2 or T > 4096:
+            raise BTFError(f"synth.json: Wang tile side {T} out of range", mpath)
+        if tileable and period is None:
+            period = (size[0] // T, size[1] // T)
+        wp = os.path.join(d, wfile)
+        if not os.path.lexists(wp):
+            raise BTFError(f"no {wfile}: this Wang coverage was synthesized before the tile set was written; "
+                           "run synth again", d)
+        wp = schema.confined(d, wfile, mpath, "wang.file")
+        timg = read_exr(wp, channels=["R", "G"], finite=True)
+        if timg.shape[:2] != (WANG_ATLAS_COLS * T, WANG_ATLAS_COLS * T):
+            raise BTFError(f"Wang tile set is {timg.shape[1]}×{timg.shape[0]}, a 4×4 atlas of {T}² tiles is "
+                           f"{4 * T}×{4 * T}", wp)
+        out["wang"] = {"tile": T, "period": period, "tiles": _atlas_tiles(_whole_in_range(timg, src[0], src[1], wp), T)}
+    return out
+
+
+def _atlas_tiles(xy, T):
+    """(4T, 4T, 2) -> (16, T, T, 2), tile t at column t % 4, row t // 4."""
+    return xy.reshape(WANG_ATLAS_COLS, T, WANG_ATLAS_COLS, T, 2).transpose(0, 2, 1, 3, 4).reshape(16, T, T, 2)
+
+
+def _tiles_atlas(tiles):
+    T = tiles.shape[1]
+    return tiles.reshape(WANG_ATLAS_COLS, WANG_ATLAS_COLS, T, T, 2).transpose(0, 2, 1, 3, 4).reshape(4 * T, 4 * T, 2)
+
+
+def coverage_source(src, coverage_dir):
+    """``src`` (any BTF source) through a synth folder's ID map: a ``synth.coverage.Coverage``
+    (what the numpy reference renders). Its grid is the output's, wrapped periodically."""
+    from ..synth.coverage import Coverage
+    cov = read_synth_dir(coverage_dir)
+    _check_source(cov, src.width, src.height, coverage_dir, src.meta.get("path"))
+    return Coverage(src, cov["idmap"])
+
+
+def _check_source(cov, w, h, coverage_dir, target):
+    if tuple(cov["source_size"]) != (int(w), int(h)):
+        raise BTFError(f"the ID map was synthesized from a {cov['source_size'][0]}×{cov['source_size'][1]} sample, "
+                       f"{target or 'this BTF'} is {w}×{h}", os.fspath(coverage_dir))
+
+
+# ---------------------------------------------------------------------------
+# into a factor / closure folder
+# ---------------------------------------------------------------------------
+
+def write_coverage_files(folder, cov, source_size, max_levels):
+    """Write the map of ``cov`` (``read_synth_dir``) into ``folder``; returns the manifest entry.
+
+    ``max_levels``: MIP levels the factors have (1 for closure images)."""
+    from ..imageio import write_exr
+    _check_source(cov, source_size[0], source_size[1], cov.get("path"), folder)
+    W, H = cov["size"]
+    wang = cov["wang"]
+    if wang is None:
+        xy = cov["idmap"]
+        fname = COVERAGE_FILE
+    else:
+        xy = _tiles_atlas(wang["tiles"])
+        fname = COVERAGE_WANG_FILE
+    img = np.zeros(xy.shape[:2] + (3,), np.float32)
+    img[..., :2] = xy
+    write_exr(os.path.join(folder, fname), img, half=False)
+    levels = min(int(max_levels), _n_levels(W, H))
+    if wang is not None:
+        levels = min(levels, _n_levels(wang["tile"], wang["tile"]))
+    entry = {"file": fname, "width": int(W), "height": int(H), "source_size": [int(v) for v in source_size],
+             "tileable": bool(cov["tileable"]), "method": cov["method"], "levels": int(levels),
+             "channels": {"R": "source x", "G": "source y"}, "row0": "top", "filter": "closest",
+             "blend": "per-corner", "wrap": "periodic" if (wang is None or cov["tileable"]) else "cells",
+             "mip": "level L: output grid W/2^L × H/2^L, map read at (2^L·col, 2^L·row), source texel // 2^L",
+             "synth": os.path.abspath(cov["path"]) if cov.get("path") else None, "wang": None}
+    if wang is not None:
+        from ..synth.wang import HASH_PERIOD
+        entry["wang"] = {"tile": int(wang["tile"]), "tiles": WANG_TILES, "atlas_cols": WANG_ATLAS_COLS,
+                         "hash_period": HASH_PERIOD, "index": "N + 2E + 4S + 8W",
+                         "period": None if wang["period"] is None else [int(v) for v in wang["period"]],
+                         "cells": [int(W) // int(wang["tile"]), int(H) // int(wang["tile"])]}
+    return entry
+
+
+def _folder_kind(folder):
+    """("factors" | "closure", manifest file name) of a folder the renderers read."""
+    from ..compress.closurefit import CLOSURE_MANIFEST
+    from .factor_images import MANIFEST
+    if os.path.isfile(os.path.join(folder, MANIFEST)):
+        return "factors", MANIFEST
+    if os.path.isfile(os.path.join(folder, CLOSURE_MANIFEST)):
+        return "closure", CLOSURE_MANIFEST
+    raise BTFError(f"neither a factor-image folder ({MANIFEST}) nor a closure-image folder ({CLOSURE_MANIFEST})",
+                   folder)
+
+
+def attach_coverage(folder, coverage_dir):
+    """Make the ID map of ``coverage_dir`` (a ``synth`` output) part of ``folder`` (factor images or
+    closure images), replacing any map it had; atomically (the folder is rebuilt beside itself and
+    renamed into place: a failure leaves it as it was). The folder's own images are checked first
+    (sizes and checksums), and the map's source size must be the folder's texture size.
+
+    Returns the updated manifest (``factors.json`` or ``closure.json``)."""
+    from ..btf import atomic_dir
+    from ..safeio import sha256_file
+    folder = os.path.abspath(os.fspath(folder))
+    kind, mname = _folder_kind(folder)
+    if kind == "factors":
+        from .factor_images import check_factor_files
+        m = check_factor_files(folder)
+        size, levels = (int(m["width"]), int(m["height"])), len(m["spatial"]["levels"])
+    else:
+        from ..compress.closurefit import read_closure_manifest
+        m = read_closure_manifest(folder, checksum=True)
+        size, levels = (int(m["width"]), int(m["height"])), 1
+    cov = read_synth_dir(coverage_dir)
+    _check_source(cov, size[0], size[1], coverage_dir, folder)
+    with atomic_dir(folder, prefix=".tmp-coverage-") as tmp:
+        for name in os.listdir(folder):
+            if name == mname or name in COVERAGE_FILES:
+                continue
+            s, t = os.path.join(folder, name), os.path.join(tmp, name)
+            if os.path.isdir(s) and not os.path.islink(s):
+                shutil.copytree(s, t, symlinks=True)
+            elif os.path.isfile(s) and not os.path.islink(s):
+                try:
+                    os.link(s, t)        # the old folder is removed after the rename: a link is a move
+                except OSError:
+                    shutil.copy2(s, t)
+        entry = write_coverage_files(tmp, cov, size, levels)
+        m = dict(m)
+        m["coverage"] = entry
+        files = {k: v for k, v in dict(m.get("files") or {}).items() if k not in COVERAGE_FILES}
+        p = os.path.join(tmp, entry["file"])
+        files[entry["file"]] = {"bytes": os.path.getsize(p), "sha256": sha256_file(p)}
+        m["files"] = files
+        if kind == "closure":
+            m["images"] = {k: v for k, v in m["images"].items() if k != "coverage"}
+            m["images"]["coverage"] = entry["file"]
+        with open(os.path.join(tmp, mname), "w") as f:
+            json.dump(m, f, indent=1)
+    return m
+
+
+# ---------------------------------------------------------------------------
+# the dependent lookup, numpy (what the shaders compute)
+# ---------------------------------------------------------------------------
+
+class CoverageMap:
+    """The map a manifest's ``coverage`` entry names, read and checked, with the dependent lookup."""
+
+    def __init__(self, folder, entry, mpath, source_size):
+        from .. import schema
+        from ..imageio import read_exr
+        where = "coverage"
+        if not isinstance(entry, dict):
+            raise BTFError(f"{where}: must be an object", mpath)
+        try:
+            self.width, self.height = int(entry["width"]), int(entry["height"])
+            sw, sh = (int(v) for v in entry["source_size"])
+            self.levels = int(entry.get("levels", 1))
+            self.tileable = bool(entry.get("tileable", False))
+            self.method = str(entry.get("method", ""))
+            wang = entry.get("wang")
+            fname = entry["file"]
+        except (KeyError, TypeError, ValueError) as e:
+            raise BTFError(f"{where}: field missing or malformed ({e!r})", mpath) from None
+        check_dims(mpath, coverage_width=self.width, coverage_height=self.height)
+        if (sw, sh) != tuple(int(v) for v in source_size):
+            raise BTFError(f"{where}: the map's source is {sw}×{sh}, the factors are "
+                           f"{source_size[0]}×{source_size[1]}", mpath)
+        if not 1 <= self.levels <= _n_levels(self.width, self.height):
+            raise BTFError(f"{where}.levels: {self.levels} not within 1..{_n_levels(self.width, self.height)}", mpath)
+        self.src_w, self.src_h = sw, sh
+        p = schema.confined(folder, fname, mpath, f"{where}.file")
+        img = read_exr(p, channels=["R", "G"], finite=True)
+        self.wang = None
+        if wang is None:
+            if img.shape[:2] != (self.height, self.width):
+                raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, {where} declares {self.width}×{self.height}", p)
+            self.map = _whole_in_range(img, sw, sh, p)
+        else:
+            try:
+                T = int(wang["tile"])
+                period = wang.get("period")
+                period = None if period is None else (int(period[0]), int(period[1]))
+            except (KeyError, TypeError, ValueError, IndexError) as e:
+                raise BTFError(f"{where}.wang: field missing or malformed ({e!r})", mpath) from None
+            if T < 2 or img.shape[:2] != (4 * T, 4 * T):
+                raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, a 4×4 atlas of {T}² Wang tiles is "
+                               f"{4 * T}×{4 * T}", p)
+            if self.tileable and (period is None or period[0] * T != self.width or period[1] * T != self.height):
+                raise BTFError(f"{where}.wang.period: a tileable Wang map needs period = size / tile", mpath)
+            self.wang = {"tile": T, "period": period if self.tileable else None,
+                         "tiles": _atlas_tiles(_whole_in_range(img, sw, sh, p), T)}
+        self.file = p
+
+    @property
+    def wraps(self):
+        """Whether the output grid repeats over UV (a plain map, a tileable Wang map) or its cells go on."""
+        return self.wang is None or self.tileable
+
+    def grid(self, level=0):
+        return self.width >> level, self.height >> level
+
+    def output_taps(self, uv, level=0):
+        """Bilinear taps on the level-``level`` output grid for UVs ``(N, 2)``: rows, cols (N, 4) int64
+        (rows from the top; wrapped when the grid repeats, else any integer) and weights (N, 4)."""
+        gw, gh = self.grid(level)
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        fx = uv[:, 0] * gw - 0.5
+        fy = (1.0 - uv[:, 1]) * gh - 0.5
+        x0f, y0f = np.floor(fx), np.floor(fy)
+        tx, ty = fx - x0f, fy - y0f
+        x0, y0 = x0f.astype(np.int64), y0f.astype(np.int64)
+        x1, y1 = x0 + 1, y0 + 1
+        if self.wraps:
+            x0, x1, y0, y1 = x0 % gw, x1 % gw, y0 % gh, y1 % gh
+        rows = np.stack([y0, y0, y1, y1], axis=1)
+        cols = np.stack([x0, x1, x0, x1], axis=1)
+        wts = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], axis=1)
+        return rows, cols, wts
+
+    def source_xy(self, rows, cols):
+        """Level-0 output texels (int arrays, any shape) -> source texel x, y (int64, same shape)."""
+        r = np.asarray(rows, dtype=np.int64)
+        c = np.asarray(cols, dtype=np.int64)
+        if self.wraps:
+            r, c = r % self.height, c % self.width
+        if self.wang is None:
+            xy = self.map[r, c]
+        else:
+            from ..synth.wang import cell_tiles
+            T = self.wang["tile"]
+            t = cell_tiles(np.floor_divide(c, T), np.floor_divide(r, T), self.wang["period"])
+            xy = self.wang["tiles"][t, np.mod(r, T), np.mod(c, T)]
+        return xy[..., 0], xy[..., 1]
+
+    def source_texels(self, rows, cols, level=0):
+        """Level-``level`` output texels -> the factors' level-``level`` texel (row, col) they read:
+        the map at the block's corner ``(2^L·row, 2^L·col)``, source coordinates // 2^L."""
+        if not 0 <= level < self.levels:
+            raise BTFError(f"coverage MIP level {level} not in 0..{self.levels - 1}", self.file)
+        s = 1 << level
+        x, y = self.source_xy(np.asarray(rows, dtype=np.int64) * s, np.asarray(cols, dtype=np.int64) * s)
+        return y // s, x // s
+
+    def idmap(self, origin=(0, 0), size=None):
+        """int64 ``(H, W, 2)`` source (x, y) of the output texels ``origin + (row, col)`` (default the whole
+        output): for a Wang map the map the shader evaluates, as an array (tests, the reference)."""
+        W, H = (self.width, self.height) if size is None else (int(size[0]), int(size[1]))
+        rr, cc = np.meshgrid(np.arange(H) + int(origin[0]), np.arange(W) + int(origin[1]), indexing="ij")
+        x, y = self.source_xy(rr, cc)
+        return np.stack([x, y], axis=-1)
+
+
+def load_map(folder, entry, mpath, source_size):
+    """The :class:`CoverageMap` of a manifest's ``coverage`` entry (None when there is none)."""
+    return None if entry is None else CoverageMap(folder, entry, mpath, source_size)
