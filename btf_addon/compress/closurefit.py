@@ -443,7 +443,7 @@ class ClosureFit(Compressed):
         Nr[..., :3] /= np.maximum(np.linalg.norm(Nr[..., :3], axis=-1, keepdims=True), 1e-12)
         return A, Nr
 
-    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=None, views="stochastic"):
+    def eval_points(self, view_dirs, light_dirs, uv, lookup_size=None, views="stochastic", taps=None):
         """What the node group computes at N shading points: float32 (N, 3).
 
         The 3 views and weights come from the view lookup image (nearest texel of the
@@ -453,6 +453,8 @@ class ClosureFit(Compressed):
         "blend" the closures of the w-blended parameters (normal renormalised). The closures
         are evaluated with the true local directions.
         view_dirs, light_dirs : (N, 3) local; uv : (N, 2) surface UV (v up).
+        taps : optional (rows, cols, weights) ``(N, 4)`` source texels and weights instead of the bilinear
+            taps at ``uv`` (the corners of a coverage ID map, ``render.coverage_images``).
         """
         from ..render.factor_images import LOOKUP_SIZE, bilinear_taps, lookup_tables, octa_texel
         check_views(views)
@@ -468,7 +470,7 @@ class ClosureFit(Compressed):
         r, c = octa_texel(v, lookup_size)
         idx = idx_img[r, c].astype(np.int64)
         w = w_img[r, c].astype(np.float64)
-        rows, cols, wts = bilinear_taps(uv, self.width, self.height)
+        rows, cols, wts = bilinear_taps(uv, self.width, self.height) if taps is None else taps
         tex = rows * self.width + cols                         # (N, 4)
         alb, nrm = self.params_all()
 
