@@ -1,0 +1,320 @@
+"""Synthesis over a UV atlas, chart by chart (issue 9 §2): orientation, gutters, seam report. Pure numpy.
+
+Pipeline (``synthesize_atlas``):
+
+1. **Charts**: the atlas's connected UV islands (``atlas.charts_of``) rasterized at texel centres.
+2. **Orientation**: per chart, the angle ``α`` (texel space, counter-clockwise from the chart's ``+u`` axis
+   towards ``+v``) of the direction the sample's x axis must follow: a world direction projected on each
+   face's tangent plane and expressed through the face's UV Jacobian ``[∂P/∂u ∂P/∂v]`` (the renderers'
+   tangent is ``∂P/∂u``: the UV Tangent node), averaged over the chart weighted by the projected length ×
+   face area; no direction given, ``α = 0`` (the sample's x axis along ``u``).
+3. **Per-chart synthesis**: each chart's texels, rotated by ``-α`` about the chart's centre (nearest texel;
+   exact for multiples of 90°), span a rectangle, its *region*; regions are packed side by side into one
+   canvas which the chosen method synthesizes once. A chart texel takes the source of its rotated position
+   in its own region, so no texel takes its source from another chart's region, and every region is as
+   coherent as the method makes its canvas.
+4. **Gutters**: ``gutter`` rings of texels around the charts take the source (and the chart) of the
+   nearest chart texel (8-neighbour dilation), so a bilinear or MIP filter at a chart's border reads the
+   chart's own sources; texels beyond the gutters hold source (0, 0) and chart -1.
+5. **Seams**: every 3-D edge shared by faces of two charts is sampled along its length (about one sample
+   per texel) in both charts; the appearance distance between the two sides' sources is the seam error.
+   ``energy`` is its mean square divided by the sample's own mean squared neighbour difference (as
+   ``metrics.seam_figures``: ≈ 1 means a step across the seam is like one texel step inside the sample).
+
+Known limit: the content is rotated, the renderers' angular frame is not — they still use ``∂P/∂u`` as the
+BTF's x axis, so an anisotropic ABRDF is evaluated ``α`` off its measured frame on a rotated chart
+(``charts[i]["angle_deg"]`` in ``synth.json`` says by how much).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import BTFError, check_alloc, check_dims
+from . import atlas as A
+
+DEFAULT_GUTTER = 2
+SNAP_RAD = 1e-9                     # angles this close to a multiple of 90° rotate exactly
+
+
+def face_frames(mesh):
+    """Per-face UV Jacobian: ``dPdu``, ``dPdv`` float64 ``(F, 3)`` (mesh units per UV unit), normals ``(F, 3)``."""
+    p = mesh.positions[mesh.faces]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    t = mesh.uvs
+    d1, d2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    det = np.where(np.abs(det) > 1e-300, det, np.nan)
+    dPdu = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) / det[:, None]
+    dPdv = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) / det[:, None]
+    n = np.cross(e1, e2)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return dPdu, dPdv, n
+
+
+def chart_angles(mesh, chart_of_face, n_charts, W, H, direction=None):
+    """Per-chart angle ``α`` (radians, texel space, from +u towards +v) the sample's x axis must take.
+
+    ``direction``: world vector (3,) or None (every α = 0). Returns ``(angles (n_charts,), aligned (n_charts,)
+    bool)``; ``aligned`` is False for a chart the direction is normal to everywhere (α = 0 there).
+    """
+    angles = np.zeros(n_charts)
+    aligned = np.zeros(n_charts, dtype=bool)
+    if direction is None:
+        return angles, aligned
+    d = np.asarray(direction, dtype=np.float64).reshape(3)
+    nd = np.linalg.norm(d)
+    if not np.isfinite(nd) or nd == 0:
+        raise BTFError(f"the direction {tuple(direction)} is not a nonzero finite vector")
+    d = d / nd
+    dPdu, dPdv, n = face_frames(mesh)
+    dt = d[None, :] - (n @ d)[:, None] * n                       # projection on each face's tangent plane
+    J = np.stack([dPdu, dPdv], axis=2)                           # (F, 3, 2)
+    ab = np.einsum("fij,fj->fi", np.linalg.pinv(J), dt)          # the UV step along dt: (F, 2) = (du, dv)
+    ab = np.nan_to_num(ab)
+    vec = np.stack([ab[:, 0] * W, ab[:, 1] * H], axis=1)          # texel space, +y up (towards +v)
+    norm = np.linalg.norm(vec, axis=1)
+    unit = vec / np.where(norm > 0, norm, 1.0)[:, None]
+    wgt = A.face_areas(mesh.positions, mesh.faces) * np.linalg.norm(dt, axis=1)
+    acc = np.zeros((n_charts, 2))
+    np.add.at(acc, chart_of_face, unit * wgt[:, None])
+    tot = np.zeros(n_charts)
+    np.add.at(tot, chart_of_face, A.face_areas(mesh.positions, mesh.faces))
+    strength = np.linalg.norm(acc, axis=1)
+    aligned = strength > 1e-9 * np.maximum(tot, 1e-300)
+    angles = np.where(aligned, np.arctan2(acc[:, 1], acc[:, 0]), 0.0)
+    return angles, aligned
+
+
+def _rot(angle):
+    """cos, sin of ``angle``, exact for multiples of 90°."""
+    q = angle / (np.pi / 2)
+    k = np.round(q)
+    if abs(q - k) * (np.pi / 2) < SNAP_RAD:
+        k = int(k) % 4
+        return (1.0, 0.0, -1.0, 0.0)[k], (0.0, 1.0, 0.0, -1.0)[k]
+    return float(np.cos(angle)), float(np.sin(angle))
+
+
+def _pack(sizes):
+    """Shelf-pack rectangles ``[(h, w), …]``: their top-left corners ``[(y, x), …]`` and the canvas ``(H, W)``."""
+    total = sum(h * w for h, w in sizes)
+    width = max(max(w for _, w in sizes), int(np.ceil(np.sqrt(total) * 1.15)))
+    order = sorted(range(len(sizes)), key=lambda i: -sizes[i][0])
+    pos = [None] * len(sizes)
+    x = y = shelf = 0
+    for i in order:
+        h, w = sizes[i]
+        if x + w > width:
+            y, x, shelf = y + shelf, 0, 0
+        pos[i] = (y, x)
+        x += w
+        shelf = max(shelf, h)
+    return pos, (y + shelf, width)
+
+
+def _dilate(owner, src, canvas_yx, rings):
+    """Grow ``owner`` (chart, -1 = none) by ``rings`` 8-neighbour rings, copying the neighbour's source."""
+    H, W = owner.shape
+    offs = [(0, -1), (0, 1), (-1, 0), (1, 0), (-1, -1), (-1, 1), (1, -1), (1, 1)]
+    for _ in range(rings):
+        free = owner < 0
+        if not free.any():
+            break
+        new_owner = owner.copy()
+        for dy, dx in offs:
+            # the neighbour at (y+dy, x+dx) of every texel, -1 past the border
+            nb = np.full_like(owner, -1)
+            ys = slice(max(0, -dy), H - max(0, dy))
+            yd = slice(max(0, dy), H - max(0, -dy))
+            xs = slice(max(0, -dx), W - max(0, dx))
+            xd = slice(max(0, dx), W - max(0, -dx))
+            nb[ys, xs] = owner[yd, xd]
+            take = free & (new_owner < 0) & (nb >= 0)
+            if take.any():
+                yy, xx = np.nonzero(take)
+                new_owner[yy, xx] = nb[yy, xx]
+                src[yy, xx] = src[yy + dy, xx + dx]
+                canvas_yx[yy, xx] = canvas_yx[yy + dy, xx + dx]
+        owner = new_owner
+    return owner
+
+
+def seam_report(E, mesh, chart_of_face, idmap_xy, max_samples_per_edge=64):
+    """Seam error across chart borders of atlas ID map ``idmap_xy`` ``(H, W, 2)`` (source x, y).
+
+    Returns a dict: ``edges`` (3-D edges shared by two charts), ``samples``, ``energy`` (mean squared
+    appearance difference ÷ the sample's mean squared neighbour difference), ``rms`` (RMS appearance
+    difference, the appearance space's units), ``per_chart`` {chart: energy of its border samples}.
+    """
+    H, W = idmap_xy.shape[:2]
+    E = np.asarray(E, dtype=np.float64)
+    faces, corners = A.shared_edges(mesh)
+    cross = chart_of_face[faces[:, 0]] != chart_of_face[faces[:, 1]]
+    faces, corners = faces[cross], corners[cross]
+    ex = ((E[:, 1:] - E[:, :-1]) ** 2).sum(-1).mean()
+    ey = ((E[1:] - E[:-1]) ** 2).sum(-1).mean()
+    ref = max(0.5 * (ex + ey), 1e-30)
+    out = {"edges": int(len(faces)), "samples": 0, "energy": None, "rms": None, "per_chart": {}}
+    if not len(faces):
+        return out
+    uv = mesh.uvs[faces[:, :, None], corners]                        # (E, side, end, 2)
+    tex = A.uv_to_texel(uv, W, H)
+    length = np.linalg.norm(tex[:, :, 1] - tex[:, :, 0], axis=-1).max(axis=1)
+    n = np.clip(np.ceil(length).astype(np.int64), 2, max_samples_per_edge)
+    edge = np.repeat(np.arange(len(faces)), n)
+    start = np.cumsum(n) - n
+    t = (np.arange(n.sum()) - start[edge] + 0.5) / n[edge]
+    pts = tex[edge, :, 0] + (tex[edge, :, 1] - tex[edge, :, 0]) * t[:, None, None]   # (S, side, 2)
+    X = np.clip(np.floor(pts[..., 0]).astype(np.int64), 0, W - 1)
+    Y = np.clip(np.floor(pts[..., 1]).astype(np.int64), 0, H - 1)
+    s = idmap_xy[Y, X]                                                # (S, side, 2) source x, y
+    a = E[s[:, 0, 1], s[:, 0, 0]]
+    b = E[s[:, 1, 1], s[:, 1, 0]]
+    d2 = ((a - b) ** 2).sum(-1)
+    out.update(samples=int(d2.size), energy=float(d2.mean() / ref), rms=float(np.sqrt(d2.mean())))
+    ch = chart_of_face[faces[edge]]                                   # (S, 2)
+    for c in np.unique(ch):
+        sel = (ch == c).any(axis=1)
+        out["per_chart"][int(c)] = float(d2[sel].mean() / ref)
+    return out
+
+
+def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER):
+    """UVs and atlas image size for ``mesh``: its own UVs, or a new xatlas atlas when it has none.
+
+    Exactly one of ``texel_mm`` (the sample's texel on the surface, mm; the same density on every object)
+    or ``size`` ``(W, H)`` (the atlas image; xatlas packs a square of ``max(W, H)``). ``unit_mm``: mm per
+    mesh unit (Blender metres: 1000). Returns ``(mesh_with_uvs, (W, H), info)``. Refuses absurd sizes before
+    allocating.
+    """
+    A.check_mesh(mesh)
+    if (texel_mm is None) == (size is None):
+        raise BTFError("give the texel size in mm (--texel-mm, or a sample with a physical size) or the atlas "
+                       "size (--size), not both", mesh.path)
+    if texel_mm is not None:
+        texel_mm = float(texel_mm)
+        if not np.isfinite(texel_mm) or texel_mm <= 0:
+            raise BTFError(f"absurd texel size {texel_mm} mm", mesh.path)
+    unit_mm = float(unit_mm)
+    if not np.isfinite(unit_mm) or unit_mm <= 0:
+        raise BTFError(f"absurd mesh unit {unit_mm} mm", mesh.path)
+    if mesh.uvs is None:
+        if texel_mm is not None:
+            m, (W, H), info, _ = A.make_atlas(mesh, texels_per_unit=unit_mm / texel_mm, padding=padding)
+        else:
+            m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
+    else:
+        m = mesh
+        if texel_mm is not None:
+            side = A.uv_side_for_density(mesh, texel_mm, unit_mm)
+            if not np.isfinite(side) or side * side > A.MAX_ATLAS_TEXELS:
+                raise BTFError(f"the UV map at {texel_mm:g} mm per texel needs a {side:,.0f}² image (at most "
+                               f"{A.MAX_ATLAS_TEXELS:,} texels): use a coarser texel size", mesh.path)
+            W = H = max(1, int(round(side)))
+        else:
+            W, H = int(size[0]), int(size[1])
+        info = {"generator": "mesh UVs", "width": W, "height": H}
+    check_dims(mesh.path, atlas_width=W, atlas_height=H)
+    if W * H > A.MAX_ATLAS_TEXELS:
+        raise BTFError(f"an atlas of {W}×{H} texels exceeds {A.MAX_ATLAS_TEXELS:,}", mesh.path)
+    info["texels_per_mm"] = A.texels_per_mm(m, W, H, unit_mm)
+    info["unit_mm"] = unit_mm
+    return m, (int(W), int(H)), info
+
+
+def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAULT_GUTTER, seed=0, path=None,
+                     **params):
+    """Synthesize an atlas ID map over ``mesh``'s UVs, chart by chart (module docstring).
+
+    Parameters
+    ----------
+    E : float ``(h, w, D)`` appearance image of the sample (``appearance.appearance_space``)
+    mesh : ``atlas.Mesh`` with UVs; ``W, H`` : atlas image size in texels
+    method : ``synth.METHODS`` (each synthesizes the canvas of packed chart regions; not tileable)
+    direction : world vector (3,) the sample's x axis follows, or None (the UV u axis)
+
+    Returns a dict: ``idmap`` int32 ``(H, W, 2)`` source (x, y) (in range everywhere); ``chart`` int32
+    ``(H, W)`` chart of every texel (gutters included; -1 beyond); ``inside`` bool ``(H, W)`` texels a
+    chart's triangle covers; ``canvas_yx`` int32 ``(H, W, 2)`` the canvas texel each took its source
+    from (-1 beyond the gutters); ``canvas`` the canvas result of ``synth.synthesize``; ``charts`` list of
+    per-chart dicts (faces, texels, areas, angle_deg, region [y, x, h, w]); ``chart_of_face`` ``(F,)``;
+    ``seconds``.
+    """
+    import time
+
+    from . import synthesize
+    if mesh.uvs is None:
+        raise BTFError("the mesh has no UVs: make an atlas first (prepare_atlas)", mesh.path)
+    check_dims(path, atlas_width=int(W), atlas_height=int(H))
+    if int(W) * int(H) > A.MAX_ATLAS_TEXELS:
+        raise BTFError(f"an atlas of {W}×{H} texels exceeds {A.MAX_ATLAS_TEXELS:,}", path)
+    check_alloc(int(W) * int(H) * 40, path, "the atlas ID map, chart and canvas maps")
+    g = int(gutter)
+    if g < 0 or g > 64:
+        raise BTFError(f"absurd gutter {gutter} texels (0..64)", path)
+    t0 = time.perf_counter()
+    cof = A.charts_of(mesh)
+    n_charts = int(cof.max()) + 1
+    uv_area = np.zeros(n_charts)
+    np.add.at(uv_area, cof, np.abs(A.uv_areas(mesh.uvs)))
+    world_area = np.zeros(n_charts)
+    np.add.at(world_area, cof, A.face_areas(mesh.positions, mesh.faces))
+    flat = np.flatnonzero(uv_area * W * H <= 1e-9)
+    if flat.size:
+        raise BTFError(f"{flat.size} chart(s) have zero UV area (e.g. chart {int(flat[0])}, faces "
+                       f"{', '.join(str(int(f) + 1) for f in np.flatnonzero(cof == flat[0])[:4])}): their "
+                       "texture would be one point", mesh.path)
+    chart, _ = A.rasterize(mesh, cof, W, H)
+    # a chart too small to cover any texel centre keeps the texel under its largest face's centroid
+    covered = np.zeros(n_charts, dtype=bool)
+    covered[np.unique(chart[chart >= 0])] = True
+    if not covered.all():
+        fa = np.abs(A.uv_areas(mesh.uvs))
+        for c in np.flatnonzero(~covered):
+            f = np.flatnonzero(cof == c)
+            f = f[np.argmax(fa[f])]
+            x, y = np.clip(np.floor(A.uv_to_texel(mesh.uvs[f].mean(axis=0), W, H)).astype(int), 0, [W - 1, H - 1])
+            if chart[y, x] < 0:
+                chart[y, x] = c
+    inside = chart >= 0
+    angles, aligned = chart_angles(mesh, cof, n_charts, W, H, direction)
+    # rotated texel positions of each chart -> its region size
+    yy, xx = np.nonzero(inside)
+    cc = chart[yy, xx]
+    rows = np.empty(len(yy), dtype=np.int64)
+    cols = np.empty(len(yy), dtype=np.int64)
+    sizes, lows, present = [], [], []
+    for c in range(n_charts):
+        sel = np.flatnonzero(cc == c)
+        if not sel.size:
+            continue
+        X, Y = xx[sel].astype(np.float64), yy[sel].astype(np.float64)
+        X, Y = X - 0.5 * (X.min() + X.max()), Y - 0.5 * (Y.min() + Y.max())
+        co, si = _rot(angles[c])
+        r = np.floor(X * si + Y * co + 0.5).astype(np.int64)
+        q = np.floor(X * co - Y * si + 0.5).astype(np.int64)
+        rows[sel], cols[sel] = r - r.min(), q - q.min()
+        sizes.append((int(r.max() - r.min() + 1), int(q.max() - q.min() + 1)))
+        lows.append(c)
+        present.append(sel)
+    pos, (Hc, Wc) = _pack(sizes)
+    res = synthesize(E, method, Wc, Hc, tileable=False, seed=seed, path=path, **params)
+    canvas = res["idmap"]                                              # (Hc, Wc, 2) x, y
+    src = np.zeros((H, W, 2), dtype=np.int32)
+    canvas_yx = np.full((H, W, 2), -1, dtype=np.int32)
+    regions = {}
+    for c, sel, (oy, ox), (rh, rw) in zip(lows, present, pos, sizes):
+        cy, cx = rows[sel] + oy, cols[sel] + ox
+        src[yy[sel], xx[sel]] = canvas[cy, cx]
+        canvas_yx[yy[sel], xx[sel], 0] = cy
+        canvas_yx[yy[sel], xx[sel], 1] = cx
+        regions[c] = [int(oy), int(ox), int(rh), int(rw)]
+    owner = _dilate(chart.copy(), src, canvas_yx, g)
+    texels = np.bincount(chart[inside], minlength=n_charts)
+    charts = [{"chart": c, "faces": int((cof == c).sum()), "texels": int(texels[c]),
+               "uv_area": float(uv_area[c]), "world_area": float(world_area[c]),
+               "angle_deg": float(np.degrees(angles[c])), "direction_on_chart": bool(aligned[c]),
+               "region": regions.get(c)} for c in range(n_charts)]
+    return {"idmap": src, "chart": owner.astype(np.int32), "inside": inside, "canvas_yx": canvas_yx,
+            "canvas": res, "charts": charts, "chart_of_face": cof, "seconds": time.perf_counter() - t0,
+            "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g}
