@@ -105,6 +105,13 @@ def run_synth(path, method, width, height, tileable=False, seed=0, out=None, com
 def cmd_synth(args):
     from ..cli import emit
     params = {"patch": args.patch, "overlap": args.overlap, "tile": args.tile}
+    if args.mesh is not None:
+        return _cmd_surface(args, params)
+    if args.size is None:
+        raise BTFError("--size W H is required (or --mesh OBJ, whose size comes from the texel density)",
+                       args.input)
+    if args.texel_mm is not None or args.direction is not None:
+        raise BTFError("--texel-mm and --direction apply to --mesh only", args.input)
     r = run_synth(args.input, args.method, args.size[0], args.size[1], tileable=args.tileable, seed=args.seed,
                   out=args.out, components=args.components, params=params, whiten=args.whiten)
     f, t = r["figures"], r["tile_figures"]
@@ -116,11 +123,41 @@ def cmd_synth(args):
     return 0
 
 
+def _cmd_surface(args, params):
+    from ..cli import emit
+    from .surface import run_surface_synth
+    if args.tileable:
+        raise BTFError("--tileable has no meaning over a mesh's charts (they do not wrap)", args.mesh)
+    if args.texel_mm is not None and args.size is not None:
+        raise BTFError("give --texel-mm or --size with --mesh, not both", args.mesh)
+    r = run_surface_synth(args.input, args.mesh, args.method, args.out, texel_mm=args.texel_mm, size=args.size,
+                          unit_mm=args.unit_mm, direction=args.direction, gutter=args.gutter, seed=args.seed,
+                          components=args.components, params=params, whiten=args.whiten)
+    a, s, t = r["atlas"], r["seams"], r["tile_seams"]
+    lines = [f"{r['method']} over {len(r['charts'])} charts of {args.mesh}: atlas {r['size'][0]}×{r['size'][1]} "
+             f"({a['generator']}, {a['texels_per_mm']:.4g} texels/mm, {100 * a['coverage']:.0f} % covered) "
+             f"in {r['seconds']:.2f} s -> {args.out}",
+             f"seams across charts: {s['edges']} edges, energy {s['energy'] if s['energy'] is None else round(s['energy'], 3)}"
+             f" (tiling {t['energy'] if t['energy'] is None else round(t['energy'], 3)})"]
+    emit(args, r, "\n".join(lines))
+    return 0
+
+
 def register(sub):
     p = sub.add_parser("synth", help="synthesize an ID map (tile, pixel, quilt, wang) covering W×H texels")
     p.add_argument("input", help="any BTF the project opens (measured or compressed)")
     p.add_argument("--method", required=True, choices=("tile", "pixel", "quilt", "wang"))
-    p.add_argument("--size", required=True, type=int, nargs=2, metavar=("W", "H"), help="output texels")
+    p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"),
+                   help="output texels (with --mesh: the atlas image, instead of --texel-mm)")
+    p.add_argument("--mesh", default=None, metavar="OBJ",
+                   help="cover this mesh chart by chart: its UVs, or a new xatlas atlas when it has none")
+    p.add_argument("--texel-mm", type=float, default=None, dest="texel_mm",
+                   help="with --mesh: mm of surface per sample texel (default: the sample's recorded size)")
+    p.add_argument("--unit-mm", type=float, default=1000.0, dest="unit_mm",
+                   help="with --mesh: mm per mesh unit (default 1000: metres)")
+    p.add_argument("--direction", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="with --mesh: world direction the sample's x axis follows (default: the UV u axis)")
+    p.add_argument("--gutter", type=int, default=2, help="with --mesh: texels of dilation around each chart")
     p.add_argument("--tileable", action="store_true", help="toroidal output: seamless when repeated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--components", type=int, default=8, help="FMF components of the appearance space")
