@@ -27,3 +27,17 @@ def new_material(name):
 def new_world(name):
     """A new world that has a node tree on every supported Blender."""
     return with_nodes(bpy.data.worlds.new(name))
+
+
+def tree_nodes(tree):
+    """Every node of ``tree`` and of the node groups nested in it, each group's tree once (None: nothing)."""
+    trees, seen = [tree] if tree is not None else [], set()
+    while trees:
+        t = trees.pop()
+        if t.name in seen:
+            continue
+        seen.add(t.name)
+        for n in t.nodes:
+            yield n
+            if n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None:
+                trees.append(n.node_tree)

@@ -16,6 +16,8 @@ import sys
 
 import bpy
 
+from .compat import tree_nodes
+
 FACTOR_PROP = "btf_factor_dir"
 BROKEN_NODE = "BTF damaged factor images"
 _checked = {}          # folder -> (stamp, error or None)
@@ -95,23 +97,16 @@ def factor_folders(mat):
     (after ``Collect BTF files`` and a move, the load handler has pointed them at the new place)."""
     from ..btf_addon.compress.closurefit import CLOSURE_MANIFEST
     from ..btf_addon.render.factor_images import MANIFEST
-    out, trees, seen = set(), [mat.node_tree] if mat.node_tree else [], set()
-    while trees:
-        tree = trees.pop()
-        if tree.name in seen:
-            continue
-        seen.add(tree.name)
-        for n in tree.nodes:
-            if n.bl_idname == "ShaderNodeScript" and n.get(FACTOR_PROP):
-                out.add(os.path.abspath(bpy.path.abspath(n[FACTOR_PROP])))
-            elif n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None:
-                trees.append(n.node_tree)
-            elif n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE" \
-                    and n.image.packed_file is None:
-                folder = os.path.dirname(os.path.abspath(bpy.path.abspath(n.image.filepath)))
-                if os.path.isfile(os.path.join(folder, MANIFEST)) or \
-                        os.path.isfile(os.path.join(folder, CLOSURE_MANIFEST)):
-                    out.add(folder)
+    out = set()
+    for n in tree_nodes(mat.node_tree):
+        if n.bl_idname == "ShaderNodeScript" and n.get(FACTOR_PROP):
+            out.add(os.path.abspath(bpy.path.abspath(n[FACTOR_PROP])))
+        elif n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE" \
+                and n.image.packed_file is None:
+            folder = os.path.dirname(os.path.abspath(bpy.path.abspath(n.image.filepath)))
+            if os.path.isfile(os.path.join(folder, MANIFEST)) or \
+                    os.path.isfile(os.path.join(folder, CLOSURE_MANIFEST)):
+                out.add(folder)
     return sorted(out)
 
 

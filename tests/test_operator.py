@@ -24,18 +24,8 @@ def registered(bpy, ext):
 
 def _images(mat_or_group_node):
     """The image nodes of a material (or of a group node), nested node groups included."""
-    out, trees, seen = [], [mat_or_group_node.node_tree], set()
-    while trees:
-        tree = trees.pop()
-        if tree.name in seen:
-            continue
-        seen.add(tree.name)
-        for n in tree.nodes:
-            if n.bl_idname == "ShaderNodeTexImage":
-                out.append(n)
-            elif n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None:
-                trees.append(n.node_tree)
-    return out
+    compat = importlib.import_module("btf_material.shaders.compat")
+    return [n for n in compat.tree_nodes(mat_or_group_node.node_tree) if n.bl_idname == "ShaderNodeTexImage"]
 
 
 def test_apply_material_paths_and_switch(registered, tmp_path):
