@@ -26,7 +26,12 @@ levels as the factor images' own). Clustered, per-view and per-pair factors,
 which OIIO cannot filter (per-corner clusters, atlas tiles), read the factor
 images' own MIP level nearest to the ray footprint (the longer UV derivative in
 level-0 texels, log2, rounded) with the layout's per-corner bilinear filter
-there: ``LoadedFactors.decode_points(level=…)`` is its emulation.
+there: ``LoadedFactors.decode_points(level=…)`` is its emulation. With a coverage ID map in the
+factor folder (``factors.json`` ``coverage``, ``btf_addon/render/coverage_images.py``) the 4 taps
+are those of the map's output grid, each fetched through the map (Closest; for Wang coverage the
+cell's tile from the integer hash, generated here as integer OSL) to its source texel, then the
+factors there: a blend per corner for every layout, and the MIP level from the footprint in
+output texels.
 
 The source is *generated* (:func:`generate_source`): the layout constants of
 the manifest are baked in, and there is exactly one code block per scene
@@ -191,8 +196,16 @@ class _Gen:
             raise BTFError(f"the OSL shader has no colour model {self.color['model']!r}")
         # the layouts OIIO cannot filter (per-corner clusters, atlas tiles) pick one of the factor
         # images' own MIP levels by the ray footprint; shared unclustered factors use OIIO's chain
-        self.oiio_mip = self.set_mode == "shared" and not self.clustered
+        # a coverage ID map (render/coverage_images): every spatial fetch goes through it, per corner, so
+        # OIIO's own filtering (which would blend source texels across patch seams) is never used
+        self.cov = m.get("coverage")
+        self.oiio_mip = self.set_mode == "shared" and not self.clustered and self.cov is None
         self.n_levels = len(self.level_dims) if (self.mip and not self.oiio_mip) else 1
+        if self.cov is not None:
+            self.n_levels = min(self.n_levels, int(self.cov["levels"]))
+            self.gw, self.gh = int(self.cov["width"]), int(self.cov["height"])
+        else:
+            self.gw, self.gh = self.tw, self.th
 
     # -- small emitters --------------------------------------------------------------
     @staticmethod
@@ -286,6 +299,59 @@ class _Gen:
         s.append(f"{ind}}}")
         return s
 
+    def cover_helper(self):
+        """OSL ``btf_cover_taps``: the 4 bilinear taps of the coverage's output grid at MIP level ``lvl``,
+        each mapped to the factors' level-``lvl`` source texel (``coverage_images.CoverageMap``)."""
+        if self.cov is None:
+            return ""
+        W, H = self.gw, self.gh
+        wang = self.cov.get("wang")
+        wraps = wang is None or bool(self.cov.get("tileable"))
+        s = ["int btf_fdiv(int a, int b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }",
+             "int btf_imod(int a, int b) { int r = a % b; return r < 0 ? r + b : r; }"]
+        if wang is not None:
+            T = int(wang["tile"])
+            P = int(wang["hash_period"])
+            per = wang.get("period") if self.cov.get("tileable") else None
+            wx = f"btf_imod(v, {int(per[0])})" if per else "v"
+            wy = f"btf_imod(v, {int(per[1])})" if per else "v"
+            s += [f"int btf_perm(int x) {{ int m = btf_imod(x, {P}); return ((34 * m + 1) * m) % {P}; }}",
+                  f"int btf_edge(int i, int j, int kind) {{ return (2 * btf_perm(btf_perm(btf_perm(i) + btf_imod(j, {P})) + kind)) / {P}; }}",
+                  f"int btf_wx(int v) {{ return {wx}; }}",
+                  f"int btf_wy(int v) {{ return {wy}; }}",
+                  "int btf_wang_tile(int cx, int cy)",
+                  "{",
+                  "    int n = btf_edge(btf_wx(cx), btf_wy(cy), 0), so = btf_edge(btf_wx(cx), btf_wy(cy + 1), 0);",
+                  "    int w = btf_edge(btf_wx(cx), btf_wy(cy), 1), e = btf_edge(btf_wx(cx + 1), btf_wy(cy), 1);",
+                  "    return n + 2 * e + 4 * so + 8 * w;",
+                  "}"]
+        s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], output float tapw[4])",
+              "{",
+              "    int sc = 1 << lvl;",
+              f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
+              "    float fx = UV[0] * gw - 0.5, fy = (1 - UV[1]) * gh - 0.5;",
+              "    float x0f = floor(fx), y0f = floor(fy);",
+              "    float tx = fx - x0f, ty = fy - y0f;",
+              "    int x0 = (int)x0f, y0 = (int)y0f;",
+              "    int cs[4] = {x0, x0 + 1, x0, x0 + 1}, rs[4] = {y0, y0, y0 + 1, y0 + 1};",
+              "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
+              "    for (int k = 0; k < 4; k++) {",
+              "        int c = cs[k] * sc, r = rs[k] * sc;"]
+        if wraps:
+            s += [f"        c = btf_imod(c, {W}); r = btf_imod(r, {H});"]
+        s += ["        float al;"]
+        if wang is None:
+            s += [f"        color m = btf_texel(f, c, r, {W}.0, {H}.0, al);"]
+        else:
+            s += [f"        int t = btf_wang_tile(btf_fdiv(c, {T}), btf_fdiv(r, {T}));",
+                  f"        color m = btf_texel(f, (t % 4) * {T} + btf_imod(c, {T}), (t / 4) * {T} + btf_imod(r, {T}), "
+                  f"{4 * T}.0, {4 * T}.0, al);"]
+        s += ["        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
+              "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
+              "    }",
+              "}"]
+        return "\n".join(s) + "\n"
+
     # -- the per-shading-point prologue ---------------------------------------------
     def prologue(self):
         ind = "    "
@@ -304,7 +370,9 @@ class _Gen:
                     s.append(f"{ind}  g[{p}] = {val};")
                 s.append(f"{ind}}}")
             return s
-        if self.set_mode == "shared":
+        if self.set_mode == "shared" and not self.clustered:     # coverage: G blended over the 4 mapped corners
+            s += self.zero("g", self.P, ind)
+        elif self.set_mode == "shared":
             for c in range(4):
                 s += [f"{ind}float gc{c}[{self.P}];", f"{ind}int kc{c};"]
         elif self.set_mode == "view":
@@ -315,16 +383,20 @@ class _Gen:
             # the level whose texels match the ray footprint (nearest level, 2×2 box chain): the
             # longer UV derivative in level-0 texels, log2, rounded, within the chain
             s += [f"{ind}{{",
-                  f"{ind}    float fpx = length(vector(Dx(UV[0]) * {self.tw}, Dx(UV[1]) * {self.th}, 0));",
-                  f"{ind}    float fpy = length(vector(Dy(UV[0]) * {self.tw}, Dy(UV[1]) * {self.th}, 0));",
+                  f"{ind}    float fpx = length(vector(Dx(UV[0]) * {self.gw}, Dx(UV[1]) * {self.gh}, 0));",
+                  f"{ind}    float fpy = length(vector(Dy(UV[0]) * {self.gw}, Dy(UV[1]) * {self.gh}, 0));",
                   f"{ind}    lvl = (int)clamp(floor(log2(max(max(fpx, fpy), 1e-8)) + 0.5), 0, {self.n_levels - 1});",
                   f"{ind}}}"]
         for lv in range(self.n_levels):
             tw, th = self.level_dims[lv][:2]
             i2 = ind + "    "
-            s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{",
-                  f"{i2}btf_taps(UV, {tw}.0, {th}.0, tapc, tapr, tapw);"]
-            if self.set_mode == "shared":
+            taps = f"btf_taps(UV, {tw}.0, {th}.0, tapc, tapr, tapw);" if self.cov is None else \
+                f"btf_cover_taps(f_cov, UV, {lv}, tapc, tapr, tapw);"
+            s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{", f"{i2}{taps}"]
+            if self.set_mode == "shared" and not self.clustered:
+                for c in range(4):
+                    s += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2, weight=f"tapw[{c}]", level=lv)
+            elif self.set_mode == "shared":
                 for c in range(4):
                     s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", i2, level=lv)
                     s += [f"{i2}{{ float al; color kk = btf_texel(f_cluster{self.level_suffix(lv)}, tapc[{c}], "
@@ -496,6 +568,8 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
                '    string f_lli = "",', '    string f_llw = "",']
     params += [f'    string {p} = "",' for p in gen.cluster_params()]
+    if gen.cov is not None:
+        params.append('    string f_cov = "",')
     if env:
         params += ['    string f_env = "",', "    int env_count = 0,", "    float env_strength = 1.0,"]
     if ambient:
@@ -545,7 +619,7 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     body.append("    BSDF = emission() * (Lo / M_PI);")
     head = (f"// generated by shaders/osl_material.py for {manifest.get('method')} factor images "
             f"({len(light_kinds)} lights{', env' if env else ''}); do not edit\n")
-    return head + _HELPERS + f"\nshader {SHADER_NAME}(\n" + "\n".join(params) + "\n)\n{\n" + "\n".join(body) + "\n}\n"
+    return head + _HELPERS + gen.cover_helper() + f"\nshader {SHADER_NAME}(\n" + "\n".join(params) + "\n)\n{\n" + "\n".join(body) + "\n}\n"
 
 
 # ---------------------------------------------------------------------------
@@ -594,6 +668,8 @@ def _file_inputs(manifest, factor_dir):
         if manifest.get("cluster"):
             files[f"f_cluster{sfx}"] = manifest["cluster"]["file"] if lv == 0 else info["cluster_file"]
     files["f_angular"] = manifest["angular"]["file"]
+    if manifest.get("coverage"):
+        files["f_cov"] = manifest["coverage"]["file"]
     files["f_lvi"], files["f_lvw"] = lk["view"]["index"], lk["view"]["weight"]
     files["f_lli"], files["f_llw"] = lk["light"]["index"], lk["light"]["weight"]
     out = {}
