@@ -173,7 +173,8 @@ def make_atlas(mesh, texels_per_unit=None, resolution=None, padding=2):
 
     Exactly one of ``texels_per_unit`` (texels per mesh unit: xatlas picks the atlas size) or
     ``resolution`` (atlas side in texels: xatlas scales the charts to fit). Returns
-    ``(mesh_with_uvs, (W, H), info)``; UVs in [0, 1]², ``W × H`` the atlas image size in texels.
+    ``(mesh_with_uvs, (W, H), info, chart_of_face)``; UVs in [0, 1]², ``W × H`` the atlas image size in
+    texels, ``chart_of_face`` int64 ``(F,)`` xatlas's chart of every face.
     """
     import xatlas
     check_mesh(mesh)

@@ -203,6 +203,14 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             m, (W, H), info, _ = A.make_atlas(mesh, texels_per_unit=unit_mm / texel_mm, padding=padding)
         else:
             m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
+        # xatlas packs charts against the image border: a margin of `padding` texels all round gives the
+        # border charts their gutters too (a wrapping filter would read the opposite side otherwise)
+        uv = m.uvs.copy()
+        uv[..., 0] = (uv[..., 0] * W + padding) / (W + 2 * padding)
+        uv[..., 1] = (uv[..., 1] * H + padding) / (H + 2 * padding)
+        W, H = W + 2 * padding, H + 2 * padding
+        m = A.Mesh(m.positions, m.faces, uv, m.path)
+        info.update(width=W, height=H, margin=int(padding))
     else:
         m = mesh
         if texel_mm is not None:
