@@ -133,6 +133,106 @@ COLORCHECKER_SRGB8 = np.array([
     (243, 243, 242), (200, 200, 200), (160, 160, 160), (122, 122, 121), (85, 85, 85), (52, 52, 52)])
 
 
+def _srgb8_thresholds():
+    """Linear values (255,) float32 where the 8-bit sRGB code steps from k to k + 1: the smallest
+    float32 whose ``round(255 · linear_to_srgb(x))`` is k + 1 (found by bisection on float32s)."""
+    from ..imageio import linear_to_srgb
+    lo = np.zeros(255, np.float32)
+    hi = np.ones(255, np.float32)
+    target = np.arange(1, 256)
+    for _ in range(64):                  # ends with lo, hi adjacent float32s
+        mid = ((lo.astype(np.float64) + hi) / 2).astype(np.float32)
+        code = np.round(linear_to_srgb(mid) * 255.0)
+        up = code >= target
+        hi = np.where(up, mid, hi)
+        lo = np.where(up, lo, mid)
+    return hi
+
+
+_SRGB8_THRESHOLDS = _srgb8_thresholds()
+_SRGB8_BINS = 1 << 16
+# codes at the start of each of 2¹⁶ equal bins of [0, 1] and the threshold inside each bin (at most
+# one: thresholds are ≥ 3e-4 apart, the bins 1.5e-5 wide), +inf where none
+_bin_lo = (np.arange(_SRGB8_BINS, dtype=np.float64) / _SRGB8_BINS).astype(np.float32)
+_SRGB8_BIN_CODE = np.searchsorted(_SRGB8_THRESHOLDS, _bin_lo, side="right").astype(np.uint8)
+_SRGB8_BIN_THRESHOLD = np.full(_SRGB8_BINS, np.inf, np.float32)
+_bin_of_thr = np.minimum((_SRGB8_THRESHOLDS.astype(np.float64) * _SRGB8_BINS).astype(np.int64), _SRGB8_BINS - 1)
+assert len(np.unique(_bin_of_thr)) == len(_bin_of_thr)
+_SRGB8_BIN_THRESHOLD[_bin_of_thr] = _SRGB8_THRESHOLDS
+_SRGB8_BIN_CODE[_bin_of_thr] = np.arange(255, dtype=np.uint8)   # the code below the bin's threshold
+
+
+def encode_srgb8(linear):
+    """``round(255 · linear_to_srgb(clip(linear, 0, 1)))`` as uint8, exactly, without a power per
+    pixel: a bin lookup and one comparison with the code threshold inside the bin. Any shape."""
+    x = np.asarray(linear, np.float32)
+    i = np.clip(x * np.float32(_SRGB8_BINS), 0, _SRGB8_BINS - 1).astype(np.int32)
+    return (_SRGB8_BIN_CODE[i] + (x >= _SRGB8_BIN_THRESHOLD[i])).astype(np.uint8)
+
+
+class SampleRenderer:
+    """``gonio.make_sample`` one (view, light) pair at a time, with per-view and per-light caches.
+
+    The per-view part (the ray march to the visible points and the maps looked up there) and the
+    per-light shadow map are kept (keyed by the direction rounded to 1e-9 rad), so a pair costs one
+    GGX evaluation and one lookup of the shadow map.
+    """
+
+    def __init__(self, kind, texels, seed, max_cached=256):
+        from .. import gonio
+        self.texels = int(texels)
+        self._h, self._albedo, self._rough, self._f0 = gonio.material_maps(kind, self.texels, seed)
+        self._nrm = gonio._normals(self._h)
+        self._views = {}
+        self._lights = {}
+        self._max = int(max_cached)
+
+    @staticmethod
+    def _key(d):
+        return (round(float(d[0]), 9), round(float(d[1]), 9))
+
+    def _cached(self, cache, key, make):
+        val = cache.get(key)
+        if val is None:
+            if len(cache) >= self._max:
+                cache.pop(next(iter(cache)))
+            val = cache[key] = make()
+        return val
+
+    def _view(self, view):
+        from .. import gonio
+        from ..sampling import Sampling
+
+        def make():
+            th, ph = view
+            px, py = gonio.visible_points(self._h, th, ph)
+            nv = gonio._bilinear(self._nrm, px, py).reshape(-1, 3)
+            nv /= np.linalg.norm(nv, axis=1, keepdims=True)
+            av = gonio._bilinear(self._albedo, px, py).reshape(-1, 3)
+            rv = gonio._bilinear(self._rough, px, py).ravel()
+            return px, py, nv, av, rv, Sampling([th], [ph], name="pose").vectors[0]
+        return self._cached(self._views, self._key(view), make)
+
+    def _shadow(self, light):
+        from .. import gonio
+        from ..sampling import Sampling
+
+        def make():
+            s = Sampling([light[0]], [light[1]], name="pose")
+            return gonio.shadow_maps(self._h, s)[0], s.vectors
+        return self._cached(self._lights, self._key(light), make)
+
+    def image(self, view, light):
+        """(T, T, 3) float32, row 0 = top, for view/light (θ, φ) radians."""
+        from .. import gonio
+        px, py, nv, av, rv, v = self._view(view)
+        vis, lvec = self._shadow(light)
+        val = gonio._ggx_reflectance(nv, v, lvec, av, rv * rv, self._f0)[0]
+        val = val * gonio._bilinear(vis, px, py).ravel()[:, None]
+        n = self.texels
+        return val.reshape(n, n, 3)[::-1].astype(np.float32)
+
+
 class VirtualCamera:
     """Renders what the camera sees at a physical rig state.
 
@@ -156,6 +256,7 @@ class VirtualCamera:
         self._maps = {}
         self._bits = {i: _marker_bits(i) for i in MARKER_IDS}
         self._rays = None
+        self._sampler = SampleRenderer(kind, self.texels, seed)
         self.frames = 0
 
     # -- geometry ---------------------------------------------------------------
@@ -203,12 +304,12 @@ class VirtualCamera:
 
     # -- radiometry ---------------------------------------------------------------
     def sample_values(self, view, light):
-        """True BTF image (T, T, 3) at view/light (θ, φ) radians in the sample frame."""
-        from ..gonio import make_sample
-        from ..sampling import Sampling
-        v = Sampling([view[0]], [view[1]], name="pose")
-        l = Sampling([light[0]], [light[1]], name="pose")
-        return make_sample(self.kind, self.texels, v, l, self.seed).data[0, 0]
+        """True BTF image (T, T, 3) float32 at view/light (θ, φ) radians in the sample frame.
+
+        The same numbers as ``gonio.make_sample`` for that one pair (checked in the tests), with the
+        view's ray march and the light's shadow map cached: a capture visits each view under every
+        light and each light at every view, and those two are most of a pair's cost."""
+        return self._sampler.image(view, light)
 
     def _layout(self, theta_v_deg, rho_deg):
         """What each pixel sees at one camera pose, independent of the light (cached):
@@ -253,7 +354,12 @@ class VirtualCamera:
         wts = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc]) / (ss * ss)
         yy, xx = np.nonzero(samp)
         pix = (yy // ss) * m.width + (xx // ss)
-        lay = (const, idx, wts, pix)
+        # one weight per (pixel, texel): the ss² sub-pixels × 4 bilinear corners of a pixel share
+        # texels, so the per-light sum is over ~3× fewer terms
+        key_pt = (np.broadcast_to(pix, idx.shape).astype(np.int64) * (T * T) + idx).ravel()
+        uniq, inv = np.unique(key_pt, return_inverse=True)
+        w_sum = np.bincount(inv, wts.ravel(), minlength=len(uniq))
+        lay = (const, uniq % (T * T), w_sum, uniq // (T * T))
         if len(self._maps) >= 48:                 # a few MB per camera pose
             self._maps.pop(next(iter(self._maps)))
         self._maps[key] = lay
@@ -264,26 +370,24 @@ class VirtualCamera:
         from .rig import gonio_directions
         tv, pv, tl, pl = gonio_directions([[theta_v, rho, theta_l, beta]])
         btf_img = self.sample_values((tv[0], pv[0]), (tl[0], pl[0]))
-        const, idx, wts, pix = self._layout(theta_v, rho)
+        const, tex, wts, pix = self._layout(theta_v, rho)
         m = self.model
         out = np.repeat((const * math.cos(math.radians(theta_l)))[..., None], 3, -1).reshape(-1, 3)
         flat = btf_img.reshape(-1, 3).astype(np.float64)
-        sub = (flat[idx] * wts[..., None]).sum(axis=0)              # (n_sub, 3)
+        n_pix = out.shape[0]
         for ch in range(3):
-            out[:, ch] += np.bincount(pix, sub[:, ch], minlength=out.shape[0])
+            out[:, ch] += np.bincount(pix, flat[tex, ch] * wts, minlength=n_pix)
         return out.reshape(m.height, m.width, 3)
 
     def expose(self, radiance, exposure_s, frame_seed):
         """8-bit sRGB image (H, W, 3) of ``radiance`` at ``exposure_s``: shot + read noise, clipping."""
-        from ..imageio import linear_to_srgb
         rng = np.random.default_rng([self.noise_seed, *np.atleast_1d(frame_seed)])
-        cam_rgb = radiance @ np.asarray(self.sensor.crosstalk, float).T
-        sig = np.clip(cam_rgb * self.sensor.gain * exposure_s, 0, None).astype(np.float32)
+        xt = np.asarray(self.sensor.crosstalk, np.float32).T * np.float32(self.sensor.gain * exposure_s)
+        sig = np.maximum(np.asarray(radiance, np.float32) @ xt, 0.0)
         # shot noise (Poisson, Gaussian approximation) and read noise in one draw
-        sd = np.sqrt(sig / self.sensor.full_well + self.sensor.read_noise ** 2)
-        noisy = sig + sd * rng.standard_normal(sig.shape, dtype=np.float32) + self.sensor.black
-        enc = linear_to_srgb(np.clip(noisy, 0.0, 1.0))
-        return np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8)
+        sd = np.sqrt(sig * np.float32(1.0 / self.sensor.full_well) + np.float32(self.sensor.read_noise ** 2))
+        noisy = sig + sd * rng.standard_normal(sig.shape, dtype=np.float32) + np.float32(self.sensor.black)
+        return encode_srgb8(noisy)
 
     def capture(self, physical_axes, exposures, frame_seed):
         """Bracketed 8-bit images [(H, W, 3) uint8] at the physical gonio axes (X, Y, Z, A)."""

@@ -150,12 +150,14 @@ def merge_hdr(images, exposures, response=None):
     hat[SATURATED:] = 0.0
     num = np.zeros(images[0].shape, np.float32)
     den = np.zeros(images[0].shape, np.float32)
+    # per-code tables through cv2.LUT: one table lookup per pixel and frame instead of numpy's
+    # fancy indexing and products (60 ms → ~2 ms a bracket)
     for im, t in zip(images, times):
-        w = hat[im]
-        num += w * lut[im] / t
-        den += w
+        im = np.ascontiguousarray(im, dtype=np.uint8)
+        num += cv2.LUT(im, hat * lut / t)
+        den += cv2.LUT(im, hat)
     k = int(np.argmin(times))
-    fallback = lut[images[k]] / times[k]
+    fallback = cv2.LUT(np.ascontiguousarray(images[k], dtype=np.uint8), lut / times[k])
     return np.where(den > 0, num / np.maximum(den, 1e-12), fallback).astype(np.float32)
 
 
@@ -250,12 +252,23 @@ def undistort_px(px, K, dist):
 
 
 def distort_px(und_px, K, dist):
-    """Undistorted pixels → raw pixels (the lens model applied): (N, 2)."""
-    import cv2
+    """Undistorted pixels → raw pixels (the lens model applied): (N, 2).
+
+    OpenCV's model (k1 k2 p1 p2 k3, as ``cv2.projectPoints``), written out: projectPoints also
+    computes its Jacobians, 20 ms for the 16k texel sample points of one image."""
     und = np.asarray(und_px, np.float64).reshape(-1, 2)
-    n = np.c_[(und[:, 0] - K[0, 2]) / K[0, 0], (und[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(und))]
-    px, _ = cv2.projectPoints(n, np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
-    return px.reshape(-1, 2)
+    K = np.asarray(K, np.float64)
+    d = np.zeros(5)
+    dd = np.asarray(dist, np.float64).ravel()[:5]
+    d[:len(dd)] = dd
+    k1, k2, p1, p2, k3 = d
+    x = (und[:, 0] - K[0, 2]) / K[0, 0]
+    y = (und[:, 1] - K[1, 2]) / K[1, 1]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], -1)   # no skew, as OpenCV
 
 
 def register(markers, K, dist, holder=None, undistorted=False):
