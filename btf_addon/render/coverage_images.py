@@ -113,7 +113,8 @@ def read_synth_dir(coverage_dir):
         raise BTFError(f"ID map is {img.shape[1]}×{img.shape[0]}, synth.json declares {size[0]}×{size[1]}", p)
     out = {"method": method, "tileable": tileable, "size": tuple(size), "source_size": tuple(src),
            "idmap": _whole_in_range(img, src[0], src[1], p), "wang": None, "path": d}
-    if method == "wang":
+    # a mesh's atlas (synth --mesh) is a whole ID map even when Wang tiles filled its charts
+    if method == "wang" and "atlas" not in m:
         w = m.get("wang") or {}
         try:
             T = int(w["tile"])
