@@ -128,7 +128,8 @@ def _params(args):
     return p
 
 
-def prepare(source_path, path, out, method=None, params=None, iterations=8, progress_json=False, log=None):
+def prepare(source_path, path, out, method=None, params=None, iterations=8, workers=0, progress_json=False,
+            log=None):
     """Make the files render ``path`` needs from ``source_path`` in folder ``out`` (replaced atomically).
 
     ``method``: None = as the source is (a compressed BTF with factor images, a closure container), else
@@ -163,7 +164,7 @@ def prepare(source_path, path, out, method=None, params=None, iterations=8, prog
         else:
             stage("fit", "fitting closures")
             with reporting("closure fit", stream=jobs.JSONProgressStream("fit") if progress_json else None):
-                comp = encode(src, "closure", iterations=iterations)
+                comp = encode(src, "closure", iterations=iterations, workers=workers)
         stage("images", "writing the closure images")
         write_closure_images(comp, out)
         manifest_name = "closure.json"
@@ -233,7 +234,7 @@ def cmd_prepare(args):
         k, v = kv.split("=", 1)
         params[k.strip()] = _value(v.strip())
     summary = prepare(args.input, args.path, args.out, method=args.method, params=params or None,
-                      iterations=args.iterations, progress_json=args.progress_json,
+                      iterations=args.iterations, workers=args.workers, progress_json=args.progress_json,
                       log=None if args.json else print)
     if args.progress_json:
         jobs.emit_event("result", **summary)
@@ -255,6 +256,7 @@ def register(sub):
     p.add_argument("--quant", choices=("f32", "f16", "u16", "u8"))
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--iterations", type=int, default=8, help="closure fit iterations")
+    p.add_argument("--workers", type=int, default=0, help="closure fit processes (0: every core for a large BTF)")
     p.add_argument("--out", required=True)
     p.add_argument("--progress-json", action="store_true", help="stages and progress as JSON lines on stdout")
     p.add_argument("--json", action="store_true")

@@ -96,7 +96,7 @@ def factor_dir_for(source, path="osl"):
         fi.check_factor_files(source)
         return source
     direct = info["kind"] == "compressed" and (info["method"] in fi.ADAPTERS or info["method"] == "raw")
-    base = source.rstrip(os.sep)
+    base = derived_base(source)
     # (folder, how to make it), first choice first
     if direct:
         plans = [(base + ".factors", "factors")]
@@ -131,6 +131,21 @@ def factor_dir_for(source, path="osl"):
     raise BTFError("no factor images could be made", source)   # unreachable: the FMF plan always returns
 
 
+def derived_base(source):
+    """Where files made from ``source`` go, less their suffix (``.factors``, ``.closure``): beside it when its
+    folder is writable, else in the add-on cache (``derived/<name>-<hash of the path>``) — never a failed
+    write beside a read-only source (a mounted library, a shared drive)."""
+    source = os.path.abspath(os.fspath(source)).rstrip(os.sep)
+    if os.access(os.path.dirname(source), os.W_OK):
+        return source
+    import hashlib
+    from .prefs import cache_dir
+    key = hashlib.sha1(source.encode()).hexdigest()[:12]
+    folder = os.path.join(cache_dir(), "derived")
+    os.makedirs(folder, exist_ok=True)
+    return os.path.join(folder, f"{os.path.basename(source)}-{key}")
+
+
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic"):
     """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
     ``closure_views``: how the closures path combines views ("stochastic" | "blend")."""
@@ -139,7 +154,8 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
         reason = unavailable_reason(path, describe_source(source))
         if reason:
             raise BTFError(reason, source)
-        return nodegroups.build_closure_material(name, source, views=closure_views)
+        closure_dir = nodegroups.ensure_closure_dir(source, out_dir=derived_base(source) + ".closure")
+        return nodegroups.build_closure_material(name, closure_dir, views=closure_views)
     if path == "realtime":
         return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime"), max_lights, scene)
     if path == "osl":
@@ -171,7 +187,7 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
 
     The material records its path in ``material["btf_path"]`` and the folder the user chose in
     ``material["btf_source"]`` (the BTF or compressed BTF every path is made from); OSL needs Cycles'
-    OSL shading system, which this switches on. On failure nothing is created or assigned.
+    OSL shading system, which this switches on (:func:`assign`). On failure nothing is created or assigned.
     """
     if source is None or not os.fspath(source).strip():
         raise BTFError("choose a BTF: the BTF folder field is empty")
@@ -192,14 +208,62 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
         _remove_new(before)
         raise
     mat["btf_source"] = source
-    if path == "osl":
-        scene.cycles.shading_system = True
-    for o in meshes:
+    assign(meshes, mat, scene)
+    return mat
+
+
+# Blender has one shading system per scene: OSL on => every material of the scene runs under OSL, on
+# Cycles CPU only. Under OSL, Cycles reads image *files* through OIIO, which MIP-filters even Closest
+# lookups: the node groups' view-index and tile lookups blend (a realtime sphere: relative RMSE 0.0028
+# -> 0.229 against the reference). Packed images go through Cycles' own image manager instead, exactly
+# as under SVM (0.0028 again): so in an OSL scene the node-group BTF materials get their images packed.
+NODE_GROUP_PATHS = ("realtime", "closures")
+
+
+def _file_images(mat):
+    from .collect import _trees
+    return [n.image for t in _trees(mat) for n in t.nodes
+            if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE"]
+
+
+def keep_node_groups_exact(scene):
+    """Pack the images of the scene's node-group BTF materials when it renders with OSL (see above); returns
+    the number of images packed now."""
+    from .collect import scene_materials
+    if not getattr(scene.cycles, "shading_system", False):
+        return 0
+    n = 0
+    for mat in scene_materials(scene):
+        if mat.get("btf_path") in NODE_GROUP_PATHS:
+            for img in _file_images(mat):
+                if not img.packed_file:
+                    img.pack()
+                    n += 1
+    return n
+
+
+def assign(objects, mat, scene):
+    """Put ``mat`` in the first slot of every mesh in ``objects``; an OSL material switches the scene to OSL
+    (Cycles needs it) and keeps the scene's node-group BTF materials exact under it (packed images).
+    Returns the number of images packed."""
+    for o in objects:
+        if o.type != "MESH":
+            continue
         if o.material_slots:
             o.material_slots[0].material = mat
         else:
             o.data.materials.append(mat)
-    return mat
+    if mat.get("btf_path") == "osl":
+        scene.cycles.shading_system = True
+    return keep_node_groups_exact(scene)
+
+
+def shading_note(scene):
+    """What the scene's shading system costs its BTF materials (the panel's note), or None."""
+    if not getattr(scene.cycles, "shading_system", False):
+        return None
+    return "OSL is on for this scene: every material renders under OSL, Cycles CPU only (slower); " \
+           "node-group BTF images are packed so they stay exact"
 
 
 def path_availability(mat):
@@ -260,9 +324,8 @@ class BTF_OT_apply_material(bpy.types.Operator):
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         if mat["btf_path"] != "osl" and getattr(context.scene.cycles, "shading_system", False):
-            # OIIO MIP-filters every image node under OSL, so the groups' view-index lookups blend
-            self.report({"WARNING"}, f"{mat.name}: Cycles' OSL shading system is on; node-group BTFs "
-                                     "render exactly with SVM (Render Properties → Open Shading Language off)")
+            self.report({"INFO"}, f"{mat.name}: the scene renders with OSL (Cycles CPU); its images are "
+                                  "packed so the node group stays exact under it")
         self.report({"INFO"}, f"{mat.name}: {PATH_LABEL[mat['btf_path']]}")
         return {"FINISHED"}
 

@@ -1,10 +1,16 @@
-"""Material properties panel: which BTF reconstruction path the active material uses, and a switch."""
+"""Material properties › BTF: what the active material's factors are, which paths it can switch to (greyed out
+with the reason), the scene's shading-system note, worker jobs (import, quick report) with Cancel, and the
+error-vs-time plot of the last report in an Image Editor."""
 from __future__ import annotations
+
+import os
 
 import bpy
 
 from ..shaders.nodegroups import SVM_STACK_SAFE
-from .apply_material import PATH_LABEL, PATH_VALUE, active_path, path_availability
+from .apply_material import PATH_LABEL, PATH_VALUE, active_path, path_availability, shading_note
+
+REPORT_IMAGE = "BTF report"
 
 
 def cycles_warning(mat, scene):
@@ -25,6 +31,163 @@ def active_label(mat):
     return label
 
 
+def images_folder(mat):
+    """The folder of images the material renders from (factor or closure images), or None."""
+    for key in ("btf_import", "btf_factor_dir"):
+        v = mat.get(key) if mat is not None else None
+        if isinstance(v, str) and v:
+            return os.path.abspath(bpy.path.abspath(v))
+    return None
+
+
+def factor_facts(mat):
+    """``{"folder", "method", "params", "error_rel", "bytes", "encode_s"}`` of the material's current images:
+    from ``import.json`` (written by Import BTF / ``btf prepare``), else the folder's factors.json or
+    closure.json (no measured error there: None). Missing keys are None."""
+    from ..btf_addon import prepare as P
+    from ..btf_addon.btf import read_manifest
+    from ..btf_addon.errors import BTFError
+    folder = images_folder(mat)
+    facts = {"folder": folder, "method": None, "params": {}, "error_rel": None, "bytes": None, "encode_s": None,
+             "source": mat.get("btf_source") if mat is not None else None}
+    if not folder or not os.path.isdir(folder):
+        return facts
+    summary = P.read_summary(folder)
+    if summary:
+        for k in ("method", "params", "error_rel", "bytes", "encode_s", "source"):
+            if summary.get(k) is not None:
+                facts[k] = summary[k]
+        return facts
+    for name in ("factors.json", "closure.json"):
+        if os.path.isfile(os.path.join(folder, name)):
+            try:
+                m, _ = read_manifest(folder, name, "image folder")
+            except BTFError:
+                return facts
+            facts["method"] = m.get("method") or ("closure" if name == "closure.json" else None)
+            facts["params"] = m.get("params") if isinstance(m.get("params"), dict) else {}
+            files = m.get("files") if isinstance(m.get("files"), dict) else {}
+            facts["bytes"] = sum(int(r.get("bytes", 0)) for r in files.values() if isinstance(r, dict)) or None
+            break
+    return facts
+
+
+def report_png(mat):
+    """The error-vs-time plot of the material's last report (``btf report``'s report.png), or None."""
+    cands = []
+    if mat is not None and isinstance(mat.get("btf_report"), str):
+        cands.append(os.path.join(bpy.path.abspath(mat["btf_report"]), "report.png"))
+    folder = images_folder(mat)
+    if folder:
+        cands.append(os.path.join(folder, "report", "report.png"))
+    return next((p for p in cands if os.path.isfile(p)), None)
+
+
+def _params_text(params):
+    keys = ("components", "clusters", "quant", "iterations")
+    return ", ".join(f"{k} {params[k]}" for k in keys if k in params)
+
+
+def show_image(context, path, name=REPORT_IMAGE):
+    """Load ``path`` into the image datablock ``name`` (reloaded when it exists) and show it in an Image
+    Editor: one of the window's, else a new window turned into one. Returns the image."""
+    img = bpy.data.images.get(name)
+    if img is not None and os.path.abspath(bpy.path.abspath(img.filepath)) != os.path.abspath(path):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.load(path, check_existing=False)
+        img.name = name
+    else:
+        img.reload()
+    screen = getattr(context, "screen", None)
+    area = None
+    if screen is not None:
+        area = next((a for a in screen.areas if a.type == "IMAGE_EDITOR"), None)
+        if area is None and not bpy.app.background:
+            bpy.ops.wm.window_new()
+            area = bpy.context.window_manager.windows[-1].screen.areas[0]
+            area.type = "IMAGE_EDITOR"
+    if area is not None:
+        area.spaces.active.image = img
+        area.tag_redraw()
+    return img
+
+
+class BTF_OT_show_report_plot(bpy.types.Operator):
+    """Show the error-vs-time plot of the last compression report in an Image Editor"""
+
+    bl_idname = "btf.show_report_plot"
+    bl_label = "Show Report Plot"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: bpy.props.StringProperty(subtype="FILE_PATH", options={"SKIP_SAVE"})
+
+    def execute(self, context):
+        path = self.filepath or report_png(getattr(context.object, "active_material", None)
+                                           if getattr(context, "object", None) else None)
+        if not path or not os.path.isfile(bpy.path.abspath(path)):
+            self.report({"ERROR"}, f"no report plot found{': ' + path if path else ''} (run a quick report first)")
+            return {"CANCELLED"}
+        try:
+            img = show_image(context, bpy.path.abspath(path))
+        except RuntimeError as e:               # not an image Blender can read
+            self.report({"ERROR"}, f"{path}: {e}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{img.name}: {img.size[0]}×{img.size[1]}")
+        return {"FINISHED"}
+
+
+def start_quick_report(context, mat, wait=None):
+    """``btf report SOURCE --quick`` in a worker, into ``<images folder>/report``; on success the material
+    records it (``btf_report``). Returns the job."""
+    from ..btf_addon import jobs
+    from ..btf_addon.errors import BTFError
+    from . import worker
+    src = mat.get("btf_source")
+    folder = images_folder(mat)
+    if not src or not os.path.exists(src):
+        raise BTFError("the material's BTF source is gone: nothing to report on", src)
+    if not folder:
+        raise BTFError("the material has no images folder to put the report in")
+    out = os.path.join(folder, "report")
+    job = jobs.Job(jobs.btf_argv("report", src, "--quick", "--out", jobs.OUT_TOKEN), out,
+                   label=f"Report {mat.name}")
+    mat_name = mat.name
+
+    def on_done(snap):
+        m = bpy.data.materials.get(mat_name)
+        if m is not None:
+            m["btf_report"] = out
+        worker._set_message("INFO", f"report of {mat_name} -> {out}")
+
+    worker.run(job, on_done, wait=bpy.app.background if wait is None else wait)
+    return job
+
+
+class BTF_OT_quick_report(bpy.types.Operator):
+    """Compare compression methods on the material's BTF (quick report, in a worker process)"""
+
+    bl_idname = "btf.quick_report"
+    bl_label = "Quick Report"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        mat = getattr(getattr(context, "object", None), "active_material", None)
+        return mat is not None and bool(mat.get("btf_source"))
+
+    def execute(self, context):
+        from ..btf_addon.errors import BTFError
+        try:
+            job = start_quick_report(context, context.object.active_material)
+        except BTFError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{job.label}: {job.snapshot()['state']}")
+        return {"FINISHED"}
+
+
 class BTF_PT_material(bpy.types.Panel):
     bl_label = "BTF"
     bl_idname = "BTF_PT_material"
@@ -37,14 +200,25 @@ class BTF_PT_material(bpy.types.Panel):
         return context.object is not None and context.object.type == "MESH"
 
     def draw(self, context):
+        from ..btf_addon.prepare import fmt_bytes
+        from . import worker
         layout = self.layout
         mat = context.object.active_material
         path = active_path(mat)
+        layout.operator("btf.import_btf", icon="IMPORT")
         if path is None:
             layout.label(text="Not a BTF material")
         else:
             layout.label(text=f"Active: {active_label(mat)}", icon="MATERIAL")
-            layout.label(text=mat.get("btf_source", ""))
+            facts = factor_facts(mat)
+            col = layout.column(align=True)
+            col.label(text=f"Source: {facts['source'] or '—'}")
+            method = facts["method"] or "—"
+            params = _params_text(facts["params"] or {})
+            col.label(text=f"Method: {method}" + (f" ({params})" if params else ""))
+            err = facts["error_rel"]
+            col.label(text="Error: " + ("not measured" if err is None else f"relative RMSE {err:.4f}")
+                      + ("" if facts["bytes"] is None else f", {fmt_bytes(facts['bytes'])} of images"))
             warning = cycles_warning(mat, context.scene)
             if warning:
                 layout.label(text=warning, icon="ERROR")
@@ -63,7 +237,26 @@ class BTF_PT_material(bpy.types.Panel):
         for value, reason in reasons.items():
             if reason:
                 layout.label(text=f"{PATH_LABEL[value]}: {reason}", icon="INFO")
+        note = shading_note(context.scene)
+        if note and path is not None:
+            layout.label(text=note, icon="INFO")
+        if path is not None:
+            row = layout.row(align=True)
+            row.operator("btf.quick_report", icon="GRAPH")
+            png = report_png(mat)
+            sub = row.row(align=True)
+            sub.enabled = png is not None
+            op = sub.operator("btf.show_report_plot", icon="IMAGE_DATA")
+            op.filepath = png or ""
+        for job in worker.running_jobs():
+            row = layout.row(align=True)
+            snap = job.snapshot()
+            row.label(text=worker.status_line(snap, job.label), icon="TIME")
+            row.operator("btf.job_cancel", text="", icon="CANCEL")
+        if worker.last_message["text"]:
+            layout.label(text=worker.last_message["text"][:160],
+                         icon="ERROR" if worker.last_message["level"] == "ERROR" else "INFO")
 
 
-classes = (BTF_PT_material,)
+classes = (BTF_OT_show_report_plot, BTF_OT_quick_report, BTF_PT_material)
 register, unregister = bpy.utils.register_classes_factory(classes)
