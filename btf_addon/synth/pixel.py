@@ -18,10 +18,13 @@ k-coherence (Tong et al. 2002): for every exemplar texel, its ``k`` nearest exem
 distance (itself first, others at least r apart) are precomputed. The candidates of p are, for each of its
 3×3 output neighbours q = p + δ with source s = S[q], the k-coherence set of s shifted by −δ: 9k candidates.
 
-Complexity (n_ex exemplar texels, n_out output texels, per level): precomputation O(n_ex²·m) time and
-O(n_ex·k) memory for the k-coherence sets (blocked, so O(block·n_ex) extra); each pass O(n_out·9k·m)
-for matching plus O(n_out·(2r+1)²·d·m) for the output neighbourhood projections. State: the ID map
-``(n_out, 2)`` int32 and the sets ``(n_ex, k, 2)``; no search tree.
+Complexity (n_ex exemplar texels, n_out output texels, per level): precomputation O(n_ex²·m) time (one
+float32 matrix product per block of queries, then k − 1 row argmins) and O(n_ex·k) memory for the
+k-coherence sets (blocked, so O(block·n_ex) extra, 64 MiB); each pass O(n_out·9k·m) for matching plus
+O(n_out·(2r+1)²·d·m) for the output neighbourhood projections (one float32 matrix product per sub-pass
+over strided slices of the output appearance, no per-texel loop). Only the coarsest level's scan-line
+start is a Python loop over its n_out / 4^(levels−1) texels. State: the ID map ``(n_out, 2)``, the sets
+``(n_ex, k)`` and their 3×3 shifted copies ``(9, n_ex, k)`` (flat indices); no search tree.
 
 Toroidal option: output neighbourhoods wrap around the output, so its last column is matched against its
 first — the output tiles seamlessly. The exemplar's border is replicated (a candidate sliding past it is
@@ -61,35 +64,49 @@ def _downsample(E):
     return 0.25 * (E[0::2, 0::2] + E[1::2, 0::2] + E[0::2, 1::2] + E[1::2, 1::2])
 
 
-def _kcoherence(N, k, r, block=1024):
-    """k nearest exemplar texels ``(h, w, k, 2)`` (y, x) by neighbourhood ``N`` ``(h, w, m)``; self first."""
+def _kcoherence(N, k, r, block_entries=1 << 24):
+    """k nearest exemplar texels ``(h·w, k)`` (flat index y·w + x) by neighbourhood ``N`` ``(h, w, m)``; self first.
+
+    Squared distances come from one float32 matrix product per block of queries (``|b|² − 2a·b``: the
+    query's own ``|a|²`` is the same along a row, so it cannot change which texels are nearest);
+    ``block_entries`` bounds the block's distance matrix (64 MiB). The k − 1 nearest are taken by k − 1
+    row-wise argmins, each then struck out — for k ≪ n cheaper than a partial sort of every row.
+    """
     h, w, m = N.shape
-    X = N.reshape(-1, m).astype(np.float32)
-    xx = (X.astype(np.float64) ** 2).sum(1)
-    ys, xs = np.divmod(np.arange(h * w), w)
+    n = h * w
+    X = np.ascontiguousarray(N.reshape(n, m), dtype=np.float32)
+    ys, xs = np.divmod(np.arange(n), w)
     interior = (ys >= r) & (ys < h - r) & (xs >= r) & (xs < w - r)
-    out = np.empty((h * w, k), dtype=np.int64)
-    for a in range(0, h * w, block):
-        b = min(a + block, h * w)
-        d2 = xx[a:b, None] + xx[None, :] - 2.0 * (X[a:b] @ X.T)
+    # border texels' neighbourhoods are partly made up (replicated border): never offer them as similar
+    col = np.where(interior, (X.astype(np.float64) ** 2).sum(1), np.inf).astype(np.float32)
+    window = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
+    kk = min(k - 1, n - 1)
+    out = np.empty((n, k), dtype=np.int64)
+    out[:, 0] = np.arange(n)
+    block = max(1, min(n, block_entries // max(n, 1)))
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        d2 = X[a:b] @ X.T
+        d2 *= -2.0
+        d2 += col[None, :]
+        rows = np.arange(b - a)
+        qy, qx = ys[a:b], xs[a:b]
         # texels within r of the query are its own neighbourhood shifted: keep them out, so the set offers
         # genuinely different places of the sample (self is put back first)
-        near = (np.abs(ys[a:b, None] - ys[None, :]) <= r) & (np.abs(xs[a:b, None] - xs[None, :]) <= r)
-        d2[near] = np.inf
-        # border texels' neighbourhoods are partly made up (replicated border): never offer them as similar
-        d2[:, ~interior] = np.inf
-        kk = min(k - 1, h * w - 1)
-        if kk > 0:
-            part = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
-            order = np.take_along_axis(d2, part, 1).argsort(axis=1)
-            part = np.take_along_axis(part, order, 1)
-        else:
-            part = np.zeros((b - a, 0), dtype=np.int64)
-        sel = np.concatenate([np.arange(a, b)[:, None], part], axis=1)
-        if sel.shape[1] < k:
-            sel = np.concatenate([sel, np.repeat(sel[:, :1], k - sel.shape[1], 1)], axis=1)
-        out[a:b] = sel
-    return np.stack(np.divmod(out, w), axis=-1).reshape(h, w, k, 2)
+        for dy, dx in window:
+            ny, nx = qy + dy, qx + dx
+            ok = (ny >= 0) & (ny < h) & (nx >= 0) & (nx < w)
+            d2[rows[ok], (ny * w + nx)[ok]] = np.inf
+        for j in range(1, k):
+            if j > kk:
+                out[a:b, j] = out[a:b, 0]
+                continue
+            best = d2.argmin(axis=1)
+            found = np.isfinite(d2[rows, best])
+            # nothing left to offer (a tiny exemplar): repeat self rather than a made-up neighbourhood
+            out[a:b, j] = np.where(found, best, out[a:b, 0])
+            d2[rows, best] = np.inf
+    return out
 
 
 def _causal_scan(El, K, sh, sw, r, tileable, rng):
@@ -133,44 +150,65 @@ def _causal_scan(El, K, sh, sw, r, tileable, rng):
     return S
 
 
-def _best_candidates(El, Nx, K, S, YY, XX, r, nmu, nbasis, tileable, offs, kappa=0.0):
-    """The best k-coherence candidate ``(n, 2)`` for output texels ``(YY, XX)`` given the ID map ``S``."""
-    sh, sw = S.shape[:2]
-    eh, ew = El.shape[:2]
+def _shift_tables(K, eh, ew):
+    """``(9, n_ex, k)`` flat k-coherence candidates shifted back by each 3×3 offset δ (index (dy+1)·3 + dx+1):
+    entry ``[o, s]`` is K[s] − δ, or −1 where that falls off the exemplar."""
+    ky, kx = np.divmod(K, ew)
+    out = np.empty((9,) + K.shape, dtype=np.int64)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            cy, cx = ky - dy, kx - dx
+            bad = (cy < 0) | (cy >= eh) | (cx < 0) | (cx >= ew)
+            out[(dy + 1) * 3 + dx + 1] = np.where(bad, -1, cy * ew + cx)
+    return out
 
-    def neighbour(dy, dx):
-        qy, qx = YY + dy, XX + dx
-        if tileable:
-            return qy % sh, qx % sw
-        return np.clip(qy, 0, sh - 1), np.clip(qx, 0, sw - 1)
 
-    # the output neighbourhood, in the layout of ``_stack`` (row-major offsets, then channels), projected
-    cols = []
-    for i in range(-r, r + 1):
-        for j in range(-r, r + 1):
-            qy, qx = neighbour(i, j)
-            cols.append(El[S[qy, qx, 0], S[qy, qx, 1]])
-    No = ((np.concatenate(cols, axis=1) - nmu) @ nbasis).astype(np.float32)
+def _subpass(Elf, Nxf, Kshift, Sf, py, px, r, nmu, nbasis, tileable, kappa, k, chunk):
+    """Best k-coherence candidates (flat sources) for the output texels ``(py::2, px::2)`` of the flat ID map
+    ``Sf`` ``(sh, sw)``: each texel's output neighbourhood against its 9k candidates' exemplar ones.
+
+    ``nbasis`` float32 ``((2r+1)²·d, m)`` projects a neighbourhood, ``nmu`` float32 ``(m,)`` is the projected
+    mean (subtracted after the product: one float32 matrix product per sub-pass)."""
+    sh, sw = Sf.shape
+    ny, nx = len(range(py, sh, 2)), len(range(px, sw, 2))
+    mode = "wrap" if tileable else "edge"        # edge = the neighbour clamped into the output
+    F = np.pad(Elf[Sf], ((r, r), (r, r), (0, 0)), mode=mode)
+    # the output neighbourhood in the layout of ``_stack`` (row-major offsets, then channels), by strided
+    # slices of the padded output appearance: no per-texel gather
+    cols = [F[r + py + i::2, r + px + j::2][:ny, :nx] for i in range(-r, r + 1) for j in range(-r, r + 1)]
+    No = np.concatenate(cols, axis=2).reshape(ny * nx, -1) @ nbasis
+    No -= nmu
+    Sp = np.pad(Sf, 1, mode=mode)
+    own = Sf[py::2, px::2].reshape(-1)
+    yy, xx = np.arange(py, sh, 2), np.arange(px, sw, 2)
     cands = []
-    for dy, dx in offs:
-        qy, qx = neighbour(dy, dx)
-        c = K[S[qy, qx, 0], S[qy, qx, 1]]                        # (n, k, 2)
-        # Tong et al.: q's source's similar texels, shifted back by q - p; one that falls off the exemplar
-        # is replaced by p's own current source
-        cy = c[..., 0] - (dy if tileable else (qy - YY)[:, None])
-        cx = c[..., 1] - (dx if tileable else (qx - XX)[:, None])
-        bad = (cy < 0) | (cy >= eh) | (cx < 0) | (cx >= ew)
-        cy = np.where(bad, S[YY, XX, 0][:, None], cy)
-        cx = np.where(bad, S[YY, XX, 1][:, None], cx)
-        cands.append(np.stack([cy, cx], -1))
-    C = np.concatenate(cands, axis=1)                           # (n, 9k, 2)
-    d = ((Nx[C[..., 0], C[..., 1]] - No[:, None, :]) ** 2).sum(-1)
-    if kappa:
-        # Ashikhmin's coherence bias: a jump to another place of the sample (entries 1.. of a k-set) must
-        # beat the plain continuation (entry 0) by a factor 1 + kappa
-        k = K.shape[2]
-        d[:, np.arange(C.shape[1]) % k != 0] *= 1.0 + kappa
-    return C[np.arange(len(C)), d.argmin(axis=1)]
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            src = Sp[1 + py + dy::2, 1 + px + dx::2][:ny, :nx]
+            if tileable:
+                o = np.full((ny, nx), (dy + 1) * 3 + dx + 1)
+            else:
+                # Tong et al. shift back by q − p; at the output border the neighbour is clamped, so is q − p
+                ey = np.clip(yy + dy, 0, sh - 1) - yy
+                ex = np.clip(xx + dx, 0, sw - 1) - xx
+                o = (ey[:, None] + 1) * 3 + ex[None, :] + 1
+            c = Kshift[o.reshape(-1), src.reshape(-1)]                   # (n, k)
+            # a candidate that falls off the exemplar is replaced by p's own current source
+            cands.append(np.where(c < 0, own[:, None], c))
+    C = np.concatenate(cands, axis=1)                                    # (n, 9k)
+    jump = np.arange(C.shape[1]) % k != 0
+    best = np.empty(len(C), dtype=np.int64)
+    for a in range(0, len(C), chunk):
+        c = C[a:a + chunk]
+        diff = np.take(Nxf, c, axis=0)
+        diff -= No[a:a + chunk, None, :]
+        d = np.einsum("nkm,nkm->nk", diff, diff)
+        if kappa:
+            # Ashikhmin's coherence bias: a jump to another place of the sample (entries 1.. of a k-set) must
+            # beat the plain continuation (entry 0) by a factor 1 + kappa
+            d[:, jump] *= 1.0 + kappa
+        best[a:a + chunk] = c[np.arange(len(c)), d.argmin(axis=1)]
+    return best.reshape(ny, nx)
 
 
 def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tileable=False, texel_dims=6,
@@ -199,7 +237,6 @@ def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tilea
         pyr.append(_downsample(pyr[-1]))
     pyr = pyr[::-1]                                   # coarse -> fine
     S = None
-    offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
     for lvl, El in enumerate(pyr):
         eh, ew = El.shape[:2]
         sh = -(-out_h // (1 << (levels - 1 - lvl)))
@@ -209,24 +246,26 @@ def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tilea
         Nx = ((Nx_full - nmu) @ nbasis).astype(np.float32).reshape(eh, ew, -1)
         K = _kcoherence(Nx, k, radius)
         if S is None:
-            S = _causal_scan(El, K, sh, sw, radius, tileable, rng)
+            K2 = np.stack(np.divmod(K, ew), axis=-1).reshape(eh, ew, k, 2)
+            S = _causal_scan(El, K2, sh, sw, radius, tileable, rng)
         else:
             up = 2 * S[np.arange(sh)[:, None] // 2, np.arange(sw)[None, :] // 2]
             up[..., 0] += (np.arange(sh) % 2)[:, None]
             up[..., 1] += (np.arange(sw) % 2)[None, :]
             S = np.stack([np.clip(up[..., 0], 0, eh - 1), np.clip(up[..., 1], 0, ew - 1)], -1)
+        Sf = S[..., 0] * ew + S[..., 1]
+        Elf = El.reshape(eh * ew, -1)
+        Nxf = np.ascontiguousarray(Nx.reshape(eh * ew, -1))
+        Kshift = _shift_tables(K, eh, ew)
+        nbasis32 = nbasis.astype(np.float32)
+        nmu32 = (nmu @ nbasis).astype(np.float32)
         for _ in range(passes):
             for py in (0, 1):
                 for px in (0, 1):
-                    ys = np.arange(py, sh, 2)
-                    xs = np.arange(px, sw, 2)
-                    if not len(ys) or not len(xs):
+                    if py >= sh or px >= sw:
                         continue
-                    YY, XX = np.meshgrid(ys, xs, indexing="ij")
-                    YY, XX = YY.ravel(), XX.ravel()
-                    best = np.empty((len(YY), 2), dtype=np.int64)
-                    for a in range(0, len(YY), chunk):
-                        best[a:a + chunk] = _best_candidates(El, Nx, K, S, YY[a:a + chunk], XX[a:a + chunk],
-                                                             radius, nmu, nbasis, tileable, offs, kappa)
-                    S[YY, XX] = best          # a sub-pass reads the sources as they were when it began
+                    # a sub-pass reads the sources as they were when it began
+                    Sf[py::2, px::2] = _subpass(Elf, Nxf, Kshift, Sf, py, px, radius, nmu32, nbasis32, tileable,
+                                                kappa, k, chunk)
+        S = np.stack(np.divmod(Sf, ew), axis=-1)
     return np.ascontiguousarray(S[:out_h, :out_w].astype(np.int32))
