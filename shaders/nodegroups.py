@@ -576,6 +576,8 @@ class _Realtime:
         self.k_img = img(m["cluster"]["file"]) if self.clustered else None
         self.vl = (img(lk["view"]["index"]), img(lk["view"]["weight"]))
         self.ll = (img(lk["light"]["index"]), img(lk["light"]["weight"]))
+        self.cov = m.get("coverage")
+        self.cov_img = img(self.cov["file"]) if self.cov else None
         self.zero = _zero_angular(lf)
         self.a_need = {qg: [4 * qg + c < self.Q and 4 * qg + c not in self.zero for c in range(4)]
                        for qg in range(self.nag)}
@@ -620,21 +622,36 @@ class _Realtime:
         return z
 
     def view_g_group(self):
-        """Inputs dep, iv, x0/x1/y0/y1 (tap texels), t0–t3 (their bilinear weights); outputs dep and
-        g{p}: G of view iv's spatial set, bilinear with periodic wrap inside its atlas tile."""
-        ng, t, gin, gout = _sub_group(f"{self.name} · view G", ["dep", "iv", "x0", "x1", "y0", "y1"] +
+        """Inputs dep, iv, x0–x3/y0–y3 (the 4 tap texels: col, row), t0–t3 (their bilinear weights); outputs
+        dep and g{p}: G of view iv's spatial set, bilinear with periodic wrap inside its atlas tile (the
+        taps come wrapped, or from a coverage map)."""
+        ng, t, gin, gout = _sub_group(f"{self.name} · view G", ["dep", "iv"] +
+                                      [f"{a}{c}" for c in range(4) for a in "xy"] +
                                       [f"t{c}" for c in range(4)],
                                       [("dep", "NodeSocketFloat")] + [(f"g{p}", "NodeSocketFloat")
                                                                       for p in range(self.P)])
         g = gin.outputs
         t.dep = g["dep"]
         til, acc = self.tile(t, g["iv"]), [None] * self.P
-        for c, (col, row) in enumerate((("x0", "y0"), ("x1", "y0"), ("x0", "y1"), ("x1", "y1"))):
+        for c, (col, row) in enumerate((f"x{k}", f"y{k}") for k in range(4)):
             w = g[f"t{c}"]
             for p, gq in enumerate(self.fetch_g(t, g[col], g[row], til)):
                 acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
         for p in range(self.P):
             t.link(acc[p], gout.inputs[f"g{p}"])
+        t.link(t.dep, gout.inputs["dep"])
+        return ng
+
+    def cover_group(self):
+        """Inputs dep, c, r (a level-0 output texel of the coverage grid, any integer); outputs dep and x, y:
+        the source texel the coverage map gives it (``coverage_images.CoverageMap.source_xy``)."""
+        ng, t, gin, gout = _sub_group(f"{self.name} · coverage", ["dep", "c", "r"],
+                                      [("dep", "NodeSocketFloat"), ("x", "NodeSocketFloat"), ("y", "NodeSocketFloat")])
+        g = gin.outputs
+        t.dep = g["dep"]
+        x, y = _cover_lookup(t, self.cov, self.cov_img, g["c"], g["r"])
+        t.link(x, gout.inputs["x"])
+        t.link(y, gout.inputs["y"])
         t.link(t.dep, gout.inputs["dep"])
         return ng
 
@@ -798,27 +815,47 @@ class _Realtime:
 
         # spatial corners: (bilinear weight | None, block inputs)
         corners = []
-        if not self.clustered and self.shared:      # G filtered by Blender (Linear, Repeat)
+        if not self.clustered and self.shared and self.cov is None:      # G filtered by Blender (Linear, Repeat)
             Gs = _scalars(t, [t.image(gi, uv, "Linear", "REPEAT") for gi in self.g_imgs])[:P]
             corners.append((None, {f"g{p}": Gs[p] for p in range(P)}))
         else:
-            # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top
+            # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top; with a
+            # coverage map the taps of its output grid, each mapped to its source texel (blend per corner)
+            GW, GH = (self.TW, self.TH) if self.cov is None else (int(self.cov["width"]), int(self.cov["height"]))
             su, sv, _ = t.separate(uv)
-            fx = t.math("MULTIPLY_ADD", su, float(self.TW), -0.5)
-            fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), float(self.TH), -0.5)
+            fx = t.math("MULTIPLY_ADD", su, float(GW), -0.5)
+            fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), float(GH), -0.5)
             x0f, y0f = t.math("FLOOR", fx), t.math("FLOOR", fy)
             tx, ty = t.math("SUBTRACT", fx, x0f), t.math("SUBTRACT", fy, y0f)
-            x0, y0 = t.math("FLOORED_MODULO", x0f, float(self.TW)), t.math("FLOORED_MODULO", y0f, float(self.TH))
-            x1 = t.math("FLOORED_MODULO", t.math("ADD", x0f, 1.0), float(self.TW))
-            y1 = t.math("FLOORED_MODULO", t.math("ADD", y0f, 1.0), float(self.TH))
             sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
-            taps = [(x0, y0, t.math("MULTIPLY", sx, sy)), (x1, y0, t.math("MULTIPLY", tx, sy)),
-                    (x0, y1, t.math("MULTIPLY", sx, ty)), (x1, y1, t.math("MULTIPLY", tx, ty))]
+            wts = [t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
+                   t.math("MULTIPLY", tx, ty)]
+            if self.cov is None:
+                x0, y0 = t.math("FLOORED_MODULO", x0f, float(self.TW)), t.math("FLOORED_MODULO", y0f, float(self.TH))
+                x1 = t.math("FLOORED_MODULO", t.math("ADD", x0f, 1.0), float(self.TW))
+                y1 = t.math("FLOORED_MODULO", t.math("ADD", y0f, 1.0), float(self.TH))
+                pts = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
+            else:
+                x1f, y1f = t.math("ADD", x0f, 1.0), t.math("ADD", y0f, 1.0)
+                cover = self.cover_group()
+                pts = []
+                for col, row in ((x0f, y0f), (x1f, y0f), (x0f, y1f), (x1f, y1f)):
+                    n = _instance(t, cover, dep=t.dep, c=col, r=row)
+                    t.dep = n.outputs["dep"]
+                    pts.append((n.outputs["x"], n.outputs["y"]))
+            taps = [(col, row, w) for (col, row), w in zip(pts, wts)]
             if self.clustered:      # each tap reconstructed with its own cluster (in the block)
                 corners = [(w, {"tc": col, "tr": row}) for col, row, w in taps]
+            elif self.shared:       # coverage, one spatial set: G of the 4 mapped corners, blended
+                acc = [None] * P
+                for col, row, w in taps:
+                    for p, gq in enumerate(self.fetch_g(t, col, row)):
+                        acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
+                corners.append((None, {f"g{p}": acc[p] for p in range(P)}))
             else:                   # view sets: G of each view's tile, filtered by hand, for all lights
                 vg, ins = self.view_g_group(), {}
-                tap_in = {"x0": x0, "x1": x1, "y0": y0, "y1": y1, **{f"t{c}": taps[c][2] for c in range(4)}}
+                tap_in = {**{f"x{c}": taps[c][0] for c in range(4)}, **{f"y{c}": taps[c][1] for c in range(4)},
+                          **{f"t{c}": taps[c][2] for c in range(4)}}
                 for a in range(3):
                     n = _instance(t, vg, dep=t.dep, iv=iv[a], **tap_in)
                     t.dep = n.outputs["dep"]
@@ -862,6 +899,75 @@ class _Realtime:
         t.link(em.outputs[0], gout.inputs["Emission"])
         ng["btf_factor_dir"] = self.dir
         return ng
+
+
+def _imod(t, v, n):
+    """Floored ``v mod n`` of whole numbers (sockets or floats), exact on any GPU: the quotient is floored
+    half a unit away from every integer (a GPU divide may be a few ulps off; ``FLOORED_MODULO`` of an exact
+    multiple could come out as ``n``)."""
+    q = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", v, 0.5), float(n)))
+    return t.math("MULTIPLY_ADD", q, -float(n), v)
+
+
+def _wang_perm(t, x, P):
+    """``synth.wang.perm``: ((34 m + 1)·m) mod P, m = x mod P, kept below P² by reducing 34m + 1 first."""
+    m = _imod(t, x, P)
+    return _imod(t, t.math("MULTIPLY", _imod(t, t.math("MULTIPLY_ADD", m, 34.0, 1.0), P), m), P)
+
+
+def _wang_edge_group(P):
+    """A shared helper group: inputs i, j, kind; output colour 0/1 of ``synth.wang.edge_colour``."""
+    name = f"BTF Wang edge (period {P})"
+    ng = bpy.data.node_groups.get(name)
+    if ng is not None and ng.get("btf_wang_edge") == P:
+        return ng
+    ng, t, gin, gout = _sub_group(name, ["i", "j", "kind"], [("colour", "NodeSocketFloat")])
+    g = gin.outputs
+    h = _wang_perm(t, t.math("ADD", _wang_perm(t, g["i"], P), _imod(t, g["j"], P)), P)
+    h = _wang_perm(t, t.math("ADD", h, g["kind"]), P)
+    # floor(2h / P) for whole h in 0..P-1 (P odd): 1 exactly when h > (P - 1) / 2
+    t.link(t.math("GREATER_THAN", h, (P - 1) / 2.0 + 0.25), gout.inputs["colour"])
+    ng["btf_wang_edge"] = P
+    return ng
+
+
+def _cover_lookup(t, cov, img, c, r):
+    """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
+    entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``)."""
+    W, H = int(cov["width"]), int(cov["height"])
+    wang = cov.get("wang")
+    if wang is None or cov.get("tileable"):
+        c, r = _imod(t, c, W), _imod(t, r, H)
+    if wang is None:
+        x, y = t.fetch(img, t.math("DIVIDE", t.math("ADD", c, 0.5), float(W)),
+                       t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", r, 0.5), float(H))), 2)[:2]
+        return x, y
+    T, P = int(wang["tile"]), int(wang["hash_period"])
+    per = wang.get("period") if cov.get("tileable") else None
+    cx = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", c, 0.5), float(T)))
+    cy = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", r, 0.5), float(T)))
+    lx, ly = t.math("MULTIPLY_ADD", cx, -float(T), c), t.math("MULTIPLY_ADD", cy, -float(T), r)
+    wx = (lambda v: _imod(t, v, int(per[0]))) if per else (lambda v: v)
+    wy = (lambda v: _imod(t, v, int(per[1]))) if per else (lambda v: v)
+    edge = _wang_edge_group(P)
+
+    def colour(i, j, kind):
+        return _instance(t, edge, i=i, j=j, kind=float(kind)).outputs["colour"]
+
+    cx1, cy1 = t.math("ADD", cx, 1.0), t.math("ADD", cy, 1.0)
+    n = colour(wx(cx), wy(cy), 0)
+    s = colour(wx(cx), wy(cy1), 0)
+    w = colour(wx(cx), wy(cy), 1)
+    e = colour(wx(cx1), wy(cy), 1)
+    tile = t.math("ADD", t.math("MULTIPLY_ADD", e, 2.0, n), t.math("MULTIPLY_ADD", w, 8.0, t.math("MULTIPLY", s, 4.0)))
+    trow = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", tile, 0.5), 4.0))
+    tcol = t.math("MULTIPLY_ADD", trow, -4.0, tile)
+    A = float(4 * T)
+    col = t.math("MULTIPLY_ADD", tcol, float(T), lx)
+    row = t.math("MULTIPLY_ADD", trow, float(T), ly)
+    x, y = t.fetch(img, t.math("DIVIDE", t.math("ADD", col, 0.5), A),
+                   t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", row, 0.5), A)), 2)[:2]
+    return x, y
 
 
 def build_realtime_group(name, factor_dir, max_lights=4):
