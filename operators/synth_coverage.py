@@ -1,0 +1,239 @@
+"""The "Synthesize BTF coverage" operator: a BTF material covers its objects without showing its tile grid.
+
+Thin: the work is in :func:`synthesize_coverage` (plain function, callable from scripts and tests), which
+for every selected mesh object with a BTF material
+
+1. reads the object's triangles in world space (``loop_triangles``; object transform applied, so the
+   texel density is the same on every object) and its active UV map, or — without one, or when asked —
+   makes a new atlas with xatlas and writes it as a new UV layer ``BTF atlas`` (active, for render);
+2. synthesizes coverage chart by chart (``btf_addon.synth.surface.run_surface_synth``) from the BTF the
+   material was made from, into ``<factor folder>.coverage-<object>`` — or, in ``tile`` mode, a square
+   ``W × H`` (optionally tileable) map the object's own UVs repeat;
+3. copies the material's factor (or closure) folder to ``<factor folder>.cov-<object>`` (hard links),
+   attaches the map there (``render.coverage_images.attach_coverage``) and rebuilds the object's material
+   from that folder: same name and path, now reading through the ID map. The object's private folder
+   keeps other objects using the same BTF unchanged.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+
+import bpy
+import numpy as np
+
+from ..btf_addon.errors import BTFError
+
+ATLAS_UV_NAME = "BTF atlas"
+METHODS = (
+    ("QUILT", "Quilting", "Efros–Freeman patches with the minimum-error cut (fast, coherent)"),
+    ("PIXEL", "Pixel", "Wei–Levoy multi-resolution neighbourhoods with k-coherence (slower)"),
+    ("WANG", "Wang tiles", "16 quilted Wang tiles"),
+    ("TILE", "Tiling", "The sample repeated (the baseline)"),
+)
+MODES = (
+    ("ATLAS", "Per chart", "Cover the object's UV charts one by one (its UV map, or a new xatlas atlas), at "
+                           "the texel density, oriented along the direction"),
+    ("SQUARE", "Square", "One W × H map (optionally tileable) that the object's own UVs repeat"),
+)
+
+
+def mesh_from_object(obj, use_uvs=True):
+    """``btf_addon.synth.atlas.Mesh`` of a mesh object: world-space triangles and, when ``use_uvs`` and it
+    has one, the active UV map per triangle corner. Also returns the loop index of every corner ``(F, 3)``."""
+    from ..btf_addon.synth.atlas import Mesh
+    me = obj.data
+    me.calc_loop_triangles()
+    nt = len(me.loop_triangles)
+    if nt == 0:
+        raise BTFError(f"object {obj.name!r} has no faces")
+    verts = np.empty(nt * 3, dtype=np.int64)
+    loops = np.empty(nt * 3, dtype=np.int64)
+    me.loop_triangles.foreach_get("vertices", verts)
+    me.loop_triangles.foreach_get("loops", loops)
+    co = np.empty(len(me.vertices) * 3, dtype=np.float64)
+    me.vertices.foreach_get("co", co)
+    M = np.array(obj.matrix_world, dtype=np.float64)
+    P = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    uvs = None
+    if use_uvs and me.uv_layers.active is not None:
+        uv = np.empty(len(me.loops) * 2, dtype=np.float64)
+        me.uv_layers.active.data.foreach_get("uv", uv)
+        uvs = uv.reshape(-1, 2)[loops].reshape(nt, 3, 2)
+    return Mesh(P, verts.reshape(nt, 3), uvs, f"object {obj.name}"), loops.reshape(nt, 3)
+
+
+def write_uv_layer(obj, loops, uvs, name=ATLAS_UV_NAME):
+    """Write per-corner ``uvs`` ``(F, 3, 2)`` (corners at ``loops`` ``(F, 3)``) as UV layer ``name`` (made
+    active and active for render). A polygon whose triangles the atlas split between charts cannot be
+    written per loop: refused before the layer is made."""
+    me = obj.data
+    per_loop = np.full((len(me.loops), 2), np.nan)
+    flat_l, flat_uv = loops.ravel(), uvs.reshape(-1, 2)
+    per_loop[flat_l] = flat_uv
+    if np.abs(per_loop[flat_l] - flat_uv).max(initial=0.0) > 1e-6:
+        raise BTFError(f"object {obj.name!r}: the atlas splits polygons between charts; triangulate the mesh "
+                       "(Face → Triangulate Faces) or give it a UV map")
+    per_loop = np.nan_to_num(per_loop)
+    layer = me.uv_layers.get(name) or me.uv_layers.new(name=name)
+    if layer is None:
+        raise BTFError(f"object {obj.name!r}: no room for another UV map")
+    layer.data.foreach_set("uv", per_loop.astype(np.float32).ravel())
+    me.uv_layers.active = layer
+    layer.active_render = True
+    me.update()
+    return layer
+
+
+def _safe(name):
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "object"
+
+
+def _private_copy(folder, target):
+    """``target`` := a copy of ``folder`` (files hard-linked where possible), replacing an older one."""
+    tmp = target + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+
+    def link(s, t):
+        try:
+            os.link(s, t)
+        except OSError:
+            shutil.copy2(s, t)
+    shutil.copytree(folder, tmp, copy_function=link)
+    old = target + ".old"
+    shutil.rmtree(old, ignore_errors=True)
+    if os.path.isdir(target):
+        os.replace(target, old)
+    os.replace(tmp, target)
+    shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
+def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256, 256), tileable=False,
+                        texel_mm=None, direction=None, new_atlas=False, gutter=2, seed=0, progress=None):
+    """Synthesize coverage for every mesh in ``objects`` that has a BTF material (module docstring).
+
+    ``mode``: "atlas" (per chart, density ``texel_mm`` — None: the sample's recorded size, else ``size`` —
+    and ``direction``, a world vector or None for the UV u axis) or "square" (``size``, ``tileable``).
+    ``progress(fraction, text)``. Returns ``[(object, material, coverage_dir, report), …]``. A BTFError
+    for the first object that cannot be done; objects done before it keep their new material.
+    """
+    from ..btf_addon.render.coverage_images import attach_coverage
+    from ..btf_addon.synth.surface import run_surface_synth
+    from .apply_material import build_material
+    progress = progress or (lambda f, t: None)
+    meshes = [o for o in objects if o.type == "MESH"]
+    if not meshes:
+        raise BTFError("no mesh object selected")
+    for o in meshes:
+        mat = o.active_material
+        if mat is None or not mat.get("btf_source") or not mat.get("btf_factor_dir"):
+            raise BTFError(f"object {o.name!r} has no BTF material: apply one first (Apply BTF Material)")
+    unit_mm = 1000.0 * float(scene.unit_settings.scale_length or 1.0)
+    users = {o.active_material.name: o.active_material.users for o in meshes}    # before any is replaced
+    done = []
+    for k, o in enumerate(meshes):
+        mat = o.active_material
+        source, path, fdir = mat["btf_source"], mat["btf_path"], os.path.abspath(mat["btf_factor_dir"])
+        base = fdir.rstrip(os.sep)
+        cov_dir = f"{base}.coverage-{_safe(o.name)}"
+
+        def prog(f, text, k=k):
+            progress((k + 0.9 * f) / len(meshes), f"{o.name}: {text}")
+        if mode == "atlas":
+            tmm = texel_mm
+            if tmm is None:
+                # the sample's recorded physical size first; the atlas size only without one
+                from ..btf_addon.formats import open_btf
+                from ..btf_addon.synth.surface import sample_texel_mm
+                tmm = sample_texel_mm(open_btf(source))
+            mesh, loops = mesh_from_object(o, use_uvs=not new_atlas)
+            # a new atlas is written as a UV layer only once the synthesis succeeded (nothing half done)
+            rep = run_surface_synth(source, mesh, method, cov_dir, texel_mm=tmm,
+                                    size=None if tmm is not None else size, unit_mm=unit_mm,
+                                    direction=direction, gutter=gutter, seed=seed, progress=prog)
+            if mesh.uvs is None:
+                write_uv_layer(o, loops, np.load(os.path.join(cov_dir, rep["files"]["uv"])).astype(np.float64))
+        elif mode == "square":
+            from ..btf_addon.synth.cli import run_synth
+            if not o.data.uv_layers:
+                raise BTFError(f"object {o.name!r} has no UV map to repeat the square coverage over")
+            prog(0.1, f"{method} {size[0]}×{size[1]}")
+            rep = run_synth(source, method, int(size[0]), int(size[1]), tileable=tileable, seed=seed, out=cov_dir)
+        else:
+            raise BTFError(f"unknown coverage mode {mode!r} (atlas, square)")
+        prog(0.95, "material")
+        folder = _private_copy(fdir, f"{base}.cov-{_safe(o.name)}")
+        attach_coverage(folder, cov_dir)
+        # alone on its material: the rebuilt one takes its name; a shared one: one per object
+        name = mat.name if users[mat.name] <= 1 else f"{mat.name} {o.name}"
+        new = build_material(path, folder, scene, name=name + " coverage",
+                             max_lights=int(mat.get("btf_max_lights", 4)) if mat.get("btf_max_lights", 4) > 0 else 4,
+                             closure_views=mat.get("btf_closure_views", "stochastic"))
+        for key in ("btf_source",):
+            new[key] = mat[key]
+        new["btf_coverage"] = cov_dir
+        if o.material_slots:
+            o.material_slots[o.active_material_index].material = new
+        else:
+            o.data.materials.append(new)
+        if mat.users == 0:
+            bpy.data.materials.remove(mat)
+        new.name = name
+        done.append((o, new, cov_dir, rep))
+    progress(1.0, "done")
+    return done
+
+
+class BTF_OT_synthesize_coverage(bpy.types.Operator):
+    """Synthesize BTF coverage (an ID map) over the selected objects' UV charts and update their BTF materials"""
+
+    bl_idname = "btf.synthesize_coverage"
+    bl_label = "Synthesize BTF Coverage"
+    bl_options = {"REGISTER", "UNDO"}
+
+    method: bpy.props.EnumProperty(name="Method", items=METHODS, default="QUILT")
+    mode: bpy.props.EnumProperty(name="Layout", items=MODES, default="ATLAS")
+    size: bpy.props.IntVectorProperty(name="Size", size=2, default=(256, 256), min=8, max=8192,
+                                      description="Square: the map's texels; per chart without a texel size: "
+                                                  "the atlas image")
+    tileable: bpy.props.BoolProperty(name="Tileable", default=False, description="Square: seamless when repeated")
+    texel_mm: bpy.props.FloatProperty(name="Texel size (mm)", default=0.0, min=0.0, soft_max=10.0,
+                                      description="Surface covered by one sample texel; 0: the sample's "
+                                                  "recorded size, else the atlas Size")
+    use_direction: bpy.props.BoolProperty(name="Orient", default=False,
+                                          description="The sample's x axis follows a world direction (else the "
+                                                      "UV u axis)")
+    direction: bpy.props.FloatVectorProperty(name="Direction", size=3, default=(1.0, 0.0, 0.0))
+    new_atlas: bpy.props.BoolProperty(name="New atlas", default=False,
+                                      description="Make a new xatlas atlas even when the object has a UV map")
+    seed: bpy.props.IntProperty(name="Seed", default=0, min=0)
+
+    @classmethod
+    def poll(cls, context):
+        return any(o.type == "MESH" for o in context.selected_objects)
+
+    def execute(self, context):
+        wm = context.window_manager
+        wm.progress_begin(0.0, 100.0)
+        try:
+            done = synthesize_coverage(
+                context.selected_objects, context.scene, method=self.method.lower(), mode=self.mode.lower(),
+                size=tuple(self.size), tileable=self.tileable, texel_mm=self.texel_mm or None,
+                direction=tuple(self.direction) if self.use_direction else None, new_atlas=self.new_atlas,
+                seed=self.seed, progress=lambda f, text: wm.progress_update(100.0 * f))
+        except BTFError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        finally:
+            wm.progress_end()
+        for o, mat, cov, rep in done:
+            s = rep.get("seams") or {}
+            extra = f", seam energy {s['energy']:.3g}" if s.get("energy") is not None else ""
+            self.report({"INFO"}, f"{o.name}: {rep['method']} {rep['size'][0]}×{rep['size'][1]}{extra} -> {mat.name}")
+        return {"FINISHED"}
+
+
+classes = (BTF_OT_synthesize_coverage,)
+register, unregister = bpy.utils.register_classes_factory(classes)
