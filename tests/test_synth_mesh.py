@@ -357,3 +357,89 @@ def test_cli_mesh_refuses_bad_input_with_exit_2_and_writes_nothing(tmp_path, cap
     err = capsys.readouterr().err
     assert err.startswith("error: ") and match in err
     assert not out.exists() and not [p for p in os.listdir(tmp_path) if p.startswith(".tmp")]
+
+
+# ---------------------------------------------------------------- Blender operator
+
+def _cube_object(bpy, name, size, location=(0, 0, 0), uv=True):
+    """A cube mesh object (8 verts, 6 quads) of edge ``size`` m, with a box-projected UV map or none."""
+    h = size / 2
+    me = bpy.data.meshes.new(name)
+    verts = [(x, y, z) for x in (-h, h) for y in (-h, h) for z in (-h, h)]
+    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    me.from_pydata(verts, [], faces)
+    if uv:
+        layer = me.uv_layers.new(name="UVMap")
+        for poly in me.polygons:       # each face a third of the square: overlapping is fine for apply
+            for li, (u, v) in zip(poly.loop_indices, [(0, 0), (1, 0), (1, 1), (0, 1)]):
+                layer.data[li].uv = (u, v)
+    me.update()
+    obj = bpy.data.objects.new(name, me)
+    obj.location = location
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+@pytest.fixture
+def registered(bpy, ext):
+    ext.register()
+    yield bpy
+    ext.unregister()
+
+
+@pytest.mark.bpy
+def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path):
+    """Two cubes of different size get a new xatlas atlas each (a new active UV layer), coverage at the
+    same texels per mm, oriented along +x, and their BTF material rebuilt from a private factor folder
+    that names the ID map; an object without a BTF material is refused with one error, nothing changed."""
+    import importlib
+    bpy = registered
+    src = _tiny_btf(tmp_path / "in")
+    AM = importlib.import_module("btf_material.operators.apply_material")
+    SC = importlib.import_module("btf_material.operators.synth_coverage")
+    assert {"REGISTER", "UNDO"} <= set(SC.BTF_OT_synthesize_coverage.bl_options)
+    small = _cube_object(bpy, "Small", 0.1)
+    big = _cube_object(bpy, "Big", 0.1, location=(1, 0, 0))
+    big.scale = (2.5, 2.5, 2.5)                           # the density must follow the world size
+    bpy.context.view_layer.update()
+    for o in (small, big):
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = small
+    mat = AM.apply_btf_material([small, big], "osl", str(src), bpy.context.scene)
+    name = mat.name
+    r = bpy.ops.btf.synthesize_coverage(method="QUILT", texel_mm=4.0, use_direction=True,
+                                        direction=(1.0, 0.0, 0.0), new_atlas=True)
+    assert r == {"FINISHED"}
+    sizes = []
+    for o in (small, big):
+        me = o.data
+        assert me.uv_layers.active.name == SC.ATLAS_UV_NAME and me.uv_layers.active.active_render
+        m = o.active_material
+        assert m is not mat or o is big
+        assert m.get("btf_path") == "osl" and m["btf_source"] == str(src)
+        cov = m["btf_coverage"]
+        rep = json.loads(open(os.path.join(cov, "synth.json")).read())
+        assert rep["atlas"]["texels_per_mm"] == pytest.approx(0.25, rel=0.02)   # xatlas rounds chart sizes
+        assert rep["direction"] == [1.0, 0.0, 0.0]
+        sizes.append(rep["size"])
+        # the UV layer is the atlas the map was synthesized on (per loop = per triangle corner)
+        mesh, _ = SC.mesh_from_object(o)
+        assert np.allclose(mesh.uvs, np.load(os.path.join(cov, "uv.npy")), atol=1e-6)
+        # the material's folder is private to the object and names the ID map
+        fdir = m["btf_factor_dir"]
+        assert os.path.basename(fdir).endswith(".cov-" + o.name)
+        fj = json.loads(open(os.path.join(fdir, "factors.json")).read())
+        assert (fj["coverage"]["width"], fj["coverage"]["height"]) == tuple(rep["size"])
+    assert sizes[1][0] * sizes[1][1] > 4 * sizes[0][0] * sizes[0][1]      # 2.5² × the area, same density
+    # the shared material is replaced by one per object, named after it; the old one is gone
+    assert sorted(o.active_material.name for o in (small, big)) == [f"{name} Big", f"{name} Small"]
+    assert name not in bpy.data.materials
+
+    plain = _cube_object(bpy, "Plain", 0.1, location=(3, 0, 0))
+    for o in (small, big):
+        o.select_set(False)
+    plain.select_set(True)
+    bpy.context.view_layer.objects.active = plain
+    with pytest.raises(RuntimeError, match="no BTF material"):
+        bpy.ops.btf.synthesize_coverage(texel_mm=4.0)
+    assert [l.name for l in plain.data.uv_layers] == ["UVMap"]
