@@ -325,6 +325,7 @@ def test_cli_mesh_writes_atlas_idmap_charts_and_seams(tmp_path):
                                        "synth.json", "uv.npy"]
     rep = json.loads((out / "synth.json").read_text())
     W, H = rep["size"]
+    assert W % 8 == 0 and H % 8 == 0                     # MIP levels: the renderers halve the grid
     m = np.asarray(read_exr(out / "idmap.exr", channels=["R", "G"]))
     assert m.shape[:2] == (H, W) and m.min() >= 0 and m[..., 0].max() <= 23 and m[..., 1].max() <= 23
     atlas = A.read_obj(out / "atlas.obj")

@@ -33,6 +33,7 @@ from ..errors import BTFError, check_alloc, check_dims
 from . import atlas as A
 
 DEFAULT_GUTTER = 2
+MIP_ALIGN = 8                       # atlas sides are multiples of this: 3 MIP levels before an odd size
 SNAP_RAD = 1e-9                     # angles this close to a multiple of 90° rotate exactly
 
 
@@ -179,6 +180,12 @@ def seam_report(E, mesh, chart_of_face, idmap_xy, max_samples_per_edge=64):
     return out
 
 
+def _aligned(n, nearest=False):
+    """``n`` rounded up (or to the nearest, at least one step) to a multiple of ``MIP_ALIGN``."""
+    q = n / MIP_ALIGN
+    return int(max(1, round(q) if nearest else np.ceil(q - 1e-9))) * MIP_ALIGN
+
+
 def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER):
     """UVs and atlas image size for ``mesh``: its own UVs, or a new xatlas atlas when it has none.
 
@@ -205,10 +212,13 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
         # xatlas packs charts against the image border: a margin of `padding` texels all round gives the
         # border charts their gutters too (a wrapping filter would read the opposite side otherwise)
+        # and the image grows to a multiple of MIP_ALIGN (on the right and at the bottom) so the renderers
+        # can MIP-map the map (levels stop at an odd size)
+        W2, H2 = _aligned(W + 2 * padding), _aligned(H + 2 * padding)
         uv = m.uvs.copy()
-        uv[..., 0] = (uv[..., 0] * W + padding) / (W + 2 * padding)
-        uv[..., 1] = (uv[..., 1] * H + padding) / (H + 2 * padding)
-        W, H = W + 2 * padding, H + 2 * padding
+        uv[..., 0] = (uv[..., 0] * W + padding) / W2
+        uv[..., 1] = 1.0 - ((1.0 - uv[..., 1]) * H + padding) / H2
+        W, H = W2, H2
         m = A.Mesh(m.positions, m.faces, uv, m.path)
         info.update(width=W, height=H, margin=int(padding))
     else:
@@ -218,7 +228,7 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             if not np.isfinite(side) or side * side > A.MAX_ATLAS_TEXELS:
                 raise BTFError(f"the UV map at {texel_mm:g} mm per texel needs a {side:,.0f}² image (at most "
                                f"{A.MAX_ATLAS_TEXELS:,} texels): use a coarser texel size", mesh.path)
-            W = H = max(1, int(round(side)))
+            W = H = _aligned(side, nearest=True)
         else:
             W, H = int(size[0]), int(size[1])
         info = {"generator": "mesh UVs", "width": W, "height": H}
