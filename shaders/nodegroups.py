@@ -288,7 +288,8 @@ def _bilinear_closest(t, imgs, auv, size):
     sphere in EEVEE: bright specks with ``blend``, stripes and blotches with ``stochastic``, 24 %
     and 10 % relative RMSE from the model, 3 % with unfiltered lookups). Closest lookups are not
     MIP-mapped. Both taps stay inside the view's tile: its 1-texel periodic padding holds the
-    neighbours of its edge texels.
+    neighbours of its edge texels. (With a coverage map the group fetches Closest per mapped corner
+    instead, ``_closure_cover_offsets``, whatever ``texture_filter``.)
     """
     wa, ha = float(size[0]), float(size[1])
     f = t.vmath("SUBTRACT", t.vmath("MULTIPLY", auv, (wa, ha, 0.0)), (0.5, 0.5, 0.0))
@@ -304,6 +305,30 @@ def _bilinear_closest(t, imgs, auv, size):
         lo = t.math("MULTIPLY_ADD", t.math("SUBTRACT", got[1][1], got[0][1]), tx, got[0][1])
         hi = t.math("MULTIPLY_ADD", t.math("SUBTRACT", got[3][1], got[2][1]), tx, got[2][1])
         out.append((col, t.math("MULTIPLY_ADD", t.math("SUBTRACT", hi, lo), ty, lo)))
+    return out
+
+
+def _closure_cover_offsets(t, cov, img, uv, lay):
+    """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
+    output-grid taps of a coverage map at ``uv`` (``closurefit.atlas_layout``: texel (x, y) of a tile sits
+    at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``)."""
+    GW, GH = float(cov["width"]), float(cov["height"])
+    su, sv, _ = t.separate(uv)
+    fx = t.math("MULTIPLY_ADD", su, GW, -0.5)
+    fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), GH, -0.5)
+    x0, y0 = t.math("FLOOR", fx), t.math("FLOOR", fy)
+    tx, ty = t.math("SUBTRACT", fx, x0), t.math("SUBTRACT", fy, y0)
+    sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
+    x1, y1 = t.math("ADD", x0, 1.0), t.math("ADD", y0, 1.0)
+    wa, ha, th = float(lay["width"]), float(lay["height"]), float(lay["tex_h"])
+    out = []
+    for (c, r), w in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
+                         (t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
+                          t.math("MULTIPLY", tx, ty))):
+        x, y = _cover_lookup(t, cov, img, c, r)
+        off = t.combine(t.math("DIVIDE", t.math("ADD", x, 0.5), wa),
+                        t.math("DIVIDE", t.math("SUBTRACT", th - 0.5, y), ha), 0.0)
+        out.append((off, w))
     return out
 
 
@@ -353,8 +378,23 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     # the tile texel offset, shared by the views: fract (the BTF repeats over UV) scaled to one tile
     fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv),
                   (float(lay["tex_w"]) / float(lay["width"]), float(lay["tex_h"]) / float(lay["height"]), 0.0))
+    cov = m.get("coverage")
+    corner_offsets = _closure_cover_offsets(t, cov, load_data_image(os.path.join(closure_dir, cov["file"])), uv,
+                                            lay) if cov else None
 
     def params(origin):
+        if corner_offsets is not None:
+            # a coverage map: the 4 output-grid taps, each at its own source texel (Closest), blended per corner
+            ca = aa = cn = an = None
+            for off, w in corner_offsets:
+                auv = t.vmath("ADD", off, origin)
+                c1, a1 = t.image(imgs["albedo"], auv, "Closest", "EXTEND")
+                c2, a2 = t.image(imgs["normal"], auv, "Closest", "EXTEND")
+                w3 = t.combine(w, w, w)
+                ca, cn = _vmadd(t, c1, w3, ca), _vmadd(t, c2, w3, cn)
+                aa = t.math("MULTIPLY", a1, w) if aa is None else t.math("MULTIPLY_ADD", a1, w, aa)
+                an = t.math("MULTIPLY", a2, w) if an is None else t.math("MULTIPLY_ADD", a2, w, an)
+            return ca, aa, cn, an
         auv = t.vmath("ADD", fuv, origin)
         if texture_filter == "bilinear":
             (ca, aa), (cn, an) = _bilinear_closest(t, (imgs["albedo"], imgs["normal"]), auv,
