@@ -512,6 +512,11 @@ def _smooth(t):
     return t * t * (3 - 2 * t)
 
 
+def _surface_size(lf):
+    """Texels the UV square covers (a coverage map's output grid, else the level-0 tile)."""
+    return getattr(lf, "surface_size", (lf.levels[0][0], lf.levels[0][1]))
+
+
 def render_views(lf, analysis, material, mip_offset=0):
     """Radiance at every hit of ``material`` in every analysis view, from factor folder ``lf``
     (``LoadedFactors``): [(view index, pixel (N,), RGB (N, 3))]. MIP level per hit from its footprint
@@ -521,7 +526,8 @@ def render_views(lf, analysis, material, mip_offset=0):
     out = []
     world = analysis.get("world") or {}
     amb = np.asarray(world.get("ambient", [0.0, 0.0, 0.0]), dtype=np.float64) if world.get("gives_light") else None
-    tw0, th0 = lf.levels[0][0], lf.levels[0][1]
+    tw0, th0 = _surface_size(lf)
+    n_levels = getattr(lf, "n_levels", len(lf.levels))
     scale = 2.0 ** mip_offset
     for i, h in material_hits(analysis, material):
         view = analysis["views"][i]
@@ -531,7 +537,7 @@ def render_views(lf, analysis, material, mip_offset=0):
         s = np.array([tw0 * scale, th0 * scale])
         fp = np.maximum(np.linalg.norm(h["duv_dx"] * s, axis=1), np.linalg.norm(h["duv_dy"] * s, axis=1))
         lvl_full = np.clip(np.floor(np.log2(np.maximum(fp, 1e-8)) + 0.5), 0, None).astype(np.int64)
-        lvl = np.clip(lvl_full - mip_offset, 0, len(lf.levels) - 1)
+        lvl = np.clip(lvl_full - mip_offset, 0, n_levels - 1)
         rgb = np.zeros((len(vloc), 3))
         lights = [(lt, *_irradiance(lt, h["P"])) for lt in view.get("lights", [])]
         for L in np.unique(lvl):
@@ -595,7 +601,7 @@ def plan_pack(lf, analysis, material, error_budget=DEFAULT_ERROR_BUDGET, view_ma
         raise BTFError(f"material {material!r}: no camera view shows it (nothing to pack for)")
     mask = view_texels_needed(dirs, lf.lookup_size, view_margin_deg)
     kept = kept_views(lf, mask)
-    maj, mnr = footprints(analysis, material, lf.levels[0][0], lf.levels[0][1])
+    maj, mnr = footprints(analysis, material, *_surface_size(lf))
     oiio = lf.set_mode == "shared" and lf.manifest.get("cluster") is None
     level = needed_level(maj, mnr, len(lf.levels), oiio, mip_margin)
     theta = np.degrees(np.arccos(np.clip(dirs[:, 2], -1, 1)))
@@ -624,7 +630,10 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
     factor_dir = os.fspath(factor_dir)
     lf = fi.load_factor_images(factor_dir)
     plan = plan_pack(lf, analysis, material, error_budget, view_margin_deg, mip_margin)
-    level = plan["finest_level"] if drop_mips else 0
+    coverage = lf.manifest.get("coverage")
+    # a synthesized coverage (ID map) addresses the source texels of level 0 and its own MIP rule: the
+    # spatial factors stay whole there (views and components are still dropped) and the map is carried over
+    level = plan["finest_level"] if drop_mips and coverage is None else 0
     kept = plan["_kept"] if drop_views else np.arange(lf.NV)
     model = subset_model(loaded_model(lf, level), views=kept)
     terms, comp_err = drop_components(model, error_budget)
@@ -635,6 +644,13 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
         raise BTFError("the packed folder must differ from the source folder", out_dir)
     with atomic_dir(out_dir, prefix=".tmp-pack-") as tmp:
         manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size)
+        if coverage is not None:
+            shutil.copyfile(os.path.join(factor_dir, coverage["file"]), os.path.join(tmp, coverage["file"]))
+            manifest["coverage"] = coverage
+            manifest["files"][coverage["file"]] = fi.file_record(os.path.join(tmp, coverage["file"]))
+        if drop_views or coverage is not None:
+            with open(os.path.join(tmp, fi.MANIFEST), "w") as f:
+                json.dump(manifest, f, indent=1)
         if drop_views:
             # the kept texels keep the full folder's interpolation exactly (remapped indices)
             from .imageio import read_exr
@@ -658,7 +674,7 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
             "format": PACK_FORMAT, "version": 1, "source": os.path.abspath(factor_dir), "material": material,
             "views": {"kept": int(len(kept)), "of": int(lf.NV), "dropped": int(lf.NV - len(kept)),
                       "kept_theta_deg_max": float(np.degrees(lf.views.theta[kept]).max())},
-            "mip": {"dropped_levels": int(level), "spatial_before": [int(lf.width), int(lf.height)],
+            "mip": {"dropped_levels": int(level), "coverage_kept": coverage is not None, "spatial_before": [int(lf.width), int(lf.height)],
                     "spatial_after": [int(model.width), int(model.height)],
                     "levels_after": len(manifest["spatial"]["levels"])},
             "components": {"before": int(lf.J), "kept": int(len(terms)),
