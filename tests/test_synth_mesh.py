@@ -13,6 +13,7 @@ import pytest
 from btf_addon.errors import BTFError
 from btf_addon.synth import atlas as A
 from btf_addon.synth import charts as C
+from test_extension import extension_zip  # noqa: F401  (the installed-zip fixture, built once per module)
 
 
 def box(sx, sy, sz, n=3, uvs=False):
@@ -444,3 +445,55 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     with pytest.raises(RuntimeError, match="no BTF material"):
         bpy.ops.btf.synthesize_coverage(texel_mm=4.0)
     assert [l.name for l in plain.data.uv_layers] == ["UVMap"]
+
+
+INSTALLED_SCRIPT = r"""
+import importlib, json, os, sys
+import bpy
+zip_path, work = sys.argv[1], sys.argv[2]
+r = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+assert r == {"FINISHED"}, r
+mod = "bl_ext.user_default.btf_material"
+res = {"ext_file": importlib.import_module(mod).__file__}
+scene = bpy.context.scene
+for o in list(scene.objects):
+    o.select_set(False)
+bpy.ops.mesh.primitive_cube_add(size=0.1)          # 8 verts, 6 quads, Blender's own UV map
+cube = bpy.context.active_object
+cube.select_set(True)
+AM = importlib.import_module(mod + ".operators.apply_material")
+AM.apply_btf_material([cube], "osl", os.path.join(work, "in"), scene)
+r = bpy.ops.btf.synthesize_coverage(method="WANG", texel_mm=5.0, new_atlas=True)
+m = cube.active_material
+res.update(result=sorted(r), uv=cube.data.uv_layers.active.name, coverage=m.get("btf_coverage"),
+           factor_dir=m.get("btf_factor_dir"), path=m.get("btf_path"))
+print("RESULT " + json.dumps(res))
+"""
+
+
+@pytest.mark.bpy
+def test_installed_extension_runs_the_coverage_operator(extension_zip, tmp_path):
+    """The built zip, installed in a clean user folder: the operator (xatlas from the bundled wheel) covers
+    Blender's default cube, Wang tiles filling its charts, and the OSL material reads the map."""
+    import subprocess
+    import sys
+    from test_extension import _isolated_blender_env
+    zip_path, _ = extension_zip
+    work = tmp_path / "work"
+    work.mkdir()
+    _tiny_btf(work / "in")
+    run_dir = tmp_path / "cwd"
+    run_dir.mkdir()
+    r = subprocess.run([sys.executable, "-c", INSTALLED_SCRIPT, str(zip_path), str(work)], capture_output=True,
+                       text=True, timeout=600, env=_isolated_blender_env(tmp_path), cwd=str(run_dir))
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert r.returncode == 0 and lines, r.stdout[-3000:] + r.stderr[-4000:]
+    res = json.loads(lines[-1][len("RESULT "):])
+    assert res["ext_file"].startswith(str(tmp_path / "ext")), res["ext_file"]
+    assert res["result"] == ["FINISHED"] and res["uv"] == "BTF atlas" and res["path"] == "osl"
+    rep = json.loads(open(os.path.join(res["coverage"], "synth.json")).read())
+    assert rep["method"] == "wang" and len(rep["charts"]) == 6
+    assert rep["atlas"]["texels_per_mm"] == pytest.approx(0.2, rel=0.03)
+    fj = json.loads(open(os.path.join(res["factor_dir"], "factors.json")).read())
+    assert fj["coverage"]["method"] == "wang" and fj["coverage"]["wang"] is None     # a whole atlas map
+    assert (fj["coverage"]["width"], fj["coverage"]["height"]) == tuple(rep["size"])
