@@ -30,27 +30,32 @@ def _stamp(path):
     return parts
 
 
-def factor_cache_dir(btf_path, out_path):
-    """``<out dir>/.btf-cache/<key>``: factor images reused while the BTF is unchanged."""
+def factor_cache_dir(btf_path, out_path, coverage=None):
+    """``<out dir>/.btf-cache/<key>``: factor images reused while the BTF (and the coverage folder) is unchanged."""
     from ..btf_addon.render import factor_images as fi
     # "2": factors.json records each image's size and sha256 (older caches are not reused)
-    key = hashlib.sha1("\n".join(_stamp(btf_path) + [fi.FORMAT, "2"]).encode()).hexdigest()[:16]
+    parts = _stamp(btf_path) + [fi.FORMAT, "2"] + (["coverage"] + _stamp(coverage) if coverage else [])
+    key = hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
     return os.path.join(os.path.dirname(os.path.abspath(out_path)), ".btf-cache", key)
 
 
-def ensure_factor_images(obj, factor_dir, rewrite_damaged=False):
+def ensure_factor_images(obj, factor_dir, rewrite_damaged=False, coverage=None):
     """Write the factor images unless ``factor_dir`` already holds them; images that differ from the sizes
     and checksums factors.json records are refused (BTFError), or written again with ``rewrite_damaged``
-    (the render cache, which is ours to remake)."""
+    (the render cache, which is ours to remake). ``coverage`` (a synth folder): its ID map is made part of
+    the folder unless it already holds that map (``coverage_images.ensure_coverage``)."""
+    from ..btf_addon.render import coverage_images as ci
     from ..btf_addon.render import factor_images as fi
     if os.path.isfile(os.path.join(factor_dir, fi.MANIFEST)):
         try:
             fi.check_factor_files(factor_dir)
+            if coverage:
+                ci.ensure_coverage(factor_dir, coverage)
             return factor_dir
         except BTFError:
             if not rewrite_damaged:
                 raise
-    fi.write_factor_images(obj, factor_dir)
+    fi.write_factor_images(obj, factor_dir, coverage=coverage)
     return factor_dir
 
 
@@ -85,8 +90,25 @@ def build_material(path, name, args, factor_dir, scene):
         # closure``) gives its images directly, no fit; any other source is fitted once. Either way
         # the images live in the cache beside the output, never beside the input.
         cdir = nodegroups.ensure_closure_dir(args.btf, out_dir=factor_dir + ".closure")
+        if getattr(args, "coverage", None):
+            cdir = _closure_with_coverage(cdir, factor_dir + ".closure", args.coverage)
         return fn(name, cdir, views=args.closure_views)
     return fn(name, factor_dir, scene=scene)
+
+
+def _closure_with_coverage(cdir, ours, coverage):
+    """The closure folder ``cdir`` with ``coverage``'s ID map in it: attached in place when the folder is our
+    cache (``ours``), else (the user's own closure folder) in a copy there, so the input is never changed."""
+    import shutil
+    from ..btf_addon.btf import atomic_dir
+    from ..btf_addon.render import coverage_images as ci
+    if os.path.abspath(cdir) != os.path.abspath(ours):
+        with atomic_dir(ours, prefix=".tmp-closure-") as tmp:
+            shutil.rmtree(tmp)
+            shutil.copytree(cdir, tmp)
+        cdir = ours
+    ci.ensure_coverage(cdir, coverage)
+    return cdir
 
 
 def run(argv):
@@ -102,10 +124,14 @@ def run(argv):
     cam, lights = render_cli.validate(args)
     obj = open_btf(args.btf)
     bw, bh = int(obj.width), int(obj.height)
+    if args.coverage:       # the UV square is the ID map's output grid: the plane and camera take its aspect
+        from ..btf_addon.render.coverage_images import read_synth_dir
+        bw, bh = read_synth_dir(args.coverage)["size"]
     size = tuple(args.size) if args.size else (bw, bh)
-    factor_dir = os.path.abspath(args.factors) if args.factors else factor_cache_dir(args.btf, args.out)
+    factor_dir = os.path.abspath(args.factors) if args.factors else \
+        factor_cache_dir(args.btf, args.out, args.coverage)
     if args.path != "closures":     # the closure group reads closure images (build_material), not factors
-        ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors)
+        ensure_factor_images(obj, factor_dir, rewrite_damaged=not args.factors, coverage=args.coverage)
 
     if args.scene in ("plane", "sphere", "sphere+floor"):
         scene = S.reset()

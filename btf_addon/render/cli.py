@@ -52,6 +52,9 @@ def add_render_args(p):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--factors", default=None, help="factor-image folder to use or fill (default: a cache "
                                                    "folder next to --out)")
+    p.add_argument("--coverage", default=None, metavar="DIR",
+                   help="a synth output folder (python -m btf_addon synth): render through its ID map (the UV "
+                        "square is its output grid; with --factors the map is added to that folder)")
     p.add_argument("--json", action="store_true")
 
 
@@ -79,6 +82,9 @@ def validate(args):
     for name in ("env_lights", "env_samples", "area_samples"):
         if getattr(args, name) < 1:
             raise BTFError(f"--{name.replace('_', '-')} must be ≥ 1")
+    if getattr(args, "coverage", None):
+        from .coverage_images import read_synth_dir
+        read_synth_dir(args.coverage)          # a malformed or out-of-range map fails before Blender starts
     return cams, lights
 
 
@@ -124,6 +130,9 @@ def cmd_render(args):
         from . import reference
         t0 = time.perf_counter()
         obj = open_btf(args.btf)
+        if args.coverage:
+            from .coverage_images import coverage_source
+            obj = coverage_source(obj, args.coverage)
         img = reference.render_cli(obj, args)
         write_exr(args.out, img)
         res = {"out": os.path.abspath(args.out), "engine": "reference", "render_s": time.perf_counter() - t0}
@@ -148,6 +157,8 @@ def to_argv(args):
         out += ["--size", str(args.size[0]), str(args.size[1])]
     if args.factors:
         out += ["--factors", args.factors]
+    if getattr(args, "coverage", None):
+        out += ["--coverage", args.coverage]
     return out
 
 

@@ -111,8 +111,10 @@ def read_synth_dir(coverage_dir):
     img = read_exr(p, channels=["R", "G"], finite=True)
     if img.shape[:2] != (size[1], size[0]):
         raise BTFError(f"ID map is {img.shape[1]}×{img.shape[0]}, synth.json declares {size[0]}×{size[1]}", p)
+    from ..safeio import sha256_file
     out = {"method": method, "tileable": tileable, "size": tuple(size), "source_size": tuple(src),
-           "idmap": _whole_in_range(img, src[0], src[1], p), "wang": None, "path": d}
+           "idmap": _whole_in_range(img, src[0], src[1], p), "wang": None, "path": d,
+           "digest": sha256_file(p)}
     # a mesh's atlas (synth --mesh) is a whole ID map even when Wang tiles filled its charts
     if method == "wang" and "atlas" not in m:
         w = m.get("wang") or {}
@@ -137,6 +139,7 @@ def read_synth_dir(coverage_dir):
             raise BTFError(f"Wang tile set is {timg.shape[1]}×{timg.shape[0]}, a 4×4 atlas of {T}² tiles is "
                            f"{4 * T}×{4 * T}", wp)
         out["wang"] = {"tile": T, "period": period, "tiles": _atlas_tiles(_whole_in_range(timg, src[0], src[1], wp), T)}
+        out["digest"] += ":" + sha256_file(wp)
     return out
 
 
@@ -194,7 +197,8 @@ def write_coverage_files(folder, cov, source_size, max_levels):
              "channels": {"R": "source x", "G": "source y"}, "row0": "top", "filter": "closest",
              "blend": "per-corner", "wrap": "periodic" if (wang is None or cov["tileable"]) else "cells",
              "mip": "level L: output grid W/2^L × H/2^L, map read at (2^L·col, 2^L·row), source texel // 2^L",
-             "synth": os.path.abspath(cov["path"]) if cov.get("path") else None, "wang": None}
+             "synth": os.path.abspath(cov["path"]) if cov.get("path") else None,
+             "synth_sha256": cov.get("digest"), "wang": None}
     if wang is not None:
         from ..synth.wang import HASH_PERIOD
         entry["wang"] = {"tile": int(wang["tile"]), "tiles": WANG_TILES, "atlas_cols": WANG_ATLAS_COLS,
@@ -262,6 +266,33 @@ def attach_coverage(folder, coverage_dir):
         with open(os.path.join(tmp, mname), "w") as f:
             json.dump(m, f, indent=1)
     return m
+
+
+def synth_digest(coverage_dir):
+    """The identity of a synth output's map: sha256 of ``idmap.exr`` (and of the Wang tile set)."""
+    from ..safeio import sha256_file
+    d = os.fspath(coverage_dir)
+    digest = sha256_file(os.path.join(d, SYNTH_IDMAP))
+    if os.path.isfile(os.path.join(d, SYNTH_WANG)):
+        digest += ":" + sha256_file(os.path.join(d, SYNTH_WANG))
+    return digest
+
+
+def ensure_coverage(folder, coverage_dir):
+    """Attach ``coverage_dir``'s map to ``folder`` unless the folder already holds that very map
+    (``synth_sha256``); returns the folder's manifest."""
+    from ..btf import read_manifest
+    kind, mname = _folder_kind(os.fspath(folder))
+    m, _ = read_manifest(os.fspath(folder), mname, "factor or closure folder")
+    entry = m.get("coverage")
+    if isinstance(entry, dict) and entry.get("synth_sha256"):
+        try:
+            same = entry["synth_sha256"] == synth_digest(coverage_dir)
+        except (BTFError, OSError):
+            same = False
+        if same:
+            return m
+    return attach_coverage(folder, coverage_dir)
 
 
 # ---------------------------------------------------------------------------

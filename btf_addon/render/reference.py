@@ -19,6 +19,9 @@ scene):
 * ``orbit:θ,φ,D`` — perspective from ``D·(sin θ cos φ, sin θ sin φ, cos θ)``
   looking at the origin, right ``r = (−sin φ, cos φ, 0)``, up ``u = c × r``,
   horizontal ``tan(fov/2) = 0.36`` (Blender's 50 mm lens, 36 mm sensor).
+* Coverage: a BTF seen through a synthesized ID map (``synth.coverage.Coverage``, ``render --reference
+  --coverage DIR``) is rendered like any source: the UV square is the map's output grid, and the
+  bilinear filter blends the 4 output texels around a point, each read at its own source texel.
 * Texture lookups: the BTF's 3 nearest views × 3 nearest lights, barycentric
   (``Sampling.interp_weights``), bilinear in space with periodic wrap
   (``factor_images.bilinear_taps``) — the same interpolation as ``BTF.slice``
@@ -48,6 +51,7 @@ import math
 
 import numpy as np
 
+from ..btf import BTFSource
 from ..errors import BTFError
 from . import envmap
 from .factor_images import LoadedFactors, bilinear_taps
@@ -83,7 +87,8 @@ class PointEvaluator:
         self.obj = obj
         self.closure_views = closure_views
         if isinstance(obj, LoadedFactors):
-            self.width, self.height = obj.width, obj.height
+            # with a coverage ID map the UV square is its output grid (decode_points reads through it)
+            self.width, self.height = obj.surface_size
             self.views, self.lights = obj.views, obj.lights
             self.cosine_included = obj.cosine_included
             self.n_channels = len(obj.manifest["channels"])
@@ -104,6 +109,14 @@ class PointEvaluator:
             return np.zeros((0, self.n_channels), np.float32)
         if isinstance(self.obj, LoadedFactors):
             return self.obj.decode_points(v, l, uv)
+        if getattr(self.obj, "method", None) == "closure" and isinstance(getattr(self.obj, "src", None), BTFSource) \
+                and hasattr(self.obj, "source_texel"):
+            # a closure model through a coverage ID map (synth.coverage.Coverage): the bilinear taps of
+            # the output grid, each corner's source texel (blend per corner), the closures there
+            rows, cols, wts = bilinear_taps(uv, self.width, self.height)
+            src = self.obj.src
+            srows, scols = np.divmod(self.obj.source_texel[rows * self.width + cols], src.width)
+            return src.eval_points(v, l, uv, views=self.closure_views, taps=(srows, scols, wts))
         if getattr(self.obj, "method", None) == "closure":
             # a closure model is defined at every direction: its closures at the true view and
             # light (what Blender evaluates), not its values at the measured pairs interpolated
