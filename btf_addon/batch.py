@@ -34,8 +34,18 @@ Job file (JSON object; relative paths are relative to the job file)::
       "denoise": false,                  # OpenImageDenoise on the shots (default off)
       "sun": "sun:50,-35,3",             # built-in scene only: its sun (a --light sun spec)
       "world_color": [0.45, 0.55, 0.7],  # built-in scene only: world background colour
-      "world_strength": 0.5
+      "world_strength": 0.5,
+      "pack": true,                      # default: pack each material for these shots first
+      "pack_budget": 0.01                # its component error budget (relative RMSE; 0 = keep all)
     }
+
+Packing (``btf_addon/pack.py``, issue 11 §4; off with ``"pack": false`` or ``btf batch --no-pack``):
+before its shots, each osl / realtime material is analysed from exactly the job's shots (turntable
+turns included) and re-built on a packed factor folder ``<out>/packed/<material>/`` that leaves out the
+view directions, MIP levels and components those shots do not need (``pack.json`` there: bytes before
+and after, the render error measured with the reference renderer on the shots' own cameras). The
+summary's material entry carries ``pack`` (those figures) or ``pack_error`` (the shots then use the
+full folder).
 
 The built-in product scene is a cushion (a rounded, pillowed box, UVs in a
 few tiles) on a grey floor, lit by a sun and a plain-colour world.
@@ -45,7 +55,8 @@ transform), ``contact_sheet.png`` (one row per material in variants mode,
 failed shots as dark tiles marked FAILED) and ``batch.json``::
 
     {"job": …, "ok": bool, "n_failed": int, "contact_sheet": path,
-     "materials": [{"name", "status": "ok" | "failed", "error", "path", "factors", "prepare_s"}],
+     "materials": [{"name", "status": "ok" | "failed", "error", "path", "factors", "prepare_s",
+                    "pack": {…} | None, "pack_error": str | None}],
      "shots": [{"material", "shot", "png", "status": "ok" | "failed" | "skipped", "error", "render_s"}]}
 
 One failing material or shot does not stop the others. Exit code: 0 when
@@ -76,7 +87,7 @@ MAX_TURNTABLE_FRAMES = 720
 MAX_SHOTS = 1000
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 _JOB_KEYS = {"scene", "out", "mode", "materials", "shots", "turntable", "resolution", "samples", "denoise", "sun",
-             "world_color", "world_strength"}
+             "world_color", "world_strength", "pack", "pack_budget"}
 _MATERIAL_KEYS = {"name", "source", "factors", "method", "params", "path", "objects"}
 _SHOT_KEYS = {"name", "camera", "object"}
 _TURNTABLE_KEYS = {"frames", "camera", "pivot"}
@@ -106,7 +117,7 @@ def _int(v, what, path, lo, hi):
     return v
 
 
-def load_job(job_path, scene_override=None):
+def load_job(job_path, scene_override=None, pack=None):
     """Read and validate a job file; returns the normalised job dict (absolute paths, defaults filled).
 
     Raises one BTFError naming the job file for any problem; nothing is written.
@@ -248,6 +259,14 @@ def load_job(job_path, scene_override=None):
     if not isinstance(ws, (int, float)) or isinstance(ws, bool) or not 0 <= ws <= 1e6:
         raise BTFError(f"world_strength must be a number ≥ 0, got {ws!r}", job_path)
     out["world_strength"] = float(ws)
+    out["pack"] = job.get("pack", True) if pack is None else bool(pack)
+    if not isinstance(out["pack"], bool):
+        raise BTFError(f"pack must be true or false, got {out['pack']!r}", job_path)
+    from .pack import DEFAULT_ERROR_BUDGET
+    pb = job.get("pack_budget", DEFAULT_ERROR_BUDGET)
+    if not isinstance(pb, (int, float)) or isinstance(pb, bool) or not 0 <= pb <= 1:
+        raise BTFError(f"pack_budget must be a number in [0, 1], got {pb!r}", job_path)
+    out["pack_budget"] = float(pb)
     return out
 
 
@@ -259,7 +278,8 @@ def new_summary(job, shots):
     return {"job": job["job"], "scene": job["scene"], "out": job["out"], "mode": job["mode"], "ok": False,
             "n_failed": None, "contact_sheet": None,
             "materials": [{"name": m["name"], "path": m["path"], "status": "pending", "error": None,
-                           "factors": None, "prepare_s": None} for m in job["materials"]],
+                           "factors": None, "prepare_s": None, "pack": None, "pack_error": None}
+                          for m in job["materials"]],
             "shots": [{"material": r, "shot": s["name"], "png": None, "status": "pending", "error": None,
                        "render_s": None} for r in rows for s in shots]}
 
@@ -350,7 +370,7 @@ def _extension_root():
     return load_extension()
 
 
-def run_batch(job_path, scene=None, log=None):
+def run_batch(job_path, scene=None, log=None, pack=None):
     """Run a job; returns the final summary (also in ``<out>/batch.json``) with the contact sheet made.
 
     Inside Blender (bpy imported) it runs in-process, else in a child Python with bpy; a child that dies
@@ -358,7 +378,7 @@ def run_batch(job_path, scene=None, log=None):
     output is written.
     """
     import importlib
-    job = load_job(job_path, scene)
+    job = load_job(job_path, scene, pack)
     crash = None
     if "bpy" in sys.modules:
         summary = importlib.import_module(_extension_root().__name__ + ".shaders.batch_job").run(job)
@@ -366,7 +386,8 @@ def run_batch(job_path, scene=None, log=None):
         code = ("import importlib, sys; from btf_addon.extension import load_extension; "
                 "sys.exit(importlib.import_module(load_extension().__name__ + '.shaders.batch_job')"
                 ".main(sys.argv[1:]))")
-        argv = [sys.executable, "-c", code, job["job"]] + (["--scene", job["scene"]] if job["scene"] else [])
+        argv = [sys.executable, "-c", code, job["job"]] + (["--scene", job["scene"]] if job["scene"] else []) \
+            + ([] if job["pack"] else ["--no-pack"])
         env = dict(os.environ)
         env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         tail = []
@@ -409,6 +430,12 @@ def format_summary(summary):
     lines = []
     for m in summary["materials"]:
         lines.append(f"material {m['name']:16s} {m['status']:7s} {m['error'] or ''}".rstrip())
+        pk = m.get("pack")
+        if pk:
+            lines.append(f"  packed: {pk['bytes_before']:,} → {pk['bytes_after']:,} bytes "
+                         f"({100 * pk['saved_fraction']:.1f} % saved), render error {pk['render_rel_rmse']:.2e}")
+        elif m.get("pack_error"):
+            lines.append(f"  not packed: {m['pack_error']}")
     ok = sum(s["status"] == "ok" for s in summary["shots"])
     lines.append(f"shots: {ok}/{len(summary['shots'])} rendered")
     for s in summary["shots"]:
@@ -422,7 +449,7 @@ def format_summary(summary):
 
 def cmd_batch(args):
     from .cli import emit
-    summary = run_batch(args.job, args.scene)
+    summary = run_batch(args.job, args.scene, pack=False if args.no_pack else None)
     emit(args, summary, format_summary(summary))
     return 0 if summary["ok"] else 1
 
@@ -431,5 +458,7 @@ def register(sub):
     p = sub.add_parser("batch", help="render product shots of N BTF materials from a JSON job (PNG + contact sheet)")
     p.add_argument("job", help="the job file (JSON; see btf_addon/batch.py)")
     p.add_argument("--scene", default=None, help="a .blend to use instead of the job's scene")
+    p.add_argument("--no-pack", action="store_true",
+                   help="render from the full factor folders (default: pack each for the job's shots first)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_batch)

@@ -256,6 +256,71 @@ def _turn(objs, deg, pivot):
     return restore
 
 
+PACKABLE_PATHS = ("osl", "realtime")      # the paths that read a factor folder (closures read closure images)
+
+
+def _pack_views(cameras, targets):
+    """The job's shots as scene-analysis views (a turntable shot turns the targets for its analysis)."""
+    views = []
+    for s, cam in cameras:
+        setup = None
+        if "turn_deg" in s:
+            setup = (lambda s=s: _turn(targets, s["turn_deg"], s["pivot"]))
+        views.append({"name": s["name"], "camera": cam, "frame": None, "setup": setup})
+    return views
+
+
+def pack_materials(scene, job, cameras, built, targets):
+    """Pack the built materials (``[(job material, summary entry, Blender material)]``) for the job's shots
+    and re-build each on its packed folder; a failure leaves that material on its full folder, with
+    ``pack_error`` in its entry. Returns the materials in use ({job material name: Blender material})."""
+    from ..btf_addon.pack import _safe
+    from ..operators import apply_material as AM
+    from . import scene_analysis as SA
+    out = {}
+    todo = [(m, e, mat) for m, e, mat in built if m["path"] in PACKABLE_PATHS]
+    for m, e, mat in built:
+        out[m["name"]] = mat
+        if m["path"] not in PACKABLE_PATHS:
+            e["pack_error"] = f"the {m['path']} path reads closure images: not packed"
+    if not todo:
+        return out
+    pdir = os.path.join(job["out"], "packed")
+    try:
+        reports, _ = SA.pack_blend_scene(scene, pdir, views=_pack_views(cameras, targets),
+                                         materials=[mat.name for _, _, mat in todo],
+                                         error_budget=job["pack_budget"])
+    except Exception as e:              # noqa: BLE001 (packing is an optimisation: the full folders still render)
+        for _, entry, _ in todo:
+            entry["pack_error"] = _error(e)
+        B.progress(f"packing FAILED ({_error(e)}): rendering from the full factor folders")
+        return out
+    for m, entry, mat in todo:
+        rep = reports.get(mat.name)
+        if rep is None or rep.get("status") != "ok":
+            entry["pack_error"] = (rep or {}).get("status", "not analysed")
+            continue
+        try:
+            objs = [o for o in scene.objects if o.type == "MESH"
+                    and any(sl.material is mat for sl in o.material_slots)]
+            new = AM.apply_btf_material(objs, m["path"], rep["out"], scene, name=mat.name)
+            out[m["name"]] = new
+            err = rep["render_error"] or {}
+            entry["pack"] = {"folder": rep["out"], "bytes_before": rep["bytes"]["before"],
+                             "bytes_after": rep["bytes"]["after"], "saved_fraction": rep["bytes"]["saved_fraction"],
+                             "render_rel_rmse": err.get("rel_rmse"), "views_kept": rep["views"]["kept"],
+                             "views": rep["views"]["of"], "mip_levels_dropped": rep["mip"]["dropped_levels"],
+                             "components_kept": rep["components"]["kept"],
+                             "components": rep["components"]["before"], "pack_s": rep["pack_s"]}
+            B.progress(f"{m['name']}: packed {rep['bytes']['before']:,} → {rep['bytes']['after']:,} bytes "
+                       f"({100 * rep['bytes']['saved_fraction']:.0f} % saved, render error "
+                       f"{err.get('rel_rmse', float('nan')):.1e}) → {os.path.join(pdir, _safe(mat.name))}")
+        except Exception as e:          # noqa: BLE001
+            entry["pack_error"] = _error(e)
+            B.progress(f"{m['name']}: packing FAILED ({entry['pack_error']}): the full factor folder renders")
+    return out
+
+
 def run(job):
     """Run a validated job (``btf_addon.batch.load_job``); returns the summary (failures recorded in it)."""
     from . import scene as S
@@ -300,11 +365,13 @@ def run(job):
         entry["prepare_s"] = time.perf_counter() - t0
         B.write_summary(summary, out_dir)
 
+    built = {}
+
     def apply(m):
         folder, targets = prepared[m["name"]]
         entry = next(e for e in summary["materials"] if e["name"] == m["name"])
         try:
-            AM.apply_btf_material(targets, m["path"], folder, scene, name=f"BTF {m['name']}")
+            built[m["name"]] = AM.apply_btf_material(targets, m["path"], folder, scene, name=f"BTF {m['name']}")
             entry["status"] = "ok"
             return targets
         except Exception as e:          # noqa: BLE001
@@ -355,6 +422,10 @@ def run(job):
             if targets is None:
                 fail_row(m["name"], f"material {m['name']!r} failed")
                 continue
+            if job["pack"]:
+                entry = next(e for e in summary["materials"] if e["name"] == m["name"])
+                pack_materials(scene, job, cameras, [(m, entry, built[m["name"]])], targets)
+                B.write_summary(summary, out_dir)
             # Cycles has one shading system per scene: OSL for the exact shader, SVM for the node groups
             # (under OSL, OIIO MIP-filters their Closest lookups)
             scene.cycles.shading_system = m["path"] == "osl"
@@ -364,6 +435,11 @@ def run(job):
         for m in job["materials"]:
             if m["name"] in prepared:
                 targets += apply(m) or []
+        if job["pack"] and built:
+            pack_materials(scene, job, cameras, [(m, next(e for e in summary["materials"] if e["name"] == m["name"]),
+                                                  built[m["name"]]) for m in job["materials"] if m["name"] in built],
+                           targets)
+            B.write_summary(summary, out_dir)
         # mixed paths: OSL wins when any material needs it (the node groups then render MIP-blurred)
         scene.cycles.shading_system = any(m["path"] == "osl" for m in job["materials"] if m["name"] in prepared)
         shoot("all", targets)
@@ -376,9 +452,10 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="btf batch (Blender side)")
     p.add_argument("job")
     p.add_argument("--scene", default=None)
+    p.add_argument("--no-pack", action="store_true")
     a = p.parse_args(argv)
     try:
-        job = B.load_job(a.job, a.scene)
+        job = B.load_job(a.job, a.scene, False if a.no_pack else None)
         run(job)
     except BTFError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)

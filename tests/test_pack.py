@@ -269,3 +269,26 @@ def test_no_world_light_no_env_data_and_sun_only_shader(shaders, fmf, tmp_path):
     before = set(os.listdir(rep["out"]))
     om.build_osl_material("BTF lit", rep["out"], scn)
     assert set(os.listdir(rep["out"])) == before
+
+
+@pytest.mark.bpy
+def test_batch_packs_by_default_for_its_shots(fmf, tmp_path):
+    """A batch packs each material for its own shots (turntable turns included) before rendering:
+    the summary reports bytes saved and the measured render error; --no-pack keeps the full folder."""
+    from btf_addon import batch as B
+    job = {"materials": [{"name": "lea", "factors": fmf["fmf"]}],
+           "shots": [{"name": "front", "camera": "orbit:60,-90,2.6"}],
+           "turntable": {"frames": 2, "camera": "orbit:55,-60,2.6"}, "resolution": [32, 24], "samples": 2,
+           "out": str(tmp_path / "out")}
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    summary = B.run_batch(str(tmp_path / "job.json"))
+    assert summary["ok"], summary
+    pk = summary["materials"][0]["pack"]
+    print(f"FIG batch pack: {pk}")
+    assert pk and pk["bytes_after"] < pk["bytes_before"] and pk["views_kept"] < pk["views"]
+    assert pk["render_rel_rmse"] is not None and pk["render_rel_rmse"] <= 0.05
+    rep = json.loads(open(os.path.join(pk["folder"], pack.PACK_MANIFEST)).read())
+    assert [v["name"] for v in rep["analysis"]["views"]] == ["front", "turn000", "turn001"]
+    assert all(os.path.isfile(s["png"]) for s in summary["shots"])
+    assert B.load_job(str(tmp_path / "job.json"), pack=False)["pack"] is False
+    assert B.load_job(str(tmp_path / "job.json"))["pack"] is True
