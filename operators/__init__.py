@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-_modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect", "prefs", "worker", "import_btf", "assets", "synth_coverage")
+_modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect", "prefs", "worker", "import_btf", "assets", "synth_coverage", "pack")
 
 
 def _subs():
