@@ -292,3 +292,35 @@ def test_batch_packs_by_default_for_its_shots(fmf, tmp_path):
     assert all(os.path.isfile(s["png"]) for s in summary["shots"])
     assert B.load_job(str(tmp_path / "job.json"), pack=False)["pack"] is False
     assert B.load_job(str(tmp_path / "job.json"))["pack"] is True
+
+
+@pytest.mark.bpy
+def test_pack_operator_rebuilds_the_material_on_the_packed_folder(bpy, ext, fmf, tmp_path, monkeypatch):
+    """Material › BTF › Pack for This Scene: the material is re-built on a packed folder (views dropped),
+    the full material is kept, the sub-panel sits under the BTF panel; Undo-able, errors reported."""
+    monkeypatch.setenv("BTF_ADDON_CACHE", str(tmp_path / "cache"))
+    ext.register()
+    try:
+        sh = ext.shaders
+        for m in ("scene", "osl_material", "scene_analysis"):
+            importlib.import_module(f"{ext.__name__}.shaders.{m}")
+        scn, obj = _plane_scene(sh, fmf["fmf"], "top-ortho", (N, N))
+        mat = obj.material_slots[0].material
+        assert bpy.types.BTF_PT_pack.bl_parent_id == "BTF_PT_material"
+        with bpy.context.temp_override(material=mat, scene=scn):
+            assert bpy.ops.btf.pack_scene(error_budget=0.0) == {"FINISHED"}
+        new = obj.material_slots[0].material
+        info = json.loads(new["btf_pack"])
+        assert new.name == "BTF" and "BTF (full)" in bpy.data.materials
+        assert new["btf_factor_dir"] == info["folder"] != fmf["fmf"]
+        assert info["views_kept"] < 81 and info["bytes_after"] < info["bytes_before"]
+        assert fi.load_factor_images(info["folder"]).NV == info["views_kept"]
+        # a scene without a camera: one clear error, nothing changed
+        bpy.data.objects.remove(scn.camera)
+        with bpy.context.temp_override(material=new, scene=scn):
+            with pytest.raises(RuntimeError, match="no camera"):
+                bpy.ops.btf.pack_scene()
+        assert obj.material_slots[0].material == new
+    finally:
+        ext.unregister()
+    assert not hasattr(bpy.types, "BTF_PT_pack")
