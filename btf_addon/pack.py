@@ -413,42 +413,61 @@ def _measured_rel(full, cut, texels, chunk=64):
     return math.sqrt(num / den) if den > 0 else (0.0 if num == 0 else math.inf)
 
 
-def _term_values(model, iv, il, texels):
-    """Per-term contributions ``(n, T, J, D)`` at pairs (iv, il) and ``texels``, before the colour model."""
-    J, sg, sa = model.n_terms, model.sg, model.sa
-    flat = model.spatial.reshape(model.spatial.shape[0], -1, model.spatial.shape[3])
-    k = np.zeros(len(texels), np.int64) if model.clusters is None else model.clusters.reshape(-1)[texels]
-    g = flat[model.set_index(iv, il)][:, texels].reshape(len(iv), len(texels), J, sg)
-    a = model.angular[k[None, :], iv[:, None], il[:, None]].reshape(len(iv), len(texels), J, sa)
-    return g * a
+def _drop_errors(model, order):
+    """Relative RMSE against ``model`` of dropping the first k terms of ``order``, for k = 0..J−1, over
+    every measured pair and texel — exact, from Gram matrices (linear colour models only).
 
-
-def _drop_errors(model, order, texels, chunk=32):
-    """Relative RMSE against the model of dropping the first k terms of ``order``, for k = 0..J−1,
-    measured at every measured pair on ``texels`` (one pass: the colour models are linear here)."""
-    from .render.factor_images import apply_color
-    NV, NL = len(model.views), len(model.lights)
-    iv, il = np.divmod(np.arange(NV * NL), NL)
-    M = None if model.color["model"] == "rgb" else np.asarray(model.color["matrix"], dtype=np.float64)
-    num = np.zeros(model.n_terms)
-    den = 0.0
-    for s in range(0, len(iv), chunk):
-        c = _term_values(model, iv[s:s + chunk], il[s:s + chunk], texels).astype(np.float64)[:, :, order]
-        z = c.sum(axis=2)
-        den += float((apply_color(z.astype(np.float32), model.color).astype(np.float64) ** 2).sum())
-        dropped = np.cumsum(c, axis=2)                   # (n, T, J, D): the first k+1 terms of order
-        if M is not None:
-            dropped = dropped @ M.T
-        num[1:] += (dropped[:, :, :-1] ** 2).sum(axis=(0, 1, 3))
+    A term's contribution is c_j(pair, x) = G_j(set(pair), x) · A_j(k(x), pair) (per model channel), the
+    output M·Σ_j c_j + offset; the products separate per spatial set and cluster, so
+    ⟨Mc_i, Mc_j⟩ = Σ_groups Σ_de (MᵀM)_de (Σ_x G_i,d G_j,e)(Σ_pairs A_i,d A_j,e)."""
+    J, sg, sa, D = model.n_terms, model.sg, model.sa, model.n_model_channels
+    S, H, W, _ = model.spatial.shape
+    K, NV, NL, _ = model.angular.shape
+    if model.color["model"] == "rgb":
+        M, off = np.eye(D), np.zeros(D)
+    else:
+        M = np.asarray(model.color["matrix"], dtype=np.float64)
+        off = np.asarray(model.color.get("offset", [0.0] * M.shape[0]), dtype=np.float64)
+    Wm = M.T @ M
+    G = np.broadcast_to(model.spatial.astype(np.float64).reshape(S, H * W, J, sg), (S, H * W, J, D))
+    A = np.broadcast_to(model.angular.astype(np.float64).reshape(K, NV, NL, J, sa), (K, NV, NL, J, D))
+    kmap = np.zeros(H * W, np.int64) if model.clusters is None else model.clusters.reshape(-1).astype(np.int64)
+    gram = np.zeros((J, J))
+    lin = np.zeros((J, D))          # Σ over pairs and texels of c_j (for the offset's cross term)
+    # (pair subset, set index) groups over which G is one image: all pairs (shared), one view (view sets)
+    if model.set_mode == "shared":
+        groups = [(slice(None), 0)]
+    elif model.set_mode == "view":
+        groups = [(v, v) for v in range(NV)]
+    else:
+        raise BTFError("internal: per-pair sets have one term")
+    for vsel, s in groups:
+        for k in range(K):
+            tk = np.flatnonzero(kmap == k)
+            if not len(tk):
+                continue
+            g = G[s][tk]                                          # (T_k, J, D)
+            a = A[k][vsel].reshape(-1, J, D)                      # (pairs, J, D)
+            Gg = np.einsum("tid,tje->idje", g, g)
+            Ga = np.einsum("pid,pje->idje", a, a)
+            gram += np.einsum("de,idje->ij", Wm, Gg * Ga)
+            lin += g.sum(0) * a.sum(0)
+    n_vals = NV * NL * H * W
+    order = np.asarray(order)
+    gram_o = gram[np.ix_(order, order)]
+    den = gram.sum() + 2 * off @ (lin @ M.T).sum(0) + n_vals * (off @ off)
+    num = np.array([gram_o[:k, :k].sum() for k in range(J)])
+    num = np.maximum(num, 0.0)             # a Gram sum is ≥ 0 but for rounding
     return np.sqrt(num / den) if den > 0 else np.where(num > 0, np.inf, 0.0)
 
 
 def drop_components(model, budget):
-    """The terms to keep so that the decode stays within ``budget`` (relative RMSE at the model's
-    measured pairs, on at most BUDGET_TEXELS texels). Returns (kept term indices, measured error).
+    """The terms to keep so that the decode stays within ``budget`` (relative RMSE at every measured pair
+    of the model). Returns (kept term indices, that error).
 
-    Terms go weakest first (``term_energy``); for a linear colour model every count is measured in one
-    pass (``_drop_errors``), else the count is bisected, each candidate decoded (``_measured_rel``)."""
+    Terms go weakest first (``term_energy``); for a linear colour model the error of every count is
+    computed exactly over all pairs and texels (``_drop_errors``), else the count is bisected and each
+    candidate decoded on at most BUDGET_TEXELS texels (``_measured_rel``)."""
     J = model.n_terms
     if budget <= 0 or J <= 1:
         return np.arange(J), 0.0
@@ -457,7 +476,7 @@ def drop_components(model, budget):
     texels = np.sort(rng.choice(T, BUDGET_TEXELS, replace=False)) if T > BUDGET_TEXELS else np.arange(T)
     order = np.argsort(term_energy(model), kind="stable")      # weakest first
     if model.color["model"] in ("rgb", "linear"):
-        errs = _drop_errors(model, order, texels)
+        errs = _drop_errors(model, order)
         ok = np.flatnonzero(errs <= budget)
         best = int(ok.max()) if len(ok) else 0
         return np.sort(order[best:]), float(errs[best])
@@ -655,7 +674,7 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
             # the kept texels keep the full folder's interpolation exactly (remapped indices)
             from .imageio import read_exr
             lk = manifest["lookup"]["view"]
-            fallback = (read_exr(os.path.join(tmp, lk["index"]))[..., :3], read_exr(os.path.join(tmp, lk["weight"]))[..., :3])
+            fallback = tuple(read_exr(os.path.join(tmp, lk[k]))[..., :3] for k in ("index", "weight"))
             idx, w = packed_view_lookup(lf, plan["_mask"], kept, fallback)
             write_exr(os.path.join(tmp, lk["index"]), idx, half=False)
             write_exr(os.path.join(tmp, lk["weight"]), w, half=False)
@@ -674,7 +693,8 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
             "format": PACK_FORMAT, "version": 1, "source": os.path.abspath(factor_dir), "material": material,
             "views": {"kept": int(len(kept)), "of": int(lf.NV), "dropped": int(lf.NV - len(kept)),
                       "kept_theta_deg_max": float(np.degrees(lf.views.theta[kept]).max())},
-            "mip": {"dropped_levels": int(level), "coverage_kept": coverage is not None, "spatial_before": [int(lf.width), int(lf.height)],
+            "mip": {"dropped_levels": int(level), "coverage_kept": coverage is not None,
+                    "spatial_before": [int(lf.width), int(lf.height)],
                     "spatial_after": [int(model.width), int(model.height)],
                     "levels_after": len(manifest["spatial"]["levels"])},
             "components": {"before": int(lf.J), "kept": int(len(terms)),
@@ -686,8 +706,6 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
         report["analysis"]["materials"] = {material: report["analysis"]["materials"].get(material)}
         report["render_error"] = render_error(lf, packed, analysis, material, level) if measure else None
         report["pack_s"] = time.perf_counter() - t0
-        with open(os.path.join(tmp, PACK_MANIFEST), "w") as f:
-            json.dump(report, f, indent=1)
         after = folder_bytes(tmp)
         report["bytes"]["after"] = after
         report["bytes"]["saved_fraction"] = 1.0 - after / max(report["bytes"]["before"], 1)
@@ -698,12 +716,14 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
 
 def format_report(r):
     b, v, mp, c = r["bytes"], r["views"], r["mip"], r["components"]
+    th = r["seen_theta_deg"]
+    sb, sa = mp["spatial_before"], mp["spatial_after"]
     lines = [f"{r['material']}: {b['before']:,} → {b['after']:,} bytes ({100 * b['saved_fraction']:.1f} % saved)",
-             f"  views kept {v['kept']}/{v['of']} (seen θ {r['seen_theta_deg'][0]:.1f}–{r['seen_theta_deg'][1]:.1f}°)",
-             f"  MIP levels dropped {mp['dropped_levels']} (spatial {mp['spatial_before'][0]}×{mp['spatial_before'][1]}"
-             f" → {mp['spatial_after'][0]}×{mp['spatial_after'][1]}; min footprint "
-             f"{r['footprint_texels']['min_major']:.2f} texels/pixel)",
-             f"  components kept {c['kept']}/{c['before']} (measured {c['measured_rel_rmse']:.4f} ≤ budget {c['budget']})"]
+             f"  views kept {v['kept']}/{v['of']} (seen θ {th[0]:.1f}–{th[1]:.1f}°)",
+             f"  MIP levels dropped {mp['dropped_levels']} (spatial {sb[0]}×{sb[1]} → {sa[0]}×{sa[1]}; min "
+             f"footprint {r['footprint_texels']['min_major']:.2f} texels/pixel)",
+             f"  components kept {c['kept']}/{c['before']} (measured {c['measured_rel_rmse']:.4f} "
+             f"≤ budget {c['budget']})"]
     if r.get("render_error"):
         e = r["render_error"]
         lines.append(f"  render error (reference, scene cameras): relative RMSE {e['rel_rmse']:.2e} over "
