@@ -54,10 +54,10 @@ def _osl_nodes(mat):
 
 
 def _btf_images(mat):
-    """Image datablocks of a BTF material's trees (file images only)."""
+    """Image datablocks of a BTF material's trees (file images; packed ones too: in an OSL scene the node-group
+    images are packed to stay exact, and their recorded paths must not point at the sources either)."""
     return [n.image for t in _trees(mat) for n in t.nodes
-            if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE"
-            and not n.image.packed_file]
+            if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE"]
 
 
 def _is_btf(mat):
