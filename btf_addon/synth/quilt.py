@@ -3,7 +3,9 @@
 Everything works on an appearance image ``E`` ``(h, w, D)`` (see ``appearance.py``) and produces an ID map
 ``S`` ``(H_out, W_out, 2)`` int32 of source texel ``(y, x)`` (internal order; the public API in
 ``__init__`` turns it into ``(x, y)``). Overlap errors are sums of squared appearance differences over the
-already-filled texels of a patch footprint, for all patch positions at once by FFT cross-correlation.
+already-filled texels of a patch footprint, for all patch positions at once by FFT cross-correlation
+(1-D spectra of the exemplar precomputed, the strips of the overlap correlated along their length; see
+``OverlapSearch``).
 """
 from __future__ import annotations
 
@@ -28,20 +30,29 @@ def min_error_cut(err):
     """
     err = np.asarray(err, dtype=np.float64)
     rows, cols = err.shape
-    cost = err.copy()
-    back = np.zeros((rows, cols), dtype=np.int64)
+    # plain Python over lists: overlaps are a few columns wide, where per-row numpy calls cost more than
+    # the rows·cols scalar steps themselves
+    e = err.tolist()
+    prev = e[0]
+    back = [[0] * cols]
+    inf = float("inf")
     for r in range(1, rows):
-        prev = cost[r - 1]
-        left = np.concatenate([[np.inf], prev[:-1]])
-        right = np.concatenate([prev[1:], [np.inf]])
-        stack = np.stack([left, prev, right])           # predecessor at column c-1, c, c+1
-        arg = np.argmin(stack, axis=0)
-        back[r] = np.arange(cols) + arg - 1
-        cost[r] += stack[arg, np.arange(cols)]
+        row, cur, arg = e[r], [0.0] * cols, [0] * cols
+        for c in range(cols):
+            # predecessors c-1, c, c+1; on ties the leftmost
+            best, a = (prev[c - 1], c - 1) if c > 0 else (inf, c)
+            if prev[c] < best:
+                best, a = prev[c], c
+            if c + 1 < cols and prev[c + 1] < best:
+                best, a = prev[c + 1], c + 1
+            cur[c] = row[c] + best
+            arg[c] = a
+        back.append(arg)
+        prev = cur
     path = np.empty(rows, dtype=np.int64)
-    path[-1] = int(np.argmin(cost[-1]))
+    path[-1] = int(np.argmin(prev))
     for r in range(rows - 1, 0, -1):
-        path[r - 1] = back[r, path[r]]
+        path[r - 1] = back[r][path[r]]
     return path
 
 
@@ -50,36 +61,52 @@ def path_cost(err, path):
     return float(np.asarray(err, dtype=np.float64)[np.arange(len(path)), path].sum())
 
 
-def _xcorr_valid(img_f, tmpl, shape):
-    """``Σ_{i,j,d} tmpl[i,j,d]·img[u+i, v+j, d]`` for every valid (u, v): ``img_f`` is rfft2 of the image."""
-    H, W = shape
-    th, tw = tmpl.shape[:2]
-    t = np.zeros((H, W) + tmpl.shape[2:], dtype=np.float64)
-    t[:th, :tw] = tmpl
-    tf = np.fft.rfft2(t, axes=(0, 1))
-    prod = np.conj(tf) * img_f
-    if prod.ndim == 3:
-        prod = prod.sum(axis=2)
-    c = np.fft.irfft2(prod, s=(H, W), axes=(0, 1))
-    return c[:H - th + 1, :W - tw + 1]
-
-
 class OverlapSearch:
-    """All-positions overlap error of one exemplar, precomputed spectra (one FFT per query)."""
+    """All-positions overlap error of one exemplar ``E`` ``(h, w, D)`` against a masked patch.
+
+    ``SSD(u, v) = Σ_t m_t |E[(u, v) + t]|² − 2 Σ_t o_t·E[(u, v) + t] + Σ_t |o_t|²``: both sums are one
+    correlation of the augmented template ``(o, −½ m)`` with the augmented exemplar ``(E, |E|²)``
+    ``(h, w, D + 1)``. The overlaps of quilting are strips, so the template is split into *rows* (those
+    more than half covered: the top and bottom strips) correlated by FFT along x, and *columns* (what is
+    left: the left and right strips) by FFT along y, each with the exemplar's 1-D spectra precomputed:
+    per query ``O((n_rows·h + n_cols·w)·w/2·(D + 1))`` products instead of a 2-D FFT of a ``(h, w, D)``
+    template. Exact (float64) for any mask.
+    """
 
     def __init__(self, E):
-        self.E = np.asarray(E, dtype=np.float64)
-        self.shape = self.E.shape[:2]
-        self.Ef = np.fft.rfft2(self.E, axes=(0, 1))
-        self.E2f = np.fft.rfft2((self.E ** 2).sum(axis=2), axes=(0, 1))
+        E = np.asarray(E, dtype=np.float64)
+        self.shape = E.shape[:2]
+        aug = np.concatenate([E, (E ** 2).sum(axis=2, keepdims=True)], axis=2)        # (h, w, D+1)
+        # (frequency, position, channel): a query reads contiguous runs of positions per frequency
+        self.row_spec = np.ascontiguousarray(np.fft.rfft(aug, axis=1).transpose(1, 0, 2))   # (w/2+1, h, D+1)
+        self.col_spec = np.ascontiguousarray(np.fft.rfft(aug, axis=0))                       # (h/2+1, w, D+1)
 
     def errors(self, old, mask):
-        """SSD over ``mask`` between ``old`` ``(ph, pw, D)`` and every exemplar patch, ``(h-ph+1, w-pw+1)``."""
-        m = mask.astype(np.float64)
+        """SSD over ``mask`` ``(ph, pw)`` between ``old`` ``(ph, pw, D)`` and every exemplar patch,
+        ``(h-ph+1, w-pw+1)`` (index = the candidate patch's top-left texel)."""
+        H, W = self.shape
+        ph, pw = mask.shape
+        U, V = H - ph + 1, W - pw + 1
         o = np.where(mask[..., None], old, 0.0)
-        e2 = _xcorr_valid(self.E2f, m, self.shape)
-        eo = _xcorr_valid(self.Ef, o, self.shape)
-        return np.maximum(e2 - 2 * eo + float((o ** 2).sum()), 0.0)
+        t = np.concatenate([o, -0.5 * mask[..., None].astype(np.float64)], axis=2)       # (ph, pw, D+1)
+        by_row = mask.sum(axis=1) * 2 > pw
+        cross = np.zeros((U, V))
+        rows = np.flatnonzero(by_row & mask.any(axis=1))
+        if len(rows):
+            tr = np.conj(np.fft.rfft(t[rows], n=W, axis=1))                   # (n_rows, w/2+1, D+1)
+            acc = np.zeros((self.row_spec.shape[0], U), dtype=np.complex128)
+            for n, i in enumerate(rows):
+                acc += np.matmul(self.row_spec[:, i:i + U], tr[n][:, :, None])[..., 0]
+            cross += np.fft.irfft(acc, n=W, axis=0)[:V].T
+        rest = np.where(by_row[:, None, None], 0.0, t)
+        cols = np.flatnonzero(mask[~by_row].any(axis=0))
+        if len(cols):
+            tc = np.conj(np.fft.rfft(rest[:, cols], n=H, axis=0))             # (h/2+1, n_cols, D+1)
+            acc = np.zeros((self.col_spec.shape[0], V), dtype=np.complex128)
+            for n, j in enumerate(cols):
+                acc += np.matmul(self.col_spec[:, j:j + V], tc[:, n, :, None])[..., 0]
+            cross += np.fft.irfft(acc, n=H, axis=0)[:U]
+        return np.maximum(float((o ** 2).sum()) - 2.0 * cross, 0.0)
 
 
 def _side_masks(err_full, filled, ov):
