@@ -1,19 +1,21 @@
 """End to end on the simulated gonioreflectometer: a 13 views × 13 lights capture at 64² texels
 through the CLI (GRBL over the sim:// port, virtual camera, journal), postprocessed (ChArUco lens
-calibration, ArUco registration, HDR merge, rectification, grey-plate normalisation) and compared
-with the virtual sample's true BTF (btf_addon.gonio at the same directions).
+calibration, ArUco / photometric registration, HDR merge, rectification, grey-plate normalisation)
+and compared with the virtual sample's true BTF (btf_addon.gonio at the same directions).
 
 Stated bounds (the camera sees the 64-texel sample on ~80 px at the normal, fewer at grazing
 views, so texel-level detail is partly below its resolution):
 
-* registration: every marker-registered image (≥ 3 markers found) has a fit residual ≤ 0.3 px,
-  and its plane → pixel mapping is within 0.3 px of the true projection (sample corners and
-  marker corners, from the simulator's ground truth); images registered from the rig model
-  (grazing views) within 1.5 px;
+* lens: focal length within 1 %, principal point within 2 px of the simulator's (which is 8.6 px
+  off the image centre, so a calibration that fixes it at the centre fails);
+* registration of **every** image, θ_v up to 75° included: its plane → pixel mapping is within
+  0.3 px of the true projection (marker corners and sample corners, from the simulator's ground
+  truth; measured ≤ 0.23 px). Views θ_v ≤ 64° register from ≥ 3 ArUco markers (fit residual
+  ≤ 0.3 px); the grazing ones (67.5°, 71.3°, 75°: markers too foreshortened to decode)
+  photometrically from the rig model (measured ≤ 0.11 px); none is left on the rig model alone;
 * values, views θ_v ≤ 60°: mean of each image within 10 % of the truth (measured ≤ 7.8 %); relative RMS error after a
   1-texel Gaussian (the camera's resolution) ≤ 0.16 per image, ≤ 0.07 on average;
-* grazing views (θ_v > 60°, where the markers are too foreshortened and the rig model registers):
-  image means within 12 %.
+* grazing views (θ_v > 60°): image means within 12 %.
 """
 import json
 
@@ -49,8 +51,12 @@ def test_capture_postprocess_matches_true_btf(tmp_path, capsys):
     r = postprocess(session, out, details=details)
     assert r["lens"]["source"] == "charuco" and r["lens"]["rms_px"] < 1.0
     from btf_addon.capture.camera import CameraModel
-    true_f = CameraModel().f_px
-    assert abs(details[0]["K"][0, 0] / true_f - 1) < 0.01            # the calibrated focal length
+    true_K = CameraModel().K
+    K = details[0]["K"]
+    assert abs(K[0, 0] / true_K[0, 0] - 1) < 0.01                      # the calibrated focal length
+    centre = np.array([(CameraModel().width - 1) / 2, (CameraModel().height - 1) / 2])
+    assert np.hypot(*(true_K[:2, 2] - centre)) > 5                      # the test can see a fixed centre
+    assert np.hypot(*(K[:2, 2] - true_K[:2, 2])) <= 2.0, (K[:2, 2], true_K[:2, 2])
     assert cli_main(["info", out, "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["n_views"] == 13 and info["n_lights"] == 13 and info["width"] == 64
@@ -65,23 +71,25 @@ def test_capture_postprocess_matches_true_btf(tmp_path, capsys):
     holder = Holder()
     pts = np.concatenate(list(holder.marker_corners().values()) +
                          [np.array([[-20, 20], [20, 20], [20, -20], [-20, -20]], float)])
-    worst_fit, worst_true, worst_model, n_markers = 0.0, 0.0, 0.0, 0
+    worst_fit, worst_true, n_markers, n_photo, grazing = 0.0, 0.0, 0, 0, []
     for d in details:
         tv, rho = d["position"][0], d["position"][1]
         true_px = cam.project_holder_points(pts, tv, rho)
         est_px = plane_to_raw(np.array(d["H"]), d["K"], d["dist"], pts)
         err = float(np.sqrt(((true_px - est_px) ** 2).sum(1)).max())
-        if d["registration"] != "markers":
-            worst_model = max(worst_model, err)
-            continue
-        n_markers += 1
-        worst_fit = max(worst_fit, d["registration_px"])
         worst_true = max(worst_true, err)
-    print("registration: fit", worst_fit, "true", worst_true, "model-registered", worst_model)
-    assert n_markers >= 120
+        if d["registration"] == "markers":
+            n_markers += 1
+            worst_fit = max(worst_fit, d["registration_px"])
+        else:
+            assert d["registration"] == "photometric", d["registration"]
+            n_photo += 1
+            grazing.append(tv)
+    print("registration: marker fit", worst_fit, "true (all views)", worst_true, "photometric", n_photo)
+    assert n_markers >= 120 and n_markers + n_photo == 169
+    assert n_photo > 0 and min(grazing) >= 60                           # the grazing views were the hard case
     assert worst_fit <= 0.3 and worst_true <= 0.3, (worst_fit, worst_true)
-    # grazing views registered from the rig model + lens calibration (principal point assumed central)
-    assert worst_model <= 1.5, worst_model
+    assert b.meta["registration_photometric_images"] == n_photo and b.meta["registration_model_images"] == 0
 
     # values against the true BTF
     tv = np.degrees(b.views.theta)

@@ -20,14 +20,45 @@ from ..errors import BTFError
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
-def _read_u8(path):
-    from ..imageio import read_image
-    img = read_image(path, linearize=False)
+def read_frame_u8(path, require_rgb=False):
+    """A camera frame as 8-bit RGB (H, W, 3) uint8, row 0 = top: the checks of
+    :func:`..imageio.read_image` (regular file, header, corruption: one BTFError naming the file)
+    without its float round trip. 16-bit files are scaled to 8 bits; a grey frame is repeated to
+    RGB unless ``require_rgb`` (then it is refused)."""
+    import os
+    from ..imageio import EXT_KIND, MAX_IMAGE_FILE_BYTES, content_kind, decode_cv2, read_image
+    from ..safeio import read_regular
+    ext = os.path.splitext(path)[1].lower()
+    kind = EXT_KIND.get(ext)
+    if kind not in ("PNG", "JPEG", "TIFF", "BMP"):     # EXR/HDR frames (or unknown): the float reader
+        img = read_image(path, linearize=False)
+        img = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
+    else:
+        data = read_regular(path, MAX_IMAGE_FILE_BYTES, "image file")
+        if not data:
+            raise BTFError("empty image file (0 bytes)", path)
+        got = content_kind(data[:16])
+        if got != kind:
+            raise BTFError(f"the extension {ext!r} says {kind} but the content is "
+                           f"{f'a {got} file' if got else 'not an image file we know'}", path)
+        img = decode_cv2(data, kind, path)
+        if img.dtype == np.uint16:
+            img = np.round(img.astype(np.float32) * (255.0 / 65535.0)).astype(np.uint8)
+        elif img.dtype != np.uint8:
+            raise BTFError(f"a camera frame must be 8 or 16 bit, not {img.dtype}", path)
+        if img.ndim == 3 and img.shape[2] >= 3:
+            img = img[:, :, 2::-1]                 # BGR(A) → RGB
     if img.ndim == 2:
         img = img[..., None]
-    if img.shape[2] == 1:
-        img = np.repeat(img, 3, axis=2)
-    return np.clip(np.round(img[..., :3] * 255), 0, 255).astype(np.uint8)
+    if img.shape[2] < 3:
+        if require_rgb:
+            raise BTFError("a capture frame must be an RGB image", path)
+        img = np.repeat(img[..., :1], 3, axis=2)
+    return np.ascontiguousarray(img[..., :3])
+
+
+def _read_u8(path):
+    return read_frame_u8(path)
 
 
 class FolderCamera:

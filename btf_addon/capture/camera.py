@@ -20,6 +20,7 @@ Units: millimetres on the holder, pixels on the sensor, seconds of exposure.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -56,6 +57,28 @@ class Holder:
         return {i: np.array([[cx - s, cy + s], [cx + s, cy + s], [cx + s, cy - s], [cx - s, cy - s]])
                 for i, (cx, cy) in centres.items()}
 
+    def pattern(self, x, y):
+        """The holder's printed pattern at plane points ``x, y`` (mm, any shape, NaN = no plane):
+        (albedo float64, is_sample bool). Plate grey, the markers' black/white cells, the
+        background off the plate; ``is_sample`` marks the physical sample (albedo there is the
+        plate's, meaningless: the sample covers it)."""
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        alb = np.full(x.shape, self.background, dtype=np.float64)
+        inside = np.isfinite(x) & np.isfinite(y) & (np.abs(x) <= self.plate_mm / 2) & (np.abs(y) <= self.plate_mm / 2)
+        alb[inside] = self.albedo
+        for i, corners in self.marker_corners().items():
+            x0, y1 = corners[0]
+            sel = inside & (x >= x0) & (x < x0 + self.marker_mm) & (y <= y1) & (y > y1 - self.marker_mm)
+            if not sel.any():
+                continue
+            col = np.clip(((x[sel] - x0) / self.marker_mm * 6).astype(int), 0, 5)
+            row = np.clip(((y1 - y[sel]) / self.marker_mm * 6).astype(int), 0, 5)
+            alb[sel] = np.where(_marker_bits(i)[row, col], self.marker_light, self.marker_dark)
+        ext = self.sample_extent_mm / 2
+        samp = inside & (np.abs(x) < ext) & (np.abs(y) < ext)
+        return alb, samp
+
     def reference_ring(self):
         """(inner, outer) half-widths (mm) of the plate region used as the grey reference."""
         return self.sample_extent_mm / 2 + 2.0, self.plate_mm / 2 - self.margin_mm - self.marker_mm - 1.5
@@ -66,11 +89,14 @@ def aruco_dictionary():
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, ARUCO_DICT))
 
 
+@functools.lru_cache(maxsize=64)
 def _marker_bits(marker_id):
     """(6, 6) bool: True = white cell (4×4 bits + the black border)."""
     import cv2
     img = cv2.aruco.generateImageMarker(aruco_dictionary(), marker_id, 6)
-    return img > 127
+    bits = img > 127
+    bits.flags.writeable = False
+    return bits
 
 
 @dataclass
@@ -82,11 +108,15 @@ class CameraModel:
     f_px: float = 640.0
     dist: tuple = (-0.12, 0.03, 0.0, 0.0, 0.0)
     distance_mm: float = 320.0       # camera → holder centre
+    # the principal point off the image centre (px), as a real lens/sensor assembly is (a few per
+    # cent of the frame): a calibration that keeps it at the centre is 8.6 px off
+    principal_offset: tuple = (7.3, -4.6)
 
     @property
     def K(self):
-        return np.array([[self.f_px, 0, (self.width - 1) / 2 + 0.7], [0, self.f_px, (self.height - 1) / 2 - 0.4],
-                         [0, 0, 1.0]])
+        cx = (self.width - 1) / 2 + self.principal_offset[0]
+        cy = (self.height - 1) / 2 + self.principal_offset[1]
+        return np.array([[self.f_px, 0, cx], [0, self.f_px, cy], [0, 0, 1.0]])
 
     def to_json(self):
         return {"width": self.width, "height": self.height, "K": self.K.tolist(), "dist": list(self.dist),
@@ -254,7 +284,6 @@ class VirtualCamera:
         self.ss = int(supersample)
         self.noise_seed = noise_seed
         self._maps = {}
-        self._bits = {i: _marker_bits(i) for i in MARKER_IDS}
         self._rays = None
         self._sampler = SampleRenderer(kind, self.texels, seed)
         self.frames = 0
@@ -324,20 +353,8 @@ class VirtualCamera:
         m = self.model
         ss = self.ss
         x, y = xy[..., 0], xy[..., 1]
-        alb = np.full(x.shape, h.background, dtype=np.float64)
-        inside = np.isfinite(x) & (np.abs(x) <= h.plate_mm / 2) & (np.abs(y) <= h.plate_mm / 2)
-        alb[inside] = h.albedo
-        for i, corners in h.marker_corners().items():
-            x0, y1 = corners[0]
-            sel = inside & (x >= x0) & (x < x0 + h.marker_mm) & (y <= y1) & (y > y1 - h.marker_mm)
-            if not sel.any():
-                continue
-            col = np.clip(((x[sel] - x0) / h.marker_mm * 6).astype(int), 0, 5)
-            row = np.clip(((y1 - y[sel]) / h.marker_mm * 6).astype(int), 0, 5)
-            alb[sel] = np.where(self._bits[i][row, col], h.marker_light, h.marker_dark)
+        alb, samp = h.pattern(x, y)
         half = h.sample_mm / 2
-        ext = h.sample_extent_mm / 2
-        samp = inside & (np.abs(x) < ext) & (np.abs(y) < ext)
         alb[samp] = 0.0
         const = alb.reshape(m.height, ss, m.width, ss).mean(axis=(1, 3))
         T = self.texels
@@ -397,23 +414,23 @@ class VirtualCamera:
 
     def render_board(self, board_img, board_mm, theta_v, rho, exposure_s=1.0, frame_seed=0, tilt=0.0):
         """8-bit image of a calibration board (``board_img`` uint8 (h, w), ``board_mm`` wide, centred)
-        on the turntable (on a wedge of ``tilt`` degrees), evenly lit — for lens calibration."""
+        on the turntable (on a wedge of ``tilt`` degrees), evenly lit — for lens calibration.
+
+        The board print is looked up bilinearly at every sub-pixel ray (a nearest-print-pixel lookup
+        quantised the square edges to a print pixel, and the calibration with them)."""
+        import cv2
         xy = self.plane_coords(theta_v, rho, tilt)
-        x, y = xy[..., 0], xy[..., 1]
         bh, bw = board_img.shape
         mm_per_px = board_mm / bw
-        c = x / mm_per_px + bw / 2 - 0.5
-        r = -y / mm_per_px + bh / 2 - 0.5
-        inside = np.isfinite(c) & (c >= -0.5) & (c < bw - 0.5) & (r >= -0.5) & (r < bh - 0.5)
-        val = np.full(x.shape, self.holder.background)
-        ci = np.clip(np.round(c[inside]).astype(int), 0, bw - 1)
-        ri = np.clip(np.round(r[inside]).astype(int), 0, bh - 1)
-        val[inside] = np.where(board_img[ri, ci] > 127, 0.85, 0.03)
+        c = np.nan_to_num(xy[..., 0] / mm_per_px + bw / 2 - 0.5, nan=-1e4).astype(np.float32)
+        r = np.nan_to_num(-xy[..., 1] / mm_per_px + bh / 2 - 0.5, nan=-1e4).astype(np.float32)
+        print_ = np.where(board_img > 127, 0.85, 0.03).astype(np.float32)
+        val = cv2.remap(print_, c, r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=float(self.holder.background))
         m = self.model
         s = self.ss
         rad = val.reshape(m.height, s, m.width, s).mean(axis=(1, 3))
         return self.expose(np.repeat(rad[..., None], 3, -1), exposure_s, 1_000_000 + int(frame_seed))
-
 
     def render_colorchecker(self, exposure_s=1.0, frame_seed=0, patch_mm=11.0, gap_mm=2.5):
         """8-bit frame of a ColorChecker (6 × 4 patches, ``patch_mm``) lying on the turntable, camera

@@ -30,10 +30,12 @@ def make_camera(spec, port, plan, exposures, texels, kind, seed, supersample=3):
 
 def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1.0, 4.0), texels=64,
             kind="corduroy", seed=0, fast=None, log=None, progress=None, pause=None, abort=None,
-            calibrate=True, supersample=3):
+            calibrate=True, supersample=3, rig=None):
     """Run (or resume) a capture session. Returns the summary dict of :func:`.session.run_capture`.
 
     ``fast`` (default: for sim:// ports) uses short timeouts and no Arduino wake-up wait.
+    ``rig``: the GRBL rig profile of the pose plans, ``gonio`` (default) or ``grbl3[:CAMERA_THETA]``
+    (a resumed session keeps its own).
     """
     from . import rig as rigmod
     from .rigctl import open_rig
@@ -55,7 +57,7 @@ def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1
         seed = cam_info.get("seed", seed)
         supersample = cam_info.get("supersample", supersample)
     else:
-        plan = rigmod.plan_from_spec(plan_spec)
+        plan = rigmod.plan_from_spec(plan_spec, rigmod.profile_from_spec(rig) if rig else None)
         order = rigmod.travel_order(plan)
     if not resume and os.path.exists(os.path.join(out, "manifest.json")):
         raise BTFError("a capture session exists here already (use --resume, or another --out)", out)
@@ -66,7 +68,9 @@ def capture(port, plan_spec, out, camera="sim", resume=False, exposures=(0.25, 1
             session = Session.create(out, plan, order, port, cam.info(), exposures, texels)
             pred = rigmod.plan_seconds(plan, order, images_per_pose=len(exposures)).sum()
             log(f"plan {plan.name}: {len(plan)} poses, ETA {rigmod.format_seconds(pred)}")
-        if calibrate and plan.profile.kind == "grbl" and camera == "sim" and "calibration" not in session.manifest:
+        # the ChArUco frames need the camera arm (gonio); a fixed camera's session is calibrated
+        # from a separate folder (postprocess --calibration) or, simulated, from its camera model
+        if calibrate and plan.profile.name == "gonio" and camera == "sim" and "calibration" not in session.manifest:
             capture_calibration(session, rig, cam)
         summary = run_capture(session, rig, cam, progress=progress, pause=pause, abort=abort, log=log)
         summary["recoveries"] = list(rig.recoveries)
@@ -89,7 +93,8 @@ def cmd_capture(args):
     log = (lambda m: None) if args.json else (lambda m: print(m, flush=True))
     s = capture(args.port, args.plan, args.out, camera=args.camera, resume=args.resume,
                 exposures=tuple(float(t) for t in args.exposures.split(",")), texels=args.texels,
-                kind=args.kind, seed=args.seed, log=log, progress=progress, supersample=args.supersample)
+                kind=args.kind, seed=args.seed, log=log, progress=progress, supersample=args.supersample,
+                rig=args.rig)
     s["recoveries"] = len(s["recoveries"])
     s["wall_s"] = time.monotonic() - t0
     emit(args, s, f"captured {s['poses']} poses into {args.out} ({s['recoveries']} recoveries, "
@@ -112,6 +117,8 @@ def register(sub):
     p.add_argument("--camera", default="sim", help="sim | folder:DIR | opencv:N | gphoto2")
     p.add_argument("--out", required=True, help="session directory")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--rig", default=None, help="GRBL rig profile: gonio (4 axes, default) | grbl3[:CAMERA_THETA] "
+                   "(X light θ, Y light azimuth, Z turntable; fixed camera)")
     p.add_argument("--exposures", default="0.25,1,4", help="bracket, seconds")
     p.add_argument("--texels", type=int, default=64, help="rectified sample size (texels per side)")
     p.add_argument("--kind", default=DEFAULT_KIND, choices=KINDS, help="simulated sample")

@@ -19,8 +19,7 @@ Per image (seed §2.2.1, the Bonn pipeline):
    the BTFs of this project).
 
 Lens calibration: ``cv2.aruco.CharucoDetector`` on images of a ChArUco board, then
-``cv2.calibrateCamera`` (focal length and k1; the principal point stays at the image centre, see
-:func:`calibrate_lens`).
+``cv2.calibrateCamera`` (focal length, principal point and k1, see :func:`calibrate_lens`).
 """
 from __future__ import annotations
 
@@ -31,9 +30,12 @@ import numpy as np
 from ..errors import BTFError
 from .camera import MARKER_IDS, Holder, aruco_dictionary
 
-BOARD_SQUARES = (9, 9)
-BOARD_SQUARE_MM = 11.0
-BOARD_MARKER_MM = 8.0
+# the board is larger than the field of view (140 mm; the camera sees ~112 mm at the normal), so
+# its corners reach the corners of every frame: distortion and the principal point are only found
+# from points that fill the frame (with a board inside the frame the principal point wandered 2–5 px)
+BOARD_SQUARES = (10, 10)
+BOARD_SQUARE_MM = 14.0
+BOARD_MARKER_MM = 10.5
 BOARD_DICT = "DICT_5X5_100"
 MIN_MARKERS = 3                  # fewer: two small squares side by side leave the pose ill-determined (0.5 px off elsewhere)
 
@@ -44,7 +46,7 @@ def charuco_board():
     return cv2.aruco.CharucoBoard(BOARD_SQUARES, BOARD_SQUARE_MM, BOARD_MARKER_MM, d)
 
 
-def board_image(px_per_square=60):
+def board_image(px_per_square=40):
     """The board as a uint8 image (h, w) and its width in mm."""
     b = charuco_board()
     w = BOARD_SQUARES[0] * px_per_square
@@ -78,11 +80,9 @@ def calibrate_lens(images, min_corners=12):
         raise BTFError(f"lens calibration needs ≥ 3 images showing the ChArUco board, {len(obj)} do")
     # k1 only: a lens with small distortion seen by a board that does not reach the frame corners
     # cannot tell k1, k2, k3 and p1, p2 apart (k2 came out at −7 for a true 0.03), and a wrong
-    # high-order term bends the mapping exactly where the grazing views are
-    # likewise the principal point (it wandered 4–5 px with these few, mildly tilted views): kept at
-    # the image centre, square pixels; f and k1 are what the registration fallback needs
-    flags = (cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_PRINCIPAL_POINT
-             | cv2.CALIB_FIX_ASPECT_RATIO)
+    # high-order term bends the mapping exactly where the grazing views are. The principal point is
+    # calibrated (the board fills the frame and is seen tilted from many directions); square pixels
+    flags = (cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_ASPECT_RATIO)
     w, h = size
     K0 = cv2.initCameraMatrix2D(obj, img, size)       # f from the board homographies
     f0 = float(np.sqrt(K0[0, 0] * K0[1, 1]))
@@ -313,6 +313,104 @@ def model_homography(K, theta_v, rho, distance_mm):
     return K @ np.c_[Rw[:, 0], Rw[:, 1], t]
 
 
+_UNDISTORT_MAPS = {}
+
+
+def undistort_maps(K, dist, size):
+    """(map_x, map_y) float32 (h, w): for every undistorted pixel (camera matrix ``K``), where it is
+    in the raw image; cached per calibration and size."""
+    import cv2
+    key = (np.asarray(K, np.float64).tobytes(), np.asarray(dist, np.float64).tobytes(), tuple(size))
+    maps = _UNDISTORT_MAPS.get(key)
+    if maps is None:
+        if len(_UNDISTORT_MAPS) >= 8:
+            _UNDISTORT_MAPS.pop(next(iter(_UNDISTORT_MAPS)))
+        maps = _UNDISTORT_MAPS[key] = cv2.initUndistortRectifyMap(
+            np.asarray(K, np.float64), np.asarray(dist, np.float64), None, np.asarray(K, np.float64),
+            tuple(size), cv2.CV_32FC1)
+    return maps
+
+
+_TEMPLATES = {}
+TEMPLATE_SS = 4                  # sub-pixels per side when the expected holder image is drawn
+SAMPLE_MARGIN_PX = 4             # pixels around the sample left out of the photometric fit
+
+
+def holder_template(H, size, holder=None, ss=TEMPLATE_SS):
+    """The holder's pattern as the camera would see it through ``H`` (plane mm → undistorted px):
+    (albedo image (h, w) float32, box-filtered over each pixel from ``ss × ss`` sub-pixels; mask
+    (h, w) uint8, 0 on the sample and :data:`SAMPLE_MARGIN_PX` around it). Cached per ``H`` (the
+    lights of one view share it)."""
+    import cv2
+    holder = holder or Holder()
+    w, h = size
+    key = (np.round(np.asarray(H, np.float64) / H[2, 2], 9).tobytes(), w, h, ss, repr(holder))
+    hit = _TEMPLATES.get(key)
+    if hit is not None:
+        return hit
+    u = (np.arange(w * ss) + 0.5) / ss - 0.5
+    v = (np.arange(h * ss) + 0.5) / ss - 0.5
+    U, V = np.meshgrid(u, v)
+    pts = np.stack([U.ravel(), V.ravel()], -1).reshape(-1, 1, 2)
+    xy = cv2.perspectiveTransform(pts, np.linalg.inv(np.asarray(H, np.float64))).reshape(h * ss, w * ss, 2)
+    alb, samp = holder.pattern(xy[..., 0], xy[..., 1])
+    tpl = alb.reshape(h, ss, w, ss).mean(axis=(1, 3)).astype(np.float32)
+    on_sample = samp.reshape(h, ss, w, ss).any(axis=(1, 3)).astype(np.uint8)
+    k = 2 * SAMPLE_MARGIN_PX + 1
+    mask = (cv2.dilate(on_sample, np.ones((k, k), np.uint8)) == 0).astype(np.uint8)
+    if len(_TEMPLATES) >= 32:
+        _TEMPLATES.pop(next(iter(_TEMPLATES)))
+    _TEMPLATES[key] = (tpl, mask)
+    return tpl, mask
+
+
+def register_photometric(lum, H0, K, dist, holder=None, blur_px=(5, 3)):
+    """Refine a plane → undistorted-pixel homography ``H0`` (the rig model's) by aligning the image
+    with the holder's known pattern: ``cv2.findTransformECC`` (MOTION_HOMOGRAPHY) between the
+    expected holder image drawn through ``H0`` (:func:`holder_template`) and the undistorted
+    luminance, the sample masked out. ECC's correlation is invariant to the light's level and an
+    offset, so the plate and the markers register under any light. Works where the markers are too
+    foreshortened to decode (grazing views): their borders and the plate edges are still edges.
+
+    ``lum`` (H, W) float32 linear luminance of the raw image. ``blur_px``: the ECC passes' Gaussian
+    prefilter sizes, coarse to fine (a wide basin first, then the precise fit).
+    Returns (H (3, 3), correlation coefficient) or None if ECC does not converge.
+    """
+    import cv2
+    holder = holder or Holder()
+    H0 = np.asarray(H0, np.float64)
+    h, w = lum.shape
+    # only the plate's box (and a margin of background for its edges): at grazing views the plate is
+    # a band a third of the frame high
+    half = holder.plate_mm / 2
+    box = cv2.perspectiveTransform(np.array([[[-half, -half]], [[half, -half]], [[half, half]], [[-half, half]]]),
+                                   H0).reshape(-1, 2)
+    margin = 8
+    x0, y0 = (max(0, int(np.floor(box[:, i].min())) - margin) for i in (0, 1))
+    x1, y1 = min(w, int(np.ceil(box[:, 0].max())) + margin + 1), min(h, int(np.ceil(box[:, 1].max())) + margin + 1)
+    if x1 - x0 < 32 or y1 - y0 < 16:
+        return None
+    shift = np.array([[1.0, 0, x0], [0, 1, y0], [0, 0, 1]])
+    H0c = np.linalg.inv(shift) @ H0                           # plane → pixels of the box
+    mx, my = undistort_maps(K, dist, (w, h))
+    mx, my = mx[y0:y1, x0:x1], my[y0:y1, x0:x1]
+    und = cv2.remap(np.ascontiguousarray(lum, np.float32), mx, my, cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    inside = ((mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)).astype(np.uint8)
+    tpl, mask = holder_template(H0c, (x1 - x0, y1 - y0), holder)
+    mask = cv2.erode(mask * inside, np.ones((3, 3), np.uint8))
+    warp = np.eye(3, dtype=np.float32)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-5)
+    cc = None
+    for g in blur_px:
+        try:
+            cc, warp = cv2.findTransformECC(tpl, und, warp, cv2.MOTION_HOMOGRAPHY, crit, mask, int(g))
+        except cv2.error:
+            return None
+    H = shift @ warp.astype(np.float64) @ H0c
+    return H / H[2, 2], float(cc)
+
+
 def plane_to_raw(H, K, dist, xy_mm):
     import cv2
     und = cv2.perspectiveTransform(np.asarray(xy_mm, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
@@ -369,7 +467,9 @@ def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, h
                   ccm=None):
     """One pose: bracket → (texels² × 3 BTF image in reflectance units, registration info dict).
 
-    ``model``: (θ_v, ρ, distance_mm) for the fallback homography when markers are not found.
+    ``model``: (θ_v, ρ, distance_mm): where fewer than :data:`MIN_MARKERS` markers are found, the
+    rig model's homography is the start of the photometric registration
+    (:func:`register_photometric`; the model itself if that does not converge).
     ``ccm``: 3×3 colour correction applied to the merged linear image (row vectors).
     """
     holder = holder or Holder()
@@ -379,14 +479,23 @@ def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, h
                                    dtype=np.float32)
     k = best_exposure(images)
     markers = detect_markers(images[k])
-    fine = refine_corners(hdr.mean(axis=-1), markers, K, dist)
+    lum = hdr.mean(axis=-1)
+    fine = refine_corners(lum, markers, K, dist)
     reg = register(fine, K, dist, holder, undistorted=True)
     if reg is not None:
         H, rms, n = reg
         info = {"registration": "markers", "registration_px": rms, "markers": n}
     elif model is not None:
+        # markers too foreshortened to decode (grazing views): the rig model's homography, refined
+        # by aligning the holder's known pattern with the image
         H = model_homography(K, *model)
-        info = {"registration": "model", "registration_px": None, "markers": len(markers)}
+        photo = register_photometric(lum, H, K, dist, holder)
+        if photo is not None:
+            H, cc = photo
+            info = {"registration": "photometric", "registration_px": None, "registration_ecc": cc,
+                    "markers": len(markers)}
+        else:
+            info = {"registration": "model", "registration_px": None, "markers": len(markers)}
     else:
         raise BTFError(f"only {len(markers)} holder marker(s) found; cannot register the image")
     ref = plate_level(hdr, H, K, dist, holder)

@@ -10,6 +10,12 @@ Profiles:
   ρ, ``Z`` light arm θ, ``A`` light arm azimuth β (relative to the camera's plane), all in degrees.
   The camera stays in the world plane of azimuth 0, so ρ = −φ_v and β = φ_l − φ_v (wrapped to
   ±180°). A four-axis controller is needed (grbl-Mega-5X, grblHAL; the simulator has four).
+* ``grbl3`` — a plain three-axis GRBL controller (an Arduino + CNC shield, any stock GRBL 1.1):
+  ``X`` light arm θ_l, ``Y`` light arm azimuth β (about the sample normal, from the camera's
+  plane), ``Z`` sample turntable ρ, degrees. The camera is fixed — or on a rail set by hand — at
+  θ_v = ``camera_theta_deg`` in the world plane of azimuth 0, so every view of a plan must have that
+  θ (the turntable gives its φ: ρ = −φ_v; at θ_v = 0 the turntable stays at 0) and β = φ_l − φ_v.
+  A plan with another view θ is refused when it is built, naming the pose.
 * ``dome`` — an LED dome on the line protocol: fixed camera at the normal, light = LED number.
 * ``array`` — a camera array (Bonn Dome II: 151 cameras whose flashes are the lights) on the line
   protocol: view = camera number, light = flash number; nothing moves.
@@ -46,6 +52,33 @@ class RigProfile:
     per_image_s: float = 0.3           # exposure + readout + transfer per image
     leds: np.ndarray | None = None     # (n, 3) LED directions (dome/array)
     cameras: np.ndarray | None = None  # (n, 3) camera directions (array)
+    camera_theta_deg: float | None = None   # grbl3: the fixed camera's θ
+
+    # -- kinematics (GRBL profiles) ----------------------------------------------------------
+    def pose(self, theta_v, phi_v, theta_l, phi_l):
+        """Axis positions (N, n_axes) realising the directions (radians, arrays (N,))."""
+        g = gonio_pose(theta_v, phi_v, theta_l, phi_l)
+        if self.name == "grbl3":
+            return g[:, [2, 3, 1]]
+        return g
+
+    def gonio_axes(self, pose):
+        """The equivalent four-axis gonioreflectometer pose (N, 4) (camera θ, turntable ρ, light θ,
+        light β) of axis positions (N, n_axes): what the camera sees, for the virtual camera and the
+        rig model of the registration."""
+        p = np.atleast_2d(np.asarray(pose, dtype=float))
+        if self.name == "grbl3":
+            cam = np.full(len(p), float(self.camera_theta_deg or 0.0))
+            return np.stack([cam, p[:, 2], p[:, 0], p[:, 1]], axis=-1)
+        return p
+
+    def directions(self, pose):
+        """(θ_v, φ_v, θ_l, φ_l) radians, each (N,), of axis positions (N, n_axes)."""
+        return gonio_directions(self.gonio_axes(pose))
+
+    def params(self):
+        """What :func:`profile_from_json` needs besides the name."""
+        return {"camera_theta_deg": self.camera_theta_deg} if self.name == "grbl3" else {}
 
     def check(self, pose, what="pose"):
         """Raise BTFError if ``pose`` (axis values) is outside the soft limits or not finite."""
@@ -75,6 +108,41 @@ GONIO = dict(axes="XYZA", limits=((0.0, 80.0), (-180.0, 180.0), (0.0, 80.0), (-1
 
 def gonio_profile(**kw):
     return RigProfile(name="gonio", kind="grbl", **{**GONIO, **kw})
+
+
+GRBL3 = dict(axes="XYZ", limits=((0.0, 85.0), (-180.0, 180.0), (-180.0, 180.0)),
+             rates=(1800.0, 3600.0, 3600.0))
+
+
+def grbl3_profile(camera_theta_deg=0.0, **kw):
+    """The plain three-axis GRBL rig (X light θ, Y light β, Z turntable ρ; the camera fixed at
+    ``camera_theta_deg``): see the module docstring."""
+    cam = float(camera_theta_deg)
+    if not (math.isfinite(cam) and 0.0 <= cam <= 85.0):
+        raise BTFError(f"the fixed camera's θ must be 0..85°, not {camera_theta_deg!r}")
+    return RigProfile(name="grbl3", kind="grbl", camera_theta_deg=cam, **{**GRBL3, **kw})
+
+
+def profile_from_spec(spec):
+    """``gonio`` | ``grbl3`` | ``grbl3:CAMERA_THETA_DEG`` → RigProfile (GRBL rigs; the line rigs come
+    with their plans)."""
+    name, _, arg = (spec or "gonio").partition(":")
+    name = name.lower()
+    if name == "gonio" and not arg:
+        return gonio_profile()
+    if name == "grbl3":
+        try:
+            return grbl3_profile(float(arg) if arg else 0.0)
+        except ValueError:
+            raise BTFError(f"grbl3:THETA needs the camera's θ in degrees, got {arg!r}") from None
+    raise BTFError(f"unknown rig profile {spec!r} (gonio, grbl3[:CAMERA_THETA])")
+
+
+def profile_from_json(name, params=None):
+    """The GRBL profile a session recorded (``Plan.to_json``)."""
+    if name == "grbl3":
+        return grbl3_profile((params or {}).get("camera_theta_deg") or 0.0)
+    return gonio_profile()
 
 
 def gonio_pose(theta_v, phi_v, theta_l, phi_l):
@@ -118,7 +186,7 @@ class Plan:
         return len(self.pairs)
 
     def to_json(self):
-        return {"name": self.name, "profile": self.profile.name,
+        return {"name": self.name, "profile": self.profile.name, "profile_params": self.profile.params(),
                 "views_deg": np.degrees(np.stack([self.views.theta, self.views.phi], 1)).round(6).tolist(),
                 "lights_deg": np.degrees(np.stack([self.lights.theta, self.lights.phi], 1)).round(6).tolist(),
                 "pairs": self.pairs.tolist(), "poses": np.round(self.poses, 6).tolist(), "meta": self.meta}
@@ -129,11 +197,17 @@ def _grbl_plan(name, views, lights, pairs, profile, meta=None):
     if len(pairs) > MAX_POSES:
         raise BTFError(f"a plan of {len(pairs):,} poses is absurd (at most {MAX_POSES:,})")
     iv, il = pairs[:, 0], pairs[:, 1]
-    poses = gonio_pose(views.theta[iv], views.phi[iv], lights.theta[il], lights.phi[il])
+    poses = profile.pose(views.theta[iv], views.phi[iv], lights.theta[il], lights.phi[il])
     for k, p in enumerate(poses):
-        profile.check(p, f"pose #{k} (view θ {np.degrees(views.theta[iv[k]]):.1f}° φ "
-                         f"{np.degrees(views.phi[iv[k]]):.1f}°, light θ {np.degrees(lights.theta[il[k]]):.1f}° "
-                         f"φ {np.degrees(lights.phi[il[k]]):.1f}°)")
+        what = (f"pose #{k} (view θ {np.degrees(views.theta[iv[k]]):.1f}° φ "
+                f"{np.degrees(views.phi[iv[k]]):.1f}°, light θ {np.degrees(lights.theta[il[k]]):.1f}° "
+                f"φ {np.degrees(lights.phi[il[k]]):.1f}°)")
+        if profile.camera_theta_deg is not None and \
+                abs(math.degrees(views.theta[iv[k]]) - profile.camera_theta_deg) > 1e-3:
+            raise BTFError(f"{what} needs the camera at θ {math.degrees(views.theta[iv[k]]):.3f}°; this rig's "
+                           f"camera is fixed at θ {profile.camera_theta_deg:g}° (profile {profile.name}); "
+                           "it is never sent")
+        profile.check(p, what)
     return Plan(name, views, lights, pairs, poses, profile, meta or {})
 
 
@@ -306,12 +380,19 @@ def array_plan(n=151):
     return Plan("array", s, s, pairs, pairs.copy(), prof)
 
 
-def plan_from_spec(spec):
-    """``bonn81 | dome | dome:FILE.lp | array | custom:FILE | grid:NV,NL`` → Plan."""
+def plan_from_spec(spec, profile=None):
+    """``bonn81 | dome | dome:FILE.lp | array | custom:FILE | grid:NV,NL`` → Plan.
+
+    ``profile``: the GRBL rig the pose plans (bonn81, custom, grid) are mapped to (default
+    ``gonio``); the dome and array plans bring their own line-protocol rigs."""
     kind, _, arg = spec.partition(":")
     kind = kind.lower()
+    if profile is not None and profile.kind != "grbl":
+        raise BTFError(f"rig profile {profile.name!r} is not a GRBL rig")
+    if kind in ("dome", "array") and profile is not None and profile.name != "gonio":
+        raise BTFError(f"the {kind} plan runs on its own line-protocol rig, not on {profile.name!r}")
     if kind == "bonn81":
-        return bonn81_plan()
+        return bonn81_plan(profile)
     if kind == "dome":
         return dome_plan(lp_path=arg or None)
     if kind == "array":
@@ -319,13 +400,13 @@ def plan_from_spec(spec):
     if kind == "custom":
         if not arg:
             raise BTFError("custom:FILE needs a plan file")
-        return custom_plan(arg)
+        return custom_plan(arg, profile)
     if kind == "grid":
         try:
             nv, nl = (int(t) for t in arg.split(","))
         except ValueError:
             raise BTFError(f"grid:NV,NL needs two integers, got {arg!r}") from None
-        return grid_plan(nv, nl)
+        return grid_plan(nv, nl, profile)
     raise BTFError(f"unknown plan {spec!r} (bonn81, dome[:FILE.lp], array, custom:FILE, grid:NV,NL)")
 
 

@@ -49,8 +49,12 @@ def _atomic_json(path, obj):
 
 
 def encode_png(img):
+    """PNG bytes of an 8-bit RGB (or grey) frame. Huffman coding only: a noisy photo gains nothing
+    from deflate's string matching, which costs more time than the file is smaller (level 1 + Huffman:
+    88 KB, 6 ms for a 224² frame; the default: 98 KB, 7–9 ms)."""
     import cv2
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img,
+                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
     if not ok:
         raise BTFError("PNG encoding failed")
     return buf.tobytes()
@@ -241,8 +245,8 @@ def plan_from_json(d):
     if len(pairs) != len(poses) or pairs.min(initial=0) < 0 or pairs[:, 0].max(initial=0) >= len(views) \
             or pairs[:, 1].max(initial=0) >= len(lights):
         raise BTFError("the session's plan pairs do not match its directions")
-    if prof_name == "gonio":
-        prof = rigmod.gonio_profile()
+    if prof_name in ("gonio", "grbl3"):
+        prof = rigmod.profile_from_json(prof_name, d.get("profile_params"))
     elif prof_name == "array":
         prof = rigmod.RigProfile(name="array", kind="line", leds=lights.vectors, cameras=views.vectors)
     else:
@@ -276,7 +280,7 @@ class SimRigCamera:
         if moving:
             raise BTFError("the camera fired while the rig was moving")
         if self.profile.kind == "grbl":
-            axes = [float(a) for a in state]
+            axes = [float(a) for a in self.profile.gonio_axes(state)[0]]
         else:
             if state["led"] is None:
                 return [], None                     # nothing lit: the camera "returns nothing"
@@ -296,7 +300,7 @@ class SimRigCamera:
 def _measured_deg(profile, position, plan, k):
     """(view θ, φ), (light θ, φ) in degrees where the rig reported being."""
     if profile.kind == "grbl" and position is not None:
-        tv, pv, tl, pl = rigmod.gonio_directions([position])
+        tv, pv, tl, pl = profile.directions([position])
         return [math.degrees(tv[0]), math.degrees(pv[0])], [math.degrees(tl[0]), math.degrees(pl[0])]
     iv, il = plan.pairs[k]
     return ([math.degrees(plan.views.theta[iv]), math.degrees(plan.views.phi[iv])],
@@ -381,11 +385,13 @@ def write_capture_lp(session):
     return path
 
 
-# (camera arm θ, turntable ρ, board wedge tilt) in degrees: the arm only tilts the board about the
-# image x axis; the 20° wedge turned by the turntable tilts it about other axes too, without which
-# the principal point's x is not determined (it came out 4 px off)
-CALIBRATION_POSES = ((0, 0, 0), (30, 0, 0), (40, 60, 0), (20, 0, 20), (20, 90, 20), (20, 180, 20),
-                     (20, -90, 20), (0, 45, 20), (0, 135, 20), (35, -60, 20))
+# (camera arm θ, turntable ρ, board wedge tilt) in degrees: the board flat and on a 30° wedge, seen
+# from the normal to θ 45° all round the turntable. The arm only tilts the board about the image x
+# axis; the wedge turned by the turntable tilts it about every axis, without which the principal
+# point is not determined (10 views: 2–5 px off; these 25: ≤ 2 px in the simulator)
+CALIBRATION_POSES = ((0, 0, 0), (0, 45, 0), *((tv, rho, 0) for tv in (25, 45) for rho in (0, 90, 180, -90)),
+                     *((tv, rho, 30) for tv in (0, 20) for rho in (0, 60, 120, 180, -120, -60)),
+                     *((40, rho, 30) for rho in (30, 150, -90)))
 
 
 def capture_calibration(session, rig, camera, poses=CALIBRATION_POSES):
@@ -414,12 +420,8 @@ def capture_calibration(session, rig, camera, poses=CALIBRATION_POSES):
 # ---------------------------------------------------------------------------
 
 def _read_u8(session, fi):
-    from ..imageio import read_image
-    p = os.path.join(session.path, fi["name"])
-    img = read_image(p, linearize=False)
-    if img.ndim != 3 or img.shape[2] < 3:
-        raise BTFError("a capture frame must be an RGB image", p)
-    return np.clip(np.round(img[..., :3] * 255), 0, 255).astype(np.uint8)
+    from .backends import read_frame_u8
+    return read_frame_u8(os.path.join(session.path, fi["name"]), require_rgb=True)
 
 
 def lens_calibration(session, calibration_dir=None):
@@ -477,6 +479,7 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
     nv, nl = len(plan.views), len(plan.lights)
     data = np.zeros((nv, nl, T, T, 3), np.float32)
     reg_px = np.full((nv, nl), np.nan)
+    reg_ecc = np.zeros((nv, nl))
     how = [["" for _ in range(nl)] for _ in range(nv)]
     measured = np.zeros((nv, nl, 4))
     t0 = time.monotonic()
@@ -488,7 +491,8 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
         pos = r.get("position")
         model = None
         if distance is not None and pos is not None and plan.profile.kind == "grbl":
-            model = (pos[0], pos[1], distance)
+            ax = plan.profile.gonio_axes([pos])[0]            # camera θ and turntable ρ of the rig
+            model = (ax[0], ax[1], distance)
         elif distance is not None:
             tv, pv = (math.radians(a) for a in r["measured_view_deg"])
             tl, pl = (math.radians(a) for a in r["measured_light_deg"])
@@ -504,15 +508,19 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
             details.append({"pose": k, "iv": iv, "il": il, "position": pos, **info, "K": K, "dist": dist})
         reg_px[iv, il] = np.nan if info["registration_px"] is None else info["registration_px"]
         how[iv][il] = info["registration"]
+        reg_ecc[iv, il] = info.get("registration_ecc", 0.0)
         measured[iv, il] = r["measured_view_deg"] + r["measured_light_deg"]
         if progress:
             progress(n + 1, len(recs))
     seconds = time.monotonic() - t0
     # flat lists of numbers (the container's meta keeps flat lists): view-major, light-minor;
-    # registration -1 = registered from the rig model (markers too foreshortened to detect)
+    # registration_px -1 = no marker fit residual: registered photometrically (markers too
+    # foreshortened to decode; registration_ecc > 0 is its correlation) or from the rig model alone
     meta = {"format": "capture", "session": os.path.abspath(session.path), "plan": plan.name,
             "lens": {k: v for k, v in cal.items()}, "layout": "view-major, light-minor",
             "registration_px": [round(float(v), 4) if np.isfinite(v) else -1.0 for v in reg_px.ravel()],
+            "registration_ecc": [round(float(v), 5) for v in reg_ecc.ravel()],
+            "registration_photometric_images": int(sum(h == "photometric" for row in how for h in row)),
             "registration_model_images": int(sum(h == "model" for row in how for h in row)),
             "measured_angles_deg": [round(float(v), 4) for v in measured.ravel()],
             "postprocess_s_per_image": seconds / max(1, len(recs))}
@@ -522,4 +530,5 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
     return {"out": out, "images": len(recs), "registration_px_max": float(finite.max()) if finite.size else None,
             "registration_px_mean": float(finite.mean()) if finite.size else None,
             "model_registered": int(sum(h == "model" for row in how for h in row)),
+            "photometric_registered": int(sum(h == "photometric" for row in how for h in row)),
             "lens": cal, "seconds_per_image": seconds / max(1, len(recs))}

@@ -771,16 +771,21 @@ _REGISTRY_LOCK = threading.Lock()
 GONIO_AXES = "XYZA"
 GONIO_LIMITS = [(0.0, 80.0), (-180.0, 180.0), (0.0, 80.0), (-180.0, 180.0)]
 GONIO_RATES = [1800.0, 3600.0, 1800.0, 3600.0]
+GRBL3_LIMITS = [(0.0, 85.0), (-180.0, 180.0), (-180.0, 180.0)]
+GRBL3_RATES = [1800.0, 3600.0, 3600.0]
 
 
 def parse_sim_url(url):
-    """``sim://grbl?faults=a,b&seed=N&every=K&speed=S&delay=D&version=1.1h&rig=NAME`` → (kind, options)."""
+    """``sim://grbl?faults=a,b&seed=N&every=K&speed=S&delay=D&version=1.1h&rig=NAME`` → (kind, options).
+
+    ``sim://grbl`` is the four-axis gonioreflectometer, ``sim://grbl3`` a stock three-axis board
+    (the ``grbl3`` rig profile); ``rig=NAME`` only makes the URL (and so the device) distinct."""
     parts = urllib.parse.urlsplit(url)
     if parts.scheme.lower() != "sim":
         raise BTFError("not a simulator URL (sim://grbl or sim://dome)", url)
     kind = (parts.netloc or parts.path.strip("/")).lower()
-    if kind not in ("grbl", "dome", "array", "turntable"):
-        raise BTFError(f"unknown simulated device {kind!r} (grbl, dome, array, turntable)", url)
+    if kind not in ("grbl", "grbl3", "dome", "array", "turntable"):
+        raise BTFError(f"unknown simulated device {kind!r} (grbl, grbl3, dome, array, turntable)", url)
     q = {k: v[-1] for k, v in urllib.parse.parse_qs(parts.query, keep_blank_values=True).items()}
     opts = {}
     try:
@@ -809,6 +814,10 @@ def make_device(kind, opts):
     if kind == "grbl":
         opts.setdefault("speed", 20.0)
         return SimGrbl(axes=GONIO_AXES, limits=GONIO_LIMITS, rates=GONIO_RATES, **opts)
+    if kind == "grbl3":
+        # a stock three-axis board: X light arm θ, Y light arm azimuth, Z turntable (rig.GRBL3)
+        opts.setdefault("speed", 20.0)
+        return SimGrbl(axes="XYZ", limits=GRBL3_LIMITS, rates=GRBL3_RATES, **opts)
     opts.pop("version", None)
     if kind == "array":
         opts.setdefault("cams", 151)
