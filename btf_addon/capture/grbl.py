@@ -18,7 +18,7 @@ import re
 import time
 
 from ..errors import BTFError
-from .ports import pop_line
+from .ports import close_port, pop_line
 
 # grbl/grbl doc/csv/error_codes_en_US.csv (1.1)
 ERROR_CODES = {
@@ -264,12 +264,7 @@ class GrblDriver:
         return self
 
     def close(self):
-        if self.ser is not None:
-            try:
-                self.ser.close()
-            except Exception:
-                pass
-        self.ser = None
+        self.ser = close_port(self.ser)
 
     def __enter__(self):
         return self.open() if self.ser is None else self

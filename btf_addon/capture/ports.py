@@ -32,6 +32,18 @@ def open_port(url, baudrate=115200, timeout=0.05):
         raise BTFError(f"the port does not open ({e})", url) from None
 
 
+def close_port(ser):
+    """Close a pyserial port, quietly: a port that is already gone (unplugged, a dropped socket, a
+    simulator that disconnected) raises on close, and closing is what a driver does while
+    recovering from exactly that. ``None`` is fine. Returns None, for ``self.ser = close_port(self.ser)``."""
+    if ser is not None:
+        try:
+            ser.close()
+        except Exception:
+            pass
+    return None
+
+
 def pop_line(buf):
     """Take the next line off ``buf`` (a bytearray of received bytes).
 

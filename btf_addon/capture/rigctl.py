@@ -19,7 +19,7 @@ import time
 
 from ..errors import BTFError
 from . import grbl as g
-from .ports import pop_line
+from .ports import close_port, pop_line
 
 
 class CaptureAborted(BTFError):
@@ -182,12 +182,7 @@ class LineDriver:
         return self
 
     def close(self):
-        if self.ser is not None:
-            try:
-                self.ser.close()
-            except Exception:
-                pass
-        self.ser = None
+        self.ser = close_port(self.ser)
 
     def _read_line(self, deadline):
         import serial
