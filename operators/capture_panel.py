@@ -79,6 +79,14 @@ class BTF_PG_capture(bpy.types.PropertyGroup):
                                    description="Serial port, socket://HOST:PORT or sim://grbl?faults=…")
     plan: bpy.props.StringProperty(name="Plan", default="grid:5,5",
                                    description="bonn81 | dome[:FILE.lp] | array | custom:FILE | grid:NV,NL")
+    rig: bpy.props.EnumProperty(
+        name="Rig", default="gonio",
+        items=[("gonio", "Gonioreflectometer (4 axes)", "GRBL X camera arm θ, Y turntable, Z light arm θ, A light azimuth"),
+               ("grbl3", "3-axis GRBL, fixed camera", "GRBL X light arm θ, Y light azimuth, Z turntable; "
+                "the camera fixed at the θ below (port sim://grbl3 for the simulator)")],
+        description="Rig profile of the pose plans (bonn81, grid, custom); the dome and array plans bring their own")
+    camera_theta: bpy.props.FloatProperty(name="Camera θ", default=0.0, min=0.0, max=85.0,
+                                          description="3-axis rig: the fixed camera's angle from the normal (degrees)")
     camera: bpy.props.EnumProperty(name="Camera", items=[("sim", "Simulated", "The simulated rig's camera")])
     exposures: bpy.props.StringProperty(name="Exposures", default="0.25,1,4", description="Bracket, seconds")
     texels: bpy.props.IntProperty(name="Texels", default=64, min=8, max=4096)
@@ -117,8 +125,11 @@ class BTF_OT_capture_start(bpy.types.Operator):
         except ValueError:
             self.report({"ERROR"}, f"Exposures must be seconds separated by commas, not {s.exposures!r}")
             return {"CANCELLED"}
+        plan_kind = s.plan.partition(":")[0].lower()
+        rig = None if plan_kind in ("dome", "array") else (
+            f"grbl3:{s.camera_theta:g}" if s.rig == "grbl3" else s.rig)
         _job = CaptureJob(port=s.port, plan_spec=s.plan, out=bpy.path.abspath(s.session), camera=s.camera,
-                          resume=s.resume, exposures=exposures, texels=s.texels)
+                          resume=s.resume, exposures=exposures, texels=s.texels, rig=rig)
         wait = self.mode == "WAIT" or (self.mode == "AUTO" and bpy.app.background)
         try:
             _job.start(wait=wait)
@@ -183,6 +194,9 @@ class BTF_PT_capture(bpy.types.Panel):
         col = layout.column()
         col.prop(s, "port")
         col.prop(s, "plan")
+        col.prop(s, "rig")
+        if s.rig == "grbl3":
+            col.prop(s, "camera_theta")
         col.prop(s, "camera")
         col.prop(s, "exposures")
         col.prop(s, "texels")

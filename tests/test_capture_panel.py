@@ -45,6 +45,20 @@ def test_background_capture_then_threaded_abort_and_resume(registered, tmp_path)
     assert tuple(img.size) == (224, 224) and max(img.pixels[:4000]) > 0
     m = json.load(open(tmp_path / "a" / "manifest.json"))
     assert m["status"] == "complete" and len(m["images"]) == 4
+    assert m["plan"]["profile"] == "gonio" and "calibration" in m
+
+    # the three-axis rig profile from the panel: the plan's poses are X/Y/Z, the camera fixed
+    s.port = "sim://grbl3?speed=300&rig=panel3"
+    s.rig = "grbl3"
+    s.camera_theta = 0.0
+    s.plan = "grid:1,3"
+    s.session = str(tmp_path / "c")
+    assert bpy.ops.btf.capture_start() == {"FINISHED"}
+    m = json.load(open(tmp_path / "c" / "manifest.json"))
+    assert m["status"] == "complete" and len(m["images"]) == 3
+    assert m["plan"]["profile"] == "grbl3" and m["plan"]["profile_params"] == {"camera_theta_deg": 0.0}
+    assert all(len(p) == 3 for p in m["plan"]["poses"])
+    s.rig = "gonio"
 
     # threaded: abort (Ctrl-X to the rig) after the first pose, then resume to completion
     mod = _capture_module("capture_panel")
