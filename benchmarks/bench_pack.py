@@ -9,7 +9,7 @@ in the same run:
 
 * ``hero``      the demo's product shot (``demo.PRODUCT_SHOT`` at ``demo.PRODUCT_SIZE``);
 * ``batch``     the three default batch shots (``batch.DEFAULT_SHOTS``) plus a 4-frame turntable;
-* ``far``       the hero camera pulled back to 4× its distance (the product small on screen);
+* ``far``       the hero camera pulled back to 8× its distance (the product small on screen);
 * ``frontal``   an orthographic camera straight down on the cushion's top.
 
 Each case packs with error budgets 0 (views and MIP levels only) and 0.02 / 0.05 (components too) and
@@ -89,7 +89,7 @@ def main(argv=None):
     cases = {
         "hero": ([("hero", hero)], demo.PRODUCT_SIZE, 0),
         "batch": (list(B.DEFAULT_SHOTS), B.DEFAULT_RESOLUTION, 4),
-        "far": ([("far", f"orbit:{th},{ph},{4 * dist}")], demo.PRODUCT_SIZE, 0),
+        "far": ([("far", f"orbit:{th},{ph},{8 * dist}")], demo.PRODUCT_SIZE, 0),
         "frontal": ([("frontal", {"kind": "top-ortho"})], (320, 320), 0),
     }
     budgets = [float(b) for b in a.budgets.split(",")]

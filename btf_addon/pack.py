@@ -601,13 +601,16 @@ def render_error(full, packed, analysis, material, mip_offset):
 # packing
 # ---------------------------------------------------------------------------
 
+SHADER_FILE = "btf_material.osl"     # the generated source beside the packed images (shaders/scene_analysis.py)
+
+
 def folder_bytes(folder):
-    """Bytes a renderer of the folder reads: every file in it (factor images, factors.json, env tables,
-    shader source) but pack.json."""
+    """Bytes a renderer of the folder reads: every file in it (factor images, factors.json, env tables)
+    but pack.json and the generated shader source (a material compiles its own, INTERNAL)."""
     total = 0
     for fn in os.listdir(folder):
         p = os.path.join(folder, fn)
-        if os.path.isfile(p) and fn != PACK_MANIFEST:
+        if os.path.isfile(p) and fn not in (PACK_MANIFEST, SHADER_FILE):
             total += os.path.getsize(p)
     return total
 

@@ -36,7 +36,7 @@ from ..btf_addon import pack as P
 from ..btf_addon.errors import BTFError
 
 MAX_FRAMES = 24
-OSL_NAME = "btf_material.osl"
+OSL_NAME = P.SHADER_FILE
 
 
 # ---------------------------------------------------------------------------
@@ -169,15 +169,25 @@ def _mesh_data(obj_eval, matrix):
 
 
 def _bary(p, a, b, c):
+    """Barycentric weights ``(N, 3)`` of points ``p`` in triangles (a, b, c), all ``(N, 3)``."""
     v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = v0 @ v0, v0 @ v1, v1 @ v1
-    d20, d21 = v2 @ v0, v2 @ v1
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
     den = d00 * d11 - d01 * d01
-    if abs(den) < 1e-30:
-        return np.array([1.0, 0.0, 0.0])
+    den = np.where(np.abs(den) < 1e-30, 1e-30, den)
     v = (d11 * d20 - d01 * d21) / den
     w = (d00 * d21 - d01 * d20) / den
-    return np.array([1 - v - w, v, w])
+    return np.stack([1 - v - w, v, w], axis=1)
+
+
+def _poly_tris(md):
+    """(n_polygons, m) loop-triangle indices of each polygon, padded with its first."""
+    m = max((len(t) for t in md["by_poly"].values()), default=1)
+    out = np.zeros((len(md["mat_idx"]), m), np.int64)
+    for p, ts in md["by_poly"].items():
+        out[p, :len(ts)] = ts
+        out[p, len(ts):] = ts[0]
+    return out
 
 
 def analyse_view(scene, depsgraph, cam_obj, materials, max_side=P.ANALYSIS_MAX_SIDE):
@@ -188,8 +198,7 @@ def analyse_view(scene, depsgraph, cam_obj, materials, max_side=P.ANALYSIS_MAX_S
     o, d, *_ = P.camera_rays(cam, grid)
     clip = float(cam_obj.data.clip_end)
     meshes = {}
-    raw = {}
-    seen = {}
+    per_obj = {}
     for k in range(len(o)):
         ok, loc, _n, face, obj, matrix = scene.ray_cast(depsgraph, Vector(o[k]), Vector(d[k]), distance=clip)
         if not ok or obj is None or obj.type != "MESH":
@@ -197,32 +206,54 @@ def analyse_view(scene, depsgraph, cam_obj, materials, max_side=P.ANALYSIS_MAX_S
         key = obj.name
         if key not in meshes:
             ev = obj.evaluated_get(depsgraph)
-            meshes[key] = (_mesh_data(ev, matrix), [s.material for s in ev.material_slots])
-        md, slots = meshes[key]
-        if face < 0 or face >= len(md["mat_idx"]):
+            slots = [s.material for s in ev.material_slots]
+            if not any(m is not None and m.name in materials for m in slots):
+                meshes[key] = None          # no BTF material on it: an occluder only
+            else:
+                md = _mesh_data(ev, matrix)
+                meshes[key] = (md, slots, _poly_tris(md))
+        if meshes[key] is None:
             continue
-        mi = int(md["mat_idx"][face])
-        mat = slots[mi] if mi < len(slots) else None
-        if mat is None or mat.name not in materials or not md["has_uv"]:
+        per_obj.setdefault(key, []).append((k, face, tuple(loc)))
+    raw, seen = {}, {}
+    for key, rows in per_obj.items():
+        md, slots, ptris = meshes[key]
+        if not md["has_uv"]:
             continue
-        p = np.array(loc, dtype=np.float64)
-        best, bb = None, None
-        for t in md["by_poly"].get(int(face), []):
-            b = _bary(p, *md["co"][md["tri_v"][t]])
-            if best is None or b.min() > bb.min():
-                best, bb = t, b
-        if best is None:
-            continue
-        r = raw.setdefault(mat.name, {"pixel": [], "t": [], "p": [], "n": [], "uv": [], "b": []})
-        r["pixel"].append(k)
-        r["t"].append(float((p - o[k]) @ d[k]))
-        r["p"].append(md["co"][md["tri_v"][best]])
-        r["n"].append(md["nrm"][md["tri_l"][best]])
-        r["uv"].append(md["uv"][md["tri_l"][best]])
-        r["b"].append(np.clip(bb, 0, None) / max(np.clip(bb, 0, None).sum(), 1e-30))
-        seen.setdefault(mat.name, set()).add(obj.name)
-    hits = {name: P.make_hits(cam, r["pixel"], r["t"], np.array(r["p"]), np.array(r["uv"]), np.array(r["n"]),
-                              np.array(r["b"]), grid) for name, r in raw.items()}
+        k = np.array([r[0] for r in rows], np.int64)
+        face = np.array([r[1] for r in rows], np.int64)
+        p = np.array([r[2] for r in rows], np.float64)
+        good = (face >= 0) & (face < len(md["mat_idx"]))
+        k, face, p = k[good], face[good], p[good]
+        mi = md["mat_idx"][face]
+        names = np.array([slots[i].name if i < len(slots) and slots[i] is not None else "" for i in mi])
+        cand = ptris[face]                                             # (n, m)
+        tv = md["tri_v"][cand]                                         # (n, m, 3)
+        bs = np.stack([_bary(p, *(md["co"][tv[:, j, c]] for c in range(3))) for j in range(cand.shape[1])], 1)
+        best = np.argmax(bs.min(axis=2), axis=1)
+        r_ = np.arange(len(k))
+        tri = cand[r_, best]
+        bb = np.clip(bs[r_, best], 0, None)
+        bb /= np.maximum(bb.sum(1, keepdims=True), 1e-30)
+        for name in materials:
+            sel = np.flatnonzero(names == name)
+            if not len(sel):
+                continue
+            e = raw.setdefault(name, {"pixel": [], "p": [], "n": [], "uv": [], "b": [], "pt": []})
+            e["pixel"].append(k[sel])
+            e["pt"].append(p[sel])
+            e["p"].append(md["co"][md["tri_v"][tri[sel]]])
+            e["n"].append(md["nrm"][md["tri_l"][tri[sel]]])
+            e["uv"].append(md["uv"][md["tri_l"][tri[sel]]])
+            e["b"].append(bb[sel])
+            seen.setdefault(name, set()).add(key)
+    hits = {}
+    for name, e in raw.items():
+        kk, pt = np.concatenate(e["pixel"]), np.concatenate(e["pt"])
+        order = np.argsort(kk)
+        t = ((pt - o[kk]) * d[kk]).sum(1)
+        cat = {f: np.concatenate(e[f])[order] for f in ("p", "n", "uv", "b")}
+        hits[name] = P.make_hits(cam, kk[order], t[order], cat["p"], cat["uv"], cat["n"], cat["b"], grid)
     return cam, grid, hits, {k: sorted(v) for k, v in seen.items()}
 
 
@@ -329,7 +360,8 @@ def pack_blend_scene(scene, out_dir, views=None, materials=None, env_lights=64, 
         shader = write_shader_source(scene, rep["out"], world)
         rep["env"] = {"world_gives_light": bool(world.get("gives_light")), "world_kind": world.get("kind"),
                       "table": next(iter(extra.get(name) or {}), None)}
-        rep["shader"] = {"file": os.path.basename(shader), "light_kinds": [k for k, _ in light_kinds(scene)]}
+        rep["shader"] = {"file": os.path.basename(shader), "bytes": os.path.getsize(shader),
+                         "light_kinds": [k for k, _ in light_kinds(scene)]}
         _update_pack_json(rep)
     return reports, analysis
 
