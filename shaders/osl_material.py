@@ -346,8 +346,16 @@ class _Gen:
             s += [f"        int t = btf_wang_tile(btf_fdiv(c, {T}), btf_fdiv(r, {T}));",
                   f"        color m = btf_texel(f, (t % 4) * {T} + btf_imod(c, {T}), (t / 4) * {T} + btf_imod(r, {T}), "
                   f"{4 * T}.0, {4 * T}.0, al);"]
+        # B = 1: this output texel starts a translated 2×2 block of the source; at level 0 its 3
+        # neighbours' taps follow without fetching them (coverage_images.contiguity)
         s += ["        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
               "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
+              "        if (k == 0 && lvl == 0 && m[2] > 0.5) {",
+              f"            tapc[1] = btf_imod(tapc[0] + 1, {self.tw}); tapr[1] = tapr[0];",
+              f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {self.th});",
+              "            tapc[3] = tapc[1]; tapr[3] = tapr[2];",
+              "            break;",
+              "        }",
               "    }",
               "}"]
         return "\n".join(s) + "\n"
@@ -394,8 +402,24 @@ class _Gen:
                 f"btf_cover_taps(f_cov, UV, {lv}, tapc, tapr, tapw);"
             s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{", f"{i2}{taps}"]
             if self.set_mode == "shared" and not self.clustered:
+                # taps that form a translated 2×2 source block (inside a patch): one bilinear fetch per group
+                # at the source position equals the 4-corner blend; across a seam, the 4 corners Closest
+                sfx = self.level_suffix(lv)
+                s += [f"{i2}if (tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0] && tapc[2] == tapc[0] && "
+                      f"tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[3] == tapc[1] && tapr[3] == tapr[2]) {{",
+                      f"{i2}    float s_ = (tapc[0] + 0.5 + tapw[1] + tapw[3]) / {tw}.0, "
+                      f"t_ = (tapr[0] + 0.5 + tapw[2] + tapw[3]) / {th}.0;"]
+                for g in range(self.nsg):
+                    s.append(f"{i2}    {{ float al = 0; color c = texture(f_sg{g:02d}{sfx}, s_, t_, 0, 0, 0, 0, "
+                             f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
+                    for p, val in _rgba(g, self.P, "c"):
+                        s.append(f"{i2}      g[{p}] = {val};")
+                    s.append(f"{i2}    }}")
+                s.append(f"{i2}}} else {{")
                 for c in range(4):
-                    s += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2, weight=f"tapw[{c}]", level=lv)
+                    s += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2 + "    ", weight=f"tapw[{c}]",
+                                              level=lv)
+                s.append(f"{i2}}}")
             elif self.set_mode == "shared":
                 for c in range(4):
                     s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", i2, level=lv)

@@ -207,6 +207,16 @@ def test_a_damaged_map_is_refused_at_load_and_by_the_checksum(cov, tmp_path):
     p.write_bytes(bytes(raw[:100]))             # truncated: refused on every load (one stat)
     with pytest.raises(BTFError, match="coverage_idmap.exr"):
         fi.load_factor_images(d)
+    # a contiguity hint (B) that disagrees with the coordinates, even with matching checksums
+    shutil.copy(os.path.join(cov["dirs"]["fmf_quilt"], ci.COVERAGE_FILE), p)
+    img = read_exr(p)
+    assert img[..., 2].min() == 0 and img[..., 2].max() == 1        # patches and seams both present
+    img[..., 2] = 1 - img[..., 2]
+    write_exr(p, img)
+    man["files"][ci.COVERAGE_FILE] = fi.file_record(str(p))
+    json.dump(man, open(d / fi.MANIFEST, "w"))
+    with pytest.raises(BTFError, match="contiguity channel"):
+        fi.load_factor_images(d)
 
 
 def test_closure_folders_take_the_map_too(cov, tmp_path):
@@ -265,7 +275,8 @@ def _check(label, img, emu, truth, mask, emu_bound, truth_bound):
 
 
 @pytest.mark.bpy
-@pytest.mark.parametrize("key,cam", [("fmf_quilt", "top-ortho"), ("pcmf_wang", ORBIT), ("pvmf_quilt", ORBIT)])
+@pytest.mark.parametrize("key,cam", [("fmf_quilt", "top-ortho"), ("fmf_wang", ORBIT), ("pcmf_wang", ORBIT),
+                                     ("pvmf_quilt", ORBIT)])
 def test_osl_path_through_the_map(bpy, ext, cov, tmp_path, key, cam):
     om = _mod("osl_material")
     # mip off: the emulation and the reference read level 0 (the minified case is the next test)

@@ -6,7 +6,10 @@ A ``synth`` output folder (``python -m btf_addon synth``: ``idmap.exr`` + ``synt
 ``factors.json`` / ``closure.json`` names it under ``"coverage"`` (with its size and sha256 in ``files``,
 so the load, apply, render and F12 checks refuse a damaged map like any other image).
 
-Files (float32 OpenEXR RGB, R = source texel x, G = source texel y, B = 0, row 0 = top; Closest only)
+Files (float32 OpenEXR RGB, R = source texel x, G = source texel y, row 0 = top; Closest only;
+B = 1 where the 2×2 block of output texels starting at this one is a translated 2×2 block of the source
+(right neighbour at x + 1, lower at y + 1, modulo the sample), else 0 — a hint that lets the OSL shader
+fetch one map texel and filter the source bilinearly there; checked against R, G at every load)
     ``coverage_idmap.exr``  the output grid ``W_out × H_out``: output texel (col, row) reads source texel
                             (R, G) of the sample (``tile``, ``quilt``, ``pixel``);
     ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
@@ -143,6 +146,25 @@ def read_synth_dir(coverage_dir):
     return out
 
 
+def contiguity(xy, sw, sh, wrap=True):
+    """float32 ``(H, W)``: 1 where output texels (r, c), (r, c+1), (r+1, c), (r+1, c+1) read source texels
+    (x, y), (x+1, y), (x, y+1), (x+1, y+1) modulo the ``sw × sh`` sample (the factors wrap). ``wrap``: the
+    output grid repeats (else its last row and column are 0). ``xy`` int ``(H, W, 2)`` source (x, y)."""
+    xy = np.asarray(xy, dtype=np.int64)
+    size = np.array([sw, sh])
+
+    def shifted(dy, dx):
+        return np.roll(np.roll(xy, -dy, axis=0), -dx, axis=1)
+
+    ok = np.ones(xy.shape[:2], bool)
+    for dy, dx in ((0, 1), (1, 0), (1, 1)):
+        ok &= np.all(np.mod(shifted(dy, dx) - xy, size) == np.mod([dx, dy], size), axis=-1)
+    if not wrap:
+        ok[-1, :] = False
+        ok[:, -1] = False
+    return ok.astype(np.float32)
+
+
 def _atlas_tiles(xy, T):
     """(4T, 4T, 2) -> (16, T, T, 2), tile t at column t % 4, row t // 4."""
     return xy.reshape(WANG_ATLAS_COLS, T, WANG_ATLAS_COLS, T, 2).transpose(0, 2, 1, 3, 4).reshape(16, T, T, 2)
@@ -180,14 +202,20 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     _check_source(cov, source_size[0], source_size[1], cov.get("path"), folder)
     W, H = cov["size"]
     wang = cov["wang"]
+    sw, sh = (int(v) for v in source_size)
     if wang is None:
         xy = cov["idmap"]
         fname = COVERAGE_FILE
+        flag = contiguity(xy, sw, sh)
     else:
         xy = _tiles_atlas(wang["tiles"])
         fname = COVERAGE_WANG_FILE
+        # inside a tile only: across its border the neighbour is another cell's tile
+        flag = _tiles_atlas(np.stack([contiguity(t, sw, sh, wrap=False) for t in wang["tiles"]])[..., None]
+                            .repeat(2, -1))[..., 0]
     img = np.zeros(xy.shape[:2] + (3,), np.float32)
     img[..., :2] = xy
+    img[..., 2] = flag
     write_exr(os.path.join(folder, fname), img, half=False)
     levels = min(int(max_levels), _n_levels(W, H))
     if wang is not None:
@@ -326,12 +354,13 @@ class CoverageMap:
             raise BTFError(f"{where}.levels: {self.levels} not within 1..{_n_levels(self.width, self.height)}", mpath)
         self.src_w, self.src_h = sw, sh
         p = schema.confined(folder, fname, mpath, f"{where}.file")
-        img = read_exr(p, channels=["R", "G"], finite=True)
+        img = read_exr(p, channels=["R", "G", "B"], finite=True)
         self.wang = None
         if wang is None:
             if img.shape[:2] != (self.height, self.width):
                 raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, {where} declares {self.width}×{self.height}", p)
             self.map = _whole_in_range(img, sw, sh, p)
+            flag = contiguity(self.map, sw, sh)
         else:
             try:
                 T = int(wang["tile"])
@@ -346,6 +375,10 @@ class CoverageMap:
                 raise BTFError(f"{where}.wang.period: a tileable Wang map needs period = size / tile", mpath)
             self.wang = {"tile": T, "period": period if self.tileable else None,
                          "tiles": _atlas_tiles(_whole_in_range(img, sw, sh, p), T)}
+            flag = _tiles_atlas(np.stack([contiguity(t, sw, sh, wrap=False) for t in self.wang["tiles"]])[..., None]
+                                .repeat(2, -1))[..., 0]
+        if np.any(img[..., 2] != flag):
+            raise BTFError("the ID map's contiguity channel (B) disagrees with its source coordinates (R, G)", p)
         self.file = p
 
     @property
