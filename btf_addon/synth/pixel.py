@@ -109,45 +109,47 @@ def _kcoherence(N, k, r, block_entries=1 << 24):
     return out
 
 
-def _causal_scan(El, K, sh, sw, r, tileable, rng):
+def _causal_scan(El, Kshift, sh, sw, r, tileable, rng):
     """Wei–Levoy scan-line synthesis of the coarsest level: each texel, in raster order, takes the
     k-coherence candidate of its already-synthesized neighbours whose causal (L-shaped) neighbourhood
     matches best. Sequential, so the phase of a structure propagates over the whole output (what the
     parallel passes alone cannot do); the coarsest level is small, so the Python loop stays cheap.
+
+    ``Kshift`` ``(9, n_ex, k)``: the shifted k-coherence tables of ``_shift_tables``. Returns the flat
+    ID map ``(sh, sw)`` (source y·ew + x).
     """
     eh, ew = El.shape[:2]
-    S = np.full((sh, sw, 2), -1, dtype=np.int64)
+    Sf = np.full(sh * sw, -1, dtype=np.int64)
     # every already-synthesized texel of the neighbourhood counts: in raster order that is the causal
     # L-shape, and for a toroidal output also what wraps around onto the first rows and columns
-    causal = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
-    cand_offs = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
-    off = np.array(causal)
+    off = np.array([(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)])
+    nb = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)])
+    nb_table = (nb[:, 0] + 1) * 3 + nb[:, 1] + 1
     for y in range(sh):
         for x in range(sw):
             qy, qx = y + off[:, 0], x + off[:, 1]
+            ny, nx = y + nb[:, 0], x + nb[:, 1]
             if tileable:
-                qy, qx = qy % sh, qx % sw
+                qy, qx, ny, nx = qy % sh, qx % sw, ny % sh, nx % sw
             ok = (qy >= 0) & (qy < sh) & (qx >= 0) & (qx < sw)
-            qy, qx = np.clip(qy, 0, sh - 1), np.clip(qx, 0, sw - 1)
-            ok &= S[qy, qx, 0] >= 0
-            cands = [np.array([[rng.integers(eh), rng.integers(ew)]])]
-            for dy, dx in cand_offs:
-                ny, nx = y + dy, x + dx
-                if tileable:
-                    ny, nx = ny % sh, nx % sw
-                if 0 <= ny < sh and 0 <= nx < sw and S[ny, nx, 0] >= 0:
-                    c = K[S[ny, nx, 0], S[ny, nx, 1]] - np.array([dy, dx])
-                    cands.append(c[(c[:, 0] >= 0) & (c[:, 0] < eh) & (c[:, 1] >= 0) & (c[:, 1] < ew)])
-            C = np.concatenate(cands, axis=0)
+            src = np.where(ok, Sf[np.where(ok, qy * sw + qx, 0)], -1)
+            ok &= src >= 0
+            inside = (ny >= 0) & (ny < sh) & (nx >= 0) & (nx < sw)
+            nsrc = np.where(inside, Sf[np.where(inside, ny * sw + nx, 0)], -1)
+            has = nsrc >= 0
+            # the neighbours' k-coherence sets shifted back by their offsets; those off the exemplar dropped
+            c = Kshift[nb_table[has], nsrc[has]].reshape(-1)
+            first = rng.integers(eh) * ew + rng.integers(ew)
+            C = np.concatenate([[first], c[c >= 0]])
             if not ok.any():
-                S[y, x] = C[0]
+                Sf[y * sw + x] = C[0]
                 continue
-            o = El[S[qy[ok], qx[ok], 0], S[qy[ok], qx[ok], 1]]                      # (n, d)
-            cy = np.clip(C[:, None, 0] + off[ok][None, :, 0], 0, eh - 1)
-            cx = np.clip(C[:, None, 1] + off[ok][None, :, 1], 0, ew - 1)
+            o = El.reshape(eh * ew, -1)[src[ok]]                                    # (n, d)
+            cy = np.clip(C[:, None] // ew + off[ok][None, :, 0], 0, eh - 1)
+            cx = np.clip(C[:, None] % ew + off[ok][None, :, 1], 0, ew - 1)
             d = ((El[cy, cx] - o[None]) ** 2).sum(axis=(1, 2))
-            S[y, x] = C[int(d.argmin())]
-    return S
+            Sf[y * sw + x] = C[int(d.argmin())]
+    return Sf.reshape(sh, sw)
 
 
 def _shift_tables(K, eh, ew):
@@ -245,18 +247,16 @@ def pixel_synthesis(E, out_h, out_w, radius=2, k=4, levels=None, passes=2, tilea
         nmu, nbasis = _pca(Nx_full, neigh_dims)
         Nx = ((Nx_full - nmu) @ nbasis).astype(np.float32).reshape(eh, ew, -1)
         K = _kcoherence(Nx, k, radius)
+        Kshift = _shift_tables(K, eh, ew)
         if S is None:
-            K2 = np.stack(np.divmod(K, ew), axis=-1).reshape(eh, ew, k, 2)
-            S = _causal_scan(El, K2, sh, sw, radius, tileable, rng)
+            Sf = _causal_scan(El, Kshift, sh, sw, radius, tileable, rng)
         else:
             up = 2 * S[np.arange(sh)[:, None] // 2, np.arange(sw)[None, :] // 2]
             up[..., 0] += (np.arange(sh) % 2)[:, None]
             up[..., 1] += (np.arange(sw) % 2)[None, :]
-            S = np.stack([np.clip(up[..., 0], 0, eh - 1), np.clip(up[..., 1], 0, ew - 1)], -1)
-        Sf = S[..., 0] * ew + S[..., 1]
+            Sf = np.clip(up[..., 0], 0, eh - 1) * ew + np.clip(up[..., 1], 0, ew - 1)
         Elf = El.reshape(eh * ew, -1)
         Nxf = np.ascontiguousarray(Nx.reshape(eh * ew, -1))
-        Kshift = _shift_tables(K, eh, ew)
         nbasis32 = nbasis.astype(np.float32)
         nmu32 = (nmu @ nbasis).astype(np.float32)
         for _ in range(passes):
