@@ -194,54 +194,59 @@ def refine_corners(lum, markers, K, dist, n_per_side=14):
     between the black border and the grey plate, which is where a box-filtered step is, in linear
     units — not in gamma-encoded ones). Along every side, points at the mid level are found on
     normals to the coarse side, undistorted, and a line is fitted (total least squares) through
-    them; the corners are the intersections of adjacent lines. Returns {id: (4, 2)}.
+    them; the corners are the intersections of adjacent lines. Returns {id: (4, 2)}; a marker with a
+    side of fewer than 4 edge points is left out. All markers and sides in one ``cv2.remap``.
     """
     import cv2
-    out = {}
+    if not markers:
+        return {}
+    ids = list(markers)
+    a = np.stack([np.asarray(markers[i], np.float64) for i in ids])         # (M, 4, 2) corners
+    b = np.roll(a, -1, axis=1)                                               # side j: corner j → j+1
+    t = np.linspace(0.15, 0.85, n_per_side)
+    p = a[:, :, None, :] + t[None, None, :, None] * (b - a)[:, :, None, :]   # (M, 4, n, 2)
+    d = (b - a) / np.maximum(np.linalg.norm(b - a, axis=-1, keepdims=True), 1e-9)
+    nrm = np.stack([d[..., 1], -d[..., 0]], -1)
+    outward = np.sum(nrm * ((a + b) / 2 - a.mean(axis=1, keepdims=True)), -1) >= 0
+    nrm = np.where(outward[..., None], nrm, -nrm)
     s = np.arange(-2.5, 2.51, 0.1)
-    for mid, c in markers.items():
-        centre = c.mean(axis=0)
-        lines = []
-        for j in range(4):
-            a, b = c[j], c[(j + 1) % 4]
-            t = np.linspace(0.15, 0.85, n_per_side)
-            p = a[None] + t[:, None] * (b - a)[None]
-            d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-            nrm = np.array([d[1], -d[0]])
-            if np.dot(nrm, (a + b) / 2 - centre) < 0:
-                nrm = -nrm                                     # outward
-            q = p[:, None, :] + s[None, :, None] * nrm[None, None, :]
-            prof = cv2.remap(lum, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32),
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            inner = prof[:, np.searchsorted(s, -0.8)]
-            outer = prof[:, -1]
-            level = 0.5 * (inner + outer)
-            mask = (prof >= level[:, None]) & (s > -0.8)[None, :]
-            i = np.argmax(mask, axis=1)
-            ok = mask.any(axis=1) & (i > 0) & (outer > inner * 1.5)   # a clear dark → grey step
-            rows = np.nonzero(ok)[0]
-            i = i[rows]
-            lo, hi = prof[rows, i - 1], prof[rows, i]
-            f = (level[rows] - lo) / np.maximum(hi - lo, 1e-12)
-            pts = p[rows] + (s[i - 1] + f * (s[i] - s[i - 1]))[:, None] * nrm[None, :]
-            if len(pts) < 4:
-                break
-            und = undistort_px(pts, K, dist)
-            m = und.mean(axis=0)
-            _, _, vt = np.linalg.svd(und - m)
-            lines.append((m, vt[0]))
-        if len(lines) != 4:
-            continue
-        corners = []
-        for j in range(4):
-            (p1, d1), (p2, d2) = lines[(j - 1) % 4], lines[j]
-            A = np.array([d1, -d2]).T
-            if abs(np.linalg.det(A)) < 1e-9:
-                break
-            u = np.linalg.solve(A, p2 - p1)
-            corners.append(p1 + u[0] * d1)
-        if len(corners) == 4:
-            out[mid] = np.array(corners)
+    q = p[..., None, :] + s[:, None] * nrm[:, :, None, None, :]              # (M, 4, n, S, 2)
+    shape = q.shape[:-1]
+    prof = cv2.remap(np.ascontiguousarray(lum, np.float32), q[..., 0].reshape(-1, len(s)).astype(np.float32),
+                     q[..., 1].reshape(-1, len(s)).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(shape)
+    inner = prof[..., np.searchsorted(s, -0.8)]
+    outer = prof[..., -1]
+    level = 0.5 * (inner + outer)
+    mask = (prof >= level[..., None]) & (s > -0.8)
+    i = np.argmax(mask, axis=-1)
+    ok = mask.any(axis=-1) & (i > 0) & (outer > inner * 1.5)                 # a clear dark → grey step
+    i = np.maximum(i, 1)
+    lo = np.take_along_axis(prof, (i - 1)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(prof, i[..., None], -1)[..., 0]
+    f = (level - lo) / np.maximum(hi - lo, 1e-12)
+    pts = p + (s[i - 1] + f * (s[i] - s[i - 1]))[..., None] * nrm[:, :, None, :]
+    und = undistort_px(pts.reshape(-1, 2), K, dist).reshape(pts.shape)
+    # total least squares line per side over its edge points (the scatter's main axis)
+    w = ok.astype(np.float64)
+    cnt = w.sum(axis=-1)
+    m = (und * w[..., None]).sum(axis=2) / np.maximum(cnt, 1)[..., None]      # (M, 4, 2)
+    x = (und - m[:, :, None, :]) * np.sqrt(w)[..., None]
+    _, vec = np.linalg.eigh(np.einsum("mjni,mjnk->mjik", x, x))
+    direction = vec[..., :, 1]                                               # the larger eigenvalue's
+    # corner j is where side j−1 meets side j
+    p1, d1 = np.roll(m, 1, axis=1), np.roll(direction, 1, axis=1)
+    p2, d2 = m, direction
+    A = np.stack([d1, -d2], axis=-1)                                         # (M, 4, 2, 2)
+    det = np.linalg.det(A)
+    good = np.all(cnt >= 4, axis=1) & np.all(np.abs(det) >= 1e-9, axis=1)
+    out = {}
+    if good.any():
+        A_ok = np.where(np.abs(det)[..., None, None] >= 1e-9, A, np.eye(2))
+        u = np.linalg.solve(A_ok, (p2 - p1)[..., None])[..., 0]
+        corners = p1 + u[..., :1] * d1
+        for k in np.nonzero(good)[0]:
+            out[ids[k]] = corners[k]
     return out
 
 

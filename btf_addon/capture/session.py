@@ -42,7 +42,9 @@ MAX_MANIFEST_BYTES = 256 << 20
 def _atomic_json(path, obj):
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
+        # compact: with ``indent`` json falls back to its pure-Python encoder (0.36 s for the
+        # manifest of a 169-pose session, ~10× the C encoder's time)
+        json.dump(obj, f, separators=(",", ":"))
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -214,7 +216,10 @@ class Session:
             os.fsync(f.fileno())
         self.records.append(record)
         self._since_manifest += 1
-        if self._since_manifest >= MANIFEST_EVERY:
+        # every MANIFEST_EVERY poses, and at most ten times per doubling of the session: the snapshot
+        # grows with the session, so a fixed interval is quadratic (6561 poses: 262 rewrites of up to
+        # 4.6 MB); the journal, appended per pose, is what resume relies on
+        if self._since_manifest >= max(MANIFEST_EVERY, len(self.records) // 10):
             self.write_manifest()
 
     def write_manifest(self, status=None):
