@@ -308,7 +308,7 @@ def _bilinear_closest(t, imgs, auv, size):
     return out
 
 
-def _closure_cover_offsets(t, cov, img, uv, lay):
+def _closure_cover_offsets(t, cov, img, uv, lay, cells=None):
     """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
     output-grid taps of a coverage map at ``uv`` (``closurefit.atlas_layout``: texel (x, y) of a tile sits
     at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``)."""
@@ -325,7 +325,7 @@ def _closure_cover_offsets(t, cov, img, uv, lay):
     for (c, r), w in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
                          (t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
                           t.math("MULTIPLY", tx, ty))):
-        x, y = _cover_lookup(t, cov, img, c, r)
+        x, y = _cover_lookup(t, cov, img, c, r, cells)
         off = t.combine(t.math("DIVIDE", t.math("ADD", x, 0.5), wa),
                         t.math("DIVIDE", t.math("SUBTRACT", th - 0.5, y), ha), 0.0)
         out.append((off, w))
@@ -379,8 +379,11 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv),
                   (float(lay["tex_w"]) / float(lay["width"]), float(lay["tex_h"]) / float(lay["height"]), 0.0))
     cov = m.get("coverage")
-    corner_offsets = _closure_cover_offsets(t, cov, load_data_image(os.path.join(closure_dir, cov["file"])), uv,
-                                            lay) if cov else None
+    corner_offsets = None
+    if cov:
+        cells = load_data_image(os.path.join(closure_dir, cov["wang"]["cells_file"])) if cov.get("wang") else None
+        corner_offsets = _closure_cover_offsets(t, cov, load_data_image(os.path.join(closure_dir, cov["file"])), uv,
+                                                lay, cells)
 
     def params(origin):
         if corner_offsets is not None:
@@ -618,6 +621,7 @@ class _Realtime:
         self.ll = (img(lk["light"]["index"]), img(lk["light"]["weight"]))
         self.cov = m.get("coverage")
         self.cov_img = img(self.cov["file"]) if self.cov else None
+        self.cov_cells = img(self.cov["wang"]["cells_file"]) if self.cov and self.cov.get("wang") else None
         self.zero = _zero_angular(lf)
         self.a_need = {qg: [4 * qg + c < self.Q and 4 * qg + c not in self.zero for c in range(4)]
                        for qg in range(self.nag)}
@@ -689,7 +693,7 @@ class _Realtime:
                                       [("dep", "NodeSocketFloat"), ("x", "NodeSocketFloat"), ("y", "NodeSocketFloat")])
         g = gin.outputs
         t.dep = g["dep"]
-        x, y = _cover_lookup(t, self.cov, self.cov_img, g["c"], g["r"])
+        x, y = _cover_lookup(t, self.cov, self.cov_img, g["c"], g["r"], self.cov_cells)
         t.link(x, gout.inputs["x"])
         t.link(y, gout.inputs["y"])
         t.link(t.dep, gout.inputs["dep"])
@@ -949,31 +953,11 @@ def _imod(t, v, n):
     return t.math("MULTIPLY_ADD", q, -float(n), v)
 
 
-def _wang_perm(t, x, P):
-    """``synth.wang.perm``: ((34 m + 1)·m) mod P, m = x mod P, kept below P² by reducing 34m + 1 first."""
-    m = _imod(t, x, P)
-    return _imod(t, t.math("MULTIPLY", _imod(t, t.math("MULTIPLY_ADD", m, 34.0, 1.0), P), m), P)
-
-
-def _wang_edge_group(P):
-    """A shared helper group: inputs i, j, kind; output colour 0/1 of ``synth.wang.edge_colour``."""
-    name = f"BTF Wang edge (period {P})"
-    ng = bpy.data.node_groups.get(name)
-    if ng is not None and ng.get("btf_wang_edge") == P:
-        return ng
-    ng, t, gin, gout = _sub_group(name, ["i", "j", "kind"], [("colour", "NodeSocketFloat")])
-    g = gin.outputs
-    h = _wang_perm(t, t.math("ADD", _wang_perm(t, g["i"], P), _imod(t, g["j"], P)), P)
-    h = _wang_perm(t, t.math("ADD", h, g["kind"]), P)
-    # floor(2h / P) for whole h in 0..P-1 (P odd): 1 exactly when h > (P - 1) / 2
-    t.link(t.math("GREATER_THAN", h, (P - 1) / 2.0 + 0.25), gout.inputs["colour"])
-    ng["btf_wang_edge"] = P
-    return ng
-
-
-def _cover_lookup(t, cov, img, c, r):
+def _cover_lookup(t, cov, img, c, r, cells=None):
     """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
-    entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``)."""
+    entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``). Wang maps: the
+    cell's tile from the cell table ``cells`` (``coverage_images.cell_table``: the hash over one period, read
+    with one fetch instead of ~160 math nodes of hash per corner)."""
     W, H = int(cov["width"]), int(cov["height"])
     wang = cov.get("wang")
     if wang is None or cov.get("tileable"):
@@ -982,24 +966,15 @@ def _cover_lookup(t, cov, img, c, r):
         x, y = t.fetch(img, t.math("DIVIDE", t.math("ADD", c, 0.5), float(W)),
                        t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", r, 0.5), float(H))), 2)[:2]
         return x, y
-    T, P = int(wang["tile"]), int(wang["hash_period"])
-    per = wang.get("period") if cov.get("tileable") else None
+    T = int(wang["tile"])
+    pw, ph = (int(v) for v in wang["cells_period"])
     cx = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", c, 0.5), float(T)))
     cy = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", r, 0.5), float(T)))
     lx, ly = t.math("MULTIPLY_ADD", cx, -float(T), c), t.math("MULTIPLY_ADD", cy, -float(T), r)
-    wx = (lambda v: _imod(t, v, int(per[0]))) if per else (lambda v: v)
-    wy = (lambda v: _imod(t, v, int(per[1]))) if per else (lambda v: v)
-    edge = _wang_edge_group(P)
-
-    def colour(i, j, kind):
-        return _instance(t, edge, i=i, j=j, kind=float(kind)).outputs["colour"]
-
-    cx1, cy1 = t.math("ADD", cx, 1.0), t.math("ADD", cy, 1.0)
-    n = colour(wx(cx), wy(cy), 0)
-    s = colour(wx(cx), wy(cy1), 0)
-    w = colour(wx(cx), wy(cy), 1)
-    e = colour(wx(cx1), wy(cy), 1)
-    tile = t.math("ADD", t.math("MULTIPLY_ADD", e, 2.0, n), t.math("MULTIPLY_ADD", w, 8.0, t.math("MULTIPLY", s, 4.0)))
+    # the hash repeats after one period of cells: the table holds it, row 0 = cell row 0
+    i, j = _imod(t, cx, pw), _imod(t, cy, ph)
+    tile = t.fetch(cells, t.math("DIVIDE", t.math("ADD", i, 0.5), float(pw)),
+                   t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", j, 0.5), float(ph))), 1)[0]
     trow = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", tile, 0.5), 4.0))
     tcol = t.math("MULTIPLY_ADD", trow, -4.0, tile)
     A = float(4 * T)

@@ -15,6 +15,11 @@ fetch one map texel and filter the source bilinearly there; checked against R, G
     ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
                             row ``t // 4``), never an output-sized map; the renderer picks the tile of
                             each cell itself (below).
+    ``coverage_wang_cells.exr``  the hash's values, R = tile index of cell (cx mod P_x, cy mod P_y) over one
+                            period (289 × 289, or the tileable output's cell count): the node groups read
+                            the tile of a cell from it with one Closest fetch where the OSL shader
+                            evaluates the hash (Cycles' SVM has no integer arithmetic: the hash is ~40
+                            math nodes per edge); checked against the hash at every load.
 
 The dependent lookup (what every path computes; :class:`CoverageMap` is its numpy form)
     The surface UV addresses the OUTPUT grid: ``fx = u·W_out − 0.5``, ``fy = (1 − v)·H_out − 0.5`` (rows
@@ -56,7 +61,8 @@ SYNTH_IDMAP = "idmap.exr"
 SYNTH_WANG = "wang_tiles.exr"
 COVERAGE_FILE = "coverage_idmap.exr"
 COVERAGE_WANG_FILE = "coverage_wang.exr"
-COVERAGE_FILES = (COVERAGE_FILE, COVERAGE_WANG_FILE)
+COVERAGE_WANG_CELLS = "coverage_wang_cells.exr"
+COVERAGE_FILES = (COVERAGE_FILE, COVERAGE_WANG_FILE, COVERAGE_WANG_CELLS)
 WANG_TILES = 16
 WANG_ATLAS_COLS = 4
 
@@ -194,6 +200,23 @@ def _check_source(cov, w, h, coverage_dir, target):
 # into a factor / closure folder
 # ---------------------------------------------------------------------------
 
+def cell_table(period):
+    """float32 ``(P_y, P_x)``: ``synth.wang.cell_tiles`` of every cell of one period of the hash (``period``
+    (P_x, P_y) of a tileable map, None: the hash's own 289 × 289)."""
+    from ..synth.wang import HASH_PERIOD, cell_tiles
+    px, py = period if period is not None else (HASH_PERIOD, HASH_PERIOD)
+    cy, cx = np.mgrid[0:py, 0:px]
+    return cell_tiles(cx, cy, period).astype(np.float32)
+
+
+def coverage_files(entry):
+    """The image names a manifest's ``coverage`` entry uses."""
+    names = [entry["file"]]
+    if entry.get("wang") and entry["wang"].get("cells_file"):
+        names.append(entry["wang"]["cells_file"])
+    return names
+
+
 def write_coverage_files(folder, cov, source_size, max_levels):
     """Write the map of ``cov`` (``read_synth_dir``) into ``folder``; returns the manifest entry.
 
@@ -217,6 +240,9 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     img[..., :2] = xy
     img[..., 2] = flag
     write_exr(os.path.join(folder, fname), img, half=False)
+    if wang is not None:
+        table = cell_table(wang["period"] if cov["tileable"] else None)
+        write_exr(os.path.join(folder, COVERAGE_WANG_CELLS), np.repeat(table[..., None], 3, -1), half=False)
     levels = min(int(max_levels), _n_levels(W, H))
     if wang is not None:
         levels = min(levels, _n_levels(wang["tile"], wang["tile"]))
@@ -232,7 +258,9 @@ def write_coverage_files(folder, cov, source_size, max_levels):
         entry["wang"] = {"tile": int(wang["tile"]), "tiles": WANG_TILES, "atlas_cols": WANG_ATLAS_COLS,
                          "hash_period": HASH_PERIOD, "index": "N + 2E + 4S + 8W",
                          "period": None if wang["period"] is None else [int(v) for v in wang["period"]],
-                         "cells": [int(W) // int(wang["tile"]), int(H) // int(wang["tile"])]}
+                         "cells": [int(W) // int(wang["tile"]), int(H) // int(wang["tile"])],
+                         "cells_file": COVERAGE_WANG_CELLS,
+                         "cells_period": list(table.shape[::-1])}
     return entry
 
 
@@ -285,12 +313,15 @@ def attach_coverage(folder, coverage_dir):
         m = dict(m)
         m["coverage"] = entry
         files = {k: v for k, v in dict(m.get("files") or {}).items() if k not in COVERAGE_FILES}
-        p = os.path.join(tmp, entry["file"])
-        files[entry["file"]] = {"bytes": os.path.getsize(p), "sha256": sha256_file(p)}
+        for fn in coverage_files(entry):
+            p = os.path.join(tmp, fn)
+            files[fn] = {"bytes": os.path.getsize(p), "sha256": sha256_file(p)}
         m["files"] = files
         if kind == "closure":
-            m["images"] = {k: v for k, v in m["images"].items() if k != "coverage"}
+            m["images"] = {k: v for k, v in m["images"].items() if k not in ("coverage", "coverage_cells")}
             m["images"]["coverage"] = entry["file"]
+            if entry["wang"] is not None:
+                m["images"]["coverage_cells"] = entry["wang"]["cells_file"]
         with open(os.path.join(tmp, mname), "w") as f:
             json.dump(m, f, indent=1)
     return m
@@ -380,6 +411,12 @@ class CoverageMap:
         if np.any(img[..., 2] != flag):
             raise BTFError("the ID map's contiguity channel (B) disagrees with its source coordinates (R, G)", p)
         self.file = p
+        if self.wang is not None:
+            cp = schema.confined(folder, wang.get("cells_file", COVERAGE_WANG_CELLS), mpath, f"{where}.wang.cells_file")
+            cells = read_exr(cp, channels=["R"], finite=True)[..., 0]
+            want = cell_table(self.wang["period"])
+            if cells.shape != want.shape or np.any(cells != want):
+                raise BTFError("the Wang cell table disagrees with the tile hash (synth.wang.cell_tiles)", cp)
 
     @property
     def wraps(self):

@@ -782,7 +782,7 @@ def factor_files(manifest):
         for which in ("view", "light"):
             names += [manifest["lookup"][which]["index"], manifest["lookup"][which]["weight"]]
         if manifest.get("coverage") is not None:
-            names.append(manifest["coverage"]["file"])
+            names += coverage_images.coverage_files(manifest["coverage"])
     except (KeyError, TypeError) as e:
         raise BTFError(f"manifest field missing or malformed ({e})") from None
     return names
