@@ -372,10 +372,11 @@ def packed_view_lookup(lf, mask, kept, fallback):
     idx = idx.astype(np.int64)
     remap = np.full(lf.NV, -1, np.int64)
     remap[kept] = np.arange(len(kept))
-    # outside the mask the old entries are replaced, so only the mask's need a kept view
-    inside = np.where(w > 0, remap[idx], 0)
-    if np.any(inside[mask] < 0):
+    # outside the mask the old entries are replaced, so only the mask's need a kept view; a zero-weight
+    # entry keeps its (remapped) index where it can: the image then compresses as the original did
+    if np.any((remap[idx] < 0) & (w > 0) & mask[..., None]):
         raise BTFError("internal: a kept lookup texel names a dropped view")
+    inside = np.maximum(remap[idx], 0)
     fidx, fw = fallback
     new_idx = np.where(mask[..., None], inside, fidx).astype(np.float32)
     new_w = np.where(mask[..., None], w, fw).astype(np.float32)
@@ -673,7 +674,7 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
         if drop_views or coverage is not None:
             with open(os.path.join(tmp, fi.MANIFEST), "w") as f:
                 json.dump(manifest, f, indent=1)
-        if drop_views:
+        if drop_views and len(kept) < lf.NV:
             # the kept texels keep the full folder's interpolation exactly (remapped indices)
             from .imageio import read_exr
             lk = manifest["lookup"]["view"]
