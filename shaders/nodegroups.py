@@ -39,6 +39,11 @@ Two groups (seed §5.3–5.4):
     pixels use different views, so its group filters the atlases itself from Closest lookups.
     Cycles' bump-map correction is off on the material (the fitted normals are the model).
 
+Coverage (``factors.json`` / ``closure.json`` ``coverage``, ``btf_addon/render/coverage_images.py``):
+both groups then take the 4 bilinear taps of the ID map's output grid, fetch each through the map
+(Closest; a Wang map's tile from its cell table) and read the factors / parameter atlases Closest at
+the 4 source texels, blended per corner (level 0, as without a map).
+
 Factor and parameter images are loaded as data (Non-Color, alpha Channel Packed);
 index and lookup images use Closest interpolation. In Cycles render the groups with
 the SVM shading system: with OSL on, Cycles sends image nodes through OIIO, which

@@ -78,11 +78,18 @@ Cycles' own OSL image node passes ``1 − v``). Integer fetches use
     direction: ``a = 2(col + 0.5)/N − 1, b = 1 − 2(row + 0.5)/N,
     p = ((a + b)/2, (a − b)/2), z = 1 − |p.x| − |p.y|``, normalized.
 
+``coverage_idmap.exr`` / ``coverage_wang.exr`` + ``coverage_wang_cells.exr`` (optional, ``coverage``)
+    A synthesized ID map (``write_factor_images(..., coverage=DIR)`` or
+    ``coverage_images.attach_coverage``): the UV square then addresses the map's output grid, and every
+    spatial fetch below goes through it per corner (layout, Wang cells and the MIP rule in
+    ``coverage_images``' docstring).
+
 How the shader evaluates (exactly what ``LoadedFactors.decode_points`` does)
 --------------------------------------------------------------------------
 1. local view ``v`` and light ``l`` → lookup texels → (iv_a, wv_a), (il_b, wl_b), a, b = 0..2.
    (A light with l_z ≤ 0 contributes nothing; the shader skips it before the lookup.)
-2. spatial taps at UV (bilinear, or 4 corners for clusters), cluster id k.
+2. spatial taps at UV (bilinear, or 4 corners for clusters), cluster id k; with a coverage map the 4
+   taps of its output grid, each mapped to its source texel.
 3. for the 9 pairs with weight w = wv_a·wl_b > 0: fetch A(k, iv_a, il_b) (and for
    "view"/"pair" sets G of set s), z = Σ_j G·A, rgb = colour(z), sum w·rgb.
    For "shared" sets and a linear colour model this equals the cheaper
