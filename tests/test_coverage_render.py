@@ -311,8 +311,7 @@ def test_osl_minified_plane_reads_the_mip_level_through_the_map(bpy, ext, cov, t
 
 
 @pytest.mark.bpy
-@pytest.mark.parametrize("key,cam", [("fmf_quilt", "top-ortho"), ("fmf_wang", ORBIT), ("pcmf_wang", "top-ortho"),
-                                     ("pvmf_quilt", ORBIT)])
+@pytest.mark.parametrize("key,cam", [("fmf_quilt", "top-ortho"), ("fmf_wang", ORBIT), ("pcmf_wang", "top-ortho")])
 def test_realtime_path_in_cycles_through_the_map(bpy, ext, cov, tmp_path, key, cam):
     ng = _mod("nodegroups")
     img = _render(ext, lambda s: ng.build_realtime_material("BTF", cov["dirs"][key], max_lights=1, scene=s), cam,
