@@ -42,9 +42,9 @@ MAX_MANIFEST_BYTES = 256 << 20
 def _atomic_json(path, obj):
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
-        # compact: with ``indent`` json falls back to its pure-Python encoder (0.36 s for the
-        # manifest of a 169-pose session, ~10× the C encoder's time)
-        json.dump(obj, f, separators=(",", ":"))
+        # one compact dumps: json.dump (and any indent) runs the pure-Python encoder (0.36 s for
+        # the manifest of a 169-pose session, ~10× the C encoder's time)
+        f.write(json.dumps(obj, separators=(",", ":")))
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
