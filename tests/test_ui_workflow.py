@@ -334,13 +334,15 @@ def test_osl_and_node_group_btf_materials_in_one_scene(bpy, ext, tmp_path):
         scene = S.reset()
         (rt_obj,) = S.build_scene_objects(scene, "sphere", W, W)
         (osl_obj,) = S.build_scene_objects(scene, "sphere", W, W)
+        if osl_obj.data == rt_obj.data:
+            osl_obj.data = rt_obj.data.copy()         # its own material slot
         S.add_camera(scene, parse_camera(cam), W, W)
         S.add_light(scene, parse_light(sun))
         S.setup_render(scene, "cycles", 16, (N, N), 0.01, 0)
         rt = AM.build_material("realtime", str(tmp_path / "fmf"), scene, "BTF rt")
-        AM.assign([rt_obj], rt, scene)
+        packed = AM.assign([rt_obj], rt, scene)       # packs at once where the scene is OSL already
         osl = AM.build_material("osl", str(tmp_path / "fmf"), scene, "BTF osl")
-        packed = AM.assign([osl_obj], osl, scene)
+        packed += AM.assign([osl_obj], osl, scene)
         assert scene.cycles.shading_system and packed > 0
         assert all(i.packed_file for i in AM._file_images(rt))
         errs = {}
