@@ -4,10 +4,11 @@ Thin: the work is in :func:`synthesize_coverage` (plain function, callable from 
 for every selected mesh object with a BTF material
 
 1. reads the object's triangles in world space (``loop_triangles``; object transform applied, so the
-   texel density is the same on every object) and its active UV map, or — without one, or when asked —
-   makes a new atlas with xatlas and writes it as a new UV layer ``BTF atlas`` (active, for render);
+   texel density is the same on every object) and its active UV map, or — when asked — makes a new atlas
+   with xatlas, written as a new UV layer ``BTF atlas`` (active, for render);
 2. synthesizes coverage chart by chart (``btf_addon.synth.surface.run_surface_synth``) from the BTF the
-   material was made from, into ``<factor folder>.coverage-<object>`` — or, in ``tile`` mode, a square
+   material was made from, into ``<factor folder>.coverage-<object>`` (UVs that tile beyond [0, 1] or
+   overlap are repacked island by island into a new UV layer ``BTF atlas`` too) — or, in ``square`` mode, a square
    ``W × H`` (optionally tileable) map the object's own UVs repeat;
 3. copies the material's factor (or closure) folder to ``<factor folder>.cov-<object>`` (hard links),
    attaches the map there (``render.coverage_images.attach_coverage``) and rebuilds the object's material
@@ -149,11 +150,13 @@ def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256,
                 from ..btf_addon.synth.surface import sample_texel_mm
                 tmm = sample_texel_mm(open_btf(source))
             mesh, loops = mesh_from_object(o, use_uvs=not new_atlas)
-            # a new atlas is written as a UV layer only once the synthesis succeeded (nothing half done)
+            # new UVs (an xatlas atlas, or the object's islands repacked) are written as a UV layer only once
+            # the synthesis succeeded (nothing half done)
             rep = run_surface_synth(source, mesh, method, cov_dir, texel_mm=tmm,
                                     size=None if tmm is not None else size, unit_mm=unit_mm,
-                                    direction=direction, gutter=gutter, seed=seed, progress=prog)
-            if mesh.uvs is None:
+                                    direction=direction, gutter=gutter, seed=seed, progress=prog,
+                                    uv_mode="xatlas" if new_atlas else "auto")
+            if rep["atlas"]["uv_mode"] != "own":
                 write_uv_layer(o, loops, np.load(os.path.join(cov_dir, rep["files"]["uv"])).astype(np.float64))
         elif mode == "square":
             from ..btf_addon.synth.cli import run_synth

@@ -445,6 +445,14 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     with pytest.raises(RuntimeError, match="no BTF material"):
         bpy.ops.btf.synthesize_coverage(texel_mm=4.0)
     assert [l.name for l in plain.data.uv_layers] == ["UVMap"]
+    # its own UVs put all six sides on one square (overlapping): repacked island by island into a new layer
+    AM.apply_btf_material([plain], "osl", str(src), bpy.context.scene)
+    assert bpy.ops.btf.synthesize_coverage(method="TILE", texel_mm=4.0) == {"FINISHED"}
+    rep = json.loads(open(os.path.join(plain.active_material["btf_coverage"], "synth.json")).read())
+    assert rep["atlas"]["uv_mode"] == "repack" and len(rep["charts"]) == 6
+    assert [l.name for l in plain.data.uv_layers] == ["UVMap", SC.ATLAS_UV_NAME]
+    mesh, _ = SC.mesh_from_object(plain)
+    assert np.allclose(mesh.uvs, np.load(os.path.join(plain.active_material["btf_coverage"], "uv.npy")), atol=1e-6)
 
 
 INSTALLED_SCRIPT = r"""
@@ -463,7 +471,7 @@ cube = bpy.context.active_object
 cube.select_set(True)
 AM = importlib.import_module(mod + ".operators.apply_material")
 AM.apply_btf_material([cube], "osl", os.path.join(work, "in"), scene)
-r = bpy.ops.btf.synthesize_coverage(method="WANG", texel_mm=5.0, new_atlas=True)
+r = bpy.ops.btf.synthesize_coverage(method="WANG", texel_mm=5.0)   # the cube's own UVs (an atlas already)
 m = cube.active_material
 res.update(result=sorted(r), uv=cube.data.uv_layers.active.name, coverage=m.get("btf_coverage"),
            factor_dir=m.get("btf_factor_dir"), path=m.get("btf_path"))
@@ -473,8 +481,8 @@ print("RESULT " + json.dumps(res))
 
 @pytest.mark.bpy
 def test_installed_extension_runs_the_coverage_operator(extension_zip, tmp_path):
-    """The built zip, installed in a clean user folder: the operator (xatlas from the bundled wheel) covers
-    Blender's default cube, Wang tiles filling its charts, and the OSL material reads the map."""
+    """The built zip, installed in a clean user folder: the operator covers Blender's default cube over its
+    own UV map, Wang tiles filling its charts, and the OSL material reads the map."""
     import subprocess
     import sys
     from test_extension import _isolated_blender_env
@@ -490,10 +498,47 @@ def test_installed_extension_runs_the_coverage_operator(extension_zip, tmp_path)
     assert r.returncode == 0 and lines, r.stdout[-3000:] + r.stderr[-4000:]
     res = json.loads(lines[-1][len("RESULT "):])
     assert res["ext_file"].startswith(str(tmp_path / "ext")), res["ext_file"]
-    assert res["result"] == ["FINISHED"] and res["uv"] == "BTF atlas" and res["path"] == "osl"
+    assert res["result"] == ["FINISHED"] and res["uv"] == "UVMap" and res["path"] == "osl"
     rep = json.loads(open(os.path.join(res["coverage"], "synth.json")).read())
-    assert rep["method"] == "wang" and len(rep["charts"]) == 6
-    assert rep["atlas"]["texels_per_mm"] == pytest.approx(0.2, rel=0.03)
+    assert rep["method"] == "wang" and rep["atlas"]["uv_mode"] == "own" and len(rep["charts"]) >= 1
+    assert rep["atlas"]["texels_per_mm"] == pytest.approx(0.2, rel=0.05)   # the side rounded to 8 texels
     fj = json.loads(open(os.path.join(res["factor_dir"], "factors.json")).read())
     assert fj["coverage"]["method"] == "wang" and fj["coverage"]["wang"] is None     # a whole atlas map
     assert (fj["coverage"]["width"], fj["coverage"]["height"]) == tuple(rep["size"])
+
+
+def test_own_uvs_that_tile_or_overlap_are_repacked_keeping_islands_and_orientation():
+    """A box whose six sides all map onto the whole UV square (overlapping), scaled ×3 (tiling beyond
+    [0, 1]): 'auto' repacks its islands — none overlaps any more, each keeps its shape and u direction
+    (the same ∂P/∂u per face, up to one scale), the density is the one asked for."""
+    b = box(0.2, 0.12, 0.1, n=2)
+    n = b.n_faces // 6
+    # each side's 2×2 grid of quads on the unit square: corner UVs from the side's own grid coordinates
+    P = b.positions[b.faces]
+    uvs = np.zeros((b.n_faces, 3, 2))
+    for s in range(6):
+        f = slice(s * n, (s + 1) * n)
+        p = P[f].reshape(-1, 3)
+        e1, e2 = p[1] - p[0], p[2] - p[0]
+        u_ax = (P[f][0, 1] - P[f][0, 0])
+        u_ax = u_ax / np.linalg.norm(u_ax)
+        nrm = np.cross(e1, e2)
+        v_ax = np.cross(nrm / np.linalg.norm(nrm), u_ax)
+        q = P[f] - P[f].reshape(-1, 3).min(axis=0)
+        uvs[f, :, 0], uvs[f, :, 1] = q @ u_ax * 3 / 0.2, q @ v_ax * 3 / 0.2
+    m = A.Mesh(b.positions, b.faces, uvs)
+    assert A.uv_layout_problem(m, A.charts_of(m)) is not None
+    m2, (W, H), info = C.prepare_atlas(m, texel_mm=2.0)
+    assert info["uv_mode"] == "repack" and info["islands"] == A.charts_of(m).max() + 1 == 6
+    assert W % 8 == 0 and H % 8 == 0
+    cof = A.charts_of(m2)
+    assert np.array_equal(cof, A.charts_of(m))
+    per_island = sum((A.rasterize(A.Mesh(m2.positions, m2.faces[cof == c], m2.uvs[cof == c]),
+                                  np.zeros(int((cof == c).sum()), dtype=np.int64), W, H)[0] >= 0).astype(int)
+                     for c in range(6))
+    assert per_island.max() == 1                                    # no island overlaps another
+    d0, _, _ = C.face_frames(m)
+    d1, _, _ = C.face_frames(m2)
+    cos = (d0 * d1).sum(1) / np.linalg.norm(d0, axis=1) / np.linalg.norm(d1, axis=1)
+    assert cos.min() > 1 - 1e-9                                     # u keeps its direction on every face
+    assert info["texels_per_mm"] == pytest.approx(0.5, rel=1e-6)

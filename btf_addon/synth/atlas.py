@@ -296,42 +296,134 @@ def shared_edges(mesh):
     return faces, corners
 
 
+def pack_rectangles(sizes):
+    """Shelf-pack rectangles ``[(h, w), …]``: their top-left corners ``[(y, x), …]`` and the canvas ``(H, W)``."""
+    total = sum(h * w for h, w in sizes)
+    width = max(max(w for _, w in sizes), int(np.ceil(np.sqrt(total) * 1.15)))
+    order = sorted(range(len(sizes)), key=lambda i: -sizes[i][0])
+    pos = [None] * len(sizes)
+    x = y = shelf = 0
+    for i in order:
+        h, w = sizes[i]
+        if x + w > width:
+            y, x, shelf = y + shelf, 0, 0
+        pos[i] = (y, x)
+        x += w
+        shelf = max(shelf, h)
+    return pos, (y + shelf, width)
+
+
 def uv_to_texel(uv, W, H):
     """Continuous texel coordinates ``(..., 2)`` (x, y; texel centres at .5, row 0 = top) of UVs."""
     uv = np.asarray(uv, dtype=np.float64)
     return np.stack([uv[..., 0] * W, (1.0 - uv[..., 1]) * H], axis=-1)
 
 
-def rasterize(mesh, chart_of_face, W, H):
+def rasterize(mesh, chart_of_face, W, H, hits=False):
     """The chart and face covering each texel centre of a ``W × H`` atlas image.
 
     Returns ``(chart, face)`` int32 ``(H, W)``, -1 where no triangle covers the centre. A texel covered
-    by two triangles (overlapping UVs) keeps the later face.
+    by two triangles (overlapping UVs) keeps the later face. ``hits=True`` also returns how many
+    triangles cover each centre (int32 ``(H, W)``).
     """
     check_dims(mesh.path, atlas_width=int(W), atlas_height=int(H))
-    check_alloc(int(W) * int(H) * 8, mesh.path, "the chart raster")
+    check_alloc(int(W) * int(H) * 12, mesh.path, "the chart raster")
     face_map = np.full((H, W), -1, dtype=np.int32)
+    count = np.zeros((H, W), dtype=np.int32) if hits else None
     T = uv_to_texel(mesh.uvs, W, H) - 0.5                           # texel-centre coordinates (F, 3, 2)
     lo = np.clip(np.floor(T.min(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
     hi = np.clip(np.ceil(T.max(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
+    a, b, c = T[:, 0], T[:, 1], T[:, 2]
+    d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ext = np.maximum(hi - lo + 1, 0)
+    todo = np.flatnonzero((ext > 0).all(axis=1) & (np.abs(d) > 1e-300))
+    # small triangles (most of a fine mesh) in vectorized batches over a common B × B box, the rest one by
+    # one; faces are written in index order, so a later face wins an overlap in both
+    B = 8
+    small = (ext[todo] <= B).all(axis=1)
     eps = 1e-9
-    for f in range(mesh.n_faces):
-        x0, y0 = lo[f]
-        x1, y1 = hi[f]
-        if x1 < x0 or y1 < y0:
+    gy, gx = np.mgrid[0:B, 0:B]
+    for chunk in np.array_split(todo[small], max(1, int(np.ceil(small.sum() / 4096)))):
+        if not chunk.size:
             continue
-        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-        a, b, c = T[f]
-        d = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
-        if abs(d) < 1e-300:
-            continue
-        w1 = ((xs - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (ys - a[1])) / d
-        w2 = ((b[0] - a[0]) * (ys - a[1]) - (xs - a[0]) * (b[1] - a[1])) / d
-        inside = (w1 >= -eps) & (w2 >= -eps) & (w1 + w2 <= 1 + eps)
-        if inside.any():
-            face_map[ys[inside], xs[inside]] = f
+        xs = lo[chunk, 0][:, None, None] + gx[None]
+        ys = lo[chunk, 1][:, None, None] + gy[None]
+        ok = (xs <= hi[chunk, 0][:, None, None]) & (ys <= hi[chunk, 1][:, None, None])
+        inside = ok & _inside(a[chunk], b[chunk], c[chunk], d[chunk], xs, ys, eps)
+        f_idx = np.broadcast_to(chunk[:, None, None], xs.shape)[inside]
+        face_map[ys[inside], xs[inside]] = f_idx
+        if hits:
+            np.add.at(count, (ys[inside], xs[inside]), 1)
+    big = todo[~small]
+    for f in big:
+        ys, xs = np.mgrid[lo[f, 1]:hi[f, 1] + 1, lo[f, 0]:hi[f, 0] + 1]
+        inside = _inside(a[f:f + 1], b[f:f + 1], c[f:f + 1], d[f:f + 1], xs[None], ys[None], eps)[0]
+        face_map[ys[inside], xs[inside]] = f
+        if hits:
+            count[ys[inside], xs[inside]] += 1
+    if big.size and small.any():
+        # the batches ran before the large faces: restore index order where a small face came later
+        later = todo[small]
+        refill = later[later > big.min()]
+        if refill.size:
+            sub = Mesh(mesh.positions, mesh.faces[refill], mesh.uvs[refill], mesh.path)
+            _, fm = rasterize(sub, np.zeros(refill.size, dtype=np.int64), W, H)
+            hit = fm >= 0
+            face_map[hit] = np.where(refill[fm[hit]] > face_map[hit], refill[fm[hit]], face_map[hit])
     chart = np.where(face_map >= 0, np.asarray(chart_of_face, dtype=np.int32)[np.maximum(face_map, 0)], -1)
+    if hits:
+        return chart.astype(np.int32), face_map, count
     return chart.astype(np.int32), face_map
+
+
+def _inside(a, b, c, d, xs, ys, eps):
+    """Texel centres ``(xs, ys)`` ``(n, …)`` inside triangles ``a, b, c`` ``(n, 2)`` (``d`` their doubled signed area)."""
+    ax, ay = a[:, 0, None, None], a[:, 1, None, None]
+    bx, by = b[:, 0, None, None], b[:, 1, None, None]
+    cx, cy = c[:, 0, None, None], c[:, 1, None, None]
+    dd = d[:, None, None]
+    w1 = ((xs - ax) * (cy - ay) - (cx - ax) * (ys - ay)) / dd
+    w2 = ((bx - ax) * (ys - ay) - (xs - ax) * (by - ay)) / dd
+    return (w1 >= -eps) & (w2 >= -eps) & (w1 + w2 <= 1 + eps)
+
+
+def uv_layout_problem(mesh, chart_of_face, probe=256, max_overlap=0.02):
+    """Why ``mesh``'s own UVs cannot be an atlas as they are (UVs outside [0, 1]², or islands overlapping
+    on more than ``max_overlap`` of the covered texels of a ``probe``² raster), or None."""
+    lo, hi = mesh.uvs.min(axis=(0, 1)), mesh.uvs.max(axis=(0, 1))
+    if lo.min() < -1e-6 or hi.max() > 1 + 1e-6:
+        return f"its UVs span [{lo[0]:.3g}, {hi[0]:.3g}] × [{lo[1]:.3g}, {hi[1]:.3g}], outside [0, 1]²"
+    _, _, count = rasterize(mesh, chart_of_face, probe, probe, hits=True)
+    covered = int((count > 0).sum())
+    over = int((count > 1).sum())
+    if covered and over > max_overlap * covered:
+        return f"its UV islands overlap ({100 * over / covered:.0f} % of the covered area)"
+    return None
+
+
+def repack_islands(mesh, chart_of_face, texels_per_uv, padding=2):
+    """The mesh's own UV islands, scaled by ``texels_per_uv`` (texels per UV unit, the same for every
+    island) and packed side by side without rotation (``pack_rectangles``), ``padding`` texels apart and
+    from the border. Keeps every island's shape, orientation and seams. Returns ``(texel coordinates (F, 3, 2)
+    (x, y; y down from the top), (W, H))``.
+    """
+    s = float(texels_per_uv)
+    T = np.stack([mesh.uvs[..., 0] * s, -mesh.uvs[..., 1] * s], axis=-1)   # texel space, y down
+    n = int(chart_of_face.max()) + 1
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    np.minimum.at(lo, chart_of_face, T.min(axis=1))
+    np.maximum.at(hi, chart_of_face, T.max(axis=1))
+    ext = np.ceil(hi - lo).astype(np.int64) + 1
+    if int(ext.prod(axis=1).sum()) > MAX_ATLAS_TEXELS:
+        raise BTFError(f"the UV islands at {s:.4g} texels per UV unit need over {MAX_ATLAS_TEXELS:,} texels: use "
+                       "a coarser texel size", mesh.path)
+    sizes = [(int(h) + padding, int(w) + padding) for w, h in ext]
+    pos, (Hc, Wc) = pack_rectangles(sizes)
+    off = np.array([(x + padding, y + padding) for y, x in pos], dtype=np.float64)   # (n, 2) x, y
+    Tn = T - lo[chart_of_face][:, None, :] + off[chart_of_face][:, None, :]
+    W, H = Wc + padding, Hc + padding
+    return Tn, (int(W), int(H))
 
 
 def texels_per_mm(mesh, W, H, unit_mm=1000.0):

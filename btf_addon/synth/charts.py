@@ -96,23 +96,6 @@ def _rot(angle):
     return float(np.cos(angle)), float(np.sin(angle))
 
 
-def _pack(sizes):
-    """Shelf-pack rectangles ``[(h, w), …]``: their top-left corners ``[(y, x), …]`` and the canvas ``(H, W)``."""
-    total = sum(h * w for h, w in sizes)
-    width = max(max(w for _, w in sizes), int(np.ceil(np.sqrt(total) * 1.15)))
-    order = sorted(range(len(sizes)), key=lambda i: -sizes[i][0])
-    pos = [None] * len(sizes)
-    x = y = shelf = 0
-    for i in order:
-        h, w = sizes[i]
-        if x + w > width:
-            y, x, shelf = y + shelf, 0, 0
-        pos[i] = (y, x)
-        x += w
-        shelf = max(shelf, h)
-    return pos, (y + shelf, width)
-
-
 def _dilate(owner, src, canvas_yx, rings):
     """Grow ``owner`` (chart, -1 = none) by ``rings`` 8-neighbour rings, copying the neighbour's source."""
     H, W = owner.shape
@@ -186,15 +169,24 @@ def _aligned(n, nearest=False):
     return int(max(1, round(q) if nearest else np.ceil(q - 1e-9))) * MIP_ALIGN
 
 
-def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER):
-    """UVs and atlas image size for ``mesh``: its own UVs, or a new xatlas atlas when it has none.
+UV_MODES = ("auto", "own", "repack", "xatlas")
 
-    Exactly one of ``texel_mm`` (the sample's texel on the surface, mm; the same density on every object)
-    or ``size`` ``(W, H)`` (the atlas image; xatlas packs a square of ``max(W, H)``). ``unit_mm``: mm per
-    mesh unit (Blender metres: 1000). Returns ``(mesh_with_uvs, (W, H), info)``. Refuses absurd sizes before
-    allocating.
+
+def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER, uv_mode="auto"):
+    """UVs and atlas image size for ``mesh``.
+
+    ``uv_mode``: ``own`` (the mesh's UVs as they are: inside [0, 1]², islands apart), ``repack`` (the
+    mesh's own UV islands, scaled to the density and packed anew: keeps seams and orientation, fixes UVs
+    that tile beyond [0, 1] or overlap), ``xatlas`` (a new atlas), ``auto`` (xatlas without UVs, own
+    when they are a valid atlas, else repack). Exactly one of ``texel_mm`` (the sample's texel on the
+    surface, mm: the same density on every object) or ``size`` ``(W, H)`` (the atlas image; xatlas packs a
+    square of ``max(W, H)``, a repack about fills it). ``unit_mm``: mm per mesh unit (Blender metres:
+    1000). Atlas sides are multiples of ``MIP_ALIGN``. Returns ``(mesh_with_uvs, (W, H), info)``. Refuses
+    absurd sizes before allocating.
     """
     A.check_mesh(mesh)
+    if uv_mode not in UV_MODES:
+        raise BTFError(f"unknown UV mode {uv_mode!r} ({', '.join(UV_MODES)})", mesh.path)
     if (texel_mm is None) == (size is None):
         raise BTFError("give the texel size in mm (--texel-mm, or a sample with a physical size) or the atlas "
                        "size (--size), not both", mesh.path)
@@ -205,24 +197,41 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
     unit_mm = float(unit_mm)
     if not np.isfinite(unit_mm) or unit_mm <= 0:
         raise BTFError(f"absurd mesh unit {unit_mm} mm", mesh.path)
+    reason = None
     if mesh.uvs is None:
+        if uv_mode in ("own", "repack"):
+            raise BTFError(f"the mesh has no UVs (UV mode {uv_mode!r})", mesh.path)
+        uv_mode = "xatlas"
+    elif uv_mode in ("auto", "own"):
+        reason = A.uv_layout_problem(mesh, A.charts_of(mesh))
+        if reason and uv_mode == "own":
+            raise BTFError(f"the mesh's UVs are not an atlas: {reason} (repack them)", mesh.path)
+        uv_mode = "repack" if reason else "own"
+    if uv_mode == "xatlas":
         if texel_mm is not None:
             m, (W, H), info, _ = A.make_atlas(mesh, texels_per_unit=unit_mm / texel_mm, padding=padding)
         else:
             m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
         # xatlas packs charts against the image border: a margin of `padding` texels all round gives the
         # border charts their gutters too (a wrapping filter would read the opposite side otherwise)
-        # and the image grows to a multiple of MIP_ALIGN (on the right and at the bottom) so the renderers
-        # can MIP-map the map (levels stop at an odd size)
-        W2, H2 = _aligned(W + 2 * padding), _aligned(H + 2 * padding)
-        uv = m.uvs.copy()
-        uv[..., 0] = (uv[..., 0] * W + padding) / W2
-        uv[..., 1] = 1.0 - ((1.0 - uv[..., 1]) * H + padding) / H2
-        W, H = W2, H2
-        m = A.Mesh(m.positions, m.faces, uv, m.path)
-        info.update(width=W, height=H, margin=int(padding))
+        T = A.uv_to_texel(m.uvs, W, H) + padding
+        W, H = W + 2 * padding, H + 2 * padding
+    elif uv_mode == "repack":
+        cof = A.charts_of(mesh)
+        uv_area = float(np.abs(A.uv_areas(mesh.uvs)).sum())
+        if uv_area <= 0:
+            raise BTFError("the UV map has zero area", mesh.path)
+        if texel_mm is not None:
+            s = A.uv_side_for_density(mesh, texel_mm, unit_mm)
+        else:
+            s = np.sqrt(0.6 * int(size[0]) * int(size[1]) / uv_area)    # islands about fill the image
+        if not np.isfinite(s) or s * s * uv_area > A.MAX_ATLAS_TEXELS:
+            raise BTFError(f"the UV islands at this density need over {A.MAX_ATLAS_TEXELS:,} texels: use a coarser "
+                           "texel size", mesh.path)
+        T, (W, H) = A.repack_islands(mesh, cof, s, padding)
+        info = {"generator": "mesh UV islands, repacked", "islands": int(cof.max()) + 1, "why": reason,
+                "texels_per_uv": float(s)}
     else:
-        m = mesh
         if texel_mm is not None:
             side = A.uv_side_for_density(mesh, texel_mm, unit_mm)
             if not np.isfinite(side) or side * side > A.MAX_ATLAS_TEXELS:
@@ -231,10 +240,21 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             W = H = _aligned(side, nearest=True)
         else:
             W, H = int(size[0]), int(size[1])
-        info = {"generator": "mesh UVs", "width": W, "height": H}
+        T = None
+        info = {"generator": "mesh UVs"}
+    if T is not None:
+        # the image grows to a multiple of MIP_ALIGN (right and bottom) so the renderers can MIP-map the map
+        # (levels stop at an odd size)
+        W, H = _aligned(W), _aligned(H)
+        check_dims(mesh.path, atlas_width=W, atlas_height=H)
+        uv = np.stack([T[..., 0] / W, 1.0 - T[..., 1] / H], axis=-1)
+        m = A.Mesh(mesh.positions, mesh.faces, uv, mesh.path)
+    else:
+        m = mesh
     check_dims(mesh.path, atlas_width=W, atlas_height=H)
     if W * H > A.MAX_ATLAS_TEXELS:
         raise BTFError(f"an atlas of {W}×{H} texels exceeds {A.MAX_ATLAS_TEXELS:,}", mesh.path)
+    info.update(width=int(W), height=int(H), uv_mode=uv_mode, margin=int(padding) if T is not None else 0)
     info["texels_per_mm"] = A.texels_per_mm(m, W, H, unit_mm)
     info["unit_mm"] = unit_mm
     return m, (int(W), int(H)), info
@@ -315,7 +335,7 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
         sizes.append((int(r.max() - r.min() + 1), int(q.max() - q.min() + 1)))
         lows.append(c)
         present.append(sel)
-    pos, (Hc, Wc) = _pack(sizes)
+    pos, (Hc, Wc) = A.pack_rectangles(sizes)
     res = synthesize(E, method, Wc, Hc, tileable=False, seed=seed, path=path, **params)
     canvas = res["idmap"]                                              # (Hc, Wc, 2) x, y
     src = np.zeros((H, W, 2), dtype=np.int32)

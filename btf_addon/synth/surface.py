@@ -44,11 +44,12 @@ def sample_texel_mm(src):
 
 def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm=1000.0, direction=None,
                       gutter=C.DEFAULT_GUTTER, seed=0, components=8, params=None, whiten=False, log=None,
-                      progress=None):
+                      progress=None, uv_mode="auto"):
     """Synthesize coverage of ``mesh`` (an ``atlas.Mesh`` or an OBJ path) from the BTF at ``path`` into ``out``.
 
     ``texel_mm`` (mm per sample texel on the surface; default: the sample's metadata) or ``size`` (W, H)
-    sets the atlas resolution; ``direction`` (world (3,)) orients the sample's x axis, else the UV u axis.
+    sets the atlas resolution; ``direction`` (world (3,)) orients the sample's x axis, else the UV u axis;
+    ``uv_mode`` (``charts.prepare_atlas``): auto | own | repack | xatlas.
     ``progress(fraction, text)`` is called between stages. Returns the ``synth.json`` dict. Everything
     refusable (mesh, sizes, method parameters) is refused before the appearance space is computed;
     nothing is written on error.
@@ -78,7 +79,8 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
         if d.size != 3 or not np.all(np.isfinite(d)) or not np.any(d):
             raise BTFError(f"the direction must be a nonzero finite X Y Z vector, got {list(direction)}", path)
     progress(0.02, "atlas")
-    m, (W, H), ainfo = C.prepare_atlas(mesh, texel_mm=texel_mm, size=size, unit_mm=unit_mm, padding=max(1, gutter))
+    m, (W, H), ainfo = C.prepare_atlas(mesh, texel_mm=texel_mm, size=size, unit_mm=unit_mm, padding=max(1, gutter),
+                                       uv_mode=uv_mode)
     p = dict(synth.default_params(method, h, w))
     p.update({k: v for k, v in params.items() if v is not None})
     # the canvas is about the atlas's size; its own size is checked again once the charts are packed
