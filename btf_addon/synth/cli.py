@@ -132,7 +132,7 @@ def _cmd_surface(args, params):
         raise BTFError("give --texel-mm or --size with --mesh, not both", args.mesh)
     r = run_surface_synth(args.input, args.mesh, args.method, args.out, texel_mm=args.texel_mm, size=args.size,
                           unit_mm=args.unit_mm, direction=args.direction, gutter=args.gutter, seed=args.seed,
-                          components=args.components, params=params, whiten=args.whiten)
+                          components=args.components, params=params, whiten=args.whiten, uv_mode=args.uv)
     a, s, t = r["atlas"], r["seams"], r["tile_seams"]
     lines = [f"{r['method']} over {len(r['charts'])} charts of {args.mesh}: atlas {r['size'][0]}×{r['size'][1]} "
              f"({a['generator']}, {a['texels_per_mm']:.4g} texels/mm, {100 * a['coverage']:.0f} % covered) "
@@ -158,6 +158,9 @@ def register(sub):
     p.add_argument("--direction", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="with --mesh: world direction the sample's x axis follows (default: the UV u axis)")
     p.add_argument("--gutter", type=int, default=2, help="with --mesh: texels of dilation around each chart")
+    p.add_argument("--uv", default="auto", choices=("auto", "own", "repack", "xatlas"),
+                   help="with --mesh: its own UVs, its UV islands repacked, or a new xatlas atlas (auto: own when "
+                        "they are an atlas, repacked when they tile or overlap, xatlas without UVs)")
     p.add_argument("--tileable", action="store_true", help="toroidal output: seamless when repeated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--components", type=int, default=8, help="FMF components of the appearance space")
