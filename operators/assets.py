@@ -10,7 +10,6 @@ from the open file again: writing the library changes nothing in the user's scen
 from __future__ import annotations
 
 import os
-import uuid
 
 import bpy
 
@@ -19,17 +18,23 @@ from ..btf_addon.errors import BTFError
 ASSET_FILE = "btf_assets.blend"
 CATS_FILE = "blender_assets.cats.txt"
 LIBRARY_NAME = "BTF Materials"
-# stable catalog ids (uuid5 of the path): re-writing the library keeps the user's catalog references
-_NS = uuid.UUID("6f1b1c2e-8a7e-4bde-9d55-0b7c0d2f3a11")
-CATALOGS = {path: str(uuid.uuid5(_NS, path)) for path in
-            ("BTF", "BTF/Materials", "BTF/Materials/Real-time", "BTF/Materials/Native closures", "BTF/Node Groups")}
+CATALOG_PATHS = ("BTF", "BTF/Materials", "BTF/Materials/Real-time", "BTF/Materials/Native closures",
+                 "BTF/Node Groups")
+
+
+def catalogs():
+    """``{catalog path: id}``; the ids are uuid5 of the path, stable: re-writing the library keeps the user's
+    catalog references (uuid imported here, not when the add-on registers)."""
+    import uuid
+    ns = uuid.UUID("6f1b1c2e-8a7e-4bde-9d55-0b7c0d2f3a11")
+    return {path: str(uuid.uuid5(ns, path)) for path in CATALOG_PATHS}
 READY = (("corduroy", "realtime"), ("leather", "realtime"), ("plaster", "closures"), ("stone", "closures"))
 
 
 def catalog_text():
     """``blender_assets.cats.txt``: version line, then ``uuid:path:simple name`` per catalog."""
     lines = ["# BTF Materials asset catalogs (written by the add-on)", "VERSION 1", ""]
-    lines += [f"{cid}:{path}:{path.replace('/', '-')}" for path, cid in CATALOGS.items()]
+    lines += [f"{cid}:{path}:{path.replace('/', '-')}" for path, cid in catalogs().items()]
     return "\n".join(lines) + "\n"
 
 
@@ -51,7 +56,7 @@ def write_asset_library(folder, ready=READY, texels=32, register=True):
     load_methods()
     from .apply_material import _remove_new, _snapshot
     before = _snapshot()
-    ids, mats, groups = set(), [], []
+    ids, mats, groups, cats = set(), [], [], catalogs()
     try:
         for kind, path in ready:
             src = os.path.join(work, f"{kind}-{texels}")
@@ -77,14 +82,14 @@ def write_asset_library(folder, ready=READY, texels=32, register=True):
                 if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and not n.image.packed_file:
                     n.image.pack()
             mat.asset_mark()
-            mat.asset_data.catalog_id = CATALOGS[cat]
+            mat.asset_data.catalog_id = cats[cat]
             mat.asset_data.description = f"Simulated {kind} BTF ({texels}² texels), {path} path"
             mat.asset_data.tags.new(kind)
             mat.asset_data.tags.new("BTF")
             mats.append(mat)
         for g in groups:
             g.asset_mark()
-            g.asset_data.catalog_id = CATALOGS["BTF/Node Groups"]
+            g.asset_data.catalog_id = cats["BTF/Node Groups"]
         ids = set(mats) | set(groups)
         blend = os.path.join(folder, ASSET_FILE)
         tmp = blend + ".tmp.blend"

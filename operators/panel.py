@@ -7,7 +7,6 @@ import os
 
 import bpy
 
-from ..shaders.nodegroups import SVM_STACK_SAFE
 from .apply_material import PATH_LABEL, PATH_VALUE, active_path, path_availability, shading_note
 
 REPORT_IMAGE = "BTF report"
@@ -15,6 +14,7 @@ REPORT_IMAGE = "BTF report"
 
 def cycles_warning(mat, scene):
     """What is wrong with rendering BTF material ``mat`` in ``scene``'s Cycles, or None."""
+    from ..shaders.nodegroups import SVM_STACK_SAFE     # here, not at import: registering stays fast
     if active_path(mat) == "realtime" and scene.render.engine == "CYCLES" and \
             mat.get("btf_svm_stack_estimate", 0) > SVM_STACK_SAFE:
         # built for EEVEE, then the scene switched to Cycles: say so before it renders black

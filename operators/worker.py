@@ -9,7 +9,6 @@ Other operators (synthesis, closure fits) start their own jobs through :func:`ru
 from __future__ import annotations
 
 import time
-import traceback
 
 import bpy
 
@@ -37,6 +36,7 @@ def _finish(ui, snap):
         from ..btf_addon.errors import BTFError
         _set_message("ERROR", str(e) if isinstance(e, BTFError) else f"{e.__class__.__name__}: {e}")
         if not isinstance(e, BTFError):
+            import traceback
             traceback.print_exc()
 
 
