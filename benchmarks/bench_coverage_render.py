@@ -29,8 +29,8 @@ sys.path.insert(0, HERE)
 def main(argv=None):
     import bench_render as br
     p = br.add_common_args(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
-    p.set_defaults(size=64, samples=8)
-    p.add_argument("--rounds", type=int, default=2, help="rounds over all cases (each keeps its best)")
+    p.set_defaults(size=64, samples=16)
+    p.add_argument("--rounds", type=int, default=3, help="rounds over all cases (each keeps its best)")
     p.add_argument("--paths", default="osl,realtime,closures")
     args = p.parse_args(argv)
 
@@ -81,18 +81,26 @@ def main(argv=None):
         for row, (path, cover, build) in zip(rows, cases):
             for k, v in br.time_case(ctx, build, "sun").items():
                 row[k] = min(row.get(k, float("inf")), v)
+    for r in rows:
+        # per-sample slope from the best totals at both sample counts: shading cost without the scene sync
+        # (shader compile, image loads), the figure the 1.3× target is about
+        r["cpu_per_sample_s"] = (r["cpu_2x_s"] - r["cpu_s"]) / args.samples
     by = {(r["path"], r["coverage"]): r for r in rows}
-    print(f"\n{'path':<10}{'coverage':<10}{'CPU s':>8}{'trace s':>9}{'× plain (CPU)':>15}{'× plain (trace)':>17}")
-    worst = 0.0
+    print(f"\n{'path':<10}{'coverage':<10}{'CPU s':>8}{'CPU ms/spp':>12}{'trace s':>9}{'× plain (CPU)':>15}"
+          f"{'× (per spp)':>13}{'× (trace)':>11}")
+    worst = {}
     for r in rows:
         b = by[(r["path"], "plain")]
         r["ratio_cpu"] = r["cpu_s"] / b["cpu_s"]
+        r["ratio_per_sample"] = r["cpu_per_sample_s"] / b["cpu_per_sample_s"] if b["cpu_per_sample_s"] > 0 \
+            else float("nan")
         r["ratio_trace"] = r["render_s"] / b["render_s"] if b.get("render_s") else float("nan")
         if r["coverage"] != "plain":
-            worst = max(worst, r["ratio_trace"])
-        print(f"{r['path']:<10}{r['coverage']:<10}{r['cpu_s']:>8.3f}{r['render_s']:>9.3f}{r['ratio_cpu']:>15.2f}"
-              f"{r['ratio_trace']:>17.2f}")
-    print(f"\nworst ratio through a map (trace): {worst:.2f} (target ≤ 1.3)")
+            worst[r["path"]] = max(worst.get(r["path"], 0.0), r["ratio_per_sample"])
+        print(f"{r['path']:<10}{r['coverage']:<10}{r['cpu_s']:>8.3f}{1000 * r['cpu_per_sample_s']:>12.2f}"
+              f"{r['render_s']:>9.3f}{r['ratio_cpu']:>15.2f}{r['ratio_per_sample']:>13.2f}{r['ratio_trace']:>11.2f}")
+    print("\nworst ratio through a map (CPU per sample): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in worst.items()) + " (target ≤ 1.3)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "args": vars(args)}, f, indent=1)
