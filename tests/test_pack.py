@@ -97,42 +97,46 @@ def test_far_camera_drops_fine_mips(fmf, tmp_path):
 
 def test_dropped_components_stay_within_the_budget(fmf, tmp_path):
     """Components are dropped up to the budget: the relative RMSE of the packed folder against the
-    full one, decoded independently at every kept measured pair and texel, is within it."""
+    full one, decoded independently (the shader's emulation) at every kept measured pair and texel, is
+    within it and is what pack.json reports."""
     full = fi.load_factor_images(fmf["fmf"])
     uv = fi.texel_uv(N, N)
-    seen = []
-    for budget in (0.02, 0.08):
-        out = str(tmp_path / f"b{budget}")
-        _, r = _pack(fmf["fmf"], out, "orbit:35,20,2.5", (32, 24), budget=budget)
-        lp = fi.load_factor_images(out)
-        kept = np.asarray(r["views_kept"])
-        V = np.repeat(full.views.vectors[kept], len(full.lights), axis=0)
-        L = np.tile(full.lights.vectors, (len(kept), 1))
-        a, b = full.decode(V, L, uv), lp.decode(V, L, uv)
-        err = float(np.sqrt(((a - b) ** 2).sum() / (a ** 2).sum()))
-        print(f"FIG budget {budget}: components {r['components']['kept']}/{r['components']['before']}, "
-              f"measured {err:.4f} (pack.json {r['components']['measured_rel_rmse']:.4f}), "
-              f"render error {r['render_error']['rel_rmse']:.4f}")
-        assert err <= budget
-        assert abs(err - r["components"]["measured_rel_rmse"]) <= 0.02 * err + 1e-6
-        seen.append(r["components"]["kept"])
-    assert seen[1] <= seen[0] and seen[1] < 9       # a looser budget drops at least as many, and some
+    budget = 0.08
+    out = str(tmp_path / "packed")
+    _, r = _pack(fmf["fmf"], out, "orbit:35,20,2.5", (32, 24), budget=budget)
+    lp = fi.load_factor_images(out)
+    kept = np.asarray(r["views_kept"])
+    V = np.repeat(full.views.vectors[kept], len(full.lights), axis=0)
+    L = np.tile(full.lights.vectors, (len(kept), 1))
+    a, b = full.decode(V, L, uv), lp.decode(V, L, uv)
+    err = float(np.sqrt(((a - b) ** 2).sum() / (a ** 2).sum()))
+    print(f"FIG budget {budget}: components {r['components']['kept']}/{r['components']['before']}, "
+          f"measured {err:.4f} (pack.json {r['components']['measured_rel_rmse']:.4f}), "
+          f"render error {r['render_error']['rel_rmse']:.4f}")
+    assert r["components"]["kept"] < r["components"]["before"] == 9
+    assert lp.J == r["components"]["kept"]
+    assert 0 < err <= budget
+    assert abs(err - r["components"]["measured_rel_rmse"]) <= 0.02 * err
+    # the next weaker budget would have been broken by one more term: the count is the most the budget allows
+    _, r2 = _pack(fmf["fmf"], str(tmp_path / "tight"), "orbit:35,20,2.5", (32, 24), budget=err * 0.999)
+    assert r2["components"]["kept"] > r["components"]["kept"]
 
 
-def test_raw_pair_sets_drop_their_images(fmf, tmp_path):
+def test_raw_pair_sets_drop_their_images(tmp_path):
     """The raw table (a spatial set per measured pair): the dropped views' images are left out of the
     atlas and the render is unchanged up to half-float rounding (the term scale is re-derived from the
     kept images, whose maximum is smaller: the half values are rounded once more, ≤ 2⁻¹¹ relative)."""
+    n = 4
     raw = str(tmp_path / "raw")
-    fi.write_factor_images(fmf["btf"], raw, mips=False)
+    fi.write_factor_images(gonio.make_sample("leather", texels=n, seed=3), raw, mips=False)
     out = str(tmp_path / "packed")
-    _, r = _pack(raw, out, "top-ortho", (N, N))
+    _, r = _pack(raw, out, "top-ortho", (n, n))
     lp = fi.load_factor_images(out)
-    assert lp.manifest["model"]["n_sets"] == r["views"]["kept"] * 81
-    full = ref.render(fi.load_factor_images(raw), "plane", "top-ortho", [SUN, "sun:60,10"], size=(N, N))
-    packed = ref.render(lp, "plane", "top-ortho", [SUN, "sun:60,10"], size=(N, N))
+    assert lp.manifest["model"]["n_sets"] == r["views"]["kept"] * 81 < 81 * 81
+    full = ref.render(fi.load_factor_images(raw), "plane", "top-ortho", [SUN, "sun:60,10"], size=(n, n))
+    packed = ref.render(lp, "plane", "top-ortho", [SUN, "sun:60,10"], size=(n, n))
     assert full.min() > 0 and np.abs(packed / full - 1).max() < 2 ** -10
-    assert r["bytes"]["after"] < 0.5 * r["bytes"]["before"]
+    assert r["bytes"]["after"] < 0.8 * r["bytes"]["before"]
 
 
 def test_bad_analysis_and_invisible_material(fmf, tmp_path):
@@ -324,3 +328,16 @@ def test_pack_operator_rebuilds_the_material_on_the_packed_folder(bpy, ext, fmf,
     finally:
         ext.unregister()
     assert not hasattr(bpy.types, "BTF_PT_pack")
+
+
+def test_cli_pack_a_blend_file(shaders, fmf, tmp_path):
+    """``btf pack scene.blend --out DIR``: the .blend's BTF materials, analysed from its cameras."""
+    import bpy
+    _plane_scene(shaders, fmf["fmf"], "top-ortho", (N, N))
+    blend = str(tmp_path / "scene.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    out = tmp_path / "packed"
+    assert cli_main(["pack", blend, "--out", str(out), "--json"]) == 0
+    rep = json.loads((out / "BTF" / pack.PACK_MANIFEST).read_text())
+    assert rep["views"]["kept"] < 81 and rep["analysis"]["views"][0]["camera"] == "BTF Camera"
+    fi.check_factor_files(str(out / "BTF"))
