@@ -356,3 +356,29 @@ def test_osl_and_node_group_btf_materials_in_one_scene(bpy, ext, tmp_path):
         assert errs["realtime"] < 0.02 and errs["osl"] < 0.05
     finally:
         ext.unregister()
+
+
+def test_nothing_is_written_beside_a_read_only_source(bpy, ext, tmp_path, monkeypatch):
+    """Apply from a measured BTF whose folder cannot be written: the FMF it needs goes to the add-on cache."""
+    import importlib
+    from btf_addon import gonio
+    from btf_addon.btf import write_native
+    monkeypatch.setenv("BTF_ADDON_CACHE", str(tmp_path / "cache"))
+    lib = tmp_path / "library"
+    write_native(gonio.make_sample("plaster", texels=4, seed=2), lib / "plaster")
+    ext.register()
+    try:
+        AM = importlib.import_module("btf_material.operators.apply_material")
+        S = importlib.import_module("btf_material.shaders.scene")
+        real_access = os.access
+        # the library folder reads as read-only (the tests run as a user who could write anywhere)
+        monkeypatch.setattr(AM.os, "access",
+                            lambda p, mode: False if os.path.abspath(p) == str(lib) else real_access(p, mode))
+        plane = S.build_plane(bpy.context.scene, 4, 4)
+        mat = AM.apply_btf_material([plane], "realtime", str(lib / "plaster"), bpy.context.scene)
+    finally:
+        ext.unregister()
+    assert sorted(os.listdir(lib)) == ["plaster"]
+    folder = mat["btf_factor_dir"]
+    assert folder.startswith(str(tmp_path / "cache")) and folder.endswith(".fmf8.factors")
+    assert os.path.isfile(os.path.join(folder, "factors.json"))
