@@ -159,14 +159,14 @@ def main(argv=None):
 
     exe, why = ensure_embark(build=not a.no_build, log=log)
     src = cached_sample(a.kind, a.texels)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     E, space = appearance_space(src)
-    t_space = time.perf_counter() - t0
+    t_space, c_space = time.perf_counter() - t0, time.process_time() - c0
     frontal, (iv, il) = frontal_image(src)
     frontal = frontal[..., :3]
     white = max(float(np.percentile(frontal, 99.5)), 1e-6)
     log(f"{a.kind} {a.texels}² (81 × 81 directions) -> {a.size}²; appearance space {space['dims']} dims in "
-        f"{t_space:.1f} s; frontal image view {iv} light {il}")
+        f"{t_space:.1f} s ({c_space:.1f} s CPU); frontal image view {iv} light {il}")
 
     rows = []
     methods = [m for m in a.methods.split(",") if m]
@@ -209,7 +209,7 @@ def main(argv=None):
         r["vs_embark_time"] = r["seconds"] / ref if ref else None
         r["vs_embark_cpu"] = r["cpu_seconds"] / ref_cpu if ref_cpu else None
     if a.json:
-        print(json.dumps({"appearance_seconds": t_space, "space": space, "size": a.size, "texels": a.texels,
+        print(json.dumps({"appearance_seconds": t_space, "appearance_cpu_seconds": c_space, "space": space, "size": a.size, "texels": a.texels,
                           "kind": a.kind, "rows": rows}, indent=1))
         return 0
     cols = ("coherence", "frontal_coherence", "seam_energy", "seam_fraction")
@@ -222,7 +222,8 @@ def main(argv=None):
     for r in embark:
         print(f"{r['method']}: output PNG differs from the exemplar through its transform at "
               f"{100 * r['transform_mismatch']:.2f} % of pixels")
-    print(f"(× emb: against the fastest Embark row, wall and CPU; ours exclude the {t_space:.1f} s appearance space)")
+    print(f"(× emb: against the fastest Embark row, wall and CPU; ours exclude the {t_space:.1f} s "
+          f"({c_space:.1f} s CPU) appearance space)")
     return 0
 
 
