@@ -209,8 +209,8 @@ def main(argv=None):
         r["vs_embark_time"] = r["seconds"] / ref if ref else None
         r["vs_embark_cpu"] = r["cpu_seconds"] / ref_cpu if ref_cpu else None
     if a.json:
-        print(json.dumps({"appearance_seconds": t_space, "appearance_cpu_seconds": c_space, "space": space, "size": a.size, "texels": a.texels,
-                          "kind": a.kind, "rows": rows}, indent=1))
+        print(json.dumps({"appearance_seconds": t_space, "appearance_cpu_seconds": c_space, "space": space,
+                          "size": a.size, "texels": a.texels, "kind": a.kind, "rows": rows}, indent=1))
         return 0
     cols = ("coherence", "frontal_coherence", "seam_energy", "seam_fraction")
     print(f"{'method':<16}{'input':<13}{'time s':>8}{'× emb':>7}{'cpu s':>8}{'× emb':>7}"
