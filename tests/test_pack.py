@@ -214,25 +214,30 @@ def test_blender_analysis_matches_the_analytic_scene(shaders, fmf):
             assert np.abs(x - y).max() < 1e-5, (cam, f)
 
 
-def test_cycles_render_of_the_packed_folder_is_the_same(shaders, fmf, tmp_path):
-    """One real Cycles OSL render from the scene's own camera, full vs packed (views dropped,
-    components kept): identical within noise."""
+@pytest.mark.parametrize("path", ["osl", "realtime"])
+def test_cycles_render_of_the_packed_folder_is_the_same(shaders, ext, fmf, tmp_path, path):
+    """One real Cycles render from the scene's own camera, full vs packed (views dropped, components
+    kept), through the OSL shader and the real-time node group (SVM): identical within noise."""
     from btf_addon.imageio import read_exr
+    AM = importlib.import_module(f"{ext.__name__}.operators.apply_material")
     cam, size = "orbit:35,20,2.5", (32, 24)
     scn, obj = _plane_scene(shaders, fmf["fmf"], cam, size)
+    if path != "osl":
+        AM.apply_btf_material([obj], path, fmf["fmf"], scn, name="BTF")
     reports, _ = shaders.scene_analysis.pack_blend_scene(scn, str(tmp_path / "packed"), error_budget=0.0)
-    rep = reports["BTF"]
+    assert len(reports) == 1            # the material on the plane (the replaced one is on no object)
+    rep = next(iter(reports.values()))
     assert rep["status"] == "ok" and 0 < rep["views"]["kept"] < 81
     imgs = []
     for folder in (fmf["fmf"], rep["out"]):
-        obj.data.materials.clear()
-        obj.data.materials.append(shaders.osl_material.build_osl_material("BTF", folder, scn))
-        path = str(tmp_path / f"r{len(imgs)}.exr")
-        shaders.scene.render_to(scn, path)
-        imgs.append(read_exr(path)[..., :3])
+        AM.apply_btf_material([obj], path, folder, scn, name=f"BTF {len(imgs)}")
+        scn.cycles.shading_system = path == "osl"
+        p = str(tmp_path / f"r{len(imgs)}.exr")
+        shaders.scene.render_to(scn, p)
+        imgs.append(read_exr(p)[..., :3])
     mask = imgs[0].sum(-1) > 0
     err = rel_rmse(imgs[1], imgs[0], mask)
-    print(f"FIG Cycles full vs packed ({rep['views']['kept']}/81 views, {rep['bytes']['after']} of "
+    print(f"FIG Cycles {path} full vs packed ({rep['views']['kept']}/81 views, {rep['bytes']['after']} of "
           f"{rep['bytes']['before']} bytes): rel RMSE {err:.2e} over {mask.sum()} px")
     assert mask.sum() > 100 and err < 5e-3
 
