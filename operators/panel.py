@@ -138,9 +138,10 @@ class BTF_OT_show_report_plot(bpy.types.Operator):
         return {"FINISHED"}
 
 
-def start_quick_report(context, mat, wait=None):
+def start_quick_report(context, mat, wait=None, methods=None, max_pairs=None):
     """``btf report SOURCE --quick`` in a worker, into ``<images folder>/report``; on success the material
-    records it (``btf_report``). Returns the job."""
+    records it (``btf_report``). ``methods``/``max_pairs``: instead of the quick set (``report --methods``,
+    ``--max-pairs``). Returns the job."""
     from ..btf_addon import jobs
     from ..btf_addon.errors import BTFError
     from . import worker
@@ -151,8 +152,10 @@ def start_quick_report(context, mat, wait=None):
     if not folder:
         raise BTFError("the material has no images folder to put the report in")
     out = os.path.join(folder, "report")
-    job = jobs.Job(jobs.btf_argv("report", src, "--quick", "--out", jobs.OUT_TOKEN), out,
-                   label=f"Report {mat.name}")
+    argv = ["report", src, "--out", jobs.OUT_TOKEN] + (["--methods", methods] if methods else ["--quick"])
+    if max_pairs:
+        argv += ["--max-pairs", str(int(max_pairs))]
+    job = jobs.Job(jobs.btf_argv(*argv), out, label=f"Report {mat.name}")
     mat_name = mat.name
 
     def on_done(snap):

@@ -382,3 +382,35 @@ def test_nothing_is_written_beside_a_read_only_source(bpy, ext, tmp_path, monkey
     folder = mat["btf_factor_dir"]
     assert folder.startswith(str(tmp_path / "cache")) and folder.endswith(".fmf8.factors")
     assert os.path.isfile(os.path.join(folder, "factors.json"))
+
+
+def test_report_job_and_its_plot_in_an_image(bpy, ext, tmp_path, monkeypatch):
+    """The panel's report (a worker ``btf report``) into the material's images folder, then its error-vs-time
+    plot loaded as the "BTF report" image at the PNG's own size."""
+    import importlib
+    from btf_addon import gonio
+    from btf_addon.btf import write_native
+    from btf_addon.imageio import read_image
+    monkeypatch.setenv("BTF_ADDON_CACHE", str(tmp_path / "cache"))
+    write_native(gonio.make_sample("plaster", texels=4, seed=2), tmp_path / "plaster")
+    ext.register()
+    try:
+        S = importlib.import_module("btf_material.shaders.scene")
+        IM = importlib.import_module("btf_material.operators.import_btf")
+        PN = importlib.import_module("btf_material.operators.panel")
+        plane = S.build_plane(bpy.context.scene, 4, 4)
+        plane.select_set(True)
+        bpy.context.view_layer.objects.active = plane
+        mat, _ = IM.start_import(bpy.context, str(tmp_path / "plaster"), "realtime", "fmf", {"components": 2})
+        assert PN.report_png(mat) is None
+        job = PN.start_quick_report(bpy.context, mat, wait=True, methods="fmf:c=1,fmf:c=2", max_pairs=64)
+        assert job.snapshot()["state"] == "done", job.snapshot()
+        png = PN.report_png(mat)
+        assert png == os.path.join(mat["btf_import"], "report", "report.png")
+        rows = json.load(open(os.path.join(mat["btf_report"], "report.json")))
+        assert len(rows["rows"] if isinstance(rows, dict) else rows) == 2
+        assert bpy.ops.btf.show_report_plot() == {"FINISHED"}           # finds the material's plot itself
+        h, w = read_image(png).shape[:2]
+        assert tuple(bpy.data.images["BTF report"].size) == (w, h)
+    finally:
+        ext.unregister()
