@@ -664,7 +664,7 @@ def _cl_name(level):
 
 
 def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=LOOKUP_SIZE, raw=False,
-                        coverage=None):
+                        coverage=None, lookups=None):
     """Write ``comp_or_btf`` as factor images + ``factors.json`` into ``out_dir``, atomically.
 
     Parameters
@@ -675,6 +675,8 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
     mips : also write the MIP levels of the spatial factors (and cluster map)
     raw : write a tiny Compressed as its decoded raw table instead of its factors
     coverage : a ``synth`` output folder: its ID map becomes part of the images (``coverage_images``)
+    lookups : optional ``{"view" | "light": (index, weight)}`` float32 ``(lookup_size, lookup_size, 3)``
+        tables written instead of ``lookup_tables`` of the sampling (their indices must name its directions)
 
     Returns
     -------
@@ -736,7 +738,8 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
         write_exr(os.path.join(tmp, "angular.exr"), ang, half=False)
         lookup = {"map": "hemi-octahedral", "size": int(lookup_size), "filter": "closest"}
         for name, smp in (("view", model.views), ("light", model.lights)):
-            idx, w = lookup_tables(smp, lookup_size)
+            # a given table (btf_addon/pack.py: the kept texels of a full folder's) is written as it is
+            idx, w = (lookups or {}).get(name) or lookup_tables(smp, lookup_size)
             write_exr(os.path.join(tmp, f"lookup_{name}_index.exr"), idx, half=False)
             write_exr(os.path.join(tmp, f"lookup_{name}_weight.exr"), w, half=False)
             lookup[name] = {"index": f"lookup_{name}_index.exr", "weight": f"lookup_{name}_weight.exr"}
