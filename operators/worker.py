@@ -1,4 +1,4 @@
-"""Worker jobs in the UI: window-manager progress, status-bar text with ETA and a Cancel button.
+"""Worker jobs in the UI: window-manager progress, status-bar text with ETA, a Cancel button and Esc.
 
 Thin: the job is :class:`btf_addon.jobs.Job` (a child process). A ``bpy.app.timers`` callback polls it
 (a lock and a dict copy: the main thread never waits on the worker), moves the progress bar and the status
@@ -113,6 +113,11 @@ def run(job, on_done, wait=False):
         pass
     if not bpy.app.timers.is_registered(tick):
         bpy.app.timers.register(tick, first_interval=POLL_S)
+    if not bpy.app.background and getattr(bpy.context, "window", None) is not None and len(_running) == 1:
+        try:
+            bpy.ops.btf.job_watch("INVOKE_DEFAULT")       # Esc cancels
+        except RuntimeError:
+            pass                                          # no window to watch: the Cancel button remains
     return None
 
 
@@ -143,6 +148,26 @@ class BTF_OT_job_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class BTF_OT_job_watch(bpy.types.Operator):
+    """Esc cancels the running BTF job(s); every other event passes through (ends with the last job)"""
+
+    bl_idname = "btf.job_watch"
+    bl_label = "Watch BTF Job"
+    bl_options = {"INTERNAL"}
+
+    def invoke(self, context, event):
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if not _running:
+            return {"FINISHED"}
+        if event.type == "ESC" and event.value == "PRESS":
+            cancel_all()
+            return {"FINISHED"}
+        return {"PASS_THROUGH"}
+
+
 def draw_status(self, context):
     """Status bar: the running job's stage, progress and ETA, and its Cancel button."""
     if not _running:
@@ -150,11 +175,11 @@ def draw_status(self, context):
     ui = _running[0]
     snap = ui.job.snapshot()
     row = self.layout.row(align=True)
-    row.label(text=status_line(snap, ui.job.label), icon="TIME")
+    row.label(text=status_line(snap, ui.job.label) + "  (Esc: cancel)", icon="TIME")
     row.operator(BTF_OT_job_cancel.bl_idname, text="", icon="CANCEL")
 
 
-classes = (BTF_OT_job_cancel,)
+classes = (BTF_OT_job_cancel, BTF_OT_job_watch)
 
 
 def register():
