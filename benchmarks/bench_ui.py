@@ -5,7 +5,8 @@ a node-group BTF material.
 
 Figures, each beside its baseline:
 
-* ``register``  ms to register the add-on in a fresh bpy (warm .pyc), min and median of ``--runs`` processes;
+* ``register``  ms to register the add-on in a fresh bpy (warm .pyc), min and median of ``--runs`` processes,
+                wall and CPU time (the CPU time is what a loaded machine does not inflate);
                 beside it the add-on as it was before the import workflow (the modules apply_material, panel,
                 cli_command, capture_panel, collect only). Target ≤ 100 ms. Also: whether OpenCV / pyserial were
                 imported by registering (they must not be: lazily on first use), and the slowest imports.
@@ -42,14 +43,14 @@ if sys.argv[2] == "before":
     ops = importlib.import_module("btf_material.operators")
     ops._modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect")
 print("REGISTER-START", file=sys.stderr, flush=True)
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 ext.register()
-reg = time.perf_counter() - t0
+reg, cpu = time.perf_counter() - t0, time.process_time() - c0
 print("REGISTER-END", file=sys.stderr, flush=True)
 lazy = {m: m in sys.modules for m in ("cv2", "serial")}
 t0 = time.perf_counter()
 ext.unregister()
-print("BENCH " + json.dumps({"register_s": reg, "unregister_s": time.perf_counter() - t0, "imported": lazy}))
+print("BENCH " + json.dumps({"register_s": reg, "register_cpu_s": cpu, "unregister_s": time.perf_counter() - t0, "imported": lazy}))
 """
 
 
@@ -77,7 +78,9 @@ def bench_register(runs):
     for variant in ("before", "full"):
         rs = [_register_run(variant) for _ in range(runs)]
         reg = [r["register_s"] * 1e3 for r in rs]
+        cpu = [r["register_cpu_s"] * 1e3 for r in rs]
         out[variant] = {"min_ms": min(reg), "median_ms": statistics.median(reg), "imported": rs[-1]["imported"],
+                        "cpu_min_ms": min(cpu), "cpu_median_ms": statistics.median(cpu),
                         "slowest": rs[-1]["slowest"], "unregister_ms": min(r["unregister_s"] for r in rs) * 1e3}
     return out
 
@@ -107,16 +110,10 @@ def bench_stall(texels, components):
         W.callback_times.clear()
         t0 = time.perf_counter()
         mat, job = IM.start_import(bpy.context, src, "realtime", "fmf", {"components": components}, wait=False)
-        gaps = []
-        last = time.perf_counter()
-        while W.running_jobs():
+        while W.running_jobs():       # what bpy.app.timers does: tick every POLL_S (it times itself)
             time.sleep(W.POLL_S)
-            now = time.perf_counter()
             W.tick()
-            gaps.append(time.perf_counter() - now)
-            last = now
         wall = time.perf_counter() - t0
-        del last
         polls = list(W.callback_times)
         res = job.result()
         # the baseline: the same compression in this (the main) thread
@@ -192,7 +189,8 @@ def main():
     reg = bench_register(args.runs)
     for variant, label in (("before", "before the import workflow (5 modules)"), ("full", "now")):
         r = reg[variant]
-        print(f"register {label:40s}: min {r['min_ms']:6.1f} ms, median {r['median_ms']:6.1f} ms, "
+        print(f"register {label:40s}: wall min {r['min_ms']:6.1f} ms, median {r['median_ms']:6.1f} ms; CPU min "
+              f"{r['cpu_min_ms']:6.1f} ms, median {r['cpu_median_ms']:6.1f} ms; "
               f"unregister {r['unregister_ms']:.1f} ms; cv2 imported: {r['imported']['cv2']}, "
               f"serial imported: {r['imported']['serial']}")
     print("  slowest imports while registering (µs cumulative): "
