@@ -88,6 +88,10 @@ class BTF_PG_capture(bpy.types.PropertyGroup):
     camera_theta: bpy.props.FloatProperty(name="Camera θ", default=0.0, min=0.0, max=85.0,
                                           description="3-axis rig: the fixed camera's angle from the normal (degrees)")
     camera: bpy.props.EnumProperty(name="Camera", items=[("sim", "Simulated", "The simulated rig's camera")])
+    calibrate: bpy.props.BoolProperty(
+        name="Calibration frames", default=True,
+        description="Simulated gonioreflectometer: film the ChArUco board first (the lens calibration of the "
+                    "session); off when the session will be postprocessed with a calibration folder")
     exposures: bpy.props.StringProperty(name="Exposures", default="0.25,1,4", description="Bracket, seconds")
     texels: bpy.props.IntProperty(name="Texels", default=64, min=8, max=4096)
     session: bpy.props.StringProperty(name="Session", subtype="DIR_PATH", default="//capture_session")
@@ -129,7 +133,7 @@ class BTF_OT_capture_start(bpy.types.Operator):
         rig = None if plan_kind in ("dome", "array") else (
             f"grbl3:{s.camera_theta:g}" if s.rig == "grbl3" else s.rig)
         _job = CaptureJob(port=s.port, plan_spec=s.plan, out=bpy.path.abspath(s.session), camera=s.camera,
-                          resume=s.resume, exposures=exposures, texels=s.texels, rig=rig)
+                          resume=s.resume, exposures=exposures, texels=s.texels, rig=rig, calibrate=s.calibrate)
         wait = self.mode == "WAIT" or (self.mode == "AUTO" and bpy.app.background)
         try:
             _job.start(wait=wait)
@@ -198,6 +202,8 @@ class BTF_PT_capture(bpy.types.Panel):
         if s.rig == "grbl3":
             col.prop(s, "camera_theta")
         col.prop(s, "camera")
+        if s.camera == "sim":
+            col.prop(s, "calibrate")
         col.prop(s, "exposures")
         col.prop(s, "texels")
         col.prop(s, "session")

@@ -59,6 +59,7 @@ def test_background_capture_then_threaded_abort_and_resume(registered, tmp_path)
     assert m["plan"]["profile"] == "grbl3" and m["plan"]["profile_params"] == {"camera_theta_deg": 0.0}
     assert all(len(p) == 3 for p in m["plan"]["poses"])
     s.rig = "gonio"
+    s.calibrate = False                          # the rest films no ChArUco board (checked above)
 
     # threaded: abort (Ctrl-X to the rig) after the first pose, then resume to completion
     mod = _capture_module("capture_panel")
@@ -83,4 +84,4 @@ def test_background_capture_then_threaded_abort_and_resume(registered, tmp_path)
     s.resume = True
     assert bpy.ops.btf.capture_start() == {"FINISHED"}
     m = json.load(open(tmp_path / "b" / "manifest.json"))
-    assert sorted(r["pose"] for r in m["images"]) == list(range(9))
+    assert sorted(r["pose"] for r in m["images"]) == list(range(9)) and "calibration" not in m

@@ -47,7 +47,8 @@ def read_frame_u8(path, require_rgb=False):
         elif img.dtype != np.uint8:
             raise BTFError(f"a camera frame must be 8 or 16 bit, not {img.dtype}", path)
         if img.ndim == 3 and img.shape[2] >= 3:
-            img = img[:, :, 2::-1]                 # BGR(A) → RGB
+            import cv2
+            img = cv2.cvtColor(img[:, :, :3] if img.shape[2] > 3 else img, cv2.COLOR_BGR2RGB)
     if img.ndim == 2:
         img = img[..., None]
     if img.shape[2] < 3:

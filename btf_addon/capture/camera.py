@@ -263,6 +263,9 @@ class SampleRenderer:
         return val.reshape(n, n, 3)[::-1].astype(np.float32)
 
 
+BOARD_SS = 2        # rays per pixel side for calibration boards: their print is looked up bilinearly
+
+
 class VirtualCamera:
     """Renders what the camera sees at a physical rig state.
 
@@ -289,12 +292,16 @@ class VirtualCamera:
         self.frames = 0
 
     # -- geometry ---------------------------------------------------------------
-    def _camera_rays(self):
-        """Unit-less ray directions (camera frame) of every sub-pixel: (H*ss, W*ss, 3)."""
+    def _camera_rays(self, ss=None):
+        """Unit-less ray directions (camera frame) of every sub-pixel: (H*ss, W*ss, 3); ``ss``
+        rays per pixel side (default the camera's), cached per ``ss``."""
+        s = self.ss if ss is None else int(ss)
         if self._rays is None:
+            self._rays = {}
+        rays = self._rays.get(s)
+        if rays is None:
             import cv2
             m = self.model
-            s = self.ss
             u = (np.arange(m.width * s) + 0.5) / s - 0.5
             v = (np.arange(m.height * s) + 0.5) / s - 0.5
             U, V = np.meshgrid(u, v)
@@ -302,16 +309,17 @@ class VirtualCamera:
             und = cv2.undistortPointsIter(pts, m.K, np.array(m.dist), None, None,
                                           (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
             und = und.reshape(m.height * s, m.width * s, 2)
-            self._rays = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
-        return self._rays
+            rays = self._rays[s] = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
+        return rays
 
-    def plane_coords(self, theta_v_deg, rho_deg, tilt_deg=0.0):
+    def plane_coords(self, theta_v_deg, rho_deg, tilt_deg=0.0, ss=None):
         """Holder-frame (x, y) mm where each sub-pixel ray meets the plate plane, NaN where it misses.
 
-        ``tilt_deg``: the plane tilted about its own x axis (a calibration board on a wedge)."""
+        ``tilt_deg``: the plane tilted about its own x axis (a calibration board on a wedge);
+        ``ss``: rays per pixel side (default the camera's)."""
         R, d = camera_frame(theta_v_deg)
         C = d * self.model.distance_mm
-        rays = self._camera_rays() @ R                  # camera → world: R^T applied to row vectors
+        rays = self._camera_rays(ss) @ R                # camera → world: R^T applied to row vectors
         M = rot_z(rho_deg) @ rot_x(tilt_deg)            # plane frame → world
         n = M[:, 2]
         denom = rays @ n
@@ -377,7 +385,9 @@ class VirtualCamera:
         uniq, inv = np.unique(key_pt, return_inverse=True)
         w_sum = np.bincount(inv, wts.ravel(), minlength=len(uniq))
         lay = (const, uniq % (T * T), w_sum, uniq // (T * T))
-        if len(self._maps) >= 48:                 # a few MB per camera pose
+        # ~1 MB per camera pose (224², 3² rays): room for every view of the 81-view plans, whose
+        # travel order comes back to a view many times
+        if len(self._maps) >= 128:
             self._maps.pop(next(iter(self._maps)))
         self._maps[key] = lay
         return lay
@@ -419,7 +429,8 @@ class VirtualCamera:
         The board print is looked up bilinearly at every sub-pixel ray (a nearest-print-pixel lookup
         quantised the square edges to a print pixel, and the calibration with them)."""
         import cv2
-        xy = self.plane_coords(theta_v, rho, tilt)
+        s = min(self.ss, BOARD_SS)
+        xy = self.plane_coords(theta_v, rho, tilt, ss=s)
         bh, bw = board_img.shape
         mm_per_px = board_mm / bw
         c = np.nan_to_num(xy[..., 0] / mm_per_px + bw / 2 - 0.5, nan=-1e4).astype(np.float32)
@@ -428,7 +439,6 @@ class VirtualCamera:
         val = cv2.remap(print_, c, r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=float(self.holder.background))
         m = self.model
-        s = self.ss
         rad = val.reshape(m.height, s, m.width, s).mean(axis=(1, 3))
         return self.expose(np.repeat(rad[..., None], 3, -1), exposure_s, 1_000_000 + int(frame_seed))
 

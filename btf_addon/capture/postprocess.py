@@ -463,7 +463,9 @@ def best_exposure(images):
     """Index of the longest frame with < 1 % saturated pixels (the shortest if none)."""
     best = 0
     for k, im in enumerate(images):
-        if (im.max(axis=-1) >= 250).mean() < 0.01:
+        # the brightest channel per pixel without a reduction over the 3-long last axis (slow in numpy)
+        top = np.maximum(np.maximum(im[..., 0], im[..., 1]), im[..., 2]) if im.ndim == 3 else im
+        if np.count_nonzero(top >= 250) < 0.01 * top.size:
             best = k
     return best
 
@@ -484,7 +486,7 @@ def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, h
                                    dtype=np.float32)
     k = best_exposure(images)
     markers = detect_markers(images[k])
-    lum = hdr.mean(axis=-1)
+    lum = (hdr[..., 0] + hdr[..., 1] + hdr[..., 2]) * np.float32(1 / 3)
     fine = refine_corners(lum, markers, K, dist)
     reg = register(fine, K, dist, holder, undistorted=True)
     if reg is not None:

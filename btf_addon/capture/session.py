@@ -51,12 +51,12 @@ def _atomic_json(path, obj):
 
 
 def encode_png(img):
-    """PNG bytes of an 8-bit RGB (or grey) frame. Huffman coding only: a noisy photo gains nothing
-    from deflate's string matching, which costs more time than the file is smaller (level 1 + Huffman:
-    88 KB, 6 ms for a 224² frame; the default: 98 KB, 7–9 ms)."""
+    """PNG bytes of an 8-bit RGB (or grey) frame, stored without deflate: a noisy photo gains
+    little from it and it is most of a simulated pose's time (224² frame: stored 151 KB, 3.5 ms to
+    write, 1.2 ms to read; level 1: 98 KB, 7–9 ms and 2.8 ms)."""
     import cv2
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img,
-                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR) if img.ndim == 3 else img,
+                           [cv2.IMWRITE_PNG_COMPRESSION, 0])
     if not ok:
         raise BTFError("PNG encoding failed")
     return buf.tobytes()
@@ -429,6 +429,9 @@ def _read_u8(session, fi):
     return read_frame_u8(os.path.join(session.path, fi["name"]), require_rgb=True)
 
 
+_LENS_CACHE = {}          # sha256s of a session's ChArUco frames → calibrate_lens result
+
+
 def lens_calibration(session, calibration_dir=None):
     """K, dist of the session: from ``calibration_dir`` (ChArUco board images), its own ChArUco
     frames, or the camera model recorded by a simulated line rig (a fixed camera at the normal
@@ -444,9 +447,16 @@ def lens_calibration(session, calibration_dir=None):
                                                             "views": c["views"], "folder": calibration_dir}
     cal = session.manifest.get("calibration")
     if cal and cal.get("kind") == "charuco":
-        frames = [_read_u8(session, fi) for fi in cal["files"]]
-        c = calibrate_lens(frames)
-        return np.asarray(c["K"]), np.asarray(c["dist"]), {"source": "charuco", "rms_px": c["rms"], "views": c["views"]}
+        # the session's frames were verified against their sha256 when it was opened: the same frames,
+        # the same calibration (postprocessing a session again does not calibrate again)
+        key = tuple(fi.get("sha256") for fi in cal["files"])
+        c = _LENS_CACHE.get(key)
+        if c is None:
+            c = calibrate_lens([_read_u8(session, fi) for fi in cal["files"]])
+            if len(_LENS_CACHE) >= 8:
+                _LENS_CACHE.pop(next(iter(_LENS_CACHE)))
+            _LENS_CACHE[key] = c
+        return np.array(c["K"]), np.array(c["dist"]), {"source": "charuco", "rms_px": c["rms"], "views": c["views"]}
     model = (session.manifest.get("camera") or {}).get("model")
     if model:
         return np.asarray(model["K"]), np.asarray(model["dist"]), {"source": "camera model"}
