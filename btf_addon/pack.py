@@ -647,7 +647,6 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
     extra_files : optional ``{name: bytes}`` written beside (the bpy side's env table, OSL source).
     """
     from .btf import atomic_dir
-    from .imageio import write_exr
     from .render import factor_images as fi
     t0 = time.perf_counter()
     factor_dir = os.fspath(factor_dir)
@@ -665,25 +664,19 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
     out_dir = os.path.abspath(os.fspath(out_dir))
     if os.path.abspath(factor_dir) == out_dir:
         raise BTFError("the packed folder must differ from the source folder", out_dir)
+    # the light table is the full folder's (the lights are all kept); the view table keeps the full one's
+    # texels where the scene looks and interpolates over the kept views elsewhere (never read here)
+    lookups = {"light": lf.lk["light"], "view": lf.lk["view"]}
+    if drop_views and len(kept) < lf.NV:
+        fallback = fi.lookup_tables(model.views, lf.lookup_size)
+        lookups["view"] = packed_view_lookup(lf, plan["_mask"], kept, fallback)
     with atomic_dir(out_dir, prefix=".tmp-pack-") as tmp:
-        manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size)
+        manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size,
+                                          lookups=lookups)
         if coverage is not None:
             shutil.copyfile(os.path.join(factor_dir, coverage["file"]), os.path.join(tmp, coverage["file"]))
             manifest["coverage"] = coverage
             manifest["files"][coverage["file"]] = fi.file_record(os.path.join(tmp, coverage["file"]))
-        if drop_views or coverage is not None:
-            with open(os.path.join(tmp, fi.MANIFEST), "w") as f:
-                json.dump(manifest, f, indent=1)
-        if drop_views and len(kept) < lf.NV:
-            # the kept texels keep the full folder's interpolation exactly (remapped indices)
-            from .imageio import read_exr
-            lk = manifest["lookup"]["view"]
-            fallback = tuple(read_exr(os.path.join(tmp, lk[k]))[..., :3] for k in ("index", "weight"))
-            idx, w = packed_view_lookup(lf, plan["_mask"], kept, fallback)
-            write_exr(os.path.join(tmp, lk["index"]), idx, half=False)
-            write_exr(os.path.join(tmp, lk["weight"]), w, half=False)
-            for fn in (lk["index"], lk["weight"]):
-                manifest["files"][fn] = fi.file_record(os.path.join(tmp, fn))
             with open(os.path.join(tmp, fi.MANIFEST), "w") as f:
                 json.dump(manifest, f, indent=1)
         for name, data in (extra_files or {}).items():
