@@ -36,7 +36,8 @@ Job file (JSON object; relative paths are relative to the job file)::
       "world_color": [0.45, 0.55, 0.7],  # built-in scene only: world background colour
       "world_strength": 0.5,
       "pack": true,                      # default: pack each material for these shots first
-      "pack_budget": 0.01                # its component error budget (relative RMSE; 0 = keep all)
+      "pack_budget": 0.01                # its component error budget (relative RMSE; 0 = keep all;
+                                         #   default btf_addon.pack.DEFAULT_ERROR_BUDGET)
     }
 
 Packing (``btf_addon/pack.py``, issue 11 §4; off with ``"pack": false`` or ``btf batch --no-pack``):
@@ -262,11 +263,10 @@ def load_job(job_path, scene_override=None, pack=None):
     out["pack"] = job.get("pack", True) if pack is None else bool(pack)
     if not isinstance(out["pack"], bool):
         raise BTFError(f"pack must be true or false, got {out['pack']!r}", job_path)
-    from .pack import DEFAULT_ERROR_BUDGET
-    pb = job.get("pack_budget", DEFAULT_ERROR_BUDGET)
-    if not isinstance(pb, (int, float)) or isinstance(pb, bool) or not 0 <= pb <= 1:
+    pb = job.get("pack_budget")          # None: pack.DEFAULT_ERROR_BUDGET (pack imports this module, not back)
+    if pb is not None and (not isinstance(pb, (int, float)) or isinstance(pb, bool) or not 0 <= pb <= 1):
         raise BTFError(f"pack_budget must be a number in [0, 1], got {pb!r}", job_path)
-    out["pack_budget"] = float(pb)
+    out["pack_budget"] = None if pb is None else float(pb)
     return out
 
 

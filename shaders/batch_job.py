@@ -287,9 +287,9 @@ def pack_materials(scene, job, cameras, built, targets):
         return out
     pdir = os.path.join(job["out"], "packed")
     try:
+        budget = {} if job.get("pack_budget") is None else {"error_budget": job["pack_budget"]}
         reports, _ = SA.pack_blend_scene(scene, pdir, views=_pack_views(cameras, targets),
-                                         materials=[mat.name for _, _, mat in todo],
-                                         error_budget=job["pack_budget"])
+                                         materials=[mat.name for _, _, mat in todo], **budget)
     except Exception as e:              # noqa: BLE001 (packing is an optimisation: the full folders still render)
         for _, entry, _ in todo:
             entry["pack_error"] = _error(e)
