@@ -189,6 +189,47 @@ def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256,
     return done
 
 
+def cover_product_scene(source, blend_path, texel_mm, method="quilt", direction=(1.0, 0.0, 0.0), seed=0):
+    """``make demo``'s product scene (``shaders.batch_job.build_product_scene``: the cushion on a floor, sun,
+    world) with the cushion covered by synthesis over its UV islands (box-projected UVs that tile, so
+    repacked), saved as ``blend_path`` for ``btf batch``. Returns ``{"factors": the cushion's private
+    factor folder (ID map attached), "coverage": the synth folder, "report": its synth.json}``."""
+    from ..btf_addon import batch as B
+    from ..btf_addon.render.specs import parse_light
+    from ..shaders import batch_job as BJ
+    from .apply_material import apply_btf_material
+    scene, (cushion,) = BJ.build_product_scene(parse_light(B.DEFAULT_SUN), *B.DEFAULT_WORLD)
+    apply_btf_material([cushion], "osl", source, scene, name="BTF")
+    ((_, mat, cov, rep),) = synthesize_coverage([cushion], scene, method=method, texel_mm=texel_mm,
+                                                direction=direction, seed=seed)
+    mat.name = "BTF"                   # the batch's default target: the objects whose material is "BTF"
+    os.makedirs(os.path.dirname(os.path.abspath(blend_path)), exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(blend_path), check_existing=False)
+    return {"factors": mat["btf_factor_dir"], "coverage": cov, "report": rep}
+
+
+def main(argv=None):
+    """Child-process entry of ``cover_product_scene`` (``make demo`` outside Blender): prints one
+    ``RESULT {json}`` line; exit 2 with ``error: …`` on a BTFError."""
+    import argparse
+    import json
+    import sys
+    ap = argparse.ArgumentParser()
+    ap.add_argument("source")
+    ap.add_argument("blend")
+    ap.add_argument("--texel-mm", type=float, required=True)
+    ap.add_argument("--method", default="quilt")
+    ap.add_argument("--direction", type=float, nargs=3, default=(1.0, 0.0, 0.0))
+    a = ap.parse_args(argv)
+    try:
+        r = cover_product_scene(a.source, a.blend, a.texel_mm, a.method, tuple(a.direction))
+    except BTFError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("RESULT " + json.dumps({"factors": r["factors"], "coverage": r["coverage"]}), flush=True)
+    return 0
+
+
 class BTF_OT_synthesize_coverage(bpy.types.Operator):
     """Synthesize BTF coverage (an ID map) over the selected objects' UV charts and update their BTF materials"""
 

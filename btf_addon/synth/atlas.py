@@ -377,7 +377,8 @@ def rasterize(mesh, chart_of_face, W, H, hits=False):
 
 
 def _inside(a, b, c, d, xs, ys, eps):
-    """Texel centres ``(xs, ys)`` ``(n, …)`` inside triangles ``a, b, c`` ``(n, 2)`` (``d`` their doubled signed area)."""
+    """Texel centres ``(xs, ys)`` ``(n, …)`` inside triangles ``a, b, c`` ``(n, 2)`` (``d``: twice their
+    signed areas)."""
     ax, ay = a[:, 0, None, None], a[:, 1, None, None]
     bx, by = b[:, 0, None, None], b[:, 1, None, None]
     cx, cy = c[:, 0, None, None], c[:, 1, None, None]

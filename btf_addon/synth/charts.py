@@ -261,7 +261,7 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
 
 
 def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAULT_GUTTER, seed=0, path=None,
-                     **params):
+                     raster=None, **params):
     """Synthesize an atlas ID map over ``mesh``'s UVs, chart by chart (module docstring).
 
     Parameters
@@ -273,7 +273,8 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
 
     Returns a dict: ``idmap`` int32 ``(H, W, 2)`` source (x, y) (in range everywhere); ``chart`` int32
     ``(H, W)`` chart of every texel (gutters included; -1 beyond); ``inside`` bool ``(H, W)`` texels a
-    chart's triangle covers; ``canvas_yx`` int32 ``(H, W, 2)`` the canvas texel each took its source
+    chart's triangle covers (``raster``: the same as int32 charts, -1 outside, to pass to a later call);
+    ``canvas_yx`` int32 ``(H, W, 2)`` the canvas texel each took its source
     from (-1 beyond the gutters); ``canvas`` the canvas result of ``synth.synthesize``; ``charts`` list of
     per-chart dicts (faces, texels, areas, angle_deg, region [y, x, h, w]); ``chart_of_face`` ``(F,)``;
     ``seconds``.
@@ -302,7 +303,8 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
         raise BTFError(f"{flat.size} chart(s) have zero UV area (e.g. chart {int(flat[0])}, faces "
                        f"{', '.join(str(int(f) + 1) for f in np.flatnonzero(cof == flat[0])[:4])}): their "
                        "texture would be one point", mesh.path)
-    chart, _ = A.rasterize(mesh, cof, W, H)
+    # ``raster``: the ``chart`` raster of an earlier call on the same mesh and size (the tiling baseline)
+    chart = A.rasterize(mesh, cof, W, H)[0] if raster is None else np.array(raster, dtype=np.int32)
     # a chart too small to cover any texel centre keeps the texel under its largest face's centroid
     covered = np.zeros(n_charts, dtype=bool)
     covered[np.unique(chart[chart >= 0])] = True
@@ -314,6 +316,7 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
             x, y = np.clip(np.floor(A.uv_to_texel(mesh.uvs[f].mean(axis=0), W, H)).astype(int), 0, [W - 1, H - 1])
             if chart[y, x] < 0:
                 chart[y, x] = c
+    raster_out = chart.copy()
     inside = chart >= 0
     angles, aligned = chart_angles(mesh, cof, n_charts, W, H, direction)
     # rotated texel positions of each chart -> its region size
@@ -354,5 +357,6 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
                "angle_deg": float(np.degrees(angles[c])), "direction_on_chart": bool(aligned[c]),
                "region": regions.get(c)} for c in range(n_charts)]
     return {"idmap": src, "chart": owner.astype(np.int32), "inside": inside, "canvas_yx": canvas_yx,
+            "raster": raster_out,
             "canvas": res, "charts": charts, "chart_of_face": cof, "seconds": time.perf_counter() - t0,
             "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g}

@@ -94,7 +94,8 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     res = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, gutter=gutter, seed=seed,
                              path=path, **p)
     progress(0.75, "tiling baseline")
-    base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, gutter=gutter, seed=seed, path=path)
+    base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, gutter=gutter, seed=seed, path=path,
+                              raster=res["raster"])
     progress(0.85, "figures")
     cof = res["chart_of_face"]
     seams = C.seam_report(E, m, cof, res["idmap"])
