@@ -423,18 +423,27 @@ def travel_order(plan, start=None):
         return np.arange(n)
     poses = np.asarray(plan.poses, float)
     cur = np.zeros(poses.shape[1]) if start is None else np.asarray(start, float)
-    left = np.ones(n, bool)
     order = np.empty(n, np.int64)
     rates = np.asarray(prof.rates, float) / 60.0
-    scaled = poses / rates
+    cols = np.ascontiguousarray((poses / rates).T)      # (n_axes, n): one contiguous row per axis
     cur = cur / rates
+    d = np.empty(n)
+    tmp = np.empty(n)
+    done = np.zeros(n, bool)
     for k in range(n):
-        d = np.max(np.abs(scaled - cur), axis=1)
-        d[~left] = np.inf
+        # move time to every pose = the slowest axis: a running maximum over the axes' rows
+        # (a max over a 4-long last axis is numpy's slow reduction: 7.0 → 0.9 s CPU for 6561 poses)
+        np.subtract(cols[0], cur[0], out=d)
+        np.abs(d, out=d)
+        for a in range(1, len(cols)):
+            np.subtract(cols[a], cur[a], out=tmp)
+            np.abs(tmp, out=tmp)
+            np.maximum(d, tmp, out=d)
+        d[done] = np.inf
         j = int(np.argmin(d))
         order[k] = j
-        left[j] = False
-        cur = scaled[j]
+        done[j] = True
+        cur = cols[:, j]
     return order
 
 
