@@ -1,6 +1,7 @@
 """Bytes saved by packing for a scene (btf_addon/pack.py), the render error it causes, and the pack time.
 
-    .venv/bin/python benchmarks/bench_pack.py [--texels 64] [--components 16] [--json OUT]
+    .venv/bin/python benchmarks/bench_pack.py [--texels 64] [--components 16] [--budgets 0,0.02,0.05]
+        [--cases hero,batch,far,frontal] [--json OUT]
 
 The scene is the demo's (``btf_addon/demo.py``): its default sample as FMF factor images (16 components),
 on the product scene of ``btf batch`` (``shaders/batch_job.build_product_scene``: the cushion, floor,
@@ -15,8 +16,8 @@ in the same run:
 Each case packs with error budgets 0 (views and MIP levels only) and 0.02 / 0.05 (components too) and
 prints bytes before / after, views kept, MIP levels dropped, components kept, the render error measured
 with the reference renderer on the case's cameras (relative RMSE, packed vs full), the analysis and
-pack times; the hero case also renders both folders in Cycles (OSL, small, same seed) and prints
-their relative RMSE.
+pack times; the hero case also renders the full folder and the packed ones of the first and last
+budget in Cycles (OSL, small, same seed) and prints their relative RMSE.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ def main(argv=None):
     ap.add_argument("--components", type=int, default=16)
     ap.add_argument("--budgets", default="0,0.02,0.05")
     ap.add_argument("--cycles-size", type=int, nargs=2, default=(160, 108))
+    ap.add_argument("--cases", default="hero,batch,far,frontal")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
 
@@ -94,7 +96,10 @@ def main(argv=None):
     }
     budgets = [float(b) for b in a.budgets.split(",")]
     rows = []
+    cyc_full = None
     for case, (cams, size, turns) in cases.items():
+        if case not in a.cases.split(","):
+            continue
         scene, product, views = scene_with(cams, size, turns)
         if case == "frontal":               # the cushion's top fills the frame (ortho scale 1.2 m)
             views[0]["camera"].data.ortho_scale = 1.2
@@ -107,7 +112,7 @@ def main(argv=None):
             t1 = time.perf_counter()
             reports, _ = SA.pack_blend_scene(scene, out, views=views, error_budget=budget)
             t_all = time.perf_counter() - t1
-            r = reports["BTF demo"]
+            r = next(iter(reports.values()))        # the product's material (re-applied after a render)
             row = {"case": case, "budget": budget, "views": len(views), "hits": hits,
                    "bytes_before": r["bytes"]["before"], "bytes_after": r["bytes"]["after"],
                    "saved_pct": 100 * r["bytes"]["saved_fraction"], "views_kept": r["views"]["kept"],
@@ -122,22 +127,24 @@ def main(argv=None):
                   f"({row['spatial'][0]}²)  comps {row['components']:>5s} (err {row['component_err']:.4f})  "
                   f"render err {row['render_rel_rmse']:.2e}  analysis {t_an:.1f} s, pack {row['pack_s']:.1f} s, "
                   f"all {t_all:.1f} s", flush=True)
-            if case == "hero" and budget == budgets[-1]:
-                # one real render of both folders from the hero camera: Cycles OSL, same seed
+            if case == "hero" and budget in (budgets[0], budgets[-1]):
+                # a real render of both folders from the hero camera: Cycles OSL, same seed
                 from btf_addon.imageio import read_exr
                 S.setup_render(scene, "cycles", 8, tuple(a.cycles_size))
                 scene.camera = views[0]["camera"]
-                imgs = []
-                for folder in (full, r["out"]):
+
+                def cycles(folder, what):
                     AM.apply_btf_material([product], "osl", folder, scene, name="BTF render")
-                    p = os.path.join(tmp, f"cycles{len(imgs)}.exr")
+                    p = os.path.join(tmp, f"cycles-{what}.exr")
                     t1 = time.perf_counter()
                     S.render_to(scene, p)
-                    imgs.append(read_exr(p)[..., :3])
-                    print(f"  Cycles {a.cycles_size[0]}×{a.cycles_size[1]} 8 spp from "
-                          f"{'full' if len(imgs) == 1 else 'packed'}: {time.perf_counter() - t1:.1f} s", flush=True)
-                x, y = imgs
-                rel = float(np.sqrt(((x - y) ** 2).sum() / (x ** 2).sum()))
+                    print(f"  Cycles {a.cycles_size[0]}×{a.cycles_size[1]} 8 spp from {what}: "
+                          f"{time.perf_counter() - t1:.1f} s", flush=True)
+                    return read_exr(p)[..., :3]
+                if cyc_full is None:
+                    cyc_full = cycles(full, "full")
+                y = cycles(r["out"], f"packed-{budget}")
+                rel = float(np.sqrt(((cyc_full - y) ** 2).sum() / (cyc_full ** 2).sum()))
                 print(f"  Cycles OSL hero, packed (budget {budget}) vs full: relative RMSE {rel:.2e} "
                       f"(whole frame, floor and sky included)", flush=True)
                 row["cycles_rel_rmse"] = rel
