@@ -273,7 +273,8 @@ def analyse(scene, views=None, max_side=P.ANALYSIS_MAX_SIDE, max_frames=MAX_FRAM
         for v in views:
             if v.get("camera") is None:
                 continue
-            if v.get("frame") is not None and v["frame"] != scene.frame_current:
+            if v.get("frame") is not None:
+                # always: at the current frame too, the animation (not a hand-set pose) is what renders
                 scene.frame_set(int(v["frame"]))
             restore = v["setup"]() if v.get("setup") else None
             try:
@@ -289,8 +290,7 @@ def analyse(scene, views=None, max_side=P.ANALYSIS_MAX_SIDE, max_frames=MAX_FRAM
                 if restore:
                     restore()
     finally:
-        if scene.frame_current != frame0:
-            scene.frame_set(frame0)
+        scene.frame_set(frame0)
     return {"format": P.ANALYSIS_FORMAT, "version": 1, "scene": scene.name,
             "blend": bpy.data.filepath or None,
             "frames": sorted({v["frame"] for v in out_views}), "views": out_views,

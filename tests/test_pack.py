@@ -346,3 +346,28 @@ def test_cli_pack_a_blend_file(shaders, fmf, tmp_path):
     rep = json.loads((out / "BTF" / pack.PACK_MANIFEST).read_text())
     assert rep["views"]["kept"] < 81 and rep["analysis"]["views"][0]["camera"] == "BTF Camera"
     fi.check_factor_files(str(out / "BTF"))
+
+
+def test_animated_camera_is_analysed_at_every_frame(shaders, fmf):
+    """A camera keyframed from overhead (frame 1) to 50° off (frame 5): the analysis evaluates every frame
+    of the range (the view directions of the later frames reach θ ≈ 50°; frame 1's stay near the normal)."""
+    S = shaders.scene
+    scn, _ = _plane_scene(shaders, fmf["fmf"], "orbit:0,-90,2.5", (24, 24))
+    cam = scn.camera
+    later = S.add_camera(scn, parse_camera("orbit:50,-90,2.5"))
+    scn.camera = cam
+    for f, src in ((1, cam.matrix_world.copy()), (5, later.matrix_world.copy())):
+        cam.matrix_world = src
+        cam.keyframe_insert("location", frame=f)
+        cam.keyframe_insert("rotation_euler", frame=f)
+    scn.collection.objects.unlink(later)
+    scn.frame_start, scn.frame_end = 1, 5
+    a = shaders.scene_analysis.analyse(scn)
+    assert a["frames"] == [1, 2, 3, 4, 5] and len(a["views"]) == 5
+    theta = {}
+    for v in a["views"]:
+        sub = {"format": a["format"], "views": [v], "materials": a["materials"]}
+        d = pack.seen_view_dirs(sub, "BTF")
+        theta[v["frame"]] = float(np.degrees(np.arccos(np.clip(d[:, 2], -1, 1))).max())
+    print(f"FIG animated camera: max seen θ per frame {theta}")
+    assert theta[1] < 25 and 40 < theta[5] < 75 and theta[1] < theta[3] < theta[5]
