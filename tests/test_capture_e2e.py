@@ -10,9 +10,10 @@ views, so texel-level detail is partly below its resolution):
   off the image centre, so a calibration that fixes it at the centre fails);
 * registration of **every** image, θ_v up to 75° included: its plane → pixel mapping is within
   0.3 px of the true projection (marker corners and sample corners, from the simulator's ground
-  truth; measured ≤ 0.23 px). Views θ_v ≤ 64° register from ≥ 3 ArUco markers (fit residual
-  ≤ 0.3 px); the grazing ones (67.5°, 71.3°, 75°: markers too foreshortened to decode)
-  photometrically from the rig model (measured ≤ 0.11 px); none is left on the rig model alone;
+  truth; measured ≤ 0.23 px). Images where ≥ 3 ArUco markers decode (every view ≤ 60°, some up to
+  67.5°) register from them (fit residual ≤ 0.3 px); the others (θ_v 63.6°–75°: markers too
+  foreshortened to decode, 39 images) photometrically from the rig model (measured ≤ 0.11 px;
+  the rig model alone was 1.13 px off); none is left on the rig model alone;
 * values, views θ_v ≤ 60°: mean of each image within 10 % of the truth (measured ≤ 7.8 %); relative RMS error after a
   1-texel Gaussian (the camera's resolution) ≤ 0.16 per image, ≤ 0.07 on average;
 * grazing views (θ_v > 60°): image means within 12 %.

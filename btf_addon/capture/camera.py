@@ -264,6 +264,7 @@ class SampleRenderer:
 
 
 BOARD_SS = 2        # rays per pixel side for calibration boards: their print is looked up bilinearly
+_RAYS = {}          # (camera model, rays per pixel side) → undistorted sub-pixel rays (read-only)
 
 
 class VirtualCamera:
@@ -299,6 +300,9 @@ class VirtualCamera:
         if self._rays is None:
             self._rays = {}
         rays = self._rays.get(s)
+        key = (repr(self.model), s)
+        if rays is None:
+            rays = _RAYS.get(key)               # cameras of one model share them (the tests make many)
         if rays is None:
             import cv2
             m = self.model
@@ -309,7 +313,12 @@ class VirtualCamera:
             und = cv2.undistortPointsIter(pts, m.K, np.array(m.dist), None, None,
                                           (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
             und = und.reshape(m.height * s, m.width * s, 2)
-            rays = self._rays[s] = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
+            rays = np.concatenate([und, np.ones(und.shape[:2] + (1,))], -1)
+            rays.flags.writeable = False
+            if len(_RAYS) >= 6:
+                _RAYS.pop(next(iter(_RAYS)))
+            _RAYS[key] = rays
+        self._rays[s] = rays
         return rays
 
     def plane_coords(self, theta_v_deg, rho_deg, tilt_deg=0.0, ss=None):
@@ -319,14 +328,21 @@ class VirtualCamera:
         ``ss``: rays per pixel side (default the camera's)."""
         R, d = camera_frame(theta_v_deg)
         C = d * self.model.distance_mm
-        rays = self._camera_rays(ss) @ R                # camera → world: R^T applied to row vectors
         M = rot_z(rho_deg) @ rot_x(tilt_deg)            # plane frame → world
         n = M[:, 2]
-        denom = rays @ n
+        # a ray (x, y, 1) in camera coordinates is (x, y, 1) @ R in the world and (x, y, 1) @ R @ M
+        # in the plane frame: every product below is a 3-term sum over the ray's (x, y, 1) on the
+        # (H·ss, W·ss) grids — the same numbers as the (…, 3) matrix products, without them
+        rays = self._camera_rays(ss)
+        x, y = rays[..., 0], rays[..., 1]
+        g = R @ n
+        G = R @ M
+        denom = x * g[0] + y * g[1] + g[2]
         t = -(C @ n) / np.where(denom < -1e-9, denom, np.nan)
-        P = C[None, None, :] + t[..., None] * rays
-        Q = P @ M                                        # world → plane frame (M^T p, row vectors)
-        return Q[..., :2]
+        c = C @ M
+        qx = c[0] + t * (x * G[0, 0] + y * G[1, 0] + G[2, 0])
+        qy = c[1] + t * (x * G[0, 1] + y * G[1, 1] + G[2, 1])
+        return np.stack([qx, qy], -1)
 
     def project_holder_points(self, pts_mm, theta_v_deg, rho_deg):
         """True pixel positions (N, 2) of holder points (N, 2) mm: the ground truth of registration."""
