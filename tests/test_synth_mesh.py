@@ -453,6 +453,11 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     assert [l.name for l in plain.data.uv_layers] == ["UVMap", SC.ATLAS_UV_NAME]
     mesh, _ = SC.mesh_from_object(plain)
     assert np.allclose(mesh.uvs, np.load(os.path.join(plain.active_material["btf_coverage"], "uv.npy")), atol=1e-6)
+    # the square layout: one tileable map the object's UVs repeat, no new UV layer
+    assert bpy.ops.btf.synthesize_coverage(method="QUILT", mode="SQUARE", size=(40, 32), tileable=True) == {"FINISHED"}
+    fj = json.loads(open(os.path.join(plain.active_material["btf_factor_dir"], "factors.json")).read())
+    assert (fj["coverage"]["width"], fj["coverage"]["height"], fj["coverage"]["tileable"]) == (40, 32, True)
+    assert len(plain.data.uv_layers) == 2
 
 
 INSTALLED_SCRIPT = r"""
