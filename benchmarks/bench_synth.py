@@ -4,8 +4,8 @@
 
 Exemplar: the simulated ``--kind`` sample at ``--texels``² (``gonio.cached_sample``), appearance space the
 mean-free 8-component FMF (24 numbers per texel, ABRDF metric; ``synth/appearance.py``). Output
-``--size``² for ``tile``, ``quilt``, ``pixel`` and ``wang``, plain and tileable. Per row: synthesis time
-(the appearance space is computed once, its time printed apart), exemplar coherence, seam energy,
+``--size``² for ``tile``, ``quilt``, ``pixel`` and ``wang``, plain and tileable. Per row: synthesis time,
+wall and CPU (the appearance space is computed once, its time printed apart), exemplar coherence, seam energy,
 seam fraction, wrap energy, wrap seam energy and repetition (definitions: ``synth/metrics.py``).
 """
 from __future__ import annotations
@@ -39,16 +39,20 @@ def main(argv=None):
     rows = []
     for tileable in (False, True):
         for method in ("tile", "quilt", "pixel", "wang"):
+            c0 = time.process_time()
             r = synthesize(E, method, a.size, a.size, tileable=tileable, seed=a.seed)
+            cpu = time.process_time() - c0
             f = figures(E, r["idmap"], tileable)
-            rows.append({"method": method, "tileable": tileable, "seconds": r["seconds"], "params": r["params"], **f})
+            rows.append({"method": method, "tileable": tileable, "seconds": r["seconds"], "cpu_seconds": cpu,
+                         "params": r["params"], **f})
     if a.json:
         print(json.dumps({"appearance_seconds": t_space, "space": space, "rows": rows}, indent=1))
         return 0
     print(f"{a.kind} {a.texels}² -> {a.size}²; appearance space {space['dims']} dims in {t_space:.1f} s")
-    print(f"{'method':<8}{'tileable':>9}{'time s':>8}" + "".join(f"{c:>18}" for c in COLS))
+    print(f"{'method':<8}{'tileable':>9}{'time s':>8}{'cpu s':>8}" + "".join(f"{c:>18}" for c in COLS))
     for r in rows:
-        print(f"{r['method']:<8}{str(r['tileable']):>9}{r['seconds']:>8.2f}" + "".join(f"{r[c]:>18.4f}" for c in COLS))
+        print(f"{r['method']:<8}{str(r['tileable']):>9}{r['seconds']:>8.2f}{r['cpu_seconds']:>8.2f}"
+              + "".join(f"{r[c]:>18.4f}" for c in COLS))
     return 0
 
 
