@@ -69,8 +69,9 @@ class OverlapSearch:
     ``(h, w, D + 1)``. The overlaps of quilting are strips, so the template is split into *rows* (those
     more than half covered: the top and bottom strips) correlated by FFT along x, and *columns* (what is
     left: the left and right strips) by FFT along y, each with the exemplar's 1-D spectra precomputed:
-    per query ``O((n_rows·h + n_cols·w)·w/2·(D + 1))`` products instead of a 2-D FFT of a ``(h, w, D)``
-    template. Exact (float64) for any mask.
+    per query ``O((n_rows + n_cols)·h·w/2·(D + 1))`` products (n_rows + n_cols = 2·overlap for an L-shaped
+    overlap) and 1-D FFTs of those rows and columns only, instead of 2-D FFTs of a ``(h, w, D)`` template.
+    Exact (float64) for any mask; memory two complex ``(h, w/2+1, D+1)`` spectra.
     """
 
     def __init__(self, E):
