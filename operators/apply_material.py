@@ -266,6 +266,80 @@ def shading_note(scene):
            "node-group BTF images are packed so they stay exact"
 
 
+def pending_work(path, source):
+    """``(folder, btf prepare arguments)`` for what applying ``path`` from ``source`` computes before it can
+    build (a closure fit, an FMF compression, factor images), or None when that exists already, the source
+    is used as it is, the apply refuses it anyway, or it cannot be planned from the header alone (the raw
+    table of an image folder: made in place as before). The operator runs it in a worker process, into the
+    very folder :func:`factor_dir_for` / ``ensure_closure_dir`` then find."""
+    from ..btf_addon.compress import closurefit
+    from ..btf_addon.render import factor_images as fi
+    source = os.path.abspath(os.fspath(source))
+    if not os.path.isdir(source):
+        return None
+    try:
+        info = describe_source(source)
+    except BTFError:
+        return None
+    if unavailable_reason(path, info) or info["kind"] in ("factors", "closure"):
+        return None
+    base = derived_base(source)
+    if path == "closures":
+        out = base + ".closure"
+        return None if os.path.isfile(os.path.join(out, closurefit.CLOSURE_MANIFEST)) else (out, ["--path", "closures"])
+    direct = info["kind"] == "compressed" and (info["method"] in fi.ADAPTERS or info["method"] == "raw")
+    if direct:
+        plan = (base + ".factors", ["--path", path] + (["--method", "raw"] if info["method"] == "raw" else []))
+    elif path == "osl":
+        from .import_btf import describe
+        d = describe(source)
+        if d is None or "views" not in d:
+            return None
+        need = d["views"] * d["lights"] * d["width"] * d["height"] * d["channels"] * 4
+        if need <= fi.RAW_MAX_BYTES:
+            plan = (base + ".factors", ["--path", "osl", "--method", "raw"])
+        else:
+            plan = (base + ".fmf8.factors", ["--path", "osl", "--method", "fmf", "--components",
+                                             str(REALTIME_FROM_MEASURED["components"])])
+    else:
+        plan = (base + ".fmf8.factors", ["--path", path, "--method", "fmf", "--components",
+                                         str(REALTIME_FROM_MEASURED["components"])])
+    return None if os.path.isfile(os.path.join(plan[0], fi.MANIFEST)) else plan
+
+
+def start_apply_job(context, path, source, max_lights=4, closure_views="stochastic"):
+    """Run :func:`pending_work` in a worker (status bar progress, Cancel / Esc), then apply on the main thread;
+    returns the job, or None when there is nothing to compute first."""
+    from ..btf_addon import jobs
+    from ..btf_addon import prepare as P
+    from . import worker
+    from .prefs import workers
+    source = os.path.abspath(bpy.path.abspath(os.fspath(source)))
+    work = pending_work(path, source)
+    if work is None:
+        return None
+    out, args = work
+    if path == "closures" and workers(context):
+        args = args + ["--workers", str(workers(context))]
+    job = jobs.Job(jobs.btf_argv("prepare", source, *args, "--out", jobs.OUT_TOKEN, "--progress-json"), out,
+                   label=f"{PATH_LABEL[path]} from {os.path.basename(source)}", stages=P.STAGES)
+    names = [o.name for o in context.selected_objects if o.type == "MESH"]
+    scene_name = context.scene.name
+
+    def on_done(snap):
+        objs = [bpy.data.objects[n] for n in names if n in bpy.data.objects]
+        scene = bpy.data.scenes.get(scene_name) or bpy.context.scene
+        mat = apply_btf_material(objs, path, source, scene, max_lights, closure_views=closure_views)
+        worker._set_message("INFO", f"{mat.name}: {PATH_LABEL[path]}")
+        try:
+            bpy.ops.ed.undo_push(message=f"Apply {mat.name}")
+        except RuntimeError:
+            pass
+
+    worker.run(job, on_done)
+    return job
+
+
 def path_availability(mat):
     """``{path: None | reason}`` for the panel's path buttons: which paths the material's recorded source
     can give (None) and why not the others. A material without a source: every path needs one chosen."""
@@ -299,6 +373,11 @@ class BTF_OT_apply_material(bpy.types.Operator):
         description="A BTF, a compressed BTF, a factor-image folder or a closure-image folder")
     max_lights: bpy.props.IntProperty(name="Lights (real-time)", default=4, min=1, max=16)
     closure_views: bpy.props.EnumProperty(name="Views (native closures)", items=CLOSURE_VIEWS, default="STOCHASTIC")
+    mode: bpy.props.EnumProperty(
+        name="Run", options={"HIDDEN", "SKIP_SAVE"},
+        items=(("AUTO", "Auto", "Fits and compressions in a worker process; in background mode, in this one"),
+               ("ASYNC", "Worker", "Fits and compressions in a worker process followed by a UI timer"),
+               ("WAIT", "Here", "Everything in this process, now")))
 
     @classmethod
     def poll(cls, context):
@@ -317,6 +396,20 @@ class BTF_OT_apply_material(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
+        if self.mode == "ASYNC" or (self.mode == "AUTO" and not bpy.app.background):
+            # a closure fit or a compression would freeze the UI for minutes: the worker does it first
+            if not any(o.type == "MESH" for o in context.selected_objects):
+                self.report({"ERROR"}, "no mesh object selected")
+                return {"CANCELLED"}
+            try:
+                job = start_apply_job(context, PATH_VALUE[self.path], self.directory, self.max_lights,
+                                      self.closure_views.lower()) if self.directory.strip() else None
+            except BTFError as e:
+                self.report({"ERROR"}, str(e))
+                return {"CANCELLED"}
+            if job is not None:
+                self.report({"INFO"}, f"{job.label}: running in a worker process (status bar: progress, Cancel)")
+                return {"FINISHED"}
         try:
             mat = apply_btf_material(context.selected_objects, PATH_VALUE[self.path], self.directory,
                                      context.scene, self.max_lights, closure_views=self.closure_views.lower())

@@ -414,3 +414,35 @@ def test_report_job_and_its_plot_in_an_image(bpy, ext, tmp_path, monkeypatch):
         assert tuple(bpy.data.images["BTF report"].size) == (w, h)
     finally:
         ext.unregister()
+
+
+def test_apply_fits_in_a_worker_then_builds(bpy, ext, tmp_path):
+    """Apply BTF material (native closures from a measured BTF) in the UI: the closure fit runs in a worker
+    process, the material is built when it ends; a second apply finds the fit and builds at once."""
+    import importlib
+    import time
+    from btf_addon import gonio
+    from btf_addon.btf import write_native
+    write_native(gonio.make_sample("plaster", texels=4, seed=2), tmp_path / "plaster")
+    ext.register()
+    try:
+        S = importlib.import_module("btf_material.shaders.scene")
+        W = importlib.import_module("btf_material.operators.worker")
+        plane = S.build_plane(bpy.context.scene, 4, 4)
+        plane.select_set(True)
+        bpy.context.view_layer.objects.active = plane
+        src = str(tmp_path / "plaster")
+        assert bpy.ops.btf.apply_material(path="CLOSURES", directory=src, mode="ASYNC") == {"FINISHED"}
+        assert len(W.running_jobs()) == 1 and not plane.material_slots     # nothing built yet
+        t0 = time.time()
+        while W.running_jobs() and time.time() - t0 < 300:
+            W.tick()
+            time.sleep(0.05)
+        mat = plane.material_slots[0].material
+        assert mat.get("btf_path") == "closures" and mat["btf_source"] == src
+        assert (tmp_path / "plaster.closure" / "closure.json").is_file()
+        assert json.load(open(tmp_path / "plaster.closure" / "import.json"))["method"] == "closure"   # the worker's
+        assert bpy.ops.btf.apply_material(path="CLOSURES", directory=src, mode="ASYNC") == {"FINISHED"}
+        assert not W.running_jobs() and plane.material_slots[0].material != mat       # built at once
+    finally:
+        ext.unregister()
