@@ -101,6 +101,8 @@ def parse_transform(data, name="transform"):
     magic, w, h, n = struct.unpack_from("<4I", data, 0)
     if magic != TRANSFORM_MAGIC:
         raise ValueError(f"{name}: magic {magic:#x}, expected {TRANSFORM_MAGIC:#x}")
+    if n != 1 or w == 0 or h == 0:
+        raise ValueError(f"{name}: {n} examples, output {w}×{h}; expected one example and a non-empty output")
     off = 16 + 8 * n
     want = off + 12 * w * h
     if len(data) != want:
