@@ -174,6 +174,7 @@ class Job:
         self._state = "new"            # new | running | done | failed | cancelled
         self._stage, self._stage_text, self._progress, self._result = None, "", None, None
         self._log, self._error = [], None
+        self._max_fraction = 0.0
         self._threads = []
         self.t_start = self.t_end = None
 
@@ -291,13 +292,16 @@ class Job:
         return snap
 
     def fraction(self, snap):
-        """0..1 over the whole run from the stage ranges (``stages``) and the current step."""
+        """0..1 over the whole run from the stage ranges (``stages``) and the current step; never goes back
+        (a streamed method's passes each count 0..1 of the stage, their number unknown ahead)."""
         if snap["state"] == "done":
             return 1.0
         lo, hi = self.stages.get(snap.get("stage"), (0.0, 0.0))
         p = snap.get("progress")
         f = (p["done"] / p["total"]) if p and p.get("total") else 0.0
-        return float(min(1.0, max(0.0, lo + (hi - lo) * f)))
+        with self._lock:
+            self._max_fraction = max(self._max_fraction, min(1.0, max(0.0, lo + (hi - lo) * f)))
+            return float(self._max_fraction)
 
     def wait(self, timeout=None):
         """Block until the job ends (background mode); returns the final snapshot. On ``timeout`` seconds

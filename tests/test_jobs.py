@@ -87,7 +87,7 @@ def test_job_runs_prepare_reports_progress_and_a_true_error(tiny, tmp_path):
     res = job.result()
     assert res["method"] == "fmf" and res["params"]["components"] == 3 and res["views"] == btf.n_views
     fractions = [f for _, f in seen]
-    assert fractions == sorted(fractions) or max(fractions) <= 1.0
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and 0.0 <= fractions[0]   # never back
     assert {"open", "compress", "images"} >= {s for s, _ in seen if s}
     # the reported error is the written images' error: decode them as the shader does, at every measured pair
     lf = fi.load_factor_images(out)
