@@ -153,16 +153,20 @@ def triangle_attributes(p_tri, uv_tri, n_tri, bary):
     return uv, N, T, ng, J
 
 
-def make_hits(cam, hit_pixels, t, p_tri, uv_tri, n_tri, bary, grid=None):
+def make_hits(cam, hit_pixels, t, p_tri, uv_tri, n_tri, bary, grid=None, t_tri=None):
     """The per-hit record of one material in one camera view (see the module docstring).
 
     hit_pixels : (N,) flat analysis-pixel indices of the hits; t : (N,) ray distances; the triangle
-    arrays as :func:`triangle_attributes`. Returns a dict of float lists (JSON-able).
+    arrays as :func:`triangle_attributes`; t_tri : optional (N, 3, 3) corner tangents (the renderer's
+    UV tangents, interpolated like the normals), else the triangle's ∂P/∂u. Returns a dict of float
+    lists (JSON-able).
     """
     o, d, dox, ddx, doy, ddy = camera_rays(cam, grid)
     k = np.asarray(hit_pixels, dtype=np.int64)
     uv, N, T, ng, J = triangle_attributes(np.asarray(p_tri, float), np.asarray(uv_tri, float),
                                           np.asarray(n_tri, float), np.asarray(bary, float))
+    if t_tri is not None:
+        T = np.einsum("nk,nkj->nj", np.asarray(bary, float), np.asarray(t_tri, float))
     t = np.asarray(t, dtype=np.float64)
     P = o[k] + t[:, None] * d[k]
     dpx = transfer_differentials(t, d[k], ng, dox[k], ddx[k])

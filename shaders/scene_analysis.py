@@ -147,8 +147,17 @@ def _mesh_data(obj_eval, matrix):
         me.corner_normals.foreach_get("vector", nrm)
         nrm = nrm.reshape(nl, 3) @ np.linalg.inv(M[:3, :3])          # normals: inverse transpose
         uv = np.zeros(nl * 2)
+        tan = None
         if me.uv_layers.active is not None:
             me.uv_layers.active.data.foreach_get("uv", uv)
+            try:
+                # the shader's x axis: the Tangent node's UV-map tangent (MikkTSpace, per corner, interpolated)
+                me.calc_tangents(uvmap=me.uv_layers.active.name)
+                tan = np.zeros(nl * 3)
+                me.loops.foreach_get("tangent", tan)
+                tan = tan.reshape(nl, 3) @ M[:3, :3].T
+            except RuntimeError:        # n-gons: the triangle's own ∂P/∂u stands in
+                tan = None
         uv = uv.reshape(nl, 2)
         tri_v = np.zeros(nt * 3, np.int64)
         tri_l = np.zeros(nt * 3, np.int64)
@@ -164,7 +173,7 @@ def _mesh_data(obj_eval, matrix):
     by_poly = {}
     for t, p in enumerate(tri_p):
         by_poly.setdefault(int(p), []).append(t)
-    return {"co": co, "nrm": nrm, "uv": uv, "tri_v": tri_v.reshape(nt, 3), "tri_l": tri_l.reshape(nt, 3),
+    return {"co": co, "nrm": nrm, "uv": uv, "tan": tan, "tri_v": tri_v.reshape(nt, 3), "tri_l": tri_l.reshape(nt, 3),
             "by_poly": by_poly, "mat_idx": mat_idx, "has_uv": has_uv}
 
 
@@ -239,13 +248,14 @@ def analyse_view(scene, depsgraph, cam_obj, materials, max_side=P.ANALYSIS_MAX_S
             sel = np.flatnonzero(names == name)
             if not len(sel):
                 continue
-            e = raw.setdefault(name, {"pixel": [], "p": [], "n": [], "uv": [], "b": [], "pt": []})
+            e = raw.setdefault(name, {"pixel": [], "p": [], "n": [], "uv": [], "b": [], "pt": [], "t": []})
             e["pixel"].append(k[sel])
             e["pt"].append(p[sel])
             e["p"].append(md["co"][md["tri_v"][tri[sel]]])
             e["n"].append(md["nrm"][md["tri_l"][tri[sel]]])
             e["uv"].append(md["uv"][md["tri_l"][tri[sel]]])
             e["b"].append(bb[sel])
+            e["t"].append(None if md["tan"] is None else md["tan"][md["tri_l"][tri[sel]]])
             seen.setdefault(name, set()).add(key)
     hits = {}
     for name, e in raw.items():
@@ -253,7 +263,9 @@ def analyse_view(scene, depsgraph, cam_obj, materials, max_side=P.ANALYSIS_MAX_S
         order = np.argsort(kk)
         t = ((pt - o[kk]) * d[kk]).sum(1)
         cat = {f: np.concatenate(e[f])[order] for f in ("p", "n", "uv", "b")}
-        hits[name] = P.make_hits(cam, kk[order], t[order], cat["p"], cat["uv"], cat["n"], cat["b"], grid)
+        tt = None if any(x is None for x in e["t"]) else np.concatenate(e["t"])[order]
+        hits[name] = P.make_hits(cam, kk[order], t[order], cat["p"], cat["uv"], cat["n"], cat["b"], grid,
+                                 t_tri=tt)
     return cam, grid, hits, {k: sorted(v) for k, v in seen.items()}
 
 
