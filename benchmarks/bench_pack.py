@@ -143,12 +143,19 @@ def main(argv=None):
                     return read_exr(p)[..., :3]
                 if cyc_full is None:
                     cyc_full = cycles(full, "full")
+                    # the scale of "within noise": the full folder rendered again with another seed
+                    scene.cycles.seed = 1
+                    other = cycles(full, "full-seed1")
+                    scene.cycles.seed = 0
+                    noise = float(np.sqrt(((cyc_full - other) ** 2).sum() / (cyc_full ** 2).sum()))
+                    print(f"  Cycles OSL hero, full vs full at another seed: relative RMSE {noise:.2e}", flush=True)
                 y = cycles(r["out"], f"packed-{budget}")
                 rel = float(np.sqrt(((cyc_full - y) ** 2).sum() / (cyc_full ** 2).sum()))
                 print(f"  Cycles OSL hero, packed (budget {budget}) vs full: relative RMSE {rel:.2e} "
                       f"(whole frame, floor and sky included)", flush=True)
                 row["cycles_rel_rmse"] = rel
                 AM.apply_btf_material([product], "osl", full, scene, name="BTF demo")
+                BJ.setup_png(scene, 8, size)         # the case's own resolution again for the next budget
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)
