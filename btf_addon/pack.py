@@ -16,7 +16,10 @@ normal factor folder (``factors.json``, every path reads it) that leaves out:
   pixels, the tangent's approximation), keep their 3 indices and weights
   exactly (remapped to the kept views), so the shader's interpolation there is
   unchanged. The kept views are those the kept texels name with a weight > 0;
-  the other texels interpolate over the kept views (never read by this scene).
+  the other texels interpolate over the kept views. Camera rays never read them;
+  Cycles' bounce rays can (a floor lit by the product sees it from below the
+  camera's directions): that indirect light is then approximated
+  (``benchmarks/bench_pack.py`` measures it against the Cycles noise).
 * **MIP levels and spatial resolution beyond the footprint.** Texels per pixel
   at every hit: the longer UV derivative in level-0 texels (the shader's own
   level rule) and the shorter one (OIIO picks its level by the minor axis of
