@@ -1,0 +1,132 @@
+"""Synthesis over meshes (issue 9 §2): per method, time and seam error across chart borders beside tiling.
+
+Two surfaces at the demo's scale (one 64-texel sample per 0.5 m, 7.8125 mm per texel), the 64² simulated
+sample (corduroy by default) and its appearance space computed once:
+
+- ``cushion``: the demo's product (``shaders/batch_job.build_cushion``, rebuilt here in numpy: a pillowed
+  superellipsoid, 96 × 48 segments, box-projected UVs that tile beyond [0, 1]), its UV islands repacked;
+- ``box``: a 0.6 × 0.4 × 0.3 m box (8 × 8 quads a side) with a new xatlas atlas.
+
+    python benchmarks/bench_synth_mesh.py [--kind corduroy] [--methods tile,quilt,pixel,wang]
+
+Printed per surface and method: atlas size, charts, coverage, the synthesis time (all charts, one canvas),
+the seam energy across chart borders (mean squared appearance step across each 3-D seam edge ÷ the
+sample's mean squared neighbour step; 1 = a seam steps like one texel inside the sample) and tiling's over
+the same charts, and the time of the atlas itself (xatlas or the repack).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from btf_addon.synth import atlas as A  # noqa: E402
+from btf_addon.synth import charts as C  # noqa: E402
+
+TEXEL_MM = 500.0 / 64
+
+
+def _spow(x, e):
+    return np.sign(x) * np.abs(x) ** e
+
+
+def cushion(half=(0.55, 0.55, 0.2), segments=(96, 48), roundness=0.3, pillow=0.45, uv_tile=0.5):
+    """The demo's cushion in numpy (same surface and box projection as ``build_cushion``), triangulated."""
+    ns, nr = segments
+    a, b, c = half
+    th = np.pi * np.arange(nr + 1) / nr
+    ps = 2 * np.pi * np.arange(ns + 1) / ns
+    st, ct = _spow(np.sin(th), roundness)[:, None], _spow(np.cos(th), roundness)[:, None]
+    cx, sy = _spow(np.cos(ps), roundness)[None], _spow(np.sin(ps), roundness)[None]
+    r = np.maximum(np.abs(cx), np.abs(sy)) * st
+    P = np.stack([a * st * cx, b * st * sy, c * ct * (1 - pillow * r * r)], -1).reshape(-1, 3)
+    polys = []
+    for k in range(nr):
+        for j in range(ns):
+            p, q = k * (ns + 1) + j, k * (ns + 1) + j + 1
+            r_, s = (k + 1) * (ns + 1) + j + 1, (k + 1) * (ns + 1) + j
+            polys.append((p, s, r_) if k == 0 else (p, s, q) if k == nr - 1 else (p, s, r_, q))
+    tris, uvs = [], []
+    for poly in polys:
+        pts = P[list(poly)]
+        n = np.zeros(3)
+        for i in range(len(poly)):                       # Newell normal of the polygon
+            n += np.cross(pts[i], pts[(i + 1) % len(poly)])
+        ax = int(np.argmax(np.abs(n)))
+
+        def uv(co):
+            x, y, z = co
+            if ax == 2:
+                u, v = (x, y) if n[2] > 0 else (x, -y)
+            elif ax == 0:
+                u, v = (y, z) if n[0] > 0 else (-y, z)
+            else:
+                u, v = (-x, z) if n[1] > 0 else (x, z)
+            return u / uv_tile, v / uv_tile
+        for k in range(1, len(poly) - 1):
+            tri = (poly[0], poly[k], poly[k + 1])
+            if np.linalg.norm(np.cross(P[tri[1]] - P[tri[0]], P[tri[2]] - P[tri[0]])) < 1e-12:
+                continue                                     # the poles' collapsed fan corners
+            tris.append(tri)
+            uvs.append([uv(P[i]) for i in tri])
+    return A.Mesh(P, np.array(tris), np.array(uvs, dtype=np.float64), "cushion")
+
+
+def box(sx=0.6, sy=0.4, sz=0.3, n=8):
+    P, F = [], []
+    s = np.array([sx, sy, sz])
+    X, Y, Z = np.eye(3) * s
+    o = -s / 2
+    for org, u, v in ((o, Y, X), (o + Z, X, Y), (o, X, Z), (o + Y, Z, X), (o, Z, Y), (o + X, Y, Z)):
+        base = len(P)
+        P += [org + u * i / n + v * j / n for j in range(n + 1) for i in range(n + 1)]
+        for j in range(n):
+            for i in range(n):
+                q = base + j * (n + 1) + i
+                F += [(q, q + 1, q + n + 2), (q, q + n + 2, q + n + 1)]
+    key, inv = np.unique(np.round(np.array(P), 9), axis=0, return_inverse=True)
+    return A.Mesh(key, inv.ravel()[np.array(F)], None, "box")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--kind", default="corduroy")
+    ap.add_argument("--methods", default="tile,quilt,pixel,wang")
+    ap.add_argument("--direction", type=float, nargs=3, default=(1.0, 0.0, 0.0))
+    args = ap.parse_args()
+    from btf_addon import gonio
+    from btf_addon.synth import appearance_space
+    src = gonio.cached_sample(args.kind, 64)
+    t0 = time.perf_counter()
+    E, _ = appearance_space(src)
+    print(f"appearance space of {args.kind} 64²: {time.perf_counter() - t0:.1f} s; {TEXEL_MM:.4f} mm per texel, "
+          f"direction {tuple(args.direction)}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'surface':<9}{'atlas':>10}{'atlas s':>9}{'charts':>8}{'cover':>7}  {'method':<7}{'synth s':>9}"
+          f"{'seam':>8}{'tiling':>8}")
+    for name, mesh in (("cushion", cushion()), ("box", box())):
+        t0 = time.perf_counter()
+        m, (W, H), info = C.prepare_atlas(mesh, texel_mm=TEXEL_MM)
+        t_atlas = time.perf_counter() - t0
+        raster = None
+        tile_seam = None
+        for method in ["tile"] + [x for x in args.methods.split(",") if x != "tile"]:
+            t0 = time.perf_counter()
+            r = C.synthesize_atlas(E, m, W, H, method=method, direction=args.direction, raster=raster)
+            dt = time.perf_counter() - t0
+            raster = r["raster"]
+            seam = C.seam_report(E, m, r["chart_of_face"], r["idmap"])["energy"]
+            if method == "tile":
+                tile_seam = seam
+            if method in args.methods.split(","):
+                print(f"{name:<9}{f'{W}×{H}':>10}{t_atlas:>9.2f}{len(r['charts']):>8}{r['inside'].mean():>7.0%}  "
+                      f"{method:<7}{dt:>9.2f}{seam:>8.2f}{tile_seam:>8.2f}", flush=True)
+        print(f"  ({info['generator']}, {info['texels_per_mm']:.4f} texels/mm)")
+
+
+if __name__ == "__main__":
+    main()
