@@ -135,6 +135,7 @@ def test_reference_through_factor_images_matches_the_reference_through_coverage(
         lf = fi.load_factor_images(cov["dirs"][key])
         model = cov["models"][key.split("_")[0]]
         src = ci.coverage_source(model, cov[key.split("_")[1]])
+        assert isinstance(src, Coverage) and (src.width, src.height) == (OUT, OUT)
         a = ref.render(lf, "plane", cam, [SUN], size=(OUT, OUT))
         b = ref.render(src, "plane", cam, [SUN], size=(OUT, OUT))
         m = _interior(cam, (OUT, OUT))
