@@ -119,36 +119,45 @@ def _causal_scan(El, Kshift, sh, sw, r, tileable, rng):
     ID map ``(sh, sw)`` (source y·ew + x).
     """
     eh, ew = El.shape[:2]
-    Sf = np.full(sh * sw, -1, dtype=np.int64)
+    Elf = El.reshape(eh * ew, -1)
     # every already-synthesized texel of the neighbourhood counts: in raster order that is the causal
     # L-shape, and for a toroidal output also what wraps around onto the first rows and columns
     off = np.array([(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)])
     nb = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)])
     nb_table = (nb[:, 0] + 1) * 3 + nb[:, 1] + 1
-    for y in range(sh):
-        for x in range(sw):
-            qy, qx = y + off[:, 0], x + off[:, 1]
-            ny, nx = y + nb[:, 0], x + nb[:, 1]
-            if tileable:
-                qy, qx, ny, nx = qy % sh, qx % sw, ny % sh, nx % sw
-            ok = (qy >= 0) & (qy < sh) & (qx >= 0) & (qx < sw)
-            src = np.where(ok, Sf[np.where(ok, qy * sw + qx, 0)], -1)
-            ok &= src >= 0
-            inside = (ny >= 0) & (ny < sh) & (nx >= 0) & (nx < sw)
-            nsrc = np.where(inside, Sf[np.where(inside, ny * sw + nx, 0)], -1)
-            has = nsrc >= 0
-            # the neighbours' k-coherence sets shifted back by their offsets; those off the exemplar dropped
-            c = Kshift[nb_table[has], nsrc[has]].reshape(-1)
-            first = rng.integers(eh) * ew + rng.integers(ew)
-            C = np.concatenate([[first], c[c >= 0]])
-            if not ok.any():
-                Sf[y * sw + x] = C[0]
-                continue
-            o = El.reshape(eh * ew, -1)[src[ok]]                                    # (n, d)
-            cy = np.clip(C[:, None] // ew + off[ok][None, :, 0], 0, eh - 1)
-            cx = np.clip(C[:, None] % ew + off[ok][None, :, 1], 0, ew - 1)
-            d = ((El[cy, cx] - o[None]) ** 2).sum(axis=(1, 2))
-            Sf[y * sw + x] = C[int(d.argmin())]
+    # what depends on the position only, for all texels at once: a texel is synthesized iff it comes
+    # earlier in raster order, so which neighbours count is known before the scan
+    P = np.arange(sh * sw)
+    py, px = np.divmod(P, sw)
+
+    def flat(oy, ox):
+        qy, qx = py[:, None] + oy[None, :], px[:, None] + ox[None, :]
+        if tileable:
+            qy, qx = qy % sh, qx % sw
+        inside = (qy >= 0) & (qy < sh) & (qx >= 0) & (qx < sw)
+        q = qy * sw + qx
+        return q.astype(np.int32), inside & (q < P[:, None])     # int32: 4 bytes per texel and offset
+
+    q_off, ok_off = flat(off[:, 0], off[:, 1])
+    q_nb, ok_nb = flat(nb[:, 0], nb[:, 1])
+    # the exemplar texels of every candidate's neighbourhood, border replicated: (n_ex, offsets)
+    ey, ex = np.divmod(np.arange(eh * ew), ew)
+    cand_neigh = (np.clip(ey[:, None] + off[None, :, 0], 0, eh - 1) * ew
+                  + np.clip(ex[:, None] + off[None, :, 1], 0, ew - 1))
+    Sf = np.full(sh * sw, -1, dtype=np.int64)
+    for p in range(sh * sw):
+        ok = ok_off[p]
+        has = ok_nb[p]
+        # the neighbours' k-coherence sets shifted back by their offsets; those off the exemplar dropped
+        c = Kshift[nb_table[has], Sf[q_nb[p][has]]].reshape(-1)
+        first = rng.integers(eh) * ew + rng.integers(ew)
+        C = np.concatenate([[first], c[c >= 0]])
+        if not ok.any():
+            Sf[p] = C[0]
+            continue
+        o = Elf[Sf[q_off[p][ok]]]                                                # (n, d)
+        d = ((Elf[cand_neigh[C][:, ok]] - o[None]) ** 2).sum(axis=(1, 2))
+        Sf[p] = C[int(d.argmin())]
     return Sf.reshape(sh, sw)
 
 
