@@ -6,8 +6,12 @@
    and run the compression report on a quick sweep: the error-vs-time plot ``report/report.png``;
 4. write the factor images; 5. render it in Cycles through the OSL shader and compare with the numpy
    reference renderer;
-6. a product-visualization shot (``btf batch``): the BTF on a cushion on a floor, sun and world colour,
-   Cycles, ``product.png`` (plus ``product/`` with every shot, the contact sheet and batch.json).
+6. synthesis over the cushion: its box-projected UV islands repacked at the sample's scale (one 64-texel
+   sample per 0.5 m), quilted chart by chart with the ribs along world x (``coverage/``: the ID map,
+   ``compare.png``, ``synth.json`` with the seam report), in ``product_scene.blend``;
+7. a product-visualization shot (``btf batch``): the BTF on the cushion, through the ID map, on a floor,
+   sun and world colour, Cycles, ``product.png`` (plus ``product/`` with every shot, the contact sheet and
+   batch.json).
 """
 from __future__ import annotations
 
@@ -114,9 +118,22 @@ def run(out, kind="corduroy", texels=64, render=True):
         print(f"Cycles OSL vs numpy reference: relative RMSE {rel:.3f}")
         summary["render_rel_rmse"] = rel
 
-        _step("6. product shot: the BTF on a cushion, floor, sun, world colour (Cycles, btf batch)")
+        _step("6. synthesis over the cushion's UV charts: quilting, one sample per 0.5 m, ribs along x")
         t0 = time.perf_counter()
-        shot = product_shot(out, fdir, kind)
+        cover = cover_cushion(out, os.path.join(out, "compressed_fmf"), texel_mm=COVER_TEXEL_MM)
+        rep = cover["report"]
+        a, sm, st = rep["atlas"], rep["seams"], rep["tile_seams"]
+        print(f"{a['generator']}: {len(rep['charts'])} charts, atlas {rep['size'][0]}×{rep['size'][1]} "
+              f"({a['texels_per_mm']:.4f} texels/mm), quilting {rep['seconds']:.1f} s; seam energy across charts "
+              f"{sm['energy']:.2f} (tiling {st['energy']:.2f}); {cover['coverage']}/compare.png "
+              f"({time.perf_counter() - t0:.1f} s in all)")
+        summary["coverage"] = {"dir": cover["coverage"], "charts": len(rep["charts"]), "size": rep["size"],
+                               "seam_energy": sm["energy"], "tile_seam_energy": st["energy"]}
+
+        _step("7. product shot: the BTF on the cushion through the ID map, floor, sun, world colour "
+              "(Cycles, btf batch)")
+        t0 = time.perf_counter()
+        shot = product_shot(out, cover["factors"], kind, scene=cover["blend"])
         print(f"{shot} ({time.perf_counter() - t0:.1f} s)")
         summary["product_png"] = shot
 
@@ -132,14 +149,56 @@ PRODUCT_SHOT = {"name": "hero", "camera": "orbit:62,-50,2.6"}
 PRODUCT_SIZE, PRODUCT_SAMPLES = (480, 320), 32
 
 
-def product_shot(out, factor_dir, name="btf"):
-    """Render the product-visualization shot of ``factor_dir`` with ``btf batch`` (its default product scene);
-    returns the path of ``<out>/product.png``."""
+# the old demo's tiling scale: one 64-texel sample per 0.5 m of cushion
+COVER_TEXEL_MM = 500.0 / 64
+
+
+def cover_cushion(out, source, texel_mm=COVER_TEXEL_MM, method="quilt"):
+    """The product scene with the cushion covered by synthesis (``operators.synth_coverage.cover_product_scene``),
+    saved as ``<out>/product_scene.blend``: in-process inside Blender, else in a child Python with bpy.
+    Returns ``{"blend", "factors", "coverage", "report"}`` (the synth folder is copied to ``<out>/coverage``)."""
+    import importlib
+    import shutil
+    import subprocess
+    import sys
+    from .batch import ROOT, _extension_root
+    blend = os.path.abspath(os.path.join(out, "product_scene.blend"))
+    if "bpy" in sys.modules:
+        mod = importlib.import_module(_extension_root().__name__ + ".operators.synth_coverage")
+        r = mod.cover_product_scene(os.path.abspath(source), blend, texel_mm, method)
+        r = {"factors": r["factors"], "coverage": r["coverage"]}
+    else:
+        code = ("import importlib, sys; from btf_addon.extension import load_extension; "
+                "sys.exit(importlib.import_module(load_extension().__name__ + '.operators.synth_coverage')"
+                ".main(sys.argv[1:]))")
+        env = dict(os.environ)
+        env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        p = subprocess.run([sys.executable, "-c", code, os.path.abspath(source), blend, "--texel-mm", str(texel_mm),
+                            "--method", method], cwd=ROOT, env=env, capture_output=True, text=True)
+        lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        if p.returncode != 0 or not lines:
+            err = [ln for ln in p.stderr.splitlines() if ln.startswith("error: ")]
+            raise BTFError(err[-1][len("error: "):] if err else
+                           f"covering the cushion failed (exit {p.returncode}): {(p.stdout + p.stderr)[-1500:]}")
+        r = json.loads(lines[-1][len("RESULT "):])
+    dest = os.path.join(out, "coverage")
+    shutil.rmtree(dest, ignore_errors=True)
+    shutil.copytree(r["coverage"], dest)
+    with open(os.path.join(dest, "synth.json")) as f:
+        report = json.load(f)
+    return {"blend": blend, "factors": r["factors"], "coverage": dest, "report": report}
+
+
+def product_shot(out, factor_dir, name="btf", scene=None):
+    """Render the product-visualization shot of ``factor_dir`` with ``btf batch`` (its default product scene,
+    or the ``scene`` .blend); returns the path of ``<out>/product.png``."""
     import shutil
     from .batch import run_batch
     pdir = os.path.join(out, "product")
     job = {"materials": [{"name": name, "factors": os.path.abspath(factor_dir)}], "shots": [PRODUCT_SHOT],
            "resolution": list(PRODUCT_SIZE), "samples": PRODUCT_SAMPLES, "out": os.path.abspath(pdir)}
+    if scene is not None:
+        job["scene"] = os.path.abspath(scene)
     os.makedirs(pdir, exist_ok=True)
     job_path = os.path.join(pdir, "job.json")
     with open(job_path, "w") as f:
