@@ -547,3 +547,36 @@ def test_own_uvs_that_tile_or_overlap_are_repacked_keeping_islands_and_orientati
     cos = (d0 * d1).sum(1) / np.linalg.norm(d0, axis=1) / np.linalg.norm(d1, axis=1)
     assert cos.min() > 1 - 1e-9                                     # u keeps its direction on every face
     assert info["texels_per_mm"] == pytest.approx(0.5, rel=1e-6)
+
+
+@pytest.mark.parametrize("uv_mode", ["xatlas", "repack"])
+def test_new_uvs_turn_each_chart_so_the_tangent_follows_the_direction(uv_mode):
+    """With a direction, new UVs (xatlas, repacked islands) are turned chart by chart: every face's ∂P/∂u
+    (the renderers' tangent, so the BTF's angular frame) lies along the direction projected on it, no
+    chart overlaps another, the synthesis has no angle left, and the stripes still follow on the surface."""
+    direction = np.array([1.0, 0.5, 0.25])
+    mesh = box(0.2, 0.16, 0.12, n=2)
+    if uv_mode == "repack":
+        m0, _, _ = C.prepare_atlas(mesh, texel_mm=2.0)                 # xatlas charts as the "own" islands,
+        mesh = A.Mesh(m0.positions, m0.faces, m0.uvs * 3.0)            # tiling beyond [0, 1]: repacked
+    m, (W, H), info = C.prepare_atlas(mesh, texel_mm=2.0, uv_mode=uv_mode, direction=direction)
+    assert info["oriented"] and info["uv_mode"] == uv_mode
+    dPdu, _, n = C.face_frames(m)
+    proj = direction[None] - (n @ direction)[:, None] * n
+    on = np.linalg.norm(proj, axis=1) > 1e-6                            # faces the direction is not normal to
+    cos = (dPdu[on] * proj[on]).sum(1) / np.linalg.norm(dPdu[on], axis=1) / np.linalg.norm(proj[on], axis=1)
+    assert cos.min() > 1 - 1e-9
+    cof = A.charts_of(m)
+    per_chart = sum((A.rasterize(A.Mesh(m.positions, m.faces[cof == c], m.uvs[cof == c]),
+                                 np.zeros(int((cof == c).sum()), dtype=np.int64), W, H)[0] >= 0).astype(int)
+                    for c in range(cof.max() + 1))
+    assert per_chart.max() == 1
+    assert info["texels_per_mm"] == pytest.approx(0.5, rel=0.02)
+    E = striped()
+    r = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction)
+    assert max(abs(c["angle_deg"]) for c in r["charts"]) < 1e-6
+    dirs = _stripe_world_directions(E, r, m, W, H)
+    assert len(dirs) >= 4
+    for c, d in dirs.items():
+        err = np.degrees(np.arccos(min(1.0, abs(float(d @ _projected(direction, m, r, c))))))
+        assert err < 4.0, (c, err)

@@ -402,23 +402,51 @@ def uv_layout_problem(mesh, chart_of_face, probe=256, max_overlap=0.02):
     return None
 
 
-def repack_islands(mesh, chart_of_face, texels_per_uv, padding=2):
+def repack_islands(mesh, chart_of_face, texels_per_uv, padding=2, angles=None):
     """The mesh's own UV islands, scaled by ``texels_per_uv`` (texels per UV unit, the same for every
-    island) and packed side by side without rotation (``pack_rectangles``), ``padding`` texels apart and
-    from the border. Keeps every island's shape, orientation and seams. Returns ``(texel coordinates (F, 3, 2)
-    (x, y; y down from the top), (W, H))``.
+    island) and packed side by side (``pack_charts``). Keeps every island's shape and seams, and its
+    orientation unless ``angles`` rotates it. Returns ``(texel coordinates (F, 3, 2) (x, y; y down from the
+    top), (W, H))``.
     """
     s = float(texels_per_uv)
     T = np.stack([mesh.uvs[..., 0] * s, -mesh.uvs[..., 1] * s], axis=-1)   # texel space, y down
+    return pack_charts(T, chart_of_face, padding, angles, mesh.path)
+
+
+def pack_charts(T, chart_of_face, padding=2, angles=None, path=None):
+    """Pack charts given in texel coordinates ``T`` ``(F, 3, 2)`` (x, y down) side by side
+    (``pack_rectangles``), ``padding`` texels apart and from the border.
+
+    ``angles`` ``(n_charts,)`` (radians, counter-clockwise with y up): each chart is first turned by
+    ``-angle`` about its centroid, so the direction at ``angle`` becomes its +x (+u) axis. Returns
+    ``(texel coordinates (F, 3, 2), (W, H))``.
+    """
+    T = np.array(T, dtype=np.float64)
     n = int(chart_of_face.max()) + 1
+    if angles is not None:
+        cen = np.zeros((n, 2))
+        cnt = np.zeros(n)
+        np.add.at(cen, chart_of_face, T.mean(axis=1))
+        np.add.at(cnt, chart_of_face, 1.0)
+        cen /= np.maximum(cnt, 1)[:, None]
+        co, si = np.cos(angles)[chart_of_face], np.sin(angles)[chart_of_face]
+        q = np.abs(np.asarray(angles) / (np.pi / 2) - np.round(np.asarray(angles) / (np.pi / 2)))
+        k = np.round(np.asarray(angles) / (np.pi / 2)).astype(int) % 4
+        snap = q < 1e-9                                   # multiples of 90°: exact turns
+        co = np.where(snap[chart_of_face], np.array([1.0, 0.0, -1.0, 0.0])[k][chart_of_face], co)
+        si = np.where(snap[chart_of_face], np.array([0.0, 1.0, 0.0, -1.0])[k][chart_of_face], si)
+        d = T - cen[chart_of_face][:, None, :]
+        x, yu = d[..., 0], -d[..., 1]                     # y up
+        xr = x * co[:, None] + yu * si[:, None]
+        yr = -x * si[:, None] + yu * co[:, None]
+        T = np.stack([xr, -yr], axis=-1) + cen[chart_of_face][:, None, :]
     lo = np.full((n, 2), np.inf)
     hi = np.full((n, 2), -np.inf)
     np.minimum.at(lo, chart_of_face, T.min(axis=1))
     np.maximum.at(hi, chart_of_face, T.max(axis=1))
     ext = np.ceil(hi - lo).astype(np.int64) + 1
     if int(ext.prod(axis=1).sum()) > MAX_ATLAS_TEXELS:
-        raise BTFError(f"the UV islands at {s:.4g} texels per UV unit need over {MAX_ATLAS_TEXELS:,} texels: use "
-                       "a coarser texel size", mesh.path)
+        raise BTFError(f"the charts need over {MAX_ATLAS_TEXELS:,} texels: use a coarser texel size", path)
     sizes = [(int(h) + padding, int(w) + padding) for w, h in ext]
     pos, (Hc, Wc) = pack_rectangles(sizes)
     off = np.array([(x + padding, y + padding) for y, x in pos], dtype=np.float64)   # (n, 2) x, y

@@ -21,9 +21,11 @@ Pipeline (``synthesize_atlas``):
    ``energy`` is its mean square divided by the sample's own mean squared neighbour difference (as
    ``metrics.seam_figures``: ≈ 1 means a step across the seam is like one texel step inside the sample).
 
-Known limit: the content is rotated, the renderers' angular frame is not — they still use ``∂P/∂u`` as the
-BTF's x axis, so an anisotropic ABRDF is evaluated ``α`` off its measured frame on a rotated chart
-(``charts[i]["angle_deg"]`` in ``synth.json`` says by how much).
+New UVs (``prepare_atlas`` with a direction: repacked islands, xatlas) are turned in UV chart by chart
+instead, so ``∂P/∂u`` — the BTF's angular x axis in every renderer — follows the direction too and step 2
+finds α ≈ 0. Known limit, own UVs only: the content is rotated, the renderers' angular frame is not, so an
+anisotropic ABRDF is evaluated ``α`` off its measured frame on such a chart (``charts[i]["angle_deg"]`` in
+``synth.json`` says by how much).
 """
 from __future__ import annotations
 
@@ -172,7 +174,8 @@ def _aligned(n, nearest=False):
 UV_MODES = ("auto", "own", "repack", "xatlas")
 
 
-def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER, uv_mode="auto"):
+def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER, uv_mode="auto",
+                  direction=None):
     """UVs and atlas image size for ``mesh``.
 
     ``uv_mode``: ``own`` (the mesh's UVs as they are: inside [0, 1]², islands apart), ``repack`` (the
@@ -181,8 +184,11 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
     when they are a valid atlas, else repack). Exactly one of ``texel_mm`` (the sample's texel on the
     surface, mm: the same density on every object) or ``size`` ``(W, H)`` (the atlas image; xatlas packs a
     square of ``max(W, H)``, a repack about fills it). ``unit_mm``: mm per mesh unit (Blender metres:
-    1000). Atlas sides are multiples of ``MIP_ALIGN``. Returns ``(mesh_with_uvs, (W, H), info)``. Refuses
-    absurd sizes before allocating.
+    1000). Atlas sides are multiples of ``MIP_ALIGN``. With a world ``direction``, new UVs (repack,
+    xatlas) turn each chart in UV so its ``+u`` axis — the renderers' tangent ``∂P/∂u`` — follows the
+    direction (``chart_angles``; the charts are then packed by ``atlas.pack_charts``): the BTF's angular frame
+    follows it too, and the synthesis has nothing left to rotate. Own UVs stay as they are. Returns
+    ``(mesh_with_uvs, (W, H), info)``. Refuses absurd sizes before allocating.
     """
     A.check_mesh(mesh)
     if uv_mode not in UV_MODES:
@@ -212,10 +218,17 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             m, (W, H), info, _ = A.make_atlas(mesh, texels_per_unit=unit_mm / texel_mm, padding=padding)
         else:
             m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
-        # xatlas packs charts against the image border: a margin of `padding` texels all round gives the
-        # border charts their gutters too (a wrapping filter would read the opposite side otherwise)
-        T = A.uv_to_texel(m.uvs, W, H) + padding
-        W, H = W + 2 * padding, H + 2 * padding
+        T = A.uv_to_texel(m.uvs, W, H)
+        if direction is not None:
+            cof = A.charts_of(m)
+            angles, _ = chart_angles(m, cof, int(cof.max()) + 1, W, H, direction)
+            T, (W, H) = A.pack_charts(T, cof, padding, angles, mesh.path)
+            info["oriented"] = True
+        else:
+            # xatlas packs charts against the image border: a margin of `padding` texels all round gives the
+            # border charts their gutters too (a wrapping filter would read the opposite side otherwise)
+            T = T + padding
+            W, H = W + 2 * padding, H + 2 * padding
     elif uv_mode == "repack":
         cof = A.charts_of(mesh)
         uv_area = float(np.abs(A.uv_areas(mesh.uvs)).sum())
@@ -228,9 +241,12 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
         if not np.isfinite(s) or s * s * uv_area > A.MAX_ATLAS_TEXELS:
             raise BTFError(f"the UV islands at this density need over {A.MAX_ATLAS_TEXELS:,} texels: use a coarser "
                            "texel size", mesh.path)
-        T, (W, H) = A.repack_islands(mesh, cof, s, padding)
+        angles = None
+        if direction is not None:
+            angles, _ = chart_angles(mesh, cof, int(cof.max()) + 1, 1, 1, direction)
+        T, (W, H) = A.repack_islands(mesh, cof, s, padding, angles)
         info = {"generator": "mesh UV islands, repacked", "islands": int(cof.max()) + 1, "why": reason,
-                "texels_per_uv": float(s)}
+                "texels_per_uv": float(s), "oriented": direction is not None}
     else:
         if texel_mm is not None:
             side = A.uv_side_for_density(mesh, texel_mm, unit_mm)

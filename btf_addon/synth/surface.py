@@ -80,7 +80,7 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
             raise BTFError(f"the direction must be a nonzero finite X Y Z vector, got {list(direction)}", path)
     progress(0.02, "atlas")
     m, (W, H), ainfo = C.prepare_atlas(mesh, texel_mm=texel_mm, size=size, unit_mm=unit_mm, padding=max(1, gutter),
-                                       uv_mode=uv_mode)
+                                       uv_mode=uv_mode, direction=direction)
     p = dict(synth.default_params(method, h, w))
     p.update({k: v for k, v in params.items() if v is not None})
     # the canvas is about the atlas's size; its own size is checked again once the charts are packed
