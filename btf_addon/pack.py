@@ -244,14 +244,54 @@ def material_hits(analysis, material):
     return out
 
 
-def seen_view_dirs(analysis, material):
-    """Local view directions ``(N, 3)`` of every hit of ``material`` (towards the camera)."""
+def seen_view_dirs(analysis, material, between=True):
+    """Local view directions ``(N, 3)`` of every hit of ``material`` (towards the camera).
+
+    ``between``: also the directions a render pixel between two analysis pixels sees — the arc midpoints
+    (¼, ½, ¾) between 4-neighbour hits, and at a silhouette (a hit beside a grid pixel that is not one,
+    with θ growing towards it faster than the camera turns per pixel) the arc from the hit's direction
+    to the horizon at its azimuth, where the surface turns away (≤ 2° steps)."""
     dirs = []
     for i, h in material_hits(analysis, material):
-        cam = analysis["views"][i]["camera"]
-        o, d, *_ = camera_rays(cam, analysis["views"][i].get("grid"))
+        view = analysis["views"][i]
+        o, d, *_ = camera_rays(view["camera"], view.get("grid"))
         F = local_frames(h["N"], h["T"])
-        dirs.append(np.einsum("nij,nj->ni", F, -d[h["pixel"]]))
+        v = np.einsum("nij,nj->ni", F, -d[h["pixel"]])
+        dirs.append(v)
+        if not between:
+            continue
+        w, hh = (int(x) for x in (view.get("grid") or view["camera"]["resolution"]))
+        W = int(view["camera"]["resolution"][0])
+        # the camera's turn per analysis pixel (twice, for the diagonal and for safety) + 0.5°
+        _, _, _, ddx, _, ddy = camera_rays(view["camera"], view.get("grid"))
+        turn = 2 * float(np.max(np.linalg.norm(ddx, axis=1))) * W / w + math.radians(0.5)
+        at = np.full(w * hh, -1, np.int64)
+        at[h["pixel"]] = np.arange(len(v))
+        row, col = np.divmod(h["pixel"], w)
+        for dr, dc in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+            r2, c2 = row + dr, col + dc
+            inside = (r2 >= 0) & (r2 < hh) & (c2 >= 0) & (c2 < w)
+            nb = np.where(inside, at[np.clip(r2, 0, hh - 1) * w + np.clip(c2, 0, w - 1)], -2)
+            if dr >= 0 and dc >= 0:             # each neighbour pair once: the arc between them
+                a, b = v[nb >= 0], v[nb[nb >= 0]]
+                for t in (0.25, 0.5, 0.75):
+                    m = (1 - t) * a + t * b
+                    dirs.append(m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12))
+            # in the frame, but not this material: a boundary. A silhouette when θ grows towards it faster
+            # than the camera's own pixel-to-pixel turn (a smooth surface turning away; a flat border or an
+            # occluder's edge does not), or when there is no hit behind it to tell
+            r0, c0 = row - dr, col - dc
+            ok0 = (r0 >= 0) & (r0 < hh) & (c0 >= 0) & (c0 < w)
+            opp = np.where(ok0, at[np.clip(r0, 0, hh - 1) * w + np.clip(c0, 0, w - 1)], -1)
+            th_v = np.arccos(np.clip(v[:, 2], -1, 1))
+            grow = np.where(opp >= 0, th_v - th_v[np.maximum(opp, 0)], np.inf)
+            edge = v[(nb == -1) & (grow > turn)]
+            if len(edge):
+                th = np.arccos(np.clip(edge[:, 2], -1, 1))
+                az = np.arctan2(edge[:, 1], edge[:, 0])
+                for t in np.linspace(0, 1, 46)[1:]:
+                    tt = th + t * (np.pi / 2 - th)
+                    dirs.append(np.stack([np.sin(tt) * np.cos(az), np.sin(tt) * np.sin(az), np.cos(tt)], 1))
     return np.concatenate(dirs) if dirs else np.zeros((0, 3))
 
 
@@ -626,16 +666,18 @@ def folder_bytes(folder):
 def plan_pack(lf, analysis, material, error_budget=DEFAULT_ERROR_BUDGET, view_margin_deg=DEFAULT_VIEW_MARGIN_DEG,
               mip_margin=DEFAULT_MIP_MARGIN):
     """What to drop for ``material`` (a dict; the arrays under ``_``-keys)."""
-    dirs = seen_view_dirs(analysis, material)
-    if not len(dirs):
+    direct = seen_view_dirs(analysis, material, between=False)
+    if not len(direct):
         raise BTFError(f"material {material!r}: no camera view shows it (nothing to pack for)")
+    dirs = seen_view_dirs(analysis, material)
     mask = view_texels_needed(dirs, lf.lookup_size, view_margin_deg)
     kept = kept_views(lf, mask)
     maj, mnr = footprints(analysis, material, *_surface_size(lf))
     oiio = lf.set_mode == "shared" and lf.manifest.get("cluster") is None
     level = needed_level(maj, mnr, len(lf.levels), oiio, mip_margin)
-    theta = np.degrees(np.arccos(np.clip(dirs[:, 2], -1, 1)))
-    return {"seen_view_dirs": int(len(dirs)), "seen_theta_deg": [float(theta.min()), float(theta.max())],
+    theta = np.degrees(np.arccos(np.clip(direct[:, 2], -1, 1)))
+    return {"seen_view_dirs": int(len(direct)), "seen_theta_deg": [float(theta.min()), float(theta.max())],
+            "view_dirs_with_between": int(len(dirs)),
             "view_texels_kept": int(mask.sum()), "view_texels": int(mask.size),
             "views_kept": kept.tolist(), "n_views": int(lf.NV),
             "footprint_texels": {"min_major": float(maj.min()), "min_minor": float(mnr.min()),

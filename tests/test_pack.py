@@ -288,14 +288,16 @@ def test_batch_packs_by_default_for_its_shots(fmf, tmp_path):
     job = {"materials": [{"name": "lea", "factors": fmf["fmf"]}],
            "shots": [{"name": "front", "camera": "orbit:60,-90,2.6"}],
            "turntable": {"frames": 2, "camera": "orbit:55,-60,2.6"}, "resolution": [32, 24], "samples": 2,
-           "out": str(tmp_path / "out")}
+           "pack_budget": 0.08, "out": str(tmp_path / "out")}
     (tmp_path / "job.json").write_text(json.dumps(job))
     summary = B.run_batch(str(tmp_path / "job.json"))
     assert summary["ok"], summary
     pk = summary["materials"][0]["pack"]
     print(f"FIG batch pack: {pk}")
-    assert pk and pk["bytes_after"] < pk["bytes_before"] and pk["views_kept"] < pk["views"]
-    assert pk["render_rel_rmse"] is not None and pk["render_rel_rmse"] <= 0.05
+    # a cushion seen from around shows every view (its silhouettes the grazing ones); the budget drops terms
+    assert pk and pk["bytes_after"] < pk["bytes_before"] and pk["views_kept"] <= pk["views"]
+    assert pk["components_kept"] < pk["components"]
+    assert pk["render_rel_rmse"] is not None and 0 < pk["render_rel_rmse"] <= 0.08
     rep = json.loads(open(os.path.join(pk["folder"], pack.PACK_MANIFEST)).read())
     assert [v["name"] for v in rep["analysis"]["views"]] == ["front", "turn000", "turn001"]
     assert all(os.path.isfile(s["png"]) for s in summary["shots"])
@@ -367,7 +369,7 @@ def test_animated_camera_is_analysed_at_every_frame(shaders, fmf):
     theta = {}
     for v in a["views"]:
         sub = {"format": a["format"], "views": [v], "materials": a["materials"]}
-        d = pack.seen_view_dirs(sub, "BTF")
+        d = pack.seen_view_dirs(sub, "BTF", between=False)
         theta[v["frame"]] = float(np.degrees(np.arccos(np.clip(d[:, 2], -1, 1))).max())
     print(f"FIG animated camera: max seen θ per frame {theta}")
     assert theta[1] < 25 and 40 < theta[5] < 75 and theta[1] < theta[3] < theta[5]
