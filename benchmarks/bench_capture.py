@@ -44,16 +44,16 @@ def _protocol_rate(plan, order, speed, tag):
     from btf_addon.capture.rigctl import open_rig
     r = open_rig(f"sim://grbl?speed={speed}&rig=bench-{tag}", plan.profile, fast=True)
     try:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for k in order:
             r.goto(plan.poses[k])
-        return len(order) / (time.perf_counter() - t)
+        return len(order) / (time.perf_counter() - t), time.process_time() - c
     finally:
         r.close()
 
 
 def _capture(path, plan, order, speed, tag, camera_px=None, texels=64, supersample=3):
-    """Capture ``plan`` in ``order`` into a new session; returns (session, poses/s)."""
+    """Capture ``plan`` in ``order`` into a new session; returns (session, poses/s, CPU s)."""
     from btf_addon.capture.camera import CameraModel, VirtualCamera
     from btf_addon.capture.rigctl import open_rig
     from btf_addon.capture.session import Session, SimRigCamera, run_capture
@@ -69,9 +69,9 @@ def _capture(path, plan, order, speed, tag, camera_px=None, texels=64, supersamp
     s = Session.create(path, plan, list(order), url, cam.info(), EXPOSURES, texels)
     r = open_rig(url, plan.profile, fast=True)
     try:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         run_capture(s, r, cam)
-        return s, len(order) / (time.perf_counter() - t)
+        return s, len(order) / (time.perf_counter() - t), time.process_time() - c
     finally:
         r.close()
 
@@ -88,50 +88,56 @@ def main():
     from btf_addon.capture.session import postprocess
     wall0 = time.perf_counter()
     plan = rigmod.bonn81_plan()
-    t = time.perf_counter()
+    t = time.process_time()
     order = rigmod.travel_order(plan)
-    t_order = time.perf_counter() - t
+    t_order = time.process_time() - t
     pred_ordered = rigmod.plan_seconds(plan, order, images_per_pose=3).sum()
     pred_plain = rigmod.plan_seconds(plan, None, images_per_pose=3).sum()
-    rows = [("travel ordering of 6561 poses", f"{t_order:.2f} s"),
+    rows = [("travel ordering of 6561 poses (CPU)", f"{t_order:.2f} s"),
             ("ETA 81×81, travel order", f"{pred_ordered / 3600:.2f} h"),
             ("ETA 81×81, plan order (baseline)", f"{pred_plain / 3600:.2f} h")]
 
     tmp = tempfile.mkdtemp(prefix="bench-capture-")
     try:
         sub = order if args.full else order[:args.poses]
-        rows.append((f"rig only (protocol), {len(sub)} poses", f"{_protocol_rate(plan, sub, args.speed, 'rig'):.1f} poses/s"))
+        rate, cpu = _protocol_rate(plan, sub, args.speed, 'rig')
+        rows.append((f"rig only (protocol), {len(sub)} poses", f"{rate:.1f} poses/s (CPU {cpu / len(sub) * 1e3:.1f} ms/pose)"))
         prefix = order[:args.poses]
-        _, rate224 = _capture(os.path.join(tmp, "p"), plan, prefix, args.speed, "cam", texels=args.texels)
-        rows.append((f"rig + camera 224² ×3 rays², {len(prefix)} poses", f"{rate224:.1f} poses/s"))
+        _, rate224, cpu = _capture(os.path.join(tmp, "p"), plan, prefix, args.speed, "cam", texels=args.texels)
+        rows.append((f"rig + camera 224² ×3 rays², {len(prefix)} poses",
+                     f"{rate224:.1f} poses/s (CPU {cpu / len(prefix) * 1e3:.0f} ms/pose)"))
         if args.full:
             px = args.full_px
             t = time.perf_counter()
-            s, rate = _capture(os.path.join(tmp, "full"), plan, order, args.speed, "full", camera_px=px, texels=32,
-                               supersample=1)
+            s, rate, cpu = _capture(os.path.join(tmp, "full"), plan, order, args.speed, "full", camera_px=px,
+                                    texels=32, supersample=1)
             t_cap = time.perf_counter() - t
-            rows.append((f"rig + camera {px}² ×1 ray, all 6561 poses", f"{rate:.1f} poses/s ({t_cap / 60:.1f} min)"))
-            t = time.perf_counter()
+            rows.append((f"rig + camera {px}² ×1 ray, all 6561 poses",
+                         f"{rate:.1f} poses/s ({t_cap / 60:.1f} min; CPU {cpu / 6561 * 1e3:.0f} ms/pose)"))
+            t, c = time.perf_counter(), time.process_time()
             res = postprocess(s.path, os.path.join(tmp, "btf"))
-            t_pp = time.perf_counter() - t
+            t_pp, c_pp = time.perf_counter() - t, time.process_time() - c
             rows.append((f"postprocess {px}², 6561 poses, s/pose", f"{res['seconds_per_image']:.3f} "
-                         f"({t_pp / 60:.1f} min)"))
+                         f"({t_pp / 60:.1f} min; CPU {c_pp / 6561:.3f} s/pose)"))
             rows.append(("  registered by markers / photometric / model",
                          f"{res['images'] - res['photometric_registered'] - res['model_registered']} / "
                          f"{res['photometric_registered']} / {res['model_registered']}"))
         else:
             # postprocess needs every (view, light) of its plan: a 9×9 grid session
             g = rigmod.grid_plan(9, 9)
-            s, _ = _capture(os.path.join(tmp, "g"), g, rigmod.travel_order(g), args.speed, "pp", texels=args.texels)
+            s, _, _ = _capture(os.path.join(tmp, "g"), g, rigmod.travel_order(g), args.speed, "pp", texels=args.texels)
+            c = time.process_time()
             res = postprocess(s.path, os.path.join(tmp, "btf"))
-            rows.append(("postprocess 224², 81 poses, s/pose", f"{res['seconds_per_image']:.3f}"))
+            rows.append(("postprocess 224², 81 poses, s/pose",
+                         f"{res['seconds_per_image']:.3f} (CPU {(time.process_time() - c) / 81:.3f})"))
         if res["registration_px_max"] is not None:
             rows.append(("  marker fit residual max (px)", f"{res['registration_px_max']:.3f}"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         sim.forget_devices()
 
-    rows.append(("benchmark wall time", f"{(time.perf_counter() - wall0) / 60:.1f} min"))
+    rows.append(("benchmark wall time", f"{(time.perf_counter() - wall0) / 60:.1f} min "
+                 f"(CPU {time.process_time() / 60:.1f} min)"))
     w = max(len(a) for a, _ in rows) + 2
     print(f"{'figure':<{w}}value")
     for a, b in rows:
