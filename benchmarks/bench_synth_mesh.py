@@ -9,6 +9,7 @@ sample (corduroy by default) and its appearance space computed once:
 
     python benchmarks/bench_synth_mesh.py [--kind corduroy] [--methods tile,quilt,pixel,wang]
 
+Both atlases are new UVs, so each chart is turned in UV for ∂P/∂u to follow the direction (world x).
 Printed per surface and method: atlas size, charts, coverage, the synthesis time (all charts, one canvas),
 the seam energy across chart borders (mean squared appearance step across each 3-D seam edge ÷ the
 sample's mean squared neighbour step; 1 = a seam steps like one texel inside the sample) and tiling's over
@@ -110,7 +111,7 @@ def main():
           f"{'seam':>8}{'tiling':>8}")
     for name, mesh in (("cushion", cushion()), ("box", box())):
         t0 = time.perf_counter()
-        m, (W, H), info = C.prepare_atlas(mesh, texel_mm=TEXEL_MM)
+        m, (W, H), info = C.prepare_atlas(mesh, texel_mm=TEXEL_MM, direction=args.direction)
         t_atlas = time.perf_counter() - t0
         raster = None
         tile_seam = None
