@@ -268,6 +268,11 @@ def test_seam_report_measures_the_difference_across_chart_borders():
     assert rep["energy"] == pytest.approx(want, rel=1e-9)
     idm[:] = p
     assert C.seam_report(E, m, cof, idm)["energy"] == 0.0
+    # the same edge with its two vertices duplicated on chart 1's side (a mesh split at its seam): still found
+    P2 = np.vstack([P, P[[1, 2]]])
+    split = A.Mesh(P2, np.array([[0, 1, 2], [0, 2, 3], [6, 4, 5], [6, 5, 7]]), uv)
+    idm[:, W // 2:] = q
+    assert C.seam_report(E, split, A.charts_of(split), idm)["energy"] == pytest.approx(want, rel=1e-9)
 
 
 # ---------------------------------------------------------------- OBJ and CLI

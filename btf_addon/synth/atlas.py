@@ -227,6 +227,17 @@ def make_atlas(mesh, texels_per_unit=None, resolution=None, padding=2):
     return Mesh(mesh.positions, mesh.faces, uvs, mesh.path), (W, H), info, chart_of_face
 
 
+def welded_faces(mesh, rel_tol=1e-9):
+    """``faces`` with coincident vertices (closer than ``rel_tol`` × the bounding-box diagonal) given one
+    index: meshes split at seams or poles (an OBJ with split normals, a sphere's seam column) still share
+    their 3-D edges."""
+    P = mesh.positions
+    diag = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0))) or 1.0
+    key = np.round((P - P.min(axis=0)) / (rel_tol * diag)).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    return inv.ravel()[mesh.faces]
+
+
 class _UnionFind:
     def __init__(self, n):
         self.p = np.arange(n)
@@ -244,17 +255,18 @@ class _UnionFind:
 def charts_of(mesh, tol=1e-7):
     """Connected UV islands: int64 ``(F,)`` chart of every face, charts numbered 0.. by first face.
 
-    Two faces are in one chart when they share an edge (the same two positions) with the same UVs at
-    both ends on both sides (to ``tol``); an edge of a UV seam splits them.
+    Two faces are in one chart when they share an edge (the same two positions, coincident vertices
+    welded) with the same UVs at both ends on both sides (to ``tol``); an edge of a UV seam splits them.
     """
     if mesh.uvs is None:
         raise BTFError("the mesh has no UVs", mesh.path)
     Fn = mesh.n_faces
     q = np.round(mesh.uvs / tol).astype(np.int64)                   # (F, 3, 2) quantised UVs
+    faces = welded_faces(mesh)
     rows = []
     for k in range(3):
         a, b = k, (k + 1) % 3
-        pa, pb = mesh.faces[:, a], mesh.faces[:, b]
+        pa, pb = faces[:, a], faces[:, b]
         swap = pa > pb
         lo, hi = np.where(swap, pb, pa), np.where(swap, pa, pb)
         ulo = np.where(swap[:, None], q[:, b], q[:, a])
@@ -277,12 +289,13 @@ def charts_of(mesh, tol=1e-7):
 
 
 def shared_edges(mesh):
-    """Every 3-D edge used by exactly two faces: ``(E, 2)`` faces, ``(E, 2, 2)`` corner indices (0..2) of
-    the edge's two ends (the same two positions, in the same order) in each face."""
+    """Every 3-D edge used by exactly two faces (coincident vertices welded): ``(E, 2)`` faces, ``(E, 2, 2)``
+    corner indices (0..2) of the edge's two ends (the same two positions, in the same order) in each face."""
     rows = []
+    welded = welded_faces(mesh)
     for k in range(3):
         a, b = k, (k + 1) % 3
-        pa, pb = mesh.faces[:, a], mesh.faces[:, b]
+        pa, pb = welded[:, a], welded[:, b]
         swap = pa > pb
         rows.append(np.column_stack([np.minimum(pa, pb), np.maximum(pa, pb), np.arange(mesh.n_faces),
                                      np.where(swap, b, a), np.where(swap, a, b)]))
