@@ -274,7 +274,6 @@ def pack_materials(scene, job, cameras, built, targets):
     """Pack the built materials (``[(job material, summary entry, Blender material)]``) for the job's shots
     and re-build each on its packed folder; a failure leaves that material on its full folder, with
     ``pack_error`` in its entry. Returns the materials in use ({job material name: Blender material})."""
-    from ..btf_addon.pack import _safe
     from ..operators import apply_material as AM
     from . import scene_analysis as SA
     out = {}
@@ -303,7 +302,13 @@ def pack_materials(scene, job, cameras, built, targets):
         try:
             objs = [o for o in scene.objects if o.type == "MESH"
                     and any(sl.material is mat for sl in o.material_slots)]
-            new = AM.apply_btf_material(objs, m["path"], rep["out"], scene, name=mat.name)
+            name = mat.name                     # the packed material takes the name; the full one steps aside
+            mat.name = f"{name} (full)"
+            try:
+                new = AM.apply_btf_material(objs, m["path"], rep["out"], scene, name=name)
+            except BaseException:
+                mat.name = name
+                raise
             out[m["name"]] = new
             err = rep["render_error"] or {}
             entry["pack"] = {"folder": rep["out"], "bytes_before": rep["bytes"]["before"],
@@ -314,7 +319,7 @@ def pack_materials(scene, job, cameras, built, targets):
                              "components": rep["components"]["before"], "pack_s": rep["pack_s"]}
             B.progress(f"{m['name']}: packed {rep['bytes']['before']:,} → {rep['bytes']['after']:,} bytes "
                        f"({100 * rep['bytes']['saved_fraction']:.0f} % saved, render error "
-                       f"{err.get('rel_rmse', float('nan')):.1e}) → {os.path.join(pdir, _safe(mat.name))}")
+                       f"{err.get('rel_rmse', float('nan')):.1e}) → {rep['out']}")
         except Exception as e:          # noqa: BLE001
             entry["pack_error"] = _error(e)
             B.progress(f"{m['name']}: packing FAILED ({entry['pack_error']}): the full factor folder renders")
