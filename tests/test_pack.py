@@ -373,3 +373,28 @@ def test_animated_camera_is_analysed_at_every_frame(shaders, fmf):
         theta[v["frame"]] = float(np.degrees(np.arccos(np.clip(d[:, 2], -1, 1))).max())
     print(f"FIG animated camera: max seen θ per frame {theta}")
     assert theta[1] < 25 and 40 < theta[5] < 75 and theta[1] < theta[3] < theta[5]
+
+
+def test_coverage_id_map_is_carried_over(fmf, tmp_path):
+    """A folder with a synthesized coverage (quilt ID map over a 32² output grid): the map goes along,
+    the spatial levels stay (the map addresses them), views are still dropped, the render is the same."""
+    from btf_addon.btf import write_native
+    from btf_addon.render import coverage_images as ci
+    from btf_addon.synth.cli import run_synth
+    write_native(fmf["btf"], tmp_path / "leather")
+    run_synth(str(tmp_path / "leather"), "quilt", 32, 32, out=str(tmp_path / "quilt"),
+              params={"patch": 8, "overlap": 2})
+    src = str(tmp_path / "cov")
+    import shutil
+    shutil.copytree(fmf["fmf"], src)
+    ci.attach_coverage(src, str(tmp_path / "quilt"))
+    out = str(tmp_path / "packed")
+    _, r = _pack(src, out, "top-ortho", (8, 8))          # 4 output texels per pixel: level 0 would go
+    lp, lf = fi.load_factor_images(out), fi.load_factor_images(src)
+    assert r["mip"]["coverage_kept"] and r["mip"]["dropped_levels"] == 0
+    assert lp.manifest["coverage"]["file"] == lf.manifest["coverage"]["file"] and lp.coverage is not None
+    assert len(lp.levels) == len(lf.levels) and r["views"]["kept"] < 81
+    fi.check_factor_files(out)
+    full = ref.render(lf, "plane", "top-ortho", [SUN], size=(32, 32))
+    packed = ref.render(lp, "plane", "top-ortho", [SUN], size=(32, 32))
+    assert full.max() > 0 and np.array_equal(full, packed)
