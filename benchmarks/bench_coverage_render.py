@@ -40,7 +40,7 @@ def main(argv=None):
     from btf_addon.btf import write_native
     from btf_addon.compress import encode
     from btf_addon.compress.closurefit import write_closure_images
-    from btf_addon.render.coverage_images import attach_coverage
+    from btf_addon.render.coverage_attach import attach_coverage
     from btf_addon.sampling import Sampling
     from btf_addon.synth.cli import run_synth
 

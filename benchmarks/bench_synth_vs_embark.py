@@ -6,7 +6,7 @@
 Case: a ``--size``² output from the ``--texels``² simulated sample (81 × 81 directions,
 ``gonio.cached_sample``). Ours (``quilt``, ``pixel``) work in the appearance space (mean-free 8-component
 FMF, 24 numbers per texel, ``synth/appearance.py``); Embark's tool gets the sample's 2-D frontal image
-(``synth.cli.frontal_image``, the view and light nearest the normal, written as 8-bit sRGB PNG) — the only
+(``synth.preview.frontal_image``, the view and light nearest the normal, written as 8-bit sRGB PNG) — the only
 thing a 2-D texture synthesizer can take. With ``--no-2d`` left out, ours also run on that same 2-D image
 (3 numbers per texel) for an apples-to-apples row.
 
@@ -46,7 +46,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from btf_addon.gonio import cache_dir, cached_sample            # noqa: E402
 from btf_addon.imageio import read_image, write_png                   # noqa: E402
 from btf_addon.synth import appearance_space, synthesize        # noqa: E402
-from btf_addon.synth.cli import frontal_image                   # noqa: E402
+from btf_addon.synth.preview import frontal_image                  # noqa: E402
 from btf_addon.synth.metrics import coherence, seam_figures     # noqa: E402
 
 EMBARK_CRATE = "texture-synthesis-cli"

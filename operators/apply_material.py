@@ -291,7 +291,6 @@ def pending_work(path, source):
     if direct:
         plan = (base + ".factors", ["--path", path] + (["--method", "raw"] if info["method"] == "raw" else []))
     elif path == "osl":
-        from .import_btf import describe
         d = describe(source)
         if d is None or "views" not in d:
             return None
@@ -358,6 +357,42 @@ def path_availability(mat):
 def active_path(mat):
     """The reconstruction path of a material ("osl" | "closures" | "realtime"), or None."""
     return None if mat is None else mat.get("btf_path")
+
+
+_describe_cache = {}
+
+
+def describe(source):
+    """``{"views", "lights", "width", "height", "channels", "method", "kind"}`` of a source whose header is
+    cheap to read (native and compressed containers, Bonn files, factor/closure folders), else None (an
+    image folder is read in full: the estimate waits for the import). Cached by path and mtime: the
+    dialog asks on every redraw."""
+    try:
+        st = os.stat(source)
+    except OSError:
+        return None
+    key = (source, st.st_mtime_ns, st.st_size)
+    if key in _describe_cache:
+        return _describe_cache[key]
+    info = None
+    try:
+        kind = describe_source(source)["kind"] if os.path.isdir(source) else "measured"
+        cheap = (os.path.isdir(source) and (kind in ("compressed", "factors", "closure")
+                                            or os.path.isfile(os.path.join(source, "btf.json")))) or \
+            source.lower().endswith(".btf")
+        if kind in ("factors", "closure"):
+            info = {"kind": kind, "method": describe_source(source)["method"]}
+        elif cheap:
+            from ..btf_addon.formats import open_btf
+            obj = open_btf(source)
+            info = {"kind": "compressed" if obj.method else "measured", "method": obj.method,
+                    "views": obj.n_views, "lights": obj.n_lights, "width": obj.width, "height": obj.height,
+                    "channels": obj.n_channels}
+    except (BTFError, OSError, ValueError):
+        info = None
+    _describe_cache.clear() if len(_describe_cache) > 64 else None
+    _describe_cache[key] = info
+    return info
 
 
 class BTF_OT_apply_material(bpy.types.Operator):

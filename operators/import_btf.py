@@ -15,6 +15,7 @@ from bpy_extras.io_utils import ImportHelper
 
 from ..btf_addon.errors import BTFError
 from . import prefs
+from .apply_material import describe  # noqa: F401 (the dialog's cheap header read; tests use it here)
 
 # file names that mean "this folder": manifests of our containers and the angle tables of image folders
 MANIFEST_FILES = ("btf.json", "compressed.json", "factors.json", "closure.json", "angles.json", "angles.csv",
@@ -48,43 +49,6 @@ def resolve_source(filepath, directory=""):
             return parent            # UTIA: tv000_pv000/tl000_pl000_tv000_pv000.png
         return folder
     return os.path.abspath(path)
-
-
-_describe_cache = {}
-
-
-def describe(source):
-    """``{"views", "lights", "width", "height", "channels", "method", "kind"}`` of a source whose header is
-    cheap to read (native and compressed containers, Bonn files, factor/closure folders), else None (an
-    image folder is read in full: the estimate waits for the import). Cached by path and mtime: the
-    dialog asks on every redraw."""
-    try:
-        st = os.stat(source)
-    except OSError:
-        return None
-    key = (source, st.st_mtime_ns, st.st_size)
-    if key in _describe_cache:
-        return _describe_cache[key]
-    info = None
-    try:
-        from .apply_material import describe_source
-        kind = describe_source(source)["kind"] if os.path.isdir(source) else "measured"
-        cheap = (os.path.isdir(source) and (kind in ("compressed", "factors", "closure")
-                                            or os.path.isfile(os.path.join(source, "btf.json")))) or \
-            source.lower().endswith(".btf")
-        if kind in ("factors", "closure"):
-            info = {"kind": kind, "method": describe_source(source)["method"]}
-        elif cheap:
-            from ..btf_addon.formats import open_btf
-            obj = open_btf(source)
-            info = {"kind": "compressed" if obj.method else "measured", "method": obj.method,
-                    "views": obj.n_views, "lights": obj.n_lights, "width": obj.width, "height": obj.height,
-                    "channels": obj.n_channels}
-    except (BTFError, OSError, ValueError):
-        info = None
-    _describe_cache.clear() if len(_describe_cache) > 64 else None
-    _describe_cache[key] = info
-    return info
 
 
 def estimate_text(info, path, method, params):

@@ -120,7 +120,7 @@ def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256,
     ``progress(fraction, text)``. Returns ``[(object, material, coverage_dir, report), …]``. A BTFError
     for the first object that cannot be done; objects done before it keep their new material.
     """
-    from ..btf_addon.render.coverage_images import attach_coverage
+    from ..btf_addon.render.coverage_attach import attach_coverage
     from ..btf_addon.synth.surface import run_surface_synth
     from .apply_material import build_material
     progress = progress or (lambda f, t: None)

@@ -44,13 +44,13 @@ def ensure_factor_images(obj, factor_dir, rewrite_damaged=False, coverage=None):
     and checksums factors.json records are refused (BTFError), or written again with ``rewrite_damaged``
     (the render cache, which is ours to remake). ``coverage`` (a synth folder): its ID map is made part of
     the folder unless it already holds that map (``coverage_images.ensure_coverage``)."""
-    from ..btf_addon.render import coverage_images as ci
+    from ..btf_addon.render import coverage_attach as ca
     from ..btf_addon.render import factor_images as fi
     if os.path.isfile(os.path.join(factor_dir, fi.MANIFEST)):
         try:
             fi.check_factor_files(factor_dir)
             if coverage:
-                ci.ensure_coverage(factor_dir, coverage)
+                ca.ensure_coverage(factor_dir, coverage)
             return factor_dir
         except BTFError:
             if not rewrite_damaged:
@@ -101,13 +101,13 @@ def _closure_with_coverage(cdir, ours, coverage):
     cache (``ours``), else (the user's own closure folder) in a copy there, so the input is never changed."""
     import shutil
     from ..btf_addon.btf import atomic_dir
-    from ..btf_addon.render import coverage_images as ci
+    from ..btf_addon.render import coverage_attach as ca
     if os.path.abspath(cdir) != os.path.abspath(ours):
         with atomic_dir(ours, prefix=".tmp-closure-") as tmp:
             shutil.rmtree(tmp)
             shutil.copytree(cdir, tmp)
         cdir = ours
-    ci.ensure_coverage(cdir, coverage)
+    ca.ensure_coverage(cdir, coverage)
     return cdir
 
 

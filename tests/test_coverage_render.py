@@ -30,7 +30,7 @@ from btf_addon import BTFError, gonio
 from btf_addon.btf import write_native
 from btf_addon.compress import encode, load_methods
 from btf_addon.imageio import read_exr, write_exr
-from btf_addon.render import coverage_images as ci
+from btf_addon.render import coverage_attach as ca, coverage_images as ci
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
@@ -67,7 +67,7 @@ def cov(tmp_path_factory):
             fi.write_factor_images(models[name], d / key, coverage=str(d / kind))
         else:
             shutil.copytree(dirs[name], d / key)
-            ci.attach_coverage(d / key, d / kind)
+            ca.attach_coverage(d / key, d / kind)
         dirs[key] = str(d / key)
     return {"btf": btf, "dir": d, "models": models, "dirs": dirs, "quilt": str(d / "quilt"), "wang": str(d / "wang")}
 
@@ -178,7 +178,7 @@ def test_out_of_range_maps_are_refused_and_nothing_is_written(cov, tmp_path, wha
     shutil.copytree(cov["dirs"]["fmf"], target)
     before = {p: (target / p).read_bytes() for p in os.listdir(target)}
     with pytest.raises(BTFError, match=msg) as e:
-        ci.attach_coverage(target, bad)
+        ca.attach_coverage(target, bad)
     assert "idmap.exr" in str(e.value)
     assert {p: (target / p).read_bytes() for p in os.listdir(target)} == before
     with pytest.raises(BTFError, match=msg):
@@ -224,12 +224,12 @@ def test_closure_folders_take_the_map_too(cov, tmp_path):
     from btf_addon.compress.closurefit import read_closure_manifest, write_closure_images
     clo = _closure_model()
     write_closure_images(clo, tmp_path / "c")
-    m = ci.attach_coverage(tmp_path / "c", cov["wang"])
+    m = ca.attach_coverage(tmp_path / "c", cov["wang"])
     assert m["images"]["coverage"] == ci.COVERAGE_WANG_FILE and m["coverage"]["wang"]["tile"] == 8
     again = read_closure_manifest(tmp_path / "c", checksum=True)
     assert again["coverage"]["file"] in again["files"]
     # attaching another map replaces it
-    m2 = ci.attach_coverage(tmp_path / "c", cov["quilt"])
+    m2 = ca.attach_coverage(tmp_path / "c", cov["quilt"])
     assert m2["coverage"]["method"] == "quilt" and not (tmp_path / "c" / ci.COVERAGE_WANG_FILE).exists()
     p = tmp_path / "c" / ci.COVERAGE_FILE
     p.write_bytes(p.read_bytes()[:-10])
@@ -342,7 +342,7 @@ def test_closure_path_in_cycles_through_the_map(bpy, ext, cov, tmp_path):
     ng = _mod("nodegroups")
     clo = _closure_model()
     write_closure_images(clo, tmp_path / "c")
-    ci.attach_coverage(tmp_path / "c", cov["quilt"])
+    ca.attach_coverage(tmp_path / "c", cov["quilt"])
     out = tmp_path / "renders"
     out.mkdir()
     img = _render(ext, lambda s: ng.build_closure_material("BTF", str(tmp_path / "c"), views="blend"), ORBIT,

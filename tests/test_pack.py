@@ -379,7 +379,7 @@ def test_coverage_id_map_is_carried_over(fmf, tmp_path):
     """A folder with a synthesized coverage (quilt ID map over a 32² output grid): the map goes along,
     the spatial levels stay (the map addresses them), views are still dropped, the render is the same."""
     from btf_addon.btf import write_native
-    from btf_addon.render import coverage_images as ci
+    from btf_addon.render import coverage_attach as ca
     from btf_addon.synth.cli import run_synth
     write_native(fmf["btf"], tmp_path / "leather")
     run_synth(str(tmp_path / "leather"), "quilt", 32, 32, out=str(tmp_path / "quilt"),
@@ -387,7 +387,7 @@ def test_coverage_id_map_is_carried_over(fmf, tmp_path):
     src = str(tmp_path / "cov")
     import shutil
     shutil.copytree(fmf["fmf"], src)
-    ci.attach_coverage(src, str(tmp_path / "quilt"))
+    ca.attach_coverage(src, str(tmp_path / "quilt"))
     out = str(tmp_path / "packed")
     _, r = _pack(src, out, "top-ortho", (8, 8))          # 4 output texels per pixel: level 0 would go
     lp, lf = fi.load_factor_images(out), fi.load_factor_images(src)

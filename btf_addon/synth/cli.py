@@ -17,22 +17,7 @@ import time
 import numpy as np
 
 from ..errors import BTFError
-
-
-def frontal_image(src):
-    """Linear float32 ``(H, W, C)`` image of the measured view and light nearest the surface normal."""
-    n = np.array([[0.0, 0.0, 1.0]])
-    iv = int(src.views.nearest(n)[0])
-    il = int(src.lights.nearest(n)[0])
-    img = src.decode_measured(np.array([iv]), np.array([il]))[0]
-    return np.asarray(img, dtype=np.float32).reshape(src.height, src.width, -1), (iv, il)
-
-
-def _display(img, white):
-    img = np.clip(np.nan_to_num(img / white, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    if img.shape[2] == 1:
-        img = np.repeat(img, 3, axis=2)
-    return img[..., :3]
+from .preview import display as _display, frontal_image  # noqa: F401 (frontal_image: public here too)
 
 
 def _wang_atlas(tiles):

@@ -58,7 +58,7 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     from ..btf import atomic_dir
     from ..formats import open_btf
     from ..imageio import write_exr, write_png
-    from .cli import _display, frontal_image
+    from .preview import display as _display, frontal_image
     log = log or (lambda m: None)
     progress = progress or (lambda f, t: None)
     params = dict(params or {})
