@@ -5,6 +5,14 @@ extension's ``operators`` and ``shaders`` packages).
 """
 __version__ = "0.1.0"
 
-from .btf import BTF, read_native, write_native  # noqa: F401,E402
 from .errors import BTFError  # noqa: F401,E402
-from .sampling import Sampling  # noqa: F401,E402
+
+# the data model on first use (PEP 562): the Blender add-on registers without importing numpy's users
+_LAZY = {"BTF": "btf", "read_native": "btf", "write_native": "btf", "Sampling": "sampling"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 
 def register():
-    from . import guard, lights, osl_material  # noqa: F401 (osl_material installs its light hooks)
+    import importlib
+
+    from . import guard, lights
+    lights.set_osl_loader(lambda: importlib.import_module(".osl_material", __name__))
     lights.register()
     guard.register()
 

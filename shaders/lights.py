@@ -150,8 +150,15 @@ def slot_count(node):
 
 
 # An OSL BTF node regenerates its source when the lights or the world change. osl_material (above this
-# module: it builds on wire_lights) installs how at import; shaders.register() imports it.
+# module: it builds on wire_lights) installs how at import; shaders.register() gives a loader that imports
+# it on first need, so registering stays light (numpy, the factor-image layer) until a BTF OSL node shows up.
 _osl_hooks = {}
+_osl_loader = []
+
+
+def set_osl_loader(load):
+    """``load()`` imports osl_material (which then calls :func:`set_osl_hooks`); called when a node needs it."""
+    _osl_loader[:] = [load]
 
 
 def set_osl_hooks(sync_environment, regenerate, env_stale):
@@ -161,6 +168,8 @@ def set_osl_hooks(sync_environment, regenerate, env_stale):
 
 
 def _osl():
+    if not _osl_hooks and _osl_loader:
+        _osl_loader[0]()
     if not _osl_hooks:     # an OSL BTF node exists only where osl_material was imported (or registered)
         raise RuntimeError("shaders.osl_material is not loaded: call shaders.register() first")
     return _osl_hooks
