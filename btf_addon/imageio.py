@@ -283,6 +283,25 @@ def decode_cv2(data, kind, name):
     return img
 
 
+def read_cv2_file(path):
+    """A PNG/JPEG/TIFF/BMP file decoded as OpenCV gives it (BGR(A), 8 or 16 bit), after every check of
+    :func:`read_image`: a regular file within the size limit, not empty, content matching the extension,
+    header and corruption checks; one BTFError naming the file."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    kind = EXT_KIND.get(ext)
+    if kind not in ("PNG", "JPEG", "TIFF", "BMP"):
+        raise BTFError(f"unsupported image extension {ext!r}", path)
+    data = read_regular(path, MAX_IMAGE_FILE_BYTES, "image file")
+    if not data:
+        raise BTFError("empty image file (0 bytes)", path)
+    got = content_kind(data[:16])
+    if got != kind:
+        raise BTFError(f"the extension {ext!r} says {kind} but the content is "
+                       f"{f'a {got} file' if got else 'not an image file we know'}", path)
+    return decode_cv2(data, kind, path)
+
+
 def read_image(path, linearize=True, xyz=False):
     """Read an image file as float32 ``(H, W, C)``, row 0 = top.
 
@@ -298,17 +317,7 @@ def read_image(path, linearize=True, xyz=False):
         return read_exr(path, xyz=xyz)
     if ext in (".hdr", ".pic"):
         return read_hdr(path)
-    kind = EXT_KIND.get(ext)
-    if kind is None:
-        raise BTFError(f"unsupported image extension {ext!r}", path)
-    data = read_regular(path, MAX_IMAGE_FILE_BYTES, "image file")
-    if not data:
-        raise BTFError("empty image file (0 bytes)", path)
-    got = content_kind(data[:16])
-    if got != kind:
-        raise BTFError(f"the extension {ext!r} says {kind} but the content is "
-                       f"{f'a {got} file' if got else 'not an image file we know'}", path)
-    img = decode_cv2(data, kind, path)
+    img = read_cv2_file(path)
     if img.ndim == 2:
         img = img[:, :, None]
     if img.shape[2] >= 3:

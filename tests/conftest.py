@@ -43,3 +43,11 @@ def ext():
     """The repository root loaded as the extension package ``btf_material`` (no bpy import by itself)."""
     from btf_addon.extension import load_extension
     return load_extension()
+
+
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory):
+    """``(zip path, wheel paths)``: the extension zip, built once per test process as `make extension` builds
+    it (wheels cached in ./wheels)."""
+    from installed import build_extension_zip
+    return build_extension_zip(tmp_path_factory.mktemp("build"))

@@ -1,6 +1,5 @@
 """The repo root is a Blender extension: it validates, builds with Blender's own CLI, installs and enables,
 and the installed zip (not this checkout) runs the CLI, the operator and a render."""
-import glob
 import json
 import os
 import subprocess
@@ -8,36 +7,13 @@ import sys
 import zipfile
 
 import pytest
+from installed import blender_ext_cli, run_installed
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _blender_ext():
-    """Blender's extension CLI of the bpy this interpreter imports (bpy/<major.minor>/scripts/…)."""
-    import importlib.util
-    spec = importlib.util.find_spec("bpy")
-    found = glob.glob(os.path.join(os.path.dirname(spec.origin), "[0-9]*.[0-9]*", "scripts", "addons_core",
-                                   "bl_pkg", "cli", "blender_ext.py"))
-    assert len(found) == 1, found
-    return found[0]
-
-
-def _wheels():
-    """The wheels the manifest names, downloaded as `make extension` does (pip caches them)."""
-    import tomllib
-    with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as f:
-        m = tomllib.load(f)
-    missing = [w for w in m["wheels"] if not os.path.isfile(os.path.join(ROOT, w))]
-    if missing:
-        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:",
-                        "--python-version", "3.11", "--platform", "manylinux2014_x86_64",
-                        "--platform", "manylinux_2_17_x86_64", "-d", os.path.join(ROOT, "wheels"),
-                        "-r", os.path.join(ROOT, "requirements-extension.txt")], check=True, timeout=600)
-    return m["wheels"]
-
-
 def test_manifest_validates_and_never_bundles_numpy():
-    r = subprocess.run([sys.executable, _blender_ext(), "validate", ROOT], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, blender_ext_cli(), "validate", ROOT], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "Success" in r.stdout, r.stdout + r.stderr
     import tomllib
     with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as f:
@@ -45,19 +21,6 @@ def test_manifest_validates_and_never_bundles_numpy():
     assert not any("numpy" in w.lower() for w in m["wheels"])
     for pkg in ("opencv_contrib_python_headless-4.11.0.86", "openexr", "xatlas", "pyserial"):
         assert any(w.split("/")[-1].lower().startswith(pkg.lower()) for w in m["wheels"]), pkg
-
-
-@pytest.fixture(scope="module")
-def extension_zip(tmp_path_factory):
-    """The extension zip, built once per module as `make extension` builds it (wheels cached in ./wheels)."""
-    wheels = _wheels()
-    out = tmp_path_factory.mktemp("build")
-    r = subprocess.run([sys.executable, _blender_ext(), "build", "--source-dir", ROOT, "--output-dir", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    zips = list(out.glob("*.zip"))
-    assert len(zips) == 1
-    return zips[0], wheels
 
 
 # Runs in a fresh Python with a temp user folder: installs the zip, enables it and uses only the installed
@@ -118,16 +81,6 @@ print("RESULT " + json.dumps(res))
 """
 
 
-def _isolated_blender_env(tmp_path):
-    """Environment for a child bpy whose user folders (extensions, config, scripts) are all temporary."""
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    for var, sub in (("BLENDER_USER_EXTENSIONS", "ext"), ("BLENDER_USER_RESOURCES", "user"),
-                     ("BLENDER_USER_CONFIG", "user/config"), ("BLENDER_USER_SCRIPTS", "user/scripts"),
-                     ("BLENDER_USER_DATAFILES", "user/datafiles")):
-        env[var] = str(tmp_path / sub)
-    return env
-
-
 @pytest.mark.bpy
 def test_installed_zip_runs_cli_operator_and_render(extension_zip, tmp_path):
     """The built zip, installed and enabled in a clean user folder: `blender -c btf` subcommands, the
@@ -153,11 +106,7 @@ def test_installed_zip_runs_cli_operator_and_render(extension_zip, tmp_path):
     fi.write_factor_images(encode(btf, "fmf", components=4), work / "fmf")
     run_dir = tmp_path / "cwd"
     run_dir.mkdir()
-    r = subprocess.run([sys.executable, "-c", INSTALLED_SCRIPT, str(zip_path), str(work)], capture_output=True,
-                       text=True, timeout=600, env=_isolated_blender_env(tmp_path), cwd=str(run_dir))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert r.returncode == 0 and lines, r.stdout[-3000:] + r.stderr[-4000:]
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = run_installed(INSTALLED_SCRIPT, zip_path, work, tmp_path, cwd=run_dir)
 
     assert res["enabled"] and res["cli_registered"]
     assert res["ext_file"].startswith(str(tmp_path / "ext")), res["ext_file"]

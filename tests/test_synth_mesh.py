@@ -13,7 +13,6 @@ import pytest
 from btf_addon.errors import BTFError
 from btf_addon.synth import atlas as A
 from btf_addon.synth import charts as C
-from test_extension import extension_zip  # noqa: F401  (the installed-zip fixture, built once per module)
 
 
 def box(sx, sy, sz, n=3, uvs=False):
@@ -493,20 +492,14 @@ print("RESULT " + json.dumps(res))
 def test_installed_extension_runs_the_coverage_operator(extension_zip, tmp_path):
     """The built zip, installed in a clean user folder: the operator covers Blender's default cube over its
     own UV map, Wang tiles filling its charts, and the OSL material reads the map."""
-    import subprocess
-    import sys
-    from test_extension import _isolated_blender_env
+    from installed import run_installed
     zip_path, _ = extension_zip
     work = tmp_path / "work"
     work.mkdir()
     _tiny_btf(work / "in")
     run_dir = tmp_path / "cwd"
     run_dir.mkdir()
-    r = subprocess.run([sys.executable, "-c", INSTALLED_SCRIPT, str(zip_path), str(work)], capture_output=True,
-                       text=True, timeout=600, env=_isolated_blender_env(tmp_path), cwd=str(run_dir))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert r.returncode == 0 and lines, r.stdout[-3000:] + r.stderr[-4000:]
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = run_installed(INSTALLED_SCRIPT, zip_path, work, tmp_path, cwd=run_dir)
     assert res["ext_file"].startswith(str(tmp_path / "ext")), res["ext_file"]
     assert res["result"] == ["FINISHED"] and res["uv"] == "UVMap" and res["path"] == "osl"
     rep = json.loads(open(os.path.join(res["coverage"], "synth.json")).read())

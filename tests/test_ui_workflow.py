@@ -5,14 +5,12 @@ register/unregister leave nothing behind. Plus (in-process) a scene mixing an OS
 material rendered against the numpy reference."""
 import json
 import os
-import subprocess
-import sys
 import zipfile
 
 import numpy as np
 import pytest
 
-from test_extension import _isolated_blender_env, extension_zip  # noqa: F401 (the zip fixture)
+from installed import run_installed
 
 pytestmark = pytest.mark.bpy
 
@@ -228,18 +226,14 @@ def _make_sources(work):
     return btf
 
 
-def test_import_worker_prefs_panel_assets_from_installed_zip(extension_zip, tmp_path):  # noqa: F811
+def test_import_worker_prefs_panel_assets_from_installed_zip(extension_zip, tmp_path):
     zip_path, _ = extension_zip
     work = tmp_path / "work"
     work.mkdir()
     btf = _make_sources(work)
     run_dir = tmp_path / "cwd"
     run_dir.mkdir()
-    r = subprocess.run([sys.executable, "-c", WORKFLOW_SCRIPT, str(zip_path), str(work)], capture_output=True,
-                       text=True, timeout=1200, env=_isolated_blender_env(tmp_path), cwd=str(run_dir))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert r.returncode == 0 and lines, r.stdout[-4000:] + r.stderr[-4000:]
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = run_installed(WORKFLOW_SCRIPT, zip_path, work, tmp_path, timeout=1200, cwd=run_dir)
     (tmp_path / "result.json").write_text(json.dumps(res, indent=1))      # for a failing assertion's context
     ext_root = str(tmp_path / "ext")
     assert res["ext_file"].startswith(ext_root) and res["jobs_file"].startswith(ext_root)

@@ -26,22 +26,14 @@ def read_frame_u8(path, require_rgb=False):
     without its float round trip. 16-bit files are scaled to 8 bits; a grey frame is repeated to
     RGB unless ``require_rgb`` (then it is refused)."""
     import os
-    from ..imageio import EXT_KIND, MAX_IMAGE_FILE_BYTES, content_kind, decode_cv2, read_image
-    from ..safeio import read_regular
+    from ..imageio import EXT_KIND, read_cv2_file, read_image
     ext = os.path.splitext(path)[1].lower()
     kind = EXT_KIND.get(ext)
     if kind not in ("PNG", "JPEG", "TIFF", "BMP"):     # EXR/HDR frames (or unknown): the float reader
         img = read_image(path, linearize=False)
         img = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
     else:
-        data = read_regular(path, MAX_IMAGE_FILE_BYTES, "image file")
-        if not data:
-            raise BTFError("empty image file (0 bytes)", path)
-        got = content_kind(data[:16])
-        if got != kind:
-            raise BTFError(f"the extension {ext!r} says {kind} but the content is "
-                           f"{f'a {got} file' if got else 'not an image file we know'}", path)
-        img = decode_cv2(data, kind, path)
+        img = read_cv2_file(path)
         if img.dtype == np.uint16:
             img = np.round(img.astype(np.float32) * (255.0 / 65535.0)).astype(np.uint8)
         elif img.dtype != np.uint8:

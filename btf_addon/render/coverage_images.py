@@ -65,7 +65,8 @@ WANG_TILES = 16
 WANG_ATLAS_COLS = 4
 
 
-def _n_levels(w, h):
+def mip_level_count(w, h):
+    """How many levels a ``w × h`` image's box-filter MIP chain has: halving while both sides are even."""
     n = 1
     while w % 2 == 0 and h % 2 == 0 and (w > 1 or h > 1):
         w //= 2
@@ -241,9 +242,9 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     if wang is not None:
         table = cell_table(wang["period"] if cov["tileable"] else None)
         write_exr(os.path.join(folder, COVERAGE_WANG_CELLS), np.repeat(table[..., None], 3, -1), half=False)
-    levels = min(int(max_levels), _n_levels(W, H))
+    levels = min(int(max_levels), mip_level_count(W, H))
     if wang is not None:
-        levels = min(levels, _n_levels(wang["tile"], wang["tile"]))
+        levels = min(levels, mip_level_count(wang["tile"], wang["tile"]))
     entry = {"file": fname, "width": int(W), "height": int(H), "source_size": [int(v) for v in source_size],
              "tileable": bool(cov["tileable"]), "method": cov["method"], "levels": int(levels),
              "channels": {"R": "source x", "G": "source y"}, "row0": "top", "filter": "closest",
@@ -299,8 +300,8 @@ class CoverageMap:
         if (sw, sh) != tuple(int(v) for v in source_size):
             raise BTFError(f"{where}: the map's source is {sw}×{sh}, the factors are "
                            f"{source_size[0]}×{source_size[1]}", mpath)
-        if not 1 <= self.levels <= _n_levels(self.width, self.height):
-            raise BTFError(f"{where}.levels: {self.levels} not within 1..{_n_levels(self.width, self.height)}", mpath)
+        if not 1 <= self.levels <= mip_level_count(self.width, self.height):
+            raise BTFError(f"{where}.levels: {self.levels} not within 1..{mip_level_count(self.width, self.height)}", mpath)
         self.src_w, self.src_h = sw, sh
         p = schema.confined(folder, fname, mpath, f"{where}.file")
         img = read_exr(p, channels=["R", "G", "B"], finite=True)

@@ -545,14 +545,6 @@ def env_factor_model(src, env, world_to_local=None, visibility=None):
 # MIP levels
 # ---------------------------------------------------------------------------
 
-def _n_levels(w, h):
-    n = 1
-    while w % 2 == 0 and h % 2 == 0 and (w > 1 or h > 1):
-        w //= 2
-        h //= 2
-        n += 1
-    return n
-
 
 def _down_box(g):
     """(S, H, W, P) -> (S, H/2, W/2, P), 2×2 mean."""
@@ -703,7 +695,7 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
                          model.clusters, model.color, model.channels, model.cosine_included, model.method,
                          model.params)
 
-    levels = _n_levels(W, H) if mips else 1
+    levels = coverage_images.mip_level_count(W, H) if mips else 1
     gs, ks = _mip_chain(scaled, levels)
     tiles_x = NL if model.set_mode == "pair" else max(1, math.ceil(math.sqrt(S)))
     tiles_y = -(-S // tiles_x)
