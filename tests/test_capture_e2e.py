@@ -72,7 +72,7 @@ def test_capture_postprocess_matches_true_btf(tmp_path, capsys):
     holder = Holder()
     pts = np.concatenate(list(holder.marker_corners().values()) +
                          [np.array([[-20, 20], [20, 20], [20, -20], [-20, -20]], float)])
-    worst_fit, worst_true, n_markers, n_photo, grazing = 0.0, 0.0, 0, 0, []
+    worst_fit, worst_true, n_markers, n_photo, grazing, edge = 0.0, 0.0, 0, 0, [], []
     for d in details:
         tv, rho = d["position"][0], d["position"][1]
         true_px = cam.project_holder_points(pts, tv, rho)
@@ -86,10 +86,15 @@ def test_capture_postprocess_matches_true_btf(tmp_path, capsys):
             assert d["registration"] == "photometric", d["registration"]
             n_photo += 1
             grazing.append(tv)
+            edge.append(d["registration_px"])
     print("registration: marker fit", worst_fit, "true (all views)", worst_true, "photometric", n_photo)
     assert n_markers >= 120 and n_markers + n_photo == 169
     assert n_photo > 0 and min(grazing) >= 60                           # the grazing views were the hard case
     assert worst_fit <= 0.3 and worst_true <= 0.3, (worst_fit, worst_true)
+    # a photometric image's error figure is its plate-edge residual (edge finding included, so above the true
+    # error): reported for every one, sub-pixel (measured 0.13 typical, 0.45 worst)
+    print("photometric plate-edge residual px: max", max(edge) if None not in edge else edge)
+    assert None not in edge and np.all(np.isfinite(edge)) and max(edge) <= 0.6, edge
     assert b.meta["registration_photometric_images"] == n_photo and b.meta["registration_model_images"] == 0
 
     # values against the true BTF

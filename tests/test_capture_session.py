@@ -117,7 +117,7 @@ def test_every_fault_capture_completes_exactly(tmp_path):
         assert np.allclose(r["measured_view_deg"], r["view_deg"], atol=2e-3) or r["view_deg"][0] == 0
     ratio, details = _truth_check(out, str(tmp_path / "b"), 16)
     assert np.all(np.abs(ratio - 1) < 0.06), ratio
-    assert max(d["registration_px"] for d in details if d["registration_px"] is not None) <= 0.3
+    assert max(d["registration_px"] for d in details if d["registration"] == "markers") <= 0.3
 
 
 def test_dome_with_faults_writes_lp(tmp_path):

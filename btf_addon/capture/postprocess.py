@@ -416,6 +416,48 @@ def register_photometric(lum, H0, K, dist, holder=None, blur_px=(5, 3)):
     return H / H[2, 2], float(cc)
 
 
+def plate_edge_residual(lum, H, K, dist, holder=None, n_per_side=24):
+    """The registration error figure of a homography without marker residuals: RMS distance (px,
+    undistorted) from the plate's edges found in the image to the plate outline ``H`` projects.
+
+    Along each side of the plate (between 15 % and 85 % of it, clear of the corners) the grey plate →
+    dark background step is found at its mid level on the side's normal in the raw ``lum`` (H, W)
+    float32 linear luminance, undistorted, and its distance to the projected side measured. Edge
+    points without a clear step (off the frame, too foreshortened) are left out; None if fewer than 8
+    remain. This is the same kind of figure as the marker fit's residual, from the plate's edges.
+    """
+    import cv2
+    holder = holder or Holder()
+    q = holder.plate_mm / 2
+    a = cv2.perspectiveTransform(np.array([[[-q, -q]], [[q, -q]], [[q, q]], [[-q, q]]]), H).reshape(4, 2)
+    b = np.roll(a, -1, axis=0)
+    t = np.linspace(0.15, 0.85, n_per_side)
+    p = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]                # (4, n, 2) undistorted px
+    d = (b - a) / np.maximum(np.linalg.norm(b - a, axis=-1, keepdims=True), 1e-9)
+    nrm = np.stack([d[:, 1], -d[:, 0]], -1)
+    nrm = np.where((np.sum(nrm * ((a + b) / 2 - a.mean(0)), -1) >= 0)[:, None], nrm, -nrm)   # outward
+    s = np.arange(-3.0, 3.01, 0.1)
+    qu = p[:, :, None, :] + s[None, None, :, None] * nrm[:, None, None, :]    # (4, n, S, 2) undistorted
+    raw = distort_px(qu.reshape(-1, 2), K, dist).reshape(qu.shape).astype(np.float32)
+    prof = cv2.remap(np.ascontiguousarray(lum, np.float32), raw[..., 0].reshape(-1, len(s)),
+                     raw[..., 1].reshape(-1, len(s)), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=-1.0).reshape(qu.shape[:-1])
+    inner, outer = prof[..., 0], prof[..., -1]
+    level = 0.5 * (inner + outer)
+    below = prof <= level[..., None]
+    i = np.argmax(below, axis=-1)
+    ok = below.any(-1) & (i > 0) & (outer >= 0) & (inner > 3 * np.maximum(outer, 1e-6)) & (prof.min(-1) >= 0)
+    i = np.maximum(i, 1)
+    hi = np.take_along_axis(prof, (i - 1)[..., None], -1)[..., 0]
+    lo = np.take_along_axis(prof, i[..., None], -1)[..., 0]
+    f = (hi - level) / np.maximum(hi - lo, 1e-12)
+    # the crossing's offset along the normal from the projected side: the edge's distance to it (px)
+    off = s[i - 1] + f * (s[i] - s[i - 1])
+    if ok.sum() < 8:
+        return None
+    return float(np.sqrt(np.mean(off[ok] ** 2)))
+
+
 def plane_to_raw(H, K, dist, xy_mm):
     import cv2
     und = cv2.perspectiveTransform(np.asarray(xy_mm, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
@@ -499,7 +541,8 @@ def process_image(images, exposures, K, dist, texels, theta_l_deg, model=None, h
         photo = register_photometric(lum, H, K, dist, holder)
         if photo is not None:
             H, cc = photo
-            info = {"registration": "photometric", "registration_px": None, "registration_ecc": cc,
+            info = {"registration": "photometric", "registration_px": plate_edge_residual(lum, H, K, dist, holder),
+                    "registration_ecc": cc,
                     "markers": len(markers)}
         else:
             info = {"registration": "model", "registration_px": None, "markers": len(markers)}

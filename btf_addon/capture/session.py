@@ -529,8 +529,9 @@ def postprocess(session_path, out, progress=None, details=None, calibration_dir=
             progress(n + 1, len(recs))
     seconds = time.monotonic() - t0
     # flat lists of numbers (the container's meta keeps flat lists): view-major, light-minor;
-    # registration_px -1 = no marker fit residual: registered photometrically (markers too
-    # foreshortened to decode; registration_ecc > 0 is its correlation) or from the rig model alone
+    # registration_px: the marker fit's residual, or for an image registered photometrically (markers too
+    # foreshortened to decode; registration_ecc > 0 is its correlation) the plate-edge residual
+    # (postprocess.plate_edge_residual); -1 = no figure (the rig model alone, or no clear plate edge)
     meta = {"format": "capture", "session": os.path.abspath(session.path), "plan": plan.name,
             "lens": {k: v for k, v in cal.items()}, "layout": "view-major, light-minor",
             "registration_px": [round(float(v), 4) if np.isfinite(v) else -1.0 for v in reg_px.ravel()],
