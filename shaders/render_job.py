@@ -89,9 +89,14 @@ def build_material(path, name, args, factor_dir, scene):
         # lit by Blender's own closures: nothing to wire. A closure container (``compress --method
         # closure``) gives its images directly, no fit; any other source is fitted once. Either way
         # the images live in the cache beside the output, never beside the input.
-        cdir = nodegroups.ensure_closure_dir(args.btf, out_dir=factor_dir + ".closure")
-        if getattr(args, "coverage", None):
-            cdir = _closure_with_coverage(cdir, factor_dir + ".closure", args.coverage)
+        coverage = getattr(args, "coverage", None)
+        # the fit does not depend on the map: fitted once into the BTF's own cache slot (minutes on a 48²
+        # sample), the map attached to a copy of it
+        fit_dir = factor_cache_dir(args.btf, args.out) + ".closure" if coverage and not args.factors \
+            else factor_dir + ".closure"
+        cdir = nodegroups.ensure_closure_dir(args.btf, out_dir=fit_dir)
+        if coverage:
+            cdir = _closure_with_coverage(cdir, factor_dir + ".closure", coverage)
         return fn(name, cdir, views=args.closure_views)
     return fn(name, factor_dir, scene=scene)
 
