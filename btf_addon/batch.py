@@ -383,13 +383,10 @@ def run_batch(job_path, scene=None, log=None, pack=None):
     if "bpy" in sys.modules:
         summary = importlib.import_module(_extension_root().__name__ + ".shaders.batch_job").run(job)
     else:
-        code = ("import importlib, sys; from btf_addon.extension import load_extension; "
-                "sys.exit(importlib.import_module(load_extension().__name__ + '.shaders.batch_job')"
-                ".main(sys.argv[1:]))")
-        argv = [sys.executable, "-c", code, job["job"]] + (["--scene", job["scene"]] if job["scene"] else []) \
-            + ([] if job["pack"] else ["--no-pack"])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        from .extension import child_command, child_env
+        argv = child_command("shaders.batch_job", [job["job"]] + (["--scene", job["scene"]] if job["scene"] else [])
+                             + ([] if job["pack"] else ["--no-pack"]))
+        env = child_env()
         tail = []
         spath = os.path.join(job["out"], SUMMARY_NAME)
         if os.path.isfile(spath):

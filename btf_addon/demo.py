@@ -168,13 +168,10 @@ def cover_cushion(out, source, texel_mm=COVER_TEXEL_MM, method="quilt"):
         r = mod.cover_product_scene(os.path.abspath(source), blend, texel_mm, method)
         r = {"factors": r["factors"], "coverage": r["coverage"]}
     else:
-        code = ("import importlib, sys; from btf_addon.extension import load_extension; "
-                "sys.exit(importlib.import_module(load_extension().__name__ + '.operators.synth_coverage')"
-                ".main(sys.argv[1:]))")
-        env = dict(os.environ)
-        env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        p = subprocess.run([sys.executable, "-c", code, os.path.abspath(source), blend, "--texel-mm", str(texel_mm),
-                            "--method", method], cwd=ROOT, env=env, capture_output=True, text=True)
+        from .extension import child_command, child_env
+        p = subprocess.run(child_command("operators.synth_coverage", [os.path.abspath(source), blend, "--texel-mm",
+                                                                       texel_mm, "--method", method]),
+                           cwd=ROOT, env=child_env(), capture_output=True, text=True)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         if p.returncode != 0 or not lines:
             err = [ln for ln in p.stderr.splitlines() if ln.startswith("error: ")]

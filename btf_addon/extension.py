@@ -33,3 +33,19 @@ def load_extension(name=EXTENSION_PACKAGE):
     mod.btf_addon = core
     spec.loader.exec_module(mod)
     return mod
+
+
+def child_command(module, argv):
+    """The command running ``<extension>.<module>.main(argv)`` with bpy in a child Python (this checkout
+    loaded as the extension package): for the Blender-side jobs outside Blender (render, batch, scene
+    analysis, coverage)."""
+    code = ("import importlib, sys; from btf_addon.extension import load_extension; "
+            f"sys.exit(importlib.import_module(load_extension().__name__ + '.{module}').main(sys.argv[1:]))")
+    return [sys.executable, "-c", code, *[str(a) for a in argv]]
+
+
+def child_env():
+    """``os.environ`` with this checkout first on ``PYTHONPATH`` (the child imports ``btf_addon`` from it)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env

@@ -955,13 +955,8 @@ def run_blend_pack(blend, factors, out, material=None, **kw):
             sa = importlib.import_module(_extension_root().__name__ + ".shaders.scene_analysis")
             sa.analyse_blend_to(blend, apath)
         else:
-            from .batch import ROOT
-            code = ("import importlib, sys; from btf_addon.extension import load_extension; "
-                    "sys.exit(importlib.import_module(load_extension().__name__ + '.shaders.scene_analysis')"
-                    ".main(sys.argv[1:]))")
-            env = dict(os.environ)
-            env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-            p = subprocess.run([sys.executable, "-c", code, blend, apath], cwd=ROOT, env=env,
+            from .extension import ROOT, child_command, child_env
+            p = subprocess.run(child_command("shaders.scene_analysis", [blend, apath]), cwd=ROOT, env=child_env(),
                                capture_output=True, text=True)
             if p.returncode != 0:
                 msg = [ln for ln in (p.stderr or "").splitlines() if ln.startswith("error: ")]

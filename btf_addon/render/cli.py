@@ -90,9 +90,8 @@ def validate(args):
 
 def blender_command(argv):
     """The child-process command that runs ``render_job.main(argv)`` with bpy."""
-    code = ("import importlib, sys; from btf_addon.extension import load_extension; "
-            "sys.exit(importlib.import_module(load_extension().__name__ + '.shaders.render_job').main(sys.argv[1:]))")
-    return [sys.executable, "-c", code, *argv]
+    from ..extension import child_command
+    return child_command("shaders.render_job", argv)
 
 
 def run_blender(argv):
