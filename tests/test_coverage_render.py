@@ -268,6 +268,15 @@ def _render(ext, build, camera, light=SUN, engine="cycles", size=(OUT, OUT), sam
     return read_exr(out)[..., :3]
 
 
+def _emulation_and_truth(cov, key, cam):
+    """The reference renderer on the factor folder's own lookup (the shaders' emulation) and on the model
+    through ``Coverage`` (the independent truth), plane, one sun, OUT² px."""
+    emu = ref.render(fi.load_factor_images(cov["dirs"][key]), "plane", cam, [SUN], size=(OUT, OUT))
+    truth = ref.render(ci.coverage_source(cov["models"][key.split("_")[0]], cov[key.split("_")[1]]), "plane", cam,
+                       [SUN], size=(OUT, OUT))
+    return emu, truth
+
+
 def _check(label, img, emu, truth, mask, emu_bound, truth_bound):
     e1, e2 = rel_rmse(img, emu, mask), rel_rmse(img, truth, mask)
     print(f"FIG {label}: vs emulation {e1:.2e}, vs reference through Coverage {e2:.2e}")
@@ -283,9 +292,7 @@ def test_osl_path_through_the_map(bpy, ext, cov, tmp_path, key, cam):
     # mip off: the emulation and the reference read level 0 (the minified case is the next test)
     img = _render(ext, lambda s: om.build_osl_material("BTF", cov["dirs"][key], s, mip=False), cam, svm=False,
                   tmp=str(tmp_path))
-    emu = ref.render(fi.load_factor_images(cov["dirs"][key]), "plane", cam, [SUN], size=(OUT, OUT))
-    truth = ref.render(ci.coverage_source(cov["models"][key.split("_")[0]], cov[key.split("_")[1]]), "plane", cam,
-                       [SUN], size=(OUT, OUT))
+    emu, truth = _emulation_and_truth(cov, key, cam)
     _check(f"osl {key} {cam}", img, emu, truth, _interior(cam, (OUT, OUT)), 5e-3,
            5e-3 if cam == "top-ortho" else 2e-2)
 
@@ -317,9 +324,7 @@ def test_realtime_path_in_cycles_through_the_map(bpy, ext, cov, tmp_path, key, c
     ng = _mod("nodegroups")
     img = _render(ext, lambda s: ng.build_realtime_material("BTF", cov["dirs"][key], max_lights=1, scene=s), cam,
                   tmp=str(tmp_path))
-    emu = ref.render(fi.load_factor_images(cov["dirs"][key]), "plane", cam, [SUN], size=(OUT, OUT))
-    truth = ref.render(ci.coverage_source(cov["models"][key.split("_")[0]], cov[key.split("_")[1]]), "plane", cam,
-                       [SUN], size=(OUT, OUT))
+    emu, truth = _emulation_and_truth(cov, key, cam)
     _check(f"realtime {key} {cam}", img, emu, truth, _interior(cam, (OUT, OUT)), 5e-3,
            5e-3 if cam == "top-ortho" else 2e-2)
 
@@ -330,9 +335,7 @@ def test_realtime_path_in_eevee_through_a_wang_map(bpy, ext, cov, tmp_path):
     key = "fmf_wang"
     img = _render(ext, lambda s: ng.build_realtime_material("BTF", cov["dirs"][key], max_lights=1, scene=s),
                   "top-ortho", engine="eevee", tmp=str(tmp_path))
-    emu = ref.render(fi.load_factor_images(cov["dirs"][key]), "plane", "top-ortho", [SUN], size=(OUT, OUT))
-    truth = ref.render(ci.coverage_source(cov["models"]["fmf"], cov["wang"]), "plane", "top-ortho", [SUN],
-                       size=(OUT, OUT))
+    emu, truth = _emulation_and_truth(cov, key, "top-ortho")
     _check("realtime eevee fmf_wang", img, emu, truth, _interior("top-ortho", (OUT, OUT)), 3e-2, 3e-2)
 
 
