@@ -844,7 +844,7 @@ class _Realtime:
         return ng
 
     # -- the outer group ---------------------------------------------------------------------
-    def build(self, max_lights):
+    def build(self, max_lights, light_kinds=None):
         P = self.P
         block = self.block_group(self.pair_group())
         ng, t = _new_group(self.name)
@@ -912,17 +912,10 @@ class _Realtime:
                 corners.append((None, ins))
 
         total = None
-        for i in range(int(max_lights)):
+        for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
             kind = gin.outputs[socket_name(i, "kind")]
-            is_sun = t.math("COMPARE", kind, 2.0, 0.25)
             on = t.math("GREATER_THAN", kind, 0.5)
-            to_pt = t.vmath("SUBTRACT", gin.outputs[socket_name(i, "pos")], Pos)
-            d2 = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", to_pt, to_pt), 1e-12)
-            ldir = t.vmath("ADD", t.vmath("SCALE", gin.outputs[socket_name(i, "zaxis")], scale=is_sun),
-                           t.vmath("SCALE", t.vmath("NORMALIZE", to_pt), scale=t.math("SUBTRACT", 1.0, is_sun)))
-            # irradiance facing the light: sun E = S, point E = P/(4π d²); then radiance = BTF · E / π
-            att = t.math("ADD", is_sun, t.math("DIVIDE", t.math("SUBTRACT", 1.0, is_sun),
-                                               t.math("MULTIPLY", d2, 4.0 * math.pi)))
+            ldir, att = _light_dir_att(t, gin, i, Pos, light_kinds)
             lx, ly, lz = _to_local(t, ldir, x, y, N)
             il, wl = _lookup(t, self.ll[0], self.ll[1], _octa_uv(t, lx, ly, lz, pair=True))
             w = {f"w{3 * a + b}": t.math("MULTIPLY", wv[a], wl[b]) for a in range(3) for b in range(3)}
@@ -947,7 +940,53 @@ class _Realtime:
         em.inputs["Strength"].default_value = 1.0
         t.link(em.outputs[0], gout.inputs["Emission"])
         ng["btf_factor_dir"] = self.dir
+        if light_kinds is not None:
+            ng["btf_light_kinds"] = sorted(light_kinds)
         return ng
+
+
+LIGHT_KINDS = ("point", "sun")
+# what a light type is lit as (``lights.KIND_CODE``: the slot's kind socket 1 point, 2 sun, 3 spot, 4 area):
+# the real-time group lights a spot or an area light as a point light at its position
+LIGHT_KIND_OF = {"point": "point", "sun": "sun", "spot": "point", "area": "point"}
+
+
+def realtime_light_kinds(light_kinds):
+    """None (every slot may be a sun or a point light) or the frozenset of kinds the group evaluates: a
+    subset of ``LIGHT_KINDS`` ("spot" and "area" count as "point", as the group lights them)."""
+    if light_kinds is None:
+        return None
+    if isinstance(light_kinds, str):
+        light_kinds = (light_kinds,)
+    out = set()
+    for k in light_kinds:
+        kk = str(k).lower()
+        if kk not in LIGHT_KIND_OF:
+            raise BTFError(f"unknown light kind {k!r} for the real-time group ({', '.join(sorted(LIGHT_KIND_OF))})")
+        out.add(LIGHT_KIND_OF[kk])
+    return frozenset(out)
+
+
+def _light_dir_att(t, gin, i, Pos, light_kinds):
+    """(unit direction towards light slot ``i``, its irradiance factor) sockets at position ``Pos``.
+
+    Irradiance facing the light: sun E = S, point E = P/(4π d²) (then radiance = BTF · E / π). With
+    ``light_kinds`` one kind only, only that kind's nodes are made: no kind compare, and for suns no
+    distance, normalisation or fall-off at all (a plain group input); None or both kinds: the general
+    slot, a sun where its kind socket is 2, else a point light."""
+    zaxis = gin.outputs[socket_name(i, "zaxis")]
+    if light_kinds == frozenset({"sun"}):
+        return zaxis, 1.0
+    to_pt = t.vmath("SUBTRACT", gin.outputs[socket_name(i, "pos")], Pos)
+    d2 = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", to_pt, to_pt), 1e-12)
+    if light_kinds == frozenset({"point"}):
+        return t.vmath("NORMALIZE", to_pt), t.math("DIVIDE", 1.0, t.math("MULTIPLY", d2, 4.0 * math.pi))
+    is_sun = t.math("COMPARE", gin.outputs[socket_name(i, "kind")], 2.0, 0.25)
+    ldir = t.vmath("ADD", t.vmath("SCALE", zaxis, scale=is_sun),
+                   t.vmath("SCALE", t.vmath("NORMALIZE", to_pt), scale=t.math("SUBTRACT", 1.0, is_sun)))
+    att = t.math("ADD", is_sun, t.math("DIVIDE", t.math("SUBTRACT", 1.0, is_sun),
+                                       t.math("MULTIPLY", d2, 4.0 * math.pi)))
+    return ldir, att
 
 
 def _imod(t, v, n):
@@ -990,7 +1029,7 @@ def _cover_lookup(t, cov, img, c, r, cells=None):
     return x, y
 
 
-def build_realtime_group(name, factor_dir, max_lights=4):
+def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None):
     """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder.
 
     Evaluates what ``LoadedFactors.decode_points`` computes (level 0, no MIP) for
@@ -1014,9 +1053,15 @@ def build_realtime_group(name, factor_dir, max_lights=4):
     Angular scalars that are 0 in every block (a DFMF term has one non-zero channel of 3)
     are left out of the products. Refused (BTFError): the raw table (set mode "pair") and
     non-RGB factors.
+
+    ``light_kinds``: None (every slot may be a sun or a point light, chosen by its ``kind``
+    socket) or the kinds present in the scene, a subset of {"sun", "point"} ("spot", "area"
+    count as "point"): the group then holds only those kinds' light code (sun only: no
+    distance, fall-off or kind compare; empty: no light code, black emission) and records
+    them as ``ng["btf_light_kinds"]`` (sorted list; absent for None).
     """
     factor_dir = os.path.abspath(os.fspath(factor_dir))
-    return _Realtime(name, factor_dir).build(max_lights)
+    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds))
 
 
 def _matrix(t, z, M, off=None):
@@ -1099,8 +1144,10 @@ def svm_stack_estimate(factor_dir, max_lights):
     return int(math.ceil(65 + 1.1 * (P + Q) + extra))
 
 
-def build_realtime_material(name, factor_dir, max_lights=4, scene=None):
+def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None):
     """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
+
+    ``light_kinds``: None (each slot a sun or a point light) or the kinds the scene has (``build_realtime_group``).
 
     In a Cycles scene a model too large for Cycles' SVM stack (``svm_stack_estimate`` above
     ``SVM_STACK_SAFE``: it would render black) is refused; EEVEE has no such limit.
@@ -1114,7 +1161,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None):
     mat = _fresh_material(name)
     mat["btf_svm_stack_estimate"] = est
     grp = mat.node_tree.nodes.new("ShaderNodeGroup")
-    grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights)
+    grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights, light_kinds)
     grp.label = "BTF (real-time)"
     _set_output(mat, grp.outputs["Emission"])
     # the surface emits what it reflects; Cycles must not sample it as a light
