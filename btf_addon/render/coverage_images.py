@@ -8,8 +8,10 @@ so the load, apply, render and F12 checks refuse a damaged map like any other im
 
 Files (float32 OpenEXR RGB, R = source texel x, G = source texel y, row 0 = top; Closest only;
 B = 1 where the 2×2 block of output texels starting at this one is a translated 2×2 block of the source
-(right neighbour at x + 1, lower at y + 1, modulo the sample), else 0 — a hint that lets the OSL shader
-fetch one map texel and filter the source bilinearly there; checked against R, G at every load)
+(right neighbour at x + 1, lower at y + 1, modulo the sample) and none of its 4 texels has a frame angle,
+else 0 — a hint that lets the OSL shader fetch one map texel and filter the source bilinearly there;
+checked against R, G (and A) at every load; RGBA with A = the frame angle α below when the entry says
+``"frame_rotation": true``)
     ``coverage_idmap.exr``  the output grid ``W_out × H_out``: output texel (col, row) reads source texel
                             (R, G) of the sample (``tile``, ``quilt``, ``pixel``);
     ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
@@ -37,6 +39,17 @@ The dependent lookup (what every path computes; :class:`CoverageMap` is its nump
     ``tileable`` the cells go on beyond UV 0..1, so a surface with UVs over many units is covered with no
     period shorter than 289 tiles.
 
+    Frame angle α (``synth --mesh`` over own UVs with ``--direction``: the synth ``idmap.exr``'s channel A,
+    copied into channel A of ``coverage_idmap.exr``; the entry then has ``"frame_rotation": true``). A
+    chart's content is rotated by α (radians, counter-clockwise from +u towards +v), so its ABRDF is
+    measured in the frame ``x' = cos α · T + sin α · B``, ``y' = N × x'``, ``z = N`` (``T`` the UV tangent
+    ``∂P/∂u`` normalized, ``B = N × T``): a direction's local coordinates are ``(d·x', d·y', d·N)``, its
+    azimuth ``φ − α``. α is read at tap 0 (the top-left corner of the 2×2) with the same Closest fetch as
+    its source texel and holds for all 4 corners (they lie in one chart or its gutter); at MIP level L at
+    the block corner, as R and G. Every other map (tile, quilt, pixel, Wang, meshes whose UVs were turned
+    instead: repack, xatlas) has no A and no ``frame_rotation``: α = 0, and no renderer emits rotation code.
+    α is finite and within ±π (refused at load otherwise).
+
     MIP (minification): level ``L`` uses the output grid ``W_out/2^L × H_out/2^L``; its texel (c, r)
     reads the map at its block's top-left level-0 texel ``(2^L·c, 2^L·r)`` and takes the factors' level-L
     texel ``(x // 2^L, y // 2^L)`` there (a 2×2-box level of the factors, so it averages the 2^L × 2^L
@@ -63,6 +76,7 @@ COVERAGE_WANG_CELLS = "coverage_wang_cells.exr"
 COVERAGE_FILES = (COVERAGE_FILE, COVERAGE_WANG_FILE, COVERAGE_WANG_CELLS)
 WANG_TILES = 16
 WANG_ATLAS_COLS = 4
+FRAME_ANGLE_MAX = np.pi + 1e-6       # |α| bound at load (float32 rounding of ±π allowed)
 
 
 def mip_level_count(w, h):
@@ -89,13 +103,52 @@ def _whole_in_range(img, w, h, path):
     return xy.astype(np.int64)
 
 
+def _read_channels(path, required, optional=()):
+    """float32 ``(H, W, C)`` of the named channels of an OpenEXR file (``optional`` ones only where
+    present), finite, and the list of names read."""
+    from ..imageio import open_exr_channels
+    chans = open_exr_channels(path)
+    missing = [c for c in required if c not in chans]
+    if missing:
+        raise BTFError(f"OpenEXR file lacks channels {missing}", path)
+    names = list(required) + [c for c in optional if c in chans]
+    if len({np.shape(chans[c]) for c in names}) != 1 or np.ndim(chans[names[0]]) != 2:
+        raise BTFError("OpenEXR channels are subsampled or not images", path)
+    img = np.stack([np.asarray(chans[c], dtype=np.float32) for c in names], axis=-1)
+    bad = ~np.isfinite(img)
+    if bad.any():
+        where = sorted({names[i] for i in np.nonzero(bad)[-1]})
+        raise BTFError(f"image contains NaN/Inf values in channel(s) {', '.join(where)} ({int(bad.sum())} of "
+                       f"{img.size} samples)", path)
+    return img, names
+
+
+def _frame_angles(alpha, path):
+    """float32 ``(H, W)`` frame angles (radians) checked to lie within ±π."""
+    a = np.asarray(alpha, dtype=np.float32)
+    if a.size and float(np.abs(a).max()) > FRAME_ANGLE_MAX:
+        raise BTFError(f"the frame angle channel (A) holds {float(a.flat[np.abs(a).argmax()]):g} rad, outside "
+                       "−π..π", path)
+    return a
+
+
+def rotation_free(alpha):
+    """bool ``(H, W)``: the 2×2 block of output texels starting at each texel (wrapping) has α = 0 at all 4
+    (only there may the contiguity hint B be 1). ``alpha`` ``(H, W)`` radians or None (all free)."""
+    if alpha is None:
+        return None
+    z = np.asarray(alpha) == 0
+    return z & np.roll(z, -1, 1) & np.roll(z, -1, 0) & np.roll(np.roll(z, -1, 0), -1, 1)
+
+
 # ---------------------------------------------------------------------------
 # a synth output folder
 # ---------------------------------------------------------------------------
 
 def read_synth_dir(coverage_dir):
     """A ``synth`` output folder -> dict ``method``, ``tileable``, ``size`` (W_out, H_out),
-    ``source_size`` (w, h), ``idmap`` int64 ``(H_out, W_out, 2)`` source (x, y), and for Wang
+    ``source_size`` (w, h), ``idmap`` int64 ``(H_out, W_out, 2)`` source (x, y), ``frame_angle`` float32
+    ``(H_out, W_out)`` radians (channel A of ``idmap.exr``) or None (no A: α = 0), and for Wang
     ``wang`` = {``tile`` T, ``period`` (px, py) | None, ``tiles`` int64 ``(16, T, T, 2)`` source (x, y)}.
     One BTFError naming the file for anything malformed or out of range."""
     from .. import schema
@@ -116,12 +169,17 @@ def read_synth_dir(coverage_dir):
     check_dims(mpath, output_width=size[0], output_height=size[1], source_width=src[0], source_height=src[1])
     check_alloc(size[0] * size[1] * 2 * 8 * 3, mpath, "the ID map")
     p = schema.confined(d, fname, mpath, "idmap.file")
-    img = read_exr(p, channels=["R", "G"], finite=True)
+    img, names = _read_channels(p, ["R", "G"], ["A"])
     if img.shape[:2] != (size[1], size[0]):
         raise BTFError(f"ID map is {img.shape[1]}×{img.shape[0]}, synth.json declares {size[0]}×{size[1]}", p)
+    declared = bool((m.get("idmap") or {}).get("frame_rotation", False))
+    if declared and "A" not in names:
+        raise BTFError("synth.json declares a frame rotation but the ID map has no frame angle channel (A)", p)
+    alpha = _frame_angles(img[..., 2], p) if "A" in names else None
     from ..safeio import sha256_file
     out = {"method": method, "tileable": tileable, "size": tuple(size), "source_size": tuple(src),
            "idmap": _whole_in_range(img, src[0], src[1], p), "wang": None, "path": d,
+           "frame_angle": alpha if alpha is not None and np.any(alpha != 0) else None,
            "digest": sha256_file(p)}
     # a mesh's atlas (synth --mesh) is a whole ID map even when Wang tiles filled its charts
     if method == "wang" and "atlas" not in m:
@@ -186,7 +244,7 @@ def coverage_source(src, coverage_dir):
     from ..synth.coverage import Coverage
     cov = read_synth_dir(coverage_dir)
     _check_source(cov, src.width, src.height, coverage_dir, src.meta.get("path"))
-    return Coverage(src, cov["idmap"])
+    return Coverage(src, cov["idmap"], frame_angle=cov["frame_angle"])
 
 
 def _check_source(cov, w, h, coverage_dir, target):
@@ -225,19 +283,25 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     W, H = cov["size"]
     wang = cov["wang"]
     sw, sh = (int(v) for v in source_size)
+    alpha = cov.get("frame_angle") if wang is None else None
+    rotation = alpha is not None and bool(np.any(alpha != 0))
     if wang is None:
         xy = cov["idmap"]
         fname = COVERAGE_FILE
         flag = contiguity(xy, sw, sh)
+        if rotation:        # a block with a turned frame is never a translation (the fast path stays off)
+            flag = flag * rotation_free(alpha)
     else:
         xy = _tiles_atlas(wang["tiles"])
         fname = COVERAGE_WANG_FILE
         # inside a tile only: across its border the neighbour is another cell's tile
         flag = _tiles_atlas(np.stack([contiguity(t, sw, sh, wrap=False) for t in wang["tiles"]])[..., None]
                             .repeat(2, -1))[..., 0]
-    img = np.zeros(xy.shape[:2] + (3,), np.float32)
+    img = np.zeros(xy.shape[:2] + (4 if rotation else 3,), np.float32)
     img[..., :2] = xy
     img[..., 2] = flag
+    if rotation:
+        img[..., 3] = alpha
     write_exr(os.path.join(folder, fname), img, half=False)
     if wang is not None:
         table = cell_table(wang["period"] if cov["tileable"] else None)
@@ -247,7 +311,9 @@ def write_coverage_files(folder, cov, source_size, max_levels):
         levels = min(levels, mip_level_count(wang["tile"], wang["tile"]))
     entry = {"file": fname, "width": int(W), "height": int(H), "source_size": [int(v) for v in source_size],
              "tileable": bool(cov["tileable"]), "method": cov["method"], "levels": int(levels),
-             "channels": {"R": "source x", "G": "source y"}, "row0": "top", "filter": "closest",
+             "channels": {"R": "source x", "G": "source y", "B": "translated-block hint",
+                          **({"A": "frame angle α, radians, from +u towards +v"} if rotation else {})},
+             "frame_rotation": bool(rotation), "row0": "top", "filter": "closest",
              "blend": "per-corner", "wrap": "periodic" if (wang is None or cov["tileable"]) else "cells",
              "mip": "level L: output grid W/2^L × H/2^L, map read at (2^L·col, 2^L·row), source texel // 2^L",
              "synth": os.path.abspath(cov["path"]) if cov.get("path") else None,
@@ -294,6 +360,7 @@ class CoverageMap:
             self.method = str(entry.get("method", ""))
             wang = entry.get("wang")
             fname = entry["file"]
+            rotation = bool(entry.get("frame_rotation", False))
         except (KeyError, TypeError, ValueError) as e:
             raise BTFError(f"{where}: field missing or malformed ({e!r})", mpath) from None
         check_dims(mpath, coverage_width=self.width, coverage_height=self.height)
@@ -304,13 +371,25 @@ class CoverageMap:
             raise BTFError(f"{where}.levels: {self.levels} not within 1..{mip_level_count(self.width, self.height)}", mpath)
         self.src_w, self.src_h = sw, sh
         p = schema.confined(folder, fname, mpath, f"{where}.file")
-        img = read_exr(p, channels=["R", "G", "B"], finite=True)
+        img, names = _read_channels(p, ["R", "G", "B"], ["A"])
         self.wang = None
+        self.angle = None
+        if rotation and (wang is not None or "A" not in names):
+            raise BTFError(f"{where}.frame_rotation: the map has no frame angle channel (A)"
+                           + (" (Wang maps never rotate)" if wang is not None else ""), p)
+        if "A" in names:
+            alpha = _frame_angles(img[..., 3], p)
+            if bool(np.any(alpha != 0)) != rotation:
+                raise BTFError(f"the frame angle channel (A) {'is all 0' if rotation else 'holds angles'} but "
+                               f"{where}.frame_rotation is {str(rotation).lower()}", p)
+            self.angle = alpha if rotation else None
         if wang is None:
             if img.shape[:2] != (self.height, self.width):
                 raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, {where} declares {self.width}×{self.height}", p)
             self.map = _whole_in_range(img, sw, sh, p)
             flag = contiguity(self.map, sw, sh)
+            if self.angle is not None:
+                flag = flag * rotation_free(self.angle)
         else:
             try:
                 T = int(wang["tile"])
@@ -336,6 +415,21 @@ class CoverageMap:
             want = cell_table(self.wang["period"])
             if cells.shape != want.shape or np.any(cells != want):
                 raise BTFError("the Wang cell table disagrees with the tile hash (synth.wang.cell_tiles)", cp)
+
+    @property
+    def frame_rotation(self):
+        """Whether some output texel has a frame angle α ≠ 0 (channel A)."""
+        return self.angle is not None
+
+    def frame_angle(self, rows, cols, level=0):
+        """Frame angle α (float64 radians, same shape) of level-``level`` output texels (rows, cols): the
+        map's channel A at the block corner ``(2^L·row, 2^L·col)``, as ``source_texels`` reads R, G; 0
+        everywhere for a map without A."""
+        r = np.asarray(rows, dtype=np.int64) << level
+        c = np.asarray(cols, dtype=np.int64) << level
+        if self.angle is None:
+            return np.zeros(np.broadcast(r, c).shape)
+        return self.angle[r % self.height, c % self.width].astype(np.float64)
 
     @property
     def wraps(self):
@@ -386,6 +480,14 @@ class CoverageMap:
         s = 1 << level
         x, y = self.source_xy(np.asarray(rows, dtype=np.int64) * s, np.asarray(cols, dtype=np.int64) * s)
         return y // s, x // s
+
+    def rotate_to_frame(self, dirs, rows, cols, level=0):
+        """Local directions ``(N, 3)`` in the (T, B, N) frame -> in the frame turned by the α of each point's
+        tap-0 texel (``rows``, ``cols`` ``(N,)`` level-``level`` output texels); unchanged without A."""
+        if self.angle is None:
+            return np.asarray(dirs, dtype=np.float64)
+        from ..synth.coverage import rotate_to_frame
+        return rotate_to_frame(dirs, self.frame_angle(rows, cols, level))
 
     def idmap(self, origin=(0, 0), size=None):
         """int64 ``(H, W, 2)`` source (x, y) of the output texels ``origin + (row, col)`` (default the whole

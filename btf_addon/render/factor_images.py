@@ -966,7 +966,8 @@ class LoadedFactors:
     def decode_points(self, view_dirs, light_dirs, uv, level=0):
         """BTF values at N points: one view, light and UV each; float32 ``(N, C)``.
 
-        view_dirs, light_dirs : (N, 3) local unit directions; uv : (N, 2) surface UV (v up).
+        view_dirs, light_dirs : (N, 3) local unit directions in the (T, B, N) frame (T = ∂P/∂u); a coverage
+        map's frame angle turns them per point first; uv : (N, 2) surface UV (v up).
         """
         v = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
         l = np.asarray(light_dirs, dtype=np.float64).reshape(-1, 3)
@@ -976,15 +977,19 @@ class LoadedFactors:
             raise BTFError("decode_points needs as many view, light and UV entries")
         if not 0 <= level < self.n_levels:
             raise BTFError(f"MIP level {level} not in 0..{self.n_levels - 1}", self.path)
-        iv, wv = self.lookup("view", v)
-        il, wl = self.lookup("light", l)
         tw, th, _, kmap = self.levels[level]
         if self.coverage is None:
             rows, cols, wts = bilinear_taps(uv, tw, th)
         else:
             # taps on the output grid, each corner through the ID map to its source texel (blend per corner)
             rows, cols, wts = self.coverage.output_taps(uv, level)
+            if self.coverage.frame_rotation:
+                # the chart's content is rotated by α: so is the frame its ABRDF is read in (tap 0's α)
+                v = self.coverage.rotate_to_frame(v, rows[:, 0], cols[:, 0], level)
+                l = self.coverage.rotate_to_frame(l, rows[:, 0], cols[:, 0], level)
             rows, cols = self.coverage.source_texels(rows, cols, level)
+        iv, wv = self.lookup("view", v)
+        il, wl = self.lookup("light", l)
         out = None
         if self.filter == "bilinear" and self.set_mode == "shared":
             g = sum(wts[:, c, None] * self.spatial(level, np.zeros(n, np.int64), rows[:, c], cols[:, c])

@@ -21,7 +21,9 @@ scene):
   horizontal ``tan(fov/2) = 0.36`` (Blender's 50 mm lens, 36 mm sensor).
 * Coverage: a BTF seen through a synthesized ID map (``synth.coverage.Coverage``, ``render --reference
   --coverage DIR``) is rendered like any source: the UV square is the map's output grid, and the
-  bilinear filter blends the 4 output texels around a point, each read at its own source texel.
+  bilinear filter blends the 4 output texels around a point, each read at its own source texel. A map
+  with frame angles (own UVs, ``coverage_images``) turns the local view and light by the α of the
+  point's tap-0 texel first (``synth.coverage.rotate_to_frame``).
 * Texture lookups: the BTF's 3 nearest views × 3 nearest lights, barycentric
   (``Sampling.interp_weights``), bilinear in space with periodic wrap
   (``factor_images.bilinear_taps``) — the same interpolation as ``BTF.slice``
@@ -109,6 +111,14 @@ class PointEvaluator:
             return np.zeros((0, self.n_channels), np.float32)
         if isinstance(self.obj, LoadedFactors):
             return self.obj.decode_points(v, l, uv)
+        angle = getattr(self.obj, "frame_angle", None) if hasattr(self.obj, "source_texel") else None
+        if angle is not None:
+            # a coverage map over own UVs: the chart's content is rotated by α, so the ABRDF is read in
+            # the frame turned by α (the α of tap 0 of the output grid, as every renderer reads it)
+            from ..synth.coverage import rotate_to_frame
+            rows, cols, _ = bilinear_taps(uv, self.width, self.height)
+            a = angle[rows[:, 0], cols[:, 0]]
+            v, l = rotate_to_frame(v, a), rotate_to_frame(l, a)
         if getattr(self.obj, "method", None) == "closure" and isinstance(getattr(self.obj, "src", None), BTFSource) \
                 and hasattr(self.obj, "source_texel"):
             # a closure model through a coverage ID map (synth.coverage.Coverage): the bilinear taps of

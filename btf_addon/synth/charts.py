@@ -21,11 +21,15 @@ Pipeline (``synthesize_atlas``):
    ``energy`` is its mean square divided by the sample's own mean squared neighbour difference (as
    ``metrics.seam_figures``: ≈ 1 means a step across the seam is like one texel step inside the sample).
 
+6. **Frame angle**: over own UVs the content is rotated, so the renderers must turn the BTF's angular
+   frame with it: ``frame_angle`` holds every texel's chart ``α`` (gutters their chart's, 0 beyond), which
+   ``synth --mesh`` writes into ``idmap.exr`` channel A and every renderer reads at the map fetch: the
+   ABRDF is evaluated in the frame ``x' = cos α · T + sin α · B`` (``T`` the UV tangent ``∂P/∂u``, ``B =
+   N × T``), i.e. at azimuths ``φ − α`` (``render.coverage_images``).
+
 New UVs (``prepare_atlas`` with a direction: repacked islands, xatlas) are turned in UV chart by chart
 instead, so ``∂P/∂u`` — the BTF's angular x axis in every renderer — follows the direction too and step 2
-finds α ≈ 0. Known limit, own UVs only: the content is rotated, the renderers' angular frame is not, so an
-anisotropic ABRDF is evaluated ``α`` off its measured frame on such a chart (``charts[i]["angle_deg"]`` in
-``synth.json`` says by how much).
+finds α ≈ 0 (float noise: ``synthesize_atlas(rotate_frame=False)`` leaves it out of ``frame_angle``).
 """
 from __future__ import annotations
 
@@ -277,7 +281,7 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
 
 
 def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAULT_GUTTER, seed=0, path=None,
-                     raster=None, **params):
+                     raster=None, rotate_frame=True, **params):
     """Synthesize an atlas ID map over ``mesh``'s UVs, chart by chart (module docstring).
 
     Parameters
@@ -290,6 +294,8 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     Returns a dict: ``idmap`` int32 ``(H, W, 2)`` source (x, y) (in range everywhere); ``chart`` int32
     ``(H, W)`` chart of every texel (gutters included; -1 beyond); ``inside`` bool ``(H, W)`` texels a
     chart's triangle covers (``raster``: the same as int32 charts, -1 outside, to pass to a later call);
+    ``frame_angle`` float32 ``(H, W)`` radians: the α of every texel's chart (gutters included, 0 beyond;
+    all 0 with ``rotate_frame=False``, for UVs turned along the direction, whose α is float noise);
     ``canvas_yx`` int32 ``(H, W, 2)`` the canvas texel each took its source
     from (-1 beyond the gutters); ``canvas`` the canvas result of ``synth.synthesize``; ``charts`` list of
     per-chart dicts (faces, texels, areas, angle_deg, region [y, x, h, w]); ``chart_of_face`` ``(F,)``;
@@ -367,12 +373,18 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
         canvas_yx[yy[sel], xx[sel], 1] = cx
         regions[c] = [int(oy), int(ox), int(rh), int(rw)]
     owner = _dilate(chart.copy(), src, canvas_yx, g)
+    frame_angle = np.zeros((H, W), np.float32)
+    if rotate_frame:
+        # the angle the content was actually rotated by (snapped multiples of 90° exact, as _rot does)
+        used = np.array([np.arctan2(*_rot(a)[::-1]) for a in angles], dtype=np.float64)
+        frame_angle[owner >= 0] = used[owner[owner >= 0]]
     texels = np.bincount(chart[inside], minlength=n_charts)
     charts = [{"chart": c, "faces": int((cof == c).sum()), "texels": int(texels[c]),
                "uv_area": float(uv_area[c]), "world_area": float(world_area[c]),
                "angle_deg": float(np.degrees(angles[c])), "direction_on_chart": bool(aligned[c]),
                "region": regions.get(c)} for c in range(n_charts)]
     return {"idmap": src, "chart": owner.astype(np.int32), "inside": inside, "canvas_yx": canvas_yx,
+            "frame_angle": frame_angle,
             "raster": raster_out,
             "canvas": res, "charts": charts, "chart_of_face": cof, "seconds": time.perf_counter() - t0,
             "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g}

@@ -3,6 +3,10 @@
 ``run_surface_synth`` writes, atomically, into one folder:
 
 - ``idmap.exr``: the atlas-sized ID map (R = source x, G = source y, row 0 = top), every texel in range;
+  over own UVs with a direction that turns some chart also A = the frame angle α (float32 radians, the
+  chart's α on its texels and gutters, 0 beyond): the content is rotated by α there, so the renderers turn
+  the angular frame by α too (``charts`` docstring, step 6). Without A (every other case) α = 0;
+  ``synth.json`` ``idmap.frame_rotation`` says which;
 - ``charts.npy``: int32 ``(H, W)`` chart of every texel (gutters included, -1 beyond them);
 - ``atlas.obj`` (the mesh with the UVs the map is laid on, one ``vt`` per face corner) and ``uv.npy``
   (float32 ``(F, 3, 2)``, the same UVs per face corner, in the mesh's face order);
@@ -91,8 +95,10 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     E, space = synth.appearance_space(src, components=components, whiten=whiten)
     t_space = time.perf_counter() - t0
     progress(0.4, f"{method} over the charts")
+    # own UVs are never turned, so their content is rotated by α and the frame must follow (turned UVs: α ≈ 0)
     res = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, gutter=gutter, seed=seed,
-                             path=path, **p)
+                             path=path, rotate_frame=ainfo["uv_mode"] == "own", **p)
+    frame_rotation = bool(np.any(res["frame_angle"] != 0))
     progress(0.75, "tiling baseline")
     base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, gutter=gutter, seed=seed, path=path,
                               raster=res["raster"])
@@ -125,12 +131,18 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
               "gutter": res["gutter"], "canvas_size": res["canvas_size"], "charts": charts,
               "seams": seams, "tile_seams": seams_tile, "figures": figs, "tile_figures": figs_tile,
               "preview": {"view": iv, "light": il, "white": white},
-              "idmap": {"file": "idmap.exr", "channels": {"R": "source x", "G": "source y"}, "origin": "top-left",
-                        "source_size": [w, h]},
+              "idmap": {"file": "idmap.exr", "channels": {"R": "source x", "G": "source y", **(
+                        {"A": "frame angle α, radians, from +u towards +v"} if frame_rotation else {})},
+                        "origin": "top-left", "source_size": [w, h], "frame_rotation": frame_rotation},
               "files": {"charts": "charts.npy", "atlas_obj": "atlas.obj", "uv": "uv.npy"}}
     progress(0.95, "writing")
     with atomic_dir(out) as tmp:
-        write_exr(os.path.join(tmp, "idmap.exr"), res["idmap"].astype(np.float32))
+        if frame_rotation:
+            write_exr(os.path.join(tmp, "idmap.exr"),
+                      np.concatenate([res["idmap"].astype(np.float32), res["frame_angle"][..., None]], -1),
+                      channel_names=["R", "G", "A"])
+        else:
+            write_exr(os.path.join(tmp, "idmap.exr"), res["idmap"].astype(np.float32))
         np.save(os.path.join(tmp, "charts.npy"), res["chart"])
         np.save(os.path.join(tmp, "uv.npy"), m.uvs.astype(np.float32))
         A.write_obj(os.path.join(tmp, "atlas.obj"), m)
