@@ -123,6 +123,19 @@ def check_array_axes(method, arrays, n_views, n_lights, n_texels, n_channels, pa
                                    f"declares {count[r]}", path)
 
 
+_METHOD_MODULES = ["lafortune", "linear", "pertexel", "closurefit"]
+
+
+def load_methods():
+    """Import every method module so that METHODS is complete (here, not in the package's __init__, so that
+    :func:`load_compressed` needs no import of its own package)."""
+    import importlib
+    for m in _METHOD_MODULES:
+        importlib.import_module(f"{__package__}.{m}")
+    # readers whose file objects are Compressed subclasses (saved containers name them)
+    importlib.import_module("..formats.bonn", __package__)
+
+
 def load_compressed(path):
     """Open a directory written by ``Compressed.save``.
 
@@ -135,7 +148,6 @@ def load_compressed(path):
     from ..safeio import regular_file
     path = os.fspath(path)
     m, mpath = read_manifest(path, COMPRESSED_MANIFEST, "compressed BTF container", validate=schema.compressed)
-    from . import load_methods
     load_methods()
     cls = METHODS.get(m["method"])
     if cls is None:
