@@ -1,0 +1,496 @@
+"""Frame rotation α over a mesh's own UVs (issue 9 §2, "Orientation"): every renderer reads the ABRDF in the
+frame the chart's content was rotated into.
+
+Independent truth: an anisotropic sample (16² corduroy, 15 × 15 directions) on a plane whose own UVs are
+turned 90° and 30° about the normal, synthesized ``--uv own --direction 1 0 0`` (tile), must look like the
+same sample on a plane with unturned UVs (α = 0; its frame is the world frame, no rotation code at all):
+
+* at texel centres, a turned texel and an unturned texel that read the same sample texel give the same
+  value for the same world view and light (no resampling on either side: exact);
+* over the chart's interior (3 texels in from its border: no gutter, no chart edge) the mean picture per
+  direction pair is the same (both sample the same world square of the same periodic sample; only the
+  phase at which the square cuts the rib period differs, measured ≤ 7e-4 of the peak; bound 3e-3);
+* with α forced to 0 on the same map (the bug this fixes) both differ clearly (≥ 10× the bound).
+
+Blender paths (marker ``bpy``; 48² px, 4 samples): OSL, the real-time group in Cycles and the closure group
+render the 90°/30° planes like the reference evaluated through the same map on that plane (UVs turned in
+Blender exactly as the synthesized mesh's), and measurably unlike the reference with α forced to 0.
+"""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from btf_addon import BTFError, gonio
+from btf_addon.btf import write_native
+from btf_addon.compress import encode, load_methods
+from btf_addon.imageio import read_exr
+from btf_addon.render import coverage_attach as ca, coverage_images as ci
+from btf_addon.render import factor_images as fi
+from btf_addon.render import reference as ref
+from btf_addon.render.specs import parse_camera, parse_light
+from btf_addon.sampling import Sampling
+from btf_addon.synth import atlas as A
+from btf_addon.synth.coverage import Coverage
+from btf_addon.synth.surface import run_surface_synth
+from render_helpers import blender_module as _mod, rel_rmse
+from test_synth_mesh import plane
+
+N = 16                  # sample texels per side
+ATLAS = 64              # atlas texels per side
+UV_SCALE = 0.6          # test_synth_mesh.plane: the square spans 0.6 of UV (turned 30° it still fits)
+MARGIN = 3              # texels kept clear of the chart border (gutters, edge texels)
+PAIRS = [((20, 200), (60, 0)), ((20, 200), (60, 90)), ((45, 45), (70, 180)), ((0, 0), (75, 270))]
+SUN = "sun:60,45"       # a measured light direction (ring 60°, 8 azimuths)
+ORBIT = "orbit:40,30,1.8"
+PX = 48
+
+
+def sph(theta, phi):
+    t, p = np.radians(theta), np.radians(phi)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+
+
+def frame(deg):
+    """Rows T, B, N of test_synth_mesh.plane(uv_angle=deg): u = c·x − s·y, so ∂P/∂u ∝ (c, −s, 0)."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def world_to_uv(g, deg):
+    """Plane coordinates g (N, 2) in [−½, ½]² -> the plane's own UV (test_synth_mesh.plane's formula)."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return 0.5 + UV_SCALE * np.stack([c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1]], 1)
+
+
+def uv_to_world(uv, deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    q = (np.asarray(uv) - 0.5) / UV_SCALE
+    return np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
+
+
+def two_islands():
+    """Two unit squares side by side in z = 0 (x in [−1, 0] and [0, 1]) whose own UV islands are turned by
+    90° (left) and 30° (right), side 0.3 each, apart in UV."""
+    P, F, UV = [], [], []
+    for k, (deg, centre) in enumerate(((90, (0.27, 0.5)), (30, (0.73, 0.5)))):
+        m = plane(size=1.0, n=2, uv_angle=np.radians(deg))
+        P.append(m.positions + [k - 0.5, 0, 0])
+        F.append(m.faces + sum(len(p) for p in P[:-1]))
+        UV.append((m.uvs - 0.5) * 0.5 + centre)
+    return A.Mesh(np.concatenate(P), np.concatenate(F), np.concatenate(UV))
+
+
+def without_rotation(lf):
+    """The same loaded folder with α forced to 0 (the frame left at the UV tangent: the bug)."""
+    lf.coverage.angle = None
+    return lf
+
+
+@pytest.fixture(scope="module")
+def turned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("frame")
+    load_methods()
+    s = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 8, 0)], "coarse")
+    btf = gonio.make_sample("corduroy", texels=N, views=s, lights=s, seed=1)
+    write_native(btf, d / "cord")
+    comp = encode(btf, "fmf", components=8)
+    out = {"dir": d, "btf": btf, "comp": comp, "synth": {}, "factors": {}, "reports": {}}
+    for deg in (0, 90, 30):
+        sd = str(d / f"synth{deg}")
+        out["reports"][deg] = run_surface_synth(str(d / "cord"), plane(size=1.0, n=4, uv_angle=np.radians(deg)),
+                                                "tile", sd, size=(ATLAS, ATLAS), direction=(1, 0, 0), uv_mode="own")
+        out["synth"][deg] = sd
+        fi.write_factor_images(comp, d / f"f{deg}", coverage=sd)
+        out["factors"][deg] = str(d / f"f{deg}")
+    sd = str(d / "synth_two")
+    out["reports"]["two"] = run_surface_synth(str(d / "cord"), two_islands(), "tile", sd, size=(ATLAS, ATLAS),
+                                              direction=(1, 0, 0), uv_mode="own")
+    out["synth"]["two"] = sd
+    fi.write_factor_images(comp, d / "f_two", coverage=sd)
+    out["factors"]["two"] = str(d / "f_two")
+    return out
+
+
+# ---------------------------------------------------------------------------
+# what synth and the map files hold
+# ---------------------------------------------------------------------------
+
+def test_synth_writes_each_charts_angle_into_channel_a_gutters_included(turned):
+    sd = turned["synth"]["two"]
+    rep = turned["reports"]["two"]
+    angles = {c["chart"]: c["angle_deg"] for c in rep["charts"]}
+    assert sorted(round(a, 6) for a in angles.values()) == [30.0, 90.0]
+    assert rep["idmap"]["frame_rotation"] and rep["idmap"]["channels"]["A"].startswith("frame angle")
+    alpha = read_exr(os.path.join(sd, "idmap.exr"), channels=["A"])[..., 0]
+    chart = np.load(os.path.join(sd, "charts.npy"))
+    raster = chart.copy()
+    assert (chart >= 0).sum() > 0 and (chart < 0).sum() > 0
+    want = np.where(chart >= 0, np.radians([angles.get(int(k), 0.0) for k in chart.ravel()]).reshape(chart.shape), 0)
+    assert np.array_equal(alpha, want.astype(np.float32))
+    # gutters (chart texels the triangles do not cover) hold their chart's α too
+    inside = A.rasterize(A.read_obj(os.path.join(sd, "atlas.obj")), A.charts_of(A.read_obj(os.path.join(sd, "atlas.obj"))),
+                         ATLAS, ATLAS)[0] >= 0
+    gutter = (raster >= 0) & ~inside
+    assert gutter.sum() > 0 and np.all(alpha[gutter] != 0)
+
+
+def test_no_rotation_no_channel_and_no_flag(turned, tmp_path):
+    """α = 0 everywhere (unturned UVs) or UVs turned instead (repack): no A, frame_rotation false."""
+    sd = turned["synth"][0]
+    assert not turned["reports"][0]["idmap"]["frame_rotation"]
+    assert "A" not in turned["reports"][0]["idmap"]["channels"]
+    with pytest.raises(BTFError, match="lacks channels"):
+        read_exr(os.path.join(sd, "idmap.exr"), channels=["A"])
+    man = json.load(open(os.path.join(turned["factors"][0], fi.MANIFEST)))
+    assert man["coverage"]["frame_rotation"] is False
+    assert read_exr(os.path.join(turned["factors"][0], ci.COVERAGE_FILE)).shape[-1] == 3
+    assert not fi.load_factor_images(turned["factors"][0]).coverage.frame_rotation
+    r = run_surface_synth(str(turned["dir"] / "cord"), plane(size=1.0, n=4, uv_angle=np.radians(30)), "tile",
+                          str(tmp_path / "repack"), size=(ATLAS, ATLAS), direction=(1, 0, 0), uv_mode="repack")
+    assert r["atlas"]["uv_mode"] == "repack" and not r["idmap"]["frame_rotation"]
+    for deg in (90, 30):
+        man = json.load(open(os.path.join(turned["factors"][deg], fi.MANIFEST)))
+        assert man["coverage"]["frame_rotation"] is True and man["coverage"]["file"] in man["files"]
+
+
+def test_turned_blocks_are_never_translations(turned):
+    """B (the translated-block hint) is 0 on every 2×2 block holding a texel with α ≠ 0, and the contiguity of
+    the source coordinates elsewhere; some turned blocks are translations of the source (30°, nearest texel),
+    so the rule is what clears them."""
+    img = read_exr(os.path.join(turned["factors"][30], ci.COVERAGE_FILE))
+    assert img.shape[-1] == 4
+    xy, hint, alpha = img[..., :2].astype(np.int64), img[..., 2], img[..., 3]
+    cont = ci.contiguity(xy, N, N)
+    turned_block = np.zeros(alpha.shape, bool)
+    for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        turned_block |= np.roll(np.roll(alpha, -dy, 0), -dx, 1) != 0
+    assert np.all(hint[turned_block] == 0)
+    assert np.array_equal(hint[~turned_block], cont[~turned_block])
+    assert cont[turned_block].sum() > 10
+
+
+# ---------------------------------------------------------------------------
+# numpy: decode_points, the reference
+# ---------------------------------------------------------------------------
+
+def _hand_rotated(d, alpha):
+    """Directions (N, 3) at azimuth φ − α, θ unchanged (spherical form, independent of the code's matrix)."""
+    th = np.arccos(np.clip(d[:, 2], -1, 1))
+    ph = np.arctan2(d[:, 1], d[:, 0]) - alpha
+    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_decode_points_with_alpha_is_decode_points_at_hand_rotated_directions(turned, level):
+    """Through the two-chart map (α 90° and 30°, 0 outside): decode with α = decode with α forced 0 at the
+    view and light turned by hand by the α of tap 0 (top-left corner of the bilinear 2×2; at level L the
+    level-0 texel of that block's corner), read from the synth output's channel A."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    uv = rng.uniform(0, 1, size=(n, 2))
+    v = rng.normal(size=(n, 3))
+    v[:, 2] = np.abs(v[:, 2]) + 0.2
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    l = rng.normal(size=(n, 3))
+    l[:, 2] = np.abs(l[:, 2]) + 0.2
+    l /= np.linalg.norm(l, axis=1, keepdims=True)
+    alpha_map = read_exr(os.path.join(turned["synth"]["two"], "idmap.exr"), channels=["A"])[..., 0]
+    s, g = 1 << level, ATLAS >> level
+    c0 = np.mod(np.floor(uv[:, 0] * g - 0.5).astype(int), g)
+    r0 = np.mod(np.floor((1 - uv[:, 1]) * g - 0.5).astype(int), g)
+    a = alpha_map[r0 * s, c0 * s].astype(np.float64)
+    assert (a == 0).sum() > 100 and (a > 1.5).sum() > 100 and ((a > 0.5) & (a < 0.6)).sum() > 100
+    lf = fi.load_factor_images(turned["factors"]["two"])
+    got = lf.decode_points(v, l, uv, level=level)
+    want = without_rotation(fi.load_factor_images(turned["factors"]["two"])).decode_points(
+        _hand_rotated(v, a), _hand_rotated(l, a), uv, level=level)
+    err = np.abs(got - want).max()
+    print(f"FIG decode_points level {level}: with α vs hand-rotated without α, max abs {err:.2e}")
+    assert err <= 1e-6
+    unrotated = without_rotation(fi.load_factor_images(turned["factors"]["two"])).decode_points(v, l, uv, level=level)
+    assert np.abs(unrotated - got)[a != 0].max() > 0.05 * np.abs(got).max()
+
+
+def _interior_centres(deg):
+    """Texel centres of the chart 3 texels in from its border: rows, cols, uv."""
+    rr, cc = np.mgrid[0:ATLAS, 0:ATLAS]
+    uv = np.stack([(cc.ravel() + 0.5) / ATLAS, 1 - (rr.ravel() + 0.5) / ATLAS], 1)
+    ok = np.all(np.abs(uv_to_world(uv, deg)) < 0.5 - MARGIN / (UV_SCALE * ATLAS), axis=1)
+    return rr.ravel()[ok], cc.ravel()[ok], uv[ok]
+
+
+@pytest.mark.parametrize("deg", [90, 30])
+def test_turned_texels_equal_unturned_texels_of_the_same_source(turned, deg):
+    """A texel centre of the turned plane and one of the unturned plane that read the same sample texel (from
+    each synth output's R, G) give the same reference value for the same world view and light: exact, no
+    resampling on either side (the turned frame's x' is world x, the unturned frame is the world frame)."""
+    plain = ref.PointEvaluator(fi.load_factor_images(turned["factors"][0]))
+    pm = read_exr(os.path.join(turned["synth"][0], "idmap.exr"), channels=["R", "G"]).astype(np.int64)
+    pr, pc, puv = _interior_centres(0)
+    at = {tuple(pm[r, c]): i for i, (r, c) in enumerate(zip(pr, pc))}
+    tm = read_exr(os.path.join(turned["synth"][deg], "idmap.exr"), channels=["R", "G"]).astype(np.int64)
+    r, c, uv = _interior_centres(deg)
+    idx = np.array([at[tuple(tm[y, x])] for y, x in zip(r, c)])      # every sample texel shows on both
+    F = frame(deg)
+    errs, wrong = [], []
+    for rot in (True, False):
+        lf = fi.load_factor_images(turned["factors"][deg])
+        ev = ref.PointEvaluator(lf if rot else without_rotation(lf))
+        for (vt, vp), (lt, lp) in PAIRS:
+            v, l = sph(vt, vp), sph(lt, lp)
+            n = len(uv)
+            got = ev.eval(np.tile(F @ v, (n, 1)), np.tile(F @ l, (n, 1)), uv)
+            want = plain.eval(np.tile(v, (n, 1)), np.tile(l, (n, 1)), puv[idx])
+            (errs if rot else wrong).append(rel_rmse(got, want))
+    print(f"FIG {deg}° texel centres: rel. RMSE with α {max(errs):.2e}, α forced 0 {min(wrong):.3f}..{max(wrong):.3f}")
+    assert max(errs) < 1e-5
+    assert max(wrong) > 0.04
+
+
+def _region_means(ev, deg, F):
+    """Mean value per direction pair over a 160² grid of world points of the chart interior."""
+    t = np.linspace(-0.5, 0.5, 160) * (1 - 2 * MARGIN / (UV_SCALE * ATLAS))
+    g = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+    uv = world_to_uv(g, deg)
+    n = len(uv)
+    return np.stack([ev.eval(np.tile(F @ sph(*v), (n, 1)), np.tile(F @ sph(*l), (n, 1)), uv).mean(0)
+                     for v, l in PAIRS])
+
+
+@pytest.mark.parametrize("deg", [90, 30])
+def test_turned_plane_renders_like_the_unturned_plane(turned, deg):
+    """The reference's evaluation at every point of the chart interior (bilinear through the map, blend per
+    corner): the mean picture per direction pair equals the unturned plane's (same world square, same
+    periodic sample: only the phase of the rib period at the square's edge differs); α forced 0 does not."""
+    plain = _region_means(ref.PointEvaluator(fi.load_factor_images(turned["factors"][0])), 0, np.eye(3))
+    peak = np.abs(plain).max()
+    good = _region_means(ref.PointEvaluator(fi.load_factor_images(turned["factors"][deg])), deg, frame(deg))
+    bad = _region_means(ref.PointEvaluator(without_rotation(fi.load_factor_images(turned["factors"][deg]))), deg,
+                        frame(deg))
+    e_good, e_bad = np.abs(good - plain).max() / peak, np.abs(bad - plain).max() / peak
+    print(f"FIG {deg}° region means vs unturned: with α {e_good:.2e}, α forced 0 {e_bad:.2e}")
+    assert e_good < 3e-3
+    assert e_bad > 3e-2
+
+
+def test_reference_through_coverage_turns_the_frame_too(turned):
+    """``coverage_source`` (the synth folder read as a ``Coverage``) carries α: its reference values equal the
+    factor images' emulation through the map (the same model), and differ without α."""
+    src = ci.coverage_source(turned["comp"], turned["synth"]["two"])
+    assert isinstance(src, Coverage) and src.frame_angle is not None
+    lf = fi.load_factor_images(turned["factors"]["two"])
+    rng = np.random.default_rng(5)
+    n = 2000
+    uv = rng.uniform(0, 1, size=(n, 2))
+    e, e0 = [], []
+    for vd, ld in PAIRS:
+        v, l = np.tile(sph(*vd), (n, 1)), np.tile(sph(*ld), (n, 1))
+        a = ref.PointEvaluator(src).eval(v, l, uv)
+        b = ref.PointEvaluator(lf).eval(v, l, uv)
+        c = ref.PointEvaluator(Coverage(turned["comp"], src_map(turned["synth"]["two"]))).eval(v, l, uv)
+        e.append(rel_rmse(b, a))
+        e0.append(rel_rmse(c, a))
+    print(f"FIG Coverage with α vs factor images with α {max(e):.2e}; Coverage without α up to {max(e0):.3f}")
+    # factor images: half floats and the direction lookup table, as in test_coverage_render
+    assert max(e) < 5e-3 and max(e0) > 0.03
+
+
+def src_map(sd):
+    return read_exr(os.path.join(sd, "idmap.exr"), channels=["R", "G"]).astype(np.int64)
+
+
+def test_closure_model_through_a_turned_map_reads_rotated_directions():
+    """A closure model through ``Coverage`` with α: its values = the closures at the directions turned by
+    hand by the α of tap 0 (the closures' normal and lobes live in the sample's frame)."""
+    clo = _closure_model()
+    rng = np.random.default_rng(9)
+    h = w = 32
+    alpha = np.where(rng.uniform(size=(h, w)) < 0.5, np.radians(90.0), np.radians(-30.0))
+    idmap = np.stack(np.meshgrid(np.arange(w) % N, np.arange(h) % N), -1)
+    n = 1500
+    uv = rng.uniform(0, 1, size=(n, 2))
+    v, l = np.tile(sph(35, 20), (n, 1)), np.tile(sph(50, 200), (n, 1))
+    rows, cols, _ = fi.bilinear_taps(uv, w, h)
+    a0 = alpha[rows[:, 0], cols[:, 0]]
+    got = ref.PointEvaluator(Coverage(clo, idmap, frame_angle=alpha)).eval(v, l, uv)
+    want = ref.PointEvaluator(Coverage(clo, idmap)).eval(_hand_rotated(v, a0), _hand_rotated(l, a0), uv)
+    plain = ref.PointEvaluator(Coverage(clo, idmap)).eval(v, l, uv)
+    print(f"FIG closures through a turned map: vs hand-rotated {np.abs(got - want).max():.2e}, "
+          f"without α {rel_rmse(plain, got):.3f}")
+    assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
+    assert rel_rmse(plain, got) > 0.02
+
+
+_CLOSURE = {}
+
+
+def _closure_model():
+    """A closure fit of the 16² corduroy at 15 directions (seconds)."""
+    if "m" not in _CLOSURE:
+        load_methods()
+        s = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 8, 0)], "coarse")
+        btf = gonio.make_sample("corduroy", texels=N, views=s, lights=s, seed=1)
+        _CLOSURE["m"] = encode(btf, "closure", iterations=4)
+    return _CLOSURE["m"]
+
+
+# ---------------------------------------------------------------------------
+# bad α
+# ---------------------------------------------------------------------------
+
+def _write_raw_exr(path, chans):
+    """An EXR with exactly these float32 channels (NaN allowed: write_exr refuses to write it)."""
+    import OpenEXR
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                      {k: np.ascontiguousarray(v.astype(np.float32)) for k, v in chans.items()}) as f:
+        f.write(str(path))
+
+
+@pytest.mark.parametrize("bad,msg", [(np.nan, "NaN/Inf values in channel"), (100.0, "100 rad, outside")])
+def test_bad_angles_are_refused_at_load_and_nothing_is_written(turned, tmp_path, bad, msg):
+    sd = tmp_path / "synth"
+    shutil.copytree(turned["synth"][30], sd)
+    img = read_exr(sd / "idmap.exr", channels=["R", "G", "A"])
+    img[20, 20, 2] = bad
+    _write_raw_exr(sd / "idmap.exr", {"R": img[..., 0], "G": img[..., 1], "A": img[..., 2]})
+    target = tmp_path / "f"
+    shutil.copytree(turned["factors"][0], target)
+    before = {p: (target / p).read_bytes() for p in os.listdir(target)}
+    with pytest.raises(BTFError, match=msg) as e:
+        ca.attach_coverage(target, sd)
+    assert "idmap.exr" in str(e.value)
+    assert {p: (target / p).read_bytes() for p in os.listdir(target)} == before
+    with pytest.raises(BTFError, match=msg):
+        fi.write_factor_images(turned["comp"], tmp_path / "new", coverage=str(sd))
+    assert not (tmp_path / "new").exists()
+    with pytest.raises(BTFError, match=msg):
+        ci.coverage_source(turned["comp"], sd)
+    # inside a factor folder (checksums updated, so only the angle check can refuse it)
+    d = tmp_path / "f30"
+    shutil.copytree(turned["factors"][30], d)
+    p = d / ci.COVERAGE_FILE
+    img = read_exr(p)
+    img[20, 20, 3] = bad
+    _write_raw_exr(p, {k: img[..., i] for i, k in enumerate("RGBA")})
+    man = json.load(open(d / fi.MANIFEST))
+    man["files"][ci.COVERAGE_FILE] = fi.file_record(str(p))
+    json.dump(man, open(d / fi.MANIFEST, "w"))
+    with pytest.raises(BTFError, match=msg) as e:
+        fi.load_factor_images(d)
+    assert ci.COVERAGE_FILE in str(e.value)
+
+
+def test_a_flag_that_disagrees_with_the_channel_is_refused(turned, tmp_path):
+    d = tmp_path / "f"
+    shutil.copytree(turned["factors"][30], d)
+    man = json.load(open(d / fi.MANIFEST))
+    man["coverage"]["frame_rotation"] = False
+    json.dump(man, open(d / fi.MANIFEST, "w"))
+    with pytest.raises(BTFError, match="frame_rotation is false"):
+        fi.load_factor_images(d)
+    d0 = tmp_path / "f0"
+    shutil.copytree(turned["factors"][0], d0)
+    man = json.load(open(d0 / fi.MANIFEST))
+    man["coverage"]["frame_rotation"] = True
+    json.dump(man, open(d0 / fi.MANIFEST, "w"))
+    with pytest.raises(BTFError, match="no frame angle channel"):
+        fi.load_factor_images(d0)
+
+
+# ---------------------------------------------------------------------------
+# Blender
+# ---------------------------------------------------------------------------
+
+def _turned_reference(obj, deg, camera, light=SUN, size=(PX, PX), closure_views="stochastic", rotate=True):
+    """The reference (``PointEvaluator``) on the 1 × 1 m plane whose UVs are turned by ``deg`` as
+    ``test_synth_mesh.plane`` turns them, one sun: radiance (H, W, 3) and the chart-interior mask."""
+    if not rotate:          # α forced 0: factor images (their map) or a Coverage
+        if isinstance(obj, fi.LoadedFactors):
+            obj.coverage.angle = None
+        else:
+            obj.frame_angle = None
+    ev = ref.PointEvaluator(obj, closure_views)
+    o, d = ref.camera_rays(parse_camera(camera), size)
+    hit, P, _, _ = ref.intersect("plane", o, d, 1, 1)
+    spec = parse_light(light)
+    w = sph(spec["theta"], spec["phi"])
+    F = frame(deg)
+    uv = world_to_uv(P[:, :2], deg)
+    img = np.zeros((len(o), 3), np.float32)
+    idx = np.flatnonzero(hit)
+    vals = ev.eval((-d[idx]) @ F.T, np.tile(F @ w, (len(idx), 1)), uv[idx])
+    img[idx] = vals * spec["strength"] * ref.SUN_RADIANCE_FACTOR
+    inner = hit & np.all(np.abs(P[:, :2]) < 0.5 - (MARGIN + 0.5) / (UV_SCALE * ATLAS), axis=1)
+    return img.reshape(size[1], size[0], 3), inner.reshape(size[1], size[0])
+
+
+def _render_turned(build, deg, camera, tmp, light=SUN, svm=True, size=(PX, PX), samples=4):
+    S = _mod("scene")
+    scene = S.reset()
+    obj = S.build_plane(scene, 1, 1)
+    uvl = obj.data.uv_layers.active
+    for loop in obj.data.loops:
+        x, y, _ = obj.data.vertices[loop.vertex_index].co
+        uvl.data[loop.index].uv = tuple(world_to_uv(np.array([[x, y]]), deg)[0])
+    obj.data.update()
+    S.add_camera(scene, parse_camera(camera))
+    S.add_light(scene, parse_light(light))
+    S.setup_render(scene, "cycles", samples, size)
+    obj.data.materials.append(build(scene))
+    if svm:
+        scene.cycles.shading_system = False
+    out = os.path.join(tmp, f"r{len(os.listdir(tmp))}.exr")
+    S.render_to(scene, out)
+    return read_exr(out)[..., :3]
+
+
+def _check(label, img, truth, wrong, mask, bound):
+    e, e0 = rel_rmse(img, truth, mask), rel_rmse(img, wrong, mask)
+    print(f"FIG {label}: vs reference with α {e:.2e}, vs reference with α forced 0 {e0:.3f}")
+    assert e < bound
+    assert e0 > 5 * bound
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("deg,cam", [(90, "top-ortho"), (30, ORBIT)])
+def test_osl_path_turns_the_frame(bpy, ext, turned, tmp_path, deg, cam):
+    om = _mod("osl_material")
+    d = turned["factors"][deg]
+    img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), deg, cam, str(tmp_path),
+                         svm=False)
+    truth, mask = _turned_reference(fi.load_factor_images(d), deg, cam)
+    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, cam, rotate=False)
+    _check(f"osl {deg}° {cam}", img, truth, wrong, mask, 5e-3 if cam == "top-ortho" else 2e-2)
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("deg,cam", [(90, "top-ortho"), (30, ORBIT)])
+def test_realtime_path_in_cycles_turns_the_frame(bpy, ext, turned, tmp_path, deg, cam):
+    ng = _mod("nodegroups")
+    d = turned["factors"][deg]
+    img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), deg, cam,
+                         str(tmp_path))
+    truth, mask = _turned_reference(fi.load_factor_images(d), deg, cam)
+    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, cam, rotate=False)
+    _check(f"realtime {deg}° {cam}", img, truth, wrong, mask, 5e-3 if cam == "top-ortho" else 2e-2)
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("deg", [90, 30])
+def test_closure_path_turns_the_frame(bpy, ext, turned, tmp_path, deg):
+    from btf_addon.compress.closurefit import write_closure_images
+    ng = _mod("nodegroups")
+    clo = _closure_model()
+    write_closure_images(clo, tmp_path / "c")
+    ca.attach_coverage(tmp_path / "c", turned["synth"][deg])
+    out = tmp_path / "renders"
+    out.mkdir()
+    img = _render_turned(lambda s: ng.build_closure_material("BTF", str(tmp_path / "c"), views="blend"), deg,
+                         ORBIT, str(out))
+    truth, mask = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, ORBIT, closure_views="blend")
+    wrong, _ = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, ORBIT, closure_views="blend",
+                                 rotate=False)
+    _check(f"closures {deg}° orbit", img, truth, wrong, mask, 1e-2)
