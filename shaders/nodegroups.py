@@ -145,7 +145,7 @@ class _Tree:
     def link(self, a, b):
         self.t.links.new(a, b)
 
-    def fetch(self, img, u, v, need=4):
+    def fetch(self, img, u, v, need=4, interpolation="Closest", extension="EXTEND"):
         """RGBA scalars of ``img`` (Closest) at computed coordinates ``(u, v)``: a list of 4 float
         sockets, None where not needed (``need``: a count of leading channels or 4 booleans).
 
@@ -162,7 +162,7 @@ class _Tree:
         if isinstance(need, int):
             need = [c < need for c in range(4)]
         vec = self.combine(u, v, 0.0 if self.dep is None else self.dep)
-        col, alpha = self.image(img, vec)
+        col, alpha = self.image(img, vec, interpolation, extension)
         sep = self.node("ShaderNodeSeparateColor")
         self.link(col, sep.inputs[0])
         outs = list(sep.outputs)[:3] + [alpha]
@@ -313,31 +313,38 @@ def _bilinear_closest(t, imgs, auv, size):
     return out
 
 
-def _closure_cover_offsets(t, cov, img, uv, lay, cells=None):
-    """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
-    output-grid taps of a coverage map at ``uv`` (``closurefit.atlas_layout``: texel (x, y) of a tile sits
-    at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``)."""
-    GW, GH = float(cov["width"]), float(cov["height"])
+def _grid_taps(t, uv, GW, GH):
+    """Bilinear taps of a ``GW × GH`` grid (rows from the top) at ``uv``: (x0, y0, tx, ty, weights) sockets,
+    x0, y0 the top-left tap (whole numbers, unwrapped), weights of taps (x0, y0), (x0+1, y0), (x0, y0+1),
+    (x0+1, y0+1)."""
     su, sv, _ = t.separate(uv)
-    fx = t.math("MULTIPLY_ADD", su, GW, -0.5)
-    fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), GH, -0.5)
-    x0, y0 = t.math("FLOOR", fx), t.math("FLOOR", fy)
-    tx, ty = t.math("SUBTRACT", fx, x0), t.math("SUBTRACT", fy, y0)
+    fx = t.math("MULTIPLY_ADD", su, float(GW), -0.5)
+    fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), float(GH), -0.5)
+    x0f, y0f = t.math("FLOOR", fx), t.math("FLOOR", fy)
+    tx, ty = t.math("SUBTRACT", fx, x0f), t.math("SUBTRACT", fy, y0f)
     sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
+    wts = [t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
+           t.math("MULTIPLY", tx, ty)]
+    return x0f, y0f, tx, ty, wts
+
+
+def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None):
+    """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
+    output-grid taps ``grid`` (``_grid_taps``) of a coverage map, corner 0's source texel ``src0`` given
+    (``closurefit.atlas_layout``: texel (x, y) of a tile sits at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``)."""
+    x0, y0, _, _, wts = grid
     x1, y1 = t.math("ADD", x0, 1.0), t.math("ADD", y0, 1.0)
     wa, ha, th = float(lay["width"]), float(lay["height"]), float(lay["tex_h"])
     out = []
-    for (c, r), w in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
-                         (t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
-                          t.math("MULTIPLY", tx, ty))):
-        x, y = _cover_lookup(t, cov, img, c, r, cells)
+    for k, ((c, r), w) in enumerate(zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)), wts)):
+        x, y = src0 if k == 0 else _cover_lookup(t, cov, img, c, r, cells)
         off = t.combine(t.math("DIVIDE", t.math("ADD", x, 0.5), wa),
                         t.math("DIVIDE", t.math("SUBTRACT", th - 0.5, y), ha), 0.0)
         out.append((off, w))
     return out
 
 
-def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear"):
+def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear", fast_path=True):
     """The node group (output ``BSDF``) of a directory written by ``write_closure_images``.
 
     ``texture_filter``: how the parameter atlases are filtered, bilinearly either way:
@@ -355,6 +362,16 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     * ``"blend"``: the parameters of the 3 views blended with w_k, then one closure pair:
       noise-free at any sample count (EEVEE viewport), 3 views' fetches, and between views
       an approximation of the value interpolation (blended normals and roughness).
+
+    Through a coverage ID map the 4 output-grid taps are read through the map, the atlases
+    Closest at their source texels and blended per corner. With ``fast_path`` and the
+    ``"linear"`` filter (Cycles) corner 0's map texel is fetched once and its B hint selects,
+    through a Mix Shader (Cycles' SVM skips the unselected input of a 0/1 factor), between that
+    per-corner evaluation (B = 0) and one Linear fetch per atlas at corner 0's source position
+    (B = 1: a translated 2×2 block, so the bilinear filter there equals the 4-corner blend; the
+    tiles' periodic padding holds the wrapped neighbours), each with its own closures. With
+    ``frame_rotation`` the local frame is turned by corner 0's α (the map's alpha) for the view
+    lookup and the fitted normal (``_rotate_frame``).
     """
     from ..btf_addon.compress.closurefit import check_views, read_closure_manifest
     check_views(views)
@@ -369,6 +386,19 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     gout = t.node("NodeGroupOutput")
     N, x, y, V, P = _local_frame(t)
+    uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+    cov = m.get("coverage")
+    fast_path = bool(fast_path and cov and texture_filter == "linear")
+    rotate = bool(cov and cov.get("frame_rotation") and cov.get("wang") is None)
+    if cov:
+        cov_img = load_data_image(os.path.join(closure_dir, cov["file"]))
+        cells = load_data_image(os.path.join(closure_dir, cov["wang"]["cells_file"])) if cov.get("wang") else None
+        grid = _grid_taps(t, uv, cov["width"], cov["height"])
+        # corner 0 through the map, shared: source texel, B hint, and α where the frame turns
+        got = _cover_lookup(t, cov, cov_img, grid[0], grid[1], cells, 4 if rotate else 3)
+        src0, hint = got[:2], got[2]
+        if rotate:
+            x, y = _rotate_frame(t, x, y, N, got[3])
     vx, vy, vz = _to_local(t, V, x, y, N)
     ouv = _octa_uv(t, vx, vy, vz)
     # 2 lookup fetches (closurefit.write_closure_images): weights w0, w1 (w2 = 1 − w0 − w1) and the
@@ -379,16 +409,15 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     w0, w1, u00 = t.separate(ca_)
     u02, v00, v01 = t.separate(cb_)
     origins = [t.combine(u, v, 0.0) for u, v in ((u00, v00), (aa_, v01), (u02, ab_))]
-    uv = t.node("ShaderNodeTexCoord").outputs["UV"]
-    # the tile texel offset, shared by the views: fract (the BTF repeats over UV) scaled to one tile
-    fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv),
-                  (float(lay["tex_w"]) / float(lay["width"]), float(lay["tex_h"]) / float(lay["height"]), 0.0))
-    cov = m.get("coverage")
+    wa, ha, th = float(lay["width"]), float(lay["height"]), float(lay["tex_h"])
+    if not cov:
+        # the tile texel offset, shared by the views: fract (the BTF repeats over UV) scaled to one tile
+        fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv), (float(lay["tex_w"]) / wa, th / ha, 0.0))
+    elif fast_path:
+        # corner 0's source position (texel x + tx, y + ty) in a tile's atlas UV, filtered Linear there
+        fuv = t.combine(t.math("MULTIPLY_ADD", t.math("ADD", src0[0], grid[2]), 1.0 / wa, 0.5 / wa),
+                        t.math("MULTIPLY_ADD", t.math("ADD", src0[1], grid[3]), -1.0 / ha, (th - 0.5) / ha), 0.0)
     corner_offsets = None
-    if cov:
-        cells = load_data_image(os.path.join(closure_dir, cov["wang"]["cells_file"])) if cov.get("wang") else None
-        corner_offsets = _closure_cover_offsets(t, cov, load_data_image(os.path.join(closure_dir, cov["file"])), uv,
-                                                lay, cells)
 
     def params(origin):
         if corner_offsets is not None:
@@ -419,39 +448,63 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         # view 0 where r < w0, view 1 where w0 ≤ r < w0 + w1, else view 2
         first = t.math("LESS_THAN", r, w0)
         second = t.math("LESS_THAN", r, t.math("ADD", w0, w1))
-        origin = _mix_vec(t, first, _mix_vec(t, second, origins[2], origins[1]), origins[0])
-        albedo, spec, nrm, rough = params(origin)
+        chosen = _mix_vec(t, first, _mix_vec(t, second, origins[2], origins[1]), origins[0])
     else:
         wv = [w0, w1, t.math("SUBTRACT", t.math("SUBTRACT", 1.0, w0), w1)]
-        albedo = spec = nrm = rough = None
-        for k in range(3):
-            ca, aa, cn, an = params(origins[k])
-            # weighted sums as multiply-adds: one node per term and view
-            w = wv[k]
-            w3 = t.combine(w, w, w)
-            albedo = _vmadd(t, ca, w3, albedo)
-            nrm = _vmadd(t, cn, w3, nrm)
-            spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
-            rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
-    nx, ny, nz = t.separate(nrm)
-    # not normalised here: both engines' closures normalise their normal input (Cycles'
-    # svm_node_closure_bsdf: safe_normalize_fallback)
-    nw = t.vmath("ADD", t.vmath("ADD", t.vmath("SCALE", x, scale=nx), t.vmath("SCALE", y, scale=ny)),
-                 t.vmath("SCALE", N, scale=nz))
-    dif = t.node("ShaderNodeBsdfDiffuse")
-    t.link(albedo, dif.inputs["Color"])
-    t.link(nw, dif.inputs["Normal"])
-    gl = t.node("ShaderNodeBsdfGlossy", distribution="GGX")
-    t.link(t.combine(spec, spec, spec), gl.inputs["Color"])
-    t.link(rough, gl.inputs["Roughness"])
-    t.link(nw, gl.inputs["Normal"])
-    add = t.node("ShaderNodeAddShader")
-    t.link(dif.outputs[0], add.inputs[0])
-    t.link(gl.outputs[0], add.inputs[1])
-    t.link(add.outputs[0], gout.inputs["BSDF"])
+
+    def closures():
+        """The Diffuse + GGX pair of the parameters ``params`` reads (shader socket)."""
+        if views == "stochastic":
+            albedo, spec, nrm, rough = params(chosen)
+        else:
+            albedo = spec = nrm = rough = None
+            for k in range(3):
+                ca, aa, cn, an = params(origins[k])
+                # weighted sums as multiply-adds: one node per term and view
+                w = wv[k]
+                w3 = t.combine(w, w, w)
+                albedo = _vmadd(t, ca, w3, albedo)
+                nrm = _vmadd(t, cn, w3, nrm)
+                spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
+                rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
+        nx, ny, nz = t.separate(nrm)
+        # not normalised here: both engines' closures normalise their normal input (Cycles'
+        # svm_node_closure_bsdf: safe_normalize_fallback)
+        nw = t.vmath("ADD", t.vmath("ADD", t.vmath("SCALE", x, scale=nx), t.vmath("SCALE", y, scale=ny)),
+                     t.vmath("SCALE", N, scale=nz))
+        dif = t.node("ShaderNodeBsdfDiffuse")
+        t.link(albedo, dif.inputs["Color"])
+        t.link(nw, dif.inputs["Normal"])
+        gl = t.node("ShaderNodeBsdfGlossy", distribution="GGX")
+        t.link(t.combine(spec, spec, spec), gl.inputs["Color"])
+        t.link(rough, gl.inputs["Roughness"])
+        t.link(nw, gl.inputs["Normal"])
+        add = t.node("ShaderNodeAddShader")
+        t.link(dif.outputs[0], add.inputs[0])
+        t.link(gl.outputs[0], add.inputs[1])
+        return add.outputs[0]
+
+    if not cov:
+        out = closures()
+    else:
+        # the per-corner evaluation; with the fast path, B selects it (0) or the one-fetch one (1), and
+        # Cycles runs only the selected input's nodes (svm.cpp generate_multi_closure)
+        corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells)
+        out = closures()
+        if fast_path:
+            corner_offsets = None
+            fast = closures()
+            mix = t.node("ShaderNodeMixShader")
+            t.link(hint, mix.inputs["Fac"])
+            t.link(out, mix.inputs[1])
+            t.link(fast, mix.inputs[2])
+            out = mix.outputs[0]
+    t.link(out, gout.inputs["BSDF"])
     ng["btf_closure_dir"] = closure_dir
     ng["btf_closure_views"] = views
     ng["btf_closure_filter"] = texture_filter
+    ng["btf_fast_path"] = fast_path
+    ng["btf_frame_rotation"] = rotate
     return ng
 
 
@@ -844,73 +897,69 @@ class _Realtime:
         return ng
 
     # -- the outer group ---------------------------------------------------------------------
-    def build(self, max_lights, light_kinds=None):
+    def mapped_taps(self, t, grid, src0):
+        """[(col, row)] source texels of the 4 output-grid taps, each through the map (corner 0's given)."""
+        x0f, y0f = grid[0], grid[1]
+        x1f, y1f = t.math("ADD", x0f, 1.0), t.math("ADD", y0f, 1.0)
+        cover = self.cover_group()
+        pts = [tuple(src0)]
+        for col, row in ((x1f, y0f), (x0f, y1f), (x1f, y1f)):
+            n = _instance(t, cover, dep=t.dep, c=col, r=row)
+            t.dep = n.outputs["dep"]
+            pts.append((n.outputs["x"], n.outputs["y"]))
+        return pts
+
+    def corners(self, t, uv, grid, iv, taps, fast=False):
+        """The spatial corners, [(bilinear weight | None, block inputs)].
+
+        ``taps``: None (no map: the surface UV addresses the sample itself), the 4 mapped source texels
+        (blend per corner), or with ``fast`` corner 0's source texel (x, y) of a translated 2×2 block: the
+        other taps are its neighbours (x + 1, y + 1, periodic), and shared unclustered factors are filtered
+        by Blender there (Linear, Repeat at the source position: equal to the 4-corner blend)."""
         P = self.P
-        block = self.block_group(self.pair_group())
-        ng, t = _new_group(self.name)
-        for i in range(int(max_lights)):
-            for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
-                                ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat")):
-                s = ng.interface.new_socket(socket_name(i, field), in_out="INPUT", socket_type=kind)
-                if field == "color":
-                    s.default_value = (0.0, 0.0, 0.0, 1.0)
-        ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
-        gin = t.node("NodeGroupInput")
-        gout = t.node("NodeGroupOutput")
-        N, x, y, V, Pos = _local_frame(t)
-        vx, vy, vz = _to_local(t, V, x, y, N)
-        iv, wv = _lookup(t, self.vl[0], self.vl[1], _octa_uv(t, vx, vy, vz, pair=True))
-        uv = t.node("ShaderNodeTexCoord").outputs["UV"]
-
-        # spatial corners: (bilinear weight | None, block inputs)
-        corners = []
-        if not self.clustered and self.shared and self.cov is None:      # G filtered by Blender (Linear, Repeat)
-            Gs = _scalars(t, [t.image(gi, uv, "Linear", "REPEAT") for gi in self.g_imgs])[:P]
-            corners.append((None, {f"g{p}": Gs[p] for p in range(P)}))
-        else:
-            # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top; with a
-            # coverage map the taps of its output grid, each mapped to its source texel (blend per corner)
-            GW, GH = (self.TW, self.TH) if self.cov is None else (int(self.cov["width"]), int(self.cov["height"]))
-            su, sv, _ = t.separate(uv)
-            fx = t.math("MULTIPLY_ADD", su, float(GW), -0.5)
-            fy = t.math("MULTIPLY_ADD", t.math("SUBTRACT", 1.0, sv), float(GH), -0.5)
-            x0f, y0f = t.math("FLOOR", fx), t.math("FLOOR", fy)
-            tx, ty = t.math("SUBTRACT", fx, x0f), t.math("SUBTRACT", fy, y0f)
-            sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
-            wts = [t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
-                   t.math("MULTIPLY", tx, ty)]
-            if self.cov is None:
-                x0, y0 = t.math("FLOORED_MODULO", x0f, float(self.TW)), t.math("FLOORED_MODULO", y0f, float(self.TH))
-                x1 = t.math("FLOORED_MODULO", t.math("ADD", x0f, 1.0), float(self.TW))
-                y1 = t.math("FLOORED_MODULO", t.math("ADD", y0f, 1.0), float(self.TH))
-                pts = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
+        if not self.clustered and self.shared and (taps is None or fast):      # G filtered by Blender
+            if taps is None:
+                Gs = _scalars(t, [t.image(gi, uv, "Linear", "REPEAT") for gi in self.g_imgs])
             else:
-                x1f, y1f = t.math("ADD", x0f, 1.0), t.math("ADD", y0f, 1.0)
-                cover = self.cover_group()
-                pts = []
-                for col, row in ((x0f, y0f), (x1f, y0f), (x0f, y1f), (x1f, y1f)):
-                    n = _instance(t, cover, dep=t.dep, c=col, r=row)
-                    t.dep = n.outputs["dep"]
-                    pts.append((n.outputs["x"], n.outputs["y"]))
-            taps = [(col, row, w) for (col, row), w in zip(pts, wts)]
-            if self.clustered:      # each tap reconstructed with its own cluster (in the block)
-                corners = [(w, {"tc": col, "tr": row}) for col, row, w in taps]
-            elif self.shared:       # coverage, one spatial set: G of the 4 mapped corners, blended
-                acc = [None] * P
-                for col, row, w in taps:
-                    for p, gq in enumerate(self.fetch_g(t, col, row)):
-                        acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
-                corners.append((None, {f"g{p}": acc[p] for p in range(P)}))
-            else:                   # view sets: G of each view's tile, filtered by hand, for all lights
-                vg, ins = self.view_g_group(), {}
-                tap_in = {**{f"x{c}": taps[c][0] for c in range(4)}, **{f"y{c}": taps[c][1] for c in range(4)},
-                          **{f"t{c}": taps[c][2] for c in range(4)}}
-                for a in range(3):
-                    n = _instance(t, vg, dep=t.dep, iv=iv[a], **tap_in)
-                    t.dep = n.outputs["dep"]
-                    ins.update({f"g{a}_{p}": n.outputs[f"g{p}"] for p in range(P)})
-                corners.append((None, ins))
+                tx, ty = grid[2], grid[3]
+                u = t.math("MULTIPLY_ADD", t.math("ADD", taps[0], tx), 1.0 / self.TW, 0.5 / self.TW)
+                v = t.math("MULTIPLY_ADD", t.math("ADD", taps[1], ty), -1.0 / self.TH, 1.0 - 0.5 / self.TH)
+                Gs = []
+                for gi, gimg in enumerate(self.g_imgs):
+                    Gs += t.fetch(gimg, u, v, min(4, P - 4 * gi), "Linear", "REPEAT")
+            return [(None, {f"g{p}": Gs[p] for p in range(P)})]
+        x0f, y0f, _, _, wts = grid
+        if taps is None or fast:
+            if taps is None:
+                x0, y0 = t.math("FLOORED_MODULO", x0f, float(self.TW)), t.math("FLOORED_MODULO", y0f, float(self.TH))
+            else:
+                x0, y0 = taps
+            x1, y1 = _next_texel(t, x0, self.TW), _next_texel(t, y0, self.TH)
+            pts = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)]
+        else:
+            pts = taps
+        taps = [(col, row, w) for (col, row), w in zip(pts, wts)]
+        if self.clustered:      # each tap reconstructed with its own cluster (in the block)
+            return [(w, {"tc": col, "tr": row}) for col, row, w in taps]
+        if self.shared:         # coverage, one spatial set: G of the 4 mapped corners, blended
+            acc = [None] * P
+            for col, row, w in taps:
+                for p, gq in enumerate(self.fetch_g(t, col, row)):
+                    acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
+            return [(None, {f"g{p}": acc[p] for p in range(P)})]
+        # view sets: G of each view's tile, filtered by hand, for all lights
+        vg, ins = self.view_g_group(), {}
+        tap_in = {**{f"x{c}": taps[c][0] for c in range(4)}, **{f"y{c}": taps[c][1] for c in range(4)},
+                  **{f"t{c}": taps[c][2] for c in range(4)}}
+        for a in range(3):
+            n = _instance(t, vg, dep=t.dep, iv=iv[a], **tap_in)
+            t.dep = n.outputs["dep"]
+            ins.update({f"g{a}_{p}": n.outputs[f"g{p}"] for p in range(P)})
+        return [(None, ins)]
 
+    def shade(self, t, gin, block, frame, corners, max_lights, light_kinds):
+        """The Emission shader socket: Σ over the light slots of the BTF at ``corners`` (``corners``)."""
+        N, x, y, Pos, iv, wv = frame
         total = None
         for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
             kind = gin.outputs[socket_name(i, "kind")]
@@ -938,7 +987,66 @@ class _Realtime:
         else:
             em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
         em.inputs["Strength"].default_value = 1.0
-        t.link(em.outputs[0], gout.inputs["Emission"])
+        return em.outputs[0]
+
+    def build(self, max_lights, light_kinds=None, fast_path=True):
+        P = self.P
+        block = self.block_group(self.pair_group())
+        ng, t = _new_group(self.name)
+        for i in range(int(max_lights)):
+            for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
+                                ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat")):
+                s = ng.interface.new_socket(socket_name(i, field), in_out="INPUT", socket_type=kind)
+                if field == "color":
+                    s.default_value = (0.0, 0.0, 0.0, 1.0)
+        ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+        gin = t.node("NodeGroupInput")
+        gout = t.node("NodeGroupOutput")
+        N, x, y, V, Pos = _local_frame(t)
+        uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+        grid = None
+        if self.cov is not None or self.clustered or not self.shared:
+            # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top; with a
+            # coverage map the taps of its output grid
+            GW, GH = (self.TW, self.TH) if self.cov is None else (int(self.cov["width"]), int(self.cov["height"]))
+            grid = _grid_taps(t, uv, GW, GH)
+        hint = None
+        if self.cov is not None:
+            # corner 0 (top-left tap) through the map, shared by both branches: its source texel, B (the 2×2
+            # block from it is a translated source block) and, with frame rotation, α
+            rotate = bool(self.cov.get("frame_rotation")) and self.cov.get("wang") is None
+            got = _cover_lookup(t, self.cov, self.cov_img, grid[0], grid[1], self.cov_cells, 4 if rotate else 3)
+            src0, hint = got[:2], got[2]
+            if rotate:
+                x, y = _rotate_frame(t, x, y, N, got[3])
+        vx, vy, vz = _to_local(t, V, x, y, N)
+        iv, wv = _lookup(t, self.vl[0], self.vl[1], _octa_uv(t, vx, vy, vz, pair=True))
+        frame = (N, x, y, Pos, iv, wv)
+        if self.cov is None:
+            em = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, None), max_lights, light_kinds)
+        elif not fast_path:
+            em = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, self.mapped_taps(t, grid, src0)),
+                            max_lights, light_kinds)
+        else:
+            # Cycles' SVM skips the nodes only one input of a Mix Shader needs when its factor is exactly 0 or 1
+            # (svm.cpp, generate_multi_closure: NODE_JUMP_IF_ONE / _ZERO), so each shading point pays one
+            # branch: B = 1 the source position is known from corner 0 alone, B = 0 the 4 mapped corners. Each
+            # branch starts its fetch chain from the shared part's, so neither depends on the other's nodes.
+            dep0 = t.dep
+            slow = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, self.mapped_taps(t, grid, src0)),
+                              max_lights, light_kinds)
+            t.dep = dep0
+            fast = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, src0, fast=True),
+                              max_lights, light_kinds)
+            mix = t.node("ShaderNodeMixShader")
+            t.link(hint, mix.inputs["Fac"])
+            t.link(slow, mix.inputs[1])
+            t.link(fast, mix.inputs[2])
+            em = mix.outputs[0]
+        t.link(em, gout.inputs["Emission"])
+        ng["btf_fast_path"] = bool(fast_path and self.cov is not None)
+        ng["btf_frame_rotation"] = bool(self.cov is not None and self.cov.get("frame_rotation")
+                                        and self.cov.get("wang") is None)
         ng["btf_factor_dir"] = self.dir
         if light_kinds is not None:
             ng["btf_light_kinds"] = sorted(light_kinds)
@@ -989,6 +1097,20 @@ def _light_dir_att(t, gin, i, Pos, light_kinds):
     return ldir, att
 
 
+def _next_texel(t, v, n):
+    """``(v + 1) mod n`` of a whole number ``v`` in 0..n−1 (socket)."""
+    return t.math("MULTIPLY_ADD", t.math("GREATER_THAN", v, float(n) - 1.5), -float(n), t.math("ADD", v, 1.0))
+
+
+def _rotate_frame(t, x, y, N, alpha):
+    """The local frame turned by α (radians, counter-clockwise from x towards y about N): x' = cos α·x +
+    sin α·y, y' = N × x' = −sin α·x + cos α·y (the α an ID map records per texel, ``frame_rotation``)."""
+    c, s = t.math("COSINE", alpha), t.math("SINE", alpha)
+    xr = t.vmath("ADD", t.vmath("SCALE", x, scale=c), t.vmath("SCALE", y, scale=s))
+    yr = t.vmath("SUBTRACT", t.vmath("SCALE", y, scale=c), t.vmath("SCALE", x, scale=s))
+    return xr, yr
+
+
 def _imod(t, v, n):
     """Floored ``v mod n`` of whole numbers (sockets or floats), exact on any GPU: the quotient is floored
     half a unit away from every integer (a GPU divide may be a few ulps off; ``FLOORED_MODULO`` of an exact
@@ -997,19 +1119,23 @@ def _imod(t, v, n):
     return t.math("MULTIPLY_ADD", q, -float(n), v)
 
 
-def _cover_lookup(t, cov, img, c, r, cells=None):
+def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
     """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
     entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``). Wang maps: the
     cell's tile from the cell table ``cells`` (``coverage_images.cell_table``: the hash over one period, read
-    with one fetch instead of ~160 math nodes of hash per corner)."""
+    with one fetch instead of ~160 math nodes of hash per corner).
+
+    ``channels`` 3: also B, the hint that the 2×2 output block starting at (c, r) is a translated source
+    block; 4: and A, the frame rotation α (radians) of a map with ``frame_rotation``. Returns that many
+    sockets."""
     W, H = int(cov["width"]), int(cov["height"])
     wang = cov.get("wang")
     if wang is None or cov.get("tileable"):
         c, r = _imod(t, c, W), _imod(t, r, H)
     if wang is None:
-        x, y = t.fetch(img, t.math("DIVIDE", t.math("ADD", c, 0.5), float(W)),
-                       t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", r, 0.5), float(H))), 2)[:2]
-        return x, y
+        return tuple(t.fetch(img, t.math("DIVIDE", t.math("ADD", c, 0.5), float(W)),
+                             t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", r, 0.5), float(H))),
+                             channels)[:channels])
     T = int(wang["tile"])
     pw, ph = (int(v) for v in wang["cells_period"])
     cx = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", c, 0.5), float(T)))
@@ -1024,12 +1150,13 @@ def _cover_lookup(t, cov, img, c, r, cells=None):
     A = float(4 * T)
     col = t.math("MULTIPLY_ADD", tcol, float(T), lx)
     row = t.math("MULTIPLY_ADD", trow, float(T), ly)
-    x, y = t.fetch(img, t.math("DIVIDE", t.math("ADD", col, 0.5), A),
-                   t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", row, 0.5), A)), 2)[:2]
-    return x, y
+    # a Wang tile set never rotates the frame (no A): α = 0
+    got = t.fetch(img, t.math("DIVIDE", t.math("ADD", col, 0.5), A),
+                  t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", row, 0.5), A)), min(channels, 3))
+    return tuple(got[:min(channels, 3)]) + ((0.0,) if channels > 3 else ())
 
 
-def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None):
+def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True):
     """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder.
 
     Evaluates what ``LoadedFactors.decode_points`` computes (level 0, no MIP) for
@@ -1059,9 +1186,23 @@ def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None):
     count as "point"): the group then holds only those kinds' light code (sun only: no
     distance, fall-off or kind compare; empty: no light code, black emission) and records
     them as ``ng["btf_light_kinds"]`` (sorted list; absent for None).
+
+    Through a coverage ID map: corner 0 (the top-left bilinear tap) is fetched through the map once,
+    and its B (the 2×2 output block from it is a translated source block) is the factor of a Mix
+    Shader whose two inputs are whole evaluations (spatial values, light loop, Emission): B = 1 the
+    *fast* one, the taps are corner 0's source texel and its neighbours (shared unclustered factors:
+    one Linear, Repeat fetch per group at the source position, as without a map; clustered and view
+    sets: their per-tap fetches there, as without a map), B = 0 the 4 taps each through the map.
+    Cycles' SVM skips the input a 0/1 factor does not select, so a shading point pays one of them;
+    EEVEE evaluates both and must not MIP-map the fast one's Linear lookups (their coordinates jump
+    at seams), so ``build_realtime_material`` gives EEVEE a ``fast_path=False`` group (the 4 mapped
+    taps only). With ``frame_rotation`` in the map's entry the local frame is turned by corner 0's
+    α (the map's alpha) before the view and light directions are expressed in it
+    (``_rotate_frame``); without it no rotation node exists. Recorded: ``ng["btf_fast_path"]``,
+    ``ng["btf_frame_rotation"]``.
     """
     factor_dir = os.path.abspath(os.fspath(factor_dir))
-    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds))
+    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path)
 
 
 def _matrix(t, z, M, off=None):
@@ -1144,6 +1285,13 @@ def svm_stack_estimate(factor_dir, max_lights):
     return int(math.ceil(65 + 1.1 * (P + Q) + extra))
 
 
+def _has_coverage(factor_dir):
+    from ..btf_addon.btf import read_manifest
+    from ..btf_addon.render.factor_images import MANIFEST
+    m, _ = read_manifest(os.fspath(factor_dir), MANIFEST, "factor-image folder")
+    return bool(m.get("coverage"))
+
+
 def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None):
     """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
 
@@ -1160,10 +1308,25 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
                        f"fewer components or light slots, or the OSL path", factor_dir)
     mat = _fresh_material(name)
     mat["btf_svm_stack_estimate"] = est
-    grp = mat.node_tree.nodes.new("ShaderNodeGroup")
-    grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights, light_kinds)
-    grp.label = "BTF (real-time)"
-    _set_output(mat, grp.outputs["Emission"])
+    if not _has_coverage(factor_dir):
+        grp = mat.node_tree.nodes.new("ShaderNodeGroup")
+        grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights, light_kinds)
+        grp.label = "BTF (real-time)"
+        _set_output(mat, grp.outputs["Emission"])
+    else:
+        # through a map, one group per engine: Cycles' skips the branch a shading point does not take, EEVEE
+        # would evaluate both (and MIP-map the fast one's Linear lookups across seams)
+        nt = mat.node_tree
+        for target, fast, yy in (("CYCLES", True, 0.0), ("EEVEE", False, -300.0)):
+            grp = nt.nodes.new("ShaderNodeGroup")
+            grp.node_tree = build_realtime_group(f"BTF Real-time {name} ({target.title()})", factor_dir,
+                                                 max_lights, light_kinds, fast_path=fast)
+            grp.label = f"BTF (real-time, {target.title()})"
+            grp.location = (0.0, yy)
+            out = nt.nodes.new("ShaderNodeOutputMaterial")
+            out.target = target
+            out.location = (400.0, yy)
+            nt.links.new(grp.outputs["Emission"], out.inputs["Surface"])
     # the surface emits what it reflects; Cycles must not sample it as a light
     mat.cycles.emission_sampling = "NONE"
     mat[PATH_PROP] = "realtime"
