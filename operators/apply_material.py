@@ -1,6 +1,7 @@
 """The "Apply BTF material" operator: material + node group or OSL shader + images on the selected objects.
 
-Thin: the work is in :func:`apply_btf_material` (plain function, callable from scripts and tests).
+Thin: the work is in ``shaders/materials.py`` (:func:`apply_btf_material` here passes the add-on's cache
+preference to it; plain functions, callable from scripts and tests).
 """
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import os
 import bpy
 
 from ..btf_addon.errors import BTFError
+from ..shaders import materials as M
 
 PATHS = (
     ("OSL", "OSL exact", "Cycles OSL shader: exact factor reconstruction, shadows by trace(), every light type"),
@@ -26,236 +28,45 @@ CLOSURE_VIEWS = (
 PATH_LABEL = {PATH_VALUE[k]: label for k, label, _ in PATHS}
 
 
-# a measured BTF has no factor images of its own: the real-time group (and OSL, when the raw table is too
-# large) gets them from an FMF compression made beside it, as `compress --method fmf --components 8` would
-REALTIME_FROM_MEASURED = {"method": "fmf", "components": 8}
+# the material-building logic lives in shaders/materials.py (below the operators); these names stay here for
+# the operators, panel and scripts that use them, with the add-on's cache preference filled in
+REALTIME_FROM_MEASURED = M.REALTIME_FROM_MEASURED
+NODE_GROUP_PATHS = M.NODE_GROUP_PATHS
+describe_source = M.describe_source
+unavailable_reason = M.unavailable_reason
+keep_node_groups_exact = M.keep_node_groups_exact
+assign = M.assign
+_snapshot = M.snapshot_datablocks
+_remove_new = M.remove_new_datablocks
+_file_images = M.file_images
 
 
-def describe_source(source):
-    """What a chosen folder is, read from its manifest only (cheap: the panel asks on every redraw).
-
-    Returns ``{"kind": "factors" | "closure" | "compressed" | "measured", "method": str | None,
-    "raw": bool}``; ``raw`` is a factor-image folder holding the raw table (set mode "pair").
-    """
-    from ..btf_addon.btf import read_manifest
-    from ..btf_addon.compress import closurefit
-    from ..btf_addon.compress.base import COMPRESSED_MANIFEST
-    from ..btf_addon.render import factor_images as fi
-    source = os.fspath(source)
-    if os.path.isfile(os.path.join(source, fi.MANIFEST)):
-        m, _ = read_manifest(source, fi.MANIFEST, "factor-image folder")
-        model = m.get("model") if isinstance(m.get("model"), dict) else {}
-        return {"kind": "factors", "method": m.get("method"), "raw": model.get("set_mode") == "pair"}
-    if os.path.isfile(os.path.join(source, closurefit.CLOSURE_MANIFEST)):
-        return {"kind": "closure", "method": "closure", "raw": False}
-    if os.path.isfile(os.path.join(source, COMPRESSED_MANIFEST)):
-        m, _ = read_manifest(source, COMPRESSED_MANIFEST, "compressed BTF container")
-        return {"kind": "compressed", "method": m.get("method"), "raw": False}
-    return {"kind": "measured", "method": None, "raw": False}
-
-
-def unavailable_reason(path, info):
-    """Why reconstruction ``path`` cannot be made from a source described by ``info`` (describe_source),
-    or None when it can (directly, or from what is made beside the source)."""
-    from ..btf_addon.render import factor_images as fi
-    kind = info["kind"]
-    if path == "closures":
-        if kind == "factors":
-            return "a factor-image folder holds no BTF to fit closures to: apply from the BTF or compressed BTF"
-        return None
-    # osl and realtime read factor images
-    if kind == "closure":
-        return "a closure-image folder holds only the closure fit: apply from the BTF it was fitted to"
-    if kind == "compressed" and info["method"] not in fi.ADAPTERS and info["method"] != "raw":
-        if path == "realtime":
-            return f"method {info['method']!r} has no factor images for the real-time group (FMF, DFMF, PCMF, " \
-                   "PVMF, tensor have)"
-        return None                                   # OSL evaluates its decode as the raw table
-    if path == "realtime" and kind == "factors" and info["raw"]:
-        return "these factor images are the raw table, which the real-time group does not evaluate: apply " \
-               "from the BTF or a compressed BTF"
-    return None
-
-
-def factor_dir_for(source, path="osl"):
-    """A factor-image folder for ``source`` and reconstruction ``path`` ("osl" | "realtime"), checked
-    against the sizes and checksums its factors.json records.
-
-    A factor-image folder is used as it is. From a compressed BTF with a factor-image layout (FMF, DFMF,
-    PVMF, PCMF, tensor, Bonn) its factors are written beside it (``<source>.factors``). From a measured
-    BTF (or a model without a layout) OSL gets the raw table when it fits, and the real-time group (or
-    OSL, for a large BTF) an FMF compression (``<source>.fmf8.factors``).
-    """
-    from ..btf_addon.render import factor_images as fi
-    source = os.path.abspath(os.fspath(source))
-    info = describe_source(source)
-    reason = unavailable_reason(path, info)
-    if reason:
-        raise BTFError(reason, source)
-    if info["kind"] == "factors":
-        fi.check_factor_files(source)
-        return source
-    direct = info["kind"] == "compressed" and (info["method"] in fi.ADAPTERS or info["method"] == "raw")
-    base = derived_base(source)
-    # (folder, how to make it), first choice first
-    if direct:
-        plans = [(base + ".factors", "factors")]
-    else:
-        plans = ([(base + ".factors", "raw")] if path == "osl" else []) + [(base + ".fmf8.factors", "fmf")]
-    obj = None
-    for out, how in plans:
-        if os.path.isfile(os.path.join(out, fi.MANIFEST)):
-            try:
-                fi.check_factor_files(out)
-                return out
-            except BTFError:
-                pass        # made by us from the source and damaged since: made again
-        if obj is None:
-            from ..btf_addon.formats import open_btf
-            obj = open_btf(source)
-        if how == "factors":
-            fi.write_factor_images(obj, out)
-        elif how == "raw":
-            try:
-                fi.write_factor_images(obj, out, raw=True)
-            except BTFError as e:
-                if "tiny" not in str(e):
-                    raise
-                continue    # too large for the raw table: the FMF below
-        else:
-            from ..btf_addon.compress import encode, load_methods
-            load_methods()
-            params = dict(REALTIME_FROM_MEASURED)
-            fi.write_factor_images(encode(obj, params.pop("method"), **params), out)
-        return out
-    raise BTFError("no factor images could be made", source)   # unreachable: the FMF plan always returns
+def _cache_dir():
+    from .prefs import cache_dir
+    return cache_dir()
 
 
 def derived_base(source):
-    """Where files made from ``source`` go, less their suffix (``.factors``, ``.closure``): beside it when its
-    folder is writable, else in the add-on cache (``derived/<name>-<hash of the path>``) — never a failed
-    write beside a read-only source (a mounted library, a shared drive)."""
-    source = os.path.abspath(os.fspath(source)).rstrip(os.sep)
-    if os.access(os.path.dirname(source), os.W_OK):
-        return source
-    import hashlib
-    from .prefs import cache_dir
-    key = hashlib.sha1(source.encode()).hexdigest()[:12]
-    folder = os.path.join(cache_dir(), "derived")
-    os.makedirs(folder, exist_ok=True)
-    return os.path.join(folder, f"{os.path.basename(source)}-{key}")
+    """``shaders.materials.derived_base`` with the add-on's cache folder (preference) for read-only sources."""
+    return M.derived_base(source, _cache_dir)
 
 
-def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic"):
-    """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
-    ``closure_views``: how the closures path combines views ("stochastic" | "blend")."""
-    from ..shaders import nodegroups
-    if path == "closures":
-        reason = unavailable_reason(path, describe_source(source))
-        if reason:
-            raise BTFError(reason, source)
-        closure_dir = nodegroups.ensure_closure_dir(source, out_dir=derived_base(source) + ".closure")
-        return nodegroups.build_closure_material(name, closure_dir, views=closure_views)
-    if path == "realtime":
-        return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime"), max_lights, scene)
-    if path == "osl":
-        from ..shaders import osl_material
-        mat = osl_material.build_osl_material(name, factor_dir_for(source, "osl"), scene)
-        mat[nodegroups.PATH_PROP] = "osl"
-        return mat
-    raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")
+def factor_dir_for(source, path="osl"):
+    """``shaders.materials.factor_dir_for`` with the add-on's cache folder."""
+    return M.factor_dir_for(source, path, _cache_dir)
 
 
-# the datablocks a material build creates: removed again when the build fails
-_BUILT_COLLECTIONS = ("materials", "node_groups", "images", "texts")
+def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic", light_kinds=None):
+    """``shaders.materials.build_material`` with the add-on's cache folder."""
+    return M.build_material(path, source, scene, name, max_lights, closure_views, cache_dir=_cache_dir,
+                            light_kinds=light_kinds)
 
 
-def _snapshot():
-    return {c: set(getattr(bpy.data, c)[:]) for c in _BUILT_COLLECTIONS}
-
-
-def _remove_new(before):
-    """Remove what was created since ``before`` (a failed build leaves no orphan material or group)."""
-    for c in _BUILT_COLLECTIONS:
-        coll = getattr(bpy.data, c)
-        for block in [b for b in coll[:] if b not in before[c]]:
-            coll.remove(block)
-
-
-def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic"):
-    """Give every mesh in ``objects`` one new BTF material (replacing its first slot); returns the material.
-
-    The material records its path in ``material["btf_path"]`` and the folder the user chose in
-    ``material["btf_source"]`` (the BTF or compressed BTF every path is made from); OSL needs Cycles'
-    OSL shading system, which this switches on (:func:`assign`). On failure nothing is created or assigned.
-    """
-    if source is None or not os.fspath(source).strip():
-        raise BTFError("choose a BTF: the BTF folder field is empty")
-    meshes = [o for o in objects if o.type == "MESH"]
-    if not meshes:
-        raise BTFError("no mesh object selected")
-    for o in meshes:
-        if not o.data.uv_layers:
-            raise BTFError(f"object {o.name!r} has no UV map; the BTF is addressed by UV")
-    source = os.path.abspath(bpy.path.abspath(os.fspath(source)))
-    if not os.path.isdir(source):
-        raise BTFError("BTF source folder not found", source)
-    before = _snapshot()
-    try:
-        mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}",
-                             max_lights, closure_views)
-    except BaseException:
-        _remove_new(before)
-        raise
-    mat["btf_source"] = source
-    assign(meshes, mat, scene)
-    return mat
-
-
-# Blender has one shading system per scene: OSL on => every material of the scene runs under OSL, on
-# Cycles CPU only. Under OSL, Cycles reads image *files* through OIIO, which MIP-filters even Closest
-# lookups: the node groups' view-index and tile lookups blend (a realtime sphere: relative RMSE 0.0028
-# -> 0.229 against the reference). Packed images go through Cycles' own image manager instead, exactly
-# as under SVM (0.0028 again): so in an OSL scene the node-group BTF materials get their images packed.
-NODE_GROUP_PATHS = ("realtime", "closures")
-
-
-def _file_images(mat):
-    from .collect import _trees
-    return [n.image for t in _trees(mat) for n in t.nodes
-            if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE"]
-
-
-def keep_node_groups_exact(scene):
-    """Pack the images of the scene's node-group BTF materials when it renders with OSL (see above); returns
-    the number of images packed now."""
-    from .collect import scene_materials
-    if not getattr(scene.cycles, "shading_system", False):
-        return 0
-    n = 0
-    for mat in scene_materials(scene):
-        if mat.get("btf_path") in NODE_GROUP_PATHS:
-            for img in _file_images(mat):
-                if not img.packed_file:
-                    img.pack()
-                    n += 1
-    return n
-
-
-def assign(objects, mat, scene):
-    """Put ``mat`` in the first slot of every mesh in ``objects``; an OSL material switches the scene to OSL
-    (Cycles needs it) and keeps the scene's node-group BTF materials exact under it (packed images).
-    Returns the number of images packed."""
-    for o in objects:
-        if o.type != "MESH":
-            continue
-        if o.material_slots:
-            o.material_slots[0].material = mat
-        else:
-            o.data.materials.append(mat)
-    if mat.get("btf_path") == "osl":
-        scene.cycles.shading_system = True
-    return keep_node_groups_exact(scene)
+def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic",
+                       light_kinds=None):
+    """``shaders.materials.apply_btf_material`` with the add-on's cache folder."""
+    return M.apply_btf_material(objects, path, source, scene, max_lights, name, closure_views,
+                                cache_dir=_cache_dir, light_kinds=light_kinds)
 
 
 def shading_note(scene):

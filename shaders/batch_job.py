@@ -136,7 +136,7 @@ def prepare_factors(m, out_dir):
     """The folder the material's path reads: factor images (osl, realtime) or closure images (closures),
     made under ``<out>/materials/<name>/`` unless the job gave a factor folder. Raises BTFError."""
     from ..btf_addon.render import factor_images as fi
-    from ..operators import apply_material as AM
+    from . import materials as AM
     if m["factors"]:
         if not os.path.isdir(m["factors"]):
             raise BTFError("factor-image folder not found", m["factors"])
@@ -274,7 +274,7 @@ def pack_materials(scene, job, cameras, built, targets):
     """Pack the built materials (``[(job material, summary entry, Blender material)]``) for the job's shots
     and re-build each on its packed folder; a failure leaves that material on its full folder, with
     ``pack_error`` in its entry. Returns the materials in use ({job material name: Blender material})."""
-    from ..operators import apply_material as AM
+    from . import materials as AM
     from . import scene_analysis as SA
     out = {}
     todo = [(m, e, mat) for m, e, mat in built if m["path"] in PACKABLE_PATHS]
@@ -328,8 +328,8 @@ def pack_materials(scene, job, cameras, built, targets):
 
 def run(job):
     """Run a validated job (``btf_addon.batch.load_job``); returns the summary (failures recorded in it)."""
+    from . import materials as AM
     from . import scene as S
-    from ..operators import apply_material as AM
     out_dir = job["out"]
     os.makedirs(out_dir, exist_ok=True)
     if job["scene"]:
