@@ -21,32 +21,14 @@ import bpy
 from bpy.app.handlers import persistent
 
 from ..btf_addon.errors import BTFError
+from ..shaders.materials import material_trees, scene_materials  # noqa: F401 (scene_materials: used here and by callers)
 
 COLLECT_DIR = "btf"
 REL_PROP = "btf_factor_dir_rel"
 
 
-def _trees(mat):
-    """The node trees of a material, nested groups included (each once)."""
-    out, todo, seen = [], [mat.node_tree] if mat.node_tree else [], set()
-    while todo:
-        t = todo.pop()
-        if t.name in seen:
-            continue
-        seen.add(t.name)
-        out.append(t)
-        todo += [n.node_tree for n in t.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree]
-    return out
-
-
-def scene_materials(scene):
-    """Materials on the scene's objects (every slot), each once."""
-    mats = []
-    for o in scene.objects:
-        for s in getattr(o, "material_slots", []):
-            if s.material is not None and s.material not in mats:
-                mats.append(s.material)
-    return mats
+# one copy of each walk, in the layer below (shaders/materials.py builds and packs with them too)
+_trees = material_trees
 
 
 def _osl_nodes(mat):
