@@ -36,6 +36,9 @@ normal factor folder (``factors.json``, every path reads it) that leaves out:
   ``osl_material.generate_source``; the bpy side writes it for the scene's
   lights).
 
+A pack that drops nothing (every view, level 0, every component) copies the original files byte for
+byte instead of re-writing them (``nothing_dropped`` in the report; the same bytes).
+
 ``pack.json`` in the output records what was dropped, bytes before and after,
 and the render error: both folders rendered by :func:`render_views` (numpy,
 ``LoadedFactors.decode_points`` — the shader's emulation — on the scene's own
@@ -719,10 +722,18 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
     if drop_views and len(kept) < lf.NV:
         fallback = fi.lookup_tables(model.views, lf.lookup_size)
         lookups["view"] = packed_view_lookup(lf, plan["_mask"], kept, fallback)
+    # nothing to drop: the original files are the packed folder, byte for byte (re-writing them would round
+    # the re-derived MIP levels once more and change factors.json, for no byte saved)
+    nothing_dropped = len(kept) == lf.NV and level == 0 and len(terms) == lf.J
     with atomic_dir(out_dir, prefix=".tmp-pack-") as tmp:
-        manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size,
-                                          lookups=lookups)
-        if coverage is not None:
+        if nothing_dropped:
+            for fn in [fi.MANIFEST] + fi.factor_files(lf.manifest):
+                shutil.copyfile(os.path.join(factor_dir, fn), os.path.join(tmp, fn))
+            manifest = lf.manifest
+        else:
+            manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size,
+                                              lookups=lookups)
+        if coverage is not None and not nothing_dropped:
             shutil.copyfile(os.path.join(factor_dir, coverage["file"]), os.path.join(tmp, coverage["file"]))
             manifest["coverage"] = coverage
             manifest["files"][coverage["file"]] = fi.file_record(os.path.join(tmp, coverage["file"]))
@@ -747,6 +758,7 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
                            "dropped": int(lf.J - len(terms)), "kept_terms": terms.tolist(),
                            "measured_rel_rmse": float(comp_err), "budget": float(error_budget)},
             "bytes": {"before": folder_bytes(factor_dir), "after": None},
+            "nothing_dropped": bool(nothing_dropped),
             "analysis": analysis_summary(analysis),
         })
         report["analysis"]["materials"] = {material: report["analysis"]["materials"].get(material)}
@@ -777,6 +789,8 @@ def format_report(r):
     w = r["analysis"]["world"]
     lines.append(f"  lights: {', '.join(r['analysis']['light_kinds']) or 'none'}; world light: "
                  f"{'yes' if w.get('gives_light') else 'no (no environment data)'}")
+    if r.get("nothing_dropped"):
+        lines.append("  nothing to drop: the original files are kept (byte-identical copies)")
     lines.append(f"  pack time {r['pack_s']:.2f} s")
     return "\n".join(lines)
 

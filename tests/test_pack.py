@@ -139,6 +139,28 @@ def test_raw_pair_sets_drop_their_images(tmp_path):
     assert r["bytes"]["after"] < 0.8 * r["bytes"]["before"]
 
 
+def test_a_pack_that_drops_nothing_keeps_the_original_files(fmf, tmp_path):
+    """Every view kept, level 0 needed (a texel per pixel), no term within a zero budget: the packed folder
+    holds the original files byte for byte (no re-written manifest, no re-derived MIP levels), the same
+    bytes, and the report says there was nothing to drop; one dropped view writes a new folder again."""
+    import filecmp
+    out = str(tmp_path / "same")
+    _, r = _pack(fmf["fmf"], out, "top-ortho", (N, N), drop_views=False)
+    assert r["nothing_dropped"] is True
+    assert r["views"]["kept"] == 81 and r["mip"]["dropped_levels"] == 0 and r["components"]["dropped"] == 0
+    names = [fi.MANIFEST] + fi.factor_files(fi.load_factor_images(fmf["fmf"]).manifest)
+    assert sorted(os.listdir(out)) == sorted(names + [pack.PACK_MANIFEST])
+    match, mismatch, errors = filecmp.cmpfiles(fmf["fmf"], out, names, shallow=False)
+    assert mismatch == [] and errors == [] and len(match) == len(names)
+    assert r["bytes"]["after"] == r["bytes"]["before"] == sum(os.path.getsize(os.path.join(out, n)) for n in names)
+    assert r["render_error"]["rel_rmse"] == 0.0
+    assert "nothing to drop" in pack.format_report(r)
+    fi.check_factor_files(out)
+    _, r2 = _pack(fmf["fmf"], str(tmp_path / "dropped"), "top-ortho", (N, N))
+    assert r2["nothing_dropped"] is False and r2["views"]["kept"] < 81
+    assert "nothing to drop" not in pack.format_report(r2)
+
+
 def test_bad_analysis_and_invisible_material(fmf, tmp_path):
     p = tmp_path / "a.json"
     p.write_text(json.dumps({"format": "something else"}))
