@@ -14,7 +14,9 @@ same sample on a plane with unturned UVs (α = 0; its frame is the world frame, 
 
 Blender paths (marker ``bpy``; 48² px, 4 samples): OSL, the real-time group in Cycles and the closure group
 render the 90°/30° planes like the reference evaluated through the same map on that plane (UVs turned in
-Blender exactly as the synthesized mesh's), and measurably unlike the reference with α forced to 0.
+Blender exactly as the synthesized mesh's; bounds 5e-3 against the factor folder's emulation, 3e-3 for the
+closures against the model through ``Coverage``, measured ≤ 1.3e-4), and the reference with α forced to 0
+lies more than twice the bound away (0.012–0.79), so a path that ignores α fails.
 """
 import json
 import os
@@ -43,8 +45,10 @@ ATLAS = 64              # atlas texels per side
 UV_SCALE = 0.6          # test_synth_mesh.plane: the square spans 0.6 of UV (turned 30° it still fits)
 MARGIN = 3              # texels kept clear of the chart border (gutters, edge texels)
 PAIRS = [((20, 200), (60, 0)), ((20, 200), (60, 90)), ((45, 45), (70, 180)), ((0, 0), (75, 270))]
-SUN = "sun:60,45"       # a measured light direction (ring 60°, 8 azimuths)
-ORBIT = "orbit:40,30,1.8"
+# measured light directions; the two views where a wrong frame shows most (numpy, rel. RMSE of the picture with
+# α forced 0 against the right one: top-ortho + sun:30,0 0.07 (90°) / 0.06 (30°); the orbit + sun:60,0 0.09 / 0.79)
+TOP = ("top-ortho", "sun:30,0")
+ORBIT = ("orbit:50,120,1.8", "sun:60,0")
 PX = 48
 
 
@@ -404,7 +408,7 @@ def test_a_flag_that_disagrees_with_the_channel_is_refused(turned, tmp_path):
 # Blender
 # ---------------------------------------------------------------------------
 
-def _turned_reference(obj, deg, camera, light=SUN, size=(PX, PX), closure_views="stochastic", rotate=True):
+def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="stochastic", rotate=True):
     """The reference (``PointEvaluator``) on the 1 × 1 m plane whose UVs are turned by ``deg`` as
     ``test_synth_mesh.plane`` turns them, one sun: radiance (H, W, 3) and the chart-interior mask."""
     if not rotate:          # α forced 0: factor images (their map) or a Coverage
@@ -427,7 +431,7 @@ def _turned_reference(obj, deg, camera, light=SUN, size=(PX, PX), closure_views=
     return img.reshape(size[1], size[0], 3), inner.reshape(size[1], size[0])
 
 
-def _render_turned(build, deg, camera, tmp, light=SUN, svm=True, size=(PX, PX), samples=4):
+def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samples=4):
     S = _mod("scene")
     scene = S.reset()
     obj = S.build_plane(scene, 1, 1)
@@ -451,31 +455,33 @@ def _check(label, img, truth, wrong, mask, bound):
     e, e0 = rel_rmse(img, truth, mask), rel_rmse(img, wrong, mask)
     print(f"FIG {label}: vs reference with α {e:.2e}, vs reference with α forced 0 {e0:.3f}")
     assert e < bound
-    assert e0 > 5 * bound
+    assert e0 > 2 * bound           # a path that ignores α fails: it renders the α-forced-0 picture
 
 
+# the reference on the factor folder itself (the shaders' emulation: same half floats, same direction lookup),
+# so the bound is test_coverage_render's Cycles-against-emulation bound at both cameras
 @pytest.mark.bpy
-@pytest.mark.parametrize("deg,cam", [(90, "top-ortho"), (30, ORBIT)])
-def test_osl_path_turns_the_frame(bpy, ext, turned, tmp_path, deg, cam):
+@pytest.mark.parametrize("deg,view", [(90, TOP), (30, ORBIT)])
+def test_osl_path_turns_the_frame(bpy, ext, turned, tmp_path, deg, view):
     om = _mod("osl_material")
     d = turned["factors"][deg]
-    img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), deg, cam, str(tmp_path),
+    img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), deg, *view, str(tmp_path),
                          svm=False)
-    truth, mask = _turned_reference(fi.load_factor_images(d), deg, cam)
-    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, cam, rotate=False)
-    _check(f"osl {deg}° {cam}", img, truth, wrong, mask, 5e-3 if cam == "top-ortho" else 2e-2)
+    truth, mask = _turned_reference(fi.load_factor_images(d), deg, *view)
+    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, *view, rotate=False)
+    _check(f"osl {deg}° {view}", img, truth, wrong, mask, 5e-3)
 
 
 @pytest.mark.bpy
-@pytest.mark.parametrize("deg,cam", [(90, "top-ortho"), (30, ORBIT)])
-def test_realtime_path_in_cycles_turns_the_frame(bpy, ext, turned, tmp_path, deg, cam):
+@pytest.mark.parametrize("deg,view", [(90, TOP), (30, ORBIT)])
+def test_realtime_path_in_cycles_turns_the_frame(bpy, ext, turned, tmp_path, deg, view):
     ng = _mod("nodegroups")
     d = turned["factors"][deg]
-    img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), deg, cam,
+    img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), deg, *view,
                          str(tmp_path))
-    truth, mask = _turned_reference(fi.load_factor_images(d), deg, cam)
-    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, cam, rotate=False)
-    _check(f"realtime {deg}° {cam}", img, truth, wrong, mask, 5e-3 if cam == "top-ortho" else 2e-2)
+    truth, mask = _turned_reference(fi.load_factor_images(d), deg, *view)
+    wrong, _ = _turned_reference(fi.load_factor_images(d), deg, *view, rotate=False)
+    _check(f"realtime {deg}° {view}", img, truth, wrong, mask, 5e-3)
 
 
 @pytest.mark.bpy
@@ -489,8 +495,10 @@ def test_closure_path_turns_the_frame(bpy, ext, turned, tmp_path, deg):
     out = tmp_path / "renders"
     out.mkdir()
     img = _render_turned(lambda s: ng.build_closure_material("BTF", str(tmp_path / "c"), views="blend"), deg,
-                         ORBIT, str(out))
-    truth, mask = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, ORBIT, closure_views="blend")
-    wrong, _ = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, ORBIT, closure_views="blend",
+                         *ORBIT, str(out))
+    # the truth: the closure model through Coverage of the same map; measured 1e-4, bound 3e-3 (the α-forced-0
+    # picture is ≥ 0.012 away: the fitted Diffuse + GGX is less anisotropic than the table)
+    truth, mask = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, *ORBIT, closure_views="blend")
+    wrong, _ = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, *ORBIT, closure_views="blend",
                                  rotate=False)
-    _check(f"closures {deg}° orbit", img, truth, wrong, mask, 1e-2)
+    _check(f"closures {deg}° orbit", img, truth, wrong, mask, 3e-3)
