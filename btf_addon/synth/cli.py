@@ -7,6 +7,9 @@ G = source texel y; row 0 = top; read it with ``read_exr(path, channels=['R', 'G
 B channel the reader's default order is by name, G before R), ``DIR/preview.png`` (the view and light nearest the normal through the
 map), ``DIR/compare.png`` (the tiling baseline, left, beside the method, right) and ``DIR/synth.json``
 (method, parameters, time, figures of the method and of the tiling baseline).
+
+These flat outputs never rotate content, so their ``idmap.exr`` has no channel A (frame angle α = 0;
+only ``--mesh`` over own UVs with ``--direction`` writes one: ``surface.py``, ``charts`` step 6).
 """
 from __future__ import annotations
 
