@@ -90,7 +90,8 @@ def _params_text(params):
 
 def show_image(context, path, name=REPORT_IMAGE):
     """Load ``path`` into the image datablock ``name`` (reloaded when it exists) and show it in an Image
-    Editor: one of the window's, else a new window turned into one. Returns the image."""
+    Editor: one of the window's, else a new window turned into one. Returns ``(image, shown, message)``:
+    where it is shown, or — without a window (background mode, a script's context) — that it is loaded only."""
     img = bpy.data.images.get(name)
     if img is not None and os.path.abspath(bpy.path.abspath(img.filepath)) != os.path.abspath(path):
         bpy.data.images.remove(img)
@@ -100,18 +101,31 @@ def show_image(context, path, name=REPORT_IMAGE):
         img.name = name
     else:
         img.reload()
-    screen = getattr(context, "screen", None)
-    area = None
-    if screen is not None:
-        area = next((a for a in screen.areas if a.type == "IMAGE_EDITOR"), None)
-        if area is None and not bpy.app.background:
-            bpy.ops.wm.window_new()
-            area = bpy.context.window_manager.windows[-1].screen.areas[0]
-            area.type = "IMAGE_EDITOR"
+    area, where = image_editor_area(context)
     if area is not None:
         area.spaces.active.image = img
         area.tag_redraw()
-    return img
+    return img, area is not None, f"{img.name} ({img.size[0]}×{img.size[1]}): {where}"
+
+
+def image_editor_area(context):
+    """``(area, message)``: an Image Editor of the context's screen, else one in a new window; ``(None,
+    why)`` where there is no window to open one from (Blender has no windows in background mode)."""
+    screen = getattr(context, "screen", None)
+    if screen is not None:
+        area = next((a for a in screen.areas if a.type == "IMAGE_EDITOR"), None)
+        if area is not None:
+            return area, "shown in the Image Editor"
+    if bpy.app.background or getattr(context, "window", None) is None:
+        return None, ("loaded, not shown: no window here (background mode or a context without a window); "
+                      "open it in an Image Editor")
+    try:
+        bpy.ops.wm.window_new()
+        area = bpy.context.window_manager.windows[-1].screen.areas[0]
+        area.type = "IMAGE_EDITOR"
+    except (RuntimeError, IndexError, AttributeError) as e:
+        return None, f"loaded, not shown: a new window could not be opened ({e}); open it in an Image Editor"
+    return area, "shown in a new window"
 
 
 class BTF_OT_show_report_plot(bpy.types.Operator):
@@ -130,11 +144,11 @@ class BTF_OT_show_report_plot(bpy.types.Operator):
             self.report({"ERROR"}, f"no report plot found{': ' + path if path else ''} (run a quick report first)")
             return {"CANCELLED"}
         try:
-            img = show_image(context, bpy.path.abspath(path))
+            _img, shown, where = show_image(context, bpy.path.abspath(path))
         except RuntimeError as e:               # not an image Blender can read
             self.report({"ERROR"}, f"{path}: {e}")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"{img.name}: {img.size[0]}×{img.size[1]}")
+        self.report({"INFO"} if shown else {"WARNING"}, where)
         return {"FINISHED"}
 
 

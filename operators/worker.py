@@ -160,22 +160,36 @@ class BTF_OT_job_watch(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
-        if not _running:
-            return {"FINISHED"}
-        if event.type == "ESC" and event.value == "PRESS":
-            cancel_all()
-            return {"FINISHED"}
-        return {"PASS_THROUGH"}
+        return watch_event(event)
+
+
+def watch_event(event):
+    """What the Esc watcher does with one window event (``event.type``, ``event.value``): Esc pressed cancels
+    every running job (killed, staging removed) and ends the watcher; with no job left it ends; anything
+    else passes through to Blender. Returns the modal operator's result set."""
+    if not _running:
+        return {"FINISHED"}
+    if event.type == "ESC" and event.value == "PRESS":
+        cancel_all()
+        return {"FINISHED"}
+    return {"PASS_THROUGH"}
+
+
+def status_text():
+    """The status bar's text for the first running job (stage, progress, ETA; Esc hint), or None."""
+    if not _running:
+        return None
+    ui = _running[0]
+    return status_line(ui.job.snapshot(), ui.job.label) + "  (Esc: cancel)"
 
 
 def draw_status(self, context):
     """Status bar: the running job's stage, progress and ETA, and its Cancel button."""
-    if not _running:
+    text = status_text()
+    if text is None:
         return
-    ui = _running[0]
-    snap = ui.job.snapshot()
     row = self.layout.row(align=True)
-    row.label(text=status_line(snap, ui.job.label) + "  (Esc: cancel)", icon="TIME")
+    row.label(text=text, icon="TIME")
     row.operator(BTF_OT_job_cancel.bl_idname, text="", icon="CANCEL")
 
 
