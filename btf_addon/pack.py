@@ -247,8 +247,11 @@ def material_hits(analysis, material):
     return out
 
 
-def seen_view_dirs(analysis, material, between=True):
+def seen_view_dirs(analysis, material, between=True, frame_angle=None):
     """Local view directions ``(N, 3)`` of every hit of ``material`` (towards the camera).
+
+    ``frame_angle``: None, or ``uv (N, 2) -> α (N,)`` radians of a coverage map that turns the frame (own UVs,
+    ``render.coverage_images``): the directions are then those in the turned frame the shader looks up.
 
     ``between``: also the directions a render pixel between two analysis pixels sees — the arc midpoints
     (¼, ½, ¾) between 4-neighbour hits, and at a silhouette (a hit beside a grid pixel that is not one,
@@ -260,6 +263,9 @@ def seen_view_dirs(analysis, material, between=True):
         o, d, *_ = camera_rays(view["camera"], view.get("grid"))
         F = local_frames(h["N"], h["T"])
         v = np.einsum("nij,nj->ni", F, -d[h["pixel"]])
+        if frame_angle is not None:
+            from .synth.coverage import rotate_to_frame
+            v = rotate_to_frame(v, frame_angle(h["uv"]))
         dirs.append(v)
         if not between:
             continue
@@ -669,10 +675,17 @@ def folder_bytes(folder):
 def plan_pack(lf, analysis, material, error_budget=DEFAULT_ERROR_BUDGET, view_margin_deg=DEFAULT_VIEW_MARGIN_DEG,
               mip_margin=DEFAULT_MIP_MARGIN):
     """What to drop for ``material`` (a dict; the arrays under ``_``-keys)."""
-    direct = seen_view_dirs(analysis, material, between=False)
+    cov = getattr(lf, "coverage", None)
+    turn = None
+    if cov is not None and cov.frame_rotation:
+        # own-UV coverage turns the frame by the α at tap 0 (level 0 here; a chart's gutters hold its α)
+        def turn(uv):
+            rows, cols, _ = cov.output_taps(uv)
+            return cov.frame_angle(rows[:, 0], cols[:, 0])
+    direct = seen_view_dirs(analysis, material, between=False, frame_angle=turn)
     if not len(direct):
         raise BTFError(f"material {material!r}: no camera view shows it (nothing to pack for)")
-    dirs = seen_view_dirs(analysis, material)
+    dirs = seen_view_dirs(analysis, material, frame_angle=turn)
     mask = view_texels_needed(dirs, lf.lookup_size, view_margin_deg)
     kept = kept_views(lf, mask)
     maj, mnr = footprints(analysis, material, *_surface_size(lf))
