@@ -502,3 +502,18 @@ def test_closure_path_turns_the_frame(bpy, ext, turned, tmp_path, deg):
     wrong, _ = _turned_reference(ci.coverage_source(clo, turned["synth"][deg]), deg, *ORBIT, closure_views="blend",
                                  rotate=False)
     _check(f"closures {deg}° orbit", img, truth, wrong, mask, 3e-3)
+
+
+def test_pack_keeps_the_views_the_turned_frame_reads(turned, tmp_path):
+    """Packing for a camera keeps the views seen in the frame the shader looks up — turned by α over the
+    chart (90°, a far oblique camera: its views lie in a narrow azimuth range): the reference render of the
+    packed folder equals the full folder's (the views the unturned frame would keep lie 90° off)."""
+    from btf_addon import pack
+    cam, sun, size = "orbit:60,120,4", "sun:60,0", (32, 32)
+    a = pack.reference_analysis(turned["factors"][90], cameras=[cam], lights=[sun], size=size)
+    r = pack.pack_factors(turned["factors"][90], a, "BTF", str(tmp_path / "packed"), error_budget=0.0)
+    assert 0 < r["views"]["kept"] < 15
+    full = ref.render(fi.load_factor_images(turned["factors"][90]), "plane", cam, [sun], size=size)
+    packed = ref.render(fi.load_factor_images(str(tmp_path / "packed")), "plane", cam, [sun], size=size)
+    print(f"FIG pack 90° map: views kept {r['views']['kept']}/15, packed vs full {rel_rmse(packed, full):.2e}")
+    assert full.max() > 0 and np.array_equal(full, packed)
