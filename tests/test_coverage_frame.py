@@ -12,11 +12,12 @@ same sample on a plane with unturned UVs (α = 0; its frame is the world frame, 
   phase at which the square cuts the rib period differs, measured ≤ 7e-4 of the peak; bound 3e-3);
 * with α forced to 0 on the same map (the bug this fixes) both differ clearly (≥ 10× the bound).
 
-Blender paths (marker ``bpy``; 48² px, 4 samples): OSL, the real-time group in Cycles and the closure group
-render the 90°/30° planes like the reference evaluated through the same map on that plane (UVs turned in
-Blender exactly as the synthesized mesh's; bounds 5e-3 against the factor folder's emulation, 3e-3 for the
-closures against the model through ``Coverage``, measured ≤ 1.3e-4), and the reference with α forced to 0
-lies more than twice the bound away (0.012–0.79), so a path that ignores α fails.
+Blender paths (marker ``bpy``; 48² px, 4 samples): OSL, the real-time group in Cycles (and once in EEVEE)
+and the closure group render the 90°/30° planes like the reference evaluated through the same map on that
+plane (UVs turned in Blender exactly as the synthesized mesh's; bounds 5e-3 against the factor folder's
+emulation, EEVEE 1e-2, 3e-3 for the closures against the model through ``Coverage``; measured ≤ 1.3e-4,
+EEVEE 4e-4), and the reference with α forced to 0 lies more than twice the bound away (0.012–0.79), so a
+path that ignores α fails. Packing for a camera keeps the views the turned frame reads.
 """
 import json
 import os
@@ -431,7 +432,7 @@ def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="sto
     return img.reshape(size[1], size[0], 3), inner.reshape(size[1], size[0])
 
 
-def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samples=4):
+def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samples=4, engine="cycles"):
     S = _mod("scene")
     scene = S.reset()
     obj = S.build_plane(scene, 1, 1)
@@ -442,9 +443,9 @@ def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samp
     obj.data.update()
     S.add_camera(scene, parse_camera(camera))
     S.add_light(scene, parse_light(light))
-    S.setup_render(scene, "cycles", samples, size)
+    S.setup_render(scene, engine, samples, size)
     obj.data.materials.append(build(scene))
-    if svm:
+    if engine == "cycles" and svm:
         scene.cycles.shading_system = False
     out = os.path.join(tmp, f"r{len(os.listdir(tmp))}.exr")
     S.render_to(scene, out)
@@ -482,6 +483,19 @@ def test_realtime_path_in_cycles_turns_the_frame(bpy, ext, turned, tmp_path, deg
     truth, mask = _turned_reference(fi.load_factor_images(d), deg, *view)
     wrong, _ = _turned_reference(fi.load_factor_images(d), deg, *view, rotate=False)
     _check(f"realtime {deg}° {view}", img, truth, wrong, mask, 5e-3)
+
+
+@pytest.mark.bpy
+def test_realtime_path_in_eevee_turns_the_frame(bpy, ext, turned, tmp_path):
+    """EEVEE gets its own group (no fast path): the 90° plane; measured 4e-4 against the emulation, bound 1e-2
+    (test_coverage_render allows EEVEE 3e-2; the α-forced-0 picture is 0.077 away)."""
+    ng = _mod("nodegroups")
+    d = turned["factors"][90]
+    img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), 90, *TOP,
+                         str(tmp_path), engine="eevee")
+    truth, mask = _turned_reference(fi.load_factor_images(d), 90, *TOP)
+    wrong, _ = _turned_reference(fi.load_factor_images(d), 90, *TOP, rotate=False)
+    _check("realtime eevee 90°", img, truth, wrong, mask, 1e-2)
 
 
 @pytest.mark.bpy
