@@ -1,8 +1,9 @@
 """Blender-side rendering: the OSL BTF shader, light wiring, scene builders and the ``render`` job.
 
 Every module here imports bpy; importing this package alone does not.
-``register()`` installs the light-wiring handler (``lights.register``) and the render-time check of the
-factor images (``guard.register``).
+``register()`` installs the light-wiring handler (``lights.register``; it imports the OSL module and the
+node-group builder when a material first needs them) and the render-time check of the factor images
+(``guard.register``).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ def register():
 
     from . import guard, lights
     lights.set_osl_loader(lambda: importlib.import_module(".osl_material", __name__))
+    lights.set_realtime_loader(lambda: importlib.import_module(".nodegroups", __name__))
     lights.register()
     guard.register()
 
