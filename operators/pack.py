@@ -24,6 +24,7 @@ def _packable(mat):
 def pack_material(context, mat, budget):
     """Pack ``mat`` for ``context.scene``'s cameras and re-build it on the packed folder; returns
     (new material, pack report). Raises BTFError."""
+    from ..shaders import materials as M
     from ..shaders import scene_analysis as SA
     from . import apply_material as AM
     from .prefs import material_folder
@@ -36,21 +37,16 @@ def pack_material(context, mat, budget):
     rep = reports.get(mat.name) or {}
     if rep.get("status") != "ok":
         raise BTFError(f"{mat.name}: {rep.get('status', 'not in the scene')}: nothing packed")
-    objs = [o for o in scene.objects if o.type == "MESH" and any(s.material is mat for s in o.material_slots)]
-    name, path = mat.name, mat.get("btf_path", "osl")
-    mat.name = f"{name} (full)"
-    try:
-        new = AM.apply_btf_material(objs, path, rep["out"], scene, name=name)
-    except BaseException:
-        mat.name = name
-        raise
+    # the same path and slots; a real-time group with the scene's light kinds only
+    new = M.apply_packed(mat, rep["out"], scene, cache_dir=AM._cache_dir)
     err = rep.get("render_error") or {}
     new[PACK_PROP] = json.dumps({"bytes_before": rep["bytes"]["before"], "bytes_after": rep["bytes"]["after"],
                                  "render_rel_rmse": err.get("rel_rmse"), "views_kept": rep["views"]["kept"],
                                  "views": rep["views"]["of"], "mip_levels_dropped": rep["mip"]["dropped_levels"],
                                  "components_kept": rep["components"]["kept"],
                                  "components": rep["components"]["before"], "folder": rep["out"],
-                                 "full": mat.name, "budget": budget})
+                                 "full": mat.name, "budget": budget,
+                                 "nothing_dropped": bool(rep.get("nothing_dropped"))})
     return new, rep
 
 
@@ -82,6 +78,10 @@ class BTF_OT_pack_scene(bpy.types.Operator):
         finally:
             wm.progress_end()
         b, err = rep["bytes"], (rep.get("render_error") or {}).get("rel_rmse")
+        if rep.get("nothing_dropped"):
+            self.report({"INFO"}, f"{new.name}: nothing to drop for this scene: the original files are kept "
+                                  f"({b['after']:,} bytes)")
+            return {"FINISHED"}
         self.report({"INFO"}, f"{new.name}: {b['before']:,} → {b['after']:,} bytes "
                               f"({100 * b['saved_fraction']:.0f} % saved), render error "
                               f"{err if err is not None else float('nan'):.1e}")

@@ -300,15 +300,8 @@ def pack_materials(scene, job, cameras, built, targets):
             entry["pack_error"] = (rep or {}).get("status", "not analysed")
             continue
         try:
-            objs = [o for o in scene.objects if o.type == "MESH"
-                    and any(sl.material is mat for sl in o.material_slots)]
-            name = mat.name                     # the packed material takes the name; the full one steps aside
-            mat.name = f"{name} (full)"
-            try:
-                new = AM.apply_btf_material(objs, m["path"], rep["out"], scene, name=name)
-            except BaseException:
-                mat.name = name
-                raise
+            # the packed material takes the name (the full one steps aside) and, real-time, the shots' light kinds
+            new = AM.apply_packed(mat, rep["out"], scene)
             out[m["name"]] = new
             err = rep["render_error"] or {}
             entry["pack"] = {"folder": rep["out"], "bytes_before": rep["bytes"]["before"],
@@ -316,7 +309,8 @@ def pack_materials(scene, job, cameras, built, targets):
                              "render_rel_rmse": err.get("rel_rmse"), "views_kept": rep["views"]["kept"],
                              "views": rep["views"]["of"], "mip_levels_dropped": rep["mip"]["dropped_levels"],
                              "components_kept": rep["components"]["kept"],
-                             "components": rep["components"]["before"], "pack_s": rep["pack_s"]}
+                             "components": rep["components"]["before"], "pack_s": rep["pack_s"],
+                             "nothing_dropped": bool(rep.get("nothing_dropped"))}
             B.progress(f"{m['name']}: packed {rep['bytes']['before']:,} → {rep['bytes']['after']:,} bytes "
                        f"({100 * rep['bytes']['saved_fraction']:.0f} % saved, render error "
                        f"{err.get('rel_rmse', float('nan')):.1e}) → {rep['out']}")

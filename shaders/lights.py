@@ -27,6 +27,14 @@ regenerates the script of an OSL node whose signature is stale, and the
 material that was wired. The world HDRI is handled the same way: a changed
 environment image or strength re-runs the median cut
 (``osl_material.sync_environment``).
+
+A real-time node group built for the scene's light kinds only (``nodegroups.build_realtime_group(…,
+light_kinds=…)``, as packing builds it; recorded in the group's ``btf_light_kinds``) has no code for the
+other kinds: when the lights wired to it include a kind it lacks (a point light added to a sun-only scene),
+:func:`wire_lights` rebuilds the group with the union of both and swaps it in for every group node that
+used it (any material: a group with more kinds renders the same for every one of them). A kind that goes
+away keeps the larger group: it renders identically, and removing and re-adding a light (or undoing and
+redoing it) would otherwise rebuild the group — about a second — each time.
 """
 from __future__ import annotations
 
@@ -54,6 +62,21 @@ def scene_lights(scene, max_lights=None):
                      if o.type == "LIGHT" and not o.hide_render and o.data.type in KIND_CODE),
                     key=lambda o: o.name)
     return lights if max_lights is None else lights[:max_lights]
+
+
+# what the real-time group lights each light type as (``nodegroups.LIGHT_KIND_OF``: spot and area as points)
+REALTIME_KIND = {"POINT": "point", "SUN": "sun", "SPOT": "point", "AREA": "point"}
+LIGHT_KINDS_PROP = "btf_light_kinds"
+
+
+def realtime_kinds(lights):
+    """The real-time group's kinds for these light objects: a sorted subset of ["point", "sun"]."""
+    return sorted({REALTIME_KIND[o.data.type] for o in lights})
+
+
+def scene_realtime_kinds(scene, max_lights=None):
+    """:func:`realtime_kinds` of the lights a real-time group with ``max_lights`` slots is wired to."""
+    return realtime_kinds(scene_lights(scene, max_lights))
 
 
 def light_signature(lights):
@@ -175,6 +198,70 @@ def _osl():
     return _osl_hooks
 
 
+# A real-time group with recorded light kinds is rebuilt by nodegroups (above this module: it builds on the
+# light slots); shaders.register() gives a loader that imports it when a group first needs a rebuild.
+_realtime_loader = []
+
+
+def set_realtime_loader(load):
+    """``load()`` returns the module with ``build_realtime_group`` (shaders.nodegroups)."""
+    _realtime_loader[:] = [load]
+
+
+def _realtime_builder():
+    if not _realtime_loader:
+        raise RuntimeError("no real-time group builder: call shaders.register() first")
+    return _realtime_loader[0]().build_realtime_group
+
+
+def _kinds_missing(node, lights):
+    """The kinds of ``lights`` that the real-time group of ``node`` has no code for (sorted; [] if none,
+    or if the group evaluates every kind)."""
+    tree = getattr(node, "node_tree", None)
+    if node.bl_idname != "ShaderNodeGroup" or tree is None or LIGHT_KINDS_PROP not in tree:
+        return []
+    have = set(tree[LIGHT_KINDS_PROP])
+    return [k for k in realtime_kinds(lights) if k not in have]
+
+
+def _nested_trees(tree):
+    out, todo = [], [tree]
+    while todo:
+        t = todo.pop()
+        for n in t.nodes:
+            if n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None and n.node_tree not in out:
+                out.append(n.node_tree)
+                todo.append(n.node_tree)
+    return out
+
+
+def rebuild_for_kinds(node, kinds):
+    """Rebuild the real-time group of ``node`` with ``kinds`` (same folder, slots and fast path) and put the
+    new group into every group node that used the old one; the old group and its nested groups are removed
+    once nothing uses them, and the new one takes the old name. Returns the new group."""
+    old = node.node_tree
+    name = old.name
+    new = _realtime_builder()(f"{name} (kinds)", old["btf_factor_dir"], slot_count(node), sorted(kinds),
+                              fast_path=bool(old.get("btf_fast_path", True)))
+    for k in old.keys():            # what other code recorded on the group carries over
+        if k not in new:
+            new[k] = old[k]
+    for tree in [m.node_tree for m in bpy.data.materials if m.node_tree is not None] + list(bpy.data.node_groups):
+        if tree == new:
+            continue
+        for n in tree.nodes:
+            if n.bl_idname == "ShaderNodeGroup" and n.node_tree == old:
+                n.node_tree = new
+    if old.users == 0:
+        nested = _nested_trees(old)
+        bpy.data.node_groups.remove(old)
+        for t in nested:
+            if t.users == 0:
+                bpy.data.node_groups.remove(t)
+        new.name = name
+    return new
+
+
 def _is_btf_osl(node):
     return node.bl_idname == "ShaderNodeScript" and bool(node.get("btf_osl"))
 
@@ -192,7 +279,8 @@ def wire_lights(material_or_node, scene, max_lights=None):
     An OSL BTF node gets exactly one slot per light (its script is regenerated
     when the light signature changed); any other node (a node group with
     ``L{i}_*`` inputs) gets the first ``min(slots, max_lights)`` lights and its
-    remaining slots are switched off. Returns the wired light objects.
+    remaining slots are switched off. A real-time group built for fewer light kinds than its wired lights
+    have is rebuilt first (:func:`rebuild_for_kinds`). Returns the wired light objects.
     """
     lights = scene_lights(scene, max_lights)
     sig = light_signature(lights)
@@ -206,6 +294,9 @@ def wire_lights(material_or_node, scene, max_lights=None):
             use = lights
         else:
             use = lights[:slot_count(node)]
+            missing = _kinds_missing(node, use)
+            if missing:
+                rebuild_for_kinds(node, set(node.node_tree[LIGHT_KINDS_PROP]) | set(missing))
         for i, obj in enumerate(use):
             _wire_slot(node, i, obj)
         for i in range(len(use), slot_count(node)):
@@ -227,6 +318,10 @@ def _on_depsgraph_update(scene, depsgraph=None):
         stale = light_signature(lights) != mat[SIGNATURE_PROP]
         if not stale and mat.node_tree is not None:
             stale = any(_osl()["env_stale"](n, scene) for n in mat.node_tree.nodes if _is_btf_osl(n))
+        if not stale and mat.node_tree is not None:
+            # an undo can bring back a group of fewer kinds under the same lights
+            stale = any(_kinds_missing(n, lights[:slot_count(n)]) for n in mat.node_tree.nodes
+                        if n.bl_idname == "ShaderNodeGroup")
         if stale:
             wire_lights(mat, scene, None if ml < 0 else ml)
 

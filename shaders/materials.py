@@ -158,10 +158,8 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
         closure_dir = nodegroups.ensure_closure_dir(source, out_dir=derived_base(source, cache_dir) + ".closure")
         return nodegroups.build_closure_material(name, closure_dir, views=closure_views)
     if path == "realtime":
-        folder = factor_dir_for(source, "realtime", cache_dir)
-        if light_kinds is None:
-            return nodegroups.build_realtime_material(name, folder, max_lights, scene)
-        return nodegroups.build_realtime_material(name, folder, max_lights, scene, light_kinds=light_kinds)
+        return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime", cache_dir), max_lights,
+                                                  scene, light_kinds=light_kinds)
     if path == "osl":
         from . import osl_material
         mat = osl_material.build_osl_material(name, factor_dir_for(source, "osl", cache_dir), scene)
@@ -217,6 +215,26 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
     mat["btf_source"] = source
     assign(meshes, mat, scene)
     return mat
+
+
+def apply_packed(mat, folder, scene, cache_dir=None):
+    """Re-build BTF material ``mat`` on its packed ``folder`` for ``scene`` (``scene_analysis.pack_blend_scene``):
+    same path, name and light slots on the same objects; a real-time group holds only the light code of the
+    kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind later rebuilds
+    it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the new one."""
+    from .lights import scene_realtime_kinds
+    objs = [o for o in scene.objects if o.type == "MESH" and any(s.material is mat for s in o.material_slots)]
+    name, path = mat.name, mat.get("btf_path", "osl")
+    max_lights = int(mat.get("btf_max_lights", 4))
+    max_lights = max_lights if max_lights >= 1 else 4
+    kinds = scene_realtime_kinds(scene, max_lights) if path == "realtime" else None
+    mat.name = f"{name} (full)"
+    try:
+        return apply_btf_material(objs, path, folder, scene, max_lights=max_lights, name=name, cache_dir=cache_dir,
+                                  light_kinds=kinds)
+    except BaseException:
+        mat.name = name
+        raise
 
 
 def material_trees(mat):
