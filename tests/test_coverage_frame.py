@@ -130,15 +130,14 @@ def test_synth_writes_each_charts_angle_into_channel_a_gutters_included(turned):
     assert sorted(round(a, 6) for a in angles.values()) == [30.0, 90.0]
     assert rep["idmap"]["frame_rotation"] and rep["idmap"]["channels"]["A"].startswith("frame angle")
     alpha = read_exr(os.path.join(sd, "idmap.exr"), channels=["A"])[..., 0]
-    chart = np.load(os.path.join(sd, "charts.npy"))
-    raster = chart.copy()
+    chart = np.load(os.path.join(sd, "charts.npy"))          # gutters included, -1 beyond
     assert (chart >= 0).sum() > 0 and (chart < 0).sum() > 0
     want = np.where(chart >= 0, np.radians([angles.get(int(k), 0.0) for k in chart.ravel()]).reshape(chart.shape), 0)
     assert np.array_equal(alpha, want.astype(np.float32))
     # gutters (chart texels the triangles do not cover) hold their chart's α too
-    inside = A.rasterize(A.read_obj(os.path.join(sd, "atlas.obj")), A.charts_of(A.read_obj(os.path.join(sd, "atlas.obj"))),
-                         ATLAS, ATLAS)[0] >= 0
-    gutter = (raster >= 0) & ~inside
+    mesh = A.read_obj(os.path.join(sd, "atlas.obj"))
+    inside = A.rasterize(mesh, A.charts_of(mesh), ATLAS, ATLAS)[0] >= 0
+    gutter = (chart >= 0) & ~inside
     assert gutter.sum() > 0 and np.all(alpha[gutter] != 0)
 
 
