@@ -535,10 +535,11 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
     return out_dir
 
 
-def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic"):
+def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fast_path=True):
     """A material that is the native-closure BTF of a closure-image directory (or a BTF, fitted first).
 
-    ``views``: "stochastic" | "blend" (``build_closure_group``).
+    ``views``: "stochastic" | "blend"; ``fast_path``: through an ID map, the Cycles group's B-hint branch
+    (``build_closure_group``; False: per-corner only).
     """
     cdir = ensure_closure_dir(closure_dir_or_btf_dir)
     mat = _fresh_material(name)
@@ -547,7 +548,8 @@ def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic"):
     # Linear lookups, EEVEE must not (its Linear lookups MIP-map across tiles, _bilinear_closest)
     for target, filt, y in (("CYCLES", "linear", 0.0), ("EEVEE", "bilinear", -300.0)):
         grp = nt.nodes.new("ShaderNodeGroup")
-        grp.node_tree = build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt)
+        grp.node_tree = build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt,
+                                            fast_path)
         grp.label = f"BTF (native closures, {views} views, {target.title()})"
         grp.location = (0.0, y)
         out = nt.nodes.new("ShaderNodeOutputMaterial")
@@ -1292,10 +1294,12 @@ def _has_coverage(factor_dir):
     return bool(m.get("coverage"))
 
 
-def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None):
+def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None, fast_path=True):
     """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
 
     ``light_kinds``: None (each slot a sun or a point light) or the kinds the scene has (``build_realtime_group``).
+    ``fast_path``: through an ID map, the Cycles group's B-hint branch (False: per-corner only, the old
+    group, kept for the benchmark's side-by-side figures).
 
     In a Cycles scene a model too large for Cycles' SVM stack (``svm_stack_estimate`` above
     ``SVM_STACK_SAFE``: it would render black) is refused; EEVEE has no such limit.
@@ -1317,7 +1321,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         # through a map, one group per engine: Cycles' skips the branch a shading point does not take, EEVEE
         # would evaluate both (and MIP-map the fast one's Linear lookups across seams)
         nt = mat.node_tree
-        for target, fast, yy in (("CYCLES", True, 0.0), ("EEVEE", False, -300.0)):
+        for target, fast, yy in (("CYCLES", bool(fast_path), 0.0), ("EEVEE", False, -300.0)):
             grp = nt.nodes.new("ShaderNodeGroup")
             grp.node_tree = build_realtime_group(f"BTF Real-time {name} ({target.title()})", factor_dir,
                                                  max_lights, light_kinds, fast_path=fast)
