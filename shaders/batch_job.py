@@ -303,6 +303,7 @@ def pack_materials(scene, job, cameras, built, targets):
             # the packed material takes the name (the full one steps aside) and, real-time, the shots' light kinds
             new = AM.apply_packed(mat, rep["out"], scene)
             out[m["name"]] = new
+            kinds = sorted({k for t in AM.material_trees(new) for k in t.get("btf_light_kinds", [])})
             err = rep["render_error"] or {}
             entry["pack"] = {"folder": rep["out"], "bytes_before": rep["bytes"]["before"],
                              "bytes_after": rep["bytes"]["after"], "saved_fraction": rep["bytes"]["saved_fraction"],
@@ -310,7 +311,8 @@ def pack_materials(scene, job, cameras, built, targets):
                              "views": rep["views"]["of"], "mip_levels_dropped": rep["mip"]["dropped_levels"],
                              "components_kept": rep["components"]["kept"],
                              "components": rep["components"]["before"], "pack_s": rep["pack_s"],
-                             "nothing_dropped": bool(rep.get("nothing_dropped"))}
+                             "nothing_dropped": bool(rep.get("nothing_dropped")),
+                             "light_kinds": kinds if m["path"] == "realtime" else None}
             B.progress(f"{m['name']}: packed {rep['bytes']['before']:,} → {rep['bytes']['after']:,} bytes "
                        f"({100 * rep['bytes']['saved_fraction']:.0f} % saved, render error "
                        f"{err.get('rel_rmse', float('nan')):.1e}) → {rep['out']}")

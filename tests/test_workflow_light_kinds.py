@@ -98,12 +98,17 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
 
     # a point light joins: the handler (as the depsgraph calls it) rebuilds the group with both kinds
     name = ng.name
+    twin = packed.copy()                    # another material using the same group
+    full_tree = _group_node(full).node_tree
+    assert _group_node(twin).node_tree == ng
     S.add_light(scn, parse_light(POINT))
     L._on_depsgraph_update(scn)
     node = _group_node(packed)
     assert list(node.node_tree[L.LIGHT_KINDS_PROP]) == ["point", "sun"]
     assert node.node_tree.name == name and len(node.node_tree.nodes) == n_general
     assert bpy.data.node_groups.get(name) == node.node_tree                # the old one is gone, not renamed
+    assert _group_node(twin).node_tree == node.node_tree                    # swapped for every user
+    assert _group_node(full).node_tree == full_tree                         # the general groups untouched
     assert not any(g.users == 0 for g in bpy.data.node_groups), [g.name for g in bpy.data.node_groups if not g.users]
     assert [o.name for o in L.scene_lights(scn, 2)] == [
         o.name for o in sorted((o for o in scn.objects if o.type == "LIGHT"), key=lambda o: o.name)]
@@ -120,3 +125,18 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
     bpy.data.objects.remove(next(o for o in scn.objects if o.type == "LIGHT" and o.data.type == "POINT"))
     L._on_depsgraph_update(scn)
     assert _group_node(packed).node_tree == tree
+
+
+def test_a_packing_batch_builds_the_real_time_group_for_its_lights(fmf, tmp_path):
+    """``btf batch`` packs by default: its real-time material is re-built with the product scene's light
+    kinds (a sun) and the shots render."""
+    from btf_addon import batch as B
+    job = {"materials": [{"name": "pl", "factors": fmf, "path": "realtime"}],
+           "shots": [{"name": "front", "camera": "orbit:60,-90,2.6"}], "resolution": [32, 24], "samples": 2,
+           "out": str(tmp_path / "out")}
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    summary = B.run_batch(str(tmp_path / "job.json"))
+    assert summary["ok"], summary
+    pk = summary["materials"][0]["pack"]
+    assert pk["light_kinds"] == ["sun"], pk
+    assert summary["shots"][0]["status"] == "ok"
