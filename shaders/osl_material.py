@@ -61,7 +61,7 @@ SHADER_NAME = "btf_material"
 NODE_FLAG = "btf_osl"
 OPTIONS_PROP = "btf_options"
 DEFAULT_OPTIONS = {"area_samples": 2, "env_samples": 1, "env_lights": 64, "ambient": 0.0,
-                   "env_file": "", "env_count": 0, "mip": True}
+                   "env_file": "", "env_count": 0, "mip": True, "level_dispatch": "fetch"}
 ENV_KEY_PROP = "btf_env_key"
 
 
@@ -167,11 +167,22 @@ def _rgba(group, n, color="cf", alpha="al"):
     return [(4 * group + c, f"{color}[{c}]" if c < 3 else alpha) for c in range(4) if 4 * group + c < n]
 
 
-class _Gen:
-    """Writes the OSL for one factor-image manifest (constants baked in)."""
+LEVEL_DISPATCH = ("fetch", "block", "name")
 
-    def __init__(self, m, mip=True):
+
+class _Gen:
+    """Writes the OSL for one factor-image manifest (constants baked in).
+
+    ``level_dispatch`` (layouts that read the factor images' own MIP levels): ``"fetch"`` writes the
+    spatial code once, with the level (a runtime ``lvl``) choosing only the file of each texture call;
+    ``"block"`` writes the whole tap and fetch code once per level (the earlier layout, kept for the
+    benchmark: the same values, but n_levels copies for OSL to optimize and JIT at every render)."""
+
+    def __init__(self, m, mip=True, level_dispatch="fetch"):
+        if level_dispatch not in LEVEL_DISPATCH:
+            raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
         self.mip = bool(mip)
+        self.dispatch = level_dispatch
         md, sp, an = m["model"], m["spatial"], m["angular"]
         self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
         self.D = int(md["n_model_channels"])
@@ -201,11 +212,15 @@ class _Gen:
         self.cov = m.get("coverage")
         self.oiio_mip = self.set_mode == "shared" and not self.clustered and self.cov is None
         self.n_levels = len(self.level_dims) if (self.mip and not self.oiio_mip) else 1
+        # the frame angle α (map channel A) turns the angular frame; a map without it emits no rotation code
+        self.rotation = bool(self.cov is not None and self.cov.get("frame_rotation") and not self.cov.get("wang"))
         if self.cov is not None:
             self.n_levels = min(self.n_levels, int(self.cov["levels"]))
             self.gw, self.gh = int(self.cov["width"]), int(self.cov["height"])
         else:
             self.gw, self.gh = self.tw, self.th
+        # one copy of the spatial code whose fetches pick their level's file (None), or one per level
+        self.runtime_level = self.n_levels > 1 and self.dispatch != "block"
 
     # -- small emitters --------------------------------------------------------------
     @staticmethod
@@ -217,6 +232,54 @@ class _Gen:
 
     def cluster_params(self):
         return [f"f_cluster{self.level_suffix(lv)}" for lv in range(self.n_levels)] if self.clustered else []
+
+    def level_blocks(self):
+        """The levels the spatial code is written for: ``[None]`` (one copy, runtime ``lvl``) or each level."""
+        return [None] if (self.runtime_level or self.n_levels == 1) else list(range(self.n_levels))
+
+    def dims(self, level):
+        """OSL expressions (int tile w, int tile h, float atlas w, float atlas h) of MIP ``level``
+        (None: the runtime ``lvl``, from the constant tables ``level_tables`` declares)."""
+        if level is None and self.n_levels > 1:
+            return "btf_ltw[lvl]", "btf_lth[lvl]", "btf_lsw[lvl]", "btf_lsh[lvl]"
+        tw, th, sw, sh = self.level_dims[level or 0]
+        return str(tw), str(th), f"{sw}.0", f"{sh}.0"
+
+    def level_tables(self, ind):
+        if not self.runtime_level:
+            return []
+        cols = list(zip(*self.level_dims[:self.n_levels]))
+        fmt = [("int", "btf_ltw", "{}"), ("int", "btf_lth", "{}"), ("float", "btf_lsw", "{}.0"),
+               ("float", "btf_lsh", "{}.0")]
+        return [f"{ind}{t} {name}[{self.n_levels}] = {{{', '.join(f.format(v) for v in col)}}};"
+                for (t, name, f), col in zip(fmt, cols)]
+
+    def level_fetch(self, names, level, call, ind, target="cf"):
+        """Statements declaring ``color target`` = ``call`` (a format string with ``{f}`` for the file) on
+        the file of MIP ``level`` out of ``names`` (one per level); level None: the runtime ``lvl`` picks it,
+        each branch a texture call on a constant file name (OSL resolves those once, at JIT time)."""
+        if level is not None or self.n_levels == 1:
+            return [f"{ind}color {target} = {call.format(f=names[level or 0])};"]
+        if self.dispatch == "name":
+            return [f"{ind}string nm_[{self.n_levels}] = {{{', '.join(names)}}};",
+                    f"{ind}color {target} = {call.format(f='nm_[lvl]')};"]
+        s = [f"{ind}color {target};"]
+        for lv in range(self.n_levels):
+            head = "else" if lv == self.n_levels - 1 else ("if" if lv == 0 else "else if") + f" (lvl == {lv})"
+            s.append(f"{ind}{head} {target} = {call.format(f=names[lv])};")
+        return s
+
+    def linear_fetch(self, arr, g, s, t, ind, level=0, derivs="0, 0, 0, 0, ", weight=None):
+        """Statements ``arr[p] = `` (with ``weight``: ``arr[p] += weight ·``) spatial group ``g`` filtered
+        bilinearly (periodic wrap) at (s, t) of MIP ``level``; ``derivs`` the texture call's derivative
+        arguments (empty: the ray's, so OIIO picks from its own MIP chain). At a texel centre the
+        bilinear weights are (1, 0, 0, 0): the texel itself."""
+        names = [f"f_sg{g:02d}{self.level_suffix(lv)}" for lv in range(self.n_levels)]
+        call = f'texture({{f}}, {s}, {t}, {derivs}"interp", "linear", "wrap", "periodic", "alpha", al)'
+        out = [f"{ind}{{ float al = 0;"] + self.level_fetch(names, level, call, ind + "  ", "c")
+        op = "=" if weight is None else f"+= {weight} *"
+        out += [f"{ind}  {arr}[{p}] {op} {val};" for p, val in _rgba(g, self.P, "c")]
+        return out + [f"{ind}}}"]
 
     def contract(self, g, a):
         """OSL expression list z[d] = Σ_j g[..]·a[..]."""
@@ -284,24 +347,35 @@ class _Gen:
 
     def spatial_closest(self, arr, set_expr, row, col, ind, weight=None, level=0):
         """Statements filling (or accumulating ``weight``·) float ``arr[P]`` from G of set at a tile texel
-        of MIP ``level``."""
-        tw, th, sw, sh = self.level_dims[level]
-        sfx = self.level_suffix(level)
+        of MIP ``level`` (None: the runtime ``lvl``)."""
+        tw, th, sw, sh = self.dims(level)
         s = [f"{ind}{{",
              f"{ind}    int ss = {set_expr};",
              f"{ind}    int pc = (ss % {self.tiles_x}) * {tw} + ({col});",
              f"{ind}    int pr = (ss / {self.tiles_x}) * {th} + ({row});"]
         for g in range(self.nsg):
-            s.append(f"{ind}    {{ float al; color cf = btf_texel(f_sg{g:02d}{sfx}, pc, pr, {sw}.0, {sh}.0, al);")
+            names = [f"f_sg{g:02d}{self.level_suffix(lv)}" for lv in range(self.n_levels)]
+            s += [f"{ind}    {{ float al = 0;"]
+            s += self.level_fetch(names, level, f"btf_texel({{f}}, pc, pr, {sw}, {sh}, al)", ind + "      ")
             for p, val in _rgba(g, self.P):
                 s.append(f"{ind}      {arr}[{p}] {'+=' if weight else '='} {weight + ' * ' if weight else ''}{val};")
             s.append(f"{ind}    }}")
         s.append(f"{ind}}}")
         return s
 
+    def cluster_fetch(self, target, col, row, ind, level):
+        """Statement block setting int ``target`` to the cluster index at tile texel (col, row) of ``level``."""
+        tw, th = self.dims(level)[:2]
+        names = [f"f_cluster{self.level_suffix(lv)}" for lv in range(self.n_levels)]
+        return ([f"{ind}{{ float al = 0;"]
+                + self.level_fetch(names, level, f"btf_texel({{f}}, {col}, {row}, (float){tw}, (float){th}, al)",
+                                   ind + "  ", "kk")
+                + [f"{ind}  {target} = (int)(kk[0] + 0.5); }}"])
+
     def cover_helper(self):
         """OSL ``btf_cover_taps``: the 4 bilinear taps of the coverage's output grid at MIP level ``lvl``,
-        each mapped to the factors' level-``lvl`` source texel (``coverage_images.CoverageMap``)."""
+        each mapped to the factors' level-``lvl`` source texel (``coverage_images.CoverageMap``), and the
+        map's channel A at tap 0 (the frame angle, where the map has one)."""
         if self.cov is None:
             return ""
         W, H = self.gw, self.gh
@@ -325,7 +399,8 @@ class _Gen:
                   "    int w = btf_edge(btf_wx(cx), btf_wy(cy), 1), e = btf_edge(btf_wx(cx + 1), btf_wy(cy), 1);",
                   "    return n + 2 * e + 4 * so + 8 * w;",
                   "}"]
-        s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], output float tapw[4])",
+        s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
+              "output float tapw[4], output float a0)",
               "{",
               "    int sc = 1 << lvl;",
               f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
@@ -335,6 +410,7 @@ class _Gen:
               "    int x0 = (int)x0f, y0 = (int)y0f;",
               "    int cs[4] = {x0, x0 + 1, x0, x0 + 1}, rs[4] = {y0, y0, y0 + 1, y0 + 1};",
               "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
+              "    a0 = 0;",
               "    for (int k = 0; k < 4; k++) {",
               "        int c = cs[k] * sc, r = rs[k] * sc;"]
         if wraps:
@@ -350,6 +426,7 @@ class _Gen:
         # neighbours' taps follow without fetching them (coverage_images.contiguity)
         s += ["        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
               "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
+              "        if (k == 0) a0 = al;",
               "        if (k == 0 && lvl == 0 && m[2] > 0.5) {",
               f"            tapc[1] = btf_imod(tapc[0] + 1, {self.tw}); tapr[1] = tapr[0];",
               f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {self.th});",
@@ -361,32 +438,25 @@ class _Gen:
         return "\n".join(s) + "\n"
 
     # -- the per-shading-point prologue ---------------------------------------------
-    def prologue(self):
+    def _per_level(self, ind, emit):
+        """``emit(level, ind)`` once (runtime level) or in an if-chain over the levels."""
+        blocks = self.level_blocks()
+        if blocks == [None] or blocks == [0]:
+            return [f"{ind}{{"] + emit(blocks[0], ind + "    ") + [f"{ind}}}"]
+        s = []
+        for lv in blocks:
+            s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{"] + emit(lv, ind + "    ") + [f"{ind}}}"]
+        return s
+
+    def taps(self):
+        """Statements before the view direction is known: the level, the 4 taps (through the map), and
+        with a frame rotation ``btf_alpha`` (the map's A at tap 0)."""
         ind = "    "
         s = [f"{ind}int tapc[4], tapr[4];", f"{ind}float tapw[4];"]
         if self.oiio_mip:
-            # one tile: OIIO's own periodic bilinear filter is the documented filter. With ``mip`` the
-            # lookup keeps the UV derivatives (ray differentials) and OIIO filters from the MIP chain
-            # it builds for the file (Cycles runs its texture system with automip: the same 2×2 box
-            # levels as the factor images' own chain); without, explicit zero derivatives = level 0
-            derivs = "" if self.mip else "0, 0, 0, 0, "
-            s += [f"{ind}float g[{self.P}];"]
-            for g in range(self.nsg):
-                s.append(f"{ind}{{ float al = 0; color c = texture(f_sg{g:02d}, UV[0], 1 - UV[1], {derivs}"
-                         f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
-                for p, val in _rgba(g, self.P, "c"):
-                    s.append(f"{ind}  g[{p}] = {val};")
-                s.append(f"{ind}}}")
             return s
-        if self.set_mode == "shared" and not self.clustered:     # coverage: G blended over the 4 mapped corners
-            s += self.zero("g", self.P, ind)
-        elif self.set_mode == "shared":
-            for c in range(4):
-                s += [f"{ind}float gc{c}[{self.P}];", f"{ind}int kc{c};"]
-        elif self.set_mode == "view":
-            for a in range(3):
-                s += self.zero(f"gv{a}", self.P, ind)
-        s += [f"{ind}int lvl = 0;"]
+        s += [f"{ind}int lvl = 0;", f"{ind}float btf_alpha = 0;"]
+        s += self.level_tables(ind)
         if self.n_levels > 1:
             # the level whose texels match the ray footprint (nearest level, 2×2 box chain): the
             # longer UV derivative in level-0 texels, log2, rounded, within the chain
@@ -395,45 +465,97 @@ class _Gen:
                   f"{ind}    float fpy = length(vector(Dy(UV[0]) * {self.gw}, Dy(UV[1]) * {self.gh}, 0));",
                   f"{ind}    lvl = (int)clamp(floor(log2(max(max(fpx, fpy), 1e-8)) + 0.5), 0, {self.n_levels - 1});",
                   f"{ind}}}"]
-        for lv in range(self.n_levels):
-            tw, th = self.level_dims[lv][:2]
-            i2 = ind + "    "
-            taps = f"btf_taps(UV, {tw}.0, {th}.0, tapc, tapr, tapw);" if self.cov is None else \
-                f"btf_cover_taps(f_cov, UV, {lv}, tapc, tapr, tapw);"
-            s += [f"{ind}{'if' if lv == 0 else 'else if'} (lvl == {lv}) {{", f"{i2}{taps}"]
+
+        def emit(lv, i2):
+            if self.cov is not None:
+                return [f"{i2}btf_cover_taps(f_cov, UV, {'lvl' if lv is None else lv}, tapc, tapr, tapw, btf_alpha);"]
+            tw, th = self.dims(lv)[:2]
+            return [f"{i2}btf_taps(UV, (float){tw}, (float){th}, tapc, tapr, tapw);"]
+        return s + self._per_level(ind, emit)
+
+    def frame_rotation(self):
+        """Statements turning the tangent frame by the map's frame angle: x' = cos α·T + sin α·B, y' = N × x'."""
+        if not self.rotation:
+            return []
+        return ["    if (btf_alpha != 0) {",
+                "        tx_ = normalize(cos(btf_alpha) * tx_ + sin(btf_alpha) * ty_);",
+                "        ty_ = cross(nn, tx_);",
+                "    }"]
+
+    def spatial(self):
+        """Statements reading the spatial factors at the taps (after the view lookup: per-view sets need it)."""
+        ind = "    "
+        if self.oiio_mip:
+            # one tile: OIIO's own periodic bilinear filter is the documented filter. With ``mip`` the
+            # lookup keeps the UV derivatives (ray differentials) and OIIO filters from the MIP chain
+            # it builds for the file (Cycles runs its texture system with automip: the same 2×2 box
+            # levels as the factor images' own chain); without, explicit zero derivatives = level 0
+            s = [f"{ind}float g[{self.P}];"]
+            for g in range(self.nsg):
+                s += self.linear_fetch("g", g, "UV[0]", "1 - UV[1]", ind, derivs="" if self.mip else "0, 0, 0, 0, ")
+            return s
+        s = []
+        if self.set_mode == "shared" and not self.clustered:     # coverage: G blended over the 4 mapped corners
+            s += self.zero("g", self.P, ind)
+        elif self.set_mode == "shared":
+            for c in range(4):
+                s += [f"{ind}float gc{c}[{self.P}];", f"{ind}int kc{c};"]
+        elif self.set_mode == "view":
+            for a in range(3):
+                s += self.zero(f"gv{a}", self.P, ind)
+
+        def emit(lv, i2):
+            tw, th = self.dims(lv)[:2]
+            out = []
             if self.set_mode == "shared" and not self.clustered:
                 # taps that form a translated 2×2 source block (inside a patch): one bilinear fetch per group
-                # at the source position equals the 4-corner blend; across a seam, the 4 corners Closest
-                sfx = self.level_suffix(lv)
-                s += [f"{i2}if (tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0] && tapc[2] == tapc[0] && "
-                      f"tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[3] == tapc[1] && tapr[3] == tapr[2]) {{",
-                      f"{i2}    float s_ = (tapc[0] + 0.5 + tapw[1] + tapw[3]) / {tw}.0, "
-                      f"t_ = (tapr[0] + 0.5 + tapw[2] + tapw[3]) / {th}.0;"]
+                # at the source position equals the 4-corner blend; across a seam, the 4 corners' texels
+                translated = (f"tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0] && tapc[2] == tapc[0] && "
+                              f"tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[3] == tapc[1] && tapr[3] == tapr[2]")
+                centre = (f"float s_ = (tapc[0] + 0.5 + tapw[1] + tapw[3]) / (float){tw}, "
+                          f"t_ = (tapr[0] + 0.5 + tapw[2] + tapw[3]) / (float){th};")
+                if self.dispatch == "block":        # the earlier layout: two fetch sites, the 4 corners unrolled
+                    out += [f"{i2}if ({translated}) {{", f"{i2}    {centre}"]
+                    for g in range(self.nsg):
+                        out += self.linear_fetch("g", g, "s_", "t_", i2 + "    ", level=lv)
+                    out += [f"{i2}}} else {{"]
+                    for c in range(4):
+                        out += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2 + "    ",
+                                                    weight=f"tapw[{c}]", level=lv)
+                    return out + [f"{i2}}}"]
+                # one fetch site per group: 1 bilinear fetch, or 4 at the corners' texel centres (where the
+                # bilinear filter is the texel itself) weighted by the taps: the code OSL JITs per render
+                # holds each group's texture call once per level, not twice plus 4 Closest copies
+                out += [f"{i2}int nk = 4;",
+                        f"{i2}float ks[4], kt[4], kw[4];",
+                        f"{i2}if ({translated}) {{",
+                        f"{i2}    {centre}",
+                        f"{i2}    nk = 1; ks[0] = s_; kt[0] = t_; kw[0] = 1;",
+                        f"{i2}}} else {{",
+                        f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{",
+                        f"{i2}        ks[k4] = (tapc[k4] + 0.5) / (float){tw}; kt[k4] = (tapr[k4] + 0.5) / (float){th};",
+                        f"{i2}        kw[k4] = tapw[k4];",
+                        f"{i2}    }}",
+                        f"{i2}}}",
+                        f"{i2}for (int k4 = 0; k4 < nk; k4++) {{"]
                 for g in range(self.nsg):
-                    s.append(f"{i2}    {{ float al = 0; color c = texture(f_sg{g:02d}{sfx}, s_, t_, 0, 0, 0, 0, "
-                             f"\"interp\", \"linear\", \"wrap\", \"periodic\", \"alpha\", al);")
-                    for p, val in _rgba(g, self.P, "c"):
-                        s.append(f"{i2}      g[{p}] = {val};")
-                    s.append(f"{i2}    }}")
-                s.append(f"{i2}}} else {{")
-                for c in range(4):
-                    s += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2 + "    ", weight=f"tapw[{c}]",
-                                              level=lv)
-                s.append(f"{i2}}}")
+                    out += self.linear_fetch("g", g, "ks[k4]", "kt[k4]", i2 + "    ", level=lv, weight="kw[k4]")
+                out += [f"{i2}}}"]
             elif self.set_mode == "shared":
                 for c in range(4):
-                    s += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", i2, level=lv)
-                    s += [f"{i2}{{ float al; color kk = btf_texel(f_cluster{self.level_suffix(lv)}, tapc[{c}], "
-                          f"tapr[{c}], {tw}.0, {th}.0, al); kc{c} = (int)(kk[0] + 0.5); }}"]
+                    out += self.spatial_closest(f"gc{c}", "0", f"tapr[{c}]", f"tapc[{c}]", i2, level=lv)
+                    out += self.cluster_fetch(f"kc{c}", f"tapc[{c}]", f"tapr[{c}]", i2, lv)
             elif self.set_mode == "view":
                 for a in range(3):
-                    s += [f"{i2}if (wvs[{a}] > 0) {{",
-                          f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{"]
-                    s += self.spatial_closest(f"gv{a}", f"(int)(ivs[{a}] + 0.5)", "tapr[k4]", "tapc[k4]",
-                                              i2 + "        ", weight="tapw[k4]", level=lv)
-                    s += [f"{i2}    }}", f"{i2}}}"]
-            s += [f"{ind}}}"]
-        return s
+                    out += [f"{i2}if (wvs[{a}] > 0) {{",
+                            f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{"]
+                    out += self.spatial_closest(f"gv{a}", f"(int)(ivs[{a}] + 0.5)", "tapr[k4]", "tapc[k4]",
+                                                i2 + "        ", weight="tapw[k4]", level=lv)
+                    out += [f"{i2}    }}", f"{i2}}}"]
+            return out
+        if self.set_mode == "pair":         # read per pair, in evaluate()
+            return s
+        return s + self._per_level(ind, emit)
 
     # -- BTF value for a local light direction ``lv`` into ``val`` ----------------
     def evaluate(self, ind):
@@ -496,8 +618,9 @@ class _Gen:
             s += pair_loop
             s += self.zero("gp", self.P, i3)
             s += [f"{i3}for (int k4 = 0; k4 < 4; k4++) {{"]
-            for lv in range(self.n_levels):
-                if self.n_levels > 1:
+            blocks = self.level_blocks()
+            for lv in blocks:
+                if len(blocks) > 1:
                     s += [f"{i3}    {'if' if lv == 0 else 'else if'} (lvl == {lv})"]
                 s += self.spatial_closest("gp", f"iv * {self.NL} + il", "tapr[k4]", "tapc[k4]", i3 + "    ",
                                           weight="tapw[k4]", level=lv)
@@ -577,7 +700,7 @@ def _light_params(i, kind):
 
 
 def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1,
-                    mip=True):
+                    mip=True, level_dispatch="fetch"):
     """OSL source for one factor-image manifest and a list of ``(kind, shape)`` lights.
 
     ``env``: include the environment block (``f_env`` table, ``env_count``
@@ -585,8 +708,10 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     the ambient term ``ambient · BTF(x, v, n)``. ``mip``: MIP-filter the spatial
     factors by the ray footprint (shared, unclustered factors through OIIO; the
     others from the factor images' level nearest the footprint, per-corner filtered).
+    ``level_dispatch``: ``"fetch"`` (one copy of the spatial code, the level picks each fetch's
+    file) or ``"block"`` (a copy per MIP level, the earlier layout; same values — for the benchmark).
     """
-    gen = _Gen(manifest, mip)
+    gen = _Gen(manifest, mip, level_dispatch)
     params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
     params += [f'    string {p} = "",' for p in gen.spatial_params()]
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
@@ -612,11 +737,13 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
             "    point Po = P;",
             "    vector ngn = normalize(Ng);",
             "    vector Ngo = ngn * 1e-5 * max(1.0, max(fabs(P[0]), max(fabs(P[1]), fabs(P[2]))));",
-            "    float smooth_h = btf_smooth_height(P, nn);",
-            "    vector vloc = vector(dot(wo, tx_), dot(wo, ty_), dot(wo, nn));",
-            "    float ivs[3], wvs[3];",
-            "    btf_lookup(f_lvi, f_lvw, vloc, ivs, wvs);"]
-    body += gen.prologue()
+            "    float smooth_h = btf_smooth_height(P, nn);"]
+    # taps (and the frame angle α at tap 0) first: α turns the frame the view and lights are read in
+    body += gen.taps() + gen.frame_rotation()
+    body += ["    vector vloc = vector(dot(wo, tx_), dot(wo, ty_), dot(wo, nn));",
+             "    float ivs[3], wvs[3];",
+             "    btf_lookup(f_lvi, f_lvw, vloc, ivs, wvs);"]
+    body += gen.spatial()
     body.append("    color Lo = 0;")
     for i, (kind, shape) in enumerate(light_kinds):
         body += _light_block(gen, i, kind, shape, int(area_samples))
@@ -801,7 +928,7 @@ def regenerate(node, lights):
     env = bool(opts["env_file"]) and opts["env_count"] > 0
     src = generate_source(manifest, kinds, env=env, ambient=opts["ambient"] > 0,
                           area_samples=opts["area_samples"], env_samples=opts["env_samples"],
-                          mip=bool(opts["mip"]))
+                          mip=bool(opts["mip"]), level_dispatch=opts["level_dispatch"])
     text = node.script or bpy.data.texts.new(f"{SHADER_NAME}.osl")
     text.clear()
     text.write(src)
@@ -822,7 +949,7 @@ def regenerate(node, lights):
 
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
-                       area_samples=2, mip=True):
+                       area_samples=2, mip=True, level_dispatch="fetch"):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -832,7 +959,10 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     ambient block at all). ``area_samples``: N for N×N strata per area light.
     ``mip``: MIP-filter the spatial factors by the ray footprint (anti-aliased
     minification; off = level 0, what ``LoadedFactors.decode_points`` emulates by default).
+    ``level_dispatch``: see :func:`generate_source` (``"block"`` only to time the earlier layout).
     """
+    if level_dispatch not in LEVEL_DISPATCH:
+        raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
     _ensure_oslquery()    # setting a script node's script makes Cycles compile it at once
     factor_dir = os.path.abspath(os.fspath(factor_dir))
     manifest = _manifest(factor_dir)
@@ -855,7 +985,7 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     sn["btf_factor_dir"] = factor_dir
     sn[OPTIONS_PROP] = json.dumps({"area_samples": int(area_samples), "env_samples": int(env_samples),
                                    "env_lights": int(env_lights), "ambient": float(ambient),
-                                   "mip": bool(mip)})
+                                   "mip": bool(mip), "level_dispatch": str(level_dispatch)})
     from .lights import wire_lights
     wire_lights(sn, scene, max_lights)
     nt.links.new(tc.outputs["UV"], sn.inputs["UV"])
