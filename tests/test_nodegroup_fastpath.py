@@ -5,17 +5,36 @@
   renders black. Truth: the general group's own render of the same scene (itself checked against the
   reference in tests/test_nodegroups.py), and the reference renderer.
 
-Tiny scenes: an 8² plaster sample (FMF-4), 8² px top-ortho, 2 samples, Cycles CPU, SVM.
+* The ID-map fast path (issue 9 §3): through a map the groups fetch corner 0's map texel once and its B hint
+  (the 2×2 output block from it is a translated source block) is the factor of a Mix Shader between the
+  per-corner evaluation (B = 0) and the fast one (B = 1). Checked per pixel against the reference through
+  ``synth.coverage.Coverage`` of the same map (the independent truth): the full group equals it; with the
+  per-corner input replaced by black, exactly the pixels whose corner 0 has B = 1 keep the reference and the
+  others are black, and the other way round — so each branch is what renders where B selects it, and is
+  right there. Maps: synth's quilt and Wang (both kinds of block), a pure translation (B = 1 everywhere)
+  and a scrambled map (B = 0 everywhere); models FMF (the Linear fast fetch), PCMF and PVMF (their per-tap
+  fetches), the native closures.
+
+Tiny scenes: 8² samples, 16² output grids, ≤ 32² px top-ortho, 2–4 samples, Cycles CPU, SVM.
 """
+import json
+import os
+import shutil
+
 import numpy as np
 import pytest
 
 from btf_addon import BTFError, gonio
+from btf_addon.btf import write_native
 from btf_addon.compress import encode, load_methods
-from btf_addon.imageio import read_exr
+from btf_addon.imageio import read_exr, write_exr
+from btf_addon.render import coverage_attach as ca, coverage_images as ci
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
+from btf_addon.sampling import Sampling
+from btf_addon.synth.cli import run_synth
+from btf_addon.synth.wang import cell_tiles
 from render_helpers import blender_module as _mod, rel_rmse
 
 pytestmark = pytest.mark.bpy
@@ -78,14 +97,241 @@ def test_light_kind_group_renders_as_the_general_one_with_fewer_nodes(bpy, ext, 
     assert counts["special"] <= counts["general"] - 2 * (4 if kinds == {"point"} else 7)
 
 
+def _hand_wired(ng, fdir, light_kinds):
+    """A material around the real-time group with slot 0 set by hand to a sun (kind 2) from θ 30°, φ 200°
+    (no ``wire_lights``: it would rebuild a group that lacks a wired light's kind)."""
+    import bpy
+    import math
+    mat = bpy.data.materials.new("hand")
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    grp = nt.nodes.new("ShaderNodeGroup")
+    grp.node_tree = ng.build_realtime_group(f"hand {light_kinds}", fdir, 1, light_kinds)
+    th, ph = math.radians(30), math.radians(200)
+    grp.inputs["L0_kind"].default_value = 2.0
+    grp.inputs["L0_zaxis"].default_value = (math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th))
+    grp.inputs["L0_color"].default_value = (2.0, 2.0, 2.0, 1.0)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(grp.outputs["Emission"], out.inputs["Surface"])
+    mat.cycles.emission_sampling = "NONE"
+    return mat, grp.node_tree
+
+
 def test_no_light_kinds_is_black_and_unknown_kinds_are_refused(bpy, ext, sample):
     ng = _mod("nodegroups")
-    img, mat = _render(sample, lambda s: ng.build_realtime_material("BTF", sample["fdir"], 2, s, light_kinds=()),
-                       "top-ortho", ["sun:30,200,2"])
-    assert np.abs(img).max() == 0.0
-    tree, n = _group_nodes(mat)
-    assert list(tree["btf_light_kinds"]) == [] and not any(nd.bl_idname == "ShaderNodeGroup" for nd in tree.nodes)
+    imgs, trees = {}, {}
+    for key, lk in (("general", None), ("none", ())):
+        def build(scene, lk=lk, key=key):
+            mat, trees[key] = _hand_wired(ng, sample["fdir"], lk)
+            return mat
+        imgs[key], _ = _render(sample, build, "top-ortho", [])
+    assert float(imgs["general"].mean()) > 1e-3          # the hand-set sun slot lights the general group
+    assert np.abs(imgs["none"]).max() == 0.0
+    assert list(trees["none"]["btf_light_kinds"]) == []
+    assert not any(nd.bl_idname == "ShaderNodeGroup" for nd in trees["none"].nodes)   # no per-light block
     # spot and area lights are lit as point lights by the group
     assert ng.realtime_light_kinds(["spot", "AREA", "sun"]) == frozenset({"point", "sun"})
     with pytest.raises(BTFError, match="unknown light kind 'laser'"):
         ng.build_realtime_group("BTF bad", sample["fdir"], 1, light_kinds={"laser"})
+
+
+# ---------------------------------------------------------------------------
+# the fast path through an ID map
+# ---------------------------------------------------------------------------
+
+OUT = 16                    # output grid of the maps (2× the 8² sample per side)
+PX = 32                     # 2 px per output texel: no pixel centre on a texel edge
+SUN = "sun:30,60"           # a measured light direction of UBO2003
+
+
+def _own_map(quilt_dir, dest, xy):
+    """A synth folder like ``quilt_dir`` whose ID map is ``xy`` int (OUT, OUT, 2) source (x, y)."""
+    shutil.copytree(quilt_dir, dest)
+    img = np.zeros((OUT, OUT, 3), np.float32)
+    img[..., :2] = xy
+    write_exr(os.path.join(dest, "idmap.exr"), img)
+    return str(dest)
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ngmaps")
+    load_methods()
+    btf = gonio.make_sample("leather", texels=N, seed=3)
+    write_native(btf, d / "leather")
+    synth = {"quilt": str(d / "quilt"), "wang": str(d / "wang")}
+    run_synth(str(d / "leather"), "quilt", OUT, OUT, out=synth["quilt"], params={"patch": 4, "overlap": 1})
+    run_synth(str(d / "leather"), "wang", OUT, OUT, out=synth["wang"], params={"tile": 4})
+    rr, cc = np.mgrid[0:OUT, 0:OUT]
+    synth["translation"] = _own_map(synth["quilt"], d / "translation",
+                                    np.stack([(cc + 3) % N, (rr + 5) % N], -1))
+    rng = np.random.default_rng(11)
+    while True:             # every 2×2 block a seam (B = 0 everywhere)
+        xy = rng.integers(0, N, size=(OUT, OUT, 2))
+        if not np.any(ci.contiguity(xy, N, N)):
+            break
+    synth["scrambled"] = _own_map(synth["quilt"], d / "scrambled", xy)
+    s = Sampling.from_rings([(0, 1, 0), (30, 6, 0), (60, 8, 0)], "coarse")
+    models = {"fmf": encode(btf, "fmf", components=4), "pcmf": encode(btf, "pcmf", clusters=3, components=2),
+              "pvmf": encode(btf, "pvmf", components=2),
+              "closure": encode(gonio.make_sample("leather", texels=N, views=s, lights=s, seed=3), "closure",
+                                iterations=4)}
+    return {"dir": d, "tmp": d, "synth": synth, "models": models}
+
+
+def _folder(maps, model, method):
+    """The model's factor-image (or closure-image) folder with the map attached (made once per module)."""
+    d = maps["dir"] / f"{model}_{method}"
+    if not d.exists():
+        if model == "closure":
+            from btf_addon.compress.closurefit import write_closure_images
+            write_closure_images(maps["models"][model], d)
+        else:
+            fi.write_factor_images(maps["models"][model], d)
+        ca.attach_coverage(d, maps["synth"][method])
+    return str(d)
+
+
+def _fast_share(folder):
+    """bool (PX, PX): the pixels whose corner-0 tap has B = 1 (read from the folder's map file), and the
+    interior mask (pixel centres ≥ 1.6 output texels inside the plane's rim)."""
+    name = fi.MANIFEST if os.path.isfile(os.path.join(folder, fi.MANIFEST)) else "closure.json"
+    with open(os.path.join(folder, name)) as f:
+        cov = json.load(f)["coverage"]
+    bimg = read_exr(os.path.join(folder, cov["file"]))[..., 2]
+    o, dd = ref.camera_rays(parse_camera("top-ortho"), (PX, PX))
+    hit, _, uv, _ = ref.intersect("plane", o, dd, OUT, OUT)
+    fx, fy = uv[:, 0] * OUT - 0.5, (1 - uv[:, 1]) * OUT - 0.5
+    c, r = np.floor(fx).astype(int), np.floor(fy).astype(int)
+    if cov.get("wang") is None:
+        b = bimg[r % OUT, c % OUT]
+    else:
+        T = int(cov["wang"]["tile"])
+        t = cell_tiles(np.floor_divide(c, T), np.floor_divide(r, T))
+        b = bimg[(t // 4) * T + np.mod(r, T), (t % 4) * T + np.mod(c, T)]
+    m = 1.6 / OUT
+    inner = hit & np.all((uv > m) & (uv < 1 - m), axis=1)
+    return (b == 1).reshape(PX, PX), inner.reshape(PX, PX)
+
+
+def _cycles_group(mat):
+    """The group node feeding the material's Cycles output (the only output without a map)."""
+    outs = [n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial"]
+    out = next((n for n in outs if n.target == "CYCLES"), outs[0])
+    return out.inputs["Surface"].links[0].from_node.node_tree
+
+
+def _blacken(branch):
+    """A post-build edit: the group's Mix Shader input ``branch`` (1: per-corner, B = 0; 2: fast, B = 1)
+    replaced by a black emission."""
+    def edit(mat):
+        tree = _cycles_group(mat)
+        mix = [n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader"]
+        assert len(mix) == 1
+        em = tree.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+        tree.links.new(em.outputs[0], mix[0].inputs[branch])
+        return mat
+    return edit
+
+
+def _render_map(maps, model, method, fast_path=True, edit=None, samples=2):
+    ng = _mod("nodegroups")
+    d = _folder(maps, model, method)
+
+    def build(scene):
+        if model == "closure":
+            mat = ng.build_closure_material("BTF", d, views="blend", fast_path=fast_path)
+        else:
+            mat = ng.build_realtime_material("BTF", d, max_lights=1, scene=scene, fast_path=fast_path)
+        tree = _cycles_group(mat)
+        assert bool(tree["btf_fast_path"]) == fast_path
+        assert any(n.bl_idname == "ShaderNodeMixShader" for n in tree.nodes) == fast_path
+        return edit(mat) if edit else mat
+    img, _ = _render(maps, build, "top-ortho", [SUN], size=(PX, PX), samples=samples, texels=(OUT, OUT))
+    return img
+
+
+def _truth(maps, model, method):
+    kw = {"closure_views": "blend"} if model == "closure" else {}
+    return ref.render(ci.coverage_source(maps["models"][model], maps["synth"][method]), "plane", "top-ortho", [SUN],
+                      size=(PX, PX), **kw)
+
+
+@pytest.mark.parametrize("model,method", [("fmf", "quilt"), ("fmf", "wang"), ("pcmf", "wang"), ("pvmf", "quilt"),
+                                          ("closure", "quilt")])
+def test_each_branch_renders_where_the_hint_selects_it_and_is_right_there(bpy, ext, maps, model, method):
+    truth = _truth(maps, model, method)
+    fast, inner = _fast_share(_folder(maps, model, method))
+    share = fast[inner].mean()
+    assert 0.1 < share < 0.9, share             # both branches have pixels to show
+    bound = 1e-2 if model == "closure" else 5e-3
+    full = _render_map(maps, model, method)
+    e_full = rel_rmse(full, truth, inner)
+    only_fast = _render_map(maps, model, method, edit=_blacken(1))     # per-corner input black
+    e_fast = rel_rmse(only_fast, truth * fast[..., None], inner)
+    figs = f"full {e_full:.2e}, fast branch alone {e_fast:.2e}"
+    assert e_full < bound and e_fast < bound
+    # the fast branch alone is black where B = 0 (the test could tell a group that ignored B)
+    assert np.abs(only_fast[inner & ~fast]).max() < 1e-6 * np.abs(truth[inner]).max() + 1e-9
+    if model in ("fmf", "closure"):
+        only_slow = _render_map(maps, model, method, edit=_blacken(2))
+        e_slow = rel_rmse(only_slow, truth * (~fast)[..., None], inner)
+        figs += f", per-corner branch alone {e_slow:.2e}"
+        assert e_slow < bound
+    if model == "fmf":
+        corner = _render_map(maps, model, method, fast_path=False)
+        e_c = rel_rmse(full, corner, inner)
+        figs += f", fast-path group vs per-corner group {e_c:.2e}"
+        assert e_c < 2e-3
+    print(f"FIG fast path {model} {method} (B = 1 at {100 * share:.0f} % of pixels): vs reference through "
+          f"Coverage: {figs}")
+
+
+@pytest.mark.parametrize("method,fast_everywhere", [("translation", True), ("scrambled", False)])
+def test_a_translated_map_takes_the_fast_branch_everywhere_a_scrambled_one_never(bpy, ext, maps, method,
+                                                                                fast_everywhere):
+    truth = _truth(maps, "fmf", method)
+    fast, inner = _fast_share(_folder(maps, "fmf", method))
+    assert bool(fast[inner].all()) if fast_everywhere else not fast[inner].any()
+    # the branch the hint never selects blackened: the picture is still the reference
+    img = _render_map(maps, "fmf", method, edit=_blacken(1 if fast_everywhere else 2))
+    e = rel_rmse(img, truth, inner)
+    # and the selected one blackened: black (so the edit reaches the branch that renders)
+    dark = _render_map(maps, "fmf", method, edit=_blacken(2 if fast_everywhere else 1))
+    print(f"FIG fast path fmf {method}: vs reference through Coverage {e:.2e}")
+    assert e < 5e-3
+    assert np.abs(dark[inner]).max() == 0.0
+    # and the map matters: without it the picture differs
+    plain = ref.render(maps["models"]["fmf"], "plane", "top-ortho", [SUN], size=(PX, PX))
+    assert rel_rmse(img, plain, inner) > 0.05
+
+
+def test_rotation_nodes_only_with_frame_rotation(bpy, ext, maps, tmp_path):
+    """Without ``frame_rotation`` the groups hold no sine/cosine (no rotation code); with an α channel they do."""
+    ng = _mod("nodegroups")
+    d = _folder(maps, "fmf", "quilt")
+
+    def trig(tree):
+        return sum(n.bl_idname == "ShaderNodeMath" and n.operation in ("SINE", "COSINE") for n in tree.nodes)
+    plain = ng.build_realtime_group("plain", d, 1)
+    assert not plain["btf_frame_rotation"] and trig(plain) == 0
+    # the same map with a turned frame on its left half (α in channel A, as synth --mesh writes it)
+    rot = tmp_path / "rot"
+    shutil.copytree(maps["synth"]["quilt"], rot)
+    img = read_exr(rot / "idmap.exr")
+    alpha = np.zeros((OUT, OUT), np.float32)
+    alpha[:, :OUT // 2] = np.pi / 2
+    write_exr(rot / "idmap.exr", np.stack([img[..., 0], img[..., 1], np.zeros_like(alpha), alpha], -1))
+    fr = tmp_path / "f"
+    shutil.copytree(maps["dir"] / "fmf_quilt", fr)
+    entry = ca.attach_coverage(fr, str(rot))["coverage"]
+    assert entry["frame_rotation"]
+    turned = ng.build_realtime_group("turned", str(fr), 1)
+    assert turned["btf_frame_rotation"] and trig(turned) == 2
+    from btf_addon.compress.closurefit import write_closure_images
+    write_closure_images(maps["models"]["closure"], tmp_path / "c")
+    ca.attach_coverage(tmp_path / "c", maps["synth"]["quilt"])
+    cg = ng.build_closure_group("c", str(tmp_path / "c"))
+    assert not cg["btf_frame_rotation"] and trig(cg) == 0
