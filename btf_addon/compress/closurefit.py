@@ -640,7 +640,9 @@ def read_closure_manifest(path, checksum=False):
     """The manifest of a directory written by ``write_closure_images``; BTFError if it is not one.
 
     Each image must have the size ``closure.json`` records and, with ``checksum`` (at apply and render),
-    its sha256: a truncated or corrupt texture is refused naming the file, never rendered.
+    its sha256: a truncated or corrupt texture is refused naming the file, never rendered. A coverage ID
+    map is read and checked as a factor folder's is (``render.coverage_images.CoverageMap``: sources in
+    range, the B hint, frame angles finite and within ±π).
     """
     from ..btf import read_manifest
     path = os.fspath(path)
@@ -673,4 +675,11 @@ def read_closure_manifest(path, checksum=False):
         if checksum and sha256_file(p) != r["sha256"]:
             raise BTFError(f"closure image does not match the sha256 in {CLOSURE_MANIFEST} (corrupt): write "
                            "the closure images again", p)
+    if m.get("coverage") is not None:
+        from ..render.coverage_images import load_map
+        try:
+            size = (int(m["width"]), int(m["height"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise BTFError(f"width/height missing or malformed ({e!r})", mp) from None
+        load_map(path, m["coverage"], mp, size)
     return m
