@@ -530,3 +530,22 @@ def test_pack_keeps_the_views_the_turned_frame_reads(turned, tmp_path):
     packed = ref.render(fi.load_factor_images(str(tmp_path / "packed")), "plane", cam, [sun], size=size)
     print(f"FIG pack 90° map: views kept {r['views']['kept']}/15, packed vs full {rel_rmse(packed, full):.2e}")
     assert full.max() > 0 and np.array_equal(full, packed)
+
+
+def test_a_closure_folders_bad_angle_is_refused_at_load(turned, tmp_path):
+    """A closure folder's map is checked like a factor folder's: an α of 100 rad (checksum updated) refused."""
+    from btf_addon.compress.closurefit import read_closure_manifest, write_closure_images
+    d = tmp_path / "c"
+    write_closure_images(_closure_model(), d)
+    m = ca.attach_coverage(d, turned["synth"][30])
+    assert m["coverage"]["frame_rotation"] and read_closure_manifest(d, checksum=True)["coverage"]["file"]
+    p = d / ci.COVERAGE_FILE
+    img = read_exr(p)
+    img[5, 5, 3] = 100.0
+    _write_raw_exr(p, {k: img[..., i] for i, k in enumerate("RGBA")})
+    man = json.load(open(d / "closure.json"))
+    man["files"][ci.COVERAGE_FILE] = fi.file_record(str(p))
+    json.dump(man, open(d / "closure.json", "w"))
+    with pytest.raises(BTFError, match="100 rad, outside") as e:
+        read_closure_manifest(d, checksum=True)
+    assert ci.COVERAGE_FILE in str(e.value)
