@@ -140,3 +140,54 @@ def test_a_packing_batch_builds_the_real_time_group_for_its_lights(fmf, tmp_path
     pk = summary["materials"][0]["pack"]
     assert pk["light_kinds"] == ["sun"], pk
     assert summary["shots"][0]["status"] == "ok"
+
+
+def test_undo_and_redo_across_a_rebuild_stay_consistent(sh, fmf, tmp_path):
+    """Undo steps: packed (sun only) → point light added → group rebuilt by the handler. Undoing back to the
+    packed step gives the sun-only group, the old name, no orphan group, and the sun-only image; redoing
+    gives the two-kind group and the image of both lights (the general group's, rendered beside)."""
+    import bpy
+    S, M, L = sh.scene, sh.materials, sh.lights
+    scn = S.reset()
+    obj = S.build_plane(scn, N, N)
+    S.add_camera(scn, parse_camera(ORBIT))
+    S.add_light(scn, parse_light(SUN))
+    S.setup_render(scn, "cycles", 4, SIZE)
+    full = M.apply_btf_material([obj], "realtime", fmf, scn, max_lights=2, name="BTF")
+    with bpy.context.temp_override(material=full, scene=scn):
+        assert bpy.ops.btf.pack_scene(error_budget=0.0) == {"FINISHED"}
+    folder = json.loads(obj.material_slots[0].material["btf_pack"])["folder"]
+    M.build_material("realtime", folder, scn, "BTF general", max_lights=2)
+    group_name = _group_node(bpy.data.materials["BTF"]).node_tree.name
+    bpy.ops.ed.undo_push(message="packed")
+    S.add_light(scn, parse_light(POINT))
+    bpy.ops.ed.undo_push(message="point light")
+    L._on_depsgraph_update(scn)
+    assert list(_group_node(bpy.data.materials["BTF"]).node_tree[L.LIGHT_KINDS_PROP]) == ["point", "sun"]
+    bpy.ops.ed.undo_push(message="rebuilt")
+    m = _interior()
+    scene_name = scn.name
+
+    def state(tag):
+        scene = bpy.data.scenes[scene_name]               # an undo step re-reads the data: names, not references
+        L._on_depsgraph_update(scene)                     # as the depsgraph calls it after the undo step
+        plane = bpy.data.objects["BTF Plane"]
+        tree = _group_node(bpy.data.materials["BTF"]).node_tree
+        n_lights = sum(1 for o in scene.objects if o.type == "LIGHT")
+        img = _render(sh, scene, plane, bpy.data.materials["BTF"], str(tmp_path / f"{tag}.exr"))
+        gen = _render(sh, scene, plane, bpy.data.materials["BTF general"], str(tmp_path / f"{tag}_g.exr"))
+        assert not any(g.users == 0 for g in bpy.data.node_groups)
+        return list(tree[L.LIGHT_KINDS_PROP]), tree.name, n_lights, rel_rmse(img, gen, m), img
+
+    kinds, name, n, err, two = state("rebuilt")
+    assert (kinds, name, n) == (["point", "sun"], group_name, 2) and err < 1e-6
+    bpy.ops.ed.undo()
+    bpy.ops.ed.undo()                                     # back to the packed step
+    kinds, name, n, err, one = state("undone")
+    assert (kinds, name, n) == (["sun"], group_name, 1) and err < 1e-6
+    assert rel_rmse(two, one, m) > 0.05                   # the point light is gone from the image
+    bpy.ops.ed.redo()
+    bpy.ops.ed.redo()
+    kinds, name, n, err, again = state("redone")
+    assert (kinds, name, n) == (["point", "sun"], group_name, 2) and err < 1e-6
+    assert rel_rmse(again, two, m) < 1e-6
