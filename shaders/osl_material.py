@@ -399,8 +399,10 @@ class _Gen:
                   "    int w = btf_edge(btf_wx(cx), btf_wy(cy), 1), e = btf_edge(btf_wx(cx + 1), btf_wy(cy), 1);",
                   "    return n + 2 * e + 4 * so + 8 * w;",
                   "}"]
+        # with a frame rotation the fetch of tap 0 also gives its frame angle (channel A), as ``a0``
+        a0 = self.rotation
         s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
-              "output float tapw[4], output float a0)",
+              f"output float tapw[4]{', output float a0' if a0 else ''})",
               "{",
               "    int sc = 1 << lvl;",
               f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
@@ -410,7 +412,7 @@ class _Gen:
               "    int x0 = (int)x0f, y0 = (int)y0f;",
               "    int cs[4] = {x0, x0 + 1, x0, x0 + 1}, rs[4] = {y0, y0, y0 + 1, y0 + 1};",
               "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
-              "    a0 = 0;",
+              *(["    a0 = 0;"] if a0 else []),
               "    for (int k = 0; k < 4; k++) {",
               "        int c = cs[k] * sc, r = rs[k] * sc;"]
         if wraps:
@@ -426,7 +428,7 @@ class _Gen:
         # neighbours' taps follow without fetching them (coverage_images.contiguity)
         s += ["        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
               "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
-              "        if (k == 0) a0 = al;",
+              *(["        if (k == 0) a0 = al;"] if a0 else []),
               "        if (k == 0 && lvl == 0 && m[2] > 0.5) {",
               f"            tapc[1] = btf_imod(tapc[0] + 1, {self.tw}); tapr[1] = tapr[0];",
               f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {self.th});",
@@ -455,7 +457,7 @@ class _Gen:
         s = [f"{ind}int tapc[4], tapr[4];", f"{ind}float tapw[4];"]
         if self.oiio_mip:
             return s
-        s += [f"{ind}int lvl = 0;", f"{ind}float btf_alpha = 0;"]
+        s += [f"{ind}int lvl = 0;"] + ([f"{ind}float btf_alpha = 0;"] if self.rotation else [])
         s += self.level_tables(ind)
         if self.n_levels > 1:
             # the level whose texels match the ray footprint (nearest level, 2×2 box chain): the
@@ -468,7 +470,8 @@ class _Gen:
 
         def emit(lv, i2):
             if self.cov is not None:
-                return [f"{i2}btf_cover_taps(f_cov, UV, {'lvl' if lv is None else lv}, tapc, tapr, tapw, btf_alpha);"]
+                alpha = ", btf_alpha" if self.rotation else ""
+                return [f"{i2}btf_cover_taps(f_cov, UV, {'lvl' if lv is None else lv}, tapc, tapr, tapw{alpha});"]
             tw, th = self.dims(lv)[:2]
             return [f"{i2}btf_taps(UV, (float){tw}, (float){th}, tapc, tapr, tapw);"]
         return s + self._per_level(ind, emit)
@@ -523,14 +526,35 @@ class _Gen:
                         out += self.spatial_closest("g", "0", f"tapr[{c}]", f"tapc[{c}]", i2 + "    ",
                                                     weight=f"tapw[{c}]", level=lv)
                     return out + [f"{i2}}}"]
-                # one fetch site per group: 1 bilinear fetch, or 4 at the corners' texel centres (where the
-                # bilinear filter is the texel itself) weighted by the taps: the code OSL JITs per render
-                # holds each group's texture call once per level, not twice plus 4 Closest copies
+                # one fetch site per group, at nk (s, t, weight) points: the code OSL JITs per render holds
+                # each group's texture call once per level, not twice plus 4 Closest copies. A bilinear fetch
+                # at a texel centre is that texel; on a texel row (column) it blends two neighbours along it:
+                # a translated block takes 1 fetch, a block cut by a straight seam (the two rows, or the two
+                # columns, each contiguous: tile borders, straight patch edges) 2, any other 4
                 out += [f"{i2}int nk = 4;",
                         f"{i2}float ks[4], kt[4], kw[4];",
-                        f"{i2}if ({translated}) {{",
-                        f"{i2}    {centre}",
-                        f"{i2}    nk = 1; ks[0] = s_; kt[0] = t_; kw[0] = 1;",
+                        f"{i2}float ftx = tapw[1] + tapw[3], fty = tapw[2] + tapw[3];",
+                        f"{i2}int h01 = tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0];",
+                        f"{i2}int h23 = tapc[3] == btf_imod(tapc[2] + 1, {tw}) && tapr[3] == tapr[2];",
+                        f"{i2}int v02 = tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[2] == tapc[0];",
+                        f"{i2}int v13 = tapr[3] == btf_imod(tapr[1] + 1, {th}) && tapc[3] == tapc[1];",
+                        f"{i2}if (h01 && h23 && v02) {{",
+                        f"{i2}    nk = 1; ks[0] = (tapc[0] + 0.5 + ftx) / (float){tw}; "
+                        f"kt[0] = (tapr[0] + 0.5 + fty) / (float){th}; kw[0] = 1;",
+                        f"{i2}}} else if (h01 && h23) {{",
+                        f"{i2}    nk = 2;",
+                        f"{i2}    for (int k2 = 0; k2 < 2; k2++) {{",
+                        f"{i2}        ks[k2] = (tapc[2 * k2] + 0.5 + ftx) / (float){tw}; "
+                        f"kt[k2] = (tapr[2 * k2] + 0.5) / (float){th};",
+                        f"{i2}    }}",
+                        f"{i2}    kw[0] = 1 - fty; kw[1] = fty;",
+                        f"{i2}}} else if (v02 && v13) {{",
+                        f"{i2}    nk = 2;",
+                        f"{i2}    for (int k2 = 0; k2 < 2; k2++) {{",
+                        f"{i2}        ks[k2] = (tapc[k2] + 0.5) / (float){tw}; "
+                        f"kt[k2] = (tapr[k2] + 0.5 + fty) / (float){th};",
+                        f"{i2}    }}",
+                        f"{i2}    kw[0] = 1 - ftx; kw[1] = ftx;",
                         f"{i2}}} else {{",
                         f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{",
                         f"{i2}        ks[k4] = (tapc[k4] + 0.5) / (float){tw}; kt[k4] = (tapr[k4] + 0.5) / (float){th};",
