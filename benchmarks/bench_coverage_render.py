@@ -139,7 +139,7 @@ def main(argv=None):
         r["cpu_per_sample_s"] = (r["cpu_2x_s"] - r["cpu_s"]) / args.samples
     by = {(r["texels"], r["path"], r["coverage"]): r for r in rows}
     print(f"\n{'N':>4} {'path':<10}{'coverage':<14}{'CPU s':>8}{'CPU ms/spp':>12}{'trace s':>9}{'× plain (CPU)':>15}"
-          f"{'× (per spp)':>13}{'× (trace)':>11}")
+          f"{'× (per spp)':>13}{'× (trace)':>11}{'× (trace/spp)':>15}")
     worst = {}
     for r in rows:
         b = by[(r["texels"], r["path"], "plain")]
@@ -147,12 +147,15 @@ def main(argv=None):
         r["ratio_per_sample"] = r["cpu_per_sample_s"] / b["cpu_per_sample_s"] if b["cpu_per_sample_s"] > 0 \
             else float("nan")
         r["ratio_trace"] = r["render_s"] / b["render_s"] if b.get("render_s") else float("nan")
+        r["render_per_sample_s"] = (r["render_2x_s"] - r["render_s"]) / args.samples
+        b_rps = (b["render_2x_s"] - b["render_s"]) / args.samples
+        r["ratio_trace_per_sample"] = r["render_per_sample_s"] / b_rps if b_rps > 0 else float("nan")
         if r["coverage"] in ("quilt", "wang"):
             key = (r["texels"], r["path"])
             worst[key] = max(worst.get(key, 0.0), r["ratio_per_sample"])
         print(f"{r['texels']:>4} {r['path']:<10}{r['coverage']:<14}{r['cpu_s']:>8.3f}"
               f"{1000 * r['cpu_per_sample_s']:>12.2f}{r['render_s']:>9.3f}{r['ratio_cpu']:>15.2f}"
-              f"{r['ratio_per_sample']:>13.2f}{r['ratio_trace']:>11.2f}")
+              f"{r['ratio_per_sample']:>13.2f}{r['ratio_trace']:>11.2f}{r['ratio_trace_per_sample']:>15.2f}")
     print("\nworst ratio through a map (CPU per sample): "
           + ", ".join(f"N={n} {p} {v:.2f}" for (n, p), v in worst.items()) + " (target ≤ 1.3)")
     if args.json:
