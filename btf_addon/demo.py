@@ -154,7 +154,7 @@ COVER_TEXEL_MM = 500.0 / 64
 
 
 def cover_cushion(out, source, texel_mm=COVER_TEXEL_MM, method="quilt"):
-    """The product scene with the cushion covered by synthesis (``operators.synth_coverage.cover_product_scene``),
+    """The product scene with the cushion covered by synthesis (``shaders.synth_job.cover_product_scene``),
     saved as ``<out>/product_scene.blend``: in-process inside Blender, else in a child Python with bpy.
     Returns ``{"blend", "factors", "coverage", "report"}`` (the synth folder is copied to ``<out>/coverage``)."""
     import importlib
@@ -164,12 +164,12 @@ def cover_cushion(out, source, texel_mm=COVER_TEXEL_MM, method="quilt"):
     from .batch import ROOT, _extension_root
     blend = os.path.abspath(os.path.join(out, "product_scene.blend"))
     if "bpy" in sys.modules:
-        mod = importlib.import_module(_extension_root().__name__ + ".operators.synth_coverage")
+        mod = importlib.import_module(_extension_root().__name__ + ".shaders.synth_job")
         r = mod.cover_product_scene(os.path.abspath(source), blend, texel_mm, method)
         r = {"factors": r["factors"], "coverage": r["coverage"]}
     else:
         from .extension import child_command, child_env
-        p = subprocess.run(child_command("operators.synth_coverage", [os.path.abspath(source), blend, "--texel-mm",
+        p = subprocess.run(child_command("shaders.synth_job", [os.path.abspath(source), blend, "--texel-mm",
                                                                        texel_mm, "--method", method]),
                            cwd=ROOT, env=child_env(), capture_output=True, text=True)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]

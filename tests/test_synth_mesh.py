@@ -403,6 +403,7 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     src = _tiny_btf(tmp_path / "in")
     AM = importlib.import_module("btf_material.operators.apply_material")
     SC = importlib.import_module("btf_material.operators.synth_coverage")
+    SJ = importlib.import_module("btf_material.shaders.synth_job")
     assert {"REGISTER", "UNDO"} <= set(SC.BTF_OT_synthesize_coverage.bl_options)
     small = _cube_object(bpy, "Small", 0.1)
     big = _cube_object(bpy, "Big", 0.1, location=(1, 0, 0))
@@ -419,7 +420,7 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     sizes = []
     for o in (small, big):
         me = o.data
-        assert me.uv_layers.active.name == SC.ATLAS_UV_NAME and me.uv_layers.active.active_render
+        assert me.uv_layers.active.name == SJ.ATLAS_UV_NAME and me.uv_layers.active.active_render
         m = o.active_material
         assert m is not mat or o is big
         assert m.get("btf_path") == "osl" and m["btf_source"] == str(src)
@@ -429,7 +430,7 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
         assert rep["direction"] == [1.0, 0.0, 0.0]
         sizes.append(rep["size"])
         # the UV layer is the atlas the map was synthesized on (per loop = per triangle corner)
-        mesh, _ = SC.mesh_from_object(o)
+        mesh, _ = SJ.mesh_from_object(o)
         assert np.allclose(mesh.uvs, np.load(os.path.join(cov, "uv.npy")), atol=1e-6)
         # the material's folder is private to the object and names the ID map
         fdir = m["btf_factor_dir"]
@@ -454,8 +455,8 @@ def test_operator_synthesizes_coverage_on_selected_objects(registered, tmp_path)
     assert bpy.ops.btf.synthesize_coverage(method="TILE", texel_mm=4.0) == {"FINISHED"}
     rep = json.loads(open(os.path.join(plain.active_material["btf_coverage"], "synth.json")).read())
     assert rep["atlas"]["uv_mode"] == "repack" and len(rep["charts"]) == 6
-    assert [l.name for l in plain.data.uv_layers] == ["UVMap", SC.ATLAS_UV_NAME]
-    mesh, _ = SC.mesh_from_object(plain)
+    assert [l.name for l in plain.data.uv_layers] == ["UVMap", SJ.ATLAS_UV_NAME]
+    mesh, _ = SJ.mesh_from_object(plain)
     assert np.allclose(mesh.uvs, np.load(os.path.join(plain.active_material["btf_coverage"], "uv.npy")), atol=1e-6)
     # the square layout: one tileable map the object's UVs repeat, no new UV layer
     assert bpy.ops.btf.synthesize_coverage(method="QUILT", mode="SQUARE", size=(40, 32), tileable=True) == {"FINISHED"}

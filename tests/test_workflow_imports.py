@@ -13,12 +13,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGES = ("btf_addon", "shaders", "operators")
 LAYER = {"btf_addon": 0, "shaders": 1, "operators": 2}
 
-# run-time imports by name of an operators module from a lower layer, with why they are there (checked below:
-# a new one fails the test until it is moved down or listed here with its reason)
-KNOWN_DYNAMIC_UPWARD = {
-    # make demo's coverage step runs the operator module's headless entry point (its product scene lives there)
-    ("btf_addon.demo", "operators.synth_coverage"),
-}
+# run-time imports by name of an operators module from a lower layer, each with why it is there (checked below:
+# a new one fails the test until it is moved down or listed here with its reason); none today
+KNOWN_DYNAMIC_UPWARD = set()
 
 
 def _modules():
