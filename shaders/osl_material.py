@@ -167,7 +167,7 @@ def _rgba(group, n, color="cf", alpha="al"):
     return [(4 * group + c, f"{color}[{c}]" if c < 3 else alpha) for c in range(4) if 4 * group + c < n]
 
 
-LEVEL_DISPATCH = ("fetch", "block", "name")
+LEVEL_DISPATCH = ("fetch", "block")
 
 
 class _Gen:
@@ -220,7 +220,7 @@ class _Gen:
         else:
             self.gw, self.gh = self.tw, self.th
         # one copy of the spatial code whose fetches pick their level's file (None), or one per level
-        self.runtime_level = self.n_levels > 1 and self.dispatch != "block"
+        self.runtime_level = self.n_levels > 1 and self.dispatch == "fetch"
 
     # -- small emitters --------------------------------------------------------------
     @staticmethod
@@ -257,12 +257,11 @@ class _Gen:
     def level_fetch(self, names, level, call, ind, target="cf"):
         """Statements declaring ``color target`` = ``call`` (a format string with ``{f}`` for the file) on
         the file of MIP ``level`` out of ``names`` (one per level); level None: the runtime ``lvl`` picks it,
-        each branch a texture call on a constant file name (OSL resolves those once, at JIT time)."""
+        each branch a texture call on a constant file name (OSL resolves those once, at JIT time; a file
+        name picked from a string array at run time — one call per group — measured 18 % less JIT but 5 %
+        more shading instructions per sample: OIIO looks the name up at every call)."""
         if level is not None or self.n_levels == 1:
             return [f"{ind}color {target} = {call.format(f=names[level or 0])};"]
-        if self.dispatch == "name":
-            return [f"{ind}string nm_[{self.n_levels}] = {{{', '.join(names)}}};",
-                    f"{ind}color {target} = {call.format(f='nm_[lvl]')};"]
         s = [f"{ind}color {target};"]
         for lv in range(self.n_levels):
             head = "else" if lv == self.n_levels - 1 else ("if" if lv == 0 else "else if") + f" (lvl == {lv})"
