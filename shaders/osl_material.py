@@ -31,7 +31,11 @@ factor folder (``factors.json`` ``coverage``, ``btf_addon/render/coverage_images
 are those of the map's output grid, each fetched through the map (Closest; for Wang coverage the
 cell's tile from the integer hash, generated here as integer OSL) to its source texel, then the
 factors there: a blend per corner for every layout, and the MIP level from the footprint in
-output texels.
+output texels. The tap and spatial code is written once; the level only picks each texture call's
+file (OSL JITs the shader at every render, and a copy per level tripled that: ``level_dispatch``).
+Where the map has a frame angle (``coverage.frame_rotation``) the alpha of tap 0's map fetch is α and
+the tangent frame turns by it (x' = cos α·T + sin α·B) before the view and light lookups; without the
+flag no α code is written.
 
 The source is *generated* (:func:`generate_source`): the layout constants of
 the manifest are baked in, and there is exactly one code block per scene
@@ -512,12 +516,12 @@ class _Gen:
             if self.set_mode == "shared" and not self.clustered:
                 # taps that form a translated 2×2 source block (inside a patch): one bilinear fetch per group
                 # at the source position equals the 4-corner blend; across a seam, the 4 corners' texels
-                translated = (f"tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0] && tapc[2] == tapc[0] && "
-                              f"tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[3] == tapc[1] && tapr[3] == tapr[2]")
-                centre = (f"float s_ = (tapc[0] + 0.5 + tapw[1] + tapw[3]) / (float){tw}, "
-                          f"t_ = (tapr[0] + 0.5 + tapw[2] + tapw[3]) / (float){th};")
                 if self.dispatch == "block":        # the earlier layout: two fetch sites, the 4 corners unrolled
-                    out += [f"{i2}if ({translated}) {{", f"{i2}    {centre}"]
+                    out += [f"{i2}if (tapc[1] == btf_imod(tapc[0] + 1, {tw}) && tapr[1] == tapr[0] && "
+                            f"tapc[2] == tapc[0] && tapr[2] == btf_imod(tapr[0] + 1, {th}) && tapc[3] == tapc[1] && "
+                            f"tapr[3] == tapr[2]) {{",
+                            f"{i2}    float s_ = (tapc[0] + 0.5 + tapw[1] + tapw[3]) / (float){tw}, "
+                            f"t_ = (tapr[0] + 0.5 + tapw[2] + tapw[3]) / (float){th};"]
                     for g in range(self.nsg):
                         out += self.linear_fetch("g", g, "s_", "t_", i2 + "    ", level=lv)
                     out += [f"{i2}}} else {{"]
