@@ -954,7 +954,10 @@ class _Realtime:
                     acc[p] = t.math("MULTIPLY", gq, w) if acc[p] is None else t.math("MULTIPLY_ADD", gq, w, acc[p])
             return [(None, {f"g{p}": acc[p] for p in range(P)})]
         # view sets: G of each view's tile, filtered by hand, for all lights
-        vg, ins = self.view_g_group(), {}
+        # one view-G group for both branches (built once: every group costs Blender a tree update)
+        if getattr(self, "_view_g", None) is None:
+            self._view_g = self.view_g_group()
+        vg, ins = self._view_g, {}
         tap_in = {**{f"x{c}": taps[c][0] for c in range(4)}, **{f"y{c}": taps[c][1] for c in range(4)},
                   **{f"t{c}": taps[c][2] for c in range(4)}}
         for a in range(3):
