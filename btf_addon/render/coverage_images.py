@@ -7,11 +7,16 @@ A ``synth`` output folder (``python -m btf_addon synth``: ``idmap.exr`` + ``synt
 so the load, apply, render and F12 checks refuse a damaged map like any other image).
 
 Files (float32 OpenEXR RGB, R = source texel x, G = source texel y, row 0 = top; Closest only;
-B = 1 where the 2×2 block of output texels starting at this one is a translated 2×2 block of the source
-(right neighbour at x + 1, lower at y + 1, modulo the sample) and none of its 4 texels has a frame angle,
-else 0 — a hint that lets the OSL shader fetch one map texel and filter the source bilinearly there;
-checked against R, G (and A) at every load; RGBA with A = the frame angle α below when the entry says
-``"frame_rotation": true``)
+B = the translated-block bitmask (a whole number; :func:`level_hint`): bit L is set at output texel
+(c, r), c and r multiples of 2^L, where the level-L 2×2 block of output texels starting at level-L texel
+(c/2^L, r/2^L) — its corners' map texels (2^L·c', 2^L·r'), c' ∈ {c/2^L, c/2^L + 1}, r' likewise, wrapping
+as the map wraps — reads a translated 2×2 block of the factors' level L (right corner at x // 2^L + 1,
+lower at y // 2^L + 1, modulo the level-L sample) and none of those 4 texels has a frame angle; a bilinear
+fetch of level L at the first corner's source then equals the per-corner blend, so a shader at level L
+fetches one map texel and one source point per group there. Bit 0 is the level-0 hint (B mod 2: what
+the node groups, which read level 0 only, use); bits stop below the entry's ``levels``; a Wang tile set
+carries the same bits inside each tile (a block across a tile border is cut). Checked against R, G (and
+A) at every load; RGBA with A = the frame angle α below when the entry says ``"frame_rotation": true``)
     ``coverage_idmap.exr``  the output grid ``W_out × H_out``: output texel (col, row) reads source texel
                             (R, G) of the sample (``tile``, ``quilt``, ``pixel``);
     ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
@@ -228,6 +233,34 @@ def contiguity(xy, sw, sh, wrap=True):
     return ok.astype(np.float32)
 
 
+def level_hint(xy, sw, sh, levels, wrap=True, alpha=None):
+    """float32 ``(H, W)``: the translated-block bitmask B (module docstring) of a map ``xy`` int ``(H, W, 2)``
+    source (x, y) over an ``sw × sh`` sample, for MIP levels ``0 .. levels − 1``: bit L at texels whose row and
+    column are multiples of 2^L, from :func:`contiguity` of the level-L corner texels' level-L sources
+    ``xy[::2^L, ::2^L] // 2^L``. ``wrap``: the map repeats (a Wang tile: False, its last level-L row and
+    column are cut). ``alpha`` ``(H, W)`` radians or None: a block with α ≠ 0 at a corner sets no bit.
+    A level whose map or sample side is not a multiple of 2^L sets no bit (and none above it)."""
+    xy = np.asarray(xy, dtype=np.int64)
+    H, W = xy.shape[:2]
+    bits = np.zeros((H, W), np.int64)
+    for L in range(int(levels)):
+        s = 1 << L
+        if H % s or W % s or sw % s or sh % s:
+            break
+        ok = contiguity(xy[::s, ::s] >> L, sw >> L, sh >> L, wrap=wrap) > 0
+        if alpha is not None:
+            ok &= rotation_free(np.asarray(alpha)[::s, ::s])
+        bits[::s, ::s] |= ok.astype(np.int64) << L
+    return bits.astype(np.float32)
+
+
+def _wang_level_hint(tiles, sw, sh, levels):
+    """float32 ``(4T, 4T)``: :func:`level_hint` of each tile of ``tiles`` int ``(16, T, T, 2)`` on its own
+    (no wrap: across a tile border the neighbour is another cell's tile), laid out as the atlas."""
+    per_tile = np.stack([level_hint(t, sw, sh, levels, wrap=False) for t in tiles])
+    return _tiles_atlas(per_tile[..., None].repeat(2, -1))[..., 0]
+
+
 def _atlas_tiles(xy, T):
     """(4T, 4T, 2) -> (16, T, T, 2), tile t at column t % 4, row t // 4."""
     return xy.reshape(WANG_ATLAS_COLS, T, WANG_ATLAS_COLS, T, 2).transpose(0, 2, 1, 3, 4).reshape(16, T, T, 2)
@@ -285,18 +318,18 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     sw, sh = (int(v) for v in source_size)
     alpha = cov.get("frame_angle") if wang is None else None
     rotation = alpha is not None and bool(np.any(alpha != 0))
+    levels = min(int(max_levels), mip_level_count(W, H))
+    if wang is not None:
+        levels = min(levels, mip_level_count(wang["tile"], wang["tile"]))
     if wang is None:
         xy = cov["idmap"]
         fname = COVERAGE_FILE
-        flag = contiguity(xy, sw, sh)
-        if rotation:        # a block with a turned frame is never a translation (the fast path stays off)
-            flag = flag * rotation_free(alpha)
+        # a block with a turned frame is never a translation (the fast path stays off)
+        flag = level_hint(xy, sw, sh, levels, alpha=alpha if rotation else None)
     else:
         xy = _tiles_atlas(wang["tiles"])
         fname = COVERAGE_WANG_FILE
-        # inside a tile only: across its border the neighbour is another cell's tile
-        flag = _tiles_atlas(np.stack([contiguity(t, sw, sh, wrap=False) for t in wang["tiles"]])[..., None]
-                            .repeat(2, -1))[..., 0]
+        flag = _wang_level_hint(wang["tiles"], sw, sh, levels)
     img = np.zeros(xy.shape[:2] + (4 if rotation else 3,), np.float32)
     img[..., :2] = xy
     img[..., 2] = flag
@@ -306,12 +339,9 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     if wang is not None:
         table = cell_table(wang["period"] if cov["tileable"] else None)
         write_exr(os.path.join(folder, COVERAGE_WANG_CELLS), np.repeat(table[..., None], 3, -1), half=False)
-    levels = min(int(max_levels), mip_level_count(W, H))
-    if wang is not None:
-        levels = min(levels, mip_level_count(wang["tile"], wang["tile"]))
     entry = {"file": fname, "width": int(W), "height": int(H), "source_size": [int(v) for v in source_size],
              "tileable": bool(cov["tileable"]), "method": cov["method"], "levels": int(levels),
-             "channels": {"R": "source x", "G": "source y", "B": "translated-block hint",
+             "channels": {"R": "source x", "G": "source y", "B": "translated-block bitmask: bit L = the level-L block is a translation",
                           **({"A": "frame angle α, radians, from +u towards +v"} if rotation else {})},
              "frame_rotation": bool(rotation), "row0": "top", "filter": "closest",
              "blend": "per-corner", "wrap": "periodic" if (wang is None or cov["tileable"]) else "cells",
@@ -387,9 +417,7 @@ class CoverageMap:
             if img.shape[:2] != (self.height, self.width):
                 raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, {where} declares {self.width}×{self.height}", p)
             self.map = _whole_in_range(img, sw, sh, p)
-            flag = contiguity(self.map, sw, sh)
-            if self.angle is not None:
-                flag = flag * rotation_free(self.angle)
+            flag = level_hint(self.map, sw, sh, self.levels, alpha=self.angle)
         else:
             try:
                 T = int(wang["tile"])
@@ -404,10 +432,18 @@ class CoverageMap:
                 raise BTFError(f"{where}.wang.period: a tileable Wang map needs period = size / tile", mpath)
             self.wang = {"tile": T, "period": period if self.tileable else None,
                          "tiles": _atlas_tiles(_whole_in_range(img, sw, sh, p), T)}
-            flag = _tiles_atlas(np.stack([contiguity(t, sw, sh, wrap=False) for t in self.wang["tiles"]])[..., None]
-                                .repeat(2, -1))[..., 0]
-        if np.any(img[..., 2] != flag):
-            raise BTFError("the ID map's contiguity channel (B) disagrees with its source coordinates (R, G)", p)
+            if self.levels > mip_level_count(T, T):
+                raise BTFError(f"{where}.levels: {self.levels} MIP levels, a {T}² Wang tile has "
+                               f"{mip_level_count(T, T)}", mpath)
+            flag = _wang_level_hint(self.wang["tiles"], sw, sh, self.levels)
+        bad = img[..., 2] != flag
+        if np.any(bad):
+            r, c = (int(v[0]) for v in np.nonzero(bad))
+            raise BTFError(f"the ID map's contiguity channel (B, the per-level translated-block bitmask) disagrees "
+                           f"with its source coordinates (R, G) at {int(bad.sum())} texel(s), first (col {c}, row {r}): "
+                           f"{img[r, c, 2]:g}, expected {flag[r, c]:g}"
+                           + ("; bit 0 agrees: a map written before the per-level bits — attach it again"
+                              if np.array_equal(np.mod(img[..., 2], 2), np.mod(flag, 2)) else ""), p)
         self.file = p
         if self.wang is not None:
             cp = schema.confined(folder, wang.get("cells_file", COVERAGE_WANG_CELLS), mpath, f"{where}.wang.cells_file")
