@@ -161,19 +161,28 @@ def test_no_rotation_no_channel_and_no_flag(turned, tmp_path):
 
 
 def test_turned_blocks_are_never_translations(turned):
-    """B (the translated-block hint) is 0 on every 2×2 block holding a texel with α ≠ 0, and the contiguity of
-    the source coordinates elsewhere; some turned blocks are translations of the source (30°, nearest texel),
-    so the rule is what clears them."""
+    """B (the translated-block bitmask) has no bit on a texel with α ≠ 0; its bit 0 is 0 on every 2×2 block
+    holding a texel with α ≠ 0, and the contiguity of the source coordinates elsewhere (and bit L likewise
+    over the level-L corners); some turned blocks are translations of the source (30°, nearest texel), so
+    the rule is what clears them."""
+    man = json.load(open(os.path.join(turned["factors"][30], fi.MANIFEST)))
     img = read_exr(os.path.join(turned["factors"][30], ci.COVERAGE_FILE))
     assert img.shape[-1] == 4
-    xy, hint, alpha = img[..., :2].astype(np.int64), img[..., 2], img[..., 3]
-    cont = ci.contiguity(xy, N, N)
-    turned_block = np.zeros(alpha.shape, bool)
-    for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
-        turned_block |= np.roll(np.roll(alpha, -dy, 0), -dx, 1) != 0
-    assert np.all(hint[turned_block] == 0)
-    assert np.array_equal(hint[~turned_block], cont[~turned_block])
-    assert cont[turned_block].sum() > 10
+    xy, B, alpha = img[..., :2].astype(np.int64), img[..., 2].astype(np.int64), img[..., 3]
+    assert np.all(B[alpha != 0] == 0)
+    assert man["coverage"]["levels"] > 1
+    for L in range(man["coverage"]["levels"]):
+        s = 1 << L
+        hint = (B[::s, ::s] >> L) & 1
+        a = alpha[::s, ::s]
+        cont = ci.contiguity(xy[::s, ::s] >> L, N >> L, N >> L)
+        turned_block = np.zeros(a.shape, bool)
+        for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1)):
+            turned_block |= np.roll(np.roll(a, -dy, 0), -dx, 1) != 0
+        assert np.all(hint[turned_block] == 0), L
+        assert np.array_equal(hint[~turned_block], cont[~turned_block]), L
+        if L == 0:
+            assert cont[turned_block].sum() > 10
 
 
 # ---------------------------------------------------------------------------
