@@ -211,8 +211,9 @@ def test_a_damaged_map_is_refused_at_load_and_by_the_checksum(cov, tmp_path):
     # a contiguity hint (B) that disagrees with the coordinates, even with matching checksums
     shutil.copy(os.path.join(cov["dirs"]["fmf_quilt"], ci.COVERAGE_FILE), p)
     img = read_exr(p)
-    assert img[..., 2].min() == 0 and img[..., 2].max() == 1        # patches and seams both present
-    img[..., 2] = 1 - img[..., 2]
+    bit0 = np.mod(img[..., 2], 2)           # B is a per-level bitmask; bit 0 the level-0 hint
+    assert bit0.min() == 0 and bit0.max() == 1                      # patches and seams both present
+    img[..., 2] += 1 - 2 * bit0
     write_exr(p, img)
     man["files"][ci.COVERAGE_FILE] = fi.file_record(str(p))
     json.dump(man, open(d / fi.MANIFEST, "w"))
