@@ -78,7 +78,7 @@ def prepare(args, n, br):
             entry = attach_coverage(d, sdir)["coverage"]
             folders[(kind, method)] = d
         # Wang: the tile atlas's share (the cells use the 16 tiles about equally often)
-        share[method] = float(np.mean(read_exr(os.path.join(d, entry["file"]))[..., 2]))
+        share[method] = float(np.mean(np.mod(read_exr(os.path.join(d, entry["file"]))[..., 2], 2) == 1))   # bit 0
     return mods, tmp, folders, share
 
 

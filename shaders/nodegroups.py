@@ -400,7 +400,7 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         grid = _grid_taps(t, uv, cov["width"], cov["height"])
         # corner 0 through the map, shared: source texel, B hint, and α where the frame turns
         got = _cover_lookup(t, cov, cov_img, grid[0], grid[1], cells, 4 if rotate else 3)
-        src0, hint = got[:2], got[2]
+        src0, hint = got[:2], _level0_hint(t, got[2])
         if rotate:
             x, y = _rotate_frame(t, x, y, N, got[3])
     vx, vy, vz = _to_local(t, V, x, y, N)
@@ -1025,7 +1025,7 @@ class _Realtime:
             # block from it is a translated source block) and, with frame rotation, α
             rotate = bool(self.cov.get("frame_rotation")) and self.cov.get("wang") is None
             got = _cover_lookup(t, self.cov, self.cov_img, grid[0], grid[1], self.cov_cells, 4 if rotate else 3)
-            src0, hint = got[:2], got[2]
+            src0, hint = got[:2], _level0_hint(t, got[2])
             if rotate:
                 x, y = _rotate_frame(t, x, y, N, got[3])
         vx, vy, vz = _to_local(t, V, x, y, N)
@@ -1109,6 +1109,13 @@ def _light_dir_att(t, gin, i, Pos, light_kinds):
 def _next_texel(t, v, n):
     """``(v + 1) mod n`` of a whole number ``v`` in 0..n−1 (socket)."""
     return t.math("MULTIPLY_ADD", t.math("GREATER_THAN", v, float(n) - 1.5), -float(n), t.math("ADD", v, 1.0))
+
+
+def _level0_hint(t, b):
+    """Bit 0 of the map's B (``coverage_images.level_hint``: bit L = the level-L 2×2 block is a translation),
+    exactly 0 or 1: the node groups read level 0, and a Mix Shader skips a branch only at a factor of
+    exactly 0 or 1. ``b − 2·⌊b/2⌋`` is exact for the whole numbers B holds."""
+    return t.math("MULTIPLY_ADD", t.math("FLOOR", t.math("MULTIPLY", b, 0.5)), -2.0, b)
 
 
 def _rotate_frame(t, x, y, N, alpha):

@@ -11,7 +11,7 @@
   ``synth.coverage.Coverage`` of the same map (the independent truth): the full group equals it; with the
   per-corner input replaced by black, exactly the pixels whose corner 0 has B = 1 keep the reference and the
   others are black, and the other way round — so each branch is what renders where B selects it, and is
-  right there. Maps: synth's quilt and Wang (both kinds of block), a pure translation (B = 1 everywhere)
+  right there. Maps: synth's quilt and Wang (both kinds of block), a pure translation (bit 0 of B set everywhere)
   and a scrambled map (B = 0 everywhere); models FMF (the Linear fast fetch), PCMF and PVMF (their per-tap
   fetches), the native closures.
 
@@ -194,7 +194,7 @@ def _folder(maps, model, method):
 
 
 def _fast_share(folder):
-    """bool (PX, PX): the pixels whose corner-0 tap has B = 1 (read from the folder's map file), and the
+    """bool (PX, PX): the pixels whose corner-0 tap has bit 0 of B set (read from the folder's map file), and the
     interior mask (pixel centres ≥ 1.6 output texels inside the plane's rim)."""
     name = fi.MANIFEST if os.path.isfile(os.path.join(folder, fi.MANIFEST)) else "closure.json"
     with open(os.path.join(folder, name)) as f:
@@ -212,7 +212,8 @@ def _fast_share(folder):
         b = bimg[(t // 4) * T + np.mod(r, T), (t % 4) * T + np.mod(c, T)]
     m = 1.6 / OUT
     inner = hit & np.all((uv > m) & (uv < 1 - m), axis=1)
-    return (b == 1).reshape(PX, PX), inner.reshape(PX, PX)
+    # bit 0 of the per-level bitmask B (coverage_images.level_hint): the level-0 block is a translation
+    return (np.mod(b, 2) == 1).reshape(PX, PX), inner.reshape(PX, PX)
 
 
 def _cycles_group(mat):
@@ -295,6 +296,11 @@ def test_a_translated_map_takes_the_fast_branch_everywhere_a_scrambled_one_never
     truth = _truth(maps, "fmf", method)
     fast, inner = _fast_share(_folder(maps, "fmf", method))
     assert bool(fast[inner].all()) if fast_everywhere else not fast[inner].any()
+    if fast_everywhere:     # B is a per-level bitmask: the groups must read its bit 0, not B itself
+        folder = _folder(maps, "fmf", method)
+        with open(os.path.join(folder, fi.MANIFEST)) as f:
+            raw = read_exr(os.path.join(folder, json.load(f)["coverage"]["file"]))[..., 2]
+        assert raw.max() > 1
     # the branch the hint never selects blackened: the picture is still the reference
     img = _render_map(maps, "fmf", method, edit=_blacken(1 if fast_everywhere else 2))
     e = rel_rmse(img, truth, inner)
