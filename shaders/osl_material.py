@@ -33,6 +33,10 @@ cell's tile from the integer hash, generated here as integer OSL) to its source 
 factors there: a blend per corner for every layout, and the MIP level from the footprint in
 output texels. The tap and spatial code is written once; the level only picks each texture call's
 file (OSL JITs the shader at every render, and a copy per level tripled that: ``level_dispatch``).
+Tap 0's map fetch also gives the map's B, a bitmask whose bit L says that the level-L 2×2 block there
+reads a translated block of the factors' level L: where the footprint's level's bit is set the other 3
+taps follow from tap 0 unfetched and each group takes one bilinear fetch (``level_hint``; False: bit 0 at
+level 0 only, the earlier shader, for the benchmark).
 Where the map has a frame angle (``coverage.frame_rotation``) the alpha of tap 0's map fetch is α and
 the tangent frame turns by it (x' = cos α·T + sin α·B) before the view and light lookups; without the
 flag no α code is written.
@@ -65,7 +69,8 @@ SHADER_NAME = "btf_material"
 NODE_FLAG = "btf_osl"
 OPTIONS_PROP = "btf_options"
 DEFAULT_OPTIONS = {"area_samples": 2, "env_samples": 1, "env_lights": 64, "ambient": 0.0,
-                   "env_file": "", "env_count": 0, "mip": True, "level_dispatch": "fetch"}
+                   "env_file": "", "env_count": 0, "mip": True, "level_dispatch": "fetch",
+                   "level_hint": True}
 ENV_KEY_PROP = "btf_env_key"
 
 
@@ -180,13 +185,18 @@ class _Gen:
     ``level_dispatch`` (layouts that read the factor images' own MIP levels): ``"fetch"`` writes the
     spatial code once, with the level (a runtime ``lvl``) choosing only the file of each texture call;
     ``"block"`` writes the whole tap and fetch code once per level (the earlier layout, kept for the
-    benchmark: the same values, but n_levels copies for OSL to optimize and JIT at every render)."""
+    benchmark: the same values, but n_levels copies for OSL to optimize and JIT at every render).
 
-    def __init__(self, m, mip=True, level_dispatch="fetch"):
+    ``level_hint`` (through a coverage map): at MIP level L read bit L of the map's B (the level-L block is a
+    translation, ``coverage_images.level_hint``) at tap 0 and skip the other 3 map fetches where it is set;
+    False reads bit 0 only, at level 0 (the earlier shader, kept for the benchmark; same values)."""
+
+    def __init__(self, m, mip=True, level_dispatch="fetch", level_hint=True):
         if level_dispatch not in LEVEL_DISPATCH:
             raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
         self.mip = bool(mip)
         self.dispatch = level_dispatch
+        self.level_hint = bool(level_hint)
         md, sp, an = m["model"], m["spatial"], m["angular"]
         self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
         self.D = int(md["n_model_channels"])
@@ -378,7 +388,9 @@ class _Gen:
     def cover_helper(self):
         """OSL ``btf_cover_taps``: the 4 bilinear taps of the coverage's output grid at MIP level ``lvl``,
         each mapped to the factors' level-``lvl`` source texel (``coverage_images.CoverageMap``), and the
-        map's channel A at tap 0 (the frame angle, where the map has one)."""
+        map's channel A at tap 0 (the frame angle, where the map has one). Where bit ``lvl`` of tap 0's B is
+        set (``coverage_images.level_hint``; only bit 0 at level 0 without ``level_hint``) taps 1–3 are tap 0's
+        level-``lvl`` source neighbours and are not fetched."""
         if self.cov is None:
             return ""
         W, H = self.gw, self.gh
@@ -427,14 +439,22 @@ class _Gen:
             s += [f"        int t = btf_wang_tile(btf_fdiv(c, {T}), btf_fdiv(r, {T}));",
                   f"        color m = btf_texel(f, (t % 4) * {T} + btf_imod(c, {T}), (t / 4) * {T} + btf_imod(r, {T}), "
                   f"{4 * T}.0, {4 * T}.0, al);"]
-        # B = 1: this output texel starts a translated 2×2 block of the source; at level 0 its 3
-        # neighbours' taps follow without fetching them (coverage_images.contiguity)
+        # bit L of B: the level-L 2×2 block starting at this corner reads a translated block of the
+        # factors' level L (coverage_images.level_hint), so its 3 other taps follow from tap 0 without
+        # fetching them (and the spatial code then takes one bilinear fetch per group)
+        if self.level_hint and self.n_levels > 1:
+            dims = self.level_dims[:self.n_levels]
+            s += [f"        int ltw[{self.n_levels}] = {{{', '.join(str(d[0]) for d in dims)}}};",
+                  f"        int lth[{self.n_levels}] = {{{', '.join(str(d[1]) for d in dims)}}};"]
+            test, tw, th = "((int)(m[2] + 0.5) >> lvl) & 1", "ltw[lvl]", "lth[lvl]"
+        else:       # level 0 only (the shader before the per-level bits: level_hint=False)
+            test, tw, th = "lvl == 0 && ((int)(m[2] + 0.5) & 1)", str(self.tw), str(self.th)
         s += ["        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
               "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
               *(["        if (k == 0) a0 = al;"] if a0 else []),
-              "        if (k == 0 && lvl == 0 && m[2] > 0.5) {",
-              f"            tapc[1] = btf_imod(tapc[0] + 1, {self.tw}); tapr[1] = tapr[0];",
-              f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {self.th});",
+              f"        if (k == 0 && {test}) {{",
+              f"            tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
+              f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
               "            tapc[3] = tapc[1]; tapr[3] = tapr[2];",
               "            break;",
               "        }",
@@ -727,7 +747,7 @@ def _light_params(i, kind):
 
 
 def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1,
-                    mip=True, level_dispatch="fetch"):
+                    mip=True, level_dispatch="fetch", level_hint=True):
     """OSL source for one factor-image manifest and a list of ``(kind, shape)`` lights.
 
     ``env``: include the environment block (``f_env`` table, ``env_count``
@@ -737,8 +757,10 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     others from the factor images' level nearest the footprint, per-corner filtered).
     ``level_dispatch``: ``"fetch"`` (one copy of the spatial code, the level picks each fetch's
     file) or ``"block"`` (a copy per MIP level, the earlier layout; same values — for the benchmark).
+    ``level_hint``: through a coverage map, take the one-fetch path at every MIP level whose bit of the
+    map's B is set (False: at level 0 only, the earlier shader; same values — for the benchmark).
     """
-    gen = _Gen(manifest, mip, level_dispatch)
+    gen = _Gen(manifest, mip, level_dispatch, level_hint)
     params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
     params += [f'    string {p} = "",' for p in gen.spatial_params()]
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
@@ -955,7 +977,8 @@ def regenerate(node, lights):
     env = bool(opts["env_file"]) and opts["env_count"] > 0
     src = generate_source(manifest, kinds, env=env, ambient=opts["ambient"] > 0,
                           area_samples=opts["area_samples"], env_samples=opts["env_samples"],
-                          mip=bool(opts["mip"]), level_dispatch=opts["level_dispatch"])
+                          mip=bool(opts["mip"]), level_dispatch=opts["level_dispatch"],
+                          level_hint=bool(opts.get("level_hint", True)))
     text = node.script or bpy.data.texts.new(f"{SHADER_NAME}.osl")
     text.clear()
     text.write(src)
@@ -976,7 +999,7 @@ def regenerate(node, lights):
 
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
-                       area_samples=2, mip=True, level_dispatch="fetch"):
+                       area_samples=2, mip=True, level_dispatch="fetch", level_hint=True):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -986,7 +1009,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     ambient block at all). ``area_samples``: N for N×N strata per area light.
     ``mip``: MIP-filter the spatial factors by the ray footprint (anti-aliased
     minification; off = level 0, what ``LoadedFactors.decode_points`` emulates by default).
-    ``level_dispatch``: see :func:`generate_source` (``"block"`` only to time the earlier layout).
+    ``level_dispatch``, ``level_hint``: see :func:`generate_source` (``"block"`` and ``level_hint=False``
+    only to time the earlier shaders).
     """
     if level_dispatch not in LEVEL_DISPATCH:
         raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
@@ -1012,7 +1036,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     sn["btf_factor_dir"] = factor_dir
     sn[OPTIONS_PROP] = json.dumps({"area_samples": int(area_samples), "env_samples": int(env_samples),
                                    "env_lights": int(env_lights), "ambient": float(ambient),
-                                   "mip": bool(mip), "level_dispatch": str(level_dispatch)})
+                                   "mip": bool(mip), "level_dispatch": str(level_dispatch),
+                                   "level_hint": bool(level_hint)})
     from .lights import wire_lights
     wire_lights(sn, scene, max_lights)
     nt.links.new(tc.outputs["UV"], sn.inputs["UV"])
