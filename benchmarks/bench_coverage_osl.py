@@ -1,7 +1,8 @@
-"""OSL render cost through a synthesized ID map: the shader's MIP-level dispatch before and after, side by side.
+"""OSL render cost through a synthesized ID map: the shader's MIP-level dispatch and level hint, side by side.
 
     .venv/bin/python benchmarks/bench_coverage_osl.py [--texels 32] [--size 64] [--samples 16] [--rounds 3]
                                                       [--threads 1] [--covers quilt,wang]
+                                                      [--layouts fetch,bit0,block]
 
 Rows (scene and timing from ``bench_render.py``: sphere + floor, orbit camera, one sun, Cycles CPU, OSL,
 FMF factor images of an N² leather, (4N)² quilt (patch N/2) and Wang (tile N/2) maps as in
@@ -9,8 +10,13 @@ FMF factor images of an N² leather, (4N)² quilt (patch N/2) and Wang (tile N/2
 
 * ``plain`` — the same factor images without a map (OIIO's automatic MIP chain), the baseline;
 * ``<cover> fetch`` — through the map, ``level_dispatch="fetch"`` (default): one copy of the tap and
-  spatial code, the footprint's MIP level choosing only each texture call's file;
+  spatial code, the footprint's MIP level choosing only each texture call's file; at level L bit L of the
+  map's B (the level-L block is a translation) takes one map fetch and one source fetch per group;
+* ``<cover> bit0`` — the same with ``level_hint=False``: only bit 0 at level 0 (the shader before the
+  per-level bits: 4 map fetches at every point at level ≥ 1);
 * ``<cover> block`` — the earlier layout: the whole tap and fetch code once per MIP level.
+
+Instruction counts of the same scene, steadier than these clocks: ``bench_coverage_osl_callgrind.py``.
 
 Columns: CPU seconds of the whole render at ``samples`` (the figure a user waits for at small sizes: it
 holds Cycles' scene sync, in which OSL optimizes and JITs the shader group, at every render), the
@@ -47,6 +53,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=3, help="rounds over all cases (each keeps its best)")
     p.add_argument("--threads", type=int, default=1, help="render threads (0: Cycles' default)")
     p.add_argument("--covers", default="quilt,wang")
+    p.add_argument("--layouts", default="fetch,bit0,block", help="rows per map: fetch, bit0, block")
     args = p.parse_args(argv)
 
     mods, tmp, btf, fdir = br.setup(args, "btf-bench-coverage-osl-", "osl_material")
@@ -68,26 +75,32 @@ def main(argv=None):
         attach_coverage(folders[method], sdir)
     ctx = {"S": S, "tmp": tmp, "size": args.size, "samples": args.samples, "repeats": args.repeats}
 
-    def builder(cover, dispatch):
+    # row name -> (level_dispatch, level_hint)
+    layouts = {"fetch": ("fetch", True), "bit0": ("fetch", False), "block": ("block", True)}
+
+    def builder(cover, layout):
         def build(c, scn):
             if args.threads > 0:
                 scn.render.threads_mode = "FIXED"
                 scn.render.threads = args.threads
-            return om.build_osl_material("BTF", folders[cover], scn, level_dispatch=dispatch)
+            dispatch, hint = layouts[layout]
+            return om.build_osl_material("BTF", folders[cover], scn, level_dispatch=dispatch, level_hint=hint)
         return build
 
-    cases = [("plain", "fetch")] + [(c, d) for c in covers for d in ("fetch", "block")]
+    cases = [("plain", "fetch")] + [(c, d) for c in covers for d in args.layouts.split(",") if d]
     rows = []
-    for cover, dispatch in cases:
-        src = om.generate_source(om._manifest(folders[cover]), [("SUN", "")], level_dispatch=dispatch)
-        rows.append({"case": "plain" if cover == "plain" else f"{cover} {dispatch}", "coverage": cover,
-                     "level_dispatch": dispatch, "source_lines": src.count("\n")})
+    for cover, layout in cases:
+        dispatch, hint = layouts[layout]
+        src = om.generate_source(om._manifest(folders[cover]), [("SUN", "")], level_dispatch=dispatch,
+                                 level_hint=hint)
+        rows.append({"case": "plain" if cover == "plain" else f"{cover} {layout}", "coverage": cover,
+                     "level_dispatch": dispatch, "level_hint": hint, "source_lines": src.count("\n")})
     print(f"BTF {n}² leather, FMF {args.components}; ID maps {out}² ({', '.join(covers)}); sphere + floor, one "
           f"sun, {args.size}² px, {args.samples} spp, Cycles CPU (OSL), {args.threads or 'default'} thread(s), "
           f"{os.cpu_count()} CPUs; load {loadavg()}")
     for k in range(args.rounds):
-        for row, (cover, dispatch) in zip(rows, cases):
-            for key, v in br.time_case(ctx, builder(cover, dispatch), "sun").items():
+        for row, (cover, layout) in zip(rows, cases):
+            for key, v in br.time_case(ctx, builder(cover, layout), "sun").items():
                 row[key] = min(row.get(key, float("inf")), v)
         print(f"round {k + 1}/{args.rounds} done, load {loadavg()}", flush=True)
     for r in rows:

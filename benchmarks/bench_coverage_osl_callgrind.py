@@ -1,0 +1,184 @@
+"""Instruction counts (valgrind callgrind) of the OSL shader through an ID map, with and without the per-level hint.
+
+    .venv/bin/python benchmarks/bench_coverage_osl_callgrind.py [--texels 32] [--size 64] [--samples 2]
+                                                                [--covers quilt,wang]
+
+CPU clocks on the shared cores here move by tens of percent from run to run; instruction counts do not.
+Scene, factors and maps as ``bench_coverage_osl.py`` (sphere + floor, orbit camera, one sun, FMF factor
+images of an N² leather, (4N)² quilt (patch N/2) and Wang (tile N/2) maps), ``size``² px, ``samples``
+spp, one render thread. Each case renders in its own Blender process under
+``valgrind --tool=callgrind --instr-atstart=no``: instrumentation is switched on (``callgrind_control``)
+only for one render, after an uncounted 1-spp render that warms OIIO's texture cache, so the counts
+hold Cycles' sync (where OSL optimizes and JITs the shader group again, at every render) and the path
+tracing, not Blender's start or the first texture reads.
+
+Rows: ``plain`` (no map: the baseline), ``<cover> hint`` (the shader now: bit L of the map's B at level L),
+``<cover> bit 0`` (``level_hint=False``: bit 0 at level 0 only, the shader before). Columns: the whole
+render's instructions, those inside the OSL surface evaluation (shading: ``ccl::osl_eval_nodes`` of the
+surface, inclusive, per sample) and in OSL's optimize + JIT threads, each also as × plain. Instruction
+counts do not depend on the load, so ``--jobs`` cases run side by side.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
+
+# inclusive-cost functions read from the profile (regular expressions over callgrind_annotate's names)
+SHADING = r"ccl::osl_eval_nodes<\(ccl::ShaderType\)0>"          # the surface shader group, run per shading point
+JIT = r"ShadingSystemImpl\*, int, int, bool.*_M_run"             # OSL's optimize + JIT threads, at every render
+
+
+def child(args):
+    """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
+    import bench_render as br
+    import importlib
+    os.environ.setdefault("BLENDER_USER_EXTENSIONS", os.path.join(args.tmp, "ext"))
+    from btf_addon.extension import load_extension
+    ext = load_extension()
+    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
+    om = importlib.import_module(f"{ext.__name__}.shaders.osl_material")
+    scn = S.reset()
+    obj = S.build_sphere(scn)
+    floor = S.build_plane(scn)
+    floor.scale = (4, 4, 1)
+    floor.location = (0, 0, -0.5)
+    S.add_camera(scn, {"kind": "orbit", "theta": 60.0, "phi": -60.0, "dist": 2.4})
+    S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
+    S.setup_render(scn, "cycles", args.samples, (args.size, args.size), filter_width=1.5)
+    scn.render.threads_mode = "FIXED"
+    scn.render.threads = 1
+    mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint))
+    obj.data.materials.append(mat)
+    floor.data.materials.append(mat)
+    out = os.path.join(args.tmp, f"r{os.getpid()}.exr")
+    # one render first, not counted: OIIO's texture cache (files opened, tiles and the automatic MIP chain
+    # read) is then warm, as at every later sample; the counted render syncs and JITs again
+    samples = scn.cycles.samples
+    scn.cycles.samples = 1
+    S.render_to(scn, out)
+    scn.cycles.samples = samples
+    print("READY", flush=True)
+    sys.stdin.readline()
+    S.render_to(scn, out)
+    print("DONE", flush=True)
+    sys.stdin.readline()
+    st = br.cycles_times(out)
+    print(f"TIMES {st}", flush=True)
+    return 0
+
+
+def inclusive(profile, pattern):
+    """Sum of the inclusive instruction counts of the functions matching ``pattern`` that no other matching
+    function calls (callgrind_annotate --inclusive=yes; the outermost matches only: their costs nest)."""
+    txt = subprocess.run(["callgrind_annotate", "--inclusive=yes", "--threshold=100", profile],
+                         capture_output=True, text=True).stdout
+    best = 0
+    for line in txt.splitlines():
+        m = re.match(r"\s*([\d,]+)\s.*?\s(\S.*)$", line)
+        if m and re.search(pattern, m.group(2)):
+            best = max(best, int(m.group(1).replace(",", "")))
+    return best
+
+
+def total(profile):
+    txt = subprocess.run(["callgrind_annotate", profile], capture_output=True, text=True).stdout
+    for line in txt.splitlines():
+        if "PROGRAM TOTALS" in line:
+            return int(line.split()[0].replace(",", ""))
+    return 0
+
+
+def run_case(args, folder, hint, tmp, name):
+    prof = os.path.join(tmp, f"callgrind.{name.replace(' ', '_')}.out")
+    cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
+           sys.executable, os.path.abspath(__file__), "--child", folder, "--hint", str(int(hint)),
+           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples)]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                         text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
+    for line in p.stdout:
+        if line.startswith("READY"):
+            break
+    else:
+        raise RuntimeError(f"{name}: the child never got ready")
+    subprocess.run(["callgrind_control", "-i", "on", str(p.pid)], check=True, capture_output=True)
+    p.stdin.write("\n")
+    p.stdin.flush()
+    for line in p.stdout:
+        if line.startswith("DONE"):
+            break
+    subprocess.run(["callgrind_control", "-i", "off", str(p.pid)], check=True, capture_output=True)
+    p.stdin.write("\n")
+    p.stdin.flush()
+    p.wait()
+    return {"case": name, "total": total(prof), "shading": inclusive(prof, SHADING), "jit": inclusive(prof, JIT),
+            "wall_s": time.perf_counter() - t0}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--texels", type=int, default=32)
+    p.add_argument("--components", type=int, default=8)
+    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--samples", type=int, default=2)
+    p.add_argument("--covers", default="quilt,wang")
+    p.add_argument("--jobs", type=int, default=2, help="cases under valgrind at once")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--hint", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--tmp", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return child(args)
+    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
+        print("valgrind (callgrind) is not installed")
+        return 1
+    import bench_render as br
+    args.repeats = 1
+    mods, tmp, btf, fdir = br.setup(args, "btf-bench-coverage-osl-cg-", "osl_material")
+    from btf_addon.btf import write_native
+    from btf_addon.render.coverage_attach import attach_coverage
+    from btf_addon.synth.cli import run_synth
+    n, out = args.texels, 4 * args.texels
+    write_native(btf, os.path.join(tmp, "btf"))
+    params = {"quilt": {"patch": max(4, n // 2), "overlap": max(1, n // 8)}, "wang": {"tile": max(4, n // 2 // 2 * 2)}}
+    cases = [("plain", fdir, True)]
+    for method in [c for c in args.covers.split(",") if c]:
+        sdir = os.path.join(tmp, f"synth_{method}")
+        run_synth(os.path.join(tmp, "btf"), method, out, out, out=sdir, params=params[method])
+        folder = os.path.join(tmp, f"factors_{method}")
+        shutil.copytree(fdir, folder)
+        attach_coverage(folder, sdir)
+        cases += [(f"{method} hint", folder, True), (f"{method} bit 0", folder, False)]
+    print(f"BTF {n}² leather, FMF {args.components}; ID maps {out}²; sphere + floor, one sun, {args.size}² px, "
+          f"{args.samples} spp, Cycles CPU (OSL), 1 thread, under callgrind", flush=True)
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(case):
+        name, folder, hint = case
+        r = run_case(args, folder, hint, tmp, name)
+        print(f"  {name}: {r['total'] / 1e6:.0f} M instructions ({r['wall_s']:.0f} s under valgrind)", flush=True)
+        return r
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        rows = list(pool.map(one, cases))
+    base = rows[0]
+    print(f"\n{'case':<14}{'render M':>10}{'× plain':>9}{'shading M/spp':>15}{'× plain':>9}{'JIT M':>8}{'× plain':>9}")
+    for r in rows:
+        sh = r["shading"] / args.samples
+        print(f"{r['case']:<14}{r['total'] / 1e6:>10.0f}{r['total'] / base['total']:>9.2f}{sh / 1e6:>15.1f}"
+              f"{(r['shading'] / base['shading']) if base['shading'] else float('nan'):>9.2f}{r['jit'] / 1e6:>8.0f}"
+              f"{(r['jit'] / base['jit']) if base['jit'] else float('nan'):>9.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
