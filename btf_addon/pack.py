@@ -747,9 +747,12 @@ def pack_factors(factor_dir, analysis, material, out_dir, error_budget=DEFAULT_E
             manifest = fi.write_factor_images(model, tmp, half=half, mips=True, lookup_size=lf.lookup_size,
                                               lookups=lookups)
         if coverage is not None and not nothing_dropped:
-            shutil.copyfile(os.path.join(factor_dir, coverage["file"]), os.path.join(tmp, coverage["file"]))
+            # every image of the entry: a Wang coverage has its tiles and the node groups' cell table
+            from .render.coverage_images import coverage_files
+            for fn in coverage_files(coverage):
+                shutil.copyfile(os.path.join(factor_dir, fn), os.path.join(tmp, fn))
+                manifest["files"][fn] = fi.file_record(os.path.join(tmp, fn))
             manifest["coverage"] = coverage
-            manifest["files"][coverage["file"]] = fi.file_record(os.path.join(tmp, coverage["file"]))
             with open(os.path.join(tmp, fi.MANIFEST), "w") as f:
                 json.dump(manifest, f, indent=1)
         for name, data in (extra_files or {}).items():

@@ -397,25 +397,32 @@ def test_animated_camera_is_analysed_at_every_frame(shaders, fmf):
     assert theta[1] < 25 and 40 < theta[5] < 75 and theta[1] < theta[3] < theta[5]
 
 
-def test_coverage_id_map_is_carried_over(fmf, tmp_path):
-    """A folder with a synthesized coverage (quilt ID map over a 32² output grid): the map goes along,
-    the spatial levels stay (the map addresses them), views are still dropped, the render is the same."""
+@pytest.mark.parametrize("method,params", [("quilt", {"patch": 8, "overlap": 2}), ("wang", {"tile": 8})])
+def test_coverage_id_map_is_carried_over(fmf, tmp_path, method, params):
+    """A folder with a synthesized coverage (a quilt ID map over a 32² output grid, or Wang tiles with the
+    node groups' cell table): every map image goes along, the spatial levels stay (the map addresses
+    them), views are still dropped, the render is the same."""
     from btf_addon.btf import write_native
     from btf_addon.render import coverage_attach as ca
+    from btf_addon.render.coverage_images import coverage_files
     from btf_addon.synth.cli import run_synth
     write_native(fmf["btf"], tmp_path / "leather")
-    run_synth(str(tmp_path / "leather"), "quilt", 32, 32, out=str(tmp_path / "quilt"),
-              params={"patch": 8, "overlap": 2})
+    run_synth(str(tmp_path / "leather"), method, 32, 32, out=str(tmp_path / "syn"), params=params)
     src = str(tmp_path / "cov")
     import shutil
     shutil.copytree(fmf["fmf"], src)
-    ca.attach_coverage(src, str(tmp_path / "quilt"))
+    ca.attach_coverage(src, str(tmp_path / "syn"))
     out = str(tmp_path / "packed")
     _, r = _pack(src, out, "top-ortho", (8, 8))          # 4 output texels per pixel: level 0 would go
     lp, lf = fi.load_factor_images(out), fi.load_factor_images(src)
     assert r["mip"]["coverage_kept"] and r["mip"]["dropped_levels"] == 0
     assert lp.manifest["coverage"]["file"] == lf.manifest["coverage"]["file"] and lp.coverage is not None
     assert len(lp.levels) == len(lf.levels) and r["views"]["kept"] < 81
+    names = coverage_files(lf.manifest["coverage"])
+    assert len(names) == (2 if method == "wang" else 1)
+    for fn in names:                                     # byte for byte, and named with its checksum
+        assert open(os.path.join(out, fn), "rb").read() == open(os.path.join(src, fn), "rb").read()
+        assert fn in lp.manifest["files"]
     fi.check_factor_files(out)
     full = ref.render(lf, "plane", "top-ortho", [SUN], size=(32, 32))
     packed = ref.render(lp, "plane", "top-ortho", [SUN], size=(32, 32))
