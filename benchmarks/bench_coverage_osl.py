@@ -38,13 +38,6 @@ sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
 
 
-def loadavg():
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "n/a"
-
 
 def main(argv=None):
     import bench_render as br
@@ -97,12 +90,12 @@ def main(argv=None):
                      "level_dispatch": dispatch, "level_hint": hint, "source_lines": src.count("\n")})
     print(f"BTF {n}² leather, FMF {args.components}; ID maps {out}² ({', '.join(covers)}); sphere + floor, one "
           f"sun, {args.size}² px, {args.samples} spp, Cycles CPU (OSL), {args.threads or 'default'} thread(s), "
-          f"{os.cpu_count()} CPUs; load {loadavg()}")
+          f"{os.cpu_count()} CPUs; load {br.loadavg()}")
     for k in range(args.rounds):
         for row, (cover, layout) in zip(rows, cases):
             for key, v in br.time_case(ctx, builder(cover, layout), "sun").items():
                 row[key] = min(row.get(key, float("inf")), v)
-        print(f"round {k + 1}/{args.rounds} done, load {loadavg()}", flush=True)
+        print(f"round {k + 1}/{args.rounds} done, load {br.loadavg()}", flush=True)
     for r in rows:
         # the slope of the best totals: per-sample shading cost without the sync
         r["cpu_per_sample_s"] = (r["cpu_2x_s"] - r["cpu_s"]) / args.samples

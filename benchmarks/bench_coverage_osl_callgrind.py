@@ -47,12 +47,7 @@ def child(args):
     ext = load_extension()
     S = importlib.import_module(f"{ext.__name__}.shaders.scene")
     om = importlib.import_module(f"{ext.__name__}.shaders.osl_material")
-    scn = S.reset()
-    obj = S.build_sphere(scn)
-    floor = S.build_plane(scn)
-    floor.scale = (4, 4, 1)
-    floor.location = (0, 0, -0.5)
-    S.add_camera(scn, {"kind": "orbit", "theta": 60.0, "phi": -60.0, "dist": 2.4})
+    scn, obj, floor = br.sphere_floor_scene(S)
     S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
     S.setup_render(scn, "cycles", args.samples, (args.size, args.size), filter_width=1.5)
     scn.render.threads_mode = "FIXED"

@@ -36,13 +36,6 @@ sys.path.insert(0, HERE)
 COVERS = ("plain", "quilt", "quilt/corner", "wang", "wang/corner")
 
 
-def loadavg():
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "n/a"
-
 
 def prepare(args, n, br):
     """Folders of one exemplar side ``n``: {(kind, method): folder} and the maps' B = 1 shares."""
@@ -127,11 +120,11 @@ def main(argv=None):
     rows = [{"texels": n, "path": path, "coverage": cover} for n, path, cover, _ in cases]
     loads = []
     for k in range(args.rounds):
-        before = loadavg()
+        before = br.loadavg()
         for row, (_, _, _, build) in zip(rows, cases):
             for key, v in br.time_case(ctx, build, "sun").items():
                 row[key] = min(row.get(key, float("inf")), v)
-        loads.append((before, loadavg()))
+        loads.append((before, br.loadavg()))
         print(f"round {k + 1}: load {before} -> {loads[-1][1]}", flush=True)
     for r in rows:
         # per-sample slope from the best totals at both sample counts: shading cost without the scene sync

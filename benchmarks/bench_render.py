@@ -85,6 +85,26 @@ def principled_material(name, files):
     return mat
 
 
+def loadavg():
+    """The 1, 5 and 15 minute load averages as text (the benchmarks print them beside their figures)."""
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def sphere_floor_scene(S):
+    """The benchmark scene (``S`` = ``shaders.scene``): a unit sphere on a 4× floor, the orbit camera.
+    Returns ``(scene, sphere, floor)``; lights and render settings are the caller's."""
+    scn = S.reset()
+    obj = S.build_sphere(scn)
+    floor = S.build_plane(scn)
+    floor.scale = (4, 4, 1)
+    floor.location = (0, 0, -0.5)
+    S.add_camera(scn, {"kind": "orbit", "theta": 60.0, "phi": -60.0, "dist": 2.4})
+    return scn, obj, floor
+
+
 def time_case(ctx, build, lighting, engine="cycles"):
     """(total seconds at ctx.samples, seconds per sample) for one material under one lighting.
 
@@ -92,12 +112,7 @@ def time_case(ctx, build, lighting, engine="cycles"):
     """
     import bpy
     S = ctx["S"]
-    scn = S.reset()
-    obj = S.build_sphere(scn)
-    floor = S.build_plane(scn)
-    floor.scale = (4, 4, 1)
-    floor.location = (0, 0, -0.5)
-    S.add_camera(scn, {"kind": "orbit", "theta": 60.0, "phi": -60.0, "dist": 2.4})
+    scn, obj, floor = sphere_floor_scene(S)
     if lighting == "sun":
         S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
     else:

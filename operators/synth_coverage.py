@@ -1,19 +1,9 @@
 """The "Synthesize BTF coverage" operator: a BTF material covers its objects without showing its tile grid.
 
-Thin: the work is in :func:`shaders.synth_job.synthesize_coverage` (plain function, callable from scripts and
-tests), which for every selected mesh object with a BTF material
-
-1. reads the object's triangles in world space (``loop_triangles``; object transform applied, so the
-   texel density is the same on every object) and its active UV map, or — when asked — makes a new atlas
-   with xatlas, written as a new UV layer ``BTF atlas`` (active, for render);
-2. synthesizes coverage chart by chart (``btf_addon.synth.surface.run_surface_synth``) from the BTF the
-   material was made from, into ``<factor folder>.coverage-<object>`` (UVs that tile beyond [0, 1] or
-   overlap are repacked island by island into a new UV layer ``BTF atlas`` too) — or, in ``square`` mode, a square
-   ``W × H`` (optionally tileable) map the object's own UVs repeat;
-3. copies the material's factor (or closure) folder to ``<factor folder>.cov-<object>`` (hard links),
-   attaches the map there (``render.coverage_images.attach_coverage``) and rebuilds the object's material
-   from that folder: same name and path, now reading through the ID map. The object's private folder
-   keeps other objects using the same BTF unchanged.
+Thin: the work is in :func:`shaders.synth_job.synthesize_coverage` (plain function, callable from scripts
+and tests; the module's docstring says the steps): for every selected mesh object with a BTF material it
+synthesizes coverage from the BTF the material was made from and rebuilds the object's material to read
+through the ID map (undoable).
 """
 from __future__ import annotations
 

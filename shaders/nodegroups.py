@@ -286,6 +286,15 @@ def _mix_vec(t, fac, a, b):
 CLOSURE_FILTERS = ("linear", "bilinear")
 
 
+def _branch(t, hint, slow, fast):
+    """Mix Shader of the two evaluations by the 0/1 ``hint``: Cycles' SVM skips the input it does not take."""
+    mix = t.node("ShaderNodeMixShader")
+    t.link(hint, mix.inputs["Fac"])
+    t.link(slow, mix.inputs[1])
+    t.link(fast, mix.inputs[2])
+    return mix.outputs[0]
+
+
 def _bilinear_closest(t, imgs, auv, size):
     """Bilinear filtering of the atlas images ``imgs`` at atlas UV ``auv``, from 4 Closest fetches
     each with the weights computed here: [(colour, alpha)] per image.
@@ -498,11 +507,7 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         if fast_path:
             corner_offsets = None
             fast = closures()
-            mix = t.node("ShaderNodeMixShader")
-            t.link(hint, mix.inputs["Fac"])
-            t.link(out, mix.inputs[1])
-            t.link(fast, mix.inputs[2])
-            out = mix.outputs[0]
+            out = _branch(t, hint, out, fast)
     t.link(out, gout.inputs["BSDF"])
     ng["btf_closure_dir"] = closure_dir
     ng["btf_closure_views"] = views
@@ -999,7 +1004,6 @@ class _Realtime:
         return em.outputs[0]
 
     def build(self, max_lights, light_kinds=None, fast_path=True):
-        P = self.P
         block = self.block_group(self.pair_group())
         ng, t = _new_group(self.name)
         for i in range(int(max_lights)):
@@ -1047,11 +1051,7 @@ class _Realtime:
             t.dep = dep0
             fast = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, src0, fast=True),
                               max_lights, light_kinds)
-            mix = t.node("ShaderNodeMixShader")
-            t.link(hint, mix.inputs["Fac"])
-            t.link(slow, mix.inputs[1])
-            t.link(fast, mix.inputs[2])
-            em = mix.outputs[0]
+            em = _branch(t, hint, slow, fast)
         t.link(em, gout.inputs["Emission"])
         ng["btf_fast_path"] = bool(fast_path and self.cov is not None)
         ng["btf_frame_rotation"] = bool(self.cov is not None and self.cov.get("frame_rotation")
