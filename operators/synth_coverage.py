@@ -1,16 +1,18 @@
 """The "Synthesize BTF coverage" operator: a BTF material covers its objects without showing its tile grid.
 
-Thin: the work is in :func:`shaders.synth_job.synthesize_coverage` (plain function, callable from scripts
-and tests; the module's docstring says the steps): for every selected mesh object with a BTF material it
-synthesizes coverage from the BTF the material was made from and rebuilds the object's material to read
-through the ID map (undoable).
+Thin: the work is in :mod:`shaders.synth_job` (the module's docstring says the steps): for every selected
+mesh object with a BTF material it synthesizes coverage from the BTF the material was made from, in a worker
+process (``operators.worker``: progress bar, status text with ETA, Esc / Cancel leaves nothing written), and
+then rebuilds the object's material on the main thread to read through the ID map (one undo step). In
+background mode (``bpy.app.background``) the same jobs run synchronously
+(:func:`shaders.synth_job.synthesize_coverage`).
 """
 from __future__ import annotations
 
 import bpy
 
 from ..btf_addon.errors import BTFError
-from ..shaders.synth_job import synthesize_coverage
+from ..shaders.synth_job import prepare_all, synthesize_coverage
 
 METHODS = (
     ("QUILT", "Quilting", "Efros–Freeman patches with the minimum-error cut (fast, coherent)"),
@@ -53,25 +55,69 @@ class BTF_OT_synthesize_coverage(bpy.types.Operator):
     def poll(cls, context):
         return any(o.type == "MESH" for o in context.selected_objects)
 
+    def _options(self):
+        return dict(method=self.method.lower(), mode=self.mode.lower(), size=tuple(self.size),
+                    tileable=self.tileable, texel_mm=self.texel_mm or None,
+                    direction=tuple(self.direction) if self.use_direction else None, new_atlas=self.new_atlas,
+                    seed=self.seed)
+
     def execute(self, context):
+        if not bpy.app.background:
+            try:
+                plans = start_coverage_jobs(context.selected_objects, context.scene, **self._options())
+            except BTFError as e:
+                self.report({"ERROR"}, str(e))
+                return {"CANCELLED"}
+            self.report({"INFO"}, f"coverage of {', '.join(p.obj_name for p in plans)}: running in a worker "
+                                  "process (status bar: progress, Cancel)")
+            return {"FINISHED"}
         wm = context.window_manager
         wm.progress_begin(0.0, 100.0)
         try:
-            done = synthesize_coverage(
-                context.selected_objects, context.scene, method=self.method.lower(), mode=self.mode.lower(),
-                size=tuple(self.size), tileable=self.tileable, texel_mm=self.texel_mm or None,
-                direction=tuple(self.direction) if self.use_direction else None, new_atlas=self.new_atlas,
-                seed=self.seed, progress=lambda f, text: wm.progress_update(100.0 * f))
+            done = synthesize_coverage(context.selected_objects, context.scene,
+                                       progress=lambda f, text: wm.progress_update(100.0 * f), **self._options())
         except BTFError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
         for o, mat, cov, rep in done:
-            s = rep.get("seams") or {}
-            extra = f", seam energy {s['energy']:.3g}" if s.get("energy") is not None else ""
-            self.report({"INFO"}, f"{o.name}: {rep['method']} {rep['size'][0]}×{rep['size'][1]}{extra} -> {mat.name}")
+            self.report({"INFO"}, summary(o, mat, rep))
         return {"FINISHED"}
+
+
+def summary(o, mat, rep):
+    s = rep.get("seams") or {}
+    extra = f", seam energy {s['energy']:.3g}" if s.get("energy") is not None else ""
+    return f"{o.name}: {rep['method']} {rep['size'][0]}×{rep['size'][1]}{extra} -> {mat.name}"
+
+
+def start_coverage_jobs(objects, scene, wait=False, **options):
+    """The operator's UI path: every object's coverage job (``shaders.synth_job.prepare_all``) run one after
+    the other through ``operators.worker.run`` (non-blocking unless ``wait``); each finished one rebuilds
+    its object's material on the main thread and pushes an undo step. A cancelled or failed job ends the
+    chain: its object and the ones after it keep their material, no coverage folder is written for them.
+    Returns the prepared :class:`shaders.synth_job.CoverageJob` list."""
+    from . import worker
+    plans = prepare_all(objects, scene, **options)
+
+    def run_from(k):
+        if k >= len(plans):
+            return
+        plan = plans[k]
+
+        def on_done(snap):
+            o, mat, cov, rep = plan.finish(snap)
+            worker._set_message("INFO", summary(o, mat, rep))
+            try:
+                bpy.ops.ed.undo_push(message=f"Synthesize BTF Coverage ({o.name})")
+            except RuntimeError:
+                pass
+            run_from(k + 1)
+
+        worker.run(plan.job, on_done, wait=wait)
+    run_from(0)
+    return plans
 
 
 classes = (BTF_OT_synthesize_coverage,)

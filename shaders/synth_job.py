@@ -1,6 +1,11 @@
 """Synthesized BTF coverage over Blender objects (the work of the "Synthesize BTF coverage" operator,
 callable from scripts, tests and ``make demo``'s child process). bpy, no UI.
 
+The synthesis itself (step 2) runs in a worker process (``python -m btf_addon synth-coverage``, a
+``btf_addon.jobs.Job`` per object: :func:`prepare_coverage` → job → :meth:`CoverageJob.finish`); steps 1
+and 3 touch Blender data and run on the main thread. :func:`synthesize_coverage` waits for the jobs; the
+operator's UI path runs them without blocking.
+
 :func:`synthesize_coverage`, for every given mesh object with a BTF material,
 
 1. reads the object's triangles in world space (``loop_triangles``; object transform applied, so the
@@ -17,6 +22,7 @@ callable from scripts, tests and ``make demo``'s child process). bpy, no UI.
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -100,67 +106,43 @@ def _private_copy(folder, target):
     return target
 
 
-def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256, 256), tileable=False,
-                        texel_mm=None, direction=None, new_atlas=False, gutter=2, seed=0, progress=None):
-    """Synthesize coverage for every mesh in ``objects`` that has a BTF material (module docstring).
+class CoverageJob:
+    """One object's coverage in three steps: :func:`prepare_coverage` (main thread, fast: checks, the mesh
+    saved to an .npz), ``job`` (a ``btf_addon.jobs.Job`` running ``python -m btf_addon synth-coverage`` in a
+    worker process, writing the coverage folder through its staging folder) and :meth:`finish` (main
+    thread, on success: UV layer, private factor copy, ``attach_coverage``, the rebuilt material).
 
-    ``mode``: "atlas" (per chart, density ``texel_mm`` — None: the sample's recorded size, else ``size`` —
-    and ``direction``, a world vector or None for the UV u axis) or "square" (``size``, ``tileable``).
-    ``progress(fraction, text)``. Returns ``[(object, material, coverage_dir, report), …]``. A BTFError
-    for the first object that cannot be done; objects done before it keep their new material.
-    """
-    from ..btf_addon.render.coverage_attach import attach_coverage
-    from ..btf_addon.synth.surface import run_surface_synth
-    from .materials import build_material
-    progress = progress or (lambda f, t: None)
-    meshes = [o for o in objects if o.type == "MESH"]
-    if not meshes:
-        raise BTFError("no mesh object selected")
-    for o in meshes:
-        mat = o.active_material
-        if mat is None or not mat.get("btf_source") or not mat.get("btf_factor_dir"):
-            raise BTFError(f"object {o.name!r} has no BTF material: apply one first (Apply BTF Material)")
-    unit_mm = 1000.0 * float(scene.unit_settings.scale_length or 1.0)
-    users = {o.active_material.name: o.active_material.users for o in meshes}    # before any is replaced
-    done = []
-    for k, o in enumerate(meshes):
-        mat = o.active_material
-        source, path, fdir = mat["btf_source"], mat["btf_path"], os.path.abspath(mat["btf_factor_dir"])
+    Objects and materials are kept by name: in the UI the job ends after other edits (undo steps) that may
+    have replaced the Python objects. Cancel or failure: the staging folder and the .npz are removed, the
+    coverage folder and the material stay as they were."""
+
+    def __init__(self, obj, mat, scene, cov_dir, job, loops, shared):
+        self.obj_name, self.mat_name, self.scene_name = obj.name, mat.name, scene.name
+        self.cov_dir, self.job, self.loops, self.shared = cov_dir, job, loops, shared
+
+    def finish(self, snap=None):
+        """Attach the finished coverage and rebuild the object's material; returns ``(object, material,
+        coverage_dir, report)``. BTFError when the object or its material is gone meanwhile."""
+        from ..btf_addon.render.coverage_attach import attach_coverage
+        from .materials import build_material
+        o = bpy.data.objects.get(self.obj_name)
+        mat = bpy.data.materials.get(self.mat_name)
+        if o is None or mat is None:
+            raise BTFError(f"object {self.obj_name!r} or its material {self.mat_name!r} is gone; "
+                           f"the coverage is in {self.cov_dir}")
+        scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
+        cov_dir = self.cov_dir
+        with open(os.path.join(cov_dir, "synth.json")) as f:
+            rep = json.load(f)
+        if self.loops is not None and rep.get("atlas", {}).get("uv_mode", "own") != "own":
+            write_uv_layer(o, self.loops, np.load(os.path.join(cov_dir, rep["files"]["uv"])).astype(np.float64))
+        fdir = os.path.abspath(mat["btf_factor_dir"])
         base = fdir.rstrip(os.sep)
-        cov_dir = f"{base}.coverage-{_safe(o.name)}"
-
-        def prog(f, text, k=k):
-            progress((k + 0.9 * f) / len(meshes), f"{o.name}: {text}")
-        if mode == "atlas":
-            tmm = texel_mm
-            if tmm is None:
-                # the sample's recorded physical size first; the atlas size only without one
-                from ..btf_addon.formats import open_btf
-                from ..btf_addon.synth.surface import sample_texel_mm
-                tmm = sample_texel_mm(open_btf(source))
-            mesh, loops = mesh_from_object(o, use_uvs=not new_atlas)
-            # new UVs (an xatlas atlas, or the object's islands repacked) are written as a UV layer only once
-            # the synthesis succeeded (nothing half done)
-            rep = run_surface_synth(source, mesh, method, cov_dir, texel_mm=tmm,
-                                    size=None if tmm is not None else size, unit_mm=unit_mm,
-                                    direction=direction, gutter=gutter, seed=seed, progress=prog,
-                                    uv_mode="xatlas" if new_atlas else "auto")
-            if rep["atlas"]["uv_mode"] != "own":
-                write_uv_layer(o, loops, np.load(os.path.join(cov_dir, rep["files"]["uv"])).astype(np.float64))
-        elif mode == "square":
-            from ..btf_addon.synth.cli import run_synth
-            if not o.data.uv_layers:
-                raise BTFError(f"object {o.name!r} has no UV map to repeat the square coverage over")
-            prog(0.1, f"{method} {size[0]}×{size[1]}")
-            rep = run_synth(source, method, int(size[0]), int(size[1]), tileable=tileable, seed=seed, out=cov_dir)
-        else:
-            raise BTFError(f"unknown coverage mode {mode!r} (atlas, square)")
-        prog(0.95, "material")
         folder = _private_copy(fdir, f"{base}.cov-{_safe(o.name)}")
         attach_coverage(folder, cov_dir)
         # alone on its material: the rebuilt one takes its name; a shared one: one per object
-        name = mat.name if users[mat.name] <= 1 else f"{mat.name} {o.name}"
-        new = build_material(path, folder, scene, name=name + " coverage",
+        name = f"{mat.name} {o.name}" if self.shared else mat.name
+        new = build_material(mat["btf_path"], folder, scene, name=name + " coverage",
                              max_lights=int(mat.get("btf_max_lights", 4)) if mat.get("btf_max_lights", 4) > 0 else 4,
                              closure_views=mat.get("btf_closure_views", "stochastic"))
         for key in ("btf_source",):
@@ -173,7 +155,130 @@ def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256,
         if mat.users == 0:
             bpy.data.materials.remove(mat)
         new.name = name
-        done.append((o, new, cov_dir, rep))
+        return o, new, cov_dir, rep
+
+
+def _job_class():
+    from ..btf_addon import jobs
+    from ..btf_addon.synth.cli import save_mesh_npz
+
+    class MeshFileJob(jobs.Job):
+        """A ``jobs.Job`` that hands the worker a mesh: saved to a temp .npz (the argv item ``{MESH}``) when
+        the job starts, removed when it ends (success, failure, cancel or a failed start)."""
+        mesh, mesh_file = None, None
+
+        def start(self):
+            if self.mesh is not None:
+                import tempfile
+                tmp = tempfile.mkdtemp(prefix="btf-coverage-mesh-")
+                self.mesh_file = os.path.join(tmp, "mesh.npz")
+                try:
+                    save_mesh_npz(self.mesh, self.mesh_file)
+                except OSError as e:
+                    self._cleanup()
+                    raise BTFError(f"cannot save the mesh for the worker ({e})", tmp) from None
+                self.argv = [self.mesh_file if a == MESH_TOKEN else a for a in self.argv]
+            return super().start()
+
+        def _cleanup(self):
+            super()._cleanup()
+            if self.mesh_file:
+                shutil.rmtree(os.path.dirname(self.mesh_file), ignore_errors=True)
+                self.mesh_file = None
+    return MeshFileJob
+
+
+MESH_TOKEN = "{MESH}"
+
+
+def check_coverage_objects(objects):
+    """The mesh objects of ``objects``, every one with a BTF material; BTFError otherwise."""
+    meshes = [o for o in objects if o.type == "MESH"]
+    if not meshes:
+        raise BTFError("no mesh object selected")
+    for o in meshes:
+        mat = o.active_material
+        if mat is None or not mat.get("btf_source") or not mat.get("btf_factor_dir"):
+            raise BTFError(f"object {o.name!r} has no BTF material: apply one first (Apply BTF Material)")
+    return meshes
+
+
+def prepare_coverage(o, scene, method="quilt", mode="atlas", size=(256, 256), tileable=False, texel_mm=None,
+                     direction=None, new_atlas=False, gutter=2, seed=0, shared=False):
+    """Main-thread step of one object (:class:`CoverageJob`): refuses what it can, reads the mesh (saved for
+    the worker when the job starts) and builds the (not yet started) job. ``shared``: the material has other users (the rebuilt one
+    is named after the object)."""
+    from ..btf_addon import jobs
+    mat = o.active_material
+    source = mat["btf_source"]
+    base = os.path.abspath(mat["btf_factor_dir"]).rstrip(os.sep)
+    cov_dir = f"{base}.coverage-{_safe(o.name)}"
+    unit_mm = 1000.0 * float(scene.unit_settings.scale_length or 1.0)
+    args = ["synth-coverage", source, "--method", method, "--mode", mode, "--seed", int(seed),
+            "--out", jobs.OUT_TOKEN, "--progress-json"]
+    loops, mesh = None, None
+    if mode == "atlas":
+        # new UVs (an xatlas atlas, or the object's islands repacked) are written as a UV layer only once
+        # the synthesis succeeded (nothing half done)
+        mesh, loops = mesh_from_object(o, use_uvs=not new_atlas)
+        args += ["--unit-mm", repr(unit_mm), "--gutter", int(gutter), "--uv", "xatlas" if new_atlas else "auto",
+                 "--size", int(size[0]), int(size[1])]
+        if texel_mm is not None:
+            args += ["--texel-mm", repr(float(texel_mm))]
+        if direction is not None:
+            args += ["--direction", *(repr(float(c)) for c in direction)]
+        args += ["--mesh-npz", MESH_TOKEN]
+    elif mode == "square":
+        if not o.data.uv_layers:
+            raise BTFError(f"object {o.name!r} has no UV map to repeat the square coverage over")
+        args += ["--size", int(size[0]), int(size[1])] + (["--tileable"] if tileable else [])
+    else:
+        raise BTFError(f"unknown coverage mode {mode!r} (atlas, square)")
+    job = _job_class()(jobs.btf_argv(*args), cov_dir, label=f"coverage of {o.name}", stages={"synth": (0.0, 1.0)})
+    job.mesh = mesh
+    return CoverageJob(o, mat, scene, cov_dir, job, loops, shared)
+
+
+def prepare_all(objects, scene, **kw):
+    """:func:`prepare_coverage` for every mesh object of ``objects`` (checked first: nothing saved when one
+    has no BTF material). The later jobs are prepared before any runs, so a material shared by several
+    objects is counted as shared for each."""
+    meshes = check_coverage_objects(objects)
+    users = {o.active_material.name: o.active_material.users for o in meshes}    # before any is replaced
+    return [prepare_coverage(o, scene, shared=users[o.active_material.name] > 1, **kw) for o in meshes]
+
+
+def synthesize_coverage(objects, scene, method="quilt", mode="atlas", size=(256, 256), tileable=False,
+                        texel_mm=None, direction=None, new_atlas=False, gutter=2, seed=0, progress=None):
+    """Synthesize coverage for every mesh in ``objects`` that has a BTF material (module docstring), each
+    object's synthesis in a worker process (:class:`CoverageJob`), waited for here (scripts, tests,
+    background mode; the operator's UI path runs the same jobs without blocking).
+
+    ``mode``: "atlas" (per chart, density ``texel_mm`` — None: the sample's recorded size, else ``size`` —
+    and ``direction``, a world vector or None for the UV u axis) or "square" (``size``, ``tileable``).
+    ``progress(fraction, text)``. Returns ``[(object, material, coverage_dir, report), …]``. A BTFError
+    for the first object that cannot be done; objects done before it keep their new material.
+    """
+    import time
+    progress = progress or (lambda f, t: None)
+    plans = prepare_all(objects, scene, method=method, mode=mode, size=size, tileable=tileable,
+                        texel_mm=texel_mm, direction=direction, new_atlas=new_atlas, gutter=gutter, seed=seed)
+    done = []
+    try:
+        for k, plan in enumerate(plans):
+            job = plan.job.start()
+            while job.running():
+                snap = job.poll()
+                progress((k + 0.9 * snap["fraction"]) / len(plans), f"{plan.obj_name}: {snap['stage_text']}")
+                time.sleep(0.05)
+            job.wait()
+            job.result()                 # BTFError naming why the worker failed
+            progress((k + 0.95) / len(plans), f"{plan.obj_name}: material")
+            done.append(plan.finish())
+    finally:
+        for plan in plans:               # interrupted (KeyboardInterrupt): no worker left running
+            if plan.job.running():
+                plan.job.cancel()
     progress(1.0, "done")
     return done
 

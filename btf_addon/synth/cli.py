@@ -131,7 +131,64 @@ def _cmd_surface(args, params):
     return 0
 
 
+def save_mesh_npz(mesh, path):
+    """Write an ``atlas.Mesh`` to ``path`` (.npz: positions ``(V, 3)``, faces ``(F, 3)``, optional per-corner
+    uvs ``(F, 3, 2)``, its name) for the ``synth-coverage`` worker."""
+    arrays = {"positions": np.asarray(mesh.positions, np.float64), "faces": np.asarray(mesh.faces, np.int64),
+              "name": np.array(str(mesh.path or ""))}
+    if mesh.uvs is not None:
+        arrays["uvs"] = np.asarray(mesh.uvs, np.float64)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load_mesh_npz(path):
+    """The ``atlas.Mesh`` :func:`save_mesh_npz` wrote; one BTFError naming the file when it is not one."""
+    from .atlas import Mesh
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return Mesh(z["positions"], z["faces"], z["uvs"] if "uvs" in z.files else None, str(z["name"]) or None)
+    except (OSError, KeyError, ValueError) as e:
+        raise BTFError(f"not a mesh file of the coverage worker ({e})", path) from None
+
+
+def cmd_synth_coverage(args):
+    """Worker entry of the coverage operator: the mesh (atlas mode) comes as an .npz from the main thread;
+    progress as JSON events, the report's summary as the ``result`` event."""
+    from ..jobs import emit_event
+    t0 = time.perf_counter()
+
+    def progress(f, text):
+        el = time.perf_counter() - t0
+        emit_event("progress", stage="synth", label=text, done=float(f), total=1.0, text=text,
+                   eta_s=el * (1.0 - f) / f if f > 0.01 else None, **{"pass": None})
+    emit_event("stage", stage="synth", text=f"{args.method} coverage")
+    if args.mode == "square":
+        if args.size is None:
+            raise BTFError("--size W H is required for the square layout", args.input)
+        progress(0.1, f"{args.method} {args.size[0]}×{args.size[1]}")
+        r = run_synth(args.input, args.method, args.size[0], args.size[1], tileable=args.tileable, seed=args.seed,
+                      out=args.out)
+    else:
+        from ..formats import open_btf
+        from .surface import run_surface_synth, sample_texel_mm
+        if args.mesh_npz is None:
+            raise BTFError("--mesh-npz is required for the atlas layout", args.input)
+        mesh = load_mesh_npz(args.mesh_npz)
+        tmm = args.texel_mm
+        if tmm is None:      # the sample's recorded physical size first; the atlas size only without one
+            tmm = sample_texel_mm(open_btf(args.input))
+        r = run_surface_synth(args.input, mesh, args.method, args.out, texel_mm=tmm,
+                              size=None if tmm is not None else args.size, unit_mm=args.unit_mm,
+                              direction=args.direction, gutter=args.gutter, seed=args.seed, progress=progress,
+                              uv_mode=args.uv)
+    progress(1.0, "written")
+    emit_event("result", method=r["method"], size=r["size"])
+    return 0
+
+
 def register(sub):
+    _register_coverage(sub)
     p = sub.add_parser("synth", help="synthesize an ID map (tile, pixel, quilt, wang) covering W×H texels")
     p.add_argument("input", help="any BTF the project opens (measured or compressed)")
     p.add_argument("--method", required=True, choices=("tile", "pixel", "quilt", "wang"))
@@ -160,3 +217,23 @@ def register(sub):
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_synth)
+
+
+def _register_coverage(sub):
+    p = sub.add_parser("synth-coverage", help="(the coverage operator's worker) synthesize one object's coverage")
+    p.add_argument("input", help="the BTF the object's material was made from")
+    p.add_argument("--method", required=True, choices=("tile", "pixel", "quilt", "wang"))
+    p.add_argument("--mode", default="atlas", choices=("atlas", "square"))
+    p.add_argument("--mesh-npz", default=None, dest="mesh_npz", help="atlas: the object's mesh (save_mesh_npz)")
+    p.add_argument("--size", type=int, nargs=2, default=None, metavar=("W", "H"))
+    p.add_argument("--tileable", action="store_true")
+    p.add_argument("--texel-mm", type=float, default=None, dest="texel_mm")
+    p.add_argument("--unit-mm", type=float, default=1000.0, dest="unit_mm")
+    p.add_argument("--direction", type=float, nargs=3, default=None)
+    p.add_argument("--gutter", type=int, default=2)
+    p.add_argument("--uv", default="auto", choices=("auto", "own", "repack", "xatlas"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--progress-json", action="store_true", dest="progress_json",
+                   help="accepted for the job runner; events are always JSON lines")
+    p.set_defaults(func=cmd_synth_coverage)
