@@ -107,7 +107,11 @@ def test_cancel_leaves_no_coverage_no_staging_and_the_material_unchanged(registe
     t0 = time.time()
     while job.snapshot()["stage"] != "synth" and time.time() - t0 < 60:
         time.sleep(0.02)                                      # the child has started synthesizing
+    while (job.snapshot()["progress"] or {}).get("eta_s") is None and time.time() - t0 < 60:
+        time.sleep(0.02)                                      # a progress step with an estimate arrived
     assert job.proc.poll() is None, job.snapshot()
+    status = W.status_text()                                  # the status bar's line while it runs
+    assert status.startswith("coverage of Cancel: synth (") and "ETA" in status and "Esc" in status, status
     assert len(_mesh_files() - before) == 1                   # handed over while it runs
     W.cancel_all()
     assert job.snapshot()["state"] == "cancelled" and not W.running_jobs()
