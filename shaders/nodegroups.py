@@ -1135,6 +1135,16 @@ def _imod(t, v, n):
     return t.math("MULTIPLY_ADD", q, -float(n), v)
 
 
+def _texel_centre_uv(t, c, r, W, H):
+    """Image UV (u, v) sockets of the centre of texel (c, r) (whole-number sockets, row 0 at the top) of a
+    ``W × H`` image: ``((c + 0.5)/W, 1 − (r + 0.5)/H)``, one multiply-add each (a lookup costs nodes per
+    shading point; the rounding of ``1/W`` moves the coordinate far less than the half texel a Closest
+    fetch allows)."""
+    W, H = float(W), float(H)
+    return (t.math("MULTIPLY_ADD", c, 1.0 / W, 0.5 / W),
+            t.math("MULTIPLY_ADD", r, -1.0 / H, 1.0 - 0.5 / H))
+
+
 def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
     """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
     entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``). Wang maps: the
@@ -1149,9 +1159,7 @@ def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
     if wang is None or cov.get("tileable"):
         c, r = _imod(t, c, W), _imod(t, r, H)
     if wang is None:
-        return tuple(t.fetch(img, t.math("DIVIDE", t.math("ADD", c, 0.5), float(W)),
-                             t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", r, 0.5), float(H))),
-                             channels)[:channels])
+        return tuple(t.fetch(img, *_texel_centre_uv(t, c, r, W, H), channels)[:channels])
     T = int(wang["tile"])
     pw, ph = (int(v) for v in wang["cells_period"])
     cx = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", c, 0.5), float(T)))
@@ -1159,16 +1167,14 @@ def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
     lx, ly = t.math("MULTIPLY_ADD", cx, -float(T), c), t.math("MULTIPLY_ADD", cy, -float(T), r)
     # the hash repeats after one period of cells: the table holds it, row 0 = cell row 0
     i, j = _imod(t, cx, pw), _imod(t, cy, ph)
-    tile = t.fetch(cells, t.math("DIVIDE", t.math("ADD", i, 0.5), float(pw)),
-                   t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", j, 0.5), float(ph))), 1)[0]
+    tile = t.fetch(cells, *_texel_centre_uv(t, i, j, pw, ph), 1)[0]
     trow = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", tile, 0.5), 4.0))
     tcol = t.math("MULTIPLY_ADD", trow, -4.0, tile)
     A = float(4 * T)
     col = t.math("MULTIPLY_ADD", tcol, float(T), lx)
     row = t.math("MULTIPLY_ADD", trow, float(T), ly)
     # a Wang tile set never rotates the frame (no A): α = 0
-    got = t.fetch(img, t.math("DIVIDE", t.math("ADD", col, 0.5), A),
-                  t.math("SUBTRACT", 1.0, t.math("DIVIDE", t.math("ADD", row, 0.5), A)), min(channels, 3))
+    got = t.fetch(img, *_texel_centre_uv(t, col, row, A, A), min(channels, 3))
     return tuple(got[:min(channels, 3)]) + ((0.0,) if channels > 3 else ())
 
 
