@@ -286,6 +286,20 @@ def _mix_vec(t, fac, a, b):
 CLOSURE_FILTERS = ("linear", "bilinear")
 
 
+def _engine_output(nt, group_tree, label, target, y, socket):
+    """A group node of ``group_tree`` in material tree ``nt`` feeding a Material Output for ``target``
+    ("ALL", "CYCLES", "EEVEE") at height ``y``, from the group's output ``socket``."""
+    grp = nt.nodes.new("ShaderNodeGroup")
+    grp.node_tree = group_tree
+    grp.label = label
+    grp.location = (0.0, y)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    out.target = target
+    out.location = (400.0, y)
+    nt.links.new(grp.outputs[socket], out.inputs["Surface"])
+    return grp
+
+
 def _branch(t, hint, slow, fast):
     """Mix Shader of the two evaluations by the 0/1 ``hint``: Cycles' SVM skips the input it does not take."""
     mix = t.node("ShaderNodeMixShader")
@@ -556,15 +570,9 @@ def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fas
     # one group per engine (the material output's target): Cycles filters the atlases with its
     # Linear lookups, EEVEE must not (its Linear lookups MIP-map across tiles, _bilinear_closest)
     for target, filt, y in (("CYCLES", "linear", 0.0), ("EEVEE", "bilinear", -300.0)):
-        grp = nt.nodes.new("ShaderNodeGroup")
-        grp.node_tree = build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt,
-                                            fast_path)
-        grp.label = f"BTF (native closures, {views} views, {target.title()})"
-        grp.location = (0.0, y)
-        out = nt.nodes.new("ShaderNodeOutputMaterial")
-        out.target = target
-        out.location = (400.0, y)
-        nt.links.new(grp.outputs["BSDF"], out.inputs["Surface"])
+        _engine_output(nt, build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt,
+                                               fast_path),
+                       f"BTF (native closures, {views} views, {target.title()})", target, y, "BSDF")
     # the fitted normals are part of the reflectance model, not a bump map: Cycles' bump-map
     # correction (a GGX shadowing factor on diffuse closures whose normal departs from the smooth
     # one, growing towards the smooth normal's horizon) would darken every curved surface towards
@@ -1342,15 +1350,9 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         # would evaluate both (and MIP-map the fast one's Linear lookups across seams)
         nt = mat.node_tree
         for target, fast, yy in (("CYCLES", bool(fast_path), 0.0), ("EEVEE", False, -300.0)):
-            grp = nt.nodes.new("ShaderNodeGroup")
-            grp.node_tree = build_realtime_group(f"BTF Real-time {name} ({target.title()})", factor_dir,
-                                                 max_lights, light_kinds, fast_path=fast)
-            grp.label = f"BTF (real-time, {target.title()})"
-            grp.location = (0.0, yy)
-            out = nt.nodes.new("ShaderNodeOutputMaterial")
-            out.target = target
-            out.location = (400.0, yy)
-            nt.links.new(grp.outputs["Emission"], out.inputs["Surface"])
+            _engine_output(nt, build_realtime_group(f"BTF Real-time {name} ({target.title()})", factor_dir,
+                                                    max_lights, light_kinds, fast_path=fast),
+                           f"BTF (real-time, {target.title()})", target, yy, "Emission")
     # the surface emits what it reflects; Cycles must not sample it as a light
     mat.cycles.emission_sampling = "NONE"
     mat[PATH_PROP] = "realtime"
