@@ -9,8 +9,8 @@ Pipeline (``synthesize_atlas``):
    tangent is ``∂P/∂u``: the UV Tangent node), averaged over the chart weighted by the projected length ×
    face area; no direction given, ``α = 0`` (the sample's x axis along ``u``).
 3. **Per-chart synthesis**: each chart's texels, rotated by ``-α`` about the chart's centre (nearest texel;
-   exact for multiples of 90°), span a rectangle, its *region*; regions are packed side by side into one
-   canvas which the chosen method synthesizes once. A chart texel takes the source of its rotated position
+   exact for multiples of 90°; a mirrored chart's also flipped, step 7), span a rectangle, its *region*;
+   regions are packed side by side into one canvas which the chosen method synthesizes once. A chart texel takes the source of its rotated position
    in its own region, so no texel takes its source from another chart's region, and every region is as
    coherent as the method makes its canvas.
 4. **Gutters**: ``gutter`` rings of texels around the charts take the source (and the chart) of the
@@ -22,10 +22,34 @@ Pipeline (``synthesize_atlas``):
    ``metrics.seam_figures``: ≈ 1 means a step across the seam is like one texel step inside the sample).
 
 6. **Frame angle**: over own UVs the content is rotated, so the renderers must turn the BTF's angular
-   frame with it: ``frame_angle`` holds every texel's chart ``α`` (gutters their chart's, 0 beyond), which
-   ``synth --mesh`` writes into ``idmap.exr`` channel A and every renderer reads at the map fetch: the
+   frame with it: ``frame_angle`` holds every texel's chart frame angle (``α``; ``−α`` on a mirrored chart,
+   step 7; gutters their chart's, 0 beyond), which ``synth --mesh`` writes into ``idmap.exr`` channel A and every renderer reads at the map fetch: the
    ABRDF is evaluated in the frame ``x' = cos α · T + sin α · B`` (``T`` the UV tangent ``∂P/∂u``, ``B =
    N × T``), i.e. at azimuths ``φ − α`` (``render.coverage_images``).
+
+7. **Mirrored charts** (own UVs flipped in ``u`` or ``v``: the UV→surface Jacobian ``[∂P/∂u ∂P/∂v]`` has
+   det < 0 against the face normal ``N`` of the winding, i.e. the chart's signed UV area is negative). Every
+   renderer builds its frame from the UV tangent alone: ``T`` = normalized ``∂P/∂u`` (OSL's and the node
+   groups' Tangent node, the reference's ``u`` axis), ``B = N × T`` — the tangent's sign bit is never read.
+   On a mirrored chart ``+v`` therefore maps to ``−B``: a vector at UV angle ``γ`` (from ``+u`` towards
+   ``+v``) lies on the surface at angle ``−γ`` from ``T`` towards ``B``, and UV space's counter-clockwise
+   turns are clockwise ones on the surface. Placed as on an unmirrored chart (sample x at UV angle ``α``,
+   sample y at ``α + 90°``), the sample would sit on the surface mirrored (its y axis along ``−(N × x)``)
+   and its x axis at ``−α``, while the renderers turn the frame by ``+α`` — the anisotropic ABRDF read
+   ``2α`` off, and with the wrong handedness. Renderers that only ROTATE the frame (T, B, N) by the map's
+   angle need both fixed on the synthesis side, which is exact:
+
+   * the sample is placed **mirrored in UV space**: its x axis still at UV angle ``α`` (so on the surface
+     it follows the direction), its y axis at UV angle ``α − 90°`` (the region's rows flipped before the
+     UV-space rotation): on the surface its y axis is then ``N × x``, the measured handedness;
+   * the frame angle written (``frame_angle``, ``charts[i]["angle_deg"]``) is the angle in the renderers'
+     (T, B) frame, ``−α``: ``x' = cos α · T − sin α · B`` is the sample's x axis on the surface and
+     ``y' = N × x'`` its y axis, so the rotated frame is exactly the sample's measured frame.
+
+   Unmirrored charts are unchanged (their UV angle is their frame angle). Without a direction (α = 0) a
+   mirrored chart is still flipped (frame angle 0): the sample keeps its handedness there too, as on new
+   UVs (repack, xatlas) whose islands kept a mirror. ``charts[i]`` records ``mirrored`` and the UV-space
+   ``uv_angle_deg`` beside ``angle_deg``.
 
 New UVs (``prepare_atlas`` with a direction: repacked islands, xatlas) are turned in UV chart by chart
 instead, so ``∂P/∂u`` — the BTF's angular x axis in every renderer — follows the direction too and step 2
@@ -90,6 +114,15 @@ def chart_angles(mesh, chart_of_face, n_charts, W, H, direction=None):
     aligned = strength > 1e-9 * np.maximum(tot, 1e-300)
     angles = np.where(aligned, np.arctan2(acc[:, 1], acc[:, 0]), 0.0)
     return angles, aligned
+
+
+def chart_mirrored(mesh, chart_of_face, n_charts):
+    """bool ``(n_charts,)``: the charts whose UV map is mirrored against the surface (det of the UV→surface
+    Jacobian < 0 against the face normal of the winding, ``(∂P/∂u × ∂P/∂v) · N < 0``: the same sign as the
+    signed UV area). A chart that mixes both (a folded island) is mirrored where most of its UV area is."""
+    signed = np.zeros(n_charts)
+    np.add.at(signed, chart_of_face, A.uv_areas(mesh.uvs))
+    return signed < 0
 
 
 def _rot(angle):
@@ -281,7 +314,7 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
 
 
 def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAULT_GUTTER, seed=0, path=None,
-                     raster=None, rotate_frame=True, **params):
+                     raster=None, rotate_frame=True, keep_handedness=True, **params):
     """Synthesize an atlas ID map over ``mesh``'s UVs, chart by chart (module docstring).
 
     Parameters
@@ -290,15 +323,20 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     mesh : ``atlas.Mesh`` with UVs; ``W, H`` : atlas image size in texels
     method : ``synth.METHODS`` (each synthesizes the canvas of packed chart regions; not tileable)
     direction : world vector (3,) the sample's x axis follows, or None (the UV u axis)
+    keep_handedness : False places the sample on mirrored charts as on unmirrored ones, with the UV angle as
+        their frame angle (the behaviour before step 7: mirrored on the surface, the frame turned the wrong
+        way; kept only to measure that error)
 
     Returns a dict: ``idmap`` int32 ``(H, W, 2)`` source (x, y) (in range everywhere); ``chart`` int32
     ``(H, W)`` chart of every texel (gutters included; -1 beyond); ``inside`` bool ``(H, W)`` texels a
     chart's triangle covers (``raster``: the same as int32 charts, -1 outside, to pass to a later call);
-    ``frame_angle`` float32 ``(H, W)`` radians: the α of every texel's chart (gutters included, 0 beyond;
+    ``frame_angle`` float32 ``(H, W)`` radians: the frame angle of every texel's chart, in the renderers'
+    (T, B) frame (α; −α on a mirrored chart; gutters included, 0 beyond;
     all 0 with ``rotate_frame=False``, for UVs turned along the direction, whose α is float noise);
     ``canvas_yx`` int32 ``(H, W, 2)`` the canvas texel each took its source
     from (-1 beyond the gutters); ``canvas`` the canvas result of ``synth.synthesize``; ``charts`` list of
-    per-chart dicts (faces, texels, areas, angle_deg, region [y, x, h, w]); ``chart_of_face`` ``(F,)``;
+    per-chart dicts (faces, texels, areas, angle_deg (the frame angle), uv_angle_deg (α, UV space), mirrored,
+    region [y, x, h, w]); ``chart_of_face`` ``(F,)``;
     ``seconds``.
     """
     import time
@@ -341,6 +379,8 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     raster_out = chart.copy()
     inside = chart >= 0
     angles, aligned = chart_angles(mesh, cof, n_charts, W, H, direction)
+    mirrored = chart_mirrored(mesh, cof, n_charts)
+    flipped = mirrored & bool(keep_handedness)
     # rotated texel positions of each chart -> its region size
     yy, xx = np.nonzero(inside)
     cc = chart[yy, xx]
@@ -356,6 +396,10 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
         co, si = _rot(angles[c])
         r = np.floor(X * si + Y * co + 0.5).astype(np.int64)
         q = np.floor(X * co - Y * si + 0.5).astype(np.int64)
+        if flipped[c]:
+            # the region's rows flipped: the sample's y axis at UV angle α − 90°, which a mirrored chart
+            # shows on the surface as N × x (its measured handedness; module docstring, step 7)
+            r = -r
         rows[sel], cols[sel] = r - r.min(), q - q.min()
         sizes.append((int(r.max() - r.min() + 1), int(q.max() - q.min() + 1)))
         lows.append(c)
@@ -377,11 +421,15 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     if rotate_frame:
         # the angle the content was actually rotated by (snapped multiples of 90° exact, as _rot does)
         used = np.array([np.arctan2(*_rot(a)[::-1]) for a in angles], dtype=np.float64)
+        # in the renderers' (T, B) frame a mirrored chart's UV angle turns the other way (+ 0.0: no −0)
+        used = np.where(flipped, -used, used) + 0.0
         frame_angle[owner >= 0] = used[owner[owner >= 0]]
     texels = np.bincount(chart[inside], minlength=n_charts)
     charts = [{"chart": c, "faces": int((cof == c).sum()), "texels": int(texels[c]),
                "uv_area": float(uv_area[c]), "world_area": float(world_area[c]),
-               "angle_deg": float(np.degrees(angles[c])), "direction_on_chart": bool(aligned[c]),
+               "angle_deg": float(np.degrees(-angles[c] if flipped[c] else angles[c])) + 0.0,
+               "uv_angle_deg": float(np.degrees(angles[c])), "mirrored": bool(mirrored[c]),
+               "direction_on_chart": bool(aligned[c]),
                "region": regions.get(c)} for c in range(n_charts)]
     return {"idmap": src, "chart": owner.astype(np.int32), "inside": inside, "canvas_yx": canvas_yx,
             "frame_angle": frame_angle,

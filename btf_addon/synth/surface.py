@@ -4,8 +4,9 @@
 
 - ``idmap.exr``: the atlas-sized ID map (R = source x, G = source y, row 0 = top), every texel in range;
   over own UVs with a direction that turns some chart also A = the frame angle α (float32 radians, the
-  chart's α on its texels and gutters, 0 beyond): the content is rotated by α there, so the renderers turn
-  the angular frame by α too (``charts`` docstring, step 6). Without A (every other case) α = 0;
+  chart's frame angle on its texels and gutters, 0 beyond): the content is rotated by α there (a mirrored
+  chart's also flipped, and its frame angle −α), so the renderers turn the angular frame by it too
+  (``charts`` docstring, steps 6 and 7). Without A (every other case) α = 0;
   ``synth.json`` ``idmap.frame_rotation`` says which;
 - ``charts.npy``: int32 ``(H, W)`` chart of every texel (gutters included, -1 beyond them);
 - ``atlas.obj`` (the mesh with the UVs the map is laid on, one ``vt`` per face corner) and ``uv.npy``
@@ -48,12 +49,13 @@ def sample_texel_mm(src):
 
 def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm=1000.0, direction=None,
                       gutter=C.DEFAULT_GUTTER, seed=0, components=8, params=None, whiten=False, log=None,
-                      progress=None, uv_mode="auto"):
+                      progress=None, uv_mode="auto", keep_handedness=True):
     """Synthesize coverage of ``mesh`` (an ``atlas.Mesh`` or an OBJ path) from the BTF at ``path`` into ``out``.
 
     ``texel_mm`` (mm per sample texel on the surface; default: the sample's metadata) or ``size`` (W, H)
     sets the atlas resolution; ``direction`` (world (3,)) orients the sample's x axis, else the UV u axis;
-    ``uv_mode`` (``charts.prepare_atlas``): auto | own | repack | xatlas.
+    ``uv_mode`` (``charts.prepare_atlas``): auto | own | repack | xatlas. ``keep_handedness=False``: mirrored
+    charts as before they were handled (``charts.synthesize_atlas``; only to measure that error).
     ``progress(fraction, text)`` is called between stages. Returns the ``synth.json`` dict. Everything
     refusable (mesh, sizes, method parameters) is refused before the appearance space is computed;
     nothing is written on error.
@@ -97,11 +99,12 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     progress(0.4, f"{method} over the charts")
     # own UVs are never turned, so their content is rotated by α and the frame must follow (turned UVs: α ≈ 0)
     res = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, gutter=gutter, seed=seed,
-                             path=path, rotate_frame=ainfo["uv_mode"] == "own", **p)
+                             path=path, rotate_frame=ainfo["uv_mode"] == "own", keep_handedness=keep_handedness,
+                             **p)
     frame_rotation = bool(np.any(res["frame_angle"] != 0))
     progress(0.75, "tiling baseline")
     base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, gutter=gutter, seed=seed, path=path,
-                              raster=res["raster"])
+                              raster=res["raster"], keep_handedness=keep_handedness)
     progress(0.85, "figures")
     cof = res["chart_of_face"]
     seams = C.seam_report(E, m, cof, res["idmap"])
@@ -132,7 +135,8 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
               "seams": seams, "tile_seams": seams_tile, "figures": figs, "tile_figures": figs_tile,
               "preview": {"view": iv, "light": il, "white": white},
               "idmap": {"file": "idmap.exr", "channels": {"R": "source x", "G": "source y", **(
-                        {"A": "frame angle α, radians, from +u towards +v"} if frame_rotation else {})},
+                        {"A": "frame angle α, radians, from the UV tangent T towards B = N × T (+u towards +v "
+                              "on unmirrored charts)"} if frame_rotation else {})},
                         "origin": "top-left", "source_size": [w, h], "frame_rotation": frame_rotation},
               "files": {"charts": "charts.npy", "atlas_obj": "atlas.obj", "uv": "uv.npy"}}
     progress(0.95, "writing")
