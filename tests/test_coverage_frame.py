@@ -558,3 +558,283 @@ def test_a_closure_folders_bad_angle_is_refused_at_load(turned, tmp_path):
     with pytest.raises(BTFError, match="100 rad, outside") as e:
         read_closure_manifest(d, checksum=True)
     assert ci.COVERAGE_FILE in str(e.value)
+
+
+# ---------------------------------------------------------------------------
+# mirrored charts (own UVs flipped in u: det of the UV -> surface Jacobian < 0)
+# ---------------------------------------------------------------------------
+# Every renderer's frame is T = normalized ∂P/∂u, B = N × T (no tangent sign), so +v maps to −B there. The
+# synthesis flips the sample in UV space on such a chart and writes the frame angle in the (T, B) frame
+# (charts docstring, step 7). Truth: the same world square as the unturned, unmirrored plane (α = 0, world frame).
+
+class Layout:
+    """One square chart of the test meshes: plane coordinates ``g`` (N, 2) in [−½, ½]² (world x, y about the
+    square's centre) -> its own UV: turned by ``deg`` about the normal (``world_to_uv``'s formula), then
+    mirrored in u (``u -> 1 − u``) or not, scaled by ``scale / UV_SCALE`` about ``centre``."""
+
+    def __init__(self, deg, mirrored, centre=(0.5, 0.5), scale=UV_SCALE):
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        M = np.array([[c, -s], [s, c]])
+        if mirrored:
+            M = np.diag([-1.0, 1.0]) @ M
+        self.M = scale * M                          # d(u, v) / d(x, y)
+        self.centre = np.asarray(centre, float)
+        self.deg, self.mirrored = deg, mirrored
+
+    def to_uv(self, g):
+        return self.centre + np.asarray(g) @ self.M.T
+
+    def to_world(self, uv):
+        return (np.asarray(uv) - self.centre) @ np.linalg.inv(self.M).T
+
+    def frame(self):
+        """Rows T, B, N of the renderers' frame: T = normalized ∂P/∂u (column 0 of the inverse Jacobian),
+        B = N × T, N = +z (the winding's normal)."""
+        t = np.linalg.inv(self.M)[:, 0]
+        T = np.array([t[0], t[1], 0.0]) / np.linalg.norm(t)
+        Nz = np.array([0.0, 0.0, 1.0])
+        return np.stack([T, np.cross(Nz, T), Nz])
+
+    def frame_angle(self):
+        """The angle world +x (the --direction) makes with T towards B: what channel A must hold."""
+        F = self.frame()
+        return np.arctan2(F[1, 0], F[0, 0])
+
+
+def layout_mesh(layouts, size=1.0, n=4):
+    """Unit squares side by side in z = 0 (square k centred at x = k − (K − 1)/2), each with its own UVs
+    from its layout (one island each), normals +z."""
+    P, F, UV = [], [], []
+    for k, lay in enumerate(layouts):
+        m = plane(size=size, n=n)
+        off = np.array([k - 0.5 * (len(layouts) - 1), 0.0, 0.0])
+        P.append(m.positions + off)
+        F.append(m.faces + sum(len(p) for p in P[:-1]))
+        UV.append(lay.to_uv(m.positions[m.faces][..., :2]))
+    return A.Mesh(np.concatenate(P), np.concatenate(F), np.concatenate(UV))
+
+
+MIRRORED = {deg: Layout(deg, True) for deg in (0, 30, 90)}
+# one island mirrored (turned 30°), one not (turned 30°): frame angles −150° and +30°
+MIXED = [Layout(30, True, centre=(0.27, 0.5), scale=0.3), Layout(30, False, centre=(0.73, 0.5), scale=0.3)]
+
+
+@pytest.fixture(scope="module")
+def mirrored(turned):
+    d = turned["dir"]
+    out = {"synth": {}, "factors": {}, "reports": {}}
+    cases = [(("m", deg), layout_mesh([lay]), True) for deg, lay in MIRRORED.items()]
+    cases += [(("m_old", 30), layout_mesh([MIRRORED[30]]), False), ("mixed", layout_mesh(MIXED), True),
+              ("mixed_old", layout_mesh(MIXED), False)]
+    for key, mesh, keep in cases:
+        name = "_".join(map(str, key)) if isinstance(key, tuple) else key
+        sd = str(d / f"synth_{name}")
+        out["reports"][key] = run_surface_synth(str(d / "cord"), mesh, "tile", sd, size=(ATLAS, ATLAS),
+                                                direction=(1, 0, 0), uv_mode="own", keep_handedness=keep)
+        out["synth"][key] = sd
+        fi.write_factor_images(turned["comp"], d / f"f_{name}", coverage=sd)
+        out["factors"][key] = str(d / f"f_{name}")
+    return out
+
+
+def test_layout_frames_are_the_meshes_uv_tangent_frames():
+    """The test's analytic frames (rows T, B, N) are the synthesized meshes' ∂P/∂u, N × ∂P/∂u and face
+    normal (so the truth below is built in the frame every renderer uses); mirrored layouts have det < 0."""
+    from btf_addon.synth import charts as C
+    for lays in ([MIRRORED[0]], [MIRRORED[30]], [MIRRORED[90]], MIXED):
+        m = layout_mesh(lays)
+        dPdu, _, n = C.face_frames(m)
+        per_square = len(m.faces) // len(lays)
+        for k, lay in enumerate(lays):
+            F = lay.frame()
+            sl = slice(k * per_square, (k + 1) * per_square)
+            t = dPdu[sl] / np.linalg.norm(dPdu[sl], axis=1, keepdims=True)
+            assert np.abs(t - F[0]).max() < 1e-9 and np.abs(n[sl] - F[2]).max() < 1e-12
+            assert (np.linalg.det(lay.M) < 0) == lay.mirrored
+            assert np.all((A.uv_areas(m.uvs[sl]) < 0) == lay.mirrored)
+
+
+def test_mirrored_charts_hold_the_frame_angle_in_the_tangent_frame(mirrored):
+    """Each chart's α (report and channel A) is the angle of the direction (world +x) from T towards B of
+    its own frame: x' = cos α·T + sin α·B is world +x on every chart, mirrored or not; the old placement's
+    α (the UV angle) is not, on a turned mirrored chart."""
+    cases = [(("m", deg), [lay]) for deg, lay in MIRRORED.items()] + [("mixed", MIXED)]
+    for key, lays in cases:
+        rep = mirrored["reports"][key]
+        alpha = read_exr(os.path.join(mirrored["synth"][key], "idmap.exr"), channels=["A"])[..., 0]
+        chart = np.load(os.path.join(mirrored["synth"][key], "charts.npy"))
+        for c, lay in zip(rep["charts"], lays):        # charts in face order: square k is chart k
+            assert c["mirrored"] == lay.mirrored
+            a = np.unique(alpha[chart == c["chart"]])
+            assert len(a) == 1
+            F = lay.frame()
+            x_rot = np.cos(a[0]) * F[0] + np.sin(a[0]) * F[1]
+            print(f"FIG {key} chart {c['chart']}: α {np.degrees(a[0]):.2f}° (UV angle {c['uv_angle_deg']:.2f}°), "
+                  f"x' vs world x {np.abs(x_rot - [1, 0, 0]).max():.1e}")
+            assert np.abs(x_rot - [1, 0, 0]).max() < 1e-6
+            assert np.radians(c["angle_deg"]) == pytest.approx(float(a[0]), abs=1e-6)
+    old = mirrored["reports"][("m_old", 30)]["charts"][0]
+    F = MIRRORED[30].frame()
+    a = np.radians(old["angle_deg"])
+    assert np.abs(np.cos(a) * F[0] + np.sin(a) * F[1] - [1, 0, 0]).max() > 0.5    # 60° off
+
+
+def _source_at_world(xy, lay, g):
+    """Source texel (x, y) int ``(N, 2)`` the ID map ``xy`` (H, W, 2) gives the chart point ``g`` (N, 2)."""
+    uv = lay.to_uv(g)
+    col = np.floor(uv[:, 0] * ATLAS).astype(int)
+    row = np.floor((1 - uv[:, 1]) * ATLAS).astype(int)
+    return xy[row, col]
+
+
+def _source_steps(sd, lay, k=3):
+    """``sd``: a synth folder or its ID map (H, W, 2). Mean change of the source texel (x, y), wrapped to (−N/2, N/2], over a step of ``k`` atlas texels
+    along world +x and along world +y, at a 30² grid of chart-interior points: ``(2, 2)`` rows x-step,
+    y-step, and the fraction of points whose two steps are exactly the truth (k, 0) and (0, −k)."""
+    h = k / (np.linalg.norm(lay.M[:, 0]) * ATLAS)                  # k texels in world units
+    t = np.linspace(-0.5, 0.5, 30) * (1 - 2 * (MARGIN + k) / (np.linalg.norm(lay.M[:, 0]) * ATLAS))
+    g = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+    xy = src_map(sd) if isinstance(sd, str) else sd
+    s0 = _source_at_world(xy, lay, g)
+    steps = []
+    for e in ((h, 0.0), (0.0, h)):
+        d = _source_at_world(xy, lay, g + e) - s0
+        steps.append((d + N // 2 - 1) % N - (N // 2 - 1))
+    exact = np.all(steps[0] == [k, 0], 1) & np.all(steps[1] == [0, -k], 1)
+    return np.stack([s.mean(0) for s in steps]), exact.mean()
+
+
+@pytest.mark.parametrize("deg", [0, 30, 90])
+def test_mirrored_chart_keeps_the_samples_handedness(mirrored, turned, deg):
+    """On the surface the sample's x axis runs along world +x and its y axis (up: source rows decreasing)
+    along world +y, as on the unturned, unmirrored plane: a step of k texels along world x moves the source
+    by (k, 0), along world y by (0, −k) — exactly at 0° and 90°, on average at 30° (nearest-texel rotation).
+    The old placement (UV space as on an unmirrored chart; its map from synthesize_atlas) mirrors it at
+    every angle: the y step is (0, +k)."""
+    from btf_addon.synth import charts as C
+    k = 3
+    truth = np.array([[k, 0], [0, -k]])
+    plain, exact_plain = _source_steps(turned["synth"][0], Layout(0, False))
+    assert np.array_equal(plain, truth) and exact_plain == 1.0          # the unturned plane itself
+    got, exact = _source_steps(mirrored["synth"][("m", deg)], MIRRORED[deg])
+    print(f"FIG mirrored {deg}°: source steps along world x, y {got.round(2).tolist()} (truth {truth.tolist()}), "
+          f"exact at {exact:.0%} of the points")
+    if deg % 90 == 0:
+        assert exact == 1.0
+    else:
+        assert np.abs(got - truth).max() < 0.1                       # measured 0.01
+    old_map = C.synthesize_atlas(np.zeros((N, N, 2), np.float32), layout_mesh([MIRRORED[deg]]), ATLAS, ATLAS,
+                                 method="tile", direction=(1, 0, 0), keep_handedness=False)["idmap"]
+    old, _ = _source_steps(old_map, MIRRORED[deg])
+    print(f"FIG mirrored {deg}° old placement: source steps {old.round(2).tolist()}")
+    assert np.abs(old - truth).max() > k
+
+
+def _centres(lay, offset=0.0):
+    """Texel centres of the chart ``lay`` 3 texels in from its border: rows, cols, uv."""
+    rr, cc = np.mgrid[0:ATLAS, 0:ATLAS]
+    uv = np.stack([(cc.ravel() + 0.5) / ATLAS, 1 - (rr.ravel() + 0.5) / ATLAS], 1)
+    side = np.linalg.norm(lay.M[:, 0]) * ATLAS                      # the square's side in texels
+    ok = np.all(np.abs(lay.to_world(uv)) < 0.5 - MARGIN / side, axis=1)
+    return rr.ravel()[ok], cc.ravel()[ok], uv[ok]
+
+
+def _texel_errors(turned, sd, fd, lay, alpha_of=None):
+    """rel. RMSE per direction pair of the reference at the chart-interior texel centres of ``lay`` (in
+    ``lay``'s frame) against the unturned plane's texel centre that reads the same sample texel (world frame).
+    ``alpha_of(lf)`` replaces the loaded map's α first (the old α)."""
+    plain = ref.PointEvaluator(fi.load_factor_images(turned["factors"][0]))
+    pm = src_map(turned["synth"][0])
+    pr, pc, puv = _interior_centres(0)
+    at = {tuple(pm[r, c]): i for i, (r, c) in enumerate(zip(pr, pc))}
+    tm = src_map(sd)
+    r, c, uv = _centres(lay)
+    idx = np.array([at[tuple(tm[y, x])] for y, x in zip(r, c)])
+    lf = fi.load_factor_images(fd)
+    if alpha_of is not None:
+        lf.coverage.angle = alpha_of(lf)
+    ev = ref.PointEvaluator(lf)
+    F = lay.frame()
+    errs = []
+    for (vt, vp), (lt, lp) in PAIRS:
+        v, l = sph(vt, vp), sph(lt, lp)
+        n = len(uv)
+        got = ev.eval(np.tile(F @ v, (n, 1)), np.tile(F @ l, (n, 1)), uv)
+        want = plain.eval(np.tile(v, (n, 1)), np.tile(l, (n, 1)), puv[idx])
+        errs.append(rel_rmse(got, want))
+    return np.array(errs)
+
+
+@pytest.mark.parametrize("deg", [0, 30, 90])
+def test_mirrored_texels_equal_unturned_texels_of_the_same_source(mirrored, turned, deg):
+    """A texel centre of the mirrored plane and one of the unturned plane that read the same sample texel
+    give the same reference value for the same world view and light (exact: the mirrored chart's turned
+    frame is the world frame). With the old α (the UV angle: −α here) the 30° chart is read 60° off; at 0°
+    the old α is the same (±180°) and at 90° 180° off, which corduroy's near point symmetry hides: the old
+    placement's error there is its handedness (previous test)."""
+    key = ("m", deg)
+    errs = _texel_errors(turned, mirrored["synth"][key], mirrored["factors"][key], MIRRORED[deg])
+    wrong = _texel_errors(turned, mirrored["synth"][key], mirrored["factors"][key], MIRRORED[deg],
+                          alpha_of=lambda lf: -lf.coverage.angle)
+    print(f"FIG mirrored {deg}° texel centres: rel. RMSE with α {errs.max():.2e}, old α "
+          f"{wrong.min():.3f}..{wrong.max():.3f}")
+    assert errs.max() < 1e-5
+    if deg == 30:
+        assert wrong.max() > 0.04
+
+
+def _mirrored_region_means(ev, lay):
+    """Mean value per direction pair over a 160² grid of world points of the chart interior of ``lay``."""
+    side = np.linalg.norm(lay.M[:, 0]) * ATLAS
+    t = np.linspace(-0.5, 0.5, 160) * (1 - 2 * MARGIN / side)
+    g = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+    uv = lay.to_uv(g)
+    F = lay.frame()
+    n = len(uv)
+    return np.stack([ev.eval(np.tile(F @ sph(*v), (n, 1)), np.tile(F @ sph(*l), (n, 1)), uv).mean(0)
+                     for v, l in PAIRS])
+
+
+@pytest.mark.parametrize("deg", [0, 30, 90])
+def test_mirrored_plane_renders_like_the_unturned_plane(mirrored, turned, deg):
+    """The reference (bilinear through the map) over the mirrored chart's interior: the mean picture per
+    direction pair equals the unturned, unmirrored plane's (bound 3e-3, as for turned UVs); the old
+    synthesis of the mirrored 30° plane (a real run with keep_handedness=False) does not."""
+    plain = _region_means(ref.PointEvaluator(fi.load_factor_images(turned["factors"][0])), 0, np.eye(3))
+    peak = np.abs(plain).max()
+    good = _mirrored_region_means(ref.PointEvaluator(fi.load_factor_images(mirrored["factors"][("m", deg)])),
+                                  MIRRORED[deg])
+    e_good = np.abs(good - plain).max() / peak
+    msg = f"FIG mirrored {deg}° region means vs unturned: {e_good:.2e}"
+    if deg == 30:
+        bad = _mirrored_region_means(ref.PointEvaluator(fi.load_factor_images(mirrored["factors"][("m_old", 30)])),
+                                     MIRRORED[30])
+        e_bad = np.abs(bad - plain).max() / peak
+        msg += f", old synthesis {e_bad:.2e}"
+        assert e_bad > 3e-2
+    print(msg)
+    assert e_good < 3e-3
+
+
+def test_one_mirrored_and_one_unmirrored_chart_each_get_it_right(mirrored, turned):
+    """Own UVs with a mirrored island (turned 30°) beside an unmirrored one (turned 30°): each chart's texel
+    centres equal the unturned plane's of the same sample texel, and each keeps the handedness; the old
+    synthesis is wrong on the mirrored chart only (the unmirrored one is unchanged)."""
+    k = 3
+    truth = np.array([[k, 0], [0, -k]])
+    for i, lay in enumerate(MIXED):
+        # the square's plane coordinates: lay.to_uv maps the square about its own centre
+        errs = _texel_errors(turned, mirrored["synth"]["mixed"], mirrored["factors"]["mixed"], lay)
+        old = _texel_errors(turned, mirrored["synth"]["mixed_old"], mirrored["factors"]["mixed_old"], lay)
+        steps, _ = _source_steps(mirrored["synth"]["mixed"], lay)
+        old_steps, _ = _source_steps(mirrored["synth"]["mixed_old"], lay)
+        print(f"FIG mixed mesh chart {i} ({'mirrored' if lay.mirrored else 'unmirrored'}): texel centres with α "
+              f"{errs.max():.2e}, old synthesis {old.max():.3f}; source steps {steps.round(2).tolist()}, "
+              f"old {old_steps.round(2).tolist()}")
+        assert errs.max() < 1e-5
+        assert np.abs(steps - truth).max() < 0.1
+        if lay.mirrored:
+            assert old.max() > 0.04 and np.abs(old_steps - truth).max() > k
+        else:
+            assert old.max() < 1e-5 and np.array_equal(src_map(mirrored["synth"]["mixed"])[_centres(lay)[:2]],
+                                                       src_map(mirrored["synth"]["mixed_old"])[_centres(lay)[:2]])
