@@ -18,6 +18,16 @@ plane (UVs turned in Blender exactly as the synthesized mesh's; bounds 5e-3 agai
 emulation, EEVEE 1e-2, 3e-3 for the closures against the model through ``Coverage``; measured ≤ 1.3e-4,
 EEVEE 4e-4), and the reference with α forced to 0 lies more than twice the bound away (0.012–0.79), so a
 path that ignores α fails. Packing for a camera keeps the views the turned frame reads.
+
+Mirrored charts (own UVs flipped in u: det of the UV→surface Jacobian < 0; every renderer's frame is T =
+∂P/∂u, B = N × T, so +v is −B there): planes mirrored and turned 0°, 30°, 90°, and a mesh with one mirrored
+and one unmirrored island, against the same unturned, unmirrored plane: the frame angle in channel A puts
+x' on world +x on each chart (the test's frames checked against the meshes' ∂P/∂u); the sample keeps its
+handedness (a step of 3 texels along world x / y moves the source by (3, 0) / (0, −3) as on the unturned
+plane: exactly at 0°/90°, mean within 0.01 at 30°; the old placement gives (0, +3)); texel centres are
+exact (0 error; the old α: 0.035–1.15 at 30°); region means within 3e-3 (measured 7.3e-4 at 30°, 0 at
+0°/90°; the old synthesis 0.69). Blender (real-time group in SVM, OSL) on the mirrored 30° plane: 9.7e-5
+against the reference, 0.53 from the old synthesis's picture.
 """
 import json
 import os
@@ -417,9 +427,11 @@ def test_a_flag_that_disagrees_with_the_channel_is_refused(turned, tmp_path):
 # Blender
 # ---------------------------------------------------------------------------
 
-def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="stochastic", rotate=True):
+def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="stochastic", rotate=True,
+                      layout=None):
     """The reference (``PointEvaluator``) on the 1 × 1 m plane whose UVs are turned by ``deg`` as
-    ``test_synth_mesh.plane`` turns them, one sun: radiance (H, W, 3) and the chart-interior mask."""
+    ``test_synth_mesh.plane`` turns them (or laid by ``layout``: its UVs and frame), one sun: radiance
+    (H, W, 3) and the chart-interior mask."""
     if not rotate:          # α forced 0: factor images (their map) or a Coverage
         if isinstance(obj, fi.LoadedFactors):
             obj.coverage.angle = None
@@ -430,8 +442,8 @@ def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="sto
     hit, P, _, _ = ref.intersect("plane", o, d, 1, 1)
     spec = parse_light(light)
     w = sph(spec["theta"], spec["phi"])
-    F = frame(deg)
-    uv = world_to_uv(P[:, :2], deg)
+    F = frame(deg) if layout is None else layout.frame()
+    uv = world_to_uv(P[:, :2], deg) if layout is None else layout.to_uv(P[:, :2])
     img = np.zeros((len(o), 3), np.float32)
     idx = np.flatnonzero(hit)
     vals = ev.eval((-d[idx]) @ F.T, np.tile(F @ w, (len(idx), 1)), uv[idx])
@@ -440,14 +452,16 @@ def _turned_reference(obj, deg, camera, light, size=(PX, PX), closure_views="sto
     return img.reshape(size[1], size[0], 3), inner.reshape(size[1], size[0])
 
 
-def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samples=4, engine="cycles"):
+def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samples=4, engine="cycles",
+                   layout=None):
     S = _mod("scene")
+    to_uv = (lambda g: world_to_uv(g, deg)) if layout is None else layout.to_uv
     scene = S.reset()
     obj = S.build_plane(scene, 1, 1)
     uvl = obj.data.uv_layers.active
     for loop in obj.data.loops:
         x, y, _ = obj.data.vertices[loop.vertex_index].co
-        uvl.data[loop.index].uv = tuple(world_to_uv(np.array([[x, y]]), deg)[0])
+        uvl.data[loop.index].uv = tuple(to_uv(np.array([[x, y]]))[0])
     obj.data.update()
     S.add_camera(scene, parse_camera(camera))
     S.add_light(scene, parse_light(light))
@@ -838,3 +852,25 @@ def test_one_mirrored_and_one_unmirrored_chart_each_get_it_right(mirrored, turne
         else:
             assert old.max() < 1e-5 and np.array_equal(src_map(mirrored["synth"]["mixed"])[_centres(lay)[:2]],
                                                        src_map(mirrored["synth"]["mixed_old"])[_centres(lay)[:2]])
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("path", ["realtime", "osl"])
+def test_blender_paths_on_a_mirrored_chart(bpy, ext, mirrored, tmp_path, path):
+    """The mirrored 30° plane in Cycles (the real-time group, SVM; OSL): Blender's UV tangent on a mirrored
+    chart is the frame the synthesis assumed (T = ∂P/∂u, B = N × T), so the render equals the reference
+    through the same map on that plane (bound 5e-3, as for turned UVs), and the old synthesis's reference
+    picture lies far from it."""
+    lay = MIRRORED[30]
+    d = mirrored["factors"][("m", 30)]
+    if path == "osl":
+        om = _mod("osl_material")
+        img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), 30, *ORBIT, str(tmp_path),
+                             svm=False, layout=lay)
+    else:
+        ng = _mod("nodegroups")
+        img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), 30, *ORBIT,
+                             str(tmp_path), layout=lay)
+    truth, mask = _turned_reference(fi.load_factor_images(d), 30, *ORBIT, layout=lay)
+    old, _ = _turned_reference(fi.load_factor_images(mirrored["factors"][("m_old", 30)]), 30, *ORBIT, layout=lay)
+    _check(f"{path} mirrored 30° (wrong = the old synthesis)", img, truth, old, mask, 5e-3)
