@@ -46,7 +46,9 @@ The dependent lookup (what every path computes; :class:`CoverageMap` is its nump
 
     Frame angle α (``synth --mesh`` over own UVs with ``--direction``: the synth ``idmap.exr``'s channel A,
     copied into channel A of ``coverage_idmap.exr``; the entry then has ``"frame_rotation": true``). A
-    chart's content is rotated by α (radians, counter-clockwise from +u towards +v), so its ABRDF is
+    chart's content is rotated by α (radians, counter-clockwise from T towards B: from +u towards +v on an
+    unmirrored chart; a mirrored chart's content is flipped in UV by synth so α is in this frame too,
+    ``synth.charts`` step 7), so its ABRDF is
     measured in the frame ``x' = cos α · T + sin α · B``, ``y' = N × x'``, ``z = N`` (``T`` the UV tangent
     ``∂P/∂u`` normalized, ``B = N × T``): a direction's local coordinates are ``(d·x', d·y', d·N)``, its
     azimuth ``φ − α``. α is read at tap 0 (the top-left corner of the 2×2) with the same Closest fetch as
@@ -342,7 +344,7 @@ def write_coverage_files(folder, cov, source_size, max_levels):
     entry = {"file": fname, "width": int(W), "height": int(H), "source_size": [int(v) for v in source_size],
              "tileable": bool(cov["tileable"]), "method": cov["method"], "levels": int(levels),
              "channels": {"R": "source x", "G": "source y", "B": "translated-block bitmask: bit L = the level-L block is a translation",
-                          **({"A": "frame angle α, radians, from +u towards +v"} if rotation else {})},
+                          **({"A": "frame angle α, radians, from T towards B = N × T"} if rotation else {})},
              "frame_rotation": bool(rotation), "row0": "top", "filter": "closest",
              "blend": "per-corner", "wrap": "periodic" if (wang is None or cov["tileable"]) else "cells",
              "mip": "level L: output grid W/2^L × H/2^L, map read at (2^L·col, 2^L·row), source texel // 2^L",
