@@ -474,9 +474,9 @@ def _render_turned(build, deg, camera, light, tmp, svm=True, size=(PX, PX), samp
     return read_exr(out)[..., :3]
 
 
-def _check(label, img, truth, wrong, mask, bound):
+def _check(label, img, truth, wrong, mask, bound, wrong_label="reference with α forced 0"):
     e, e0 = rel_rmse(img, truth, mask), rel_rmse(img, wrong, mask)
-    print(f"FIG {label}: vs reference with α {e:.2e}, vs reference with α forced 0 {e0:.3f}")
+    print(f"FIG {label}: vs reference with α {e:.2e}, vs {wrong_label} {e0:.3f}")
     assert e < bound
     assert e0 > 2 * bound           # a path that ignores α fails: it renders the α-forced-0 picture
 
@@ -873,4 +873,4 @@ def test_blender_paths_on_a_mirrored_chart(bpy, ext, mirrored, tmp_path, path):
                              str(tmp_path), layout=lay)
     truth, mask = _turned_reference(fi.load_factor_images(d), 30, *ORBIT, layout=lay)
     old, _ = _turned_reference(fi.load_factor_images(mirrored["factors"][("m_old", 30)]), 30, *ORBIT, layout=lay)
-    _check(f"{path} mirrored 30° (wrong = the old synthesis)", img, truth, old, mask, 5e-3)
+    _check(f"{path} mirrored 30°", img, truth, old, mask, 5e-3, "the old synthesis's reference")
