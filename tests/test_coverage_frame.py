@@ -26,8 +26,8 @@ x' on world +x on each chart (the test's frames checked against the meshes' ∂P
 handedness (a step of 3 texels along world x / y moves the source by (3, 0) / (0, −3) as on the unturned
 plane: exactly at 0°/90°, mean within 0.01 at 30°; the old placement gives (0, +3)); texel centres are
 exact (0 error; the old α: 0.035–1.15 at 30°); region means within 3e-3 (measured 7.3e-4 at 30°, 0 at
-0°/90°; the old synthesis 0.69). Blender (real-time group in SVM, OSL) on the mirrored 30° plane: 9.7e-5
-against the reference, 0.53 from the old synthesis's picture.
+0°/90°; the old synthesis 0.69). Blender (real-time group in SVM, OSL, closures) on the mirrored 30° plane:
+9.7e-5 (closures 8.7e-5) against the reference, 0.53 (0.036) from the old synthesis's picture.
 """
 import json
 import os
@@ -855,22 +855,42 @@ def test_one_mirrored_and_one_unmirrored_chart_each_get_it_right(mirrored, turne
 
 
 @pytest.mark.bpy
-@pytest.mark.parametrize("path", ["realtime", "osl"])
+@pytest.mark.parametrize("path", ["realtime", "osl", "closure"])
 def test_blender_paths_on_a_mirrored_chart(bpy, ext, mirrored, tmp_path, path):
-    """The mirrored 30° plane in Cycles (the real-time group, SVM; OSL): Blender's UV tangent on a mirrored
-    chart is the frame the synthesis assumed (T = ∂P/∂u, B = N × T), so the render equals the reference
-    through the same map on that plane (bound 5e-3, as for turned UVs), and the old synthesis's reference
-    picture lies far from it."""
+    """The mirrored 30° plane in Cycles (the real-time group, SVM; OSL; the closure group): Blender's UV
+    tangent on a mirrored chart is the frame the synthesis assumed (T = ∂P/∂u, B = N × T), so the render
+    equals the reference through the same map on that plane (bounds as for turned UVs: 5e-3, closures 3e-3
+    against the model through ``Coverage``), and the old synthesis's reference picture lies far from it
+    (measured 9.7e-5 / 8.7e-5 against 0.53 / 0.036). EEVEE (not run here: one EEVEE test per file) measured
+    6.5e-3, all of it one border pixel (median 3.5e-5)."""
     lay = MIRRORED[30]
     d = mirrored["factors"][("m", 30)]
+    truth_src = old_src = None
+    bound, views = 5e-3, "stochastic"
     if path == "osl":
         om = _mod("osl_material")
         img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), 30, *ORBIT, str(tmp_path),
                              svm=False, layout=lay)
-    else:
+    elif path == "realtime":
         ng = _mod("nodegroups")
         img = _render_turned(lambda s: ng.build_realtime_material("BTF", d, max_lights=1, scene=s), 30, *ORBIT,
                              str(tmp_path), layout=lay)
-    truth, mask = _turned_reference(fi.load_factor_images(d), 30, *ORBIT, layout=lay)
-    old, _ = _turned_reference(fi.load_factor_images(mirrored["factors"][("m_old", 30)]), 30, *ORBIT, layout=lay)
-    _check(f"{path} mirrored 30°", img, truth, old, mask, 5e-3, "the old synthesis's reference")
+    else:
+        from btf_addon.compress.closurefit import write_closure_images
+        ng = _mod("nodegroups")
+        clo = _closure_model()
+        write_closure_images(clo, tmp_path / "c")
+        ca.attach_coverage(tmp_path / "c", mirrored["synth"][("m", 30)])
+        out = tmp_path / "renders"
+        out.mkdir()
+        img = _render_turned(lambda s: ng.build_closure_material("BTF", str(tmp_path / "c"), views="blend"), 30,
+                             *ORBIT, str(out), layout=lay)
+        truth_src = ci.coverage_source(clo, mirrored["synth"][("m", 30)])
+        old_src = ci.coverage_source(clo, mirrored["synth"][("m_old", 30)])
+        bound, views = 3e-3, "blend"
+    if truth_src is None:
+        truth_src = fi.load_factor_images(d)
+        old_src = fi.load_factor_images(mirrored["factors"][("m_old", 30)])
+    truth, mask = _turned_reference(truth_src, 30, *ORBIT, layout=lay, closure_views=views)
+    old, _ = _turned_reference(old_src, 30, *ORBIT, layout=lay, closure_views=views)
+    _check(f"{path} mirrored 30°", img, truth, old, mask, bound, "the old synthesis's reference")
