@@ -300,9 +300,9 @@ def _engine_output(nt, group_tree, label, target, y, socket):
     return grp
 
 
-def _branch(t, hint, slow, fast):
+def _branch(t, hint, slow, fast, label="B hint"):
     """Mix Shader of the two evaluations by the 0/1 ``hint``: Cycles' SVM skips the input it does not take."""
-    mix = t.node("ShaderNodeMixShader")
+    mix = t.node("ShaderNodeMixShader", label=label)
     t.link(hint, mix.inputs["Fac"])
     t.link(slow, mix.inputs[1])
     t.link(fast, mix.inputs[2])
@@ -355,16 +355,22 @@ def _grid_taps(t, uv, GW, GH):
     return x0f, y0f, tx, ty, wts
 
 
-def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None):
+def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None, neighbours=None):
     """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
     output-grid taps ``grid`` (``_grid_taps``) of a coverage map, corner 0's source texel ``src0`` given
-    (``closurefit.atlas_layout``: texel (x, y) of a tile sits at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``)."""
+    (``closurefit.atlas_layout``: texel (x, y) of a tile sits at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``).
+    ``neighbours``: corners 1–3's source texels already read (``_wang_neighbours``), else each is looked up."""
     x0, y0, _, _, wts = grid
     x1, y1 = t.math("ADD", x0, 1.0), t.math("ADD", y0, 1.0)
     wa, ha, th = float(lay["width"]), float(lay["height"]), float(lay["tex_h"])
     out = []
     for k, ((c, r), w) in enumerate(zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)), wts)):
-        x, y = src0 if k == 0 else _cover_lookup(t, cov, img, c, r, cells)
+        if k == 0:
+            x, y = src0
+        elif neighbours is not None:
+            x, y = neighbours[k - 1]
+        else:
+            x, y = _cover_lookup(t, cov, img, c, r, cells)
         off = t.combine(t.math("DIVIDE", t.math("ADD", x, 0.5), wa),
                         t.math("DIVIDE", t.math("SUBTRACT", th - 0.5, y), ha), 0.0)
         out.append((off, w))
@@ -422,7 +428,8 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         cells = load_data_image(os.path.join(closure_dir, cov["wang"]["cells_file"])) if cov.get("wang") else None
         grid = _grid_taps(t, uv, cov["width"], cov["height"])
         # corner 0 through the map, shared: source texel, B hint, and α where the frame turns
-        got = _cover_lookup(t, cov, cov_img, grid[0], grid[1], cells, 4 if rotate else 3)
+        parts = {}
+        got = _cover_lookup(t, cov, cov_img, grid[0], grid[1], cells, 4 if rotate else 3, parts)
         src0, hint = got[:2], _level0_hint(t, got[2])
         if rotate:
             x, y = _rotate_frame(t, x, y, N, got[3])
@@ -518,6 +525,12 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         # Cycles runs only the selected input's nodes (svm.cpp generate_multi_closure)
         corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells)
         out = closures()
+        if fast_path and cells is not None:
+            # B = 0 inside a cell (lx, ly ≤ T − 2): corners 1–3 are corner 0's atlas neighbours, 3 fetches instead
+            # of 3 cell lookups; only the points on a cell's last row or column pay those (a nested branch)
+            corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells,
+                                                    _wang_neighbours(t, cov, cov_img, parts))
+            out = _branch(t, _wang_inside(t, cov, parts), out, closures(), "inside cell")
         if fast_path:
             corner_offsets = None
             fast = closures()
@@ -1122,8 +1135,9 @@ def _next_texel(t, v, n):
 def _level0_hint(t, b):
     """Bit 0 of the map's B (``coverage_images.level_hint``: bit L = the level-L 2×2 block is a translation),
     exactly 0 or 1: the node groups read level 0, and a Mix Shader skips a branch only at a factor of
-    exactly 0 or 1. ``b − 2·⌊b/2⌋`` is exact for the whole numbers B holds."""
-    return t.math("MULTIPLY_ADD", t.math("FLOOR", t.math("MULTIPLY", b, 0.5)), -2.0, b)
+    exactly 0 or 1. ``fmod(b, 2)`` is exact for the whole numbers B holds (one node; used by Cycles only:
+    EEVEE's groups have no branch)."""
+    return t.math("MODULO", b, 2.0)
 
 
 def _rotate_frame(t, x, y, N, alpha):
@@ -1153,7 +1167,14 @@ def _texel_centre_uv(t, c, r, W, H):
             t.math("MULTIPLY_ADD", r, -1.0 / H, 1.0 - 0.5 / H))
 
 
-def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
+# a Wang cell's tile is fetched from the cell table straight at u = (c + 0.5)/(T·P_x) (Closest, Repeat), which
+# lies 0.5/T of a table texel inside texel ⌊(c + 0.5)/T⌋ mod P_x: up to this tile side that margin (≥ 1/128
+# texel) is far above a GPU sampler's sub-texel precision (1/256); larger tiles address the table at the
+# cell's texel centre instead (two more nodes per coordinate)
+WANG_DIRECT_CELL_MAX_TILE = 64
+
+
+def _cover_lookup(t, cov, img, c, r, cells=None, channels=2, parts=None):
     """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
     entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``). Wang maps: the
     cell's tile from the cell table ``cells`` (``coverage_images.cell_table``: the hash over one period, read
@@ -1161,29 +1182,62 @@ def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
 
     ``channels`` 3: also B, the hint that the 2×2 output block starting at (c, r) is a translated source
     block; 4: and A, the frame rotation α (radians) of a map with ``frame_rotation``. Returns that many
-    sockets."""
+    sockets. ``parts``: a dict that, for a Wang map, receives ``"atlas_uv"`` (the (u, v) sockets at which
+    the tile atlas was fetched, Repeat: the atlas neighbours of an inside texel are ±1/(4T) away) and
+    ``"in_cell"`` (the (fx, fy) sockets ``(lx + 0.5)/T``, ``(ly + 0.5)/T`` of the texel's place (lx, ly) in
+    its cell).
+
+    Wrapping is left to the image lookups (extension Repeat, Closest, every coordinate half a texel inside
+    its texel), so no floored modulo is computed here: a plain map at ``((c + 0.5)/W, −(r + 0.5)/H)``; a
+    Wang map's cell table at ``((c + 0.5)/(T·P_x), −(r + 0.5)/(T·P_y))`` (``WANG_DIRECT_CELL_MAX_TILE``), and
+    its atlas at ``((t + fx)/4, −(⌊t/4⌋ + fy)/4)`` for tile t: the whole ``t/4`` in u is tile column
+    ``t mod 4`` under Repeat, so only the tile row needs a floor. A tileable Wang map whose cell count is a
+    multiple of the table's period needs no wrap of (c, r) either."""
     W, H = int(cov["width"]), int(cov["height"])
     wang = cov.get("wang")
-    if wang is None or cov.get("tileable"):
-        c, r = _imod(t, c, W), _imod(t, r, H)
     if wang is None:
-        return tuple(t.fetch(img, *_texel_centre_uv(t, c, r, W, H), channels)[:channels])
+        return tuple(t.fetch(img, *_texel_centre_uv(t, c, r, W, H), channels, extension="REPEAT")[:channels])
     T = int(wang["tile"])
     pw, ph = (int(v) for v in wang["cells_period"])
-    cx = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", c, 0.5), float(T)))
-    cy = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", r, 0.5), float(T)))
-    lx, ly = t.math("MULTIPLY_ADD", cx, -float(T), c), t.math("MULTIPLY_ADD", cy, -float(T), r)
+    if cov.get("tileable") and not (W % T == 0 and H % T == 0 and (W // T) % pw == 0 and (H // T) % ph == 0):
+        c, r = _imod(t, c, W), _imod(t, r, H)
+    # (c + 0.5)/T: the cell column plus (lx + 0.5)/T, half a texel off every whole number (exact floors)
+    ax = t.math("MULTIPLY_ADD", c, 1.0 / T, 0.5 / T)
+    ay = t.math("MULTIPLY_ADD", r, 1.0 / T, 0.5 / T)
+    if T <= WANG_DIRECT_CELL_MAX_TILE:
+        cu, cv = t.math("MULTIPLY", ax, 1.0 / pw), t.math("MULTIPLY", ay, -1.0 / ph)
+    else:
+        cu = t.math("MULTIPLY_ADD", t.math("FLOOR", ax), 1.0 / pw, 0.5 / pw)
+        cv = t.math("MULTIPLY_ADD", t.math("FLOOR", ay), -1.0 / ph, -0.5 / ph)
     # the hash repeats after one period of cells: the table holds it, row 0 = cell row 0
-    i, j = _imod(t, cx, pw), _imod(t, cy, ph)
-    tile = t.fetch(cells, *_texel_centre_uv(t, i, j, pw, ph), 1)[0]
-    trow = t.math("FLOOR", t.math("DIVIDE", t.math("ADD", tile, 0.5), 4.0))
-    tcol = t.math("MULTIPLY_ADD", trow, -4.0, tile)
-    A = float(4 * T)
-    col = t.math("MULTIPLY_ADD", tcol, float(T), lx)
-    row = t.math("MULTIPLY_ADD", trow, float(T), ly)
+    tile = t.fetch(cells, cu, cv, 1, extension="REPEAT")[0]
+    fx, fy = t.math("FRACT", ax), t.math("FRACT", ay)
+    trow = t.math("FLOOR", t.math("MULTIPLY_ADD", tile, 0.25, 0.125))
+    u = t.math("MULTIPLY", t.math("ADD", tile, fx), 0.25)
+    v = t.math("MULTIPLY", t.math("ADD", trow, fy), -0.25)
+    if parts is not None:
+        parts["atlas_uv"], parts["in_cell"] = (u, v), (fx, fy)
     # a Wang tile set never rotates the frame (no A): α = 0
-    got = t.fetch(img, *_texel_centre_uv(t, col, row, A, A), min(channels, 3))
+    got = t.fetch(img, u, v, min(channels, 3), extension="REPEAT")
     return tuple(got[:min(channels, 3)]) + ((0.0,) if channels > 3 else ())
+
+
+def _wang_inside(t, cov, parts):
+    """Exactly 1 where a Wang lookup's texel (``_cover_lookup`` ``parts``) has its right and lower neighbours
+    in its own cell (lx ≤ T − 2 and ly ≤ T − 2: the 2×2 block from it lies inside one tile), else 0."""
+    T = int(cov["wang"]["tile"])
+    fx, fy = parts["in_cell"]
+    # (l + 0.5)/T < (T − 1)/T for l ≤ T − 2, half a texel of margin either way
+    return t.math("LESS_THAN", t.math("MAXIMUM", fx, fy), (T - 1.0) / T)
+
+
+def _wang_neighbours(t, cov, img, parts):
+    """Source texels (x, y) of the right, lower and lower-right neighbours of a Wang lookup's texel, read as
+    its atlas neighbours (their source texels where ``_wang_inside`` is 1): 3 fetches, no cell lookups."""
+    d = 1.0 / (4 * int(cov["wang"]["tile"]))
+    u, v = parts["atlas_uv"]
+    u1, v1 = t.math("ADD", u, d), t.math("SUBTRACT", v, d)
+    return [tuple(t.fetch(img, uu, vv, 2, extension="REPEAT")[:2]) for uu, vv in ((u1, v), (u, v1), (u1, v1))]
 
 
 def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True):

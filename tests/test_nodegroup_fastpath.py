@@ -341,3 +341,70 @@ def test_rotation_nodes_only_with_frame_rotation(bpy, ext, maps, tmp_path):
     ca.attach_coverage(tmp_path / "c", maps["synth"]["quilt"])
     cg = ng.build_closure_group("c", str(tmp_path / "c"))
     assert not cg["btf_frame_rotation"] and trig(cg) == 0
+
+
+def _blacken_labelled(*edits):
+    """A post-build edit: for each (Mix Shader label, input index) the input replaced by a black emission (the
+    closure group through a Wang map has two: "B hint" (1: B = 0, 2: fast) and inside it "inside cell"
+    (1: a cell's last row / column, 2: inside the cell))."""
+    def edit(mat):
+        tree = _cycles_group(mat)
+        mix = {n.label: n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader"}
+        assert sorted(mix) == ["B hint", "inside cell"]
+        for label, branch in edits:
+            em = tree.nodes.new("ShaderNodeEmission")
+            em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+            tree.links.new(em.outputs[0], mix[label].inputs[branch])
+        return mat
+    return edit
+
+
+def _inside_cell(folder):
+    """bool (PX, PX): pixels whose corner-0 tap lies inside its Wang cell (its right and lower taps too)."""
+    with open(os.path.join(folder, "closure.json")) as f:
+        T = int(json.load(f)["coverage"]["wang"]["tile"])
+    o, dd = ref.camera_rays(parse_camera("top-ortho"), (PX, PX))
+    _, _, uv, _ = ref.intersect("plane", o, dd, OUT, OUT)
+    c = np.floor(uv[:, 0] * OUT - 0.5).astype(int)
+    r = np.floor((1 - uv[:, 1]) * OUT - 0.5).astype(int)
+    return ((np.mod(c, T) <= T - 2) & (np.mod(r, T) <= T - 2)).reshape(PX, PX)
+
+
+@pytest.mark.parametrize("direct_cells", [True, False])
+def test_closures_through_a_wang_map_each_of_three_branches_is_right_where_it_renders(bpy, ext, maps, monkeypatch,
+                                                                                     direct_cells):
+    """Tile side 4: 44 % of the output texels sit on a cell's last row or column. The B = 0 points inside a cell
+    read corners 1–3 as corner 0's atlas neighbours, those on a cell border through full cell lookups, B = 1
+    the fast one: each branch alone (the others black) is the reference through the same map exactly where it
+    is selected and black elsewhere. ``direct_cells`` False: the cell table addressed at the cell's texel
+    centre (the tiles above ``WANG_DIRECT_CELL_MAX_TILE``)."""
+    ng = _mod("nodegroups")
+    if not direct_cells:
+        monkeypatch.setattr(ng, "WANG_DIRECT_CELL_MAX_TILE", 0)
+    folder = _folder(maps, "closure", "wang")
+    truth = _truth(maps, "closure", "wang")
+    fast, inner = _fast_share(folder)
+    inside = _inside_cell(folder)
+    assert not np.any(fast & ~inside)               # the tile atlas's B is per tile: no fast point on a border
+    masks = {"fast": fast, "inside": inside & ~fast, "border": ~inside}
+    for key, m in masks.items():
+        assert 0.1 < m[inner].mean() < 0.9, (key, m[inner].mean())
+    full = _render_map(maps, "closure", "wang")
+    errs = {"full": rel_rmse(full, truth, inner)}
+    if not direct_cells:        # the other cell addressing: the whole picture is enough to tell a wrong tile
+        print(f"FIG closures wang (T = 4, cells at texel centres): full {errs['full']:.2e}")
+        assert errs["full"] < 1e-2
+        return
+    for key, edits in (("fast", [("B hint", 1)]), ("inside", [("B hint", 2), ("inside cell", 1)]),
+                       ("border", [("B hint", 2), ("inside cell", 2)])):
+        img = _render_map(maps, "closure", "wang", edit=_blacken_labelled(*edits))
+        errs[key] = rel_rmse(img, truth * masks[key][..., None], inner)
+        assert np.abs(img[inner & ~masks[key]]).max() < 1e-6 * np.abs(truth[inner]).max() + 1e-9, key
+    # the per-corner group (no branch: every point through 4 full lookups) renders the same picture
+    corner = _render_map(maps, "closure", "wang", fast_path=False)
+    errs["vs per-corner group"] = rel_rmse(full, corner, inner)
+    print(f"FIG closures wang (T = 4; fast {100 * fast[inner].mean():.0f} %, inside "
+          f"{100 * masks['inside'][inner].mean():.0f} %, border {100 * masks['border'][inner].mean():.0f} % of "
+          f"pixels): " + ", ".join(f"{k} {v:.2e}" for k, v in errs.items()))
+    assert max(errs[k] for k in ("full", "fast", "inside", "border")) < 1e-2
+    assert errs["vs per-corner group"] < 2e-3
