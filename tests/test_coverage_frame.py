@@ -894,3 +894,46 @@ def test_blender_paths_on_a_mirrored_chart(bpy, ext, mirrored, tmp_path, path):
     truth, mask = _turned_reference(truth_src, 30, *ORBIT, layout=lay, closure_views=views)
     old, _ = _turned_reference(old_src, 30, *ORBIT, layout=lay, closure_views=views)
     _check(f"{path} mirrored 30°", img, truth, old, mask, bound, "the old synthesis's reference")
+
+
+@pytest.mark.parametrize("uv_mode", ["repack", "own"])
+def test_a_mirrored_island_keeps_the_handedness_without_a_frame_angle(uv_mode):
+    """Repacked UVs (turned in UV along the direction: α ≈ 0, no A) and own UVs without a direction (α = 0)
+    keep a mirrored island mirrored: the sample is still flipped there, so it keeps its handedness. Repacked
+    along world x: a 3-texel step along world x / y moves the source by (3, 0) / (0, −3), as on the unturned
+    plane; own UVs without a direction put the sample's x along +u, which is world −x on this island: the
+    sample turned 180° ((−3, 0) / (0, +3)). The old placement mirrors both (its y step has the other sign)."""
+    from btf_addon.synth import charts as C
+    mesh = layout_mesh([MIRRORED[30] if uv_mode == "repack" else MIRRORED[0]])
+    direction = (1, 0, 0) if uv_mode == "repack" else None
+    m, (W, H), info = C.prepare_atlas(mesh, size=(ATLAS, ATLAS), uv_mode=uv_mode, direction=direction)
+    assert info["uv_mode"] == uv_mode
+    # the new UVs of the square: an affine map of its plane coordinates (one chart, flat)
+    dPdu, dPdv, _ = C.face_frames(m)
+    duv_dxy = np.linalg.inv(np.stack([dPdu[0, :2], dPdv[0, :2]], 1))
+    origin = m.uvs[0, 0] - m.positions[m.faces[0, 0], :2] @ duv_dxy.T
+    step = 3 / np.linalg.norm(duv_dxy[:, 0] * [W, H])                 # 3 texels along world x, in world units
+    t = np.linspace(-0.3, 0.3, 20)
+    g = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+
+    def steps(idmap):
+        def at(p):
+            uv = origin + p @ duv_dxy.T
+            return idmap[np.floor((1 - uv[:, 1]) * H).astype(int), np.floor(uv[:, 0] * W).astype(int)]
+        return np.stack([((at(g + e) - at(g) + N // 2 - 1) % N - (N // 2 - 1)).mean(0)
+                         for e in ((step, 0.0), (0.0, step))])
+
+    E = np.zeros((N, N, 2), np.float32)
+    truth = np.array([[3, 0], [0, -3]]) * (1 if uv_mode == "repack" else -1)
+    for keep in (True, False):
+        r = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, rotate_frame=uv_mode == "own",
+                               keep_handedness=keep)
+        assert r["charts"][0]["mirrored"] and abs(r["charts"][0]["angle_deg"]) < 1e-9
+        assert not np.any(r["frame_angle"] != 0)
+        got = steps(r["idmap"])
+        print(f"FIG mirrored island, {uv_mode} UVs, {'flipped' if keep else 'old placement'}: source steps "
+              f"{got.round(2).tolist()}")
+        if keep:
+            assert np.abs(got - truth).max() < 0.1
+        else:
+            assert np.abs(got - truth).max() > 3
