@@ -357,24 +357,35 @@ def _grid_taps(t, uv, GW, GH):
 
 def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None, neighbours=None):
     """[(atlas UV offset of the source texel centre from a view's tile origin, bilinear weight)] of the 4
-    output-grid taps ``grid`` (``_grid_taps``) of a coverage map, corner 0's source texel ``src0`` given
-    (``closurefit.atlas_layout``: texel (x, y) of a tile sits at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``).
-    ``neighbours``: corners 1–3's source texels already read (``_wang_neighbours``), else each is looked up."""
-    x0, y0, _, _, wts = grid
-    x1, y1 = t.math("ADD", x0, 1.0), t.math("ADD", y0, 1.0)
+    output-grid taps of a coverage map, ``grid`` = (top-left tap vector (c, r, 0), (tx, ty, 0)) as
+    ``_grid_vec``, corner 0's map colour ``src0`` given (``closurefit.atlas_layout``: texel (x, y) of a tile
+    sits at ``origin + ((x + 0.5)/W_A, (H − y − 0.5)/H_A)``). ``neighbours``: corners 1–3's map colours
+    already read (``_wang_neighbours``), else each is looked up (``_cover_lookup_vec``)."""
+    tap0, frac = grid
+    tx, ty, _ = t.separate(frac)
+    sx, sy = t.math("SUBTRACT", 1.0, tx), t.math("SUBTRACT", 1.0, ty)
+    wts = [t.math("MULTIPLY", sx, sy), t.math("MULTIPLY", tx, sy), t.math("MULTIPLY", sx, ty),
+           t.math("MULTIPLY", tx, ty)]
     wa, ha, th = float(lay["width"]), float(lay["height"]), float(lay["tex_h"])
     out = []
-    for k, ((c, r), w) in enumerate(zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)), wts)):
+    for k, (step, w) in enumerate(zip((None, (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (1.0, 1.0, 0.0)), wts)):
         if k == 0:
-            x, y = src0
+            col = src0
         elif neighbours is not None:
-            x, y = neighbours[k - 1]
+            col = neighbours[k - 1]
         else:
-            x, y = _cover_lookup(t, cov, img, c, r, cells)
-        off = t.combine(t.math("DIVIDE", t.math("ADD", x, 0.5), wa),
-                        t.math("DIVIDE", t.math("SUBTRACT", th - 0.5, y), ha), 0.0)
-        out.append((off, w))
+            col = _cover_lookup_vec(t, cov, img, t.vmath("ADD", tap0, step), cells)[0]
+        # (x, y, B) -> ((x + 0.5)/W_A, (H − 0.5 − y)/H_A, 0): B drops out with the zero z scale
+        out.append((_vmadd(t, col, (1.0 / wa, -1.0 / ha, 0.0), (0.5 / wa, (th - 0.5) / ha, 0.0)), w))
     return out
+
+
+def _grid_vec(t, uv, GW, GH):
+    """Bilinear taps of a ``GW × GH`` grid (rows from the top) at ``uv`` in vector nodes: the top-left tap
+    (x0, y0, 0) (whole numbers, unwrapped) and (tx, ty, 0), its fractional offset (``_grid_taps``)."""
+    f = _vmadd(t, uv, (float(GW), -float(GH), 0.0), (-0.5, float(GH) - 0.5, 0.0))
+    f0 = t.vmath("FLOOR", f)
+    return f0, t.vmath("SUBTRACT", f, f0)
 
 
 def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear", fast_path=True):
@@ -426,13 +437,13 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     if cov:
         cov_img = load_data_image(os.path.join(closure_dir, cov["file"]))
         cells = load_data_image(os.path.join(closure_dir, cov["wang"]["cells_file"])) if cov.get("wang") else None
-        grid = _grid_taps(t, uv, cov["width"], cov["height"])
+        grid = _grid_vec(t, uv, cov["width"], cov["height"])
         # corner 0 through the map, shared: source texel, B hint, and α where the frame turns
         parts = {}
-        got = _cover_lookup(t, cov, cov_img, grid[0], grid[1], cells, 4 if rotate else 3, parts)
-        src0, hint = got[:2], _level0_hint(t, got[2])
+        src0, alpha0 = _cover_lookup_vec(t, cov, cov_img, grid[0], cells, parts)
+        hint = _level0_hint(t, t.separate(src0)[2])
         if rotate:
-            x, y = _rotate_frame(t, x, y, N, got[3])
+            x, y = _rotate_frame(t, x, y, N, alpha0)
     vx, vy, vz = _to_local(t, V, x, y, N)
     ouv = _octa_uv(t, vx, vy, vz)
     # 2 lookup fetches (closurefit.write_closure_images): weights w0, w1 (w2 = 1 − w0 − w1) and the
@@ -449,8 +460,7 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         fuv = t.vmath("MULTIPLY", t.vmath("FRACTION", uv), (float(lay["tex_w"]) / wa, th / ha, 0.0))
     elif fast_path:
         # corner 0's source position (texel x + tx, y + ty) in a tile's atlas UV, filtered Linear there
-        fuv = t.combine(t.math("MULTIPLY_ADD", t.math("ADD", src0[0], grid[2]), 1.0 / wa, 0.5 / wa),
-                        t.math("MULTIPLY_ADD", t.math("ADD", src0[1], grid[3]), -1.0 / ha, (th - 0.5) / ha), 0.0)
+        fuv = _vmadd(t, t.vmath("ADD", src0, grid[1]), (1.0 / wa, -1.0 / ha, 0.0), (0.5 / wa, (th - 0.5) / ha, 0.0))
     corner_offsets = None
 
     def params(origin):
@@ -1174,7 +1184,7 @@ def _texel_centre_uv(t, c, r, W, H):
 WANG_DIRECT_CELL_MAX_TILE = 64
 
 
-def _cover_lookup(t, cov, img, c, r, cells=None, channels=2, parts=None):
+def _cover_lookup(t, cov, img, c, r, cells=None, channels=2):
     """Source texel (x, y) sockets of level-0 output texel (c, r) (whole-number sockets) through the coverage
     entry ``cov`` of a manifest and its image ``img`` (Closest fetches through ``t.fetch``). Wang maps: the
     cell's tile from the cell table ``cells`` (``coverage_images.cell_table``: the hash over one period, read
@@ -1182,10 +1192,7 @@ def _cover_lookup(t, cov, img, c, r, cells=None, channels=2, parts=None):
 
     ``channels`` 3: also B, the hint that the 2×2 output block starting at (c, r) is a translated source
     block; 4: and A, the frame rotation α (radians) of a map with ``frame_rotation``. Returns that many
-    sockets. ``parts``: a dict that, for a Wang map, receives ``"atlas_uv"`` (the (u, v) sockets at which
-    the tile atlas was fetched, Repeat: the atlas neighbours of an inside texel are ±1/(4T) away) and
-    ``"in_cell"`` (the (fx, fy) sockets ``(lx + 0.5)/T``, ``(ly + 0.5)/T`` of the texel's place (lx, ly) in
-    its cell).
+    sockets.
 
     Wrapping is left to the image lookups (extension Repeat, Closest, every coordinate half a texel inside
     its texel), so no floored modulo is computed here: a plain map at ``((c + 0.5)/W, −(r + 0.5)/H)``; a
@@ -1215,29 +1222,57 @@ def _cover_lookup(t, cov, img, c, r, cells=None, channels=2, parts=None):
     trow = t.math("FLOOR", t.math("MULTIPLY_ADD", tile, 0.25, 0.125))
     u = t.math("MULTIPLY", t.math("ADD", tile, fx), 0.25)
     v = t.math("MULTIPLY", t.math("ADD", trow, fy), -0.25)
-    if parts is not None:
-        parts["atlas_uv"], parts["in_cell"] = (u, v), (fx, fy)
     # a Wang tile set never rotates the frame (no A): α = 0
     got = t.fetch(img, u, v, min(channels, 3), extension="REPEAT")
     return tuple(got[:min(channels, 3)]) + ((0.0,) if channels > 3 else ())
 
 
+def _cover_lookup_vec(t, cov, img, tap, cells=None, parts=None):
+    """The map texel (colour socket: source x, y, B; alpha socket: α) of level-0 output texel ``tap`` (a vector
+    socket (c, r, 0) of whole numbers): ``_cover_lookup`` in vector nodes, for the closure group, whose SVM
+    stack is small (the real-time group orders its scalar fetches, ``_Tree.fetch``). A coordinate reaches an
+    image as one vector node, not two scalar ones and a Combine. ``parts`` (Wang): ``"atlas_uv"`` (vector) and
+    ``"in_cell"`` (vector ((lx + 0.5)/T, (ly + 0.5)/T, 0))."""
+    W, H = int(cov["width"]), int(cov["height"])
+    wang = cov.get("wang")
+    if wang is None:
+        return t.image(img, _vmadd(t, tap, (1.0 / W, -1.0 / H, 0.0), (0.5 / W, 1.0 - 0.5 / H, 0.0)),
+                       "Closest", "REPEAT")
+    T = int(wang["tile"])
+    pw, ph = (int(v) for v in wang["cells_period"])
+    if cov.get("tileable") and not (W % T == 0 and H % T == 0 and (W // T) % pw == 0 and (H // T) % ph == 0):
+        c, r, _ = t.separate(tap)
+        tap = t.combine(_imod(t, c, W), _imod(t, r, H), 0.0)
+    a = _vmadd(t, tap, (1.0 / T, 1.0 / T, 0.0), (0.5 / T, 0.5 / T, 0.0))
+    if T <= WANG_DIRECT_CELL_MAX_TILE:
+        cuv = t.vmath("MULTIPLY", a, (1.0 / pw, -1.0 / ph, 0.0))
+    else:
+        cuv = _vmadd(t, t.vmath("FLOOR", a), (1.0 / pw, -1.0 / ph, 0.0), (0.5 / pw, -0.5 / ph, 0.0))
+    tile = t.separate(t.image(cells, cuv, "Closest", "REPEAT")[0])[0]
+    fr = t.vmath("FRACTION", a)
+    trow = t.math("FLOOR", t.math("MULTIPLY_ADD", tile, 0.25, 0.125))
+    auv = t.vmath("MULTIPLY", t.vmath("ADD", t.combine(tile, trow, 0.0), fr), (0.25, -0.25, 0.0))
+    if parts is not None:
+        parts["atlas_uv"], parts["in_cell"] = auv, fr
+    return t.image(img, auv, "Closest", "REPEAT")
+
+
 def _wang_inside(t, cov, parts):
-    """Exactly 1 where a Wang lookup's texel (``_cover_lookup`` ``parts``) has its right and lower neighbours
-    in its own cell (lx ≤ T − 2 and ly ≤ T − 2: the 2×2 block from it lies inside one tile), else 0."""
+    """Exactly 1 where a Wang lookup's texel (``_cover_lookup_vec`` ``parts``) has its right and lower
+    neighbours in its own cell (lx ≤ T − 2 and ly ≤ T − 2: the 2×2 block from it lies inside one tile), else 0."""
     T = int(cov["wang"]["tile"])
-    fx, fy = parts["in_cell"]
+    fx, fy, _ = t.separate(parts["in_cell"])
     # (l + 0.5)/T < (T − 1)/T for l ≤ T − 2, half a texel of margin either way
     return t.math("LESS_THAN", t.math("MAXIMUM", fx, fy), (T - 1.0) / T)
 
 
 def _wang_neighbours(t, cov, img, parts):
-    """Source texels (x, y) of the right, lower and lower-right neighbours of a Wang lookup's texel, read as
-    its atlas neighbours (their source texels where ``_wang_inside`` is 1): 3 fetches, no cell lookups."""
+    """Map colours (source x, y, B) of the right, lower and lower-right neighbours of a Wang lookup's texel,
+    read as its atlas neighbours (their source texels where ``_wang_inside`` is 1): 3 fetches, no cell lookups."""
     d = 1.0 / (4 * int(cov["wang"]["tile"]))
-    u, v = parts["atlas_uv"]
-    u1, v1 = t.math("ADD", u, d), t.math("SUBTRACT", v, d)
-    return [tuple(t.fetch(img, uu, vv, 2, extension="REPEAT")[:2]) for uu, vv in ((u1, v), (u, v1), (u1, v1))]
+    auv = parts["atlas_uv"]
+    return [t.image(img, t.vmath("ADD", auv, off), "Closest", "REPEAT")[0]
+            for off in ((d, 0.0, 0.0), (0.0, -d, 0.0), (d, -d, 0.0))]
 
 
 def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True):
