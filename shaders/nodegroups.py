@@ -413,7 +413,15 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     through a Mix Shader (Cycles' SVM skips the unselected input of a 0/1 factor), between that
     per-corner evaluation (B = 0) and one Linear fetch per atlas at corner 0's source position
     (B = 1: a translated 2×2 block, so the bilinear filter there equals the 4-corner blend; the
-    tiles' periodic padding holds the wrapped neighbours), each with its own closures. With
+    tiles' periodic padding holds the wrapped neighbours), each with its own closures. B = 0 with
+    ``"blend"`` views: the 4 corners' parameters blended (a Wang map's points inside a cell read corners
+    1–3 as corner 0's atlas neighbours, a nested branch on an exact 0/1 "inside cell" factor; only the
+    points on a cell's last row or column pay 3 cell lookups); with ``"stochastic"`` views one corner per
+    sample as well, corner k with probability its bilinear weight (two more hashes of the same white
+    noise), so the expectation is Σ_k w_k·closures(corner k), the per-corner blend of reconstructions
+    (the view choice's value interpolation, applied to the corners; at the seams it differs from blending
+    the parameters by 1.7–2.2 % relative RMSE in tests/test_nodegroup_fastpath.py), at one lookup and 2
+    Closest fetches per seam point instead of 3 lookups and 8 fetches. With
     ``frame_rotation`` the local frame is turned by corner 0's α (the map's alpha) for the view
     lookup and the fitted normal (``_rotate_frame``).
     """
@@ -471,6 +479,8 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
                 auv = t.vmath("ADD", off, origin)
                 c1, a1 = t.image(imgs["albedo"], auv, "Closest", "EXTEND")
                 c2, a2 = t.image(imgs["normal"], auv, "Closest", "EXTEND")
+                if w is None:           # one corner, chosen per sample (its weight is its probability)
+                    return c1, a1, c2, a2
                 w3 = t.combine(w, w, w)
                 ca, cn = _vmadd(t, c1, w3, ca), _vmadd(t, c2, w3, cn)
                 aa = t.math("MULTIPLY", a1, w) if aa is None else t.math("MULTIPLY_ADD", a1, w, aa)
@@ -533,9 +543,29 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     else:
         # the per-corner evaluation; with the fast path, B selects it (0) or the one-fetch one (1), and
         # Cycles runs only the selected input's nodes (svm.cpp generate_multi_closure)
-        corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells)
-        out = closures()
-        if fast_path and cells is not None:
+        if fast_path and views == "stochastic":
+            # B = 0 with stochastic views: one corner per sample as well, corner (i, j) (i, j ∈ {0, 1}) with
+            # probability its bilinear weight (i: right with probability tx, j: lower with probability ty, from
+            # two more hashes of the view choice's white noise), so the expectation is the per-corner blend and
+            # a seam point pays one lookup and 2 Closest fetches instead of 3 lookups and 8 fetches
+            r1, r2, _ = t.separate(noise.outputs["Color"])
+            tx, ty, _ = t.separate(grid[1])
+            step = t.combine(t.math("LESS_THAN", r1, tx), t.math("LESS_THAN", r2, ty), 0.0)
+            wa_, ha_ = 1.0 / float(lay["width"]), -1.0 / float(lay["height"])
+            off = (0.5 / float(lay["width"]), (float(lay["tex_h"]) - 0.5) / float(lay["height"]), 0.0)
+            col = _cover_lookup_vec(t, cov, cov_img, t.vmath("ADD", grid[0], step), cells)[0]
+            corner_offsets = [(_vmadd(t, col, (wa_, ha_, 0.0), off), None)]
+            out = closures()
+            if cells is not None:
+                # inside a cell the chosen corner is corner 0's atlas neighbour: one fetch, no cell lookup
+                d = 1.0 / (4 * int(cov["wang"]["tile"]))
+                col = t.image(cov_img, _vmadd(t, step, (d, -d, 0.0), parts["atlas_uv"]), "Closest", "REPEAT")[0]
+                corner_offsets = [(_vmadd(t, col, (wa_, ha_, 0.0), off), None)]
+                out = _branch(t, _wang_inside(t, cov, parts), out, closures(), "inside cell")
+        else:
+            corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells)
+            out = closures()
+        if fast_path and cells is not None and views != "stochastic":
             # B = 0 inside a cell (lx, ly ≤ T − 2): corners 1–3 are corner 0's atlas neighbours, 3 fetches instead
             # of 3 cell lookups; only the points on a cell's last row or column pay those (a nested branch)
             corner_offsets = _closure_cover_offsets(t, cov, cov_img, grid, src0, lay, cells,

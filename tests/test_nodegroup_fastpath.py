@@ -237,13 +237,13 @@ def _blacken(branch):
     return edit
 
 
-def _render_map(maps, model, method, fast_path=True, edit=None, samples=2):
+def _render_map(maps, model, method, fast_path=True, edit=None, samples=2, views="blend"):
     ng = _mod("nodegroups")
     d = _folder(maps, model, method)
 
     def build(scene):
         if model == "closure":
-            mat = ng.build_closure_material("BTF", d, views="blend", fast_path=fast_path)
+            mat = ng.build_closure_material("BTF", d, views=views, fast_path=fast_path)
         else:
             mat = ng.build_realtime_material("BTF", d, max_lights=1, scene=scene, fast_path=fast_path)
         tree = _cycles_group(mat)
@@ -254,8 +254,8 @@ def _render_map(maps, model, method, fast_path=True, edit=None, samples=2):
     return img
 
 
-def _truth(maps, model, method):
-    kw = {"closure_views": "blend"} if model == "closure" else {}
+def _truth(maps, model, method, views="blend"):
+    kw = {"closure_views": views} if model == "closure" else {}
     return ref.render(ci.coverage_source(maps["models"][model], maps["synth"][method]), "plane", "top-ortho", [SUN],
                       size=(PX, PX), **kw)
 
@@ -350,7 +350,8 @@ def _blacken_labelled(*edits):
     def edit(mat):
         tree = _cycles_group(mat)
         mix = {n.label: n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader"}
-        assert sorted(mix) == ["B hint", "inside cell"]
+        assert len(mix) == sum(n.bl_idname == "ShaderNodeMixShader" for n in tree.nodes)
+        assert {label for label, _ in edits} <= set(mix)
         for label, branch in edits:
             em = tree.nodes.new("ShaderNodeEmission")
             em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
@@ -408,3 +409,56 @@ def test_closures_through_a_wang_map_each_of_three_branches_is_right_where_it_re
           f"pixels): " + ", ".join(f"{k} {v:.2e}" for k, v in errs.items()))
     assert max(errs[k] for k in ("full", "fast", "inside", "border")) < 1e-2
     assert errs["vs per-corner group"] < 2e-3
+
+
+@pytest.mark.parametrize("method", ["wang", "quilt"])
+def test_stochastic_views_choose_one_corner_per_sample_at_seams_and_converge_to_the_reference(bpy, ext, maps,
+                                                                                             monkeypatch, method):
+    """With stochastic views the B = 0 points read one corner per sample (corner (i, j) with probability its
+    bilinear weight): at 256 spp each branch alone is the reference's expectation (``closure_views="stochastic"``)
+    through the same map where it is selected and black elsewhere; the branches of a Wang map as above."""
+    folder = _folder(maps, "closure", method)
+    fast, inner = _fast_share(folder)
+    # the truth: B = 1 the parameters filtered bilinearly (the reference); B = 0 the expectation of the corner
+    # choice, Σ_k w_k · closures(corner k's parameters) (the reference at each corner alone, weighted)
+    model = maps["models"]["closure"]
+    orig = model.eval_points
+
+    def per_corner_values(v, l, uv, views="stochastic", taps=None, **kw):
+        if taps is None:
+            return orig(v, l, uv, views=views, **kw)
+        rows, cols, wts = taps
+        out = 0.0
+        for k in range(4):
+            one = np.zeros_like(wts)
+            one[:, k] = 1.0
+            out = out + wts[:, k:k + 1] * orig(v, l, uv, views=views, taps=(rows, cols, one), **kw)
+        return out
+    params_truth = _truth(maps, "closure", method, "stochastic")
+    monkeypatch.setattr(model, "eval_points", per_corner_values)
+    values_truth = _truth(maps, "closure", method, "stochastic")
+    monkeypatch.undo()
+    truth = np.where(fast[..., None], params_truth, values_truth)
+    if method == "wang":
+        inside = _inside_cell(folder)
+        masks = {"full": np.ones_like(fast), "fast": fast, "inside": inside & ~fast, "border": ~inside}
+        edits = {"full": [], "fast": [("B hint", 1)], "inside": [("B hint", 2), ("inside cell", 1)],
+                 "border": [("B hint", 2), ("inside cell", 2)]}
+    else:
+        masks = {"full": np.ones_like(fast), "fast": fast, "seams": ~fast}
+        edits = {"full": [], "fast": [("B hint", 1)], "seams": [("B hint", 2)]}
+    errs = {}
+    for key, ed in edits.items():
+        img = _render_map(maps, "closure", method, samples=256, views="stochastic",
+                          edit=_blacken_labelled(*ed) if ed else None)
+        errs[key] = rel_rmse(img, truth * masks[key][..., None], inner)
+        if key != "full":
+            assert np.abs(img[inner & ~masks[key]]).max() < 1e-6 * np.abs(truth[inner]).max() + 1e-9, key
+    # the parameter blend at the seams is the other combination: the render follows its own
+    full = _render_map(maps, "closure", method, samples=256, views="stochastic")
+    e_params = rel_rmse(full, params_truth, inner)
+    print(f"FIG closures {method}, stochastic views and corners, 256 spp: vs reference "
+          + ", ".join(f"{k} {v:.2e}" for k, v in errs.items())
+          + f"; vs parameters blended per corner at the seams too {e_params:.2e}")
+    assert max(errs.values()) < 1e-2
+    assert errs["full"] < e_params
