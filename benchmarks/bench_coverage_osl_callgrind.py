@@ -1,7 +1,7 @@
 """Instruction counts (valgrind callgrind) of the OSL shader through an ID map, with and without the per-level hint.
 
     .venv/bin/python benchmarks/bench_coverage_osl_callgrind.py [--texels 32] [--size 64] [--samples 2]
-                                                                [--covers quilt,wang]
+                                                                [--covers quilt,wang] [--rows hint,before,bit0]
 
 CPU clocks on the shared cores here move by tens of percent from run to run; instruction counts do not.
 Scene, factors and maps as ``bench_coverage_osl.py`` (sphere + floor, orbit camera, one sun, FMF factor
@@ -12,8 +12,11 @@ only for one render, after an uncounted 1-spp render that warms OIIO's texture c
 hold Cycles' sync (where OSL optimizes and JITs the shader group again, at every render) and the path
 tracing, not Blender's start or the first texture reads.
 
-Rows: ``plain`` (no map: the baseline), ``<cover> hint`` (the shader now: bit L of the map's B at level L),
-``<cover> bit 0`` (``level_hint=False``: bit 0 at level 0 only, the shader before). Columns: the whole
+Rows: ``plain`` (no map: the baseline), ``<cover> hint`` (the shader now: bit L of the map's B at level L,
+for Wang the tile-border table and tap 0's cell reused, 3 fetches per group where one row or column pair of
+taps is contiguous), ``<cover> before`` (``wang_border=False, three_fetch=False``: the shader before those
+two), ``<cover> bit 0`` (``level_hint=False`` as well: bit 0 at level 0 only, the shader before the per-level
+bits). Columns: the whole
 render's instructions, those inside the OSL surface evaluation (shading: ``ccl::osl_eval_nodes`` of the
 surface, inclusive, per sample) and in OSL's optimize + JIT threads, each also as × plain. Instruction
 counts do not depend on the load, so ``--jobs`` cases run side by side.
@@ -36,6 +39,7 @@ sys.path.insert(0, HERE)
 # inclusive-cost functions read from the profile (regular expressions over callgrind_annotate's names)
 SHADING = r"ccl::osl_eval_nodes<\(ccl::ShaderType\)0>"          # the surface shader group, run per shading point
 JIT = r"ShadingSystemImpl\*, int, int, bool.*_M_run"             # OSL's optimize + JIT threads, at every render
+TEXTURE = r"ccl::OSLRenderServices::texture\("                  # every OSL texture() call goes through it
 
 
 def child(args):
@@ -52,7 +56,8 @@ def child(args):
     S.setup_render(scn, "cycles", args.samples, (args.size, args.size), filter_width=1.5)
     scn.render.threads_mode = "FIXED"
     scn.render.threads = 1
-    mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint))
+    mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint), wang_border=bool(args.now),
+                                three_fetch=bool(args.now))
     obj.data.materials.append(mat)
     floor.data.materials.append(mat)
     out = os.path.join(args.tmp, f"r{os.getpid()}.exr")
@@ -85,6 +90,25 @@ def inclusive(profile, pattern):
     return best
 
 
+def calls(profile, pattern):
+    """How many times the functions matching ``pattern`` were called: the sum of the ``(Nx)`` counts on
+    their caller lines (callgrind_annotate --tree=caller: caller lines ``<``, then the function ``*``)."""
+    txt = subprocess.run(["callgrind_annotate", "--tree=caller", "--inclusive=yes", "--threshold=100", profile],
+                         capture_output=True, text=True).stdout
+    n, callers = 0, []
+    for line in txt.splitlines():
+        if not line.strip():
+            callers = []
+        elif "  < " in line:
+            m = re.search(r"\(([\d,]+)x\)", line)
+            callers.append(int(m.group(1).replace(",", "")) if m else 0)
+        elif "  *  " in line:
+            if re.search(pattern, line):
+                n += sum(callers)
+            callers = []
+    return n
+
+
 def total(profile):
     txt = subprocess.run(["callgrind_annotate", profile], capture_output=True, text=True).stdout
     for line in txt.splitlines():
@@ -93,10 +117,10 @@ def total(profile):
     return 0
 
 
-def run_case(args, folder, hint, tmp, name):
+def run_case(args, folder, hint, now, tmp, name):
     prof = os.path.join(tmp, f"callgrind.{name.replace(' ', '_')}.out")
     cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
-           sys.executable, os.path.abspath(__file__), "--child", folder, "--hint", str(int(hint)),
+           sys.executable, os.path.abspath(__file__), "--child", folder, "--hint", str(int(hint)), "--now", str(int(now)),
            "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples)]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
@@ -117,7 +141,7 @@ def run_case(args, folder, hint, tmp, name):
     p.stdin.flush()
     p.wait()
     return {"case": name, "total": total(prof), "shading": inclusive(prof, SHADING), "jit": inclusive(prof, JIT),
-            "wall_s": time.perf_counter() - t0}
+            "points": calls(prof, SHADING), "textures": calls(prof, TEXTURE), "wall_s": time.perf_counter() - t0}
 
 
 def main(argv=None):
@@ -129,7 +153,9 @@ def main(argv=None):
     p.add_argument("--covers", default="quilt,wang")
     p.add_argument("--jobs", type=int, default=2, help="cases under valgrind at once")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--rows", default="hint,before,bit0", help="rows per cover (plain always)")
     p.add_argument("--hint", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--now", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--tmp", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
@@ -146,32 +172,41 @@ def main(argv=None):
     n, out = args.texels, 4 * args.texels
     write_native(btf, os.path.join(tmp, "btf"))
     params = {"quilt": {"patch": max(4, n // 2), "overlap": max(1, n // 8)}, "wang": {"tile": max(4, n // 2 // 2 * 2)}}
-    cases = [("plain", fdir, True)]
+    cases = [("plain", fdir, True, True)]
+    # row -> (level_hint, wang_border and three_fetch)
+    row_opts = {"hint": (True, True), "before": (True, False), "bit0": (False, False)}
+    rows_wanted = [r for r in args.rows.split(",") if r]
+    bad = [r for r in rows_wanted if r not in row_opts]
+    if bad:
+        raise SystemExit(f"--rows: unknown {bad}; choose from {list(row_opts)}")
     for method in [c for c in args.covers.split(",") if c]:
         sdir = os.path.join(tmp, f"synth_{method}")
         run_synth(os.path.join(tmp, "btf"), method, out, out, out=sdir, params=params[method])
         folder = os.path.join(tmp, f"factors_{method}")
         shutil.copytree(fdir, folder)
         attach_coverage(folder, sdir)
-        cases += [(f"{method} hint", folder, True), (f"{method} bit 0", folder, False)]
+        cases += [(f"{method} {r}", folder, *row_opts[r]) for r in rows_wanted]
     print(f"BTF {n}² leather, FMF {args.components}; ID maps {out}²; sphere + floor, one sun, {args.size}² px, "
           f"{args.samples} spp, Cycles CPU (OSL), 1 thread, under callgrind", flush=True)
     from concurrent.futures import ThreadPoolExecutor
 
     def one(case):
-        name, folder, hint = case
-        r = run_case(args, folder, hint, tmp, name)
+        name, folder, hint, now = case
+        r = run_case(args, folder, hint, now, tmp, name)
         print(f"  {name}: {r['total'] / 1e6:.0f} M instructions ({r['wall_s']:.0f} s under valgrind)", flush=True)
         return r
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         rows = list(pool.map(one, cases))
     base = rows[0]
-    print(f"\n{'case':<14}{'render M':>10}{'× plain':>9}{'shading M/spp':>15}{'× plain':>9}{'JIT M':>8}{'× plain':>9}")
+    print(f"profiles in {tmp}")
+    print(f"\n{'case':<14}{'render M':>10}{'× plain':>9}{'shading M/spp':>15}{'× plain':>9}{'JIT M':>8}{'× plain':>9}"
+          f"{'points':>8}{'tex/point':>10}")
     for r in rows:
         sh = r["shading"] / args.samples
         print(f"{r['case']:<14}{r['total'] / 1e6:>10.0f}{r['total'] / base['total']:>9.2f}{sh / 1e6:>15.1f}"
               f"{(r['shading'] / base['shading']) if base['shading'] else float('nan'):>9.2f}{r['jit'] / 1e6:>8.0f}"
-              f"{(r['jit'] / base['jit']) if base['jit'] else float('nan'):>9.2f}")
+              f"{(r['jit'] / base['jit']) if base['jit'] else float('nan'):>9.2f}{r['points']:>8}"
+              f"{r['textures'] / max(r['points'], 1):>10.2f}")
     return 0
 
 

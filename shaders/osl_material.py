@@ -60,6 +60,7 @@ import os
 import sys
 
 import bpy
+import numpy as np
 
 from ..btf_addon.btf import read_manifest
 from ..btf_addon.errors import BTFError
@@ -70,7 +71,7 @@ NODE_FLAG = "btf_osl"
 OPTIONS_PROP = "btf_options"
 DEFAULT_OPTIONS = {"area_samples": 2, "env_samples": 1, "env_lights": 64, "ambient": 0.0,
                    "env_file": "", "env_count": 0, "mip": True, "level_dispatch": "fetch",
-                   "level_hint": True}
+                   "level_hint": True, "wang_border": True, "three_fetch": True}
 ENV_KEY_PROP = "btf_env_key"
 
 
@@ -179,6 +180,60 @@ def _rgba(group, n, color="cf", alpha="al"):
 LEVEL_DISPATCH = ("fetch", "block")
 
 
+def read_wang_tiles(folder, entry):
+    """int64 ``(16, T, T, 2)`` source (x, y) of each tile of the Wang atlas a manifest's ``coverage`` entry
+    names (R, G only: the shader reads B from the file as it is); BTFError naming the file if malformed."""
+    from ..btf_addon import schema
+    from ..btf_addon.imageio import read_exr
+    from ..btf_addon.render.coverage_images import _atlas_tiles, _whole_in_range
+    mpath = os.path.join(os.fspath(folder), fi.MANIFEST)
+    p = schema.confined(os.fspath(folder), entry["file"], mpath, "coverage.file")
+    T = int(entry["wang"]["tile"])
+    img = read_exr(p, channels=["R", "G"], finite=True)
+    if img.shape[:2] != (4 * T, 4 * T):
+        raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, a 4×4 atlas of {T}² Wang tiles is {4 * T}×{4 * T}", p)
+    sw, sh = (int(v) for v in entry["source_size"])
+    return _atlas_tiles(_whole_in_range(img, sw, sh, p), T)
+
+
+def wang_border_hints(tiles, level_dims, n_levels):
+    """bool ``(n_levels, 16, 2, T)``: ``[L, t, 0, y]`` — the level-L 2×2 block on tile ``t``'s east border
+    (level-L tile texels (T_L − 1, y), (T_L − 1, y + 1) and the east cell's (0, y), (0, y + 1), T_L = T / 2^L)
+    reads a translated block of the factors' level L for EVERY tile the east cell can hold (those whose west
+    colour is t's east colour); ``[L, t, 1, x]`` the same for the south border (the south cell's north colour
+    is t's south colour). The atlas's own B cuts these blocks (a tile's neighbour is known only per cell),
+    but the Wang construction puts both sides of an edge on its colour's patch, so most of them are
+    translations whatever the neighbour. ``tiles`` int ``(16, T, T, 2)`` level-0 source (x, y);
+    ``level_dims`` [(tile w, tile h, ...)] per factor level, the modulus the shader's one-fetch path wraps
+    by. Corner blocks (three neighbours) are never set."""
+    tiles = np.asarray(tiles, dtype=np.int64)
+    T = tiles.shape[1]
+    out = np.zeros((int(n_levels), 16, 2, T), bool)
+    t = np.arange(16)
+    # tile index N + 2E + 4S + 8W: the east cell's W equals this E, the south cell's N this S
+    compatible = (((t[None, :] >> 3) & 1) == ((t[:, None] >> 1) & 1),
+                  (t[None, :] & 1) == ((t[:, None] >> 2) & 1))
+    for L in range(int(n_levels)):
+        s, TL = 1 << L, T >> L
+        if TL < 2:
+            break
+        tw, th = int(level_dims[L][0]), int(level_dims[L][1])
+        q = tiles[:, ::s, ::s] >> L                       # (16, TL, TL, 2) level-L sources
+        for side in (0, 1):
+            # (this tile, neighbour tile, position along the border): axes 0 and 1 broadcast
+            if side == 0:   # corners 0, 2 on this tile's last column; 1, 3 on the east cell's first
+                c0, c2 = q[:, None, :-1, -1], q[:, None, 1:, -1]
+                c1, c3 = q[None, :, :-1, 0], q[None, :, 1:, 0]
+            else:           # corners 0, 1 on this tile's last row; 2, 3 on the south cell's first
+                c0, c1 = q[:, None, -1, :-1], q[:, None, -1, 1:]
+                c2, c3 = q[None, :, 0, :-1], q[None, :, 0, 1:]
+            ok = ((c1[..., 0] == (c0[..., 0] + 1) % tw) & (c1[..., 1] == c0[..., 1])
+                  & (c2[..., 0] == c0[..., 0]) & (c2[..., 1] == (c0[..., 1] + 1) % th)
+                  & (c3[..., 0] == c1[..., 0]) & (c3[..., 1] == c2[..., 1]))
+            out[L, :, side, :TL - 1] = np.all(ok | ~compatible[side][:, :, None], axis=1)
+    return out
+
+
 class _Gen:
     """Writes the OSL for one factor-image manifest (constants baked in).
 
@@ -191,12 +246,14 @@ class _Gen:
     translation, ``coverage_images.level_hint``) at tap 0 and skip the other 3 map fetches where it is set;
     False reads bit 0 only, at level 0 (the earlier shader, kept for the benchmark; same values)."""
 
-    def __init__(self, m, mip=True, level_dispatch="fetch", level_hint=True):
+    def __init__(self, m, mip=True, level_dispatch="fetch", level_hint=True, folder=None, wang_border=True,
+                 three_fetch=True):
         if level_dispatch not in LEVEL_DISPATCH:
             raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
         self.mip = bool(mip)
         self.dispatch = level_dispatch
         self.level_hint = bool(level_hint)
+        self.three_fetch = bool(three_fetch)
         md, sp, an = m["model"], m["spatial"], m["angular"]
         self.J, self.sg, self.sa = int(md["n_terms"]), int(md["spatial_channels"]), int(md["angular_channels"])
         self.D = int(md["n_model_channels"])
@@ -235,6 +292,13 @@ class _Gen:
             self.gw, self.gh = self.tw, self.th
         # one copy of the spatial code whose fetches pick their level's file (None), or one per level
         self.runtime_level = self.n_levels > 1 and self.dispatch == "fetch"
+        # Wang: which tile-border blocks are translations whatever the neighbouring cell's tile (None: not
+        # known — no folder to read the atlas from, or wang_border=False: the earlier per-tap lookup)
+        self.wang_border = None
+        if self.cov is not None and self.cov.get("wang") is not None and self.level_hint and wang_border \
+                and folder is not None:
+            tiles = read_wang_tiles(folder, self.cov)
+            self.wang_border = wang_border_hints(tiles, self.level_dims, self.n_levels)
 
     # -- small emitters --------------------------------------------------------------
     @staticmethod
@@ -414,6 +478,8 @@ class _Gen:
                   "    int w = btf_edge(btf_wx(cx), btf_wy(cy), 1), e = btf_edge(btf_wx(cx + 1), btf_wy(cy), 1);",
                   "    return n + 2 * e + 4 * so + 8 * w;",
                   "}"]
+        if wang is not None and self.wang_border is not None:
+            return "\n".join(s + self._wang_cover_taps(W, H, T, wraps)) + "\n"
         # with a frame rotation the fetch of tap 0 also gives its frame angle (channel A), as ``a0``
         a0 = self.rotation
         s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
@@ -461,6 +527,80 @@ class _Gen:
               "    }",
               "}"]
         return "\n".join(s) + "\n"
+
+    def _wang_cover_taps(self, W, H, T, wraps):
+        """``btf_cover_taps`` for a Wang map with the border table (``wang_border_hints``): tap 0's cell and
+        tile are computed once and its atlas texel fetched; a block that is a translation — B's bit inside
+        the tile, the table's bit on its east or south border — ends there; otherwise taps 1–3 inside the
+        same cell read the atlas next to tap 0 (no hash), and only those in the next cell hash it."""
+        nl = self.n_levels
+        tb = self.wang_border                       # (levels, 16, 2, T) bool
+        words = (T + 30) // 31                      # 31 border positions per int (no sign bit)
+        packed = np.zeros(tb.shape[:3] + (words,), np.int64)
+        for pos in range(T):
+            packed[..., pos // 31] |= tb[..., pos].astype(np.int64) << (pos % 31)
+        if nl > 1:
+            dims = self.level_dims[:nl]
+            tables = [f"    int ltw[{nl}] = {{{', '.join(str(d[0]) for d in dims)}}};",
+                      f"    int lth[{nl}] = {{{', '.join(str(d[1]) for d in dims)}}};"]
+            tw, th = "ltw[lvl]", "lth[lvl]"
+        else:
+            tables, tw, th = [], str(self.tw), str(self.th)
+        s = ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
+             "output float tapw[4])",
+             "{",
+             "    int sc = 1 << lvl;",
+             f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
+             "    float fx = UV[0] * gw - 0.5, fy = (1 - UV[1]) * gh - 0.5;",
+             "    float x0f = floor(fx), y0f = floor(fy);",
+             "    float tx = fx - x0f, ty = fy - y0f;",
+             "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
+             "    int c0 = (int)x0f * sc, r0 = (int)y0f * sc;"]
+        if wraps:
+            s += [f"    c0 = btf_imod(c0, {W}); r0 = btf_imod(r0, {H});"]
+        s += [f"    int cx = btf_fdiv(c0, {T}), cy = btf_fdiv(r0, {T});",
+              f"    int lc = c0 - cx * {T}, lr = r0 - cy * {T};",
+              "    int t0 = btf_wang_tile(cx, cy);",
+              f"    int ac = (t0 % 4) * {T}, ar = (t0 / 4) * {T};",
+              "    float al;",
+              f"    color m = btf_texel(f, ac + lc, ar + lr, {4 * T}.0, {4 * T}.0, al);",
+              "    tapc[0] = ((int)(m[0] + 0.5)) / sc;",
+              "    tapr[0] = ((int)(m[1] + 0.5)) / sc;",
+              f"    int tl = {T} >> lvl, lx = lc >> lvl, ly = lr >> lvl;",
+              "    int hit = ((int)(m[2] + 0.5) >> lvl) & 1;"]
+        if packed.any():
+            flat = ", ".join(str(int(v)) for v in packed.reshape(-1))
+            index = "(lvl * 16 + t0) * 2 + side"
+            index = index if words == 1 else f"({index}) * {words} + pos / 31"
+            shift = "pos" if words == 1 else "pos % 31"
+            s += [f"    // per (level, tile, east | south): bit = border position whose block is a translation",
+                  f"    int btf_wb[{packed.size}] = {{{flat}}};",
+                  "    if (hit == 0 && (lx == tl - 1) != (ly == tl - 1)) {",
+                  "        int side = ly == tl - 1, pos = side ? lx : ly;",
+                  f"        hit = (btf_wb[{index}] >> {shift}) & 1;",
+                  "    }"]
+        s += tables
+        s += ["    if (hit) {",
+              f"        tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
+              f"        tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
+              "        tapc[3] = tapc[1]; tapr[3] = tapr[2];",
+              "        return;",
+              "    }",
+              "    for (int k = 1; k < 4; k++) {",
+              "        int c = lc + (k & 1) * sc, r = lr + (k >> 1) * sc;",
+              "        int kc = ac, kr = ar;",
+              f"        if (c >= {T} || r >= {T}) {{",
+              f"            int dx = c >= {T}, dy = r >= {T};",
+              "            int t = btf_wang_tile(cx + dx, cy + dy);",
+              f"            kc = (t % 4) * {T}; kr = (t / 4) * {T};",
+              f"            c -= dx * {T}; r -= dy * {T};",
+              "        }",
+              f"        color mk = btf_texel(f, kc + c, kr + r, {4 * T}.0, {4 * T}.0, al);",
+              "        tapc[k] = ((int)(mk[0] + 0.5)) / sc;",
+              "        tapr[k] = ((int)(mk[1] + 0.5)) / sc;",
+              "    }",
+              "}"]
+        return s
 
     # -- the per-shading-point prologue ---------------------------------------------
     def _per_level(self, ind, emit):
@@ -553,7 +693,8 @@ class _Gen:
                 # each group's texture call once per level, not twice plus 4 Closest copies. A bilinear fetch
                 # at a texel centre is that texel; on a texel row (column) it blends two neighbours along it:
                 # a translated block takes 1 fetch, a block cut by a straight seam (the two rows, or the two
-                # columns, each contiguous: tile borders, straight patch edges) 2, any other 4
+                # columns, each contiguous: tile borders, straight patch edges) 2, one contiguous row or
+                # column pair and two lone taps 3, any other 4
                 out += [f"{i2}int nk = 4;",
                         f"{i2}float ks[4], kt[4], kw[4];",
                         f"{i2}float ftx = tapw[1] + tapw[3], fty = tapw[2] + tapw[3];",
@@ -577,8 +718,32 @@ class _Gen:
                         f"{i2}        ks[k2] = (tapc[k2] + 0.5) / (float){tw}; "
                         f"kt[k2] = (tapr[k2] + 0.5 + fty) / (float){th};",
                         f"{i2}    }}",
-                        f"{i2}    kw[0] = 1 - ftx; kw[1] = ftx;",
-                        f"{i2}}} else {{",
+                        f"{i2}    kw[0] = 1 - ftx; kw[1] = ftx;"]
+                if self.three_fetch:
+                    out += [
+                        # one contiguous pair of taps along a row (column), the other two alone: 3 fetches
+                        # (a seam through one corner of the block: tile corners, a cut's turns)
+                        f"{i2}}} else if (h01 || h23) {{",
+                        f"{i2}    nk = 3;",
+                        f"{i2}    int pr = h01 ? 0 : 2, o = 2 - pr;",
+                        f"{i2}    ks[0] = (tapc[pr] + 0.5 + ftx) / (float){tw}; kt[0] = (tapr[pr] + 0.5) / (float){th}; "
+                        f"kw[0] = h01 ? 1 - fty : fty;",
+                        f"{i2}    for (int k2 = 1; k2 < 3; k2++) {{",
+                        f"{i2}        int k = o + k2 - 1;",
+                        f"{i2}        ks[k2] = (tapc[k] + 0.5) / (float){tw}; kt[k2] = (tapr[k] + 0.5) / (float){th}; "
+                        f"kw[k2] = tapw[k];",
+                        f"{i2}    }}",
+                        f"{i2}}} else if (v02 || v13) {{",
+                        f"{i2}    nk = 3;",
+                        f"{i2}    int pc = v02 ? 0 : 1, o = 1 - pc;",
+                        f"{i2}    ks[0] = (tapc[pc] + 0.5) / (float){tw}; kt[0] = (tapr[pc] + 0.5 + fty) / (float){th}; "
+                        f"kw[0] = v02 ? 1 - ftx : ftx;",
+                        f"{i2}    for (int k2 = 1; k2 < 3; k2++) {{",
+                        f"{i2}        int k = o + 2 * (k2 - 1);",
+                        f"{i2}        ks[k2] = (tapc[k] + 0.5) / (float){tw}; kt[k2] = (tapr[k] + 0.5) / (float){th}; "
+                        f"kw[k2] = tapw[k];",
+                        f"{i2}    }}"]
+                out += [f"{i2}}} else {{",
                         f"{i2}    for (int k4 = 0; k4 < 4; k4++) {{",
                         f"{i2}        ks[k4] = (tapc[k4] + 0.5) / (float){tw}; kt[k4] = (tapr[k4] + 0.5) / (float){th};",
                         f"{i2}        kw[k4] = tapw[k4];",
@@ -747,7 +912,8 @@ def _light_params(i, kind):
 
 
 def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_samples=2, env_samples=1,
-                    mip=True, level_dispatch="fetch", level_hint=True):
+                    mip=True, level_dispatch="fetch", level_hint=True, folder=None, wang_border=True,
+                    three_fetch=True):
     """OSL source for one factor-image manifest and a list of ``(kind, shape)`` lights.
 
     ``env``: include the environment block (``f_env`` table, ``env_count``
@@ -759,8 +925,13 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     file) or ``"block"`` (a copy per MIP level, the earlier layout; same values — for the benchmark).
     ``level_hint``: through a coverage map, take the one-fetch path at every MIP level whose bit of the
     map's B is set (False: at level 0 only, the earlier shader; same values — for the benchmark).
+    ``folder``: the factor folder (a Wang map's atlas is read from it for the tile-border table,
+    :func:`wang_border_hints`; None: no table, same values). ``wang_border=False``: the earlier Wang lookup
+    (the tile hash at each of the 4 taps, B's in-tile bits only; same values — for the benchmark).
+    ``three_fetch=False``: a block with one contiguous row or column pair of taps takes 4 fetches per group
+    (the earlier shader), not 3.
     """
-    gen = _Gen(manifest, mip, level_dispatch, level_hint)
+    gen = _Gen(manifest, mip, level_dispatch, level_hint, folder, wang_border, three_fetch)
     params = ["    point UV = point(0.5, 0.5, 0),", "    vector Tangent = vector(0, 0, 0),"]
     params += [f'    string {p} = "",' for p in gen.spatial_params()]
     params += ['    string f_angular = "",', '    string f_lvi = "",', '    string f_lvw = "",',
@@ -978,7 +1149,9 @@ def regenerate(node, lights):
     src = generate_source(manifest, kinds, env=env, ambient=opts["ambient"] > 0,
                           area_samples=opts["area_samples"], env_samples=opts["env_samples"],
                           mip=bool(opts["mip"]), level_dispatch=opts["level_dispatch"],
-                          level_hint=bool(opts.get("level_hint", True)))
+                          level_hint=bool(opts.get("level_hint", True)), folder=factor_dir,
+                          wang_border=bool(opts.get("wang_border", True)),
+                          three_fetch=bool(opts.get("three_fetch", True)))
     text = node.script or bpy.data.texts.new(f"{SHADER_NAME}.osl")
     text.clear()
     text.write(src)
@@ -999,7 +1172,8 @@ def regenerate(node, lights):
 
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
-                       area_samples=2, mip=True, level_dispatch="fetch", level_hint=True):
+                       area_samples=2, mip=True, level_dispatch="fetch", level_hint=True, wang_border=True,
+                       three_fetch=True):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -1009,8 +1183,9 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     ambient block at all). ``area_samples``: N for N×N strata per area light.
     ``mip``: MIP-filter the spatial factors by the ray footprint (anti-aliased
     minification; off = level 0, what ``LoadedFactors.decode_points`` emulates by default).
-    ``level_dispatch``, ``level_hint``: see :func:`generate_source` (``"block"`` and ``level_hint=False``
-    only to time the earlier shaders).
+    ``level_dispatch``, ``level_hint``, ``wang_border``, ``three_fetch``: see :func:`generate_source`
+    (``"block"``, ``level_hint=False``, ``wang_border=False``, ``three_fetch=False`` only to time the
+    earlier shaders).
     """
     if level_dispatch not in LEVEL_DISPATCH:
         raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
@@ -1037,7 +1212,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     sn[OPTIONS_PROP] = json.dumps({"area_samples": int(area_samples), "env_samples": int(env_samples),
                                    "env_lights": int(env_lights), "ambient": float(ambient),
                                    "mip": bool(mip), "level_dispatch": str(level_dispatch),
-                                   "level_hint": bool(level_hint)})
+                                   "level_hint": bool(level_hint), "wang_border": bool(wang_border),
+                                   "three_fetch": bool(three_fetch)})
     from .lights import wire_lights
     wire_lights(sn, scene, max_lights)
     nt.links.new(tc.outputs["UV"], sn.inputs["UV"])

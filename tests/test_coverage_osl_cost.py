@@ -147,3 +147,146 @@ def test_the_shader_reads_the_footprints_bit_of_the_map(bpy, ext, cov, tmp_path,
     print(f"FIG osl {key} level {level} through a map claiming every block translated: level_hint {e:.2e}, "
           f"bit 0 only {e0:.2e} from decode_points")
     assert e0 < 2e-5 and e > 100 * e0
+
+
+# --- Wang: the tile-border table; every map: the 3-fetch seam case ------------------------------------------
+
+def _fetch_cases(cm, uv, level, dims):
+    """Per UV (N, 2): how many fetches per group the shader's fetch site takes at ``level`` (1, 2, 3, 4), from
+    the map's own lookup (``CoverageMap.source_texels`` of the 4 taps) — the numpy side of the case split."""
+    rows, cols, _w = cm.output_taps(uv, level)
+    r, c = cm.source_texels(rows, cols, level)
+    tw, th = dims[level]
+    h01 = (c[:, 1] == (c[:, 0] + 1) % tw) & (r[:, 1] == r[:, 0])
+    h23 = (c[:, 3] == (c[:, 2] + 1) % tw) & (r[:, 3] == r[:, 2])
+    v02 = (r[:, 2] == (r[:, 0] + 1) % th) & (c[:, 2] == c[:, 0])
+    v13 = (r[:, 3] == (r[:, 1] + 1) % th) & (c[:, 3] == c[:, 1])
+    n = np.full(len(uv), 4)
+    n[h01 | h23 | v02 | v13] = 3
+    n[(h01 & h23) | (v02 & v13)] = 2
+    n[h01 & h23 & v02] = 1
+    return n
+
+
+@pytest.mark.bpy
+def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbour(bpy, ext, cov):  # noqa: F811
+    """``wang_border_hints`` against a brute-force count over the tiles (every tile, border position and every
+    tile the neighbouring cell may hold, i.e. whose facing edge has the same colour), and against the map's own
+    lookup over 24 × 24 cells (negative ones included): a set bit is a translated block at EVERY occurrence
+    (the shader's one-fetch path is exact there), and with B's in-tile bits the table marks nearly all the
+    translated blocks at levels 0 and 1 (what it leaves: corner blocks, and blocks next to a corner whose
+    neighbour's corner texel depends on that neighbour's other edges)."""
+    om = _mod("osl_material")
+    folder = cov["dirs"]["fmf_wang"]
+    m = _manifest(folder)
+    cm = fi.load_factor_images(folder).coverage
+    from btf_addon.synth.wang import cell_tiles
+    T = cm.wang["tile"]
+    dims = [(lv["tile_w"], lv["tile_h"]) for lv in m["spatial"]["levels"]]
+    nl = min(len(dims), cm.levels)
+    tiles = om.read_wang_tiles(folder, m["coverage"])
+    assert np.array_equal(tiles, cm.wang["tiles"])
+    table = om.wang_border_hints(tiles, dims, nl)
+    assert table.shape == (nl, 16, 2, T)
+
+    def translated(p, tw, th):          # p: 4 corners (x, y) in tap order
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p
+        return x1 == (x0 + 1) % tw and y1 == y0 and x2 == x0 and y2 == (y0 + 1) % th and x3 == x1 and y3 == y2
+    for L in range(nl):
+        s, TL = 1 << L, T >> L
+        tw, th = dims[L]
+        for t in range(16):
+            for pos in range(T):
+                for side in (0, 1):
+                    want = pos < TL - 1
+                    for u in range(16):
+                        if side == 0 and (u >> 3) & 1 != (t >> 1) & 1 or side == 1 and u & 1 != (t >> 2) & 1:
+                            continue            # not a tile the east (south) cell can hold
+                        if not want:
+                            break
+                        if side == 0:
+                            cells = [(t, pos, TL - 1), (u, pos, 0), (t, pos + 1, TL - 1), (u, pos + 1, 0)]
+                        else:
+                            cells = [(t, TL - 1, pos), (t, TL - 1, pos + 1), (u, 0, pos), (u, 0, pos + 1)]
+                        want = translated([tuple(int(v) >> L for v in tiles[k, r * s, c * s]) for k, r, c in cells],
+                                          tw, th)
+                    assert bool(table[L, t, side, pos]) == bool(want), (L, t, side, pos)
+    B = read_exr(os.path.join(folder, m["coverage"]["file"]))[..., 2].astype(np.int64)
+    for L in range(min(nl, 2)):
+        s, TL = 1 << L, T >> L
+        n = 24 * TL
+        rr, cc = np.meshgrid(np.arange(n) - 5 * TL, np.arange(n) - 7 * TL, indexing="ij")
+        (r0, c0), (r1, c1), (r2, c2), (r3, c3) = [cm.source_texels(rr + dr, cc + dc, L)
+                                                  for dr, dc in ((0, 0), (0, 1), (1, 0), (1, 1))]
+        tw, th = dims[L]
+        truth = ((c1 == (c0 + 1) % tw) & (r1 == r0) & (c2 == c0) & (r2 == (r0 + 1) % th)
+                 & (c3 == c1) & (r3 == r2))
+        t = cell_tiles(np.floor_divide(cc * s, T), np.floor_divide(rr * s, T))
+        lx, ly = np.mod(cc, TL), np.mod(rr, TL)
+        in_tile = ((B[(t // 4) * T + ly * s, (t % 4) * T + lx * s] >> L) & 1) == 1
+        east, south = (lx == TL - 1) & (ly < TL - 1), (ly == TL - 1) & (lx < TL - 1)
+        border = np.zeros_like(truth)
+        border[east] = table[L, t[east], 0, ly[east]]
+        border[south] = table[L, t[south], 1, lx[south]]
+        assert not np.any(border & ~truth), L                  # sound: never claims a cut block
+        assert not np.any(in_tile & (lx == TL - 1) | in_tile & (ly == TL - 1)), L
+        caught = (in_tile | border).sum() / truth.sum()
+        print(f"FIG wang border table level {L}: in-tile B {in_tile.mean():.3f} + border {border.mean():.3f} of the "
+              f"blocks; {caught:.3f} of the translated ones marked")
+        assert border.any() and caught > 0.9, L
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("key,px", [("fmf_wang", 32), ("fmf_wang", 16), ("fmf_quilt", 32)])
+def test_border_table_and_three_fetch_seams_equal_decode_points(bpy, ext, cov, tmp_path, key, px,  # noqa: F811
+                                                                 monkeypatch):
+    """Planes at level 0 and 1 (Wang tile 8: every other level-1 block touches a tile border), shifted off the
+    texel grid: the shader equals ``decode_points(level=L)``, and the 3-fetch case occurs at these pixels. With a border table
+    that claims every border block translated the Wang render leaves ``decode_points`` — the table is read."""
+    level = int(np.log2(OUT // px))
+    shift = (0.37, -0.21)
+    folder = cov["dirs"][key]
+    lf = fi.load_factor_images(folder)
+    jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)
+    uv = np.stack([jj.ravel() / px - shift[0] / px, 1 - ii.ravel() / px - shift[1] / px], 1)
+    t, ph = np.radians(SUN_DEG)
+    sun = np.array([np.sin(t) * np.cos(ph), np.sin(t) * np.sin(ph), np.cos(t)])
+    want = (lf.decode_points(np.tile([0, 0, 1.0], (px * px, 1)), np.tile(sun, (px * px, 1)), uv, level=level)
+            / np.pi).reshape(px, px, 3)
+    inner = np.zeros((px, px), bool)
+    inner[1:-1, 1:-1] = True
+    dims = [(lv["tile_w"], lv["tile_h"]) for lv in _manifest(folder)["spatial"]["levels"]]
+    cases = _fetch_cases(lf.coverage, uv, level, dims).reshape(px, px)[inner]
+    counts = {k: int((cases == k).sum()) for k in (1, 2, 3, 4)}
+    assert counts[3] > 0 and counts[1] > 0, counts
+    now = _minified(ext, folder, px, shift, "fetch", str(tmp_path))
+    om = _mod("osl_material")
+    e = rel_rmse(now, want, inner)
+    assert e < 2e-5
+    ec = float("nan")
+    if key.endswith("wang"):
+        real = om.wang_border_hints
+        monkeypatch.setattr(om, "wang_border_hints", lambda tiles, d, n: np.ones_like(real(tiles, d, n)))
+        claimed = _minified(ext, folder, px, shift, "fetch", str(tmp_path))
+        ec = rel_rmse(claimed, want, inner)
+    print(f"FIG osl {key} level {level}: fetch cases 1/2/3/4 at {counts}; vs decode_points {e:.2e}, with a table "
+          f"claiming every border block {ec:.2e}")
+    if key.endswith("wang"):
+        assert ec > 100 * e
+
+
+@pytest.mark.bpy
+def test_wang_source_has_the_border_table_only_with_its_folder(bpy, ext, cov):  # noqa: F811
+    """The generated Wang lookup: with the factor folder the border table and tap 0's cell reused (one tile
+    hash unless a tap lies in the next cell); without it, or with ``wang_border=False``, the hash at every
+    tap as before; ``three_fetch=False`` drops the 3-fetch seam case (the benchmark's earlier shader)."""
+    om = _mod("osl_material")
+    folder = cov["dirs"]["fmf_wang"]
+    m = _manifest(folder)
+    now = om.generate_source(m, [("SUN", "")], folder=folder)
+    assert "int btf_wb[" in now and "btf_wang_tile(cx + dx, cy + dy)" in now and now.count("nk = 3;") == 2
+    for kw in ({}, {"folder": folder, "wang_border": False}):
+        src = om.generate_source(m, [("SUN", "")], **kw)
+        assert "btf_wb" not in src and "int t = btf_wang_tile(btf_fdiv(c, " in src and src.count("nk = 3;") == 2
+    old = om.generate_source(m, [("SUN", "")], folder=folder, wang_border=False, three_fetch=False)
+    assert "nk = 3;" not in old and "btf_wb" not in old
