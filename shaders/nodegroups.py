@@ -45,8 +45,10 @@ both groups then take the 4 bilinear taps of the ID map's output grid, fetch eac
 the 4 source texels, blended per corner (level 0, as without a map). In Cycles a shading point whose
 top-left tap has the map's B hint (a translated 2×2 source block) takes a fast branch instead: one
 map fetch, then the factors as without a map at the source position (a Mix Shader on B; Cycles' SVM
-skips the input a factor of exactly 0 or 1 does not select). With ``frame_rotation`` the local frame
-is turned by the map's α at that tap.
+skips the input a factor of exactly 0 or 1 does not select). The closure group with stochastic views
+also reads one corner per sample where B = 0 (its expectation is the per-corner blend); with blended
+views, a Wang map's B = 0 points inside a cell read their other corners as atlas neighbours (a nested
+branch). With ``frame_rotation`` the local frame is turned by the map's α at that tap.
 
 Factor and parameter images are loaded as data (Non-Color, alpha Channel Packed);
 index and lookup images use Closest interpolation. In Cycles render the groups with
