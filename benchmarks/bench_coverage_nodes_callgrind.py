@@ -16,7 +16,9 @@ the material) and the path tracing.
 Columns: the whole counted render, and the SVM surface shading (``ccl::svm_eval_nodes`` of the surface
 shader type, inclusive, summed over its kernel instantiations) per sample, each × the same path's
 ``plain`` row. The real-time material is built with 1 light slot (the scene's sun), as in
-``bench_coverage_render``. ``--covers`` may name ``quilt/corner`` and ``wang/corner``: the groups built
+``bench_coverage_render``; the closure material with ``--views`` (default stochastic, the material's
+default: one view, and at B = 0 one corner, per sample; ``blend``: the exact per-corner blend, with the
+Wang inside-cell branch). ``--covers`` may name ``quilt/corner`` and ``wang/corner``: the groups built
 with ``fast_path=False`` (every shading point pays the 4 mapped corners).
 
 Target (issue 9 §3): shading per sample through the map ≤ 1.3× the same render without it.
@@ -60,7 +62,7 @@ def child(args):
     if args.path == "realtime":
         mat = ng.build_realtime_material("BTF", args.child, 1, scn, fast_path=fast)
     else:
-        mat = ng.build_closure_material("BTF", args.child, fast_path=fast)
+        mat = ng.build_closure_material("BTF", args.child, views=args.views, fast_path=fast)
     print(f"BUILD {time.perf_counter() - t0:.3f}", flush=True)
     obj.data.materials.append(mat)
     floor.data.materials.append(mat)
@@ -96,7 +98,7 @@ def run_case(args, case, tmp):
     prof = os.path.join(tmp, f"callgrind.{path}.{name.replace('/', '_')}.out")
     cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
            sys.executable, os.path.abspath(__file__), "--child", folder, "--path", path, "--fast", str(int(fast)),
-           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples)]
+           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples), "--views", args.views]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                          text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
@@ -132,6 +134,8 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=4)
     p.add_argument("--paths", default="realtime,closures")
     p.add_argument("--covers", default="plain,quilt,wang")
+    p.add_argument("--views", default="stochastic", choices=("stochastic", "blend"),
+                   help="the closure group's view combination (stochastic: also one corner per sample at seams)")
     p.add_argument("--jobs", type=int, default=2, help="cases under valgrind at once (counts do not depend on load)")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--path", default=None, help=argparse.SUPPRESS)
@@ -158,7 +162,8 @@ def main(argv=None):
             cases.append((cover, path, folders[(kind, method)], corner != "corner"))
     print(f"BTF {args.texels}² leather, FMF {args.components} / closure fit; ID maps {4 * args.texels}² (synth "
           f"defaults; B = 1 share quilt {100 * share['quilt']:.0f} %, wang {100 * share['wang']:.0f} %); sphere + "
-          f"floor, one sun, {args.size}² px, {args.samples} spp, Cycles CPU (SVM), 1 thread, under callgrind",
+          f"floor, one sun, {args.size}² px, {args.samples} spp, Cycles CPU (SVM), 1 thread, under callgrind; closures "
+          f"with {args.views} views",
           flush=True)
     from concurrent.futures import ThreadPoolExecutor
 
