@@ -350,7 +350,7 @@ def write_shader_source(scene, folder, world, opts=None):
     opts = dict(om.DEFAULT_OPTIONS, **(opts or {}))
     src = om.generate_source(om._manifest(folder), light_kinds(scene), env=bool(world.get("gives_light")),
                              ambient=opts["ambient"] > 0, area_samples=opts["area_samples"],
-                             env_samples=opts["env_samples"], mip=bool(opts["mip"]))
+                             env_samples=opts["env_samples"], mip=bool(opts["mip"]), folder=folder)
     path = os.path.join(folder, OSL_NAME)
     with atomic_path(path) as tmp:
         with open(tmp, "w") as f:
