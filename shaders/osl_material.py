@@ -37,6 +37,12 @@ Tap 0's map fetch also gives the map's B, a bitmask whose bit L says that the le
 reads a translated block of the factors' level L: where the footprint's level's bit is set the other 3
 taps follow from tap 0 unfetched and each group takes one bilinear fetch (``level_hint``; False: bit 0 at
 level 0 only, the earlier shader, for the benchmark).
+For a Wang map B is cut at tile borders (the neighbour is known per cell only); the generator reads the
+atlas and bakes a table (a shader parameter) of the border blocks that are translations for every tile the
+neighbouring cell may hold (:func:`wang_border_hints`), so those take the one-fetch path too, and taps
+inside tap 0's cell read the atlas beside it without hashing (``wang_border``). Off a translation the
+taps' spatial reads go along two lines (rows or columns): a contiguous pair is one fetch, so a block takes
+2, 3 or 4 fetches per group (``three_fetch``; False: 2 or 4, the earlier shader, for the benchmark).
 Where the map has a frame angle (``coverage.frame_rotation``) the alpha of tap 0's map fetch is α and
 the tangent frame turns by it (x' = cos α·T + sin α·B) before the view and light lookups; without the
 flag no α code is written.
@@ -528,17 +534,27 @@ class _Gen:
               "}"]
         return "\n".join(s) + "\n"
 
-    def _wang_cover_taps(self, W, H, T, wraps):
-        """``btf_cover_taps`` for a Wang map with the border table (``wang_border_hints``): tap 0's cell and
-        tile are computed once and its atlas texel fetched; a block that is a translation — B's bit inside
-        the tile, the table's bit on its east or south border — ends there; otherwise taps 1–3 inside the
-        same cell read the atlas next to tap 0 (no hash), and only those in the next cell hash it."""
-        nl = self.n_levels
+    def wang_table(self):
+        """The border table packed for OSL: ``(name, ints)`` — per (level, tile, east | south) ``words`` ints
+        whose bit p (31 a word) is border position p — or None (no table, or no bit set)."""
+        if self.wang_border is None or not self.wang_border.any():
+            return None
         tb = self.wang_border                       # (levels, 16, 2, T) bool
-        words = (T + 30) // 31                      # 31 border positions per int (no sign bit)
+        words = (tb.shape[-1] + 30) // 31           # 31 positions per int: no sign bit
         packed = np.zeros(tb.shape[:3] + (words,), np.int64)
-        for pos in range(T):
+        for pos in range(tb.shape[-1]):
             packed[..., pos // 31] |= tb[..., pos].astype(np.int64) << (pos % 31)
+        return "btf_wb", [int(v) for v in packed.reshape(-1)], words
+
+    def _wang_cover_taps(self, W, H, T, wraps):
+        """``btf_cover_taps`` for a Wang map with the border table (``wang_border_hints``, a shader parameter:
+        OSL stores a parameter's default as constant data, where a local array's initializer is one
+        assignment per element for the optimizer at every render): tap 0's cell and tile are hashed and its
+        atlas texel fetched; a block that is a translation — B's bit inside the tile, the table's bit on its
+        east or south border — ends there; taps 1–3 inside the same cell read the atlas next to tap 0 (no
+        hash), only those in the next cell hash it. One copy of the hash and the fetch (the loop), for the JIT."""
+        nl = self.n_levels
+        table = self.wang_table()
         if nl > 1:
             dims = self.level_dims[:nl]
             tables = [f"    int ltw[{nl}] = {{{', '.join(str(d[0]) for d in dims)}}};",
@@ -546,8 +562,9 @@ class _Gen:
             tw, th = "ltw[lvl]", "lth[lvl]"
         else:
             tables, tw, th = [], str(self.tw), str(self.th)
+        arg = f", int wb[{len(table[1])}]" if table else ""
         s = ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
-             "output float tapw[4])",
+             f"output float tapw[4]{arg})",
              "{",
              "    int sc = 1 << lvl;",
              f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
@@ -560,44 +577,40 @@ class _Gen:
             s += [f"    c0 = btf_imod(c0, {W}); r0 = btf_imod(r0, {H});"]
         s += [f"    int cx = btf_fdiv(c0, {T}), cy = btf_fdiv(r0, {T});",
               f"    int lc = c0 - cx * {T}, lr = r0 - cy * {T};",
-              "    int t0 = btf_wang_tile(cx, cy);",
-              f"    int ac = (t0 % 4) * {T}, ar = (t0 / 4) * {T};",
-              "    float al;",
-              f"    color m = btf_texel(f, ac + lc, ar + lr, {4 * T}.0, {4 * T}.0, al);",
-              "    tapc[0] = ((int)(m[0] + 0.5)) / sc;",
-              "    tapr[0] = ((int)(m[1] + 0.5)) / sc;",
-              f"    int tl = {T} >> lvl, lx = lc >> lvl, ly = lr >> lvl;",
-              "    int hit = ((int)(m[2] + 0.5) >> lvl) & 1;"]
-        if packed.any():
-            flat = ", ".join(str(int(v)) for v in packed.reshape(-1))
+              "    int ac = 0, ar = 0, t0 = 0;",
+              "    float al;"]
+        s += tables
+        s += ["    for (int k = 0; k < 4; k++) {",
+              "        int c = lc + (k & 1) * sc, r = lr + (k >> 1) * sc;",
+              f"        int dx = c >= {T}, dy = r >= {T};",
+              "        int kc = ac, kr = ar;",
+              "        if (k == 0 || dx || dy) {",
+              "            int t = btf_wang_tile(cx + dx, cy + dy);",
+              f"            kc = (t % 4) * {T}; kr = (t / 4) * {T};",
+              "            if (k == 0) { ac = kc; ar = kr; t0 = t; }",
+              "        }",
+              f"        color m = btf_texel(f, kc + c - dx * {T}, kr + r - dy * {T}, {4 * T}.0, {4 * T}.0, al);",
+              "        tapc[k] = ((int)(m[0] + 0.5)) / sc;",
+              "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
+              "        if (k == 0) {",
+              "            int hit = ((int)(m[2] + 0.5) >> lvl) & 1;"]
+        if table:
+            _name, _vals, words = table
             index = "(lvl * 16 + t0) * 2 + side"
             index = index if words == 1 else f"({index}) * {words} + pos / 31"
             shift = "pos" if words == 1 else "pos % 31"
-            s += [f"    // per (level, tile, east | south): bit = border position whose block is a translation",
-                  f"    int btf_wb[{packed.size}] = {{{flat}}};",
-                  "    if (hit == 0 && (lx == tl - 1) != (ly == tl - 1)) {",
-                  "        int side = ly == tl - 1, pos = side ? lx : ly;",
-                  f"        hit = (btf_wb[{index}] >> {shift}) & 1;",
-                  "    }"]
-        s += tables
-        s += ["    if (hit) {",
-              f"        tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
-              f"        tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
-              "        tapc[3] = tapc[1]; tapr[3] = tapr[2];",
-              "        return;",
-              "    }",
-              "    for (int k = 1; k < 4; k++) {",
-              "        int c = lc + (k & 1) * sc, r = lr + (k >> 1) * sc;",
-              "        int kc = ac, kr = ar;",
-              f"        if (c >= {T} || r >= {T}) {{",
-              f"            int dx = c >= {T}, dy = r >= {T};",
-              "            int t = btf_wang_tile(cx + dx, cy + dy);",
-              f"            kc = (t % 4) * {T}; kr = (t / 4) * {T};",
-              f"            c -= dx * {T}; r -= dy * {T};",
+            s += [f"            int tl = {T} >> lvl, lx = lc >> lvl, ly = lr >> lvl;",
+                  "            if (hit == 0 && (lx == tl - 1) != (ly == tl - 1)) {",
+                  "                int side = ly == tl - 1, pos = side ? lx : ly;",
+                  f"                hit = (wb[{index}] >> {shift}) & 1;",
+                  "            }"]
+        s += ["            if (hit) {",
+              f"                tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
+              f"                tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
+              "                tapc[3] = tapc[1]; tapr[3] = tapr[2];",
+              "                break;",
+              "            }",
               "        }",
-              f"        color mk = btf_texel(f, kc + c, kr + r, {4 * T}.0, {4 * T}.0, al);",
-              "        tapc[k] = ((int)(mk[0] + 0.5)) / sc;",
-              "        tapr[k] = ((int)(mk[1] + 0.5)) / sc;",
               "    }",
               "}"]
         return s
@@ -634,6 +647,8 @@ class _Gen:
         def emit(lv, i2):
             if self.cov is not None:
                 alpha = ", btf_alpha" if self.rotation else ""
+                table = self.wang_table()
+                alpha += f", {table[0]}" if table else ""
                 return [f"{i2}btf_cover_taps(f_cov, UV, {'lvl' if lv is None else lv}, tapc, tapr, tapw{alpha});"]
             tw, th = self.dims(lv)[:2]
             return [f"{i2}btf_taps(UV, (float){tw}, (float){th}, tapc, tapr, tapw);"]
@@ -939,6 +954,9 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     params += [f'    string {p} = "",' for p in gen.cluster_params()]
     if gen.cov is not None:
         params.append('    string f_cov = "",')
+    table = gen.wang_table()
+    if table:       # an array parameter: Blender makes no socket for it, the default is the table
+        params.append(f"    int {table[0]}[{len(table[1])}] = {{{', '.join(str(v) for v in table[1])}}},")
     if env:
         params += ['    string f_env = "",', "    int env_count = 0,", "    float env_strength = 1.0,"]
     if ambient:

@@ -278,15 +278,17 @@ def test_border_table_and_three_fetch_seams_equal_decode_points(bpy, ext, cov, t
 @pytest.mark.bpy
 def test_wang_source_has_the_border_table_only_with_its_folder(bpy, ext, cov):  # noqa: F811
     """The generated Wang lookup: with the factor folder the border table and tap 0's cell reused (one tile
-    hash unless a tap lies in the next cell); without it, or with ``wang_border=False``, the hash at every
+    hash unless a tap lies in the next cell, the table a shader parameter); without it, or with ``wang_border=False``, the hash at every
     tap as before; ``three_fetch=False`` drops the 3-fetch seam case (the benchmark's earlier shader)."""
     om = _mod("osl_material")
     folder = cov["dirs"]["fmf_wang"]
     m = _manifest(folder)
     now = om.generate_source(m, [("SUN", "")], folder=folder)
-    assert "int btf_wb[" in now and "btf_wang_tile(cx + dx, cy + dy)" in now and now.count("nk = 3;") == 2
+    three = "    nk = 3;"
+    assert "int btf_wb[" in now and now.count("btf_wang_tile(") == 2 and now.count(three) == 2
+    assert "btf_cover_taps(f_cov, UV, lvl, tapc, tapr, tapw, btf_wb);" in now
     for kw in ({}, {"folder": folder, "wang_border": False}):
         src = om.generate_source(m, [("SUN", "")], **kw)
-        assert "btf_wb" not in src and "int t = btf_wang_tile(btf_fdiv(c, " in src and src.count("nk = 3;") == 2
+        assert "btf_wb" not in src and "int t = btf_wang_tile(btf_fdiv(c, " in src and src.count(three) == 2
     old = om.generate_source(m, [("SUN", "")], folder=folder, wang_border=False, three_fetch=False)
-    assert "nk = 3;" not in old and "btf_wb" not in old
+    assert three not in old and "btf_wb" not in old
