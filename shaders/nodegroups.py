@@ -1066,8 +1066,8 @@ class _Realtime:
         em.inputs["Strength"].default_value = 1.0
         return em.outputs[0]
 
-    def build(self, max_lights, light_kinds=None, fast_path=True):
-        block = self.block_group(self.pair_group())
+    def build(self, max_lights, light_kinds=None, fast_path=True, slow_group=None):
+        block = None if slow_group is not None else self.block_group(self.pair_group())
         ng, t = _new_group(self.name)
         for i in range(int(max_lights)):
             for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
@@ -1109,8 +1109,16 @@ class _Realtime:
             # branch: B = 1 the source position is known from corner 0 alone, B = 0 the 4 mapped corners. Each
             # branch starts its fetch chain from the shared part's, so neither depends on the other's nodes.
             dep0 = t.dep
-            slow = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, self.mapped_taps(t, grid, src0)),
-                              max_lights, light_kinds)
+            if slow_group is not None:
+                # the per-corner group (the EEVEE output's) as the B = 0 input: one build of that evaluation
+                n = _instance(t, slow_group, **{s_.name: gin.outputs[s_.name] for s_ in slow_group.interface.items_tree
+                                               if getattr(s_, "in_out", None) == "INPUT"})
+                slow = n.outputs["Emission"]
+                block = self.block_group(self.pair_group())
+            else:
+                slow = self.shade(t, gin, block, frame,
+                                  self.corners(t, uv, grid, iv, self.mapped_taps(t, grid, src0)), max_lights,
+                                  light_kinds)
             t.dep = dep0
             fast = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, src0, fast=True),
                               max_lights, light_kinds)
@@ -1307,7 +1315,7 @@ def _wang_neighbours(t, cov, img, parts):
             for off in ((d, 0.0, 0.0), (0.0, -d, 0.0), (d, -d, 0.0))]
 
 
-def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True):
+def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True, slow_group=None):
     """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder.
 
     Evaluates what ``LoadedFactors.decode_points`` computes (level 0, no MIP) for
@@ -1350,10 +1358,13 @@ def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_
     taps only). With ``frame_rotation`` in the map's entry the local frame is turned by corner 0's
     α (the map's alpha) before the view and light directions are expressed in it
     (``_rotate_frame``); without it no rotation node exists. Recorded: ``ng["btf_fast_path"]``,
-    ``ng["btf_frame_rotation"]``.
+    ``ng["btf_frame_rotation"]``. ``slow_group``: a ``fast_path=False`` group of the same folder, slots and
+    kinds, used (one group node) as the B = 0 input instead of building that evaluation again
+    (``build_realtime_material`` passes its EEVEE group; Cycles merges the duplicated corner-0 and view
+    lookup nodes: measured the same shading instruction count).
     """
     factor_dir = os.path.abspath(os.fspath(factor_dir))
-    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path)
+    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path, slow_group)
 
 
 def _matrix(t, z, M, off=None):
@@ -1468,12 +1479,15 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         _set_output(mat, grp.outputs["Emission"])
     else:
         # through a map, one group per engine: Cycles' skips the branch a shading point does not take, EEVEE
-        # would evaluate both (and MIP-map the fast one's Linear lookups across seams)
+        # would evaluate both (and MIP-map the fast one's Linear lookups across seams); the EEVEE group (the 4
+        # mapped corners) is also the Cycles branch's B = 0 input, so that evaluation is built once
         nt = mat.node_tree
-        for target, fast, yy in (("CYCLES", bool(fast_path), 0.0), ("EEVEE", False, -300.0)):
-            _engine_output(nt, build_realtime_group(f"BTF Real-time {name} ({target.title()})", factor_dir,
-                                                    max_lights, light_kinds, fast_path=fast),
-                           f"BTF (real-time, {target.title()})", target, yy, "Emission")
+        eevee = build_realtime_group(f"BTF Real-time {name} (Eevee)", factor_dir, max_lights, light_kinds,
+                                     fast_path=False)
+        cycles = build_realtime_group(f"BTF Real-time {name} (Cycles)", factor_dir, max_lights, light_kinds,
+                                      fast_path=True, slow_group=eevee) if fast_path else eevee
+        for target, tree, yy in (("CYCLES", cycles, 0.0), ("EEVEE", eevee, -300.0)):
+            _engine_output(nt, tree, f"BTF (real-time, {target.title()})", target, yy, "Emission")
     # the surface emits what it reflects; Cycles must not sample it as a light
     mat.cycles.emission_sampling = "NONE"
     mat[PATH_PROP] = "realtime"
