@@ -19,6 +19,9 @@ Rounds interleave every case (each keeps its best); ``/proc/loadavg`` is printed
 the machine's cores are shared with other jobs. The map's translated-block share (B = 1) is printed too:
 it is the share of shading points that take the fast branch.
 
+The last column is each material's build CPU time (best over the rounds; the real-time material has one
+light slot here).
+
 Target (issue 9 §3): CPU per sample through the map ≤ 1.3× the same render without it.
 """
 from __future__ import annotations
@@ -28,6 +31,7 @@ import json
 import os
 import shutil
 import sys
+import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
@@ -86,7 +90,7 @@ def main(argv=None):
     sizes = [int(v) for v in args.sizes.split(",") if v]
     paths = [x for x in args.paths.split(",") if x]
 
-    cases, shares, ctx = [], {}, None
+    cases, shares, ctx, build_s = [], {}, None, {}
     for n in sizes:
         mods, tmp, folders, share = prepare(args, n, br)
         shares[n] = share
@@ -105,11 +109,20 @@ def main(argv=None):
             return br.svm(lambda c, s: ng.build_closure_material("BTF", folders[("closure", method)],
                                                                  fast_path=fast))
 
+        def timed(build, key):
+            # the material's build CPU time (node groups built from Python), best over the rounds
+            def wrapped(c, s):
+                t0 = time.process_time()
+                mat = build(c, s)
+                build_s[key] = min(build_s.get(key, float("inf")), time.process_time() - t0)
+                return mat
+            return wrapped
+
         for path in paths:
             for cover in COVERS:
                 if path == "osl" and cover.endswith("/corner"):
                     continue        # the OSL shader branches by itself
-                cases.append((n, path, cover, builder(path, cover)))
+                cases.append((n, path, cover, timed(builder(path, cover), (n, path, cover))))
 
     print(f"leather N² = {', '.join(f'{n}²' for n in sizes)}, FMF {args.components}; ID maps (4N)² (quilt, wang; "
           f"synth defaults); sphere + floor, one sun, {args.size}² px, {args.samples}/{2 * args.samples} spp, "
@@ -127,12 +140,13 @@ def main(argv=None):
         loads.append((before, br.loadavg()))
         print(f"round {k + 1}: load {before} -> {loads[-1][1]}", flush=True)
     for r in rows:
+        r["build_s"] = build_s.get((r["texels"], r["path"], r["coverage"]), float("nan"))
         # per-sample slope from the best totals at both sample counts: shading cost without the scene sync
         # (shader compile, image loads), the figure the 1.3× target is about
         r["cpu_per_sample_s"] = (r["cpu_2x_s"] - r["cpu_s"]) / args.samples
     by = {(r["texels"], r["path"], r["coverage"]): r for r in rows}
     print(f"\n{'N':>4} {'path':<10}{'coverage':<14}{'CPU s':>8}{'CPU ms/spp':>12}{'trace s':>9}{'× plain (CPU)':>15}"
-          f"{'× (per spp)':>13}{'× (trace)':>11}{'× (trace/spp)':>15}")
+          f"{'× (per spp)':>13}{'× (trace)':>11}{'× (trace/spp)':>15}{'build s':>9}")
     worst = {}
     for r in rows:
         b = by[(r["texels"], r["path"], "plain")]
@@ -148,7 +162,8 @@ def main(argv=None):
             worst[key] = max(worst.get(key, 0.0), r["ratio_per_sample"])
         print(f"{r['texels']:>4} {r['path']:<10}{r['coverage']:<14}{r['cpu_s']:>8.3f}"
               f"{1000 * r['cpu_per_sample_s']:>12.2f}{r['render_s']:>9.3f}{r['ratio_cpu']:>15.2f}"
-              f"{r['ratio_per_sample']:>13.2f}{r['ratio_trace']:>11.2f}{r['ratio_trace_per_sample']:>15.2f}")
+              f"{r['ratio_per_sample']:>13.2f}{r['ratio_trace']:>11.2f}{r['ratio_trace_per_sample']:>15.2f}"
+              f"{r['build_s']:>9.2f}")
     print("\nworst ratio through a map (CPU per sample): "
           + ", ".join(f"N={n} {p} {v:.2f}" for (n, p), v in worst.items()) + " (target ≤ 1.3)")
     if args.json:
