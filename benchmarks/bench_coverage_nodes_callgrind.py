@@ -19,7 +19,14 @@ shader type, inclusive, summed over its kernel instantiations) per sample, each 
 ``bench_coverage_render``; the closure material with ``--views`` (default stochastic, the material's
 default: one view, and at B = 0 one corner, per sample; ``blend``: the exact per-corner blend, with the
 Wang inside-cell branch). ``--covers`` may name ``quilt/corner`` and ``wang/corner``: the groups built
-with ``fast_path=False`` (every shading point pays the 4 mapped corners).
+with ``fast_path=False`` (every shading point pays the 4 mapped corners), and for the real-time path
+``quilt/stochastic`` and ``wang/stochastic``: its material with ``corners="stochastic"`` (B = 0: one mapped
+corner per sample; the plain ``quilt``/``wang`` rows are the default, the 4 corners blended).
+
+``--hint-share``: no valgrind; instead the share of the scene's camera-ray shading points whose corner 0 has
+bit 0 of B set, for the real-time material through each map: its Cycles group's hint rendered as emission
+(box filter, ``--hint-spp`` spp: a pixel holds the fraction of its samples on B = 1) over the same render of
+a constant emission (the fraction on the objects), against the map's own share.
 
 Target (issue 9 §3): shading per sample through the map ≤ 1.3× the same render without it.
 """
@@ -60,7 +67,7 @@ def child(args):
     fast = bool(args.fast)
     t0 = time.perf_counter()
     if args.path == "realtime":
-        mat = ng.build_realtime_material("BTF", args.child, 1, scn, fast_path=fast)
+        mat = ng.build_realtime_material("BTF", args.child, 1, scn, fast_path=fast, corners=args.corners)
     else:
         mat = ng.build_closure_material("BTF", args.child, views=args.views, fast_path=fast)
     print(f"BUILD {time.perf_counter() - t0:.3f}", flush=True)
@@ -79,6 +86,37 @@ def child(args):
     return 0
 
 
+def hint_share(args, mods, folders, share):
+    """The B = 1 share of the scene's camera-ray shading points, per map (``--hint-share``, module docstring)."""
+    import bench_render as br
+    from btf_addon.imageio import read_exr
+    S, ng = mods["scene"], mods["nodegroups"]
+    for method in ("quilt", "wang"):
+        scn, obj, floor = br.sphere_floor_scene(S)
+        S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
+        S.setup_render(scn, "cycles", args.hint_spp, (args.size, args.size), filter_width=0.01)
+        scn.cycles.shading_system = False
+        mat = ng.build_realtime_material("BTF", folders[("factors", method)], 1, scn)
+        out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "CYCLES")
+        tree = out.inputs["Surface"].links[0].from_node.node_tree
+        mix = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader" and n.label == "B hint")
+        em = tree.nodes.new("ShaderNodeEmission")
+        tree.links.new(em.outputs[0], next(n for n in tree.nodes if n.bl_idname == "NodeGroupOutput").inputs["Emission"])
+        obj.data.materials.append(mat)
+        floor.data.materials.append(mat)
+        got = []
+        for source in (None, mix.inputs["Fac"].links[0].from_socket):    # constant 1 (coverage), then the hint
+            if source is None:
+                em.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+            else:
+                tree.links.new(source, em.inputs["Color"])
+            path = os.path.join(args.tmp_dir, f"hint_{method}_{len(got)}.exr")
+            S.render_to(scn, path)
+            got.append(float(read_exr(path)[..., 0].sum()))
+        print(f"  {method}: B = 1 at {100 * got[1] / got[0]:.1f} % of the camera-ray shading points "
+              f"(the map: {100 * share[method]:.1f} %)", flush=True)
+
+
 def shading(profile, pattern=SHADING):
     """Sum of the inclusive instruction counts of the distinct functions matching ``pattern``
     (callgrind_annotate --inclusive=yes), and their names."""
@@ -94,11 +132,12 @@ def shading(profile, pattern=SHADING):
 
 def run_case(args, case, tmp):
     from bench_coverage_osl_callgrind import total
-    name, path, folder, fast = case
+    name, path, folder, fast, corners = case
     prof = os.path.join(tmp, f"callgrind.{path}.{name.replace('/', '_')}.out")
     cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
            sys.executable, os.path.abspath(__file__), "--child", folder, "--path", path, "--fast", str(int(fast)),
-           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples), "--views", args.views]
+           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples), "--views", args.views,
+           "--corners", corners]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                          text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
@@ -141,6 +180,9 @@ def main(argv=None):
     p.add_argument("--path", default=None, help=argparse.SUPPRESS)
     p.add_argument("--fast", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--tmp", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--corners", default="blend", help=argparse.SUPPRESS)
+    p.add_argument("--hint-share", action="store_true", help="the B = 1 share of the scene's shading points instead")
+    p.add_argument("--hint-spp", type=int, default=64)
     args = p.parse_args(argv)
     if args.child:
         return child(args)
@@ -150,7 +192,12 @@ def main(argv=None):
     import bench_render as br
     from bench_coverage_render import prepare
     args.repeats = 1
-    _, tmp, folders, share = prepare(args, args.texels, br)
+    mods, tmp, folders, share = prepare(args, args.texels, br)
+    if args.hint_share:
+        args.tmp_dir = tmp
+        print(f"B = 1 share, sphere + floor at {args.size}² px, {args.hint_spp} spp:", flush=True)
+        hint_share(args, mods, folders, share)
+        return 0
     covers = [c for c in args.covers.split(",") if c]
     if "plain" not in covers:
         covers.insert(0, "plain")
@@ -159,7 +206,10 @@ def main(argv=None):
         kind = "factors" if path == "realtime" else "closure"
         for cover in covers:
             method, _, corner = cover.partition("/")
-            cases.append((cover, path, folders[(kind, method)], corner != "corner"))
+            if corner == "stochastic" and path != "realtime":
+                continue        # the closures' corner choice follows --views
+            cases.append((cover, path, folders[(kind, method)], corner != "corner",
+                          "stochastic" if corner == "stochastic" else "blend"))
     print(f"BTF {args.texels}² leather, FMF {args.components} / closure fit; ID maps {4 * args.texels}² (synth "
           f"defaults; B = 1 share quilt {100 * share['quilt']:.0f} %, wang {100 * share['wang']:.0f} %); sphere + "
           f"floor, one sun, {args.size}² px, {args.samples} spp, Cycles CPU (SVM), 1 thread, under callgrind; closures "

@@ -46,7 +46,9 @@ the 4 source texels, blended per corner (level 0, as without a map). In Cycles a
 top-left tap has the map's B hint (a translated 2×2 source block) takes a fast branch instead: one
 map fetch, then the factors as without a map at the source position (a Mix Shader on B; Cycles' SVM
 skips the input a factor of exactly 0 or 1 does not select). The closure group with stochastic views
-also reads one corner per sample where B = 0 (its expectation is the per-corner blend); with blended
+also reads one corner per sample where B = 0 (its expectation is the per-corner blend), and so does the
+real-time group built with ``corners="stochastic"`` (linear colour and clustered models; default "blend":
+noise-free, the 4 mapped corners); with blended
 views, a Wang map's B = 0 points inside a cell read their other corners as atlas neighbours (a nested
 branch). With ``frame_rotation`` the local frame is turned by the map's α at that tap.
 
@@ -79,6 +81,8 @@ PATH_PROP = "btf_path"          # the material's reconstruction path: "osl" | "c
 DIR_PROP = "btf_factor_dir"
 REALTIME_COLORS = ("rgb", "linear", "ylog-ratio", "exp")
 REALTIME_SET_MODES = ("shared", "view")
+# how the real-time group's B = 0 branch (Cycles, through a map) combines the 4 mapped corners
+REALTIME_CORNERS = ("blend", "stochastic")
 
 
 # ---------------------------------------------------------------------------
@@ -1034,6 +1038,29 @@ class _Realtime:
             ins.update({f"g{a}_{p}": n.outputs[f"g{p}"] for p in range(P)})
         return [(None, ins)]
 
+    def chosen_corner(self, t, grid, iv, Pos):
+        """One output-grid tap per sample, tap (x0 + i, y0 + j) (i, j ∈ {0, 1}) with probability its bilinear
+        weight (i = 1 with probability tx, j = 1 with probability ty, two hashes of a white noise of the shading
+        position, which moves with every sample's pixel jitter), read through the map: [(None, block inputs)]
+        of that tap's source texel. The real-time evaluation is linear in the corner values the per-corner
+        group blends (G of a linear colour model; a clustered model's whole reconstruction per corner), so the
+        expectation is that blend exactly; a non-linear unclustered model blends G before its colour model
+        and is not offered this (``build``)."""
+        noise = t.node("ShaderNodeTexWhiteNoise", noise_dimensions="3D")
+        t.link(Pos, noise.inputs["Vector"])
+        r1, r2, _ = t.separate(noise.outputs["Color"])
+        c = t.math("ADD", grid[0], t.math("LESS_THAN", r1, grid[2]))
+        r = t.math("ADD", grid[1], t.math("LESS_THAN", r2, grid[3]))
+        col, row = _cover_lookup(t, self.cov, self.cov_img, c, r, self.cov_cells)
+        if self.clustered:
+            return [(None, {"tc": col, "tr": row})]
+        if self.shared:
+            return [(None, {f"g{p}": gq for p, gq in enumerate(self.fetch_g(t, col, row))})]
+        ins = {}
+        for a in range(3):      # view sets: the tap's G in each of the 3 views' tiles
+            ins.update({f"g{a}_{p}": gq for p, gq in enumerate(self.fetch_g(t, col, row, self.tile(t, iv[a])))})
+        return [(None, ins)]
+
     def shade(self, t, gin, block, frame, corners, max_lights, light_kinds):
         """The Emission shader socket: Σ over the light slots of the BTF at ``corners`` (``corners``)."""
         N, x, y, Pos, iv, wv = frame
@@ -1066,7 +1093,14 @@ class _Realtime:
         em.inputs["Strength"].default_value = 1.0
         return em.outputs[0]
 
-    def build(self, max_lights, light_kinds=None, fast_path=True, slow_group=None):
+    def build(self, max_lights, light_kinds=None, fast_path=True, slow_group=None, corners="blend"):
+        if corners not in REALTIME_CORNERS:
+            raise BTFError(f"unknown real-time corner mode {corners!r} ({', '.join(REALTIME_CORNERS)})", self.dir)
+        # one corner per sample only where its expectation is the per-corner blend (``chosen_corner``)
+        stochastic = bool(corners == "stochastic" and fast_path and self.cov is not None
+                          and (self.linear or self.clustered))
+        if stochastic:
+            slow_group = None
         block = None if slow_group is not None else self.block_group(self.pair_group())
         ng, t = _new_group(self.name)
         for i in range(int(max_lights)):
@@ -1115,6 +1149,9 @@ class _Realtime:
                                                if getattr(s_, "in_out", None) == "INPUT"})
                 slow = n.outputs["Emission"]
                 block = self.block_group(self.pair_group())
+            elif stochastic:
+                slow = self.shade(t, gin, block, frame, self.chosen_corner(t, grid, iv, Pos), max_lights,
+                                  light_kinds)
             else:
                 slow = self.shade(t, gin, block, frame,
                                   self.corners(t, uv, grid, iv, self.mapped_taps(t, grid, src0)), max_lights,
@@ -1125,6 +1162,7 @@ class _Realtime:
             em = _branch(t, hint, slow, fast)
         t.link(em, gout.inputs["Emission"])
         ng["btf_fast_path"] = bool(fast_path and self.cov is not None)
+        ng["btf_corners"] = "stochastic" if stochastic else "blend"
         ng["btf_frame_rotation"] = bool(self.cov is not None and self.cov.get("frame_rotation")
                                         and self.cov.get("wang") is None)
         ng["btf_factor_dir"] = self.dir
@@ -1315,7 +1353,8 @@ def _wang_neighbours(t, cov, img, parts):
             for off in ((d, 0.0, 0.0), (0.0, -d, 0.0), (d, -d, 0.0))]
 
 
-def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True, slow_group=None):
+def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True, slow_group=None,
+                         corners="blend"):
     """The node group (inputs ``L{i}_*`` light slots, output ``Emission``) of a factor-image folder.
 
     Evaluates what ``LoadedFactors.decode_points`` computes (level 0, no MIP) for
@@ -1362,9 +1401,16 @@ def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_
     kinds, used (one group node) as the B = 0 input instead of building that evaluation again
     (``build_realtime_material`` passes its EEVEE group; Cycles merges the duplicated corner-0 and view
     lookup nodes: measured the same shading instruction count).
+
+    ``corners`` ("blend" | "stochastic", ``REALTIME_CORNERS``): with the fast path, "stochastic" makes the B = 0
+    branch read **one corner per sample**, tap k with probability its bilinear weight (``_Realtime.chosen_corner``:
+    one map lookup and one tap's spatial fetches instead of 4), whose expectation is the per-corner blend for
+    linear colour models and clustered models (it then ignores ``slow_group``); it adds noise that falls with
+    the samples. Non-linear unclustered models keep the blend. Recorded: ``ng["btf_corners"]`` (what was built).
     """
     factor_dir = os.path.abspath(os.fspath(factor_dir))
-    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path, slow_group)
+    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path, slow_group,
+                                             corners)
 
 
 def _matrix(t, z, M, off=None):
@@ -1454,12 +1500,14 @@ def _has_coverage(factor_dir):
     return bool(m.get("coverage"))
 
 
-def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None, fast_path=True):
+def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None, fast_path=True,
+                            corners="blend"):
     """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
 
     ``light_kinds``: None (each slot a sun or a point light) or the kinds the scene has (``build_realtime_group``).
     ``fast_path``: through an ID map, the Cycles group's B-hint branch (False: per-corner only, the old
-    group, kept for the benchmark's side-by-side figures).
+    group, kept for the benchmark's side-by-side figures). ``corners``: the Cycles group's B = 0 branch,
+    "blend" (the 4 mapped corners, noise-free) or "stochastic" (one corner per sample, ``build_realtime_group``).
 
     In a Cycles scene a model too large for Cycles' SVM stack (``svm_stack_estimate`` above
     ``SVM_STACK_SAFE``: it would render black) is refused; EEVEE has no such limit.
@@ -1485,7 +1533,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         eevee = build_realtime_group(f"BTF Real-time {name} (Eevee)", factor_dir, max_lights, light_kinds,
                                      fast_path=False)
         cycles = build_realtime_group(f"BTF Real-time {name} (Cycles)", factor_dir, max_lights, light_kinds,
-                                      fast_path=True, slow_group=eevee) if fast_path else eevee
+                                      fast_path=True, slow_group=eevee, corners=corners) if fast_path else eevee
         for target, tree, yy in (("CYCLES", cycles, 0.0), ("EEVEE", eevee, -300.0)):
             _engine_output(nt, tree, f"BTF (real-time, {target.title()})", target, yy, "Emission")
     # the surface emits what it reflects; Cycles must not sample it as a light

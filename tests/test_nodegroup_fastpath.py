@@ -237,7 +237,7 @@ def _blacken(branch):
     return edit
 
 
-def _render_map(maps, model, method, fast_path=True, edit=None, samples=2, views="blend"):
+def _render_map(maps, model, method, fast_path=True, edit=None, samples=2, views="blend", corners="blend"):
     ng = _mod("nodegroups")
     d = _folder(maps, model, method)
 
@@ -245,7 +245,9 @@ def _render_map(maps, model, method, fast_path=True, edit=None, samples=2, views
         if model == "closure":
             mat = ng.build_closure_material("BTF", d, views=views, fast_path=fast_path)
         else:
-            mat = ng.build_realtime_material("BTF", d, max_lights=1, scene=scene, fast_path=fast_path)
+            mat = ng.build_realtime_material("BTF", d, max_lights=1, scene=scene, fast_path=fast_path,
+                                             corners=corners)
+            assert _cycles_group(mat)["btf_corners"] == (corners if fast_path else "blend")
         tree = _cycles_group(mat)
         assert bool(tree["btf_fast_path"]) == fast_path
         assert any(n.bl_idname == "ShaderNodeMixShader" for n in tree.nodes) == fast_path
@@ -462,3 +464,32 @@ def test_stochastic_views_choose_one_corner_per_sample_at_seams_and_converge_to_
           + f"; vs parameters blended per corner at the seams too {e_params:.2e}")
     assert max(errs.values()) < 1e-2
     assert errs["full"] < e_params
+
+
+@pytest.mark.parametrize("model,method", [("fmf", "wang"), ("fmf", "quilt"), ("pcmf", "wang")])
+def test_realtime_stochastic_corners_converge_to_the_reference_with_noise_falling_with_samples(bpy, ext, maps,
+                                                                                              model, method):
+    """``corners="stochastic"``: the real-time group's B = 0 points (Cycles) read one mapped corner per sample,
+    corner k with probability its bilinear weight. The evaluation is linear in what the per-corner group blends
+    (G of FMF's linear colour; PCMF's whole per-corner reconstruction), so the expectation is the reference
+    through the same map: the seam branch alone (the fast one black) converges to it where B = 0 and is black
+    elsewhere, and its error is noise, not bias (it falls by about 1/√spp from 64 to 256 spp); the full picture
+    at 256 spp is the reference."""
+    truth = _truth(maps, model, method)
+    fast, inner = _fast_share(_folder(maps, model, method))
+    seams = {}
+    for spp in (64, 256):
+        img = _render_map(maps, model, method, samples=spp, edit=_blacken(2), corners="stochastic")
+        seams[spp] = rel_rmse(img, truth * (~fast)[..., None], inner)
+        assert np.abs(img[inner & fast]).max() < 1e-6 * np.abs(truth[inner]).max() + 1e-9
+    full = _render_map(maps, model, method, samples=256, corners="stochastic")
+    e_full = rel_rmse(full, truth, inner)
+    # the deterministic per-corner branch at the same seams: the noise floor the stochastic one converges to
+    blend = _render_map(maps, model, method, samples=4, edit=_blacken(2))
+    e_blend = rel_rmse(blend, truth * (~fast)[..., None], inner)
+    print(f"FIG realtime {model} {method} stochastic corners (B = 0 at {100 * (~fast)[inner].mean():.0f} % of "
+          f"pixels): seams vs reference 64 spp {seams[64]:.2e}, 256 spp {seams[256]:.2e} (blended corners, 4 spp "
+          f"{e_blend:.2e}); full 256 spp {e_full:.2e}")
+    assert seams[64] > 3 * e_blend                  # one corner per sample: there is noise to fall
+    assert seams[256] < 0.7 * seams[64]             # and it falls with the samples (1/√4 = 0.5 for pure noise)
+    assert seams[256] < 2e-2 and e_full < 2e-2
