@@ -466,12 +466,12 @@ def test_stochastic_views_choose_one_corner_per_sample_at_seams_and_converge_to_
     assert errs["full"] < e_params
 
 
-@pytest.mark.parametrize("model,method", [("fmf", "wang"), ("fmf", "quilt"), ("pcmf", "wang")])
+@pytest.mark.parametrize("model,method", [("fmf", "wang"), ("fmf", "quilt"), ("pcmf", "wang"), ("pvmf", "quilt")])
 def test_realtime_stochastic_corners_converge_to_the_reference_with_noise_falling_with_samples(bpy, ext, maps,
                                                                                               model, method):
     """``corners="stochastic"``: the real-time group's B = 0 points (Cycles) read one mapped corner per sample,
     corner k with probability its bilinear weight. The evaluation is linear in what the per-corner group blends
-    (G of FMF's linear colour; PCMF's whole per-corner reconstruction), so the expectation is the reference
+    (G of FMF's and PVMF's linear colour; PCMF's whole per-corner reconstruction), so the expectation is the reference
     through the same map: the seam branch alone (the fast one black) converges to it where B = 0 and is black
     elsewhere, and its error is noise, not bias (it falls by about 1/√spp from 64 to 256 spp); the full picture
     at 256 spp is the reference."""
