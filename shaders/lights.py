@@ -242,7 +242,8 @@ def rebuild_for_kinds(node, kinds):
     old = node.node_tree
     name = old.name
     new = _realtime_builder()(f"{name} (kinds)", old["btf_factor_dir"], slot_count(node), sorted(kinds),
-                              fast_path=bool(old.get("btf_fast_path", True)))
+                              fast_path=bool(old.get("btf_fast_path", True)),
+                              corners=str(old.get("btf_corners", "blend")))
     for k in old.keys():            # what other code recorded on the group carries over
         if k not in new:
             new[k] = old[k]

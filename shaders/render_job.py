@@ -98,7 +98,7 @@ def build_material(path, name, args, factor_dir, scene):
         if coverage:
             cdir = _closure_with_coverage(cdir, factor_dir + ".closure", coverage)
         return fn(name, cdir, views=args.closure_views)
-    return fn(name, factor_dir, scene=scene)
+    return fn(name, factor_dir, scene=scene, corners=getattr(args, "realtime_corners", "blend"))
 
 
 def _closure_with_coverage(cdir, ours, coverage):

@@ -405,6 +405,14 @@ def test_render_cli_coverage_in_every_path_and_the_reference(cov, tmp_path):
         e = rel_rmse(img, truth, m)
         print(f"FIG cli --coverage {path}: vs --reference {e:.2e}")
         assert e < bound
+        if path == "realtime":
+            # one corner per sample at the seams: the option reaches the group (the picture is not the blend's)
+            # and still converges to the reference (noise, not bias; the group's own test measures the rate)
+            sto = run(src, "--path", path, "--realtime-corners", "stochastic", "--samples", "64")
+            e_sto = rel_rmse(sto, truth, m)
+            print(f"FIG cli --coverage realtime --realtime-corners stochastic (64 spp): vs --reference {e_sto:.2e}")
+            assert np.abs(sto - img).max() > 1e-4
+            assert e_sto < 3e-2
     bad = _bad_synth(cov, tmp_path / "b", lambda a: a.__setitem__((1, 1, 0), 99))
     r = subprocess.run([sys.executable, "-m", "btf_addon", "render", "--btf", str(fmf_dir), "--path", "realtime",
                         "--out", str(tmp_path / "x.exr"), "--coverage", str(bad)], cwd=ROOT, env=env,

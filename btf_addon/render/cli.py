@@ -36,6 +36,10 @@ def add_render_args(p):
     p.add_argument("--closure-views", default="stochastic", choices=VIEW_COMBINATIONS,
                    help="--path closures: one of the 3 nearest views per sample (converges to the BTF's view "
                         "interpolation) or their parameters blended (noise-free)")
+    p.add_argument("--realtime-corners", default="blend", choices=("blend", "stochastic"),
+                   help="--path realtime through --coverage, Cycles: at patch seams the 4 mapped corners blended "
+                        "(noise-free) or one corner per sample by its bilinear weight (same expectation, cheaper, "
+                        "noise that falls with --samples)")
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=None,
                    help="output size in pixels (default: the BTF's texel size)")
@@ -144,7 +148,8 @@ def cmd_render(args):
 def to_argv(args):
     """Rebuild an argument list from parsed args (the child parses the same options)."""
     out = ["--btf", args.btf, "--scene", args.scene, "--engine", args.engine, "--path", args.path,
-           "--closure-views", args.closure_views, "--samples", str(args.samples), "--out", args.out,
+           "--closure-views", args.closure_views,
+           "--realtime-corners", args.realtime_corners, "--samples", str(args.samples), "--out", args.out,
            "--filter-width", repr(args.filter_width),
            "--env-lights", str(args.env_lights), "--env-samples", str(args.env_samples),
            "--area-samples", str(args.area_samples), "--ambient", repr(args.ambient), "--seed", str(args.seed)]
