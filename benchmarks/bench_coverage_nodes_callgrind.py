@@ -131,7 +131,7 @@ def shading(profile, pattern=SHADING):
 
 
 def run_case(args, case, tmp):
-    from bench_coverage_osl_callgrind import total
+    from bench_coverage_osl_callgrind import counted_render, total
     name, path, folder, fast, corners = case
     prof = os.path.join(tmp, f"callgrind.{path}.{name.replace('/', '_')}.out")
     cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
@@ -139,26 +139,10 @@ def run_case(args, case, tmp):
            "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples), "--views", args.views,
            "--corners", corners]
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                         text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
-    build_s = float("nan")
-    for line in p.stdout:
-        if line.startswith("BUILD"):
-            build_s = float(line.split()[1])
-        if line.startswith("READY"):
-            break
-    else:
-        raise RuntimeError(f"{path} {name}: the child never got ready")
-    subprocess.run(["callgrind_control", "-i", "on", str(p.pid)], check=True, capture_output=True)
-    p.stdin.write("\n")
-    p.stdin.flush()
-    for line in p.stdout:
-        if line.startswith("DONE"):
-            break
-    subprocess.run(["callgrind_control", "-i", "off", str(p.pid)], check=True, capture_output=True)
-    p.stdin.write("\n")
-    p.stdin.flush()
-    p.wait()
+    build = []
+    counted_render(cmd, f"{path} {name}",
+                   lambda line: build.append(float(line.split()[1])) if line.startswith("BUILD") else None)
+    build_s = build[-1] if build else float("nan")
     sh, names = shading(prof)
     return {"case": name, "path": path, "total": total(prof), "shading": sh, "symbols": names,
             "build_s_valgrind": build_s, "wall_s": time.perf_counter() - t0, "profile": prof}

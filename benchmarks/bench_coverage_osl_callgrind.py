@@ -117,17 +117,16 @@ def total(profile):
     return 0
 
 
-def run_case(args, folder, hint, now, tmp, name):
-    prof = os.path.join(tmp, f"callgrind.{name.replace(' ', '_')}.out")
-    cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
-           sys.executable, os.path.abspath(__file__), "--child", folder, "--hint", str(int(hint)), "--now", str(int(now)),
-           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples)]
-    t0 = time.perf_counter()
+def counted_render(cmd, name, on_line=None):
+    """Run ``cmd`` (a child under ``valgrind --instr-atstart=no``) to its READY line, count (callgrind_control)
+    until its DONE line, then let it finish. ``on_line``: called with every other line the child prints first."""
     p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                          text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT))
     for line in p.stdout:
         if line.startswith("READY"):
             break
+        if on_line is not None:
+            on_line(line)
     else:
         raise RuntimeError(f"{name}: the child never got ready")
     subprocess.run(["callgrind_control", "-i", "on", str(p.pid)], check=True, capture_output=True)
@@ -140,6 +139,15 @@ def run_case(args, folder, hint, now, tmp, name):
     p.stdin.write("\n")
     p.stdin.flush()
     p.wait()
+
+
+def run_case(args, folder, hint, now, tmp, name):
+    prof = os.path.join(tmp, f"callgrind.{name.replace(' ', '_')}.out")
+    cmd = ["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={prof}",
+           sys.executable, os.path.abspath(__file__), "--child", folder, "--hint", str(int(hint)), "--now", str(int(now)),
+           "--tmp", tmp, "--size", str(args.size), "--samples", str(args.samples)]
+    t0 = time.perf_counter()
+    counted_render(cmd, name)
     return {"case": name, "total": total(prof), "shading": inclusive(prof, SHADING), "jit": inclusive(prof, JIT),
             "points": calls(prof, SHADING), "textures": calls(prof, TEXTURE), "wall_s": time.perf_counter() - t0}
 
