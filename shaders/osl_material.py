@@ -240,6 +240,17 @@ def wang_border_hints(tiles, level_dims, n_levels):
     return out
 
 
+def _taps_prologue(W, H):
+    """The opening lines of a generated ``btf_cover_taps``: the level-``lvl`` grid of a ``W × H`` map, the top-left
+    bilinear tap ``(x0f, y0f)`` and the fractions ``(tx, ty)`` at ``UV`` (row 0 at the top)."""
+    return ["{",
+            "    int sc = 1 << lvl;",
+            f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
+            "    float fx = UV[0] * gw - 0.5, fy = (1 - UV[1]) * gh - 0.5;",
+            "    float x0f = floor(fx), y0f = floor(fy);",
+            "    float tx = fx - x0f, ty = fy - y0f;"]
+
+
 class _Gen:
     """Writes the OSL for one factor-image manifest (constants baked in).
 
@@ -490,12 +501,7 @@ class _Gen:
         a0 = self.rotation
         s += ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
               f"output float tapw[4]{', output float a0' if a0 else ''})",
-              "{",
-              "    int sc = 1 << lvl;",
-              f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
-              "    float fx = UV[0] * gw - 0.5, fy = (1 - UV[1]) * gh - 0.5;",
-              "    float x0f = floor(fx), y0f = floor(fy);",
-              "    float tx = fx - x0f, ty = fy - y0f;",
+              *_taps_prologue(W, H),
               "    int x0 = (int)x0f, y0 = (int)y0f;",
               "    int cs[4] = {x0, x0 + 1, x0, x0 + 1}, rs[4] = {y0, y0, y0 + 1, y0 + 1};",
               "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
@@ -565,12 +571,7 @@ class _Gen:
         arg = f", int wb[{len(table[1])}]" if table else ""
         s = ["void btf_cover_taps(string f, point UV, int lvl, output int tapc[4], output int tapr[4], "
              f"output float tapw[4]{arg})",
-             "{",
-             "    int sc = 1 << lvl;",
-             f"    float gw = {W}.0 / sc, gh = {H}.0 / sc;",
-             "    float fx = UV[0] * gw - 0.5, fy = (1 - UV[1]) * gh - 0.5;",
-             "    float x0f = floor(fx), y0f = floor(fy);",
-             "    float tx = fx - x0f, ty = fy - y0f;",
+             *_taps_prologue(W, H),
              "    tapw[0] = (1 - tx) * (1 - ty); tapw[1] = tx * (1 - ty); tapw[2] = (1 - tx) * ty; tapw[3] = tx * ty;",
              "    int c0 = (int)x0f * sc, r0 = (int)y0f * sc;"]
         if wraps:
