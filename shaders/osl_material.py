@@ -71,6 +71,7 @@ import numpy as np
 from ..btf_addon.btf import read_manifest
 from ..btf_addon.errors import BTFError
 from ..btf_addon.render import factor_images as fi
+from ..btf_addon.render.coverage_images import wang_border_hints
 
 SHADER_NAME = "btf_material"
 NODE_FLAG = "btf_osl"
@@ -200,44 +201,6 @@ def read_wang_tiles(folder, entry):
         raise BTFError(f"image is {img.shape[1]}×{img.shape[0]}, a 4×4 atlas of {T}² Wang tiles is {4 * T}×{4 * T}", p)
     sw, sh = (int(v) for v in entry["source_size"])
     return _atlas_tiles(_whole_in_range(img, sw, sh, p), T)
-
-
-def wang_border_hints(tiles, level_dims, n_levels):
-    """bool ``(n_levels, 16, 2, T)``: ``[L, t, 0, y]`` — the level-L 2×2 block on tile ``t``'s east border
-    (level-L tile texels (T_L − 1, y), (T_L − 1, y + 1) and the east cell's (0, y), (0, y + 1), T_L = T / 2^L)
-    reads a translated block of the factors' level L for EVERY tile the east cell can hold (those whose west
-    colour is t's east colour); ``[L, t, 1, x]`` the same for the south border (the south cell's north colour
-    is t's south colour). The atlas's own B cuts these blocks (a tile's neighbour is known only per cell),
-    but the Wang construction puts both sides of an edge on its colour's patch, so most of them are
-    translations whatever the neighbour. ``tiles`` int ``(16, T, T, 2)`` level-0 source (x, y);
-    ``level_dims`` [(tile w, tile h, ...)] per factor level, the modulus the shader's one-fetch path wraps
-    by. Corner blocks (three neighbours) are never set."""
-    tiles = np.asarray(tiles, dtype=np.int64)
-    T = tiles.shape[1]
-    out = np.zeros((int(n_levels), 16, 2, T), bool)
-    t = np.arange(16)
-    # tile index N + 2E + 4S + 8W: the east cell's W equals this E, the south cell's N this S
-    compatible = (((t[None, :] >> 3) & 1) == ((t[:, None] >> 1) & 1),
-                  (t[None, :] & 1) == ((t[:, None] >> 2) & 1))
-    for L in range(int(n_levels)):
-        s, TL = 1 << L, T >> L
-        if TL < 2:
-            break
-        tw, th = int(level_dims[L][0]), int(level_dims[L][1])
-        q = tiles[:, ::s, ::s] >> L                       # (16, TL, TL, 2) level-L sources
-        for side in (0, 1):
-            # (this tile, neighbour tile, position along the border): axes 0 and 1 broadcast
-            if side == 0:   # corners 0, 2 on this tile's last column; 1, 3 on the east cell's first
-                c0, c2 = q[:, None, :-1, -1], q[:, None, 1:, -1]
-                c1, c3 = q[None, :, :-1, 0], q[None, :, 1:, 0]
-            else:           # corners 0, 1 on this tile's last row; 2, 3 on the south cell's first
-                c0, c1 = q[:, None, -1, :-1], q[:, None, -1, 1:]
-                c2, c3 = q[None, :, 0, :-1], q[None, :, 0, 1:]
-            ok = ((c1[..., 0] == (c0[..., 0] + 1) % tw) & (c1[..., 1] == c0[..., 1])
-                  & (c2[..., 0] == c0[..., 0]) & (c2[..., 1] == (c0[..., 1] + 1) % th)
-                  & (c3[..., 0] == c1[..., 0]) & (c3[..., 1] == c2[..., 1]))
-            out[L, :, side, :TL - 1] = np.all(ok | ~compatible[side][:, :, None], axis=1)
-    return out
 
 
 def _taps_prologue(W, H):

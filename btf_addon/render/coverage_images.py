@@ -15,8 +15,11 @@ lower at y // 2^L + 1, modulo the level-L sample) and none of those 4 texels has
 fetch of level L at the first corner's source then equals the per-corner blend, so a shader at level L
 fetches one map texel and one source point per group there. Bit 0 is the level-0 hint (B mod 2: what
 the node groups, which read level 0 only, use); bits stop below the entry's ``levels``; a Wang tile set
-carries the same bits inside each tile (a block across a tile border is cut). Checked against R, G (and
-A) at every load; RGBA with A = the frame angle α below when the entry says ``"frame_rotation": true``)
+carries the same bits inside each tile, and on a tile's east / south border block (corner 0 the tile's
+texel (2^L·x, 2^L·y) on its last level-L column / row) bit L is set when that block is a translation for
+EVERY tile the neighbouring cell can hold (:func:`wang_border_hints`); corner blocks (three neighbours)
+stay 0. Checked against R, G (and A) at every load (a Wang atlas with the per-tile bits only, written
+before the border bits, is accepted too: its bits are true claims as well); RGBA with A = the frame angle α below when the entry says ``"frame_rotation": true``)
     ``coverage_idmap.exr``  the output grid ``W_out × H_out``: output texel (col, row) reads source texel
                             (R, G) of the sample (``tile``, ``quilt``, ``pixel``);
     ``coverage_wang.exr``   Wang coverage: only the 16 tiles (``4T × 4T``, tile ``t`` at column ``t % 4``,
@@ -256,11 +259,67 @@ def level_hint(xy, sw, sh, levels, wrap=True, alpha=None):
     return bits.astype(np.float32)
 
 
-def _wang_level_hint(tiles, sw, sh, levels):
-    """float32 ``(4T, 4T)``: :func:`level_hint` of each tile of ``tiles`` int ``(16, T, T, 2)`` on its own
-    (no wrap: across a tile border the neighbour is another cell's tile), laid out as the atlas."""
-    per_tile = np.stack([level_hint(t, sw, sh, levels, wrap=False) for t in tiles])
-    return _tiles_atlas(per_tile[..., None].repeat(2, -1))[..., 0]
+def wang_border_hints(tiles, level_dims, n_levels):
+    """bool ``(n_levels, 16, 2, T)``: ``[L, t, 0, y]`` — the level-L 2×2 block on tile ``t``'s east border
+    (level-L tile texels (T_L − 1, y), (T_L − 1, y + 1) and the east cell's (0, y), (0, y + 1), T_L = T / 2^L)
+    reads a translated block of the factors' level L for EVERY tile the east cell can hold (those whose west
+    colour is t's east colour); ``[L, t, 1, x]`` the same for the south border (the south cell's north colour
+    is t's south colour). A tile's neighbour is known only per cell, but the Wang construction puts both
+    sides of an edge on its colour's patch, so most of them are translations whatever the neighbour (the
+    atlas's B carries them: :func:`_wang_level_hint`). ``tiles`` int ``(16, T, T, 2)`` level-0 source (x, y);
+    ``level_dims`` [(w, h, ...)] per level: the level-L sample size ``(sw >> L, sh >> L)`` (the factors' level-L
+    tile), the modulus a one-fetch path wraps by. Corner blocks (three neighbours) are never set."""
+    tiles = np.asarray(tiles, dtype=np.int64)
+    T = tiles.shape[1]
+    out = np.zeros((int(n_levels), 16, 2, T), bool)
+    t = np.arange(16)
+    # tile index N + 2E + 4S + 8W: the east cell's W equals this E, the south cell's N this S
+    compatible = (((t[None, :] >> 3) & 1) == ((t[:, None] >> 1) & 1),
+                  (t[None, :] & 1) == ((t[:, None] >> 2) & 1))
+    for L in range(int(n_levels)):
+        s, TL = 1 << L, T >> L
+        if TL < 2:
+            break
+        tw, th = int(level_dims[L][0]), int(level_dims[L][1])
+        q = tiles[:, ::s, ::s] >> L                       # (16, TL, TL, 2) level-L sources
+        for side in (0, 1):
+            # (this tile, neighbour tile, position along the border): axes 0 and 1 broadcast
+            if side == 0:   # corners 0, 2 on this tile's last column; 1, 3 on the east cell's first
+                c0, c2 = q[:, None, :-1, -1], q[:, None, 1:, -1]
+                c1, c3 = q[None, :, :-1, 0], q[None, :, 1:, 0]
+            else:           # corners 0, 1 on this tile's last row; 2, 3 on the south cell's first
+                c0, c1 = q[:, None, -1, :-1], q[:, None, -1, 1:]
+                c2, c3 = q[None, :, 0, :-1], q[None, :, 0, 1:]
+            ok = ((c1[..., 0] == (c0[..., 0] + 1) % tw) & (c1[..., 1] == c0[..., 1])
+                  & (c2[..., 0] == c0[..., 0]) & (c2[..., 1] == (c0[..., 1] + 1) % th)
+                  & (c3[..., 0] == c1[..., 0]) & (c3[..., 1] == c2[..., 1]))
+            out[L, :, side, :TL - 1] = np.all(ok | ~compatible[side][:, :, None], axis=1)
+    return out
+
+
+def _wang_level_hint(tiles, sw, sh, levels, border=True):
+    """float32 ``(4T, 4T)``: the Wang atlas's B, laid out as the atlas: :func:`level_hint` of each tile of
+    ``tiles`` int ``(16, T, T, 2)`` on its own (no wrap: across a tile border the neighbour is another cell's
+    tile), and with ``border`` also bit L at the first corner (tile texel (2^L·x, 2^L·y)) of each east / south
+    border block that is a translation for every tile the neighbouring cell can hold
+    (:func:`wang_border_hints`; corner blocks, three neighbours, stay 0). ``border=False``: the per-tile bits
+    alone (maps attached before the border bits; still true claims)."""
+    tiles = np.asarray(tiles, dtype=np.int64)
+    T = tiles.shape[1]
+    per_tile = np.stack([level_hint(t, sw, sh, levels, wrap=False) for t in tiles]).astype(np.int64)
+    if border:
+        usable = 0              # the levels level_hint itself reaches (sides multiples of 2^L)
+        while usable < int(levels) and not (T % (1 << usable) or sw % (1 << usable) or sh % (1 << usable)):
+            usable += 1
+        hints = wang_border_hints(tiles, [(sw >> L, sh >> L) for L in range(usable)], usable)
+        for L in range(usable):
+            s, TL = 1 << L, T >> L
+            if TL < 2:
+                break
+            pos = np.arange(TL - 1) * s
+            per_tile[:, pos, (TL - 1) * s] |= hints[L, :, 0, :TL - 1].astype(np.int64) << L
+            per_tile[:, (TL - 1) * s, pos] |= hints[L, :, 1, :TL - 1].astype(np.int64) << L
+    return _tiles_atlas(per_tile.astype(np.float32)[..., None].repeat(2, -1))[..., 0]
 
 
 def _atlas_tiles(xy, T):
@@ -438,6 +497,12 @@ class CoverageMap:
                 raise BTFError(f"{where}.levels: {self.levels} MIP levels, a {T}² Wang tile has "
                                f"{mip_level_count(T, T)}", mpath)
             flag = _wang_level_hint(self.wang["tiles"], sw, sh, self.levels)
+            # a map attached before the border bits (per-tile bits only) claims only true translations too;
+            # a bad one is reported against whichever of the two it is nearer
+            if not np.array_equal(img[..., 2], flag):
+                old = _wang_level_hint(self.wang["tiles"], sw, sh, self.levels, border=False)
+                if np.count_nonzero(img[..., 2] != old) < np.count_nonzero(img[..., 2] != flag):
+                    flag = old
         bad = img[..., 2] != flag
         if np.any(bad):
             r, c = (int(v[0]) for v in np.nonzero(bad))
