@@ -173,8 +173,8 @@ def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbo
     """``wang_border_hints`` against a brute-force count over the tiles (every tile, border position and every
     tile the neighbouring cell may hold, i.e. whose facing edge has the same colour), and against the map's own
     lookup over 24 × 24 cells (negative ones included): a set bit is a translated block at EVERY occurrence
-    (the shader's one-fetch path is exact there), and with B's in-tile bits the table marks nearly all the
-    translated blocks at levels 0 and 1 (what it leaves: corner blocks, and blocks next to a corner whose
+    (the shader's one-fetch path is exact there); B carries the same bits on the border blocks (the atlas
+    writer's ``_wang_level_hint``), and B's bits mark nearly all the translated blocks at levels 0 and 1 (what it leaves: corner blocks, and blocks next to a corner whose
     neighbour's corner texel depends on that neighbour's other edges)."""
     om = _mod("osl_material")
     folder = cov["dirs"]["fmf_wang"]
@@ -188,6 +188,8 @@ def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbo
     assert np.array_equal(tiles, cm.wang["tiles"])
     table = om.wang_border_hints(tiles, dims, nl)
     assert table.shape == (nl, 16, 2, T)
+    # the moduli the shader passes are the sample's level sizes the atlas writer uses for B's border bits
+    assert [tuple(d) for d in dims[:nl]] == [(cm.src_w >> L, cm.src_h >> L) for L in range(nl)]
 
     def translated(p, tw, th):          # p: 4 corners (x, y) in tap order
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p
@@ -229,9 +231,12 @@ def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbo
         border[east] = table[L, t[east], 0, ly[east]]
         border[south] = table[L, t[south], 1, lx[south]]
         assert not np.any(border & ~truth), L                  # sound: never claims a cut block
-        assert not np.any(in_tile & (lx == TL - 1) | in_tile & (ly == TL - 1)), L
+        # B carries the table's bits on the east / south border blocks, none on the corner block
+        assert np.array_equal(in_tile[east | south], border[east | south]), L
+        assert not np.any(in_tile & (lx == TL - 1) & (ly == TL - 1)), L
+        assert not np.any(in_tile & ~truth), L
         caught = (in_tile | border).sum() / truth.sum()
-        print(f"FIG wang border table level {L}: in-tile B {in_tile.mean():.3f} + border {border.mean():.3f} of the "
+        print(f"FIG wang border table level {L}: B {in_tile.mean():.3f} (of it border table {border.mean():.3f}) of the "
               f"blocks; {caught:.3f} of the translated ones marked")
         assert border.any() and caught > 0.9, L
 
