@@ -37,9 +37,10 @@ Tap 0's map fetch also gives the map's B, a bitmask whose bit L says that the le
 reads a translated block of the factors' level L: where the footprint's level's bit is set the other 3
 taps follow from tap 0 unfetched and each group takes one bilinear fetch (``level_hint``; False: bit 0 at
 level 0 only, the earlier shader, for the benchmark).
-For a Wang map B is cut at tile borders (the neighbour is known per cell only); the generator reads the
-atlas and bakes a table (a shader parameter) of the border blocks that are translations for every tile the
-neighbouring cell may hold (:func:`wang_border_hints`), so those take the one-fetch path too, and taps
+For a Wang map B's bits on a tile's east / south border block say it is a translation for every tile the
+neighbouring cell may hold (:func:`wang_border_hints`, written into B by the atlas writer), so those take
+the one-fetch path too; for a map attached before B carried them the generator reads the atlas and bakes
+a table (a shader parameter) of the border bits its B lacks (none for a newer map: no table), and taps
 inside tap 0's cell read the atlas beside it without hashing (``wang_border``). Off a translation the
 taps' spatial reads go along two lines (rows or columns): a contiguous pair is one fetch, so a block takes
 2, 3 or 4 fetches per group (``three_fetch``; False: 2 or 4, the earlier shader, for the benchmark).
@@ -187,6 +188,30 @@ def _rgba(group, n, color="cf", alpha="al"):
 LEVEL_DISPATCH = ("fetch", "block")
 
 
+def wang_border_bits_in_b(folder, entry, n_levels):
+    """bool ``(n_levels, 16, 2, T)`` (the layout of :func:`wang_border_hints`): which tile-border bits the Wang
+    atlas's B already carries — bit L at each east / south border block's first corner (tile texel
+    (2^L·x, 2^L·y)); all False for a map attached before B had them."""
+    from ..btf_addon import schema
+    from ..btf_addon.imageio import read_exr
+    mpath = os.path.join(os.fspath(folder), fi.MANIFEST)
+    p = schema.confined(os.fspath(folder), entry["file"], mpath, "coverage.file")
+    T = int(entry["wang"]["tile"])
+    b = read_exr(p, channels=["B"], finite=True)[..., 0]
+    if b.shape != (4 * T, 4 * T):
+        raise BTFError(f"image is {b.shape[1]}×{b.shape[0]}, a 4×4 atlas of {T}² Wang tiles is {4 * T}×{4 * T}", p)
+    per_tile = b.astype(np.int64).reshape(4, T, 4, T).transpose(0, 2, 1, 3).reshape(16, T, T)
+    out = np.zeros((int(n_levels), 16, 2, T), bool)
+    for L in range(int(n_levels)):
+        s, TL = 1 << L, T >> L
+        if TL < 2:
+            break
+        pos = np.arange(TL - 1) * s
+        out[L, :, 0, :TL - 1] = (per_tile[:, pos, (TL - 1) * s] >> L) & 1
+        out[L, :, 1, :TL - 1] = (per_tile[:, (TL - 1) * s, pos] >> L) & 1
+    return out
+
+
 def read_wang_tiles(folder, entry):
     """int64 ``(16, T, T, 2)`` source (x, y) of each tile of the Wang atlas a manifest's ``coverage`` entry
     names (R, G only: the shader reads B from the file as it is); BTFError naming the file if malformed."""
@@ -278,7 +303,10 @@ class _Gen:
         if self.cov is not None and self.cov.get("wang") is not None and self.level_hint and wang_border \
                 and folder is not None:
             tiles = read_wang_tiles(folder, self.cov)
-            self.wang_border = wang_border_hints(tiles, self.level_dims, self.n_levels)
+            # a map attached since B carries these bits itself needs no table (tap 0's B read ends there);
+            # one attached before gets the bits its B lacks
+            self.wang_border = (wang_border_hints(tiles, self.level_dims, self.n_levels)
+                                & ~wang_border_bits_in_b(folder, self.cov, self.n_levels))
 
     # -- small emitters --------------------------------------------------------------
     @staticmethod

@@ -241,6 +241,29 @@ def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbo
         assert border.any() and caught > 0.9, L
 
 
+def _legacy_copy(folder, tmp_path):
+    """A copy of a Wang factor folder whose atlas B has the per-tile bits only (as attached before B carried
+    the tile-border bits), its file record updated: it still loads."""
+    import shutil
+    from btf_addon.imageio import write_exr
+    from btf_addon.render import coverage_images as ci
+    out = tmp_path / "legacy"
+    shutil.copytree(folder, out)
+    m = _manifest(str(out))
+    cm = fi.load_factor_images(str(out)).coverage
+    p = str(out / m["coverage"]["file"])
+    img = read_exr(p)
+    old = ci._wang_level_hint(cm.wang["tiles"], cm.src_w, cm.src_h, cm.levels, border=False)
+    assert np.any(old != img[..., 2])
+    img[..., 2] = old
+    write_exr(p, img, half=False)
+    m["files"][m["coverage"]["file"]] = fi.file_record(p)
+    with open(out / fi.MANIFEST, "w") as f:
+        json.dump(m, f)
+    assert fi.load_factor_images(str(out)).coverage is not None
+    return str(out)
+
+
 @pytest.mark.bpy
 @pytest.mark.parametrize("key,px", [("fmf_wang", 32), ("fmf_wang", 16), ("fmf_quilt", 32)])
 def test_border_table_and_three_fetch_seams_equal_decode_points(bpy, ext, cov, tmp_path, key, px,  # noqa: F811
@@ -268,20 +291,24 @@ def test_border_table_and_three_fetch_seams_equal_decode_points(bpy, ext, cov, t
     om = _mod("osl_material")
     e = rel_rmse(now, want, inner)
     assert e < 2e-5
-    ec = float("nan")
+    ec = el = float("nan")
     if key.endswith("wang"):
+        # a map attached before B carried the border bits: the table supplies them, the same values
+        legacy = _minified(ext, _legacy_copy(folder, tmp_path), px, shift, "fetch", str(tmp_path))
+        el = rel_rmse(legacy, want, inner)
+        assert el < 2e-5
         real = om.wang_border_hints
         monkeypatch.setattr(om, "wang_border_hints", lambda tiles, d, n: np.ones_like(real(tiles, d, n)))
         claimed = _minified(ext, folder, px, shift, "fetch", str(tmp_path))
         ec = rel_rmse(claimed, want, inner)
-    print(f"FIG osl {key} level {level}: fetch cases 1/2/3/4 at {counts}; vs decode_points {e:.2e}, with a table "
-          f"claiming every border block {ec:.2e}")
+    print(f"FIG osl {key} level {level}: fetch cases 1/2/3/4 at {counts}; vs decode_points {e:.2e}, map with the per-tile B only "
+          f"{el:.2e}, with a table claiming every border block {ec:.2e}")
     if key.endswith("wang"):
         assert ec > 100 * e
 
 
 @pytest.mark.bpy
-def test_wang_source_has_the_border_table_only_with_its_folder(bpy, ext, cov):  # noqa: F811
+def test_wang_source_has_the_border_table_only_with_its_folder(bpy, ext, cov, tmp_path):  # noqa: F811
     """The generated Wang lookup: with the factor folder the border table and tap 0's cell reused (one tile
     hash unless a tap lies in the next cell, the table a shader parameter); without it, or with ``wang_border=False``, the hash at every
     tap as before; ``three_fetch=False`` drops the 3-fetch seam case (the benchmark's earlier shader)."""
@@ -290,8 +317,14 @@ def test_wang_source_has_the_border_table_only_with_its_folder(bpy, ext, cov):  
     m = _manifest(folder)
     now = om.generate_source(m, [("SUN", "")], folder=folder)
     three = "    nk = 3;"
-    assert "int btf_wb[" in now and now.count("btf_wang_tile(") == 2 and now.count(three) == 2
-    assert "btf_cover_taps(f_cov, UV, lvl, tapc, tapr, tapw, btf_wb);" in now
+    # B carries the border bits: no table, tap 0's cell still reused
+    assert "btf_wb" not in now and now.count("btf_wang_tile(") == 2 and now.count(three) == 2
+    assert "btf_cover_taps(f_cov, UV, lvl, tapc, tapr, tapw);" in now
+    # a map attached before B had them: the table of the bits its B lacks
+    legacy = _legacy_copy(folder, tmp_path)
+    was = om.generate_source(_manifest(legacy), [("SUN", "")], folder=legacy)
+    assert "int btf_wb[" in was and was.count("btf_wang_tile(") == 2 and was.count(three) == 2
+    assert "btf_cover_taps(f_cov, UV, lvl, tapc, tapr, tapw, btf_wb);" in was
     for kw in ({}, {"folder": folder, "wang_border": False}):
         src = om.generate_source(m, [("SUN", "")], **kw)
         assert "btf_wb" not in src and "int t = btf_wang_tile(btf_fdiv(c, " in src and src.count(three) == 2
