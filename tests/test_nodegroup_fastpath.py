@@ -373,6 +373,39 @@ def _inside_cell(folder):
     return ((np.mod(c, T) <= T - 2) & (np.mod(r, T) <= T - 2)).reshape(PX, PX)
 
 
+def _check_border_fast(folder, fast, inside, inner):
+    """The tile atlas's B carries bit 0 on a tile's east / south border block where that block is a translation
+    for every tile the neighbouring cell can hold: fast points on a cell border occur here (tile side 4), only
+    on such blocks (``coverage_images.wang_border_hints``, itself checked by brute force over the neighbour
+    tiles in test_coverage_level_hint), never on a corner block, and each is a translated block of the source
+    where it occurs (its 4 taps through the map's own cell lookup)."""
+    mpath = os.path.join(folder, fi.MANIFEST if os.path.isfile(os.path.join(folder, fi.MANIFEST)) else "closure.json")
+    with open(mpath) as f:
+        entry = json.load(f)["coverage"]
+    cm = ci.load_map(folder, entry, mpath, entry["source_size"])
+    T = cm.wang["tile"]
+    o, dd = ref.camera_rays(parse_camera("top-ortho"), (PX, PX))
+    _, _, uv, _ = ref.intersect("plane", o, dd, OUT, OUT)
+    c = np.floor(uv[:, 0] * OUT - 0.5).astype(int).reshape(PX, PX)
+    r = np.floor((1 - uv[:, 1]) * OUT - 0.5).astype(int).reshape(PX, PX)
+    on_border = fast & ~inside & inner
+    assert on_border.any()
+    lx, ly = np.mod(c, T)[on_border], np.mod(r, T)[on_border]
+    assert not np.any((lx == T - 1) & (ly == T - 1))             # corner blocks: never
+    t = cell_tiles(np.floor_divide(c, T), np.floor_divide(r, T))[on_border]
+    hints = ci.wang_border_hints(cm.wang["tiles"], [(cm.src_w, cm.src_h)], 1)[0]
+    east = lx == T - 1
+    assert np.all(np.where(east, hints[t, 0, ly], hints[t, 1, lx]))
+    rr, cc = r[on_border], c[on_border]
+    (r0, c0), (r1, c1), (r2, c2), (r3, c3) = (cm.source_texels(rr + dr, cc + dc)
+                                              for dr, dc in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    sw, sh = cm.src_w, cm.src_h
+    assert np.all((c1 == (c0 + 1) % sw) & (r1 == r0) & (c2 == c0) & (r2 == (r0 + 1) % sh)
+                  & (c3 == c1) & (r3 == r2))
+    print(f"FIG wang fast points on a cell border: {100 * on_border.sum() / inner.sum():.0f} % of the pixels, "
+          f"{100 * on_border.sum() / (~inside & inner).sum():.0f} % of the border ones")
+
+
 @pytest.mark.parametrize("direct_cells", [True, False])
 def test_closures_through_a_wang_map_each_of_three_branches_is_right_where_it_renders(bpy, ext, maps, monkeypatch,
                                                                                      direct_cells):
@@ -388,8 +421,8 @@ def test_closures_through_a_wang_map_each_of_three_branches_is_right_where_it_re
     truth = _truth(maps, "closure", "wang")
     fast, inner = _fast_share(folder)
     inside = _inside_cell(folder)
-    assert not np.any(fast & ~inside)               # the tile atlas's B is per tile: no fast point on a border
-    masks = {"fast": fast, "inside": inside & ~fast, "border": ~inside}
+    _check_border_fast(folder, fast, inside, inner)
+    masks = {"fast": fast, "inside": inside & ~fast, "border": ~inside & ~fast}
     for key, m in masks.items():
         assert 0.1 < m[inner].mean() < 0.9, (key, m[inner].mean())
     full = _render_map(maps, "closure", "wang")
@@ -403,13 +436,15 @@ def test_closures_through_a_wang_map_each_of_three_branches_is_right_where_it_re
         img = _render_map(maps, "closure", "wang", edit=_blacken_labelled(*edits))
         errs[key] = rel_rmse(img, truth * masks[key][..., None], inner)
         assert np.abs(img[inner & ~masks[key]]).max() < 1e-6 * np.abs(truth[inner]).max() + 1e-9, key
+        if key == "fast":       # the fast points on a cell border alone
+            errs["fast on a border"] = rel_rmse(img, truth, inner & fast & ~inside)
     # the per-corner group (no branch: every point through 4 full lookups) renders the same picture
     corner = _render_map(maps, "closure", "wang", fast_path=False)
     errs["vs per-corner group"] = rel_rmse(full, corner, inner)
     print(f"FIG closures wang (T = 4; fast {100 * fast[inner].mean():.0f} %, inside "
           f"{100 * masks['inside'][inner].mean():.0f} %, border {100 * masks['border'][inner].mean():.0f} % of "
           f"pixels): " + ", ".join(f"{k} {v:.2e}" for k, v in errs.items()))
-    assert max(errs[k] for k in ("full", "fast", "inside", "border")) < 1e-2
+    assert max(errs[k] for k in ("full", "fast", "inside", "border", "fast on a border")) < 1e-2
     assert errs["vs per-corner group"] < 2e-3
 
 
@@ -443,7 +478,7 @@ def test_stochastic_views_choose_one_corner_per_sample_at_seams_and_converge_to_
     truth = np.where(fast[..., None], params_truth, values_truth)
     if method == "wang":
         inside = _inside_cell(folder)
-        masks = {"full": np.ones_like(fast), "fast": fast, "inside": inside & ~fast, "border": ~inside}
+        masks = {"full": np.ones_like(fast), "fast": fast, "inside": inside & ~fast, "border": ~inside & ~fast}
         edits = {"full": [], "fast": [("B hint", 1)], "inside": [("B hint", 2), ("inside cell", 1)],
                  "border": [("B hint", 2), ("inside cell", 2)]}
     else:
