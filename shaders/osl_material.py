@@ -934,7 +934,8 @@ def generate_source(manifest, light_kinds=(), env=False, ambient=False, area_sam
     map's B is set (False: at level 0 only, the earlier shader; same values — for the benchmark).
     ``folder``: the factor folder (a Wang map's atlas is read from it for the tile-border table,
     :func:`wang_border_hints`; None: no table, same values). ``wang_border=False``: the earlier Wang lookup
-    (the tile hash at each of the 4 taps, B's in-tile bits only; same values — for the benchmark).
+    (the tile hash at each of the 4 taps, no table: B's bits as the map holds them; same values — for the
+    benchmark).
     ``three_fetch=False``: a block with one contiguous row or column pair of taps takes 4 fetches per group
     (the earlier shader), not 3.
     """
