@@ -228,6 +228,16 @@ def read_wang_tiles(folder, entry):
     return _atlas_tiles(_whole_in_range(img, sw, sh, p), T)
 
 
+def _translated_taps(tw, th, indent):
+    """Generated lines: taps 1–3 of a translated block from tap 0 (its right, lower and lower-right neighbours in a
+    ``tw × th`` level, wrapped), then out of the tap loop; ``indent`` spaces."""
+    pad = " " * indent
+    return [f"{pad}tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
+            f"{pad}tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
+            f"{pad}tapc[3] = tapc[1]; tapr[3] = tapr[2];",
+            f"{pad}break;"]
+
+
 def _taps_prologue(W, H):
     """The opening lines of a generated ``btf_cover_taps``: the level-``lvl`` grid of a ``W × H`` map, the top-left
     bilinear tap ``(x0f, y0f)`` and the fractions ``(tx, ty)`` at ``UV`` (row 0 at the top)."""
@@ -522,10 +532,7 @@ class _Gen:
               "        tapr[k] = ((int)(m[1] + 0.5)) / sc;",
               *(["        if (k == 0) a0 = al;"] if a0 else []),
               f"        if (k == 0 && {test}) {{",
-              f"            tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
-              f"            tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
-              "            tapc[3] = tapc[1]; tapr[3] = tapr[2];",
-              "            break;",
+              *_translated_taps(tw, th, 12),
               "        }",
               "    }",
               "}"]
@@ -597,10 +604,7 @@ class _Gen:
                   f"                hit = (wb[{index}] >> {shift}) & 1;",
                   "            }"]
         s += ["            if (hit) {",
-              f"                tapc[1] = btf_imod(tapc[0] + 1, {tw}); tapr[1] = tapr[0];",
-              f"                tapc[2] = tapc[0]; tapr[2] = btf_imod(tapr[0] + 1, {th});",
-              "                tapc[3] = tapc[1]; tapr[3] = tapr[2];",
-              "                break;",
+              *_translated_taps(tw, th, 16),
               "            }",
               "        }",
               "    }",
