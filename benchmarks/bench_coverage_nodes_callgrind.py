@@ -51,19 +51,9 @@ SHADING = r"ccl::svm_eval_nodes<.*\(ccl::ShaderType\)0"
 
 def child(args):
     """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
-    import bench_render as br
-    import importlib
-    os.environ.setdefault("BLENDER_USER_EXTENSIONS", os.path.join(args.tmp, "ext"))
-    from btf_addon.extension import load_extension
-    ext = load_extension()
-    S = importlib.import_module(f"{ext.__name__}.shaders.scene")
-    ng = importlib.import_module(f"{ext.__name__}.shaders.nodegroups")
-    scn, obj, floor = br.sphere_floor_scene(S)
-    S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
-    S.setup_render(scn, "cycles", args.samples, (args.size, args.size), filter_width=1.5)
+    from bench_coverage_osl_callgrind import counted_scene
+    S, ng, scn, obj, floor = counted_scene(args, "nodegroups")
     scn.cycles.shading_system = False
-    scn.render.threads_mode = "FIXED"
-    scn.render.threads = 1
     fast = bool(args.fast)
     t0 = time.perf_counter()
     if args.path == "realtime":

@@ -42,20 +42,29 @@ JIT = r"ShadingSystemImpl\*, int, int, bool.*_M_run"             # OSL's optimiz
 TEXTURE = r"ccl::OSLRenderServices::texture\("                  # every OSL texture() call goes through it
 
 
-def child(args):
-    """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
+def counted_scene(args, module):
+    """In the child: the installed extension's ``shaders.scene`` and ``shaders.<module>``, and the benchmark scene
+    (sphere + floor, one sun, ``args.size``² px, ``args.samples`` spp, Cycles, one render thread):
+    ``(scene module, module, scene, sphere, floor)``."""
     import bench_render as br
     import importlib
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", os.path.join(args.tmp, "ext"))
     from btf_addon.extension import load_extension
     ext = load_extension()
     S = importlib.import_module(f"{ext.__name__}.shaders.scene")
-    om = importlib.import_module(f"{ext.__name__}.shaders.osl_material")
+    mod = importlib.import_module(f"{ext.__name__}.shaders.{module}")
     scn, obj, floor = br.sphere_floor_scene(S)
     S.add_light(scn, {"kind": "sun", "theta": 40.0, "phi": 120.0, "strength": 3.0})
     S.setup_render(scn, "cycles", args.samples, (args.size, args.size), filter_width=1.5)
     scn.render.threads_mode = "FIXED"
     scn.render.threads = 1
+    return S, mod, scn, obj, floor
+
+
+def child(args):
+    """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
+    import bench_render as br
+    S, om, scn, obj, floor = counted_scene(args, "osl_material")
     mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint), wang_border=bool(args.now),
                                 three_fetch=bool(args.now))
     obj.data.materials.append(mat)
