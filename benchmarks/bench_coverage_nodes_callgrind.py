@@ -51,7 +51,7 @@ SHADING = r"ccl::svm_eval_nodes<.*\(ccl::ShaderType\)0"
 
 def child(args):
     """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
-    from bench_coverage_osl_callgrind import counted_scene
+    from bench_coverage_osl_callgrind import counted_renders, counted_scene
     S, ng, scn, obj, floor = counted_scene(args, "nodegroups")
     scn.cycles.shading_system = False
     fast = bool(args.fast)
@@ -61,18 +61,7 @@ def child(args):
     else:
         mat = ng.build_closure_material("BTF", args.child, views=args.views, fast_path=fast)
     print(f"BUILD {time.perf_counter() - t0:.3f}", flush=True)
-    obj.data.materials.append(mat)
-    floor.data.materials.append(mat)
-    out = os.path.join(args.tmp, f"r{os.getpid()}.exr")
-    samples = scn.cycles.samples
-    scn.cycles.samples = 1
-    S.render_to(scn, out)
-    scn.cycles.samples = samples
-    print("READY", flush=True)
-    sys.stdin.readline()
-    S.render_to(scn, out)
-    print("DONE", flush=True)
-    sys.stdin.readline()
+    counted_renders(args, S, scn, (obj, floor), mat)
     return 0
 
 

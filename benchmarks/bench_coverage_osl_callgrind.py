@@ -61,17 +61,14 @@ def counted_scene(args, module):
     return S, mod, scn, obj, floor
 
 
-def child(args):
-    """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
-    import bench_render as br
-    S, om, scn, obj, floor = counted_scene(args, "osl_material")
-    mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint), wang_border=bool(args.now),
-                                three_fetch=bool(args.now))
-    obj.data.materials.append(mat)
-    floor.data.materials.append(mat)
+def counted_renders(args, S, scn, objs, mat):
+    """In the child: ``mat`` on ``objs``, one uncounted 1-spp render, READY, the counted render when told, DONE,
+    then wait to be told to exit. Returns the render's output path. The first render warms what a later
+    sample finds warm (OIIO's texture cache: files opened, tiles and the automatic MIP chain read; image
+    loads); the counted one syncs (SVM compile, OSL optimize + JIT) and traces again."""
+    for o in objs:
+        o.data.materials.append(mat)
     out = os.path.join(args.tmp, f"r{os.getpid()}.exr")
-    # one render first, not counted: OIIO's texture cache (files opened, tiles and the automatic MIP chain
-    # read) is then warm, as at every later sample; the counted render syncs and JITs again
     samples = scn.cycles.samples
     scn.cycles.samples = 1
     S.render_to(scn, out)
@@ -81,6 +78,16 @@ def child(args):
     S.render_to(scn, out)
     print("DONE", flush=True)
     sys.stdin.readline()
+    return out
+
+
+def child(args):
+    """Under valgrind: build the scene and material, say READY, render when told, say DONE."""
+    import bench_render as br
+    S, om, scn, obj, floor = counted_scene(args, "osl_material")
+    mat = om.build_osl_material("BTF", args.child, scn, level_hint=bool(args.hint), wang_border=bool(args.now),
+                                three_fetch=bool(args.now))
+    out = counted_renders(args, S, scn, (obj, floor), mat)
     st = br.cycles_times(out)
     print(f"TIMES {st}", flush=True)
     return 0
