@@ -81,22 +81,29 @@ def _minified(ext, folder, px, shift, dispatch, tmp, level_hint=True):
     return read_exr(out)[..., :3]
 
 
+def _minified_truth(lf, px, shift, levels):
+    """What ``_minified`` must show, from ``decode_points`` at each level of ``levels``: (uv (px², 2) of the pixel
+    centres on the moved plane, {level: (px, px, 3) BTF / π}, the inner-pixel mask (px, px) away from the rim)."""
+    jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)
+    uv = np.stack([jj.ravel() / px - shift[0] / px, 1 - ii.ravel() / px - shift[1] / px], 1)
+    t, ph = np.radians(SUN_DEG)
+    sun = np.array([np.sin(t) * np.cos(ph), np.sin(t) * np.sin(ph), np.cos(t)])
+    view = np.tile([0, 0, 1.0], (px * px, 1))
+    want = {lv: (lf.decode_points(view, np.tile(sun, (px * px, 1)), uv, level=lv) / np.pi).reshape(px, px, 3)
+            for lv in levels}
+    # pixels whose centre lies on the plane, away from its rim (the shift moves one row and column off it)
+    inner = np.zeros((px, px), bool)
+    inner[1:-1, 1:-1] = True
+    return uv, want, inner
+
+
 @pytest.mark.bpy
 @pytest.mark.parametrize("key,px", [("fmf_quilt", 16), ("fmf_wang", 8), ("pcmf_wang", 16), ("pvmf_quilt", 8)])
 def test_minified_planes_read_their_level_through_the_map_in_both_layouts(bpy, ext, cov, tmp_path, key, px):  # noqa: F811
     level = int(np.log2(OUT // px))
     shift = (0.37, -0.21)
     lf = fi.load_factor_images(cov["dirs"][key])
-    jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)
-    uv = np.stack([jj.ravel() / px - shift[0] / px, 1 - ii.ravel() / px - shift[1] / px], 1)
-    t, p = np.radians(SUN_DEG)
-    sun = np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
-    view = np.tile([0, 0, 1.0], (px * px, 1))
-    want = {lv: (lf.decode_points(view, np.tile(sun, (px * px, 1)), uv, level=lv) / np.pi).reshape(px, px, 3)
-            for lv in (0, level)}
-    # pixels whose centre lies on the plane, away from its rim (the shift moves one row and column off it)
-    inner = np.zeros((px, px), bool)
-    inner[1:-1, 1:-1] = True
+    uv, want, inner = _minified_truth(lf, px, shift, (0, level))
     imgs = {d: _minified(ext, cov["dirs"][key], px, shift, d, str(tmp_path)) for d in ("fetch", "block")}
     imgs["bit 0"] = _minified(ext, cov["dirs"][key], px, shift, "fetch", str(tmp_path), level_hint=False)
     e = rel_rmse(imgs["fetch"], want[level], inner)
@@ -133,14 +140,8 @@ def test_the_shader_reads_the_footprints_bit_of_the_map(bpy, ext, cov, tmp_path,
     write_exr(p, img, half=False)
     shift = (0.37, -0.21)
     lf = fi.load_factor_images(cov["dirs"][key])
-    jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)
-    uv = np.stack([jj.ravel() / px - shift[0] / px, 1 - ii.ravel() / px - shift[1] / px], 1)
-    t, ph = np.radians(SUN_DEG)
-    sun = np.array([np.sin(t) * np.cos(ph), np.sin(t) * np.sin(ph), np.cos(t)])
-    want = (lf.decode_points(np.tile([0, 0, 1.0], (px * px, 1)), np.tile(sun, (px * px, 1)), uv, level=level)
-            / np.pi).reshape(px, px, 3)
-    inner = np.zeros((px, px), bool)
-    inner[1:-1, 1:-1] = True
+    uv, want, inner = _minified_truth(lf, px, shift, (level,))
+    want = want[level]
     claimed = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path))
     bit0 = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path), level_hint=False)
     e, e0 = rel_rmse(claimed, want, inner), rel_rmse(bit0, want, inner)
@@ -275,14 +276,8 @@ def test_border_table_and_three_fetch_seams_equal_decode_points(bpy, ext, cov, t
     shift = (0.37, -0.21)
     folder = cov["dirs"][key]
     lf = fi.load_factor_images(folder)
-    jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)
-    uv = np.stack([jj.ravel() / px - shift[0] / px, 1 - ii.ravel() / px - shift[1] / px], 1)
-    t, ph = np.radians(SUN_DEG)
-    sun = np.array([np.sin(t) * np.cos(ph), np.sin(t) * np.sin(ph), np.cos(t)])
-    want = (lf.decode_points(np.tile([0, 0, 1.0], (px * px, 1)), np.tile(sun, (px * px, 1)), uv, level=level)
-            / np.pi).reshape(px, px, 3)
-    inner = np.zeros((px, px), bool)
-    inner[1:-1, 1:-1] = True
+    uv, want, inner = _minified_truth(lf, px, shift, (level,))
+    want = want[level]
     dims = [(lv["tile_w"], lv["tile_h"]) for lv in _manifest(folder)["spatial"]["levels"]]
     cases = _fetch_cases(lf.coverage, uv, level, dims).reshape(px, px)[inner]
     counts = {k: int((cases == k).sum()) for k in (1, 2, 3, 4)}
