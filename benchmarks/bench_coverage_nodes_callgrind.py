@@ -128,7 +128,6 @@ def run_case(args, case, tmp):
 
 
 def main(argv=None):
-    import shutil
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--texels", type=int, default=32)
     p.add_argument("--components", type=int, default=8)
@@ -149,8 +148,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.child:
         return child(args)
-    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
-        print("valgrind (callgrind) is not installed")
+    from bench_coverage_osl_callgrind import have_callgrind
+    if not have_callgrind():
         return 1
     import bench_render as br
     from bench_coverage_render import prepare

@@ -133,6 +133,14 @@ def total(profile):
     return 0
 
 
+def have_callgrind():
+    """valgrind and callgrind_control on PATH (else says so)."""
+    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
+        print("valgrind (callgrind) is not installed")
+        return False
+    return True
+
+
 def counted_render(cmd, name, on_line=None):
     """Run ``cmd`` (a child under ``valgrind --instr-atstart=no``) to its READY line, count (callgrind_control)
     until its DONE line, then let it finish. ``on_line``: called with every other line the child prints first."""
@@ -184,8 +192,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.child:
         return child(args)
-    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
-        print("valgrind (callgrind) is not installed")
+    if not have_callgrind():
         return 1
     import bench_render as br
     args.repeats = 1
