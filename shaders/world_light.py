@@ -45,6 +45,13 @@ BAKE_SAMPLES = 16
 UNIFORM_SIZE = (32, 64)
 _cache = {}
 _busy = []
+# None, or ``f(scene)`` → an object with ``key`` and ``read(scene)`` standing for the scene's world while a 3D view
+# shows another (``lookdev.current``: Material Preview's HDRI); None from it means the scene world
+VIEW_WORLD = None
+
+
+def _view_world(scene):
+    return VIEW_WORLD(scene) if VIEW_WORLD is not None else None
 
 # how the transfer combines the 3 nearest views: "blend" (noise-free, 3 pairs a column) or "stochastic" (one view
 # per sample with probability its weight: the same expectation, 1 pair a column; shared and clustered sets)
@@ -109,6 +116,9 @@ def _socket_state(sock):
 def world_key(scene):
     """A string that changes whenever what the world shows changes (nodes, values, links, images and their
     files' size and time); cheap enough for every depsgraph update."""
+    vw = _view_world(scene)
+    if vw is not None:
+        return vw.key
     w = scene.world
     if w is None:
         return "none"
@@ -161,7 +171,11 @@ def _image_pixels(img):
 
 
 def read_world(scene):
-    """``(env (H, W, 3) float32 or None, rotation 3×3 or None, notes [str])`` of the scene's world."""
+    """``(env (H, W, 3) float32 or None, rotation 3×3 or None, notes [str])`` of the scene's world (or of the
+    world a 3D view shows instead: ``VIEW_WORLD``)."""
+    vw = _view_world(scene)
+    if vw is not None:
+        return vw.read(scene)
     w = scene.world
     if w is None:
         return None, None, ["no world: the lamps alone light the BTF"]
