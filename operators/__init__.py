@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-_modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect", "prefs", "worker", "import_btf", "assets", "synth_coverage", "pack")
+_modules = ("apply_material", "panel", "cli_command", "capture_panel", "collect", "prefs", "worker", "import_btf", "assets", "synth_coverage", "pack", "bake_panel")
 
 
 def _subs():

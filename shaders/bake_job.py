@@ -241,13 +241,21 @@ def run(argv, cancelled=lambda: False):
     state = B.BakeState(args.out, key, (nv, nl, n, n, 3), views, lights, meta, resume=not args.no_resume)
     resumed = len(state.done)
     exr_path = os.path.join(state.partial, "view.exr")
+    if args.progress_json:
+        from ..btf_addon.tasks.jobs import emit_event
+        emit_event("stage", stage="bake", text=f"{args.object}: {nv - resumed} of {nv} views × {nl} lights to render"
+                                               + (f" ({resumed} resumed)" if resumed else ""))
     cam, vl, groups = build_scene(scene, obj, bounds, rings, lights, warnings)
     setup_cycles(scene, args.samples * nl, args.bounces, args.seed, exr_path)
     points = B.texel_points(bounds, n, sub=2)
     span = (2 * rings + 1) * (px + py) + depth + 1e-3 * max(px, py)
     from ..btf_addon.tasks.progress import Progress
+    from ..btf_addon.tasks.jobs import JSONProgressStream
     todo = [iv for iv in range(nv) if iv not in state.done]
-    bar = Progress(nv, f"[bake] {args.object} {n}² × {nv}×{nl}", start=resumed, unit=" views", interval=0.0)
+    # --progress-json (a worker in Blender): each finished view is a progress event on stdout
+    stream = JSONProgressStream("bake", sys.stdout) if args.progress_json else None
+    bar = Progress(nv, f"[bake] {args.object} {n}² × {nv}×{nl}", stream=stream, start=resumed, unit=" views",
+                   interval=0.0)
     render_s = 0.0
     for iv in todo:
         info = B.view_camera(float(views.theta[iv]), float(views.phi[iv]), bounds, n, args.supersample)

@@ -423,6 +423,8 @@ def add_bake_args(p):
     p.add_argument("--seed", type=int, default=0, help="Cycles seed (view k renders with seed · 100003 + k)")
     p.add_argument("--out", required=True, help="output native BTF folder")
     p.add_argument("--no-resume", action="store_true", help="start over even if OUT.partial holds a bake")
+    p.add_argument("--progress-json", action="store_true",
+                   help="progress and the result as JSON lines on stdout (a worker process in Blender)")
     p.add_argument("--json", action="store_true")
 
 
@@ -464,7 +466,48 @@ def to_argv(args):
         out += ["--rings", str(args.rings)]
     if args.no_resume:
         out.append("--no-resume")
+    if getattr(args, "progress_json", False):
+        out.append("--progress-json")
     return out
+
+
+def worker_argv(bake_args, blender=None):
+    """The command line of a bake in a worker process (the Blender operator's): ``bake_args`` are the
+    ``bake`` options (:func:`to_argv`'s list, ``--progress-json`` added here).
+
+    ``blender``: the running Blender's executable (``bpy.app.binary_path``): the worker is then a
+    background Blender (``-b --factory-startup``) that imports this core from its folder and runs the
+    ``bake`` command in-process, since Blender's bundled Python cannot import bpy as a module. Empty or
+    None (bpy from PyPI, where ``binary_path`` is ''): ``python -m btf_addon bake …``, which renders in a
+    child Python with bpy. Returns the argv list.
+    """
+    import sys
+    from ..tasks import jobs
+    args = [str(a) for a in bake_args]
+    if "--progress-json" not in args:
+        args.append("--progress-json")
+    if not blender:
+        return jobs.btf_argv("bake", *args)
+    # Blender ignores PYTHONPATH unless told: the paths go into the expression (the core's parent first,
+    # then this process's sys.path: the extension's wheels)
+    paths = [jobs.core_parent()] + [p for p in sys.path if p and os.path.isdir(p)]
+    code = ("import sys; sys.path[:0] = " + repr(list(dict.fromkeys(paths))) + "; "
+            "from btf_addon.cli import main; "
+            "sys.exit(main(['bake'] + sys.argv[sys.argv.index('--') + 1:]))")
+    return [str(blender), "-b", "--factory-startup", "--python-exit-code", "2", "--python-expr", code, "--", *args]
+
+
+def worker_env():
+    """The worker's environment (:func:`btf_addon.tasks.jobs.worker_env`) without the folders that hold
+    Blender's own ``bpy`` *package* (``…/bpy/5.0/scripts/modules``, on ``sys.path`` once bpy from PyPI is
+    imported): on the worker's PYTHONPATH it would shadow the ``bpy`` extension module the render child
+    imports (``No module named '_bpy'``); that module puts its script folders on the path itself."""
+    from ..tasks import jobs
+    env = jobs.worker_env()
+    keep = [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
+            if p and not os.path.isfile(os.path.join(p, "bpy", "__init__.py"))]
+    env["PYTHONPATH"] = os.pathsep.join(keep)
+    return env
 
 
 def run_job(module, argv, marker):
@@ -499,10 +542,14 @@ def run_job(module, argv, marker):
     t = threading.Thread(target=relay, daemon=True)
     t.start()
     result = None
+    from ..tasks.jobs import parse_line
     try:
         for line in proc.stdout:
             if line.startswith(marker):
                 result = json.loads(line[len(marker):])
+            elif parse_line(line) is not None:     # --progress-json events: on to whoever watches this process
+                sys.stdout.write(line)
+                sys.stdout.flush()
         rc = proc.wait()
     except KeyboardInterrupt:
         proc.wait()
@@ -522,6 +569,10 @@ def cmd_bake(args):
     from ..cli import emit
     check_args(args)
     res = run_job("bake_job", to_argv(args), RESULT_MARKER)
+    if getattr(args, "progress_json", False):
+        from ..tasks.jobs import emit_event
+        emit_event("result", **res)
+        return 0
     emit(args, res, f"wrote {res['out']}: {res['texels']}² × {res['n_views']}×{res['n_lights']} "
                     f"({res['views_rendered']} views rendered, {res['views_resumed']} resumed) in "
                     f"{res['bake_s']:.1f} s")
