@@ -22,8 +22,10 @@ PATH_VALUE = {"OSL": "osl", "CLOSURES": "closures", "REALTIME": "realtime"}
 CLOSURE_VIEWS = (
     ("STOCHASTIC", "Stochastic", "One of the 3 nearest views per sample, by its weight: the BTF's own view "
                                  "interpolation once converged, one view's cost (final renders)"),
-    ("BLEND", "Blend", "The 3 views' parameters blended: noise-free at any sample count, 3 views' cost "
-                       "(EEVEE viewport)"),
+    ("VALUES", "Blend values", "The 3 views' closures mixed by their weights: noise-free at any sample count and "
+                               "the BTF's own view interpolation, 3 views' closures' cost (EEVEE viewport)"),
+    ("BLEND", "Blend parameters", "The 3 views' parameters blended into one closure pair: noise-free, 3 views' "
+                                  "fetches, an approximation between views"),
 )
 PATH_LABEL = {PATH_VALUE[k]: label for k, label, _ in PATHS}
 
@@ -164,7 +166,10 @@ def start_apply_job(context, path, source, max_lights=4, closure_views="stochast
         objs = [bpy.data.objects[n] for n in names if n in bpy.data.objects]
         scene = bpy.data.scenes.get(scene_name) or bpy.context.scene
         mat = apply_btf_material(objs, path, source, scene, max_lights, closure_views=closure_views)
-        worker._set_message("INFO", f"{mat.name}: {PATH_LABEL[path]}")
+        from ..shaders.guard import engine_warning
+        warning = engine_warning(mat, scene)
+        worker._set_message("WARNING" if warning else "INFO", f"{mat.name}: {PATH_LABEL[path]}"
+                            + (f": {warning}" if warning else ""))
         try:
             bpy.ops.ed.undo_push(message=f"Apply {mat.name}")
         except RuntimeError:
@@ -289,7 +294,11 @@ class BTF_OT_apply_material(bpy.types.Operator):
         if mat["btf_path"] != "osl" and getattr(context.scene.cycles, "shading_system", False):
             self.report({"INFO"}, f"{mat.name}: the scene renders with OSL (Cycles CPU); its images are "
                                   "packed so the node group stays exact under it")
-        self.report({"INFO"}, f"{mat.name}: {PATH_LABEL[mat['btf_path']]}")
+        from ..shaders.guard import engine_summary, engine_warning
+        self.report({"INFO"}, f"{mat.name}: {PATH_LABEL[mat['btf_path']]} ({engine_summary(mat)})")
+        warning = engine_warning(mat, context.scene)
+        if warning:
+            self.report({"WARNING"}, f"{mat.name}: {warning}")
         return {"FINISHED"}
 
 

@@ -241,9 +241,11 @@ class BTF_PT_material(bpy.types.Panel):
             # what the world light did with the scene's world (clamped, baked, approximated…): said, not hidden
             for note in str(mat.get("btf_world_notes", "") or "").splitlines()[:4]:
                 col.label(text=note[:120], icon="WORLD")
-            warning = cycles_warning(mat, context.scene)
-            if warning:
-                layout.label(text=warning, icon="ERROR")
+            from ..shaders.guard import engine_summary, engine_warning
+            col.label(text=engine_summary(mat), icon="SCENE")
+            for warning in (cycles_warning(mat, context.scene), engine_warning(mat, context.scene)):
+                if warning:
+                    layout.label(text=warning[:160], icon="ERROR")
         row = layout.row(align=True)
         has_source = mat is not None and "btf_source" in mat
         if has_source:

@@ -8,6 +8,10 @@ image is not hashed again every frame). A Blender handler cannot cancel the rend
 material is made impossible to mistake instead: its surface becomes magenta (Blender's own "missing
 texture" colour), and one line ``error: <file>: <problem>`` goes to stderr; once the images are whole
 again the next render restores the material.
+
+The same handler says, once per material and engine, when the active engine would show a BTF material as
+nothing useful (:func:`engine_warning`: an OSL material in EEVEE without its EEVEE output, OSL off or on a
+GPU device in Cycles); :func:`engine_summary` is the Material panel's line of what each engine shows.
 """
 from __future__ import annotations
 
@@ -52,43 +56,138 @@ def folder_error(folder):
     return err
 
 
-def _output(mat):
+def _outputs(mat):
     nt = mat.node_tree
-    if nt is None:
-        return None
-    outs = [n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial"]
+    return [] if nt is None else [n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial"]
+
+
+def _output(mat):
+    outs = _outputs(mat)
     return next((n for n in outs if n.is_active_output), outs[0] if outs else None)
 
 
 def mark_broken(mat):
-    """Route the material's surface through a magenta emission (kept aside: ``unmark`` restores it)."""
-    out, nt = _output(mat), mat.node_tree
-    if out is None or BROKEN_NODE in nt.nodes:
+    """Route every Material Output's surface (one per engine: Cycles, EEVEE) through one magenta emission (kept
+    aside: ``unmark`` restores each)."""
+    outs, nt = _outputs(mat), mat.node_tree
+    if not outs or BROKEN_NODE in nt.nodes:
         return
     em = nt.nodes.new("ShaderNodeEmission")
     em.name = em.label = BROKEN_NODE
     em.inputs["Color"].default_value = (1.0, 0.0, 1.0, 1.0)
-    em.location = (out.location[0], out.location[1] - 200)
-    src = out.inputs["Surface"].links[0].from_socket if out.inputs["Surface"].is_linked else None
-    if src is not None:
-        mat["btf_guard_from"] = [src.node.name, src.identifier]
-    nt.links.new(em.outputs[0], out.inputs["Surface"])
+    em.location = (outs[0].location[0], outs[0].location[1] - 200)
+    kept = []
+    for out in outs:
+        src = out.inputs["Surface"].links[0].from_socket if out.inputs["Surface"].is_linked else None
+        if src is not None:
+            kept.append([out.name, src.node.name, src.identifier])
+        nt.links.new(em.outputs[0], out.inputs["Surface"])
+    mat["btf_guard_from"] = kept
 
 
 def unmark(mat):
     nt = mat.node_tree
     if nt is None or BROKEN_NODE not in nt.nodes:
         return
-    out = _output(mat)
     nt.nodes.remove(nt.nodes[BROKEN_NODE])
-    node_name, ident = mat.get("btf_guard_from", [None, None])
-    node = nt.nodes.get(node_name) if node_name else None
-    if out is not None and node is not None:
-        sock = next((s for s in node.outputs if s.identifier == ident), None)
-        if sock is not None:
-            nt.links.new(sock, out.inputs["Surface"])
+    kept = list(mat.get("btf_guard_from", []))
+    if kept and isinstance(kept[0], str):       # marked by the one-output guard: [node, socket] of the active output
+        out = _output(mat)
+        kept = [[out.name if out is not None else "", kept[0], kept[1]]]
+    for out_name, node_name, ident in kept:
+        out, node = nt.nodes.get(out_name), nt.nodes.get(node_name)
+        if out is not None and node is not None:
+            sock = next((s for s in node.outputs if s.identifier == ident), None)
+            if sock is not None:
+                nt.links.new(sock, out.inputs["Surface"])
     if "btf_guard_from" in mat:
         del mat["btf_guard_from"]
+
+
+# ---------------------------------------------------------------------------
+# what each engine shows (the Material panel's line, the apply operator's and the render's warning)
+# ---------------------------------------------------------------------------
+
+ENGINES = (("CYCLES", "Cycles"), ("EEVEE", "EEVEE"))
+SHOWS = {"osl": "OSL (CPU only)", "realtime": "exact node group", "closures": "native closures",
+         "damaged": "magenta (damaged images)", "other": "a non-BTF shader", None: "nothing (black)"}
+
+
+def engine_output(mat, target):
+    """The Material Output Blender renders ``mat`` with in engine ``target`` ("CYCLES" | "EEVEE"): an output of
+    exactly that target before one for "ALL", the active one among equals (as Blender's
+    ``ntreeShaderOutputNode`` picks it), or None."""
+    best = None
+    for n in _outputs(mat):
+        if n.target not in (target, "ALL"):
+            continue
+        if best is None or (best.target == "ALL" and n.target == target) or \
+                (best.target == n.target and n.is_active_output and not best.is_active_output):
+            best = n
+    return best
+
+
+def engine_source(mat, target):
+    """What ``mat`` renders in engine ``target``: "osl" (the BTF script node), "realtime" (the exact factor
+    group), "closures", "damaged" (the guard's magenta), "other", or None (no output, or nothing linked)."""
+    out = engine_output(mat, target)
+    if out is None or not out.inputs["Surface"].is_linked:
+        return None
+    node = out.inputs["Surface"].links[0].from_node
+    if node.name == BROKEN_NODE:
+        return "damaged"
+    if node.bl_idname == "ShaderNodeScript" and node.get("btf_osl"):
+        return "osl"
+    tree = getattr(node, "node_tree", None)
+    if node.bl_idname == "ShaderNodeGroup" and tree is not None:
+        if tree.get("btf_closure_dir"):
+            return "closures"
+        if tree.get(FACTOR_PROP):
+            return "realtime"
+    return "other"
+
+
+def engine_summary(mat):
+    """One line: what each engine shows of ``mat`` ("Cycles: OSL (CPU only) · EEVEE: exact node group")."""
+    def shows(target):
+        src = engine_source(mat, target)
+        if target == "EEVEE" and src == "osl":
+            src = None                                  # EEVEE has no OSL: the script node renders black
+        return SHOWS.get(src, SHOWS["other"])
+    return " · ".join(f"{label}: {shows(t)}" for t, label in ENGINES)
+
+
+def _engine_target(scene):
+    eng = scene.render.engine
+    return "CYCLES" if eng == "CYCLES" else "EEVEE" if eng.startswith("BLENDER_EEVEE") else None
+
+
+def engine_warning(mat, scene):
+    """Why ``mat`` shows nothing useful in ``scene``'s active engine and what to change, or None."""
+    target = _engine_target(scene)
+    if target is None:
+        return None
+    src = engine_source(mat, target)
+    if target == "EEVEE":
+        if src == "osl":
+            return "EEVEE has no OSL: this material renders black there; re-apply the OSL path (it adds the exact " \
+                   "node group for EEVEE) or use Real-time / Native closures"
+        if src is None:
+            return "no Material Output for EEVEE: this material renders black there"
+        return None
+    if src is None:
+        return "no Material Output for Cycles: this material renders black there"
+    if src == "osl":
+        if not getattr(scene.cycles, "shading_system", False):
+            return "Open Shading Language is off (Render › Shading System): the OSL shader renders black; " \
+                   "turn it on, or render in EEVEE (exact node group)"
+        if getattr(scene.cycles, "device", "CPU") == "GPU":
+            return "OSL needs Cycles' CPU device (a GPU runs no OSL, OptiX has no trace() or file lookups for " \
+                   "it): set Device to CPU, or use Real-time / Native closures on the GPU"
+    return None
+
+
+_warned = set()
 
 
 def factor_folders(mat):
@@ -128,9 +227,28 @@ def check_scene(scene):
     return bad
 
 
+def warn_engines(scene):
+    """One stderr line per material of the scene (once per material, engine and warning) that renders nothing
+    useful in the active engine (:func:`engine_warning`); returns {material name: warning}."""
+    mats = {s.material for o in scene.objects for s in getattr(o, "material_slots", []) if s.material}
+    out = {}
+    for mat in mats:
+        if not mat.get("btf_path"):
+            continue
+        w = engine_warning(mat, scene)
+        if w:
+            out[mat.name] = w
+            key = (mat.name, scene.render.engine, w)
+            if key not in _warned:
+                _warned.add(key)
+                print(f"warning: material {mat.name!r}: {w}", file=sys.stderr, flush=True)
+    return out
+
+
 @bpy.app.handlers.persistent
 def _on_render_pre(scene, *_):
     check_scene(scene)
+    warn_engines(scene)
 
 
 def register():

@@ -144,10 +144,39 @@ def factor_dir_for(source, path="osl", cache_dir=None):
     raise BTFError("no factor images could be made", source)   # unreachable: the FMF plan always returns
 
 
+def eevee_factor_dir(source, osl_dir, cache_dir=None):
+    """The factor folder of an OSL material's EEVEE output (EEVEE has no OSL): the OSL folder when the exact
+    real-time group evaluates it, else an FMF-8 compression of ``source`` made beside it
+    (``<source>.fmf8.factors``, as the real-time path makes from a measured BTF: the OSL folder of a small
+    measured BTF is its raw table); None for a raw-table factor folder chosen as the source (nothing to
+    compress). ``cache_dir``: see :func:`derived_base`."""
+    from .osl_material import realtime_reason
+    from ..btf_addon.render import factor_images as fi
+    if realtime_reason(osl_dir) is None:
+        return osl_dir
+    source = os.path.abspath(os.fspath(source))
+    if describe_source(source)["kind"] == "factors":
+        return None         # a folder of raw-table images holds no BTF to compress: no EEVEE output
+    out = derived_base(source, cache_dir) + ".fmf8.factors"
+    if os.path.isfile(os.path.join(out, fi.MANIFEST)):
+        try:
+            fi.check_factor_files(out)
+            return out
+        except BTFError:
+            pass            # made by us and damaged since: made again
+    from ..btf_addon.compress import encode, load_methods
+    from ..btf_addon.formats import open_btf
+    load_methods()
+    params = dict(REALTIME_FROM_MEASURED)
+    fi.write_factor_images(encode(open_btf(source), params.pop("method"), **params), out)
+    return out
+
+
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic", cache_dir=None,
                    light_kinds=None):
     """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
-    ``closure_views``: how the closures path combines views ("stochastic" | "blend"); ``light_kinds``: the
+    ``closure_views``: how the closures path combines views ("stochastic" | "values" | "blend",
+    ``nodegroups.build_closure_group``); ``light_kinds``: the
     real-time group's light kinds (None: every slot a sun or a point light; see
     ``nodegroups.build_realtime_group``); ``cache_dir``: see :func:`derived_base`."""
     from . import nodegroups
@@ -162,7 +191,9 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
                                                   scene, light_kinds=light_kinds)
     if path == "osl":
         from . import osl_material
-        mat = osl_material.build_osl_material(name, factor_dir_for(source, "osl", cache_dir), scene)
+        osl_dir = factor_dir_for(source, "osl", cache_dir)
+        mat = osl_material.build_osl_material(name, osl_dir, scene, eevee=eevee_factor_dir(source, osl_dir, cache_dir),
+                                              eevee_lights=max_lights)
         mat[nodegroups.PATH_PROP] = "osl"
         return mat
     raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")

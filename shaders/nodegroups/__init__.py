@@ -108,7 +108,10 @@ from .coverage import (  # noqa: F401
     _wang_neighbours)
 from .closures import (  # noqa: F401
     CLOSURE_FILTERS,
+    GROUP_VIEWS,
+    NUMPY_VIEWS,
     _closure_cover_offsets,
+    check_group_views,
     build_closure_group,
     build_closure_material,
     ensure_closure_dir)

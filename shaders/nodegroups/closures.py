@@ -28,6 +28,18 @@ from .tree import (
 
 
 CLOSURE_FILTERS = ("linear", "bilinear")
+# how the group combines the 3 nearest views: the numpy model's combinations (closurefit.VIEW_COMBINATIONS:
+# "stochastic", "blend" = the parameters blended) and "values", the 3 views' closures mixed by their weights,
+# whose numpy truth is the "stochastic" one (its expectation, Σ_k w_k·f_k)
+GROUP_VIEWS = ("stochastic", "values", "blend")
+NUMPY_VIEWS = {"stochastic": "stochastic", "values": "stochastic", "blend": "blend"}
+
+
+def check_group_views(views):
+    """``views`` if the closure group builds it (``GROUP_VIEWS``), else one BTFError."""
+    if views not in GROUP_VIEWS:
+        raise BTFError(f"unknown closure view combination {views!r} ({', '.join(GROUP_VIEWS)})")
+    return views
 
 
 def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None, neighbours=None):
@@ -70,9 +82,13 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
       Σ_k w_k·f_k, the BTF-value interpolation of the reference renderer, and it costs one view's
       fetches and closures; the choice adds noise that converges with the samples, like the
       lighting's (Cycles; EEVEE accumulates it over its TAA samples).
+    * ``"values"``: the 3 views' closure pairs mixed by w_k through two Mix Shader nodes (linear in
+      radiance: exactly Σ_k w_k·closures_k, the stochastic mode's expectation and the reference's
+      value interpolation), noise-free at any sample count (EEVEE viewport); 3 views' fetches and
+      closures (numpy truth: ``eval_points(views="stochastic")``, ``NUMPY_VIEWS``).
     * ``"blend"``: the parameters of the 3 views blended with w_k, then one closure pair:
-      noise-free at any sample count (EEVEE viewport), 3 views' fetches, and between views
-      an approximation of the value interpolation (blended normals and roughness).
+      noise-free, 3 views' fetches, one pair's closures, and between views an approximation of the
+      value interpolation (blended normals and roughness; numpy: ``eval_points(views="blend")``).
 
     Through a coverage ID map the 4 output-grid taps are read through the map, the atlases
     Closest at their source texels and blended per corner. With ``fast_path`` and the
@@ -92,8 +108,8 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     ``frame_rotation`` the local frame is turned by corner 0's α (the map's alpha) for the view
     lookup and the fitted normal (``_rotate_frame``).
     """
-    from ...btf_addon.compress.closurefit import check_views, read_closure_manifest
-    check_views(views)
+    from ...btf_addon.compress.closurefit import read_closure_manifest
+    check_group_views(views)
     if texture_filter not in CLOSURE_FILTERS:
         raise BTFError(f"unknown closure texture filter {texture_filter!r} ({', '.join(CLOSURE_FILTERS)})")
     closure_dir = os.path.abspath(os.fspath(closure_dir))
@@ -174,20 +190,31 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
         wv = [w0, w1, t.math("SUBTRACT", t.math("SUBTRACT", 1.0, w0), w1)]
 
     def closures():
-        """The Diffuse + GGX pair of the parameters ``params`` reads (shader socket)."""
+        """The Diffuse + GGX pair of the parameters ``params`` reads (shader socket); with ``"values"`` views
+        the 3 views' pairs mixed by their weights."""
         if views == "stochastic":
-            albedo, spec, nrm, rough = params(chosen)
-        else:
-            albedo = spec = nrm = rough = None
-            for k in range(3):
-                ca, aa, cn, an = params(origins[k])
-                # weighted sums as multiply-adds: one node per term and view
-                w = wv[k]
-                w3 = t.combine(w, w, w)
-                albedo = _vmadd(t, ca, w3, albedo)
-                nrm = _vmadd(t, cn, w3, nrm)
-                spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
-                rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
+            return closure_pair(*params(chosen))
+        if views == "values":
+            pairs = [closure_pair(*params(origins[k])) for k in range(3)]
+            # Σ w_k·pair_k as two Mix Shaders (linear in radiance): (1 − w2)·mix(pair0, pair1, w1/(w0 + w1)) +
+            # w2·pair2; w0 + w1 = 0 (all weight on view 2): Blender's DIVIDE gives 0, and w2 = 1 takes pair 2
+            first = _branch(t, t.math("DIVIDE", w1, t.math("ADD", w0, w1)), pairs[0], pairs[1], "view weights 0-1")
+            return _branch(t, wv[2], first, pairs[2], "view weight 2")
+        # "blend": the 3 views' parameters blended with their weights, then one pair
+        albedo = spec = nrm = rough = None
+        for k in range(3):
+            ca, aa, cn, an = params(origins[k])
+            # weighted sums as multiply-adds: one node per term and view
+            w = wv[k]
+            w3 = t.combine(w, w, w)
+            albedo = _vmadd(t, ca, w3, albedo)
+            nrm = _vmadd(t, cn, w3, nrm)
+            spec = t.math("MULTIPLY", aa, w) if spec is None else t.math("MULTIPLY_ADD", aa, w, spec)
+            rough = t.math("MULTIPLY", an, w) if rough is None else t.math("MULTIPLY_ADD", an, w, rough)
+        return closure_pair(albedo, spec, nrm, rough)
+
+    def closure_pair(albedo, spec, nrm, rough):
+        """Diffuse (``albedo``) + GGX (grey ``spec``, ``rough``) with the fitted normal ``nrm`` (local frame)."""
         nx, ny, nz = t.separate(nrm)
         # not normalised here: both engines' closures normalise their normal input (Cycles'
         # svm_node_closure_bsdf: safe_normalize_fallback)
@@ -281,7 +308,7 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
 def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fast_path=True):
     """A material that is the native-closure BTF of a closure-image directory (or a BTF, fitted first).
 
-    ``views``: "stochastic" | "blend"; ``fast_path``: through an ID map, the Cycles group's B-hint branch
+    ``views``: "stochastic" | "values" | "blend" (``build_closure_group``); ``fast_path``: through an ID map, the Cycles group's B-hint branch
     (``build_closure_group``; False: per-corner only).
     """
     cdir = ensure_closure_dir(closure_dir_or_btf_dir)

@@ -97,10 +97,14 @@ from .env import (  # noqa: F401
     sync_environment,
     write_env_table)
 from .node import (  # noqa: F401
+    EEVEE_NODE,
+    EEVEE_PROP,
     _ensure_oslquery,
     _file_inputs,
     _install_light_hooks,
     _manifest,
+    add_eevee_output,
     build_osl_material,
     compile_node,
+    realtime_reason,
     regenerate)

@@ -103,7 +103,7 @@ def regenerate(node, lights):
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
                        area_samples=2, mip=True, level_dispatch="fetch", level_hint=True, wang_border=True,
-                       three_fetch=True):
+                       three_fetch=True, eevee="auto", eevee_lights=4):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -116,6 +116,11 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     ``level_dispatch``, ``level_hint``, ``wang_border``, ``three_fetch``: see :func:`generate_source`
     (``"block"``, ``level_hint=False``, ``wang_border=False``, ``three_fetch=False`` only to time the
     earlier shaders).
+
+    ``eevee``: the factor folder of the EEVEE output (:func:`add_eevee_output`: EEVEE has no OSL, the
+    script node alone renders black there), "auto" (default: ``factor_dir`` itself when the real-time group
+    evaluates it, :func:`realtime_reason`) or None (no EEVEE output; ``material["btf_eevee_dir"] = ""``,
+    which the panel and ``guard.engine_warning`` name); ``eevee_lights``: its lamp slots.
     """
     if level_dispatch not in LEVEL_DISPATCH:
         raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
@@ -156,7 +161,60 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     from ..lights import SIGNATURE_PROP
     mat[SIGNATURE_PROP] = sn[SIGNATURE_PROP]
     mat["btf_max_lights"] = -1 if max_lights is None else int(max_lights)
+    if eevee == "auto":
+        eevee = factor_dir if realtime_reason(factor_dir) is None else None
+    if eevee:
+        add_eevee_output(mat, eevee, scene, eevee_lights)
+    else:
+        mat[EEVEE_PROP] = ""
     return mat
+
+
+EEVEE_PROP = "btf_eevee_dir"      # the factor folder of an OSL material's EEVEE output ("": none)
+EEVEE_NODE = "BTF (exact node group, EEVEE)"
+
+
+def realtime_reason(factor_dir):
+    """Why the exact real-time group cannot evaluate the factor folder (the raw table, a non-RGB or
+    non-factor model), or None when it can; from factors.json only (what ``nodegroups._factor_manifest``
+    refuses)."""
+    from ..nodegroups import REALTIME_COLORS, REALTIME_SET_MODES
+    m = _manifest(factor_dir)
+    md = m.get("model") if isinstance(m.get("model"), dict) else {}
+    if md.get("set_mode") not in REALTIME_SET_MODES:
+        return f"the factor images are the raw table (set mode {md.get('set_mode')!r}), which the node group " \
+               "does not evaluate"
+    colour = md.get("color", {}).get("model") if isinstance(md.get("color"), dict) else None
+    if colour not in REALTIME_COLORS:
+        return f"colour model {colour!r} is not one the node group evaluates ({', '.join(REALTIME_COLORS)})"
+    if len(m.get("channels", ())) != 3:
+        return f"the node group needs RGB factors, these have {len(m.get('channels', ()))} channel(s)"
+    return None
+
+
+def add_eevee_output(mat, factor_dir, scene, max_lights=4):
+    """Give OSL material ``mat`` a Material Output for EEVEE (which has no OSL: its script node renders black
+    there) fed by the exact real-time group of ``factor_dir`` (``nodegroups.build_realtime_group``, EEVEE's
+    shape: the 4 mapped corners through an ID map), lit by the first ``max_lights`` scene lamps and by the
+    scene's world (``world_light``: suns + SH, refreshed when the world changes), and make the OSL output
+    Cycles'. ``factor_dir``: the OSL folder itself when the group evaluates it, else an FMF folder made from
+    the same source (``materials.build_material``). Returns the group node."""
+    from .. import nodegroups, world_light
+    from ..lights import wire_lights
+    factor_dir = os.path.abspath(os.fspath(factor_dir))
+    nt = mat.node_tree
+    for n in nt.nodes:
+        if n.bl_idname == "ShaderNodeOutputMaterial":
+            n.target = "CYCLES"
+    wl = world_light.world_light_for(scene, factor_dir)
+    group = nodegroups.build_realtime_group(f"BTF Real-time {mat.name} (Eevee)", factor_dir, max_lights,
+                                            fast_path=False, world=world_light._world_spec(wl))
+    node = nodegroups._engine_output(nt, group, EEVEE_NODE, "EEVEE", -400.0, "Emission")
+    mat[EEVEE_PROP] = factor_dir
+    # the world data follows the scene's world (world_light.refresh); it is measured on the material's folder
+    world_light.apply_to_material(mat, scene, wl, follow=True)
+    wire_lights(mat, scene, None if int(mat.get("btf_max_lights", -1)) < 0 else int(mat["btf_max_lights"]))
+    return node
 
 
 def _install_light_hooks():
