@@ -220,18 +220,27 @@ def _workers_param(params):
     return _int_param("workers", params.get("workers", 0), 0, 256)
 
 
-def _laf_block(Y, P, R, k, cands, iterations):
+# the LAF fitter: "vp" = variable projection with equal geometry merged (``lm.fit_lobes_vp``, issue 24),
+# "lm" = the joint Levenberg–Marquardt over albedos and shapes (``lm.fit_lobes``, the fit before it; kept
+# callable for benchmarks/bench_fits.py and the comparison tests)
+LAF_FITTER = "vp"
+
+
+def _laf_block(Y, P, R, k, cands, iterations, fitter=None):
     """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes)."""
-    return lm.fit_lobes(Y, P, R, k, cands, norm="max", iterations=iterations)
+    if (fitter or LAF_FITTER) == "lm":
+        return lm.fit_lobes(Y, P, R, k, cands, norm="max", iterations=iterations)
+    return lm.fit_lobes_vp(Y, P, R, k, cands, norm="max", iterations=iterations)
 
 
 def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTES, progress=None,
-                     workers=0):
+                     workers=0, fitter=None):
     """Fit LAF lobes to a whole BTF in texel blocks, memory bounded.
 
     The BTF (memmapped or not) is read one block of texel rows at a time
-    (``block_bytes`` of float64 data); each block is one LM problem set
-    (``lm.fit_lobes``, which batches it to cache size). Blocks go to
+    (``block_bytes`` of float64 data); each block is one problem set
+    (``lm.fit_lobes_vp``, which batches it to cache size; ``fitter="lm"`` or
+    ``LAF_FITTER`` selects the joint LM of ``lm.fit_lobes``). Blocks go to
     ``workers`` processes (0 = every core, see ``parallel.n_workers``); the
     result does not depend on the number of workers. This is also the
     benchmark hook of ``benchmarks/``.
@@ -259,8 +268,14 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     blocks = list(_row_blocks(btf, M * nc * 8 * 2, block_bytes))
     # automatic: a small fit is done before worker processes would have started
     nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
-    tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations) for y0, y1 in blocks)
+    fitter = fitter or LAF_FITTER      # resolved here: worker processes do not see a changed global
+    tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations, fitter)
+             for y0, y1 in blocks)
     results = []
+    from ..tasks import progress as _progress
+    bar = _progress.pass_progress(len(blocks)) if progress is None else None   # the worker job's line
+    if bar:
+        bar.advance(0)
     for (y0, y1), res in zip(blocks, parallel.ordered_map(_laf_block, tasks, nw)):
         sl = slice(y0 * btf.width, y1 * btf.width)
         out["rho_d"][sl] = res["rho_d"]
@@ -270,6 +285,8 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
         results.append(res)
         if progress is not None:
             progress(y1 * btf.width, T)
+        if bar:
+            bar.advance()
     return out, results
 
 

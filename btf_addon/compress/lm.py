@@ -252,7 +252,7 @@ def canonicalize(rho_s, C, eta, norm, init_dir):
     return rho_s, C
 
 
-def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None):
+def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None):
     """Greedy choice of starting lobes among shared candidates, linear parts in closed form.
 
     Parameters
@@ -262,6 +262,8 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None):
         ``(C (B, K, 3), n (K,))`` (see :func:`candidate_arrays`).
     cand_values : optional (K, M) lobe values of shared candidates (``candidate_values``), computed
         once for all batches of a fit.
+    solver : the batched solver of the small systems (default :func:`spd_solve`;
+        :func:`fit_lobes_vp` passes :func:`solve_small`).
 
     Returns ``rho_d (B, nc), rho_s (B, k, nc), C (B, k, 3), eta (B, k)``.
 
@@ -283,7 +285,8 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None):
     yy = np.einsum("bmc,bmc->b", Y, Y)
     RY = Rb[:, :, None] * Y                                              # (B, M, nc)
     if shared:
-        cand_y = np.swapaxes(RY, 1, 2) @ Sc.T                            # (B, nc, K)
+        # one GEMM over all items (a stacked matmul would loop over them with skinny products)
+        cand_y = (np.ascontiguousarray(np.swapaxes(RY, 1, 2)).reshape(B * nc, M) @ Sc.T).reshape(B, nc, -1)
         cand_d = (Rb * Rb) @ (Sc * Sc).T                                 # (B, K)
     else:
         cand_y = np.swapaxes(RY, 1, 2) @ np.swapaxes(Sc, 1, 2)
@@ -295,7 +298,10 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None):
         Fb = np.stack(base, axis=1) if q0 else np.zeros((B, 0, M))       # (B, q0, M)
         Gb = Fb @ np.swapaxes(Fb, 1, 2)                                  # (B, q0, q0)
         by = Fb @ Y                                                      # (B, q0, nc)
-        cross = (Fb * Rb[:, None, :]) @ (Sc.T if shared else np.swapaxes(Sc, 1, 2))   # (B, q0, K)
+        if shared:
+            cross = ((Fb * Rb[:, None, :]).reshape(B * q0, M) @ Sc.T).reshape(B, q0, -1)   # (B, q0, K)
+        else:
+            cross = (Fb * Rb[:, None, :]) @ np.swapaxes(Sc, 1, 2)
         K = len(ec)
         q = q0 + 1
         G = np.zeros((B, K, q, q))
@@ -308,7 +314,7 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None):
         by_all[:, :, q0] = np.swapaxes(cand_y, 1, 2)
         tr = np.trace(G, axis1=2, axis2=3)
         Greg = G + (eps * tr + 1e-300)[..., None, None] * np.eye(q)
-        x = spd_solve(Greg, by_all)                                # (B, K, q, nc)
+        x = (spd_solve if solver is None else solver)(Greg, by_all)   # (B, K, q, nc)
         x = np.maximum(x, 0.0)
         cost = (yy[:, None] - 2 * np.einsum("bkqc,bkqc->bk", x, by_all)
                 + np.einsum("bkqc,bkqr,bkrc->bk", x, G, x))
@@ -577,3 +583,411 @@ def summarize(results, n_meas):
             "final_cost_max": float(cost.max()) if len(cost) else 0.0,
             "lm_rmse_mean": float(rms.mean()) if len(rms) else 0.0,
             "lm_rmse_max": float(rms.max()) if len(rms) else 0.0}
+
+
+# ---------------------------------------------------------------------------
+# Variable projection (issue 24): the albedos exact at every step, equal geometry merged
+# ---------------------------------------------------------------------------
+#
+# The model is linear in the albedos x = (rho_d, rho_s) (q = [diffuse] + k unknowns per channel) and
+# nonlinear only in the lobe shapes theta = (C_j, eta_j) (4 per lobe). Variable projection fits theta
+# alone: for every trial theta the albedos are the exact non-negative least-squares solution
+# (:func:`nnls_small`), so each accepted step carries the best albedos for its shapes and the search
+# runs in 4k dimensions instead of 4k + q·nc. The theta step is Kaufman's: the Gauss-Newton step of the
+# full problem with the free albedos eliminated (solving the full normal equations with the damping on
+# theta only and the albedos at their bound held), built from the same Gram matrix of the Jacobian
+# basis as the joint LM. Measured on corduroy (64 texels of the 256² sample, 2 lobes): 10.3 iterations
+# at ``ftol`` 1e-4 to a lower cost than the joint LM reaches in 20.9 at 1e-6.
+#
+# Pairs with the same geometry P (a view/light swap when both use one sampling: v∘l = l∘v; the pole
+# view, where only l_z counts) are merged exactly (:func:`merge_equal_geometry`): the lobes see P only,
+# so their squared residuals add up to one weighted residual plus a constant.
+
+VP_FTOL = 1e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
+
+
+def merge_equal_geometry(P, R, Y):
+    """Merge measurements with bitwise-equal geometry rows into one weighted measurement each.
+
+    For the pairs ``m`` of a group with one ``P``, the model is ``R_m g`` with the same ``g``, and
+    ``Σ_m (R_m g - y_m)² = (R' g - y')² + Σ_m (y_m - R_m ŷ)²`` with ``R' = sqrt(Σ R_m²)``,
+    ``ŷ = Σ R_m y_m / R'²`` and ``y' = R' ŷ``: the fit sees ``(P', R', Y')`` and the constant is added
+    to its cost (computed from the residuals against ``ŷ``, so without cancellation).
+
+    Parameters: ``P (M, 3)``, ``R (M,)`` or ``(B, M)``, ``Y (B, M, nc)``.
+    Returns ``P' (M', 3)``, ``R' (M',)`` or ``(B, M')``, ``Y' (B, M', nc)``, ``offset (B,)``
+    (0.5 Σ of the within-group residuals), or None when no two rows are equal.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    groups = _geometry_groups(P)
+    if groups is None:
+        return None
+    Pm, grp = groups
+    R = np.asarray(R, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    B, M, nc = Y.shape
+    Mg = len(Pm)
+    Rb = np.broadcast_to(R, (B, M))
+    # group sums with bincount over the flattened (item, group) index
+    flat = (np.arange(B)[:, None] * Mg + grp[None, :]).ravel()
+    if R.ndim == 1:
+        W = np.broadcast_to(np.bincount(grp, weights=R * R, minlength=Mg), (B, Mg))
+    else:
+        W = np.bincount(flat, weights=(Rb * Rb).ravel(), minlength=B * Mg).reshape(B, Mg)
+    RY = np.stack([np.bincount(flat, weights=(Rb * Y[:, :, c]).ravel(), minlength=B * Mg)
+                   for c in range(nc)], axis=-1).reshape(B, Mg, nc)
+    Rm = np.sqrt(W)
+    pos = W > 0
+    yhat = np.where(pos[:, :, None], RY / np.where(pos, W, 1.0)[:, :, None], 0.0)    # (B, M', nc)
+    Ym = Rm[:, :, None] * yhat
+    # 0.5 Σ y² - 0.5 Σ y'² (exact algebra); where that cancels to below 1e-6 of the energy (data the
+    # lobes fit exactly), from the residuals against ŷ instead, so no digit is lost
+    yf = Y.reshape(B, -1)
+    ym = Ym.reshape(B, -1)
+    e_all = np.einsum("bm,bm->b", yf, yf)
+    offset = 0.5 * (e_all - np.einsum("bm,bm->b", ym, ym))
+    near = np.nonzero(~(offset > 1e-6 * 0.5 * e_all))[0]
+    if len(near):
+        res = Y[near] - Rb[near][:, :, None] * np.take(yhat[near], grp, axis=1)
+        offset[near] = 0.5 * np.einsum("bmc,bmc->b", res, res)
+    Rout = Rm[0] if R.ndim == 1 else Rm
+    return Pm, Rout, Ym, offset
+
+
+def solve_small(A, b):
+    """Solve a stack of small well-posed systems ``A (..., P, P) x = b (..., P[, nrhs])``.
+
+    Jacobi-scaled (unit diagonal: unknowns in different units stay scale-free), then LAPACK's LU
+    through ``np.linalg.solve``, one tiny system after another in C: ~20 × faster than the Python
+    loop of :func:`spd_solve` for P = 17 under single-threaded BLAS. A stack LAPACK finds singular or
+    a result that is not finite falls back to :func:`spd_solve` (modified Cholesky, always solvable).
+    """
+    vec = b.ndim == A.ndim - 1
+    dg = np.diagonal(A, axis1=-2, axis2=-1)
+    d = np.sqrt(np.where(np.isfinite(dg) & (dg > 0), dg, 1.0))
+    As = A / (d[..., :, None] * d[..., None, :])
+    bs = (b / d) if vec else (b / d[..., None])
+    try:
+        x = np.linalg.solve(As, bs[..., None] if vec else bs)
+        x = x[..., 0] if vec else x
+        if np.all(np.isfinite(x)):
+            return (x / d) if vec else (x / d[..., None])
+    except np.linalg.LinAlgError:
+        pass
+    return spd_solve(A, b)
+
+
+_GROUPS_CACHE = {}
+
+
+def _geometry_groups(P):
+    """``(P' (M', 3), group (M,))`` of the bitwise-equal rows of ``P`` in first-seen order, or None
+    if all rows differ; the last few geometries are cached (every block of a fit has the same P)."""
+    key = (P.shape, P.tobytes())
+    hit = _GROUPS_CACHE.get(key)
+    if hit is not None:
+        return hit[0]
+    Pu, first, inv = np.unique(P, axis=0, return_index=True, return_inverse=True)
+    inv = inv.ravel()
+    if len(Pu) == len(P):
+        out = None
+    else:
+        order = np.argsort(first, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        out = (Pu[order], rank[inv])
+    if len(_GROUPS_CACHE) >= 4:
+        _GROUPS_CACHE.clear()
+    _GROUPS_CACHE[key] = (out,)
+    return out
+
+
+def _subset_masks(q):
+    """Every non-empty subset of ``q`` unknowns as a boolean array (2^q - 1, q)."""
+    n = np.arange(1, 1 << q)
+    return ((n[:, None] >> np.arange(q)[None]) & 1).astype(bool)
+
+
+def nnls_small(G, b, cap=None):
+    """Exact non-negative least squares for a few unknowns, batched over items and right-hand sides.
+
+    ``min_x 0.5 xᵀGx - bᵀx`` subject to ``x >= 0`` for Gram matrices ``G (B, q, q)`` and
+    ``b (B, q, nc)``. Where the unconstrained solution is ≥ 0 it is the answer; elsewhere every active
+    set (2^q - 1, q <= 5) is solved on its support and the feasible one of lowest objective is the
+    optimum (the NNLS optimum is the unconstrained solution on its own support), or 0 if none is
+    below 0. ``cap (B, q)``: upper bounds, applied by clipping the chosen solution (meant never to
+    bind; see ``RHO_CAP``). Returns ``x (B, q, nc)``.
+    """
+    B, q, nc = b.shape
+    # a ridge of 1e-12 of the trace keeps a dead lobe's zero column solvable (its unknown comes out 0)
+    ridge = (1e-12 * np.abs(np.trace(G, axis1=1, axis2=2)) + 1e-300)[:, None, None] * np.eye(q)
+    x = solve_small(G + ridge, b)
+    fine = np.all(np.isfinite(x) & (x >= 0), axis=1)                   # (B, nc)
+    hard = np.nonzero(~np.all(fine, axis=1))[0]
+    if len(hard):
+        Gh, bh = G[hard], b[hard]
+        masks = _subset_masks(q)                                        # (S, q)
+        mm = (masks[:, :, None] & masks[:, None, :]).astype(G.dtype)
+        Gs = (Gh[:, None] * mm[None] + np.eye(q)[None, None] * (~masks)[None, :, :, None]
+              + ridge[hard][:, None] * masks[None, :, :, None])
+        xs = solve_small(Gs, bh[:, None] * masks[None, :, :, None])       # (h, S, q, nc)
+        xs = np.where(np.isfinite(xs), xs, -1.0)
+        feas = np.all(xs >= 0, axis=2)
+        obj = 0.5 * np.einsum("bsic,bij,bsjc->bsc", xs, Gh, xs) - np.einsum("bsic,bic->bsc", xs, bh)
+        obj = np.where(feas & np.isfinite(obj), obj, np.inf)
+        best = np.argmin(obj, axis=1)                                   # (h, nc)
+        xb = np.take_along_axis(xs, best[:, None, None, :], axis=1)[:, 0]
+        none = ~(np.take_along_axis(obj, best[:, None, :], axis=1)[:, 0] < 0)
+        xb = np.where(none[:, None, :], 0.0, xb)
+        x[hard] = np.where(fine[hard][:, None, :], x[hard], xb)
+    if cap is not None:
+        x = np.minimum(x, cap[:, :, None])
+    return x
+
+
+def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
+                 ftol=VP_FTOL, gtol=1e-7, init=None, merge=True):
+    """:func:`fit_lobes` by variable projection: same arguments, same result dict.
+
+    ``merge``: merge equal geometry rows first (:func:`merge_equal_geometry`; exact, the reported
+    ``cost`` is that of the original data). Items are solved in batches of about
+    ``BATCH_MEASUREMENTS`` measurements; no item's result depends on the batch it is in.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    B, M0 = Y.shape[:2]
+    groups = _geometry_groups(np.asarray(P, dtype=np.float64)) if merge else None
+    Mm = M0 if groups is None else len(groups[0])
+    step = max(1, BATCH_MEASUREMENTS // max(1, Mm))
+    per_item_cands = isinstance(candidates, tuple) and len(candidates) == 2 and np.ndim(candidates[0]) == 3
+    Pfit = P if groups is None else groups[0]
+    cv = None if per_item_cands or init is not None else candidate_values(Pfit, candidates)
+    parts = []
+    for s in range(0, B, step):
+        sl = slice(s, s + step)
+        Yb = Y[sl]
+        Rs = R[sl] if R.ndim == 2 else R
+        # the albedo bound comes from the original measurements (see _fit_lobes_batch)
+        ymax = np.max(np.max(np.abs(Yb), axis=2) / np.maximum(_rows(Rs, len(Yb)), 1e-2), axis=1)
+        offset = None
+        if groups is not None:
+            _, Rs, Yb, offset = merge_equal_geometry(P, Rs, Yb)
+        cands = (candidates[0][sl], candidates[1]) if per_item_cands else candidates
+        ini = None if init is None else tuple(np.asarray(a)[sl] for a in init)
+        parts.append(_fit_lobes_vp_batch(Yb, Pfit, Rs, k, cands, norm, diffuse,
+                                         iterations, ftol, gtol, ini, cv, offset, ymax))
+    if len(parts) == 1:
+        return parts[0]
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def _vp_linear(s, Ra, buf, yy, cap_q, diffuse, exact_below=1e-6):
+    """Exact NNLS albedos for lobe values ``s (b, k, M)``: ``x (b, q, nc)`` and the cost ``(b,)``.
+
+    ``buf (b, nc + q, M)`` holds the channel-major data in its first ``nc`` rows; the basis
+    ``Phi = [R] + [R s_j]`` is written below them, so one Gram product gives ``PhiᵀPhi`` and
+    ``Phiᵀy``. The cost is ``0.5 yy - Σ xᵀby + 0.5 Σ xᵀGx`` from those sums; where that is below
+    ``exact_below`` of ``0.5 yy`` (where the sums' cancellation would lose digits) it is recomputed
+    from the residual itself.
+    """
+    b, k, M = s.shape
+    nc = buf.shape[1] - k - (1 if diffuse else 0)
+    qd = 1 if diffuse else 0
+    if diffuse:
+        buf[:, nc] = Ra
+    np.multiply(s, Ra[:, None], out=buf[:, nc + qd:])
+    Ge = buf @ np.swapaxes(buf, 1, 2)
+    G = Ge[:, nc:, nc:]
+    by = Ge[:, nc:, :nc]                                                # (b, q, nc)
+    x = nnls_small(G, by, cap_q)
+    cost = 0.5 * yy - np.einsum("bqc,bqc->b", x, by) + 0.5 * np.einsum("bqc,bqr,brc->b", x, G, x)
+    near = np.nonzero(~(cost > exact_below * 0.5 * yy))[0]
+    if len(near):
+        r = np.swapaxes(x[near], 1, 2) @ buf[near, nc:]                 # (n, nc, M)
+        r -= buf[near, :nc]
+        rr = r.reshape(len(near), -1)
+        cost[near] = 0.5 * np.einsum("bm,bm->b", rr, rr)
+    return x, cost
+
+
+def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
+                        ftol=VP_FTOL, gtol=1e-7, init=None, cand_values=None, offset=None, ymax=None):
+    """One batch of :func:`fit_lobes_vp` (see :func:`_fit_lobes_batch` for parameters and result).
+
+    ``offset (B,)``: a constant part of each item's cost (merged measurements); the stopping tests
+    use the full cost. ``ymax (B,)``: the items' largest ``|y| / R`` for the albedo bound.
+    """
+    Y = np.asarray(Y, dtype=np.float64)
+    B, M, nc = Y.shape
+    qd = 1 if diffuse else 0
+    q = qd + k
+    nth = 4 * k                       # nonlinear unknowns: C_j (3) and eta_j per lobe
+    NL = q * nc                       # linear unknowns, index i * nc + c
+    NP = NL + nth
+    Q = q + nth                       # rows of the Jacobian basis F = [Phi; D]
+    offset = np.zeros(B) if offset is None else np.asarray(offset, dtype=np.float64)
+    Cc, _ = candidate_arrays(candidates, B)
+    init_dir = np.broadcast_to(Cc[..., 0, :], (B, 3))[:, None, :]
+    if init is None:
+        _, _, C, eta = initial_lobes(Y, P, R, k, candidates, diffuse, cand_values, solver=solve_small)
+    else:
+        C, eta = (np.array(a, dtype=np.float64) for a in init[2:])
+    lo_e, hi_e = np.log(N_MIN), np.log(N_MAX)
+    eta = np.clip(eta, lo_e, hi_e)
+    Rb = _rows(R, B)
+    if ymax is None:
+        ymax = np.max(np.abs(Y) / np.maximum(Rb, 1e-2)[:, :, None], axis=(1, 2))
+    cap = RHO_CAP * ymax + 1e-300
+    cap_q = np.concatenate([np.full((B, qd), np.inf), np.repeat(cap[:, None], k, axis=1)], axis=1)
+    _, C = canonicalize(np.zeros(C.shape[:2] + (1,)), C, eta, norm, init_dir)
+    Yt = np.ascontiguousarray(np.swapaxes(Y, 1, 2))                     # (B, nc, M)
+    yy = np.einsum("bcm,bcm->b", Yt, Yt)
+    scale = 0.5 * yy + offset                                           # 0.5 Σ y² of the original data
+    d, ld, s = _lobe_parts(P, C, eta)
+    # rows [data (nc); Phi (q); D (4k)] of the Jacobian basis and [data; Phi] of the trial basis:
+    # one Gram product each gives every sum an iteration needs
+    Fbuf = np.empty((B, nc + Q, M))
+    Tbuf = np.empty((B, nc + q, M))
+    Fbuf[:, :nc] = Yt
+    Tbuf[:, :nc] = Yt
+    x, cost = _vp_linear(s, Rb, Tbuf, yy, cap_q, diffuse)                # cost without the offset
+    lam = np.full(B, LAM0)
+    nu = np.full(B, 2.0)
+    iters = np.zeros(B, dtype=np.int64)
+    status = np.full(B, 2, dtype=np.int64)
+    bad_start = ~(np.isfinite(cost) & np.all(np.isfinite(x), axis=(1, 2)))
+    if np.any(bad_start):
+        x[bad_start] = 0.0
+        cost[bad_start] = 0.5 * yy[bad_start]
+        status[bad_start] = 1
+    status[(cost + offset <= 1e-24 * scale + 1e-300) & ~bad_start] = 0
+    PT = np.ascontiguousarray(P.T)
+    eye_p = np.eye(NP, dtype=bool)
+    th_idx = NL + np.arange(nth)
+    ii = np.arange(nth)
+    lobe_of = ii // 4                                                   # lobe of each theta unknown
+    is_eta = (ii % 4) == 3
+    eta_idx = th_idx[is_eta]
+    eye_nc = np.eye(nc)[None, None, :, None, :]
+    act = np.nonzero(status == 2)[0]
+    # working copies of the active items, compacted when the active set shrinks (the buffers'
+    # data rows with them)
+    w_idx = np.arange(B)
+    Ra, yya = Rb, yy
+    Ld, Lld, Ls = d, ld, s
+    for _ in range(int(iterations)):
+        if len(act) == 0:
+            break
+        a = act
+        b_ = len(a)
+        if b_ != len(w_idx):
+            kr = np.isin(w_idx, a)
+            w_idx, Ra, yya = w_idx[kr], Ra[kr], yya[kr]
+            Ld, Lld, Ls = Ld[kr], Lld[kr], Ls[kr]
+            Fbuf[:b_, :nc] = Yt[a]
+            Tbuf[:b_, :nc] = Yt[a]
+        ea, xa, Ca = eta[a], x[a], C[a]
+        cfull = cost[a] + offset[a]
+        dsdd, dsde = _lobe_grads(Ld, Lld, Ls, ea)
+        Fe = Fbuf[:b_]
+        F = Fe[:, nc:]
+        if diffuse:
+            F[:, 0] = Ra
+        np.multiply(Ls, Ra[:, None], out=F[:, qd:q])
+        for j in range(k):
+            sr = dsdd[:, j] * Ra
+            for i in range(3):
+                np.multiply(sr, PT[i], out=F[:, q + 4 * j + i])
+            np.multiply(dsde[:, j], Ra, out=F[:, q + 4 * j + 3])
+        Ge = Fe @ np.swapaxes(Fe, 1, 2)                                  # (b, nc + Q, nc + Q)
+        G = Ge[:, nc:, nc:]                                              # (b, Q, Q)
+        FY = Ge[:, nc:, :nc]                                             # (b, Q, nc)
+        Fr = G[:, :, :q] @ xa - FY                                      # <F_row, r_c>  (b, Q, nc)
+        Xth = xa[:, qd + lobe_of, :]                                    # (b, nth, nc): each column's albedo
+        # the full Gauss-Newton normal matrix JᵀJ over (albedos, theta)
+        JTJ = np.empty((b_, NP, NP))
+        JTJ[:, :NL, :NL] = (G[:, :q, None, :q, None] * eye_nc).reshape(b_, NL, NL)
+        JTJ[:, :NL, NL:] = (G[:, :q, None, q:] * np.swapaxes(Xth, 1, 2)[:, None, :, :]).reshape(b_, NL, nth)
+        JTJ[:, NL:, :NL] = np.swapaxes(JTJ[:, :NL, NL:], 1, 2)
+        JTJ[:, NL:, NL:] = G[:, q:, q:] * np.einsum("bpc,brc->bpr", Xth, Xth)
+        g = np.empty((b_, NP))
+        g[:, :NL] = Fr[:, :q].reshape(b_, NL)
+        g[:, NL:] = np.einsum("bpc,bpc->bp", Xth, Fr[:, q:])
+        diag = np.diagonal(JTJ, axis1=1, axis2=2).copy()
+        # albedos at their bound are held (the trial re-solves them); exponents at a bound whose
+        # descent leaves the box are frozen (projected LM)
+        frz = np.zeros((b_, NP), dtype=bool)
+        frz[:, :NL] = ~(xa.reshape(b_, NL) > 0)
+        eth = ea[:, lobe_of[is_eta]]
+        ge = g[:, eta_idx]
+        frz[:, eta_idx] = ((eth <= lo_e + 1e-12) & (ge > 0)) | ((eth >= hi_e - 1e-12) & (ge < 0))
+        g[frz] = 0.0
+        # first-order optimality of the projected problem (MINPACK's gtol) on the shape unknowns
+        rn = np.sqrt(np.maximum(2 * cfull, 1e-300))
+        gcos = np.max(np.abs(g[:, NL:]) / (np.sqrt(np.maximum(diag[:, NL:], 1e-300)) * rn[:, None]), axis=1)
+        done_g = gcos <= gtol
+        JTJ[frz[:, :, None] | frz[:, None, :]] = 0.0
+        dth = diag[:, NL:]
+        Dth = np.maximum(dth, 1e-12 * np.max(dth, axis=1, keepdims=True) + 1e-300)
+        # undamped albedo block with a 1e-12 ridge (a free but unobservable albedo stays solvable)
+        base = JTJ.copy()
+        base[:, eye_p] += np.where(frz, 1.0, 0.0)
+        base[:, np.arange(NL), np.arange(NL)] += 1e-12 * np.maximum(diag[:, :NL], 1e-300)
+        A = base.copy()
+        A[:, th_idx, th_idx] += lam[a, None] * Dth
+        bad = ~(np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(g), axis=1))
+        if np.any(bad):
+            A[bad] = np.eye(NP)
+            g[bad] = 0.0
+        delta = -solve_small(A, g)
+        dt = delta[:, NL:]
+        nC = Ca + dt[:, ~is_eta].reshape(b_, k, 3)
+        ne = np.clip(ea + dt[:, is_eta], lo_e, hi_e)
+        _, nC = canonicalize(np.zeros((b_, k, 1)), nC, ne, norm, init_dir[a])
+        nd, nld, ns = _lobe_parts(P, nC, ne)
+        nx, newc = _vp_linear(ns, Ra, Tbuf[:b_], yya, cap_q[a], diffuse)
+        ok = np.isfinite(newc) & (newc < cost[a]) & ~bad & np.all(np.isfinite(nx), axis=(1, 2))
+        iters[a] += 1
+        if np.any(ok):
+            o = a[ok]
+            if np.all(ok):
+                Ld, Lld, Ls = nd, nld, ns
+            else:
+                Ld[ok], Lld[ok], Ls[ok] = nd[ok], nld[ok], ns[ok]
+            C[o], eta[o], x[o] = nC[ok], ne[ok], nx[ok]
+            dec = cost[o] - newc[ok]
+            rel = dec / np.maximum(cfull[ok], 1e-300)
+            cost[o] = newc[ok]
+            dk = delta[ok]
+            pr = -(np.einsum("bp,bp->b", g[ok], dk) + 0.5 * np.einsum("bp,bpq,bq->b", dk, JTJ[ok], dk))
+            gain = dec / np.maximum(pr, 1e-300)
+            lam[o] = np.maximum(lam[o] * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(gain, 1.0) - 1.0) ** 3), 1e-12)
+            nu[o] = 2.0
+            th_old = np.concatenate([Ca[ok], ea[ok][:, :, None]], axis=2).reshape(len(o), nth)
+            small = np.max(np.abs(dt[ok]) / (np.abs(th_old) + 1e-6), axis=1) < 1e-9
+            conv = (rel <= ftol) | small | (cost[o] + offset[o] <= 1e-24 * scale[o] + 1e-300)
+            status[o[conv]] = 0
+        rej = a[~ok]
+        if len(rej):
+            # a rejected step at a minimum: the nearly undamped Gauss-Newton step predicts no gain
+            # above the rounding level of the cost
+            A0 = base[~ok]
+            A0[:, th_idx, th_idx] += 1e-9 * Dth[~ok]
+            A0[bad[~ok]] = np.eye(NP)
+            g0 = g[~ok]
+            d0 = -solve_small(A0, g0)
+            pred = -(np.einsum("bp,bp->b", g0, d0) + 0.5 * np.einsum("bp,bpq,bq->b", d0, JTJ[~ok], d0))
+            cr = cfull[~ok]
+            floor_c = 1e-6 * cr + 1e-14 * np.sqrt(4 * cr * scale[rej])
+            flat = np.isfinite(pred) & (pred <= floor_c) & ~bad[~ok]
+            status[rej[flat]] = 0
+        lam[rej] *= nu[rej]
+        nu[rej] *= 2.0
+        status[a[done_g & ~ok]] = 0
+        stall = rej[lam[rej] > LAM_MAX]
+        status[stall] = np.where(status[stall] == 0, 0, 1)
+        act = a[(status[a] == 2) & (lam[a] <= LAM_MAX)]
+    rho_d = x[:, 0, :].copy() if diffuse else np.zeros((B, nc))
+    rho_s = np.ascontiguousarray(x[:, qd:, :])
+    return {"rho_d": rho_d, "rho_s": rho_s, "C": C, "eta": eta, "cost": cost + offset,
+            "iterations": iters, "status": status}
