@@ -12,3 +12,16 @@ def blender_module(name):
 def rel_rmse(a, b, mask=None):
     """Relative RMSE of ``a`` against the truth ``b``."""
     return relative_rmse(b, a, mask)
+
+
+def sun_lit_sphere_floor(samples, size):
+    """``(scene, sphere, floor)``: a fresh scene with a sphere on a floor (8² grid), one sun (45°, 30°,
+    strength 3) and an orbit camera, set up for Cycles at ``samples`` spp and ``size`` (w, h) pixels: the
+    scene the farm and portability tests save, move and render."""
+    S = blender_module("scene")
+    scene = S.reset()
+    sphere, floor = S.build_scene_objects(scene, "sphere+floor", 8, 8)
+    S.add_light(scene, {"kind": "sun", "theta": 45.0, "phi": 30.0, "strength": 3.0})
+    S.add_camera(scene, {"kind": "orbit", "theta": 60.0, "phi": -90.0, "dist": 2.2})
+    S.setup_render(scene, "cycles", samples, size)
+    return scene, sphere, floor

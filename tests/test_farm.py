@@ -28,6 +28,7 @@ from btf_addon.fileio.imageio import read_exr, write_exr
 from btf_addon.render import factor_images as fi
 from btf_addon.synth.cli import run_synth
 from installed import isolated_blender_env
+from render_helpers import sun_lit_sphere_floor
 
 pytestmark = pytest.mark.bpy
 PATHS = ("osl", "realtime", "closures")
@@ -115,11 +116,7 @@ def _build(bpy, path, src, blend, btf_floor=False):
     S = importlib.import_module("btf_material.shaders.scene")
     AM = importlib.import_module("btf_material.operators.apply_material")
     C = importlib.import_module("btf_material.operators.collect")
-    scene = S.reset()
-    sphere, floor = S.build_scene_objects(scene, "sphere+floor", 8, 8)
-    S.add_light(scene, {"kind": "sun", "theta": 45.0, "phi": 30.0, "strength": 3.0})
-    S.add_camera(scene, {"kind": "orbit", "theta": 60.0, "phi": -90.0, "dist": 2.2})
-    S.setup_render(scene, "cycles", 2, (32, 24))
+    scene, sphere, floor = sun_lit_sphere_floor(2, (32, 24))
     scene.render.filepath = "//render"
     scene.cycles.shading_system = path == "osl"
     if path != "realtime":

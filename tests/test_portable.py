@@ -11,6 +11,7 @@ from btf_addon.capture import gonio
 from btf_addon.data.btf import write_native
 from btf_addon.compress import encode, load_methods
 from btf_addon.render import factor_images as fi
+from render_helpers import sun_lit_sphere_floor
 
 pytestmark = pytest.mark.bpy
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -61,11 +62,7 @@ def test_collect_move_render_identical(bpy, ext, tmp_path):
         S = importlib.import_module("btf_material.shaders.scene")
         AM = importlib.import_module("btf_material.operators.apply_material")
         C = importlib.import_module("btf_material.operators.collect")
-        scene = S.reset()
-        sphere, floor = S.build_scene_objects(scene, "sphere+floor", 8, 8)
-        S.add_light(scene, {"kind": "sun", "theta": 45.0, "phi": 30.0, "strength": 3.0})
-        S.add_camera(scene, {"kind": "orbit", "theta": 60.0, "phi": -90.0, "dist": 2.2})
-        S.setup_render(scene, "cycles", 4, (40, 32))
+        scene, sphere, floor = sun_lit_sphere_floor(4, (40, 32))
         AM.apply_btf_material([floor], "realtime", str(src / "plaster.factors"), scene)   # node-group path
         AM.apply_btf_material([sphere], "osl", str(src / "cord.factors"), scene)        # OSL path
         plane = S.build_plane(scene)

@@ -428,13 +428,18 @@ def run_batch(job_path, scene=None, log=None, pack=None):
                 summary = new_summary(job, [{"name": s["name"]} for s in job["shots"]] or
                                       [{"name": n} for n, _ in DEFAULT_SHOTS])
     finish_summary(summary, crash)
-    sheet = os.path.join(job["out"], CONTACT_SHEET_NAME)
+    return _write_with_sheet(summary, job["out"])
+
+
+def _write_with_sheet(summary, out):
+    """Write ``summary`` with its contact sheet (a sheet that cannot be made is recorded, not raised)."""
+    sheet = os.path.join(out, CONTACT_SHEET_NAME)
     try:
         contact_sheet(summary, sheet)
         summary["contact_sheet"] = sheet
     except (BTFError, OSError) as e:
         summary["contact_sheet_error"] = str(e)
-    write_summary(summary, job["out"])
+    write_summary(summary, out)
     return summary
 
 
@@ -525,14 +530,7 @@ def run_batch_cluster(job_path, scheduler, scene=None, pack=None, connect_timeou
         summary["shots"] += part["shots"]
     summary["jobs"] = [{k: r.get(k) for k in ("key", "status", "error", "resumed", "job_s", "host")} for r in rows]
     finish_summary(summary)
-    sheet = os.path.join(job["out"], CONTACT_SHEET_NAME)
-    try:
-        contact_sheet(summary, sheet)
-        summary["contact_sheet"] = sheet
-    except (BTFError, OSError) as e:
-        summary["contact_sheet_error"] = str(e)
-    write_summary(summary, job["out"])
-    return summary
+    return _write_with_sheet(summary, job["out"])
 
 
 def format_summary(summary):
