@@ -102,6 +102,11 @@ def run_one(label, fn, btf):
     out = {"run": label, "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
            "fit_rel": m["fit_rel"], "error_rel": m["error_rel"], "fit_rmse": m["fit_rmse"],
            "load_before": [round(x, 2) for x in la0], "load_after": [round(x, 2) for x in os.getloadavg()]}
+    fit = comp.info_.get("fit") if isinstance(comp.info_.get("fit"), dict) else None
+    if fit:      # the Lafortune fits' convergence summary (lm.summarize)
+        out["iterations_mean"] = round(fit.get("iterations_mean", 0.0), 3)
+        out["converged_fraction"] = fit.get("converged_fraction")
+        out["cpu_ms_per_texel"] = round(1e3 * cpu / max(1, btf.n_texels), 3)
     print(json.dumps(out), flush=True)
     return out
 

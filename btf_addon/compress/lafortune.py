@@ -71,6 +71,11 @@ N_GRID = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 # LAF start shapes (max-norm canonical): mirror, off-specular, two anisotropic, retro, normal
 LAF_SHAPES = ((-1.0, -1.0, 1.0), (-1.0, -1.0, 0.5), (-1.0, -0.5, 1.0), (-0.5, -1.0, 1.0),
               (1.0, 1.0, 1.0), (0.0, 0.0, 1.0))
+# the variable-projection fit's start shapes: those plus a flatter and a steeper off-specular, a
+# mirror lobe pulled toward the normal and a half-retro one. Measured on corduroy (3 × 64 texels from
+# the 64² and 256² samples, 2 lobes): 7.3–8.3 iterations instead of 8.6–10.3 and a 0.1–0.25 % lower
+# cost (the base set ended 0.1 % above the joint LM on the 64² texels)
+LAF_SHAPES_VP = LAF_SHAPES + ((-1.0, -1.0, 0.25), (-0.5, -0.5, 1.0), (-1.0, -1.0, 0.75), (0.5, 0.5, 1.0))
 
 # small, fast parameters for the shared stiff/extreme suite
 STIFF_PARAMS = {
@@ -201,8 +206,8 @@ def _laf_geometry(btf):
     return P, R
 
 
-def _laf_candidates():
-    return [(np.array(s), n) for s in LAF_SHAPES for n in N_GRID]
+def _laf_candidates(shapes=LAF_SHAPES):
+    return [(np.array(s), n) for s in shapes for n in N_GRID]
 
 
 def _laf_params(method, params, extra=()):
@@ -264,11 +269,11 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     T = btf.n_texels
     out = {"rho_d": np.zeros((T, nc)), "rho_s": np.zeros((T, k, nc)),
            "C": np.zeros((T, k, 3)), "log_n": np.zeros((T, k))}
-    cands = _laf_candidates()
+    fitter = fitter or LAF_FITTER      # resolved here: worker processes do not see a changed global
+    cands = _laf_candidates(LAF_SHAPES if fitter == "lm" else LAF_SHAPES_VP)
     blocks = list(_row_blocks(btf, M * nc * 8 * 2, block_bytes))
     # automatic: a small fit is done before worker processes would have started
     nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
-    fitter = fitter or LAF_FITTER      # resolved here: worker processes do not see a changed global
     tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations, fitter)
              for y0, y1 in blocks)
     results = []
