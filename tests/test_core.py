@@ -148,7 +148,7 @@ def test_slice_measured_and_interpolated():
     # midway between two measured lights on the same side of the hull: a blend of the two images
     l = b.lights.vectors[[0, 1]].mean(axis=0)
     img = b.slice(b.views.vectors[0], l)
-    il, wl = b.lights.interp_weights(l)
+    il, wl = b.lights.interp_weights(l, cosine=True)      # cosine-included: the cosine-free part is blended
     ref = sum(wl[k] * b.image(0, il[k]) for k in range(3))
     assert np.allclose(img, ref, atol=1e-6)
 

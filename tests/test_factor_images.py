@@ -195,7 +195,12 @@ def test_files_and_manifest(written):
         w = read_exr(d / m["lookup"][name]["weight"])
         n_dirs = len(comp.views if name == "view" else comp.lights)
         assert idx.min() >= 0 and idx.max() <= n_dirs - 1 and np.array_equal(idx, np.round(idx))
-        assert np.allclose(w.sum(-1), 1, atol=1e-6) and w.min() >= 0
+        # the light table of a cosine-included BTF holds the cosine-weighted weights (Sampling docstring)
+        ref = fi.lookup_tables(comp.views if name == "view" else comp.lights, m["lookup"]["size"],
+                               cosine=name == "light" and comp.cosine_included)[1]
+        assert np.allclose(w, ref, atol=1e-7) and w.min() >= 0
+        if name == "view":
+            assert np.allclose(w.sum(-1), 1, atol=1e-6)
     assert m["cosine_included"] is True and m["method"] == comp.method
     if m["cluster"] is not None:
         k = read_exr(d / m["cluster"]["file"])[..., 0]

@@ -696,6 +696,18 @@ def summarize(rows):
     return summ
 
 
+def summary_lines(summ):
+    """The text table of :func:`summarize`'s rows (one line per source and class)."""
+    lines = [f"{'source':<16} {'pairs':<10} {'n':>3}  {'mean err med/max':>17}  {'texel rRMSE med/max':>20}  "
+             f"{'ΔE2000 med/max':>15}"]
+    for d in summ:
+        lines.append(f"{d['source']:<16} {d['pairs']:<10} {d['n']:>3}  {100 * d['mean_rel_median']:7.2f}/"
+                     f"{100 * d['mean_rel_max']:6.2f} %  {100 * d['texel_rel_rmse_median']:8.2f}/"
+                     f"{100 * d['texel_rel_rmse_max']:7.2f} %  {d['delta_e2000_mean_median']:6.2f}/"
+                     f"{d['delta_e2000_mean_max']:6.2f}")
+    return lines
+
+
 def plot_validation(rows, path):
     """Errors against the angle to the nearest measured direction: three panels, one series per source."""
     import matplotlib
@@ -738,52 +750,70 @@ def add_validate_args(p):
     p.add_argument("--json", action="store_true")
 
 
-def cmd_validate(args):
+def baked_scene(btf, scene=None, obj=None):
+    """``(scene .blend, object name)`` a BTF was baked from (its manifest), the arguments overriding it;
+    None when either is unknown."""
+    meta = getattr(btf, "meta", {}) or {}
+    scene = scene or meta.get("scene")
+    obj = obj or meta.get("object")
+    return (scene, obj) if scene and obj else None
+
+
+def render_truth(base, scene, obj, out_dir, n_unmeasured=4, n_measured=2, samples=None):
+    """Cycles renders of the tiled geometry at the validation plan of ``base`` (a baked BTF or any BTF of
+    the same tile): ``n_unmeasured`` directions between its measured ones and ``n_measured`` measured ones
+    per side (:func:`validation_plan`), every view under every light, baked like ``base`` (texels, bounces,
+    supersample, rings from its manifest; ``samples`` per image, default twice the bake's) with another
+    seed into ``out_dir/truth``.
+
+    Returns ``(truth BTF, measured_views (V,) bool, measured_lights (L,) bool, bake result dict)``.
+    """
     import types
-    from ..cli import emit
-    from ..formats import open_btf
     from ..data.btf import read_native
-    base = open_btf(args.btf)
-    meta = base.meta
-    scene = args.scene or meta.get("scene")
-    obj = args.object or meta.get("object")
-    if not scene or not obj:
-        raise BTFError("not a baked BTF (no scene/object in its manifest): give --scene and --object", args.btf)
-    if not 1 <= args.unmeasured <= 64 or not 0 <= args.measured <= 16:
+    meta = getattr(base, "meta", {}) or {}
+    if not 1 <= n_unmeasured <= 64 or not 0 <= n_measured <= 16:
         raise BTFError("--unmeasured must be 1..64 and --measured 0..16")
-    sources = [("btf", base)] + [(os.path.basename(os.path.normpath(c)), open_btf(c)) for c in args.compressed]
-    v, l, mv, ml = validation_plan(base.views, base.lights, args.unmeasured, args.measured)
-    os.makedirs(args.out, exist_ok=True)
-    plan_path = os.path.join(args.out, "plan.json")
+    v, l, mv, ml = validation_plan(base.views, base.lights, n_unmeasured, n_measured)
+    os.makedirs(out_dir, exist_ok=True)
+    plan_path = os.path.join(out_dir, "plan.json")
     with open(plan_path + ".tmp", "w") as f:
         json.dump({"views": v.degrees.tolist(), "lights": l.degrees.tolist()}, f)
     os.replace(plan_path + ".tmp", plan_path)
-    samples = args.samples or 2 * int(meta.get("samples_per_image", 16))
+    samples = samples or 2 * int(meta.get("samples_per_image", 16))
     bake_args = types.SimpleNamespace(
         scene=scene, object=obj, sampling=plan_path, texels=base.width, samples=samples,
         bounces=int(meta.get("bounces", 4)), supersample=float(meta.get("supersample", 1.0)),
-        rings=meta.get("rings"), seed=int(meta.get("seed", 0)) + 7919, out=os.path.join(args.out, "truth"),
+        rings=meta.get("rings"), seed=int(meta.get("seed", 0)) + 7919, out=os.path.join(out_dir, "truth"),
         no_resume=False)
     check_args(bake_args)
     res = run_job("bake_job", to_argv(bake_args), RESULT_MARKER)
-    truth = read_native(bake_args.out)
+    res["samples_per_image"] = samples
+    return read_native(bake_args.out), mv, ml, res
+
+
+def cmd_validate(args):
+    from ..cli import emit
+    from ..formats import open_btf
+    base = open_btf(args.btf)
+    known = baked_scene(base, args.scene, args.object)
+    if known is None:
+        raise BTFError("not a baked BTF (no scene/object in its manifest): give --scene and --object", args.btf)
+    scene, obj = known
+    if not 1 <= args.unmeasured <= 64 or not 0 <= args.measured <= 16:
+        raise BTFError("--unmeasured must be 1..64 and --measured 0..16")
+    sources = [("btf", base)] + [(os.path.basename(os.path.normpath(c)), open_btf(c)) for c in args.compressed]
+    truth, mv, ml, res = render_truth(base, scene, obj, args.out, args.unmeasured, args.measured, args.samples)
+    samples = res["samples_per_image"]
     rows = validate_sources(sources, truth, mv, ml)
     summ = summarize(rows)
     png = plot_validation(rows, os.path.join(args.out, "validate.png"))
-    report = {"btf": os.path.abspath(args.btf), "truth": os.path.abspath(bake_args.out), "truth_samples": samples,
+    report = {"btf": os.path.abspath(args.btf), "truth": os.path.abspath(res["out"]), "truth_samples": samples,
               "truth_bake_s": res["bake_s"], "summary": summ, "rows": rows, "plot": os.path.abspath(png)}
     out_json = os.path.join(args.out, "validate.json")
     with open(out_json + ".tmp", "w") as f:
         json.dump(report, f, indent=1)
     os.replace(out_json + ".tmp", out_json)
-    lines = [f"{'source':<16} {'pairs':<10} {'n':>3}  {'mean err med/max':>17}  {'texel rRMSE med/max':>20}  "
-             f"{'ΔE2000 med/max':>15}"]
-    for d in summ:
-        lines.append(f"{d['source']:<16} {d['pairs']:<10} {d['n']:>3}  {100 * d['mean_rel_median']:7.2f}/"
-                     f"{100 * d['mean_rel_max']:6.2f} %  {100 * d['texel_rel_rmse_median']:8.2f}/"
-                     f"{100 * d['texel_rel_rmse_max']:7.2f} %  {d['delta_e2000_mean_median']:6.2f}/"
-                     f"{d['delta_e2000_mean_max']:6.2f}")
-    lines.append(f"wrote {out_json} and {png}")
+    lines = summary_lines(summ) + [f"wrote {out_json} and {png}"]
     emit(args, report, "\n".join(lines))
     return 0
 

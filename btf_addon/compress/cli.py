@@ -37,6 +37,11 @@ def register(subparsers):
                    help="byte budgets of the equal-budget table, e.g. 500k,2M,8M (decimal; default: automatic)")
     r.add_argument("--time-budgets", metavar="LIST",
                    help="encode-time budgets in seconds of the equal-budget table, e.g. 5,60 (default: automatic)")
+    r.add_argument("--validate", metavar="SCENE.blend", default=None,
+                   help="check each compressed form against Cycles renders of this tile at unbaked pairs "
+                        "(default for a baked BTF: the scene its bake recorded)")
+    r.add_argument("--validate-object", metavar="NAME", default=None, help="the tile object (default: the baked one)")
+    r.add_argument("--no-validate", action="store_true", help="no predictive check, even for a baked BTF")
     r.add_argument("--out", required=True)
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_report)
@@ -103,10 +108,13 @@ def cmd_report(args):
     if args.budget is not None and not args.budget > 0:
         raise BTFError(f"--budget must be a positive number of seconds, got {args.budget}")
     quiet = getattr(args, "json", False)
+    from .report_validate import plan as validate_plan
+    validate = validate_plan(btf, getattr(args, "validate", None), getattr(args, "validate_object", None),
+                             not getattr(args, "no_validate", False))
     rows = run_report(btf, methods, args.out, max_pairs=max_pairs, log=None if quiet else print,
                       budget_s=args.budget, quick=quick, byte_budgets=parse_budgets(args.byte_budgets, "bytes"),
                       time_budgets=parse_budgets(args.time_budgets, "seconds"),
-                      reference_note=_reference_note(btf))
+                      reference_note=_reference_note(btf), validate=validate)
     cli.emit(args, {"out": os.path.abspath(args.out), "rows": rows},
              text=f"report of {len(rows)} runs -> {os.path.join(args.out, 'report.md')}")
     crashed = [r["spec"] for r in rows if r.get("crashed")]

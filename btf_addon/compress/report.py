@@ -353,7 +353,8 @@ def budget_plot_lines(table, families):
 # ---------------------------------------------------------------------------
 
 def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, progress="stderr",
-               byte_budgets=None, time_budgets=None, reference_note=None, quick=False, machine_speed=None):
+               byte_budgets=None, time_budgets=None, reference_note=None, quick=False, machine_speed=None,
+               validate=None):
     """Compress ``btf`` with every (method, params, spec) and write the report files.
 
     Parameters
@@ -369,6 +370,9 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
     reference_note : text stating what the reference is (shown in the reports)
     quick : mark the report as a --quick one and compute ΔE2000 on QUICK_DE_PAIRS pairs (else DE_PAIRS)
     machine_speed : the estimates' machine factor (``report_eta.machine_factor``; None: probe it now)
+    validate : ``(scene .blend, object)`` of a baked BTF (``report_validate.plan``): each run is also checked
+               against Cycles renders of the tile at unbaked pairs (``row["validate"]``, a report.md section,
+               ``validate/``); None: no check, nothing rendered
 
     Returns the list of rows: dicts with ``index`` (1-based), ``spec``,
     ``method``, ``family``, ``est_s`` and, when measured (``measured``
@@ -387,6 +391,10 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
         progress = sys.stderr
     prog = Progress([s for _, _, s in methods], ests, stream=progress, budget_s=budget_s, factor=factor)
     prog.announce(btf)
+    validation = None
+    if validate is not None:
+        from .report_validate import Validation
+        validation = Validation(btf, validate[0], validate[1], out_dir, log=log)
     rows = []
     for i, ((method, params, spec), est) in enumerate(zip(methods, ests)):
         row = {"index": i + 1, "spec": spec, "method": method, "family": method, "params": params,
@@ -436,6 +444,8 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
                    fit=fit if isinstance(fit, dict) else None, measured=True,
                    maps={k: f"maps/{prefix}_{k}.png" for k in ("texel", "view_light")},
                    maps_exr={k: f"maps/{prefix}_{k}.exr" for k in ("texel", "view_light")})
+        if validation is not None:
+            row["validate"] = validation.check(spec, comp)
         row["lossless"] = is_lossless(row)
         row["flags"] = run_flags(row, btf.nbytes)
         row["wall_s"] = time.perf_counter() - t0
@@ -447,8 +457,10 @@ def run_report(btf, methods, out_dir, max_pairs=None, log=None, budget_s=None, p
                 f"rmse {row['rmse']:.5f}, ΔE00 {_fmt(row['delta_e2000_mean'])}  ({row['wall_s']:.1f} s, "
                 f"estimated {prog.estimate(i):.1f} s){flags}")
     prog.close()
-    write_reports(rows, out_dir, _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog),
-                  byte_budgets, time_budgets)
+    meta = _meta(btf, max_pairs, de_pairs, budget_s, reference_note, quick, prog)
+    if validation is not None:
+        meta["validate"] = validation.write()
+    write_reports(rows, out_dir, meta, byte_budgets, time_budgets)
     return rows
 
 
@@ -543,4 +555,7 @@ def markdown_table(rows, meta=None, tables=None):
             lines.append(f"**{ERROR_MEASURES[m]}**\n")
             lines += [f"- {s}" for s in budget_summary(t)]
             lines.append("")
+    if meta and meta.get("validate"):
+        from .report_validate import markdown
+        lines.append(markdown(meta["validate"]))
     return "\n".join(lines) + "\n"

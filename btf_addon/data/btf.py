@@ -233,7 +233,8 @@ class BTFSource:
         if len(v) != len(l):
             raise BTFError("decode needs as many view as light directions")
         iv, wv = self.views.interp_weights(v)
-        il, wl = self.lights.interp_weights(l)
+        # cosine-included values: the cosine-free part is interpolated between the lights (Sampling docstring)
+        il, wl = self.lights.interp_weights(l, cosine=bool(getattr(self, "cosine_included", False)))
         n = len(v)
         T = self.n_texels if texels is None else len(np.asarray(texels))
         # 9 (view, light) pairs per query; decode the unique pairs once

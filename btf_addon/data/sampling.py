@@ -11,6 +11,13 @@ triangulation of the directions in the azimuthal-equidistant projection
 triangle around it and weights ≥ 0 that sum to 1 (exactly one weight is 1 at a
 measured direction). Beyond the outermost ring the direction is projected onto
 the hull boundary (2 non-zero weights).
+
+Light directions of a cosine-included BTF (``interp_weights(dirs, cosine=True)``): the values are
+``f · cos θ_l``, so what is interpolated is ``f`` — the value over its own cosine — and the query's
+cosine is put back: weights ``w_i cos θ_q / cos θ_i``. That is exact for the cosine itself (a flat
+Lambertian reads cos θ_q between the rings, not the chord of cos between them, which is 2.4 % low at
+67.8° between UBO2003's 60° and 75° rings); measured directions keep their values exactly, and beyond
+the outermost ring the value stays that of the nearest hull point, as before.
 """
 from __future__ import annotations
 
@@ -240,7 +247,7 @@ class Sampling:
         d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
         return np.argmax(d @ self.vectors.T, axis=1).reshape(shp)
 
-    def interp_weights(self, dirs):
+    def interp_weights(self, dirs, cosine=False):
         """Barycentric interpolation for any directions.
 
         Parameters
@@ -248,13 +255,21 @@ class Sampling:
         dirs : array_like, shape (..., 3)
             Directions in the local frame; those below the horizon are folded
             to θ = 90°.
+        cosine : bool
+            The directions are lights of a cosine-included BTF: inside the hull of
+            the measured directions the weights become ``w_i cos θ_q / cos θ_i``
+            (the cosine-free part interpolated, the query's cosine put back; see the
+            module docstring). Measured directions keep weight exactly 1 on themselves;
+            beyond the hull the weights are those of the nearest hull point; a vertex
+            beyond ``COSINE_MIN_DEG`` keeps factor 1.
 
         Returns
         -------
         idx : int64 array, shape (..., 3)
             Measured direction indices.
         w : float64 array, shape (..., 3)
-            Weights ≥ 0 summing to 1.
+            Weights ≥ 0 summing to 1 (``cosine``: summing to cos θ_q / Σ w_i cos θ_i
+            of the plain weights, which is within a few % of 1 between rings 15° apart).
         """
         d = np.asarray(dirs, dtype=np.float64)
         shp = d.shape[:-1]
@@ -288,7 +303,10 @@ class Sampling:
                 idx[sel] = tris[t]
                 ww = np.stack([b0[inside, t], b1[inside, t], b2[inside, t]], axis=1)
                 ww = np.clip(ww, 0, None)
-                w[sel] = ww / ww.sum(axis=1, keepdims=True)
+                ww = ww / ww.sum(axis=1, keepdims=True)
+                if cosine:
+                    ww = _cosine_weights(ww, np.cos(self.theta)[tris[t]], np.cos(th[sel]))
+                w[sel] = ww
                 done[sel] = True
         rest = np.nonzero(~done)[0]
         if len(rest):
@@ -307,8 +325,30 @@ class Sampling:
             idx[rest, 2] = E[e, 1]
             w[rest, 0] = 1 - tt
             w[rest, 1] = tt
+            if cosine:
+                # the value at the nearest hull point (its θ is its radius in this projection): continuous
+                # with the inside, where the same point gets the same weights
+                pp = proj[np.arange(len(rest)), e]
+                w[rest] = _cosine_weights(w[rest], np.cos(self.theta)[idx[rest]], np.cos(np.hypot(pp[:, 0], pp[:, 1])))
         # a measured direction gets exactly weight 1 on itself
         return idx.reshape(shp + (3,)), w.reshape(shp + (3,))
+
+
+COSINE_MIN_DEG = 85.0      # cosine-weighted light interpolation only where every vertex is above the horizon's band
+
+
+def _cosine_weights(w, cos_vertices, cos_query):
+    """Plain barycentric weights ``w (N, 3)`` of the measured directions with ``cos θ_i (N, 3)`` -> weights of
+    the cosine-free part with the query's ``cos θ_q (N,)`` put back: ``w_i cos θ_q / cos θ_i``.
+
+    The factor is per vertex, so the weights stay continuous across the triangles' shared edges. A vertex
+    within ``COSINE_MIN_DEG`` of the horizon keeps factor 1 (its value, ~0 with the cosine included, says
+    nothing about the cosine-free part). Rows with a weight of 1 (a measured direction) are returned as they
+    are: measured pairs decode exactly as before."""
+    floor = math.cos(math.radians(COSINE_MIN_DEG))
+    f = np.where(cos_vertices >= floor, np.maximum(cos_query, 0.0)[:, None] / np.maximum(cos_vertices, floor), 1.0)
+    keep = w.max(axis=1) >= 1.0 - 1e-9
+    return np.where(keep[:, None], w, w * f)
 
 
 # ---------------------------------------------------------------------------

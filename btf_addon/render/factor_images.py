@@ -66,7 +66,8 @@ Cycles' own OSL image node passes ``1 − v``). Integer fetches use
     float32 RGB, N×N (``lookup.size``, default 255), NEAREST filtering: the 3
     nearest measured directions (indices, as exact float integers) and their
     barycentric weights (sum 1) of ``Sampling.interp_weights`` evaluated at the
-    texel-centre direction, except that the texel holding a measured direction
+    texel-centre direction (the light table of a cosine-included BTF: ``interp_weights(…, cosine=True)``,
+    the cosine-free part interpolated, so its weights sum to about 1), except that the texel holding a measured direction
     stores that direction itself (indices (i, i, i), weights (1, 0, 0)), so
     measured pairs decode exactly. Hemi-octahedral map of a local direction
     ``d = (x, y, z)`` (z = normal, x = texture u, y = texture v; z clamped to ≥ 0)::
@@ -583,9 +584,10 @@ def _mip_chain(model, levels):
 # direction lookup (hemi-octahedral map)
 # ---------------------------------------------------------------------------
 
-def lookup_tables(sampling: Sampling, n=LOOKUP_SIZE):
-    """Index and weight images ``(n, n, 3)`` float32 for ``sampling``."""
-    idx, w = sampling.interp_weights(octa_texel_dirs(n))
+def lookup_tables(sampling: Sampling, n=LOOKUP_SIZE, cosine=False):
+    """Index and weight images ``(n, n, 3)`` float32 for ``sampling`` (``cosine``: the lights of a
+    cosine-included BTF, ``Sampling.interp_weights(…, cosine=True)``)."""
+    idx, w = sampling.interp_weights(octa_texel_dirs(n), cosine=cosine)
     # the texel holding a measured direction gets exactly that direction (weight 1), so
     # measured pairs decode exactly instead of with the weights of a texel centre ~0.7° away
     r, c = octa_texel(sampling.vectors, n)
@@ -731,7 +733,8 @@ def write_factor_images(comp_or_btf, out_dir, half=True, mips=True, lookup_size=
         lookup = {"map": "hemi-octahedral", "size": int(lookup_size), "filter": "closest"}
         for name, smp in (("view", model.views), ("light", model.lights)):
             # a given table (btf_addon/workflow/pack.py: the kept texels of a full folder's) is written as it is
-            idx, w = (lookups or {}).get(name) or lookup_tables(smp, lookup_size)
+            idx, w = (lookups or {}).get(name) or lookup_tables(
+                smp, lookup_size, cosine=name == "light" and bool(model.cosine_included))
             write_exr(os.path.join(tmp, f"lookup_{name}_index.exr"), idx, half=False)
             write_exr(os.path.join(tmp, f"lookup_{name}_weight.exr"), w, half=False)
             lookup[name] = {"index": f"lookup_{name}_index.exr", "weight": f"lookup_{name}_weight.exr"}

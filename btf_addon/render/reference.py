@@ -134,7 +134,7 @@ class PointEvaluator:
             # towards a curved surface's terminator, beyond) the measured directions
             return self.obj.eval_points(v, l, uv, views=self.closure_views)
         iv, wv = self.views.interp_weights(v)
-        il, wl = self.lights.interp_weights(l)
+        il, wl = self.lights.interp_weights(l, cosine=bool(self.cosine_included))
         rows, cols, wts = bilinear_taps(uv, self.width, self.height)
         # every (point, pair, tap) entry: key = measured pair, texel, weight
         pi = np.repeat(np.arange(n), 36)
