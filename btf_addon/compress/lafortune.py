@@ -373,9 +373,10 @@ def _slaf_scale(Y, fhat, nv, nl):
     return np.where(ok, np.maximum(num / np.where(ok, den, 1.0), 0.0), 1.0)
 
 
-def _slaf_block(Yb, P, R, k, cands, it, rounds, nv, nl):
+def _slaf_block(Yb, P, R, k, cands, it, rounds, nv, nl, fitter=None):
     """SLAF fit of one row block (module level: runs in worker processes) -> (LM result, T (B, nV))."""
-    res = lm.fit_lobes(Yb, P, R, k, cands, norm="max", iterations=it)
+    fit = lm.fit_lobes if (fitter or LAF_FITTER) == "lm" else lm.fit_lobes_vp
+    res = fit(Yb, P, R, k, cands, norm="max", iterations=it)
     Tv = np.ones((len(Yb), nv))
     iters = res["iterations"].copy()
     prev = res["cost"]
@@ -390,7 +391,7 @@ def _slaf_block(Yb, P, R, k, cands, it, rounds, nv, nl):
         Tv = Tn
         Rb = R[None, :] * np.repeat(Tv, nl, axis=1)
         init = (par[0] * m[:, None], par[1] * m[:, None, None], par[2], par[3])
-        res = lm.fit_lobes(Yb, P, Rb, k, cands, norm="max", iterations=it, init=init)
+        res = fit(Yb, P, Rb, k, cands, norm="max", iterations=it, init=init)
         iters += res["iterations"]
         # the alternation has settled once a round changes no cost noticeably
         if np.all(np.abs(prev - res["cost"]) <= 1e-7 * np.maximum(prev, 1e-300)):
@@ -420,13 +421,18 @@ class ScaledLafortuneCompressed(LafortuneCompressed):
         T = btf.n_texels
         out = {"rho_d": np.zeros((T, nc)), "rho_s": np.zeros((T, k, nc)),
                "C": np.zeros((T, k, 3)), "log_n": np.zeros((T, k)), "T": np.ones((T, nv))}
-        cands = _laf_candidates()
+        fitter = LAF_FITTER
+        cands = _laf_candidates(LAF_SHAPES if fitter == "lm" else LAF_SHAPES_VP)
         results = []
         blocks = list(_row_blocks(btf, M * nc * 8 * 2, bb))
         workers = _workers_param(params)
         nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
-        tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, it, rounds, nv, nl)
+        tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, it, rounds, nv, nl, fitter)
                  for y0, y1 in blocks)
+        from ..tasks import progress as _progress
+        bar = _progress.pass_progress(len(blocks))
+        if bar:
+            bar.advance(0)
         for (y0, y1), (res, Tv) in zip(blocks, parallel.ordered_map(_slaf_block, tasks, nw)):
             sl = slice(y0 * btf.width, y1 * btf.width)
             out["rho_d"][sl] = res["rho_d"]
@@ -435,6 +441,8 @@ class ScaledLafortuneCompressed(LafortuneCompressed):
             out["log_n"][sl] = res["eta"]
             out["T"][sl] = Tv
             results.append(res)
+            if bar:
+                bar.advance()
         comp = cls(btf.views, btf.lights, btf.width, btf.height, btf.channels, btf.cosine_included,
                    params={"lobes": k, "iterations": it, "rounds": rounds, "quant": qmode})
         comp.info_["fit"] = lm.summarize(results, M * nc)
