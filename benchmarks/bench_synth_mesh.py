@@ -8,6 +8,7 @@ sample (corduroy by default) and its appearance space computed once:
 - ``box``: a 0.6 × 0.4 × 0.3 m box (8 × 8 quads a side) with a new xatlas atlas.
 
     python benchmarks/bench_synth_mesh.py [--kind corduroy] [--methods tile,quilt,pixel,wang]
+    python benchmarks/bench_synth_mesh.py --rounded-cube      # issue 22 item 5: before / after, below
 
 Both atlases are new UVs, so each chart is turned in UV for ∂P/∂u to follow the direction (world x).
 Printed per surface and method: atlas size, charts, coverage, the synthesis time (all charts, one canvas),
@@ -94,12 +95,90 @@ def box(sx=0.6, sy=0.4, sz=0.3, n=8):
     return A.Mesh(key, inv.ravel()[np.array(F)], None, "box")
 
 
+def blender_rounded_cube(path):
+    """The issue's rounded cube made by Blender itself (bpy from PyPI): a 1 m cube, Bevel 0.1 m × 4 segments
+    applied, Smart UV Project (66°, margin 0.02), triangulated; cached as an .npz at ``path``."""
+    if not os.path.isfile(path):
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.mesh.primitive_cube_add(size=1.0)
+        o = bpy.context.active_object
+        mod = o.modifiers.new("bevel", "BEVEL")
+        mod.width, mod.segments = 0.1, 4
+        bpy.ops.object.modifier_apply(modifier="bevel")
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.uv.smart_project(angle_limit=np.radians(66.0), island_margin=0.02)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        me = o.data
+        me.calc_loop_triangles()
+        nt = len(me.loop_triangles)
+        v, lp = np.empty(nt * 3, dtype=np.int64), np.empty(nt * 3, dtype=np.int64)
+        me.loop_triangles.foreach_get("vertices", v)
+        me.loop_triangles.foreach_get("loops", lp)
+        co = np.empty(len(me.vertices) * 3)
+        me.vertices.foreach_get("co", co)
+        uv = np.empty(len(me.loops) * 2)
+        me.uv_layers.active.data.foreach_get("uv", uv)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        np.savez(path, P=co.reshape(-1, 3), F=v.reshape(-1, 3), UV=uv.reshape(-1, 2)[lp].reshape(-1, 3, 2))
+    d = np.load(path)
+    return A.Mesh(d["P"], d["F"], d["UV"], "Blender rounded cube (bevel 0.1 × 4, Smart UV)")
+
+
+def rounded_cube_main(args):
+    """Issue 22 item 5 on the rounded cube, corduroy 32² over a 256² atlas of its own (Smart UV) UVs:
+    before (each chart alone, charts apart: the code before issue 22) and after (the smooth direction
+    field, and the unfolded canvas for the synthesis methods) — seam energy, tiling through the same
+    layout, plain tiling over the UVs, and the sample's x axis's angle jump across chart borders."""
+    from btf_addon.capture import gonio
+    from btf_addon.synth import appearance_space
+    from btf_addon.synth import field as FD
+    from btf_addon.synth import shapes
+    src = gonio.cached_sample(args.kind, 32)
+    E, _ = appearance_space(src)
+    meshes = [("numpy", shapes.rounded_box())]
+    try:
+        cache = os.path.join(gonio.cache_dir(), "bench", "rounded_cube_smart_uv.npz")
+        meshes.insert(0, ("blender", blender_rounded_cube(cache)))
+    except ImportError:
+        print("(no bpy: the Blender-made cube is left out)")
+    print(f"rounded cube, {args.kind} 32², atlas 256² over its own UVs; load average {os.getloadavg()[0]:.1f}")
+    print(f"{'mesh':<8}{'direction':<11}{'case':<8}{'method':<7}{'seam':>7}{'tile':>7}{'plain':>7}"
+          f"{'jump°':>8}{'line°':>7}{'>10°':>6}{'joins':>6}{'s':>6}")
+    for name, mesh in meshes:
+        for direction in (None, (1.0, 0.0, 0.0)):
+            m, (W, H), info = C.prepare_atlas(mesh, size=(256, 256), direction=direction)
+            plain = np.stack(np.meshgrid(np.arange(W) % src.width, np.arange(H) % src.height), -1).astype(np.int32)
+            for case, field in (("before", None), ("after", "smooth")):
+                base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, field=field)
+                cof = base["chart_of_face"]
+                t_seam = C.seam_report(E, m, cof, base["idmap"])["energy"]
+                p_seam = C.seam_report(E, m, cof, plain)["energy"]
+                for method in [x for x in args.methods.split(",") if x != "tile"]:
+                    t0 = time.perf_counter()
+                    r = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, field=field,
+                                           layout="separate" if case == "before" else "unfold",
+                                           raster=base["raster"])
+                    dt = time.perf_counter() - t0
+                    seam = C.seam_report(E, m, cof, r["idmap"])["energy"]
+                    j = FD.border_jumps(m, cof, W, H, r["uv_angles"])
+                    d = "none" if direction is None else "world x"
+                    print(f"{name:<8}{d:<11}{case:<8}{method:<7}{seam:>7.3f}{t_seam:>7.3f}{p_seam:>7.3f}"
+                          f"{j['mean_deg']:>8.1f}{j['line_mean_deg']:>7.1f}{j['over_10deg']:>6.0%}"
+                          f"{len(r['joins']):>6}{dt:>6.2f}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--kind", default="corduroy")
     ap.add_argument("--methods", default="tile,quilt,pixel,wang")
     ap.add_argument("--direction", type=float, nargs=3, default=(1.0, 0.0, 0.0))
+    ap.add_argument("--rounded-cube", action="store_true", dest="rounded_cube",
+                    help="issue 22 item 5: the rounded cube before/after the direction field and unfolded canvas")
     args = ap.parse_args()
+    if args.rounded_cube:
+        return rounded_cube_main(args)
     from btf_addon.capture import gonio
     from btf_addon.synth import appearance_space
     src = gonio.cached_sample(args.kind, 64)

@@ -264,6 +264,13 @@ class BTF_PT_material(bpy.types.Panel):
         note = shading_note(context.scene)
         if note and path is not None:
             layout.label(text=note, icon="INFO")
+        if path is not None and mat.get("btf_source"):
+            # physical scale (issue 22): mm per texel, editable, and the repeat on this object's UVs
+            row = layout.row(align=True)
+            row.prop(mat, "btf_texel_mm", text="Scale: mm/texel")
+            rep = context.object.get("btf_uv_scale")
+            row.label(text="×1 (not applied)" if rep is None else f"×{float(rep):.3g} per UV")
+            row.operator("btf.physical_scale", text="", icon="FILE_REFRESH")
         if path is not None:
             row = layout.row(align=True)
             row.operator("btf.quick_report", icon="GRAPH")

@@ -120,5 +120,50 @@ def start_coverage_jobs(objects, scene, wait=False, **options):
     return plans
 
 
-classes = (BTF_OT_synthesize_coverage,)
-register, unregister = bpy.utils.register_classes_factory(classes)
+class BTF_OT_physical_scale(bpy.types.Operator):
+    """Scale the selected objects' BTF UVs so the sample reads at its real size (its mm per texel over the
+    mesh's measured UV-to-world scale)"""
+
+    bl_idname = "btf.physical_scale"
+    bl_label = "Physical Scale"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return any(o.type == "MESH" for o in context.selected_objects or [context.object] if o)
+
+    def execute(self, context):
+        from ..shaders.uv_scale import apply_physical_scale, material_texel_mm
+        objs = list(context.selected_objects) or [context.object]
+        try:
+            done = apply_physical_scale(objs, context.scene)
+        except BTFError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        for o, rep in done:
+            t, n, origin = material_texel_mm(o.active_material)
+            self.report({"INFO"}, f"{o.name}: {t:.4g} mm per texel ({origin}), {n} texels: {rep:.4g} repeats per UV unit")
+        return {"FINISHED"}
+
+
+def _texel_mm_update(mat, context):
+    from ..shaders.uv_scale import on_texel_mm_edit
+    on_texel_mm_edit(mat, context)
+
+
+classes = (BTF_OT_synthesize_coverage, BTF_OT_physical_scale)
+_register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register()
+    # the material's physical texel size (``shaders.uv_scale``): editable in the panel's Scale row
+    bpy.types.Material.btf_texel_mm = bpy.props.FloatProperty(
+        name="Texel (mm)", default=0.0, min=0.0, soft_max=10.0, precision=4, update=_texel_mm_update,
+        description="Surface covered by one sample texel (from the file: a bake's texel_mm, a Bonn header's "
+                    "ppmm; else a default); the objects' UVs are scaled to it")
+
+
+def unregister():
+    del bpy.types.Material.btf_texel_mm
+    _unregister()

@@ -202,6 +202,115 @@ def seam_report(E, mesh, chart_of_face, idmap_xy, max_samples_per_edge=64):
     return out
 
 
+LAYOUTS = ("separate", "unfold")
+JOIN_SPREAD = 1.5          # texels: the most a shared border's two sides may disagree in the canvas to be joined
+JOIN_OVERLAP = 0.03        # the most of a chart's texels that may fall on texels of its group already placed
+JOIN_FILL = 2.5            # a group's rectangle may hold at most this many times its charts' texels
+
+
+def _rotated(X, Y, centre, angle, flip):
+    """Region coordinates (row, column), continuous, of texel-index positions ``X, Y`` of a chart turned by
+    ``-angle`` about ``centre`` (its rows flipped for a mirrored chart: step 7)."""
+    co, si = _rot(angle)
+    X, Y = np.asarray(X, np.float64) - centre[0], np.asarray(Y, np.float64) - centre[1]
+    r = X * si + Y * co
+    q = X * co - Y * si
+    # the region's rows flipped: the sample's y axis at UV angle α − 90°, which a mirrored chart shows on
+    # the surface as N × x (its measured handedness; module docstring, step 7)
+    return (-r if flip else r), q
+
+
+def unfold_layout(mesh, chart_of_face, W, H, angles, flipped, centres, rc):
+    """Neighbouring charts side by side in the canvas (``synthesize_atlas(layout="unfold")``).
+
+    Each chart's texels, turned by ``-α`` (``rc[c]``: integer region (rows, cols) about its centre), are
+    rigid copies of the surface at one scale; where two charts share a 3-D border, the border's points
+    have region coordinates on both sides, and shifting one chart by their mean difference lays its copy
+    of the border onto the other's. Charts are joined greedily, longest shared border first, from the
+    largest chart: a join is taken when the border's points then agree within ``JOIN_SPREAD`` texels
+    (the direction field is continuous there and both sides have the same density), at most
+    ``JOIN_OVERLAP`` of the chart falls on texels its group already holds, and the group's rectangle
+    stays within ``JOIN_FILL`` × its texels; a chart no join takes starts a group of its own. Each group
+    is one rectangle of the canvas, so the method's canvas runs on across every joined border.
+
+    Returns ``(group {chart: group id}, shift {chart: (d_row, d_col)}, joins [(a, b, border length,
+    spread)])``.
+    """
+    import heapq
+    cof = np.asarray(chart_of_face, dtype=np.int64)
+    faces, corners = A.shared_edges(mesh)
+    ca, cb = cof[faces[:, 0]], cof[faces[:, 1]]
+    cross = (ca != cb) & np.isin(ca, list(rc)) & np.isin(cb, list(rc))
+    faces, corners, ca, cb = faces[cross], corners[cross], ca[cross], cb[cross]
+    # border points: the two ends and the middle of every cross-chart edge, in each side's texel indices
+    t = np.array([0.0, 0.5, 1.0])
+    uv = mesh.uvs[faces[:, :, None], corners]                        # (E, side, end, 2)
+    tex = A.uv_to_texel(uv, W, H) - 0.5                              # texel-index coordinates
+    pts = tex[:, :, :1] + (tex[:, :, 1:] - tex[:, :, :1]) * t[None, None, :, None]   # (E, side, 3, 2)
+    P = mesh.positions[mesh.faces]
+    length = np.linalg.norm(P[faces[:, 0], corners[:, 0, 1]] - P[faces[:, 0], corners[:, 0, 0]], axis=1)
+    diff = {}
+    for e in range(len(faces)):
+        a, b = int(ca[e]), int(cb[e])
+        ra = np.stack(_rotated(pts[e, 0, :, 0], pts[e, 0, :, 1], centres[a], angles[a], flipped[a]), -1)
+        rb = np.stack(_rotated(pts[e, 1, :, 0], pts[e, 1, :, 1], centres[b], angles[b], flipped[b]), -1)
+        for (x, y, d) in ((a, b, ra - rb), (b, a, rb - ra)):
+            acc = diff.setdefault((x, y), [[], 0.0])
+            acc[0].append(d)
+            acc[1] += float(length[e])
+    pair = {}
+    for k, (ds, L) in diff.items():
+        d = np.concatenate(ds)
+        m = d.mean(axis=0)
+        pair[k] = (m, float(np.abs(d - m).max()), L)
+    size = {c: len(r) for c, (r, _) in rc.items()}
+    order = sorted(rc, key=lambda c: -size[c])
+    group, shift, joins = {}, {}, []
+    keys, box, count = {}, {}, {}
+
+    def key(c, s):
+        r, q = rc[c]
+        return (r + s[0] + (1 << 24)) * (1 << 26) + (q + s[1] + (1 << 24))
+
+    for seed in order:
+        if seed in group:
+            continue
+        group[seed], shift[seed] = seed, (0, 0)
+        keys[seed] = np.unique(key(seed, (0, 0)))
+        r, q = rc[seed]
+        box[seed] = [int(r.min()), int(q.min()), int(r.max()), int(q.max())]
+        count[seed] = size[seed]
+        heap = []
+
+        def push(a):
+            for (x, y), (m, spread, L) in pair.items():
+                if x == a and y not in group:
+                    heapq.heappush(heap, (-L, x, y))
+        push(seed)
+        while heap:
+            negL, a, b = heapq.heappop(heap)
+            if b in group:
+                continue
+            m, spread, L = pair[(a, b)]
+            if spread > JOIN_SPREAD:
+                continue
+            s = (int(np.floor(shift[a][0] + m[0] + 0.5)), int(np.floor(shift[a][1] + m[1] + 0.5)))
+            kb = np.unique(key(b, s))
+            if np.isin(kb, keys[seed], assume_unique=True).sum() > JOIN_OVERLAP * kb.size:
+                continue
+            r, q = rc[b]
+            nb = [min(box[seed][0], int(r.min()) + s[0]), min(box[seed][1], int(q.min()) + s[1]),
+                  max(box[seed][2], int(r.max()) + s[0]), max(box[seed][3], int(q.max()) + s[1])]
+            if (nb[2] - nb[0] + 1) * (nb[3] - nb[1] + 1) > JOIN_FILL * (count[seed] + size[b]):
+                continue
+            group[b], shift[b] = seed, s
+            keys[seed] = np.union1d(keys[seed], kb)
+            box[seed], count[seed] = nb, count[seed] + size[b]
+            joins.append((int(a), int(b), float(L), float(spread)))
+            push(b)
+    return group, shift, joins
+
+
 def _aligned(n, nearest=False):
     """``n`` rounded up (or to the nearest, at least one step) to a multiple of ``MIP_ALIGN``."""
     q = n / MIP_ALIGN
@@ -211,8 +320,17 @@ def _aligned(n, nearest=False):
 UV_MODES = ("auto", "own", "repack", "xatlas")
 
 
+def _turns(mesh, cof, W, H, direction, field):
+    """The charts' angles new UVs are turned by (``prepare_atlas``)."""
+    n = int(cof.max()) + 1
+    if field is None:
+        return chart_angles(mesh, cof, n, W, H, direction)[0]
+    from .field import chart_field
+    return chart_field(mesh, cof, n, W, H, direction, field)[0]
+
+
 def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAULT_GUTTER, uv_mode="auto",
-                  direction=None):
+                  direction=None, field=None):
     """UVs and atlas image size for ``mesh``.
 
     ``uv_mode``: ``own`` (the mesh's UVs as they are: inside [0, 1]², islands apart), ``repack`` (the
@@ -224,7 +342,9 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
     1000). Atlas sides are multiples of ``MIP_ALIGN``. With a world ``direction``, new UVs (repack,
     xatlas) turn each chart in UV so its ``+u`` axis — the renderers' tangent ``∂P/∂u`` — follows the
     direction (``chart_angles``; the charts are then packed by ``atlas.pack_charts``): the BTF's angular frame
-    follows it too, and the synthesis has nothing left to rotate. Own UVs stay as they are. Returns
+    follows it too, and the synthesis has nothing left to rotate. ``field`` (``field.chart_field``: ``"uv"``,
+    ``"smooth"``; None: each chart alone) chooses those turns together, continuous across chart borders
+    (``"smooth"``: also without a direction). Own UVs stay as they are. Returns
     ``(mesh_with_uvs, (W, H), info)``. Refuses absurd sizes before allocating.
     """
     A.check_mesh(mesh)
@@ -256,9 +376,9 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
         else:
             m, (W, H), info, _ = A.make_atlas(mesh, resolution=max(int(size[0]), int(size[1])), padding=padding)
         T = A.uv_to_texel(m.uvs, W, H)
-        if direction is not None:
+        if direction is not None or field == "smooth":
             cof = A.charts_of(m)
-            angles, _ = chart_angles(m, cof, int(cof.max()) + 1, W, H, direction)
+            angles = _turns(m, cof, W, H, direction, field)
             T, (W, H) = A.pack_charts(T, cof, padding, angles, mesh.path)
             info["oriented"] = True
         else:
@@ -279,11 +399,11 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
             raise BTFError(f"the UV islands at this density need over {A.MAX_ATLAS_TEXELS:,} texels: use a coarser "
                            "texel size", mesh.path)
         angles = None
-        if direction is not None:
-            angles, _ = chart_angles(mesh, cof, int(cof.max()) + 1, 1, 1, direction)
+        if direction is not None or field == "smooth":
+            angles = _turns(mesh, cof, 1, 1, direction, field)
         T, (W, H) = A.repack_islands(mesh, cof, s, padding, angles)
         info = {"generator": "mesh UV islands, repacked", "islands": int(cof.max()) + 1, "why": reason,
-                "texels_per_uv": float(s), "oriented": direction is not None}
+                "texels_per_uv": float(s), "oriented": angles is not None}
     else:
         if texel_mm is not None:
             side = A.uv_side_for_density(mesh, texel_mm, unit_mm)
@@ -314,7 +434,7 @@ def prepare_atlas(mesh, texel_mm=None, size=None, unit_mm=1000.0, padding=DEFAUL
 
 
 def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAULT_GUTTER, seed=0, path=None,
-                     raster=None, rotate_frame=True, keep_handedness=True, **params):
+                     raster=None, rotate_frame=True, keep_handedness=True, field=None, layout="separate", **params):
     """Synthesize an atlas ID map over ``mesh``'s UVs, chart by chart (module docstring).
 
     Parameters
@@ -326,6 +446,12 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     keep_handedness : False places the sample on mirrored charts as on unmirrored ones, with the UV angle as
         their frame angle (the behaviour before step 7: mirrored on the surface, the frame turned the wrong
         way; kept only to measure that error)
+    field : None (each chart's angle alone, ``chart_angles``), or ``"uv"`` / ``"smooth"``: the charts' angles
+        chosen together, continuous across chart borders where the surface allows (``field.chart_field``;
+        ``"smooth"`` also without a direction)
+    layout : ``"separate"`` (every chart its own canvas region) or ``"unfold"`` (neighbouring charts laid
+        side by side in the canvas along their shared border where that join is rigid and nothing
+        overlaps, so the canvas synthesis runs on across those seams: ``unfold_layout``)
 
     Returns a dict: ``idmap`` int32 ``(H, W, 2)`` source (x, y) (in range everywhere); ``chart`` int32
     ``(H, W)`` chart of every texel (gutters included; -1 beyond); ``inside`` bool ``(H, W)`` texels a
@@ -378,7 +504,14 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
                 chart[y, x] = c
     raster_out = chart.copy()
     inside = chart >= 0
-    angles, aligned = chart_angles(mesh, cof, n_charts, W, H, direction)
+    if layout not in LAYOUTS:
+        raise BTFError(f"unknown chart layout {layout!r} ({', '.join(LAYOUTS)})", path)
+    if field is None:
+        angles, aligned = chart_angles(mesh, cof, n_charts, W, H, direction)
+    else:
+        from .field import chart_field
+        angles, finfo = chart_field(mesh, cof, n_charts, W, H, direction, field)
+        aligned = finfo["aligned"]
     mirrored = chart_mirrored(mesh, cof, n_charts)
     flipped = mirrored & bool(keep_handedness)
     # rotated texel positions of each chart -> its region size
@@ -387,24 +520,47 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
     rows = np.empty(len(yy), dtype=np.int64)
     cols = np.empty(len(yy), dtype=np.int64)
     sizes, lows, present = [], [], []
+    centres = np.zeros((n_charts, 2))
     for c in range(n_charts):
         sel = np.flatnonzero(cc == c)
         if not sel.size:
             continue
         X, Y = xx[sel].astype(np.float64), yy[sel].astype(np.float64)
-        X, Y = X - 0.5 * (X.min() + X.max()), Y - 0.5 * (Y.min() + Y.max())
-        co, si = _rot(angles[c])
-        r = np.floor(X * si + Y * co + 0.5).astype(np.int64)
-        q = np.floor(X * co - Y * si + 0.5).astype(np.int64)
+        centres[c] = 0.5 * (X.min() + X.max()), 0.5 * (Y.min() + Y.max())
+        r, q = _rotated(X, Y, centres[c], angles[c], False)
+        r = np.floor(r + 0.5).astype(np.int64)
+        q = np.floor(q + 0.5).astype(np.int64)
         if flipped[c]:
-            # the region's rows flipped: the sample's y axis at UV angle α − 90°, which a mirrored chart
-            # shows on the surface as N × x (its measured handedness; module docstring, step 7)
-            r = -r
-        rows[sel], cols[sel] = r - r.min(), q - q.min()
-        sizes.append((int(r.max() - r.min() + 1), int(q.max() - q.min() + 1)))
+            r = -r                                   # rounded first: the same texels as before issue 22
+        rows[sel], cols[sel] = r, q
         lows.append(c)
         present.append(sel)
-    pos, (Hc, Wc) = A.pack_rectangles(sizes)
+    # every chart (or, unfolded, every group of joined charts) one rectangle of the canvas
+    group = {c: c for c in lows}
+    shift = {c: (0, 0) for c in lows}
+    joins = []
+    if layout == "unfold" and len(lows) > 1:
+        group, shift, joins = unfold_layout(mesh, cof, W, H, angles, flipped, centres,
+                                            {c: (rows[sel], cols[sel]) for c, sel in zip(lows, present)})
+    for c, sel in zip(lows, present):
+        rows[sel] += shift[c][0]
+        cols[sel] += shift[c][1]
+    groups = sorted(set(group.values()))
+    g_lo = {k: [np.inf, np.inf] for k in groups}
+    g_hi = {k: [-np.inf, -np.inf] for k in groups}
+    for c, sel in zip(lows, present):
+        k = group[c]
+        g_lo[k] = [min(g_lo[k][0], rows[sel].min()), min(g_lo[k][1], cols[sel].min())]
+        g_hi[k] = [max(g_hi[k][0], rows[sel].max()), max(g_hi[k][1], cols[sel].max())]
+    for c, sel in zip(lows, present):
+        k = group[c]
+        rows[sel] -= int(g_lo[k][0])
+        cols[sel] -= int(g_lo[k][1])
+    g_size = [(int(g_hi[k][0] - g_lo[k][0] + 1), int(g_hi[k][1] - g_lo[k][1] + 1)) for k in groups]
+    g_pos, (Hc, Wc) = A.pack_rectangles(g_size)
+    where = {k: (p, sz) for k, p, sz in zip(groups, g_pos, g_size)}
+    pos = [where[group[c]][0] for c in lows]
+    sizes = [where[group[c]][1] for c in lows]
     res = synthesize(E, method, Wc, Hc, tileable=False, seed=seed, path=path, **params)
     canvas = res["idmap"]                                              # (Hc, Wc, 2) x, y
     src = np.zeros((H, W, 2), dtype=np.int32)
@@ -430,9 +586,11 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
                "angle_deg": float(np.degrees(-angles[c] if flipped[c] else angles[c])) + 0.0,
                "uv_angle_deg": float(np.degrees(angles[c])), "mirrored": bool(mirrored[c]),
                "direction_on_chart": bool(aligned[c]),
-               "region": regions.get(c)} for c in range(n_charts)]
+               "region": regions.get(c), "group": int(group.get(c, c))} for c in range(n_charts)]
     return {"idmap": src, "chart": owner.astype(np.int32), "inside": inside, "canvas_yx": canvas_yx,
             "frame_angle": frame_angle,
             "raster": raster_out,
             "canvas": res, "charts": charts, "chart_of_face": cof, "seconds": time.perf_counter() - t0,
-            "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g}
+            "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g,
+            "uv_angles": np.asarray(angles, dtype=np.float64), "layout": layout, "joins": joins,
+            "field": field}

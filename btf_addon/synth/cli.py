@@ -155,15 +155,24 @@ def _cmd_surface(args, params):
         raise BTFError("give --texel-mm or --size with --mesh, not both", args.mesh)
     r = run_surface_synth(args.input, args.mesh, args.method, args.out, texel_mm=args.texel_mm, size=args.size,
                           unit_mm=args.unit_mm, direction=args.direction, gutter=args.gutter, seed=args.seed,
-                          components=args.components, params=params, whiten=args.whiten, uv_mode=args.uv)
+                          components=args.components, params=params, whiten=args.whiten, uv_mode=args.uv,
+                          field=None if args.field == "chart" else args.field, layout=args.layout)
     a, s, t = r["atlas"], r["seams"], r["tile_seams"]
     lines = [f"{r['method']} over {len(r['charts'])} charts of {args.mesh}: atlas {r['size'][0]}×{r['size'][1]} "
              f"({a['generator']}, {a['texels_per_mm']:.4g} texels/mm, {100 * a['coverage']:.0f} % covered) "
              f"in {r['seconds']:.2f} s -> {args.out}",
              f"seams across charts: {s['edges']} edges, energy {s['energy'] if s['energy'] is None else round(s['energy'], 3)}"
-             f" (tiling {t['energy'] if t['energy'] is None else round(t['energy'], 3)})"]
+             f" (tiling through the same layout {t['energy'] if t['energy'] is None else round(t['energy'], 3)}, "
+             f"plain tiling over the UVs {_r3(r['plain_tile_seams']['energy'])})",
+             f"direction across chart borders: mean jump {_r3(r['direction_jumps']['mean_deg'])}° "
+             f"(each chart's u axis: {_r3(r['plain_direction_jumps']['mean_deg'])}°), "
+             f"{len(r['joins'])} borders joined in the canvas"]
     emit(args, r, "\n".join(lines))
     return 0
+
+
+def _r3(v):
+    return v if v is None else round(float(v), 3)
 
 
 def save_mesh_npz(mesh, path):
@@ -216,7 +225,8 @@ def cmd_synth_coverage(args):
         r = run_surface_synth(args.input, mesh, args.method, args.out, texel_mm=tmm,
                               size=None if tmm is not None else args.size, unit_mm=args.unit_mm,
                               direction=args.direction, gutter=args.gutter, seed=args.seed, progress=progress,
-                              uv_mode=args.uv)
+                              uv_mode=args.uv, field=None if args.field == "chart" else args.field,
+                              layout=args.layout)
     progress(1.0, "written")
     emit_event("result", method=r["method"], size=r["size"])
     return 0
@@ -241,6 +251,7 @@ def register(sub):
     p.add_argument("--uv", default="auto", choices=("auto", "own", "repack", "xatlas"),
                    help="with --mesh: its own UVs, its UV islands repacked, or a new xatlas atlas (auto: own when "
                         "they are an atlas, repacked when they tile or overlap, xatlas without UVs)")
+    _field_args(p)
     p.add_argument("--tileable", action="store_true", help="toroidal output: seamless when repeated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--components", type=int, default=8, help="FMF components of the appearance space")
@@ -252,6 +263,17 @@ def register(sub):
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_synth)
+
+
+def _field_args(p):
+    p.add_argument("--field", default="smooth", choices=("smooth", "uv", "chart"),
+                   help="with --mesh: the charts' directions chosen together, continuous across chart borders "
+                        "(smooth, default; without --direction too), uv (without --direction: each chart's u "
+                        "axis) or chart (each chart alone, as before)")
+    p.add_argument("--layout", default="auto", choices=("auto", "unfold", "separate"),
+                   help="with --mesh: neighbouring charts side by side in the synthesized canvas where their "
+                        "border allows (unfold), or every chart apart (auto, default: unfold except for tile, "
+                        "the baseline)")
 
 
 def _register_coverage(sub):
@@ -267,6 +289,7 @@ def _register_coverage(sub):
     p.add_argument("--direction", type=float, nargs=3, default=None)
     p.add_argument("--gutter", type=int, default=2)
     p.add_argument("--uv", default="auto", choices=("auto", "own", "repack", "xatlas"))
+    _field_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
     p.add_argument("--progress-json", action="store_true", dest="progress_json",

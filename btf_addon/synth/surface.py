@@ -14,8 +14,12 @@
 - ``preview.png`` (the frontal view and light through the map; black beyond the gutters), ``compare.png``
   (tiling over the same charts, left, beside the method, right);
 - ``synth.json``: method, parameters, the atlas (generator, size, texels per mm, coverage), direction,
-  per-chart figures (faces, texels, areas, angle, seam energy) and the seam report of the method and of
-  tiling, and the canvas figures (coherence, seam energy, repetition) beside tiling's.
+  per-chart figures (faces, texels, areas, angle, seam energy, canvas group) and the seam report of the
+  method, of tiling through the same layout (``tile_seams``) and of the sample tiled over the atlas's UVs
+  with no synthesis (``plain_tile_seams``: the material before synthesis), the direction field
+  (``field``, ``layout``, ``joins`` [chart, chart, border length, spread], ``direction_jumps`` and, for the
+  sample's x along every chart's u, ``plain_direction_jumps``: ``field.border_jumps`` without per-edge
+  data), and the canvas figures (coherence, seam energy, repetition) beside tiling's.
 """
 from __future__ import annotations
 
@@ -49,13 +53,20 @@ def sample_texel_mm(src):
 
 def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm=1000.0, direction=None,
                       gutter=C.DEFAULT_GUTTER, seed=0, components=8, params=None, whiten=False, log=None,
-                      progress=None, uv_mode="auto", keep_handedness=True):
+                      progress=None, uv_mode="auto", keep_handedness=True, field="smooth", layout="auto"):
     """Synthesize coverage of ``mesh`` (an ``atlas.Mesh`` or an OBJ path) from the BTF at ``path`` into ``out``.
 
     ``texel_mm`` (mm per sample texel on the surface; default: the sample's metadata) or ``size`` (W, H)
     sets the atlas resolution; ``direction`` (world (3,)) orients the sample's x axis, else the UV u axis;
     ``uv_mode`` (``charts.prepare_atlas``): auto | own | repack | xatlas. ``keep_handedness=False``: mirrored
     charts as before they were handled (``charts.synthesize_atlas``; only to measure that error).
+    ``field``: the charts' directions chosen together, continuous across chart borders (``"smooth"``, the
+    default: also without a direction; ``field.chart_field``), ``"uv"`` (without a direction each chart's u
+    axis), or None (each chart alone, as before issue 22). ``layout``: ``"unfold"`` (neighbouring charts
+    side by side in the synthesized canvas where their border allows, ``charts.unfold_layout``),
+    ``"separate"``, or ``"auto"`` (default: unfold for the synthesis methods, separate for ``tile``, the
+    sample repeated chart by chart as the baseline has always been). The tiling baseline of the report is
+    always tiling over the charts apart (``tile_seams``), beside plain tiling over the UVs.
     ``progress(fraction, text)`` is called between stages. Returns the ``synth.json`` dict. Everything
     refusable (mesh, sizes, method parameters) is refused before the appearance space is computed;
     nothing is written on error.
@@ -84,9 +95,11 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
         d = np.asarray(direction, dtype=np.float64).reshape(-1)
         if d.size != 3 or not np.all(np.isfinite(d)) or not np.any(d):
             raise BTFError(f"the direction must be a nonzero finite X Y Z vector, got {list(direction)}", path)
+    if layout == "auto":
+        layout = "separate" if method == "tile" else "unfold"
     progress(0.02, "atlas")
     m, (W, H), ainfo = C.prepare_atlas(mesh, texel_mm=texel_mm, size=size, unit_mm=unit_mm, padding=max(1, gutter),
-                                       uv_mode=uv_mode, direction=direction)
+                                       uv_mode=uv_mode, direction=direction, field=field)
     p = dict(synth.default_params(method, h, w))
     p.update({k: v for k, v in params.items() if v is not None})
     # the canvas is about the atlas's size; its own size is checked again once the charts are packed
@@ -100,15 +113,25 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     # own UVs are never turned, so their content is rotated by α and the frame must follow (turned UVs: α ≈ 0)
     res = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, gutter=gutter, seed=seed,
                              path=path, rotate_frame=ainfo["uv_mode"] == "own", keep_handedness=keep_handedness,
-                             **p)
+                             field=field, layout=layout, **p)
     frame_rotation = bool(np.any(res["frame_angle"] != 0))
     progress(0.75, "tiling baseline")
     base = C.synthesize_atlas(E, m, W, H, method="tile", direction=direction, gutter=gutter, seed=seed, path=path,
-                              raster=res["raster"], keep_handedness=keep_handedness)
+                              raster=res["raster"], keep_handedness=keep_handedness, field=field)
     progress(0.85, "figures")
     cof = res["chart_of_face"]
     seams = C.seam_report(E, m, cof, res["idmap"])
     seams_tile = C.seam_report(E, m, cof, base["idmap"])
+    # the sample tiled over the atlas's UVs as they are, no synthesis, no turn: what the material shows
+    # before any synthesis (the UVs repeating the sample at its physical size)
+    plain = np.stack(np.meshgrid(np.arange(W) % w, np.arange(H) % h), axis=-1).astype(np.int32)
+    seams_plain = C.seam_report(E, m, cof, plain)
+    seams_plain.pop("per_chart")
+    from .field import border_jumps
+    jumps = border_jumps(m, cof, W, H, res["uv_angles"])
+    jumps_plain = border_jumps(m, cof, W, H, np.zeros(len(res["charts"])))
+    for j in (jumps, jumps_plain):
+        j.pop("per_edge", None)
     canvas = res["canvas"]["idmap"]
     figs = synth.figures(E, canvas)
     figs_tile = synth.figures(E, synth.synthesize(E, "tile", canvas.shape[1], canvas.shape[0])["idmap"])
@@ -132,7 +155,10 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
               "atlas": ainfo, "texel_mm": None if texel_mm is None else float(texel_mm),
               "direction": None if direction is None else [float(x) for x in direction],
               "gutter": res["gutter"], "canvas_size": res["canvas_size"], "charts": charts,
-              "seams": seams, "tile_seams": seams_tile, "figures": figs, "tile_figures": figs_tile,
+              "seams": seams, "tile_seams": seams_tile, "plain_tile_seams": seams_plain,
+              "field": field, "layout": layout, "joins": [list(j) for j in res["joins"]],
+              "direction_jumps": jumps, "plain_direction_jumps": jumps_plain,
+              "figures": figs, "tile_figures": figs_tile,
               "preview": {"view": iv, "light": il, "white": white},
               "idmap": {"file": "idmap.exr", "channels": {"R": "source x", "G": "source y", **(
                         {"A": "frame angle α, radians, from the UV tangent T towards B = N × T (+u towards +v "

@@ -121,7 +121,8 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     ng.interface.new_socket("BSDF", in_out="OUTPUT", socket_type="NodeSocketShader")
     gout = t.node("NodeGroupOutput")
     N, x, y, V, P = _local_frame(t)
-    uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+    from .tree import _mapped_uv
+    uv = _mapped_uv(t, not m.get("coverage"))      # physical scale (issue 22), not over an ID map's atlas
     cov = m.get("coverage")
     fast_path = bool(fast_path and cov and texture_filter == "linear")
     rotate = bool(cov and cov.get("frame_rotation") and cov.get("wang") is None)

@@ -632,7 +632,8 @@ class _Realtime:
         gin = t.node("NodeGroupInput")
         gout = t.node("NodeGroupOutput")
         N, x, y, V, Pos = _local_frame(t)
-        uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+        from .tree import _mapped_uv
+        uv = _mapped_uv(t, self.cov is None)        # physical scale (issue 22), not over an ID map's atlas
         grid = None
         if self.cov is not None or self.clustered or not self.shared:
             # bilinear taps with periodic wrap (``factor_images.bilinear_taps``), rows from the top; with a

@@ -132,6 +132,27 @@ def _new_group(name):
     return ng, _Tree(ng)
 
 
+UV_SCALE_PROP = "btf_uv_scale"   # object property: times the sample repeats per UV unit (``shaders.uv_scale``)
+
+
+def scaled_uv(t, uv):
+    """``uv`` (a vector socket) × the object's ``btf_uv_scale`` (an Attribute node of type Object: one value
+    per object, the physical scale ``shaders.uv_scale`` writes; unset reads 0, which counts as 1): the
+    Mapping-like input every BTF path's UV goes through. A uniform scale leaves the UV tangent, the BTF's
+    frame, as it is."""
+    a = t.node("ShaderNodeAttribute", attribute_type="OBJECT", attribute_name=UV_SCALE_PROP, label="UV scale")
+    s = a.outputs["Fac"]
+    s = t.math("ADD", s, t.math("COMPARE", s, 0.0, 0.0))
+    return t.vmath("SCALE", uv, scale=s)
+
+
+def _mapped_uv(t, scaled=True):
+    """The group's UV: the active UV map through ``scaled_uv``, or as it is (``scaled`` False: an ID map's
+    atlas, already at the physical scale)."""
+    uv = t.node("ShaderNodeTexCoord").outputs["UV"]
+    return scaled_uv(t, uv) if scaled else uv
+
+
 def _local_frame(t):
     """(N, tangent x, bitangent y, view V, position P) sockets: the BTF local frame of the shading point."""
     geo = t.node("ShaderNodeNewGeometry")

@@ -151,7 +151,11 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
                                    "three_fetch": bool(three_fetch)})
     from ..lights import wire_lights
     wire_lights(sn, scene, max_lights)
-    nt.links.new(tc.outputs["UV"], sn.inputs["UV"])
+    uv = tc.outputs["UV"]
+    if not manifest.get("coverage"):                # physical scale (issue 22), not over an ID map's atlas
+        from ..nodegroups.tree import _Tree, scaled_uv
+        uv = scaled_uv(_Tree(nt), uv)
+    nt.links.new(uv, sn.inputs["UV"])
     nt.links.new(tg.outputs["Tangent"], sn.inputs["Tangent"])
     nt.links.new(sn.outputs["BSDF"], out.inputs["Surface"])
     # the BTF surface emits what it reflects; Cycles must not sample it as a light
