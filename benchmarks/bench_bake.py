@@ -1,7 +1,7 @@
 """``btf bake`` cost: one render per view (light groups) against one render per image, and its accuracy.
 
     .venv/bin/python benchmarks/bench_bake.py [--texels 32] [--samples 16] [--views 3] [--json OUT]
-    .venv/bin/python benchmarks/bench_bake.py --accuracy [--texels 16] [--samples 8]
+    .venv/bin/python benchmarks/bench_bake.py --accuracy [--texels 16] [--samples 8] [--work DIR]
 
 Timing (the issue-22 target: 32² texels × 81 × 81 at 16 samples per image ≤ 5 min on 2 cores):
 
@@ -21,7 +21,8 @@ seconds / 2 — what two dedicated cores would take, since the cores here are sh
 
 Accuracy (``--accuracy``): a full UBO2003 bake of the bumps tile, compressed with FMF (8
 components), then ``btf validate`` (6 unmeasured + 2 measured directions per side): spatial-mean
-error at measured and unmeasured pairs against Cycles renders of the tiled geometry.
+error at measured and unmeasured pairs against Cycles renders of the tiled geometry; then the same bake and
+truth evaluated with the plain barycentric light weights (the baseline) beside the cosine-weighted ones.
 """
 from __future__ import annotations
 
@@ -130,19 +131,40 @@ def timing(args, tmp):
     return out
 
 
+def interpolation_baseline(full_dir, truth_dir):
+    """The same bake and truth with the plain barycentric light weights (the interpolation before issue 22
+    item 4) beside the cosine-weighted ones ``BTF.decode`` uses now: summary rows of both."""
+    import dataclasses
+    from btf_addon.capture import bake as B
+    from btf_addon.data.btf import read_native
+    full, truth = read_native(full_dir), read_native(truth_dir)
+    _, _, mv, ml = B.validation_plan(full.views, full.lights, 6, 2)          # the plan validate used above
+    plain = dataclasses.replace(full, cosine_included=False)      # same values; decode's plain light weights
+    rows = B.validate_sources([("btf, plain barycentric", plain)], truth, mv, ml)
+    rows += B.validate_sources([("btf, cosine-weighted", full)], truth, mv, ml)
+    return B.summarize(rows)
+
+
 def accuracy(args, tmp):
-    scene = make_tile(os.path.join(tmp, "bumps.blend"))
+    work = args.work or tmp
+    os.makedirs(work, exist_ok=True)
+    scene = os.path.join(work, "bumps.blend")
+    full, fmf, val = os.path.join(work, "full"), os.path.join(work, "fmf8"), args.validate_out or os.path.join(work, "val")
     t0 = time.perf_counter()
-    res, wall, cpu = bake(scene, os.path.join(tmp, "full"), "ubo2003", args.texels, args.samples)
-    fmf = os.path.join(tmp, "fmf8")
-    subprocess.run([sys.executable, "-m", "btf_addon", "compress", os.path.join(tmp, "full"), "--method", "fmf",
-                    "--components", "8", "--out", fmf], cwd=ROOT, env=_env(), check=True, capture_output=True)
-    r = subprocess.run([sys.executable, "-m", "btf_addon", "validate", os.path.join(tmp, "full"), "--compressed", fmf,
-                        "--unmeasured", "6", "--measured", "2", "--out", args.validate_out or os.path.join(tmp, "val"),
-                        "--json"], cwd=ROOT, env=_env(), capture_output=True, text=True)
+    wall = cpu = float("nan")
+    if not (args.work and os.path.isdir(full)):          # --work keeps the bake: a rerun only re-evaluates
+        make_tile(scene)
+        res, wall, cpu = bake(scene, full, "ubo2003", args.texels, args.samples)
+    if not os.path.isdir(fmf):
+        subprocess.run([sys.executable, "-m", "btf_addon", "compress", full, "--method", "fmf",
+                        "--components", "8", "--out", fmf], cwd=ROOT, env=_env(), check=True, capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "btf_addon", "validate", full, "--compressed", fmf,
+                        "--unmeasured", "6", "--measured", "2", "--out", val, "--json"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(r.stderr[-3000:])
     rep = json.loads(r.stdout[r.stdout.index("{"):])
+    base = interpolation_baseline(full, rep["truth"])
     print(f"btf bake accuracy — bumps tile, {args.texels}² texels, UBO2003 81 × 81, {args.samples} samples per image "
           f"(bake {wall:.0f} s wall, {cpu:.0f} s CPU); truth: {rep['truth_samples']} samples per image")
     print(f"{'source':<10} {'pairs':<11} {'n':>3} {'mean err median':>16} {'max':>8} {'texel rRMSE med':>16} "
@@ -151,9 +173,15 @@ def accuracy(args, tmp):
         print(f"{d['source']:<10} {d['pairs']:<11} {d['n']:>3} {100 * d['mean_rel_median']:15.2f}% "
               f"{100 * d['mean_rel_max']:7.2f}% {100 * d['texel_rel_rmse_median']:15.2f}% "
               f"{d['delta_e2000_mean_median']:11.2f}")
+    print("light interpolation, side by side on the same bake and truth (baseline: plain barycentric weights):")
+    for d in base:
+        print(f"{d['source']:<24} {d['pairs']:<11} {d['n']:>3} {100 * d['mean_rel_median']:8.2f}% "
+              f"{100 * d['mean_rel_max']:7.2f}% {100 * d['texel_rel_rmse_median']:10.2f}% "
+              f"{d['delta_e2000_mean_median']:8.2f}")
     print("targets: measured pairs ≤ 3 %, unmeasured median ≤ 5 %, max ≤ 10 % (spatial mean)")
     print(f"plot: {rep['plot']}  ({time.perf_counter() - t0:.0f} s in all)")
-    return {"bake_wall_s": wall, "bake_cpu_s": cpu, "summary": rep["summary"], "plot": rep["plot"]}
+    return {"bake_wall_s": wall, "bake_cpu_s": cpu, "summary": rep["summary"], "interpolation": base,
+            "plot": rep["plot"]}
 
 
 def main():
@@ -163,6 +191,8 @@ def main():
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--accuracy", action="store_true")
     p.add_argument("--validate-out", default=None, help="--accuracy: keep the validation folder here")
+    p.add_argument("--work", default=None,
+                   help="--accuracy: keep the bake here; a rerun with the same folder reuses it (re-validates only)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     if args.views < 2:

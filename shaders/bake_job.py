@@ -233,7 +233,8 @@ def run(argv, cancelled=lambda: False):
     settings = {"samples": args.samples, "bounces": args.bounces, "supersample": args.supersample,
                 "rings": rings, "seed": args.seed}
     key = B.bake_key(digest, args.object, views, lights, n, settings)
-    meta = {"source": "cycles bake", "scene": scene_path, "object": args.object, "period": [px, py],
+    meta = {"source": "cycles bake", "scene": scene_path, "object": args.object, "sampling": str(args.sampling),
+            "period": [px, py],
             "texel_size": [px / n, py / n], "texel_mm": px / n * unit * 1000.0, "reference_z": z1,
             "depth": depth, "samples_per_image": args.samples, "bounces": args.bounces, "rings": rings,
             "supersample": args.supersample, "seed": args.seed, "seam_mismatch": mismatch,
