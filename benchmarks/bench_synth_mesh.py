@@ -144,7 +144,7 @@ def rounded_cube_main(args):
     except ImportError:
         print("(no bpy: the Blender-made cube is left out)")
     print(f"rounded cube, {args.kind} 32², atlas 256² over its own UVs; load average {os.getloadavg()[0]:.1f}")
-    print(f"{'mesh':<8}{'direction':<11}{'case':<8}{'method':<7}{'seam':>7}{'tile':>7}{'plain':>7}"
+    print(f"{'mesh':<8}{'direction':<11}{'case':<8}{'method':<7}{'seam (seeds)':>12}{'tile':>7}{'plain':>7}"
           f"{'jump°':>8}{'line°':>7}{'>10°':>6}{'joins':>6}{'s':>6}")
     for name, mesh in meshes:
         for direction in (None, (1.0, 0.0, 0.0)):
@@ -156,15 +156,18 @@ def rounded_cube_main(args):
                 t_seam = C.seam_report(E, m, cof, base["idmap"])["energy"]
                 p_seam = C.seam_report(E, m, cof, plain)["energy"]
                 for method in [x for x in args.methods.split(",") if x != "tile"]:
-                    t0 = time.perf_counter()
-                    r = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, field=field,
-                                           layout="separate" if case == "before" else "unfold",
-                                           raster=base["raster"])
-                    dt = time.perf_counter() - t0
-                    seam = C.seam_report(E, m, cof, r["idmap"])["energy"]
+                    seams, dt = [], 0.0
+                    for seed in range(args.seeds):          # the method's seam energy moves with its seed
+                        t0 = time.perf_counter()
+                        r = C.synthesize_atlas(E, m, W, H, method=method, direction=direction, field=field,
+                                               layout="separate" if case == "before" else "unfold",
+                                               raster=base["raster"], seed=seed)
+                        dt += (time.perf_counter() - t0) / args.seeds
+                        seams.append(C.seam_report(E, m, cof, r["idmap"])["energy"])
                     j = FD.border_jumps(m, cof, W, H, r["uv_angles"])
                     d = "none" if direction is None else "world x"
-                    print(f"{name:<8}{d:<11}{case:<8}{method:<7}{seam:>7.3f}{t_seam:>7.3f}{p_seam:>7.3f}"
+                    seam = f"{np.mean(seams):.3f}±{np.std(seams):.2f}"
+                    print(f"{name:<8}{d:<11}{case:<8}{method:<7}{seam:>12}{t_seam:>7.3f}{p_seam:>7.3f}"
                           f"{j['mean_deg']:>8.1f}{j['line_mean_deg']:>7.1f}{j['over_10deg']:>6.0%}"
                           f"{len(r['joins']):>6}{dt:>6.2f}", flush=True)
 
@@ -174,6 +177,7 @@ def main():
     ap.add_argument("--kind", default="corduroy")
     ap.add_argument("--methods", default="tile,quilt,pixel,wang")
     ap.add_argument("--direction", type=float, nargs=3, default=(1.0, 0.0, 0.0))
+    ap.add_argument("--seeds", type=int, default=3, help="--rounded-cube: seeds per method (mean ± std)")
     ap.add_argument("--rounded-cube", action="store_true", dest="rounded_cube",
                     help="issue 22 item 5: the rounded cube before/after the direction field and unfolded canvas")
     args = ap.parse_args()

@@ -142,7 +142,8 @@ class BTF_OT_physical_scale(bpy.types.Operator):
             return {"CANCELLED"}
         for o, rep in done:
             t, n, origin = material_texel_mm(o.active_material)
-            self.report({"INFO"}, f"{o.name}: {t:.4g} mm per texel ({origin}), {n} texels: {rep:.4g} repeats per UV unit")
+            self.report({"INFO"}, f"{o.name}: {t:.4g} mm per texel ({origin}), {n} texels: "
+                                  f"{rep:.4g} repeats per UV unit")
         return {"FINISHED"}
 
 

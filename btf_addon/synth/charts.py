@@ -203,7 +203,8 @@ def seam_report(E, mesh, chart_of_face, idmap_xy, max_samples_per_edge=64):
 
 
 LAYOUTS = ("separate", "unfold")
-JOIN_SPREAD = 1.5          # texels: the most a shared border's two sides may disagree in the canvas to be joined
+JOIN_SPREAD = 1.0          # texels: the most (length-weighted RMS) a shared border's two sides may disagree
+JOIN_SPREAD_REL = 0.005    # in the canvas to be joined, plus this fraction of the border's length in texels
 JOIN_OVERLAP = 0.03        # the most of a chart's texels that may fall on texels of its group already placed
 JOIN_FILL = 2.5            # a group's rectangle may hold at most this many times its charts' texels
 
@@ -226,9 +227,11 @@ def unfold_layout(mesh, chart_of_face, W, H, angles, flipped, centres, rc):
     Each chart's texels, turned by ``-α`` (``rc[c]``: integer region (rows, cols) about its centre), are
     rigid copies of the surface at one scale; where two charts share a 3-D border, the border's points
     have region coordinates on both sides, and shifting one chart by their mean difference lays its copy
-    of the border onto the other's. Charts are joined greedily, longest shared border first, from the
-    largest chart: a join is taken when the border's points then agree within ``JOIN_SPREAD`` texels
-    (the direction field is continuous there and both sides have the same density), at most
+    of the border onto the other's (the mean weighted by edge length). Charts are joined greedily, longest
+    shared border first, from the largest chart: a join is taken when the border's points then agree
+    within ``JOIN_SPREAD`` texels + ``JOIN_SPREAD_REL`` × its length in texels (length-weighted RMS: the
+    direction field is continuous there and both sides have the same density; projections that disagree a
+    little, as a Smart UV atlas's at a bevel's corners, disagree more at finer atlases), at most
     ``JOIN_OVERLAP`` of the chart falls on texels its group already holds, and the group's rectangle
     stays within ``JOIN_FILL`` × its texels; a chart no join takes starts a group of its own. Each group
     is one rectangle of the canvas, so the method's canvas runs on across every joined border.
@@ -249,20 +252,26 @@ def unfold_layout(mesh, chart_of_face, W, H, angles, flipped, centres, rc):
     pts = tex[:, :, :1] + (tex[:, :, 1:] - tex[:, :, :1]) * t[None, None, :, None]   # (E, side, 3, 2)
     P = mesh.positions[mesh.faces]
     length = np.linalg.norm(P[faces[:, 0], corners[:, 0, 1]] - P[faces[:, 0], corners[:, 0, 0]], axis=1)
+    tex_len = np.linalg.norm(tex[:, 0, 1] - tex[:, 0, 0], axis=1)
     diff = {}
     for e in range(len(faces)):
         a, b = int(ca[e]), int(cb[e])
         ra = np.stack(_rotated(pts[e, 0, :, 0], pts[e, 0, :, 1], centres[a], angles[a], flipped[a]), -1)
         rb = np.stack(_rotated(pts[e, 1, :, 0], pts[e, 1, :, 1], centres[b], angles[b], flipped[b]), -1)
         for (x, y, d) in ((a, b, ra - rb), (b, a, rb - ra)):
-            acc = diff.setdefault((x, y), [[], 0.0])
+            acc = diff.setdefault((x, y), [[], [], 0.0, 0.0])
             acc[0].append(d)
-            acc[1] += float(length[e])
+            acc[1].append(np.full(len(t), tex_len[e]))
+            acc[2] += float(length[e])
+            acc[3] += float(tex_len[e])
     pair = {}
-    for k, (ds, L) in diff.items():
-        d = np.concatenate(ds)
-        m = d.mean(axis=0)
-        pair[k] = (m, float(np.abs(d - m).max()), L)
+    for k, (ds, ws, L, Lt) in diff.items():
+        # weighted by the edges' lengths: a bevelled corner's many short edges (where the charts' projections
+        # disagree most) must not pull the shift off the long straight edge
+        d, w = np.concatenate(ds), np.concatenate(ws) + 1e-12
+        m = (d * w[:, None]).sum(0) / w.sum()
+        spread = float(np.sqrt((((d - m) ** 2).sum(1) * w).sum() / w.sum()))
+        pair[k] = (m, spread, L, JOIN_SPREAD + JOIN_SPREAD_REL * Lt)
     size = {c: len(r) for c, (r, _) in rc.items()}
     order = sorted(rc, key=lambda c: -size[c])
     group, shift, joins = {}, {}, []
@@ -283,7 +292,7 @@ def unfold_layout(mesh, chart_of_face, W, H, angles, flipped, centres, rc):
         heap = []
 
         def push(a):
-            for (x, y), (m, spread, L) in pair.items():
+            for (x, y), (m, spread, L, _) in pair.items():
                 if x == a and y not in group:
                     heapq.heappush(heap, (-L, x, y))
         push(seed)
@@ -291,8 +300,8 @@ def unfold_layout(mesh, chart_of_face, W, H, angles, flipped, centres, rc):
             negL, a, b = heapq.heappop(heap)
             if b in group:
                 continue
-            m, spread, L = pair[(a, b)]
-            if spread > JOIN_SPREAD:
+            m, spread, L, limit = pair[(a, b)]
+            if spread > limit:
                 continue
             s = (int(np.floor(shift[a][0] + m[0] + 0.5)), int(np.floor(shift[a][1] + m[1] + 0.5)))
             kb = np.unique(key(b, s))

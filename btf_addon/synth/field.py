@@ -7,29 +7,32 @@ leaves the sample turning at chart borders wherever the charts' UVs are turned a
 smart-UV atlas turns its islands freely) or the direction is normal to a chart (a box's sides for a
 direction along its axis). This module chooses the charts' angles *together*:
 
-- **Linear model of a chart's direction on a face.** Face ``f``'s UV→surface Jacobian in texel units,
-  written in an orthonormal frame of the face (``e1``, ``e2 = N × e1``) as a 2×2 matrix ``M``, maps a
-  texel-space direction ``z`` (a complex number) to ``M z = a z + b z̄``. Its similarity part is ``a z``
-  (orientation-preserving, ``|a| > |b|``) or ``b z̄`` (a mirrored chart): the direction at UV angle α lies
-  on the face at angle ``arg a + α`` or ``arg b − α``. With the chart's unknown written
-  ``u_c = e^{i s_c α_c}`` (``s_c`` = −1 on a mirrored chart, ``charts.chart_mirrored``) both read
-  ``ρ_f u_c``, ``ρ_f = a/|a|`` or ``b/|b|``: linear in ``u``.
-- **Continuity across an edge.** A shared 3-D edge ``E`` (the same vector seen from both faces) has the
-  angle ``φ_f`` in face ``f``'s frame; unfolding one face onto the other about the edge keeps angles to
-  the edge, so the field is continuous there when ``ρ_f u_a e^{−iφ_f} = ρ_g u_b e^{−iφ_g}``. The smoothness
-  energy is the sum over cross-chart edges, weighted by length, of ``|k_f u_a − k_g u_b|²``
-  (``k = ρ e^{−iφ}``: a discrete connection Laplacian on the chart graph, as for globally optimal
-  direction fields).
+- **Continuity across a border.** Each chart's content is its sample turned rigidly in texel space, so the
+  field runs on across a shared 3-D edge when the edge's two texel-space copies (x right, y towards +v)
+  make the same angle with the sample's x axis on both sides: ``arg z_a − α_a = arg z_b − α_b`` (on a
+  mirrored chart, ``charts.chart_mirrored``, UV angles turn the other way on the surface: ``s = −1``
+  negates both terms). With ``u_c = e^{i s_c α_c}`` that reads ``u_b = u_a · ẑ_b / ẑ_a`` (``ẑ`` the unit
+  edge direction, conjugated where ``s = −1``): linear in ``u``. The same condition lays the two copies of
+  the border parallel once each chart is turned by its α, which is what ``charts.unfold_layout`` needs.
+  A whole border's rotation is the length-weighted sum over its edges (its modulus ÷ its length says how
+  rigid the border is).
+- **A spanning tree.** The angles are carried chart to chart from a root over a maximum spanning tree of
+  the chart graph (Prim's, longest and most rigid borders first), so every tree border is continuous
+  exactly and the jumps a closed surface must have (a vector field on a sphere-like surface has
+  singularities) are left on the other borders, whole, instead of being spread thin over all of them.
 - **Data.** A chart where the given world direction projects well (``charts.chart_angles``' strength:
-  the length of the area-weighted mean projected unit vector ≥ ``RELIABLE`` × the chart's area) keeps
-  exactly the projected angle; the others (a box side the direction is normal to; a bevel's two halves
-  cancel) are solved from the smoothness with the reliable charts fixed (a Dirichlet problem). Without
-  a direction (``field="smooth"``) the largest chart of every connected piece keeps its UV axis (α = 0)
-  and the rest follow it.
+  the length of the area-weighted mean projected unit vector ≥ ``RELIABLE`` × the chart's area) is a
+  root candidate (the strongest first) and keeps exactly the projected angle as a root; the others (a box
+  side the direction is normal to; a bevel's two halves cancel) take the angle carried over the tree; a
+  reliable chart takes the carried angle too when it is within ``SNAP_DEG`` of its projected one (the
+  direction defines it only to the projection's averaging), else keeps the projection. Without a
+  direction (``field="smooth"``) the largest chart of every connected piece is the root and keeps its UV
+  axis (α = 0).
 
 The field is one vector (not a line) field: the BTF's angular frame turns with it, and an anisotropic
-ABRDF is not symmetric under 180° in general. ``border_jumps`` measures the result in world space: per
-cross-chart edge, the angle between the sample's x axis on the two sides after unfolding.
+ABRDF is not symmetric under 180° in general. ``border_jumps`` measures the result in world space, through
+each face's full UV Jacobian (not the rigid model above): per cross-chart edge, the angle between the
+sample's x axis on the two sides after unfolding one face onto the other about the edge.
 """
 from __future__ import annotations
 
@@ -52,25 +55,6 @@ def face_bases(mesh):
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
     return e1, np.cross(n, e1), n
-
-
-def face_similarity(mesh, W, H):
-    """Per face the similarity part of the texel→surface map (module docstring): ``rho`` complex ``(F,)``
-    (unit), ``sign`` int ``(F,)`` (+1 orientation-preserving, −1 mirrored), and ``e1, e2, n``."""
-    from .charts import face_frames
-    dPdu, dPdv, _ = face_frames(mesh)
-    e1, e2, n = face_bases(mesh)
-    # texel steps: +x = +u / W, +y (texel space, y up) = +v / H
-    cx, cy = dPdu / float(W), dPdv / float(H)
-    M00, M10 = (cx * e1).sum(1), (cx * e2).sum(1)
-    M01, M11 = (cy * e1).sum(1), (cy * e2).sum(1)
-    a = 0.5 * ((M00 + M11) + 1j * (M10 - M01))
-    b = 0.5 * ((M00 - M11) + 1j * (M10 + M01))
-    a, b = np.nan_to_num(a), np.nan_to_num(b)
-    sign = np.where(np.abs(a) >= np.abs(b), 1, -1)
-    z = np.where(sign > 0, a, b)
-    rho = z / np.where(np.abs(z) > 0, np.abs(z), 1.0)
-    return rho, sign, e1, e2, n
 
 
 def _edge_terms(mesh, cof, W, H, sign):
