@@ -282,7 +282,10 @@ def test_batched_fit_equals_per_texel_fits():
     """All texels of a view at once (blocks of CHUNK_ITEMS) give what one fit per texel gives. Every
     per-item operation is elementwise or a sum over the lights of that item's column; the only difference
     is the summation order of those sums (relative ≤ M·ε ≈ 2e-14 for M = 55 lights), and a noise-free,
-    well-conditioned problem keeps that at rounding level: 1e-9 absolute leaves five orders of margin."""
+    well-conditioned problem keeps that at rounding level: 1e-9 absolute leaves five orders of margin.
+    The start grid sums in float32 (order-dependent at ~M·2⁻²⁴ ≈ 3e-6): only its choice of grid point
+    comes from those sums (a flip needs two candidates' SSEs that close); the LM re-solves the start's
+    (ρ, k_s) in float64."""
     v, L, Y, _ = _one_view(seed=4, T=8)
     Y = Y * (1.0 + 0.03 * np.random.default_rng(1).standard_normal(Y.shape))   # an inexact fit too
     P, sse = cf.fit_view(v, L, Y)
@@ -305,3 +308,34 @@ def test_new_fit_is_no_worse_than_its_start_and_stops_early():
     st = {}
     cf.fit_view(v, L, Y, iterations=200, stats=st)
     assert st["iterations_max"] < 200
+
+
+def test_start_places_sharp_tilted_lobes():
+    """Sharp lobes (r 0.15–0.25) on normals tilted 15–25°: their mirror peak lies far from the geometric
+    normal's, between a few lights. The grid on the geometric and photometric-stereo normals alone starts
+    in the wrong basin there (measured with the previous code: 25 % of the normals within 5° at the start,
+    rel. RMSE 0.84, still 0.24 after 20 iterations); the start that centres the lobe on the texel's
+    brightest light finds the basin (measured: 98 % within 5°, rel. RMSE 0.085 before any iteration,
+    0.065 after the default 2, 0.009 after 8)."""
+    rng = np.random.default_rng(11)
+    lights = Sampling.from_rings([(0, 1, 0), (15, 6, 0), (30, 12, 10), (45, 18, 0), (60, 20, 15), (75, 24, 5)], "l")
+    L = lights.vectors
+    v = np.array([math.sin(math.radians(30.0)), 0.0, math.cos(math.radians(30.0))])
+    T = 40
+    tilt = np.radians(rng.uniform(15, 25, T))
+    az = rng.uniform(0, 2 * np.pi, T)
+    n = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 1)
+    rho, ks, r = rng.uniform(0.05, 0.2, (T, 3)), rng.uniform(0.3, 0.6, T), rng.uniform(0.15, 0.25, T)
+    Y = cf.closure_value(rho[None], ks[None], n[None], r[None], v, L[:, None, :])
+    _, fx, fy = cf._normal_from_xy(n[:, 0], n[:, 1], v)
+    assert np.allclose(fx, n[:, 0]) and np.allclose(fy, n[:, 1])     # every truth is in the feasible set
+    rel = {}
+    for it in (0, cf.ITERATIONS, 8):
+        P, sse = cf.fit_view(v, L, Y, iterations=it)
+        rel[it] = float(np.sqrt(sse.sum() / np.sum(Y ** 2)))
+        if it == 0:
+            nf = np.stack([P[:, 4], P[:, 5], np.sqrt(1 - P[:, 4] ** 2 - P[:, 5] ** 2)], -1)
+            ang = np.degrees(np.arccos(np.clip(np.sum(nf * n, 1), -1, 1)))
+            assert (ang < 5.0).mean() >= 0.9, ang
+    assert rel[0] < 0.15 and rel[cf.ITERATIONS] < 0.1 and rel[8] < 0.02, rel
+    assert rel[8] < rel[cf.ITERATIONS] < rel[0]

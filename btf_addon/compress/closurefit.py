@@ -169,6 +169,7 @@ def _normal_from_xy(nx, ny, v=None):
 # calls, single-threaded in workers and in the serial path (``parallel``): the fit of a view is
 # the same bit for bit in any process.
 
+ITERATIONS = 2             # LM iterations per item by default (from the grid's start; docs/performance.md)
 CHUNK_ITEMS = 512          # items per LM block: (lights × 512) float64 arrays stay in the L2 cache
 FTOL = 1e-5                # relative SSE decrease below which an item has converged (see docs/performance.md)
 LAM0, LAM_MIN, LAM_MAX = 1e-2, 1e-7, 1e7
@@ -409,55 +410,74 @@ def _spd_solve_small(A, b):
     return x
 
 
-def _grid_starts(g, v, Yc, Ys, yy, ps, grid=ROUGH_GRID):
+def _grid_starts(g, v, Yc, Ys, yy, normals, grid=ROUGH_GRID):
     """The two starts per texel: the best (normal, roughness) of ``grid`` and the best with
-    r ≥ BROAD_MIN, ρ and k_s solved linearly. Normal candidates: the geometric normal and the
-    photometric-stereo normal ``ps``. Returns P (2, T, C + 4) and SSE (2, T)."""
+    r ≥ BROAD_MIN, ρ and k_s solved linearly. ``normals``: candidate (n_x, n_y) pairs of (T,) arrays.
+    ``Yc`` / ``Ys`` float32 (the lobes are evaluated in float32 here: the grid only picks a start,
+    which the LM then refines in float64; the light sums are taken to float64 before the solve).
+    Returns P (2, T, C + 4) and SSE (2, T), float64."""
     T = Ys.shape[1]
     C = len(Yc)
-    best = [None, None]
-    for nx0, ny0 in ((np.zeros(T), np.zeros(T)), ps):
+    f32 = np.float32
+    LH = g.LH.astype(f32)
+    sums, nrm = [], []
+
+    def dots(x, y):
+        return _dots(x, y).astype(np.float64)
+    for k, (nx0, ny0) in enumerate(normals):
         _, nx, ny = _normal_from_xy(nx0, ny0, v)
+        nrm.append((nx, ny))
         nz = np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 0.0))
-        ci, ch = _light_dots(g, nx, ny, nz)
-        co = g.v[0] * nx + g.v[1] * ny + g.v[2] * nz
-        dif = np.maximum(ci, 0.0)
-        dd = _dots(dif, dif)
-        dy = [_dots(dif, y) for y in Yc]
+        d = LH @ np.stack([nx, ny, nz]).astype(f32)
+        ci, ch = d[:len(d) // 2], d[len(d) // 2:]
+        co = (g.v[0] * nx + g.v[1] * ny + g.v[2] * nz).astype(f32)
+        dif = np.maximum(ci, f32(0.0))
+        dd = dots(dif, dif)
+        dy = [dots(dif, y) for y in Yc]
         # what does not depend on the roughness, once per normal (``_ggx_parts`` per roughness below)
         pos = ci > 1e-6
         okv = co > 1e-6
-        cis = np.where(pos, ci, 1.0)
-        ui = 1.0 / (cis * cis) - 1.0
-        cos_ = np.where(okv, co, 1.0)
-        uo = 1.0 / (cos_ * cos_) - 1.0
+        cis = np.where(pos, ci, f32(1.0))
+        ui = f32(1.0) / (cis * cis) - f32(1.0)
+        cos_ = np.where(okv, co, f32(1.0))
+        uo = f32(1.0) / (cos_ * cos_) - f32(1.0)
         ch2 = ch * ch
-        mask = pos & okv
+        mask = (pos & okv).astype(f32)
         for r in grid:
-            a2 = r ** 4
-            den = np.sqrt(1.0 + a2 * ui)
-            den += np.sqrt(1.0 + a2 * uo)
-            den *= 0.5
-            t = ch2 * (a2 - 1.0)
-            t += 1.0
+            a2 = f32(r ** 4)
+            den = np.sqrt(f32(1.0) + a2 * ui)
+            den += np.sqrt(f32(1.0) + a2 * uo)
+            t = ch2 * (a2 - f32(1.0))
+            t += f32(1.0)
             t *= t
             t *= den
-            spec = (0.25 * a2 / cos_) / t
+            spec = (f32(0.5) * a2 / cos_) / t           # 0.25 a2 / (co t² · (den / 2))
             spec *= mask
-            S = {"G": [[dd, _dots(dif, spec)], [None, _dots(spec, spec)]], "ZY": [dy], "ZS": [_dots(spec, Ys)]}
-            S["G"][1][0] = S["G"][0][1]
-            rho, ks = _linear_opt(S, C)
-            sse = _sse(S, rho, ks, yy)
-            cand = np.concatenate([rho, ks[:, None], nx[:, None], ny[:, None], np.full((T, 1), r)], axis=1)
-            for w in (0, 1):
-                if w == 1 and r < BROAD_MIN:
-                    continue
-                if best[w] is None:
-                    best[w] = (cand, sse)
-                else:
-                    take = sse < best[w][1]
-                    best[w] = (np.where(take[:, None], cand, best[w][0]), np.where(take, sse, best[w][1]))
-    return np.stack([best[0][0], best[1][0]]), np.stack([best[0][1], best[1][1]])
+            sums.append((k, r, dd, dy, dots(dif, spec), dots(spec, spec), dots(spec, Ys)))
+    # ρ, k_s and the SSE of every candidate in one vectorized solve over (candidates × texels)
+    K = len(sums)
+    cat = lambda x: np.concatenate(x)                                    # noqa: E731
+    S = {"G": [[cat([q[2] for q in sums]), cat([q[4] for q in sums])], [None, cat([q[5] for q in sums])]],
+         "ZY": [[cat([q[3][c] for q in sums]) for c in range(C)]], "ZS": [cat([q[6] for q in sums])]}
+    S["G"][1][0] = S["G"][0][1]
+    rho, ks = _linear_opt(S, C)
+    sse = _sse(S, rho, ks, np.tile(yy, K)).reshape(K, T)
+    rough = np.array([q[1] for q in sums])
+    out = np.empty((2, T, C + 4))
+    best_sse = np.empty((2, T))
+    cols = np.arange(T)
+    kidx = np.array([q[0] for q in sums])
+    for w, allowed in enumerate((np.ones(K, dtype=bool), rough >= BROAD_MIN)):
+        sw = np.where(allowed[:, None], sse, np.inf)
+        j = np.argmin(sw, axis=0)                          # the first of equal SSEs, as a strict < would
+        flat = j * T + cols
+        out[w, :, :C] = rho[flat]
+        out[w, :, C] = ks[flat]
+        out[w, :, C + 1] = np.choose(kidx[j], [n[0] for n in nrm])
+        out[w, :, C + 2] = np.choose(kidx[j], [n[1] for n in nrm])
+        out[w, :, C + 3] = rough[j]
+        best_sse[w] = sw[j, cols]
+    return out, best_sse
 
 
 def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
@@ -466,6 +486,10 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
     C = len(Yc)
     P = P.copy()
     S = _point(g, P[:, C + 1], P[:, C + 2], P[:, C + 3], Yc, Ys)
+    # the start's (ρ, k_s) again, in float64: the grid solved them from float32 sums, whose rounding
+    # depends on the block's shape; from here on an item's fit depends on its own data only
+    rho0, ks0 = _linear_opt(S, C)
+    P[:, :C], P[:, C] = rho0, ks0
     sse = _sse(S, P[:, :C], P[:, C], yy)
     lam = np.full(b, LAM0)
     its = np.zeros(b, dtype=np.int64)
@@ -514,7 +538,7 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
     return P, np.minimum(sse, sse_o), its
 
 
-def fit_view(v, L, Y, iterations=8, ftol=FTOL, chunk=CHUNK_ITEMS, stats=None):
+def fit_view(v, L, Y, iterations=ITERATIONS, ftol=FTOL, chunk=CHUNK_ITEMS, stats=None):
     """Fit the closure model for one view to all texels at once.
 
     v : (3,) view direction; L : (M, 3) light directions; Y : (M, T, C) target values
@@ -522,15 +546,16 @@ def fit_view(v, L, Y, iterations=8, ftol=FTOL, chunk=CHUNK_ITEMS, stats=None):
     ``iterations`` bounds the LM iterations of each item; ``ftol`` is the relative SSE
     decrease below which an item stops; ``stats`` (a dict) receives the iteration counts.
 
-    Initialisation: two normal candidates per texel -- the geometric normal and a
+    Initialisation: three normal candidates per texel -- the geometric normal, a
     photometric-stereo normal from Y_lum ≈ b·l over the lights away from the mirror
-    direction (one shared pseudo-inverse; the specular peak would drag it) -- each with the
-    best roughness of a small grid, ρ and k_s solved linearly; two such starts (whole grid /
-    broad lobes only: a sharp lobe between sparse light samples is a common local minimum).
-    Where both starts are the same (the best of the grid is a broad lobe) one is refined.
-    Then Levenberg–Marquardt on all C + 4 parameters with the analytic Jacobian, one damping
-    per item, the linear part re-solved at every trial point where that is better (see the
-    comment above); the better end point of the two starts wins.
+    direction (one shared pseudo-inverse; the specular peak would drag it) and the normal
+    that centres the mirror lobe on the texel's brightest light (largest value over the light
+    cosine) -- each with the best roughness of a small grid, ρ and k_s solved linearly; two such
+    starts (whole grid / broad lobes only: a sharp lobe between sparse light samples is a common
+    local minimum). Where both starts are the same (the best of the grid is a broad lobe) one is
+    refined. Then Levenberg–Marquardt on all C + 4 parameters with the analytic Jacobian, one
+    damping per item, and the least-squares (ρ, k_s) of the end point's lobes where that is better;
+    the better end point of the two starts wins.
     """
     Y = np.asarray(Y, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
@@ -551,11 +576,18 @@ def fit_view(v, L, Y, iterations=8, ftol=FTOL, chunk=CHUNK_ITEMS, stats=None):
     bn = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
     good = (b[2] > 1e-9) & (bn > 1e-12)
     ps = (np.where(good, b[0] / np.maximum(bn, 1e-12), 0.0), np.where(good, b[1] / np.maximum(bn, 1e-12), 0.0))
+    # the normal whose mirror lobe is centred on the brightest light (BRDF value: the data over the cosine)
+    hp = L[np.argmax(lum / np.maximum(L[:, 2:3], 0.2), axis=0)] + v[None]
+    hp /= np.linalg.norm(hp, axis=1, keepdims=True)
     P0 = np.empty((2, T, C + 4))
+    zero = np.zeros(T)
+    Yc32 = [y.astype(np.float32) for y in Yc]
+    Ys32 = Ys.astype(np.float32)
     for s in range(0, T, chunk):
         sl = slice(s, s + chunk)
-        P0[:, sl] = _grid_starts(g, v, [np.ascontiguousarray(y[:, sl]) for y in Yc],
-                                 np.ascontiguousarray(Ys[:, sl]), yy[sl], (ps[0][sl], ps[1][sl]))[0]
+        cands = [(zero[sl], zero[sl]), (ps[0][sl], ps[1][sl]), (hp[sl, 0], hp[sl, 1])]
+        P0[:, sl] = _grid_starts(g, v, [np.ascontiguousarray(y[:, sl]) for y in Yc32],
+                                 np.ascontiguousarray(Ys32[:, sl]), yy[sl], cands)[0]
     P0 = np.stack([_project(P0[0], v), _project(P0[1], v)])
     # the second start only where it differs from the first
     second = np.nonzero(np.any(P0[1] != P0[0], axis=1))[0]
@@ -570,8 +602,7 @@ def fit_view(v, L, Y, iterations=8, ftol=FTOL, chunk=CHUNK_ITEMS, stats=None):
         it = items[sl]
         if it[-1] - it[0] == len(it) - 1:
             cols = slice(int(it[0]), int(it[-1]) + 1)
-            Yb = [y[:, cols] for y in Yc]
-            Yb = [np.ascontiguousarray(y) for y in Yb]
+            Yb = [np.ascontiguousarray(y[:, cols]) for y in Yc]
             Ysb = np.ascontiguousarray(Ys[:, cols])
         else:
             Yb = [y[:, it] for y in Yc]
@@ -615,7 +646,7 @@ class ClosureFit(Compressed):
     """
 
     @classmethod
-    def encode(cls, btf, iterations=8, quant="f16", workers=0):
+    def encode(cls, btf, iterations=ITERATIONS, quant="f16", workers=0):
         """Fit every measured view; ``workers`` processes share the views (0 = every core for a
         large BTF, see ``btf_addon.tasks.parallel``; the result does not depend on it: each view is fitted
         by the same arithmetic in whichever process, see ``fit_view``). ``iterations``: at most that

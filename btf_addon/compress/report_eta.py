@@ -93,8 +93,11 @@ COST = {
                "exp": {"lobes": 1.3, "iterations": 0.5}},
     "rfp": {"encode": 75.0, "decode": 4.9, "ref": {"degree": 3, "iterations": 60},
             "exp": {"degree": 0.5, "iterations": 0.5}},
-    # the batched closure fit (issue 24): ``bench_report_eta.py --calibrate --methods closure``, 2026-12-24
-    "closure": {"encode": 49.0, "decode": 4.5, "ref": {"iterations": 8}, "exp": {"iterations": 1.0}},
+    # the closure fit (issue 24): 2 iterations from the brightest-light start by default. Encode: the
+    # batched fit's calibrated 49.0 s (``bench_report_eta.py --calibrate --methods closure``, 2026-12-24,
+    # 8 iterations) × 0.389, the CPU ratio of the two fits over the 81 views side by side (docs/performance.md);
+    # exponent 0.55: CPU time of 2 → 8 iterations measured ×2.2 (the start grid is a fixed cost)
+    "closure": {"encode": 19.1, "decode": 4.5, "ref": {"iterations": 2}, "exp": {"iterations": 0.55}},
 }
 UNKNOWN_METHOD = {"encode": 30.0, "decode": 3.0}   # a method without a measured cost
 
