@@ -175,11 +175,15 @@ def _row_blocks(btf, per_texel_bytes, block_bytes):
         yield y0, min(btf.height, y0 + rows)
 
 
-def _read_items(btf, y0, y1):
-    """Texels of rows y0:y1 as float64 (T, n_views, n_lights, C)."""
+def _read_items(btf, y0, y1, keep_float32=False):
+    """Texels of rows y0:y1 as float64 (T, n_views, n_lights, C).
+
+    ``keep_float32``: float32 rows stay float32 (exact; half the bytes a worker process is sent,
+    converted to float64 there)."""
     d = btf.rows(y0, y1)                              # (nV, nL, rows, W, C)
     nv, nl, r, w, c = d.shape
-    return np.ascontiguousarray(np.moveaxis(d.reshape(nv, nl, r * w, c), 2, 0), dtype=np.float64)
+    dt = np.float32 if keep_float32 and d.dtype == np.float32 else np.float64
+    return np.ascontiguousarray(np.moveaxis(d.reshape(nv, nl, r * w, c), 2, 0), dtype=dt)
 
 
 def _sub_blocks(n, per_item_bytes, block_bytes):
@@ -233,6 +237,7 @@ LAF_FITTER = "vp"
 
 def _laf_block(Y, P, R, k, cands, iterations, fitter=None):
     """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes)."""
+    Y = np.asarray(Y, dtype=np.float64)
     if (fitter or LAF_FITTER) == "lm":
         return lm.fit_lobes(Y, P, R, k, cands, norm="max", iterations=iterations)
     return lm.fit_lobes_vp(Y, P, R, k, cands, norm="max", iterations=iterations)
@@ -274,7 +279,7 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     blocks = list(_row_blocks(btf, M * nc * 8 * 2, block_bytes))
     # automatic: a small fit is done before worker processes would have started
     nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
-    tasks = ((_read_items(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations, fitter)
+    tasks = ((_read_items(btf, y0, y1, keep_float32=True).reshape(-1, M, nc), P, R, k, cands, iterations, fitter)
              for y0, y1 in blocks)
     results = []
     from ..tasks import progress as _progress
