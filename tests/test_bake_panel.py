@@ -3,9 +3,9 @@ in a worker process (``btf bake --progress-json``, a child Python with bpy rende
 is a native BTF a flat white tile of which reads cos θ_l, and *Apply Baked BTF* puts it on the mesh.
 TINY: 8² texels, 3 views × 3 lights, 8 samples per image."""
 import json
-import math
 import os
 import time
+import types
 
 import numpy as np
 import pytest
@@ -13,6 +13,36 @@ import pytest
 pytestmark = pytest.mark.bpy
 
 PLAN = {"views": [[0, 0], [45, 30], [70, 200]], "lights": [[0, 0], [60, 0], [40, 135]]}
+
+
+class _Rec:
+    """A recording layout for Panel.draw."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def label(self, text="", icon="NONE"):
+        self.log.append(("label", text))
+
+    def operator(self, idname, text="", icon="NONE"):
+        self.log.append(("op", idname))
+
+    def prop(self, data, name, **kw):
+        self.log.append(("prop", name))
+
+    def row(self, align=False):
+        return _Rec(self.log)
+
+    column = box = row
+
+
+def _draw(bpy, ext):
+    import sys
+    log = []
+    panel_cls = sys.modules[ext.__name__ + ".operators.bake_panel"].BTF_PT_bake
+    ctx = types.SimpleNamespace(scene=bpy.context.scene, active_object=bpy.context.view_layer.objects.active)
+    panel_cls.draw(types.SimpleNamespace(layout=_Rec(log)), ctx)
+    return log
 
 
 @pytest.fixture
@@ -32,7 +62,7 @@ def flat_session(bpy, ext, tmp_path):
     ext.unregister()
 
 
-def test_operator_bakes_active_object_in_worker_and_applies(flat_session, tmp_path):
+def test_operator_bakes_active_object_in_worker_and_applies(flat_session, tmp_path, ext):
     bpy, s = flat_session
     from btf_addon.data.btf import read_native
     assert hasattr(bpy.types, "BTF_PT_bake") and bpy.ops.btf.bake.poll()
@@ -53,6 +83,8 @@ def test_operator_bakes_active_object_in_worker_and_applies(flat_session, tmp_pa
     rel = means / cos_l[None, :] - 1
     assert np.abs(rel).max() < 0.02, rel
     assert not os.path.exists(str(out) + ".partial")
+    drawn = _draw(bpy, ext)                       # done: the result and its one-click Apply
+    assert ("op", "btf.bake_apply") in drawn and ("op", "btf.job_cancel") not in drawn
     # one click: the baked BTF as a material on the tile (compressed in a worker like File › Import › BTF)
     tile = bpy.data.objects["Tile"]
     for o in bpy.context.view_layer.objects:
@@ -60,6 +92,10 @@ def test_operator_bakes_active_object_in_worker_and_applies(flat_session, tmp_pa
     assert bpy.ops.btf.bake_apply(path="REALTIME") == {"FINISHED"}
     mat = tile.active_material
     assert mat is not None and mat.get("btf_source") == str(out)
+    # and `btf report` on it checks the compressed form against Cycles at unbaked pairs (the scene the
+    # bake recorded): tests/test_bake_report.py
+    from test_bake_report import check_report_validates
+    check_report_validates(str(out), b.meta["scene"], tmp_path / "rep")
 
 
 def test_operator_refuses_bad_input_before_the_worker(flat_session, tmp_path):
@@ -85,8 +121,8 @@ def test_worker_argv_python_and_blender(ext):
 
 
 def test_async_bake_never_blocks_and_cancels(flat_session, tmp_path, ext):
-    """ASYNC (the UI's way): the operator returns while the worker runs, the timer callback follows it to
-    the end; a cancelled bake leaves no output folder."""
+    """ASYNC (the UI's way): the operator returns while the worker runs and the panel shows its status and
+    Cancel; a cancelled bake leaves no output folder. (The bake run to its end is the test above.)"""
     bpy, s = flat_session
     import sys
     worker = sys.modules[ext.__name__ + ".operators.worker"]
@@ -94,17 +130,11 @@ def test_async_bake_never_blocks_and_cancels(flat_session, tmp_path, ext):
     assert bpy.ops.btf.bake(mode="ASYNC") == {"FINISHED"}
     assert time.perf_counter() - t0 < 3.0        # the scene copy only: Blender starts in the worker
     (job,) = worker.running_jobs()
-    assert job.label == "Bake Tile"
+    assert job.label == "Bake Tile" and job.running()
+    drawn = _draw(bpy, ext)                       # while it runs: Cancel and the job's status line
+    assert ("op", "btf.job_cancel") in drawn and any(k == "label" and t.startswith("Bake Tile: ") for k, t in drawn)
+    assert ("prop", "plan_file") in drawn and ("op", "btf.bake_apply") not in drawn
     bpy.ops.btf.job_cancel()
-    assert job.snapshot()["state"] == "cancelled" and not worker.running_jobs()
+    assert job.snapshot()["state"] == "cancelled" and not worker.running_jobs() and job.proc.poll() is not None
     assert not os.path.exists(tmp_path / "baked") and s.result == ""
-    assert bpy.ops.btf.bake(mode="ASYNC") == {"FINISHED"}
-    deadline = time.time() + 120
-    fractions = []
-    while worker.running_jobs() and time.time() < deadline:
-        worker.tick()
-        fractions.append(worker.running_jobs()[0].snapshot()["fraction"] if worker.running_jobs() else 1.0)
-        time.sleep(0.05)
-    assert not worker.running_jobs() and worker.last_message["level"] == "INFO", worker.last_message
-    assert fractions == sorted(fractions) and fractions[-1] == 1.0
-    assert os.path.realpath(bpy.path.abspath(s.result)) == os.path.realpath(tmp_path / "baked")
+    assert ("op", "btf.job_cancel") not in _draw(bpy, ext)

@@ -1,6 +1,8 @@
 """``btf report`` on a baked BTF: the predictive check (seed §6.2) against Cycles renders of the tile, per
-compressed form; nothing rendered when there is nothing to validate. TINY: a flat white tile, 8² texels,
-3 × 3 plan, 8 samples per image; truth 4 + 1 directions per side."""
+compressed form (``check_report_validates``, run by tests/test_bake_panel.py on the BTF its operator test
+bakes: a flat white tile, 8² texels, 3 × 3 plan, 8 samples per image; truth 4 + 2 directions per side);
+nothing rendered when there is nothing to validate.
+"""
 import json
 import os
 import subprocess
@@ -25,19 +27,12 @@ def _run(*argv):
     return r
 
 
-@pytest.mark.bpy
-def test_report_validates_a_baked_btf_per_compressed_form(tmp_path):
+def check_report_validates(baked, scene, rep):
+    """``btf report`` on ``baked`` (a flat white tile baked with PLAN by tests/test_bake_panel.py's operator
+    test, which calls this: one bake serves both) validates per compressed form against Cycles."""
     from btf_addon.data.btf import read_native
     from btf_addon.data.sampling import Sampling
-    scene = str(tmp_path / "flat.blend")
-    _run("-c", "import sys, importlib; from btf_addon.extension import load_extension; "
-               "sys.exit(importlib.import_module(load_extension().__name__ + '.shaders.bake_scenes').main(sys.argv[1:]))",
-         scene, "flat")
-    (tmp_path / "plan.json").write_text(json.dumps(PLAN))
-    baked = str(tmp_path / "baked")
-    _run("-m", "btf_addon", "bake", scene, "--object", "Tile", "--sampling", str(tmp_path / "plan.json"),
-         "--texels", "8", "--samples", "8", "--out", baked)
-    rep = str(tmp_path / "rep")
+    rep = str(rep)
     _run("-m", "btf_addon", "report", baked, "--methods", "fmf:c=2", "--out", rep)     # the bake's scene: default
     r = json.load(open(os.path.join(rep, "report.json")))
     v = r["validate"]
