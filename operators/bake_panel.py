@@ -230,6 +230,11 @@ class BTF_PT_bake(bpy.types.Panel):
         if job is not None and job.running():
             row.operator("btf.job_cancel", text="", icon="CANCEL")
             layout.label(text=worker.status_line(job.snapshot(), job.label), icon="TIME")
+        elif job is not None and job.snapshot()["state"] in ("failed", "cancelled"):
+            snap = job.snapshot()
+            layout.label(text=f"{job.label}: {snap['state']}" + (f": {snap['error']}"[:120] if snap["error"] else "")
+                         + (" (Bake again resumes the finished views)" if snap["state"] == "cancelled" else ""),
+                         icon="ERROR" if snap["state"] == "failed" else "CANCEL")
         if s.error:
             layout.label(text=s.error[:120], icon="ERROR")
         if s.result:

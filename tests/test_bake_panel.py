@@ -137,4 +137,6 @@ def test_async_bake_never_blocks_and_cancels(flat_session, tmp_path, ext):
     bpy.ops.btf.job_cancel()
     assert job.snapshot()["state"] == "cancelled" and not worker.running_jobs() and job.proc.poll() is not None
     assert not os.path.exists(tmp_path / "baked") and s.result == ""
-    assert ("op", "btf.job_cancel") not in _draw(bpy, ext)
+    drawn = _draw(bpy, ext)
+    assert ("op", "btf.job_cancel") not in drawn and ("label", "Bake Tile: cancelled (Bake again resumes the "
+                                                      "finished views)") in drawn
