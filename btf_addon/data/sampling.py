@@ -261,7 +261,7 @@ class Sampling:
             (the cosine-free part interpolated, the query's cosine put back; see the
             module docstring). Measured directions keep weight exactly 1 on themselves;
             beyond the hull the weights are those of the nearest hull point; a vertex
-            beyond ``COSINE_MIN_DEG`` keeps factor 1.
+            at θ > ``COSINE_MIN_DEG`` keeps factor 1.
 
         Returns
         -------
@@ -334,7 +334,7 @@ class Sampling:
         return idx.reshape(shp + (3,)), w.reshape(shp + (3,))
 
 
-COSINE_MIN_DEG = 85.0      # cosine-weighted light interpolation only where every vertex is above the horizon's band
+COSINE_MIN_DEG = 85.0      # measured lights beyond this θ keep factor 1 in the cosine-weighted interpolation
 
 
 def _cosine_weights(w, cos_vertices, cos_query):
@@ -342,8 +342,8 @@ def _cosine_weights(w, cos_vertices, cos_query):
     the cosine-free part with the query's ``cos θ_q (N,)`` put back: ``w_i cos θ_q / cos θ_i``.
 
     The factor is per vertex, so the weights stay continuous across the triangles' shared edges. A vertex
-    within ``COSINE_MIN_DEG`` of the horizon keeps factor 1 (its value, ~0 with the cosine included, says
-    nothing about the cosine-free part). Rows with a weight of 1 (a measured direction) are returned as they
+    at θ_i > ``COSINE_MIN_DEG`` keeps factor 1 (its value, ~0 with the cosine included, says little about
+    the cosine-free part, and dividing by its cosine would amplify its noise). Rows with a weight of 1 (a measured direction) are returned as they
     are: measured pairs decode exactly as before."""
     floor = math.cos(math.radians(COSINE_MIN_DEG))
     f = np.where(cos_vertices >= floor, np.maximum(cos_query, 0.0)[:, None] / np.maximum(cos_vertices, floor), 1.0)
