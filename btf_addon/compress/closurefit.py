@@ -292,6 +292,32 @@ def _point(g, nx, ny, r, Yc, Ys):
     return {"G": G, "ZY": ZY, "ZS": ZS}
 
 
+def _point_linear(g, nx, ny, r, Yc, Ys):
+    """The part of ``_point``'s sums that the SSE and the linear solve need (``G[0][0]``, ``G[0][1]``,
+    ``G[1][1]``, ``ZY[0]``, ``ZS[0]``; the same arithmetic, so the same values), without the
+    derivatives: for a trial point after which no step follows."""
+    nz = np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 1e-12))
+    ci, ch = _light_dots(g, nx, ny, nz)
+    co = g.v[0] * nx + g.v[1] * ny + g.v[2] * nz
+    spec, _ = _ggx_parts(ci, co, ch, r ** 4)
+    dif = np.maximum(ci, 0.0)
+    G = [[None] * 7 for _ in range(7)]
+    G[0][0] = _dots(dif, dif)
+    G[0][1] = G[1][0] = _dots(dif, spec)
+    G[1][1] = _dots(spec, spec)
+    return {"G": G, "ZY": [[_dots(dif, y) for y in Yc]], "ZS": [_dots(spec, Ys)]}
+
+
+def _put_linear(S, idx, T, sel):
+    """Write the ``_point_linear`` sums of items ``sel`` of ``T`` into ``S`` at ``idx``."""
+    for i, j in ((0, 0), (0, 1), (1, 1)):
+        S["G"][i][j][idx] = T["G"][i][j][sel]
+        S["G"][j][i][idx] = T["G"][i][j][sel]
+    for c, x in enumerate(T["ZY"][0]):
+        S["ZY"][0][c][idx] = x[sel]
+    S["ZS"][0][idx] = T["ZS"][0][sel]
+
+
 def _take(S, idx):
     """The sums of items ``idx`` (index or mask) of a ``_point`` dict."""
     return {"G": [[x[idx] for x in row] for row in S["G"]], "ZY": [[x[idx] for x in row] for row in S["ZY"]],
@@ -389,25 +415,40 @@ def _normal_eq(S, rho, ks):
 
 
 def _spd_solve_small(A, b):
-    """x with A x = b for a stack of small SPD systems A (n, P, P): Cholesky written out over the P
-    columns and vectorized over the stack (no LAPACK, so no threading, the same result anywhere).
-    A pivot that is not positive (a direction without any Jacobian) gets a zero step."""
+    """x with A x = b for a stack of small SPD systems A (n, P, P): Cholesky written out element by
+    element over (n,) columns (no LAPACK, so no threading, the same result anywhere; an item's result
+    does not depend on the others in the stack). A pivot that is not positive (a direction without any
+    Jacobian) gets a zero step."""
     n, P, _ = A.shape
-    L = np.zeros_like(A)
+    a = [[np.ascontiguousarray(A[:, i, j]) for j in range(P)] for i in range(P)]
     tiny = 1e-13 * np.max(np.abs(np.diagonal(A, axis1=1, axis2=2)), axis=1) + 1e-300
+    L = [[None] * P for _ in range(P)]
+    inv = [None] * P
     for j in range(P):
-        s = A[:, j, j] - np.einsum("nk,nk->n", L[:, j, :j], L[:, j, :j])
+        s = a[j][j].copy()
+        for k in range(j):
+            s -= L[j][k] * L[j][k]
         s = np.where(np.isfinite(s) & (s > tiny), s, np.inf)
-        L[:, j, j] = np.sqrt(s)
-        if j + 1 < P:
-            L[:, j + 1:, j] = (A[:, j + 1:, j] - np.einsum("nik,nk->ni", L[:, j + 1:, :j], L[:, j, :j])) / L[:, j, j, None]
-    y = np.empty_like(b)
+        d = np.sqrt(s)
+        inv[j] = 1.0 / d                                   # 0 where the pivot failed: a zero step
+        for i in range(j + 1, P):
+            t = a[i][j].copy()
+            for k in range(j):
+                t -= L[i][k] * L[j][k]
+            L[i][j] = t * inv[j]
+    y = [None] * P
     for j in range(P):
-        y[:, j] = (b[:, j] - np.einsum("nk,nk->n", L[:, j, :j], y[:, :j])) / L[:, j, j]
-    x = np.empty_like(b)
+        t = b[:, j].copy()
+        for k in range(j):
+            t -= L[j][k] * y[k]
+        y[j] = t * inv[j]
+    x = [None] * P
     for j in range(P - 1, -1, -1):
-        x[:, j] = (y[:, j] - np.einsum("nk,nk->n", L[:, j + 1:, j], x[:, j + 1:])) / L[:, j, j]
-    return x
+        t = y[j]
+        for k in range(j + 1, P):
+            t = t - L[k][j] * x[k]
+        x[j] = t * inv[j]
+    return np.stack(x, axis=1)
 
 
 def _grid_starts(g, v, Yc, Ys, yy, normals, grid=ROUGH_GRID):
@@ -485,7 +526,8 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
     b = len(P)
     C = len(Yc)
     P = P.copy()
-    S = _point(g, P[:, C + 1], P[:, C + 2], P[:, C + 3], Yc, Ys)
+    iterations = int(iterations)
+    S = (_point if iterations else _point_linear)(g, P[:, C + 1], P[:, C + 2], P[:, C + 3], Yc, Ys)
     # the start's (ρ, k_s) again, in float64: the grid solved them from float32 sums, whose rounding
     # depends on the block's shape; from here on an item's fit depends on its own data only
     rho0, ks0 = _linear_opt(S, C)
@@ -494,9 +536,11 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
     lam = np.full(b, LAM0)
     its = np.zeros(b, dtype=np.int64)
     act = np.arange(b)
-    A, grd = _normal_eq(S, P[:, :C], P[:, C])
+    if iterations:
+        A, grd = _normal_eq(S, P[:, :C], P[:, C])
     eye = np.eye(C + 4)[None]
-    for _ in range(int(iterations)):
+    for k in range(iterations):
+        last = k == iterations - 1          # no step follows: the trial needs only the SSE and linear sums
         if len(act) == 0:
             break
         Aa, ga = A[act], grd[act]
@@ -509,7 +553,7 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
         else:
             Yca = [y[:, act] for y in Yc]
             Ysa = Ys[:, act]
-        Sn = _point(g, Pn[:, C + 1], Pn[:, C + 2], Pn[:, C + 3], Yca, Ysa)
+        Sn = (_point_linear if last else _point)(g, Pn[:, C + 1], Pn[:, C + 2], Pn[:, C + 3], Yca, Ysa)
         ssen = _sse(Sn, Pn[:, :C], Pn[:, C], yy[act])
         its[act] += 1
         acc = np.isfinite(ssen) & (ssen < sse[act])
@@ -519,10 +563,13 @@ def _lm_block(g, v, Yc, Ys, yy, P, iterations, ftol):
             rel = (sse[ia] - ssen[acc]) / np.maximum(sse[ia], 1e-300)
             P[ia] = Pn[acc]
             sse[ia] = ssen[acc]
-            Sa = _take(Sn, acc)
-            _put(S, ia, Sa)
-            An, gn = _normal_eq(Sa, P[ia, :C], P[ia, C])
-            A[ia], grd[ia] = An, gn
+            if last:
+                _put_linear(S, ia, Sn, acc)
+            else:
+                Sa = _take(Sn, acc)
+                _put(S, ia, Sa)
+                An, gn = _normal_eq(Sa, P[ia, :C], P[ia, C])
+                A[ia], grd[ia] = An, gn
             lam[ia] = np.maximum(lam[ia] * 0.3, LAM_MIN)
             done[acc] = (rel <= ftol) | (sse[ia] <= 1e-28 * yy[ia])
         rej = ~acc
@@ -546,9 +593,9 @@ def fit_view(v, L, Y, iterations=ITERATIONS, ftol=FTOL, chunk=CHUNK_ITEMS, stats
     ``iterations`` bounds the LM iterations of each item; ``ftol`` is the relative SSE
     decrease below which an item stops; ``stats`` (a dict) receives the iteration counts.
 
-    Initialisation: three normal candidates per texel -- the geometric normal, a
-    photometric-stereo normal from Y_lum ≈ b·l over the lights away from the mirror
-    direction (one shared pseudo-inverse; the specular peak would drag it) and the normal
+    Initialisation: two normal candidates per texel -- a photometric-stereo normal from
+    Y_lum ≈ b·l over the lights away from the mirror direction (one shared pseudo-inverse;
+    the specular peak would drag it; the geometric normal where that gives none) and the normal
     that centres the mirror lobe on the texel's brightest light (largest value over the light
     cosine) -- each with the best roughness of a small grid, ρ and k_s solved linearly; two such
     starts (whole grid / broad lobes only: a sharp lobe between sparse light samples is a common
@@ -580,12 +627,13 @@ def fit_view(v, L, Y, iterations=ITERATIONS, ftol=FTOL, chunk=CHUNK_ITEMS, stats
     hp = L[np.argmax(lum / np.maximum(L[:, 2:3], 0.2), axis=0)] + v[None]
     hp /= np.linalg.norm(hp, axis=1, keepdims=True)
     P0 = np.empty((2, T, C + 4))
-    zero = np.zeros(T)
     Yc32 = [y.astype(np.float32) for y in Yc]
     Ys32 = Ys.astype(np.float32)
     for s in range(0, T, chunk):
         sl = slice(s, s + chunk)
-        cands = [(zero[sl], zero[sl]), (ps[0][sl], ps[1][sl]), (hp[sl, 0], hp[sl, 1])]
+        # (the geometric normal as a third candidate changed the SSE by < 0.02 %: the photometric-stereo
+        # normal is the geometric one where the lights give no estimate)
+        cands = [(ps[0][sl], ps[1][sl]), (hp[sl, 0], hp[sl, 1])]
         P0[:, sl] = _grid_starts(g, v, [np.ascontiguousarray(y[:, sl]) for y in Yc32],
                                  np.ascontiguousarray(Ys32[:, sl]), yy[sl], cands)[0]
     P0 = np.stack([_project(P0[0], v), _project(P0[1], v)])
