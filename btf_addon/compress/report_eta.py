@@ -28,6 +28,12 @@ state* (no other job running, speed probe ≈ PROBE_REF_S):
   old constant (560 s) was that of the per-start fit with finite-difference
   Jacobians. The load-based factor underestimates a load of 15 on 2 cores, so
   the constant is, if anything, high (docs/performance.md);
+* laf: recalibrated for the variable-projection fit on 2026-12-24 with
+  ``benchmarks/bench_report_eta.py --calibrate --methods laf:k=2`` (load ≈ 17,
+  machine factor 9.21: measured encode 237.6 s → 25.8 s); the old constant
+  (89 s) times the CPU ratio new / old that ``benchmarks/bench_fits.py`` measured
+  side by side on this sample (0.2185) gives 19.4 s, so the constant is, if
+  anything, high (docs/performance.md);
 * the evaluation constants: that run's per-run wall time minus encode and
   decode (≈ 4.5 s at all pairs), split between the per-value part and
   CIEDE2000 by evaluating with and without ΔE pairs.
@@ -84,7 +90,8 @@ COST = {
     "svd": {"encode": 9.4, "decode": 3.2, "ref": {"components": 2}, "exp": {"components": 0.3}},
     "hf": {"encode": 6.6, "decode": 1.2},
     "cmf": {"encode": 35.3, "decode": 8.2, "mult": {"clusters": {"set": 0.63}}},
-    "laf": {"encode": 89.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
+    # the variable-projection fit (issue 24): ``bench_report_eta.py --calibrate --methods laf:k=2``, 2026-12-24
+    "laf": {"encode": 26.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
             "exp": {"lobes": 1.3, "iterations": 0.5}},
     "slaf": {"encode": 259.0, "decode": 2.6, "ref": {"lobes": 2, "iterations": 60, "rounds": 4},
              "exp": {"lobes": 1.3, "iterations": 0.5, "rounds": 1.0}},
