@@ -29,7 +29,7 @@ import os
 
 import numpy as np
 
-from ..errors import BTFError, check_alloc
+from ..errors import BTFError
 
 _OPEN = {}          # per worker process: the opened source of a path (memory-mapped tables: cheap to keep)
 
@@ -270,18 +270,12 @@ def encode_fmf_distributed(client, path, block_bytes=None, **params):
         raise BTFError(f"method 'fmf' takes no parameter {', '.join(extra)}; it takes: {', '.join(p)}", path)
     p.update(params)
     btf = open_btf(path)
-    c = L.int_param("components", p["components"], 1, 1 << 16, path)
     center = bool(p["center"])
     mode = qz.check_mode(p["quant"])
-    start = p.get("start")
-    if start is not None and start not in ("sample", "random"):
-        raise BTFError(f"start must be 'sample' or 'random', got {start!r}", path)
+    start = p["start"]
     m, n = btf.n_views * btf.n_lights, btf.n_texels * btf.n_channels
-    cap = min(c, m, n)
-    pi = p["power_iters"]
-    kw = L._rsvd_args(p["oversample"], 3 if pi is None else pi, p["seed"])
-    l = max(1, min(cap + kw["oversample"], m, n))
-    check_alloc(n * l * 4 * (kw["power_iters"] + 2), path, "the FMF spatial sketch")
+    # the local FMF's schedule (rank, sketch width, passes, start block): one definition in linear.py
+    c, cap, l, kw = L.fmf_schedule(btf, p["components"], p["oversample"], p["power_iters"], p["seed"], start, path)
     if block_bytes is not None:
         ranges = block_ranges(btf, int(block_bytes))
     else:
@@ -295,21 +289,16 @@ def encode_fmf_distributed(client, path, block_bytes=None, **params):
     gain = _gain(client, path, btf, ranges)
     scaled = btf if gain == 1.0 else btf.scaled(1.0 / gain)
     # the start block as the local FMF makes it: fitted here on a texel-row sample of bounded size
-    q0 = L.sample_start(scaled, l, center=center, seed=kw["seed"]) if start == "sample" else None
-    if q0 is None and pi is None and start is not None:
-        kw["power_iters"] = 4          # FMF.encode: a Gaussian start needs one pass more
+    q0, kw = L.fmf_start(scaled, l, center, kw, start, p["power_iters"])
     res = rsvd_distributed(client, path, 1.0 / gain, ranges, m, n, cap, center=center, start=q0, **kw)
     h, g = L._with_mean(res, n, center)
     g = g * gain
     info = L._fit_info(res, m * n, gain)
     info["streamed_blocks"] = len(ranges)
-    if start is not None:
-        info["start"] = "sample" if q0 is not None else "random"
+    info["start"] = "sample" if q0 is not None else "random"
     if cap < c:
         info["components_capped"] = c
-    out_params = {"components": c, "center": center, "quant": mode, **kw}
-    if start is not None:
-        out_params["start"] = start
+    out_params = {"components": c, "center": center, "quant": mode, **kw, "start": start}
     comp = L._quant_report(L.FMF, btf, out_params, info, lambda md: L._pack({}, "", h, g, md), mode)
     comp.encode_s = time.perf_counter() - t0
     exact = comp.__dict__.pop("_exact", None)

@@ -591,6 +591,33 @@ def _rsvd_args(oversample, power_iters, seed):
                 power_iters=int_param("power_iters", power_iters, 1, 32), seed=int(seed))
 
 
+def fmf_schedule(btf, components, oversample=10, power_iters=None, seed=0, start="sample", path=None):
+    """FMF's pass schedule for ``btf`` (``FMF.encode`` and ``cluster_fmf`` both follow it): the rank
+    ``cap`` (``components`` capped by the matrix), the sketch width ``l`` = cap + oversample and the
+    ``rsvd_streamed`` arguments ``kw``: 3 block-Krylov passes after a sample start, or ``power_iters``
+    (``fmf_start`` adds the pass a Gaussian start needs). Refuses a sketch too large to allocate.
+    Returns ``(c, cap, l, kw)``, ``c`` the requested components."""
+    c = int_param("components", components, 1, 1 << 16, path)
+    if start not in ("sample", "random"):
+        raise BTFError(f"start must be 'sample' or 'random', got {start!r}", path)
+    m, n = btf.n_views * btf.n_lights, btf.n_texels * btf.n_channels
+    cap = min(c, m, n)
+    kw = _rsvd_args(oversample, 3 if power_iters is None else power_iters, seed)
+    l = max(1, min(cap + kw["oversample"], m, n))
+    check_alloc(n * l * 4 * (kw["power_iters"] + 2), path, "the FMF spatial sketch")
+    return c, cap, l, kw
+
+
+def fmf_start(scaled, l, center, kw, start, power_iters=None):
+    """The start block of the schedule: ``sample_start`` on the (gain-scaled) BTF for ``start="sample"``,
+    else (or where the sample is too small) None, a Gaussian start, which needs one pass more for the
+    same error unless ``power_iters`` was given. Returns ``(q0, kw)`` (kw updated, not modified)."""
+    q0 = sample_start(scaled, l, center=bool(center), seed=kw["seed"]) if start == "sample" else None
+    if q0 is None and power_iters is None:
+        kw = dict(kw, power_iters=4)
+    return q0, kw
+
+
 def _quant_report(cls, btf, params, info, make_arrays, mode):
     """Build the model in ``mode``; when quantized, also in f32 to measure the quantization error."""
     comp = cls(arrays=make_arrays(mode), **base_kwargs(btf, params, info))
@@ -643,19 +670,11 @@ class FMF(_LinearModel):
     def encode(cls, btf, components=8, center=True, quant="f32", oversample=10, power_iters=None, seed=0,
                start="sample"):
         path = btf.meta.get("path")
-        c = int_param("components", components, 1, 1 << 16, path)
         mode = qz.check_mode(quant)
-        if start not in ("sample", "random"):
-            raise BTFError(f"start must be 'sample' or 'random', got {start!r}", path)
         m, n = btf.n_views * btf.n_lights, btf.n_texels * btf.n_channels
-        cap = min(c, m, n)
-        kw = _rsvd_args(oversample, 3 if power_iters is None else power_iters, seed)
-        l = max(1, min(cap + kw["oversample"], m, n))
-        check_alloc(n * l * 4 * (kw["power_iters"] + 2), path, "the FMF spatial sketch")
+        c, cap, l, kw = fmf_schedule(btf, components, oversample, power_iters, seed, start, path)
         btf, gain = scaled_view(btf)
-        q0 = sample_start(btf, l, center=bool(center), seed=kw["seed"]) if start == "sample" else None
-        if q0 is None and power_iters is None:
-            kw["power_iters"] = 4          # a Gaussian start needs one pass more for the same error
+        q0, kw = fmf_start(btf, l, center, kw, start, power_iters)
         wc = btf.width * btf.n_channels
         res = rsvd_streamed(lambda: ((0, slice(a * wc, b * wc), x) for a, b, x in column_blocks(btf, stored=True)),
                             m, [n], [cap], center=bool(center), start=None if q0 is None else [q0], **kw)[0]
