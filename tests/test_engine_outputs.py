@@ -62,7 +62,7 @@ def test_osl_material_renders_the_exact_group_in_eevee_and_osl_in_cycles(bpy, ex
     plane.data.materials.append(mat)
     assert G.engine_source(mat, "CYCLES") == "osl" and G.engine_source(mat, "EEVEE") == "realtime"
     assert G.engine_summary(mat) == "Cycles: OSL (CPU only) · EEVEE: exact node group"
-    assert mat[OM.EEVEE_PROP] == sample["fdir"]
+    assert bool(mat[OM.EEVEE_PROP]) and OM.eevee_factor_dir(mat) == sample["fdir"]
     emu = ref.render(sample["lf"], "plane", ORBIT, [SUN], size=(16, 16))
     m = _interior(ORBIT, (16, 16))
     eevee = _render(scene, "eevee", sample["tmp"] / "osl_eevee.exr")
@@ -88,7 +88,8 @@ def test_engine_warnings_name_what_renders_black(bpy, ext, sample):
     S.build_plane(scene, N, N)
     old = OM.build_osl_material("BTF old", sample["fdir"], scene, eevee=None)   # as materials before item 6
     new = OM.build_osl_material("BTF new", sample["fdir"], scene)
-    assert old[OM.EEVEE_PROP] == "" and G.engine_summary(old) == "Cycles: OSL (CPU only) · EEVEE: nothing (black)"
+    assert not old[OM.EEVEE_PROP] and OM.eevee_factor_dir(old) is None
+    assert G.engine_summary(old) == "Cycles: OSL (CPU only) · EEVEE: nothing (black)"
     S.setup_render(scene, "eevee", 1, (4, 4))
     assert "EEVEE has no OSL" in G.engine_warning(old, scene)
     assert G.engine_warning(new, scene) is None
@@ -120,8 +121,8 @@ def test_osl_from_a_measured_btf_gets_an_fmf_group_for_eevee(bpy, ext, sample, t
     mat = M.build_material("osl", str(src), scene, "BTF measured")
     lf = fi.load_factor_images(mat["btf_factor_dir"])
     assert lf.manifest["model"]["set_mode"] == "pair"                     # OSL: the raw table
-    assert mat[OM.EEVEE_PROP].endswith(".fmf8.factors")
-    assert fi.load_factor_images(mat[OM.EEVEE_PROP]).manifest["method"] == "fmf"
+    assert OM.eevee_factor_dir(mat).endswith(".fmf8.factors")
+    assert fi.load_factor_images(OM.eevee_factor_dir(mat)).manifest["method"] == "fmf"
     assert G.engine_summary(mat) == "Cycles: OSL (CPU only) · EEVEE: exact node group"
 
 

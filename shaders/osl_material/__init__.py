@@ -105,6 +105,7 @@ from .node import (  # noqa: F401
     _manifest,
     add_eevee_output,
     build_osl_material,
+    eevee_factor_dir,
     compile_node,
     realtime_reason,
     regenerate)

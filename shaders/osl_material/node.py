@@ -119,8 +119,8 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
 
     ``eevee``: the factor folder of the EEVEE output (:func:`add_eevee_output`: EEVEE has no OSL, the
     script node alone renders black there), "auto" (default: ``factor_dir`` itself when the real-time group
-    evaluates it, :func:`realtime_reason`) or None (no EEVEE output; ``material["btf_eevee_dir"] = ""``,
-    which the panel and ``guard.engine_warning`` name); ``eevee_lights``: its lamp slots.
+    evaluates it, :func:`realtime_reason`) or None (no EEVEE output; ``material["btf_eevee"] = False``,
+    and the panel and ``guard.engine_warning`` say EEVEE renders it black); ``eevee_lights``: its lamp slots.
     """
     if level_dispatch not in LEVEL_DISPATCH:
         raise BTFError(f"level_dispatch must be one of {LEVEL_DISPATCH}, not {level_dispatch!r}")
@@ -170,12 +170,21 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     if eevee:
         add_eevee_output(mat, eevee, scene, eevee_lights)
     else:
-        mat[EEVEE_PROP] = ""
+        mat[EEVEE_PROP] = False
     return mat
 
 
-EEVEE_PROP = "btf_eevee_dir"      # the factor folder of an OSL material's EEVEE output ("": none)
+# whether an OSL material has its EEVEE output (a flag, not a path: the folder is the group's own
+# btf_factor_dir, which Collect BTF Files and the farm handlers re-point; a path here would be left behind)
+EEVEE_PROP = "btf_eevee"
 EEVEE_NODE = "BTF (exact node group, EEVEE)"
+
+
+def eevee_factor_dir(mat):
+    """The factor folder the EEVEE output of OSL material ``mat`` evaluates, or None (no EEVEE output)."""
+    node = mat.node_tree.nodes.get(EEVEE_NODE) if mat.node_tree else None
+    tree = getattr(node, "node_tree", None)
+    return None if tree is None or not tree.get("btf_factor_dir") else tree["btf_factor_dir"]
 
 
 def realtime_reason(factor_dir):
@@ -214,7 +223,8 @@ def add_eevee_output(mat, factor_dir, scene, max_lights=4):
     group = nodegroups.build_realtime_group(f"BTF Real-time {mat.name} (Eevee)", factor_dir, max_lights,
                                             fast_path=False, world=world_light._world_spec(wl))
     node = nodegroups._engine_output(nt, group, EEVEE_NODE, "EEVEE", -400.0, "Emission")
-    mat[EEVEE_PROP] = factor_dir
+    node.name = EEVEE_NODE
+    mat[EEVEE_PROP] = True
     # the world data follows the scene's world (world_light.refresh); it is measured on the material's folder
     world_light.apply_to_material(mat, scene, wl, follow=True)
     wire_lights(mat, scene, None if int(mat.get("btf_max_lights", -1)) < 0 else int(mat["btf_max_lights"]))
