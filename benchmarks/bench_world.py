@@ -52,7 +52,21 @@ def worlds(tmp):
     return out
 
 
-def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blend"):
+def engine_list(args):
+    """(engine, lamp shadows) per column: Cycles, with ``--shadows`` Cycles with lamp shadows, EEVEE."""
+    return [("cycles", False)] + ([("cycles", True)] if args.shadows else []) + \
+        ([] if args.no_eevee else [("eevee", False)])
+
+
+def accuracy_worlds(args, tmp):
+    """``worlds`` plus, with ``--shadows``, a sun lamp alone (no world: path None)."""
+    out = worlds(tmp)
+    if args.shadows:
+        out["sun lamp alone"] = (None, ("sun:40,0,3.0",))
+    return out
+
+
+def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blend", lamp_shadows=False):
     import bpy
     from btf_addon.render.cli import parse_camera, parse_light
     S, NG = mods["scene"], mods["nodegroups"]
@@ -70,7 +84,8 @@ def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blen
     elif world_path is not None:
         S.set_world_env(scn, world_path)
     t0 = time.perf_counter()
-    mat = NG.build_realtime_material("BTF", fdir, max(1, len(lights)), scn, transfer_views=views)
+    mat = NG.build_realtime_material("BTF", fdir, max(1, len(lights)), scn, transfer_views=views,
+                                     lamp_shadows=lamp_shadows)
     t_build = time.perf_counter() - t0
     for o in objs:
         o.data.materials.clear()
@@ -158,6 +173,9 @@ def main(argv=None):
     p.add_argument("--methods", action="store_true",
                    help="only: every method the group takes (and an ID-mapped FMF) under the soft HDRI, vs reference")
     p.add_argument("--only-cost", action="store_true", help="skip the accuracy part")
+    p.add_argument("--shadows", action="store_true",
+                   help="add a Cycles row with lamp shadows (build_realtime_material(lamp_shadows=True)) and a "
+                        "sun-lamp-only world, and its cost row")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -181,22 +199,31 @@ def main(argv=None):
     hit, inner, free = masks(cam, args.size, args.texels)
     results = {"kind": args.kind, "size": args.size, "worlds": {}}
     rows = []
-    engines = ["cycles"] + ([] if args.no_eevee else ["eevee"])
+    engines = engine_list(args)
     print(f"accuracy: {args.kind} FMF-4 {args.texels}², sphere+floor {args.size}², Cycles 16 spp / EEVEE 4, "
           f"load {os.getloadavg()[0]:.1f}")
-    for name, (path, lights) in ([] if args.only_cost else worlds(tmp).items()):
-        spec = [f"env:{path}"] + list(lights)
+    for name, (path, lights) in ([] if args.only_cost else accuracy_worlds(args, tmp).items()):
+        spec = ([] if path is None else [f"env:{path}"]) + list(lights)
         t0 = time.perf_counter()
         truth = ref.render(lf, "sphere+floor", cam, spec, size=(args.size, args.size))
         t_ref = time.perf_counter() - t0
         imgs = [truth]
         res = {"reference_s": round(t_ref, 1)}
-        for eng in engines:
+        for eng, shadows in engines:
             uniform = (0.5, 0.5, 0.5) if name == "uniform" else None
-            scn, mat, t_build = build(mods, fdir, args.texels, cam, path, lights, uniform, args.views)
+            if shadows and not lights:
+                # no lamp: the lamp-shadow column is the Cycles picture (no separate render)
+                res[eng + " shadows"] = res[eng]
+                imgs.append(imgs[1])
+                continue
+            scn, mat, t_build = build(mods, fdir, args.texels, cam, path, lights, uniform, args.views, shadows)
+            if path is None and uniform is None:
+                scn.world = None        # a sun lamp alone: black surroundings (setup_render)
             img, t = render(mods, scn, eng, 16 if eng == "cycles" else 4, args.size,
-                            os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}.exr"))
-            wd = json.loads(mat["btf_world_data"])
+                            os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"))
+            wd = json.loads(mat["btf_world_data"]) if "btf_world_data" in mat else \
+                {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}
+            eng = eng + (" shadows" if shadows else "")
             e_all, e_free = relative_rmse(truth, img, hit), relative_rmse(truth, img, free)
             e_in = relative_rmse(truth, img, inner)
             res[eng] = {"surface": round(e_all, 4), "interior": round(e_in, 4), "free": round(e_free, 4), "black_px": int((img[hit].max(1) <= 0).sum()),
@@ -208,7 +235,8 @@ def main(argv=None):
         results["worlds"][name] = res
         rows.append((name, imgs))
     if args.sheet:
-        kb = sheet(rows, args.sheet, ["reference"] + [e.title() if e == "cycles" else "EEVEE" for e in engines]) / 1024
+        kb = sheet(rows, args.sheet, ["reference"] + [("Cycles" if e == "cycles" else "EEVEE") +
+                                                        (" shadows" if sh else "") for e, sh in engines]) / 1024
         print(f"contact sheet {args.sheet}: {kb:.0f} KB")
     # the world data of one material, and the reduction of a big HDRI
     big = envmap.synthetic_sky(2048, 4096, 0.0005, (400.0, 380.0, 330.0))
@@ -226,13 +254,16 @@ def main(argv=None):
         cost = {}
         soft = worlds(tmp)[args.cost_world][0]
         print(f"cost under {args.cost_world!r}:")
-        for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI"):
+        for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI") + \
+                (("group + one sun, lamp shadows",) if args.shadows else ()):
             per = []
             for spp in COST_SPP:
                 if case == "group + HDRI":
                     scn, mat, _ = build(mods, fdir, args.texels, cam, soft, (), views=args.views)
                 elif case == "group + one sun":
                     scn, mat, _ = build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",))
+                elif case == "group + one sun, lamp shadows":
+                    scn, mat, _ = build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",), lamp_shadows=True)
                 else:
                     scn, _, _ = build(mods, fdir, args.texels, cam, soft, ())
                     m = bench_render.principled_material("P4", bench_render.texture_files(fdir)[:4])
@@ -248,6 +279,9 @@ def main(argv=None):
         print(f"cost ratios: HDRI/one sun {cost['group + HDRI'] / cost['group + one sun']:.2f}× (target ≤ 1.5), "
               f"HDRI group/Principled {cost['group + HDRI'] / cost['principled 4 tex + HDRI']:.2f}× (target ≤ 1.0); "
               f"load {os.getloadavg()[0]:.1f}")
+        if args.shadows:
+            print(f"cost ratio: one sun with lamp shadows / without "
+                  f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×")
         results["cost"] = cost
     if args.json:
         with open(args.json, "w") as f:

@@ -17,6 +17,9 @@ Slot fields (world space):
 ``spot``   vector  ``(cos(spot_size/2), (1 − cos(spot_size/2))·spot_blend, 0)``
 ``size``   vector  area ``(size_x, size_y, 0)`` in light-local units
 ``kind``   float   0 unused slot, 1 point, 2 sun, 3 spot, 4 area (constant)
+``radius`` float   the light's extent: a sun's angular radius ``angle/2`` (rad), a point or
+                   spot's ``shadow_soft_size`` (m), half an area light's diagonal (m, light-local
+                   units); the real-time group's lamp cone (``nodegroups.realtime``) holds it
 =========  ======  ==========================================================
 
 Adding or removing a light, or changing a light's type or area shape, changes
@@ -41,13 +44,14 @@ from __future__ import annotations
 import bpy
 
 KIND_CODE = {"POINT": 1, "SUN": 2, "SPOT": 3, "AREA": 4}
+# the OSL shader's parameters per light kind (``osl_material.source``); "radius" is the real-time group's only
 FIELDS_BY_KIND = {
     "POINT": ("pos", "color"),
     "SUN": ("zaxis", "color"),
     "SPOT": ("pos", "zaxis", "color", "spot"),
     "AREA": ("pos", "xaxis", "yaxis", "zaxis", "color", "size"),
 }
-ALL_FIELDS = ("pos", "zaxis", "xaxis", "yaxis", "color", "spot", "size", "kind")
+ALL_FIELDS = ("pos", "zaxis", "xaxis", "yaxis", "color", "spot", "size", "kind", "radius")
 SIGNATURE_PROP = "btf_light_signature"
 _MATRIX_COLUMN = {"xaxis": 0, "yaxis": 1, "zaxis": 2, "pos": 3}
 
@@ -150,6 +154,15 @@ def _wire_slot(node, i, obj):
             sock.default_value[2] = 0.0
         elif field == "kind":
             sock.default_value = float(KIND_CODE[light.type])
+        elif field == "radius":
+            if light.type == "SUN":
+                _expr_driver(sock, None, light, "a/2", {"a": "angle"})
+            elif light.type in ("POINT", "SPOT"):
+                _prop_driver(sock, None, light, "LIGHT", "shadow_soft_size")
+            elif light.shape in ("RECTANGLE", "ELLIPSE"):
+                _expr_driver(sock, None, light, "sqrt(x*x+y*y)/2", {"x": "size", "y": "size_y"})
+            else:
+                _expr_driver(sock, None, light, "x*0.7071068", {"x": "size"})
 
 
 def _clear_slot(node, i):
@@ -158,7 +171,7 @@ def _clear_slot(node, i):
         if sock is None:
             continue
         _clear_drivers(sock)
-        if field == "kind":
+        if field in ("kind", "radius"):
             sock.default_value = 0.0
         elif field == "color":
             sock.default_value = (0.0, 0.0, 0.0, 1.0)

@@ -459,6 +459,42 @@ class _Realtime:
             scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
         return t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), color)
 
+    def lamp_bsdf(self, t, val, lz, on, ldir, half_angle):
+        """A Diffuse Toon BSDF standing for one lamp slot, so that Cycles traces the lamp's shadow itself
+        (Cycles 5.0 has no ray-cast shader node).
+
+        Cycles' diffuse toon (``kernel/closure/bsdf_toon.h``) evaluates to ``1 / (2π (1 − cos a))`` inside the cone
+        of half-angle ``a = Size · π/2`` about its Normal and 0 outside, with no cosine; Cycles multiplies that by
+        the lamp's radiance (strength, colour, fall-off, spot cone, its own sampling and shadow ray). With the
+        Normal pointing at the lamp and the cone holding its disc (``half_angle``), the colour
+        ``C = BTF · [l_z > 0] · 2 (1 − cos a)`` makes the outgoing radiance ``BTF · E / π``, what ``lit`` gives
+        by emission for the irradiance E. ``2 (1 − cos a)`` is its Taylor polynomial (``_two_one_minus_cos``): no
+        cancellation in float for a cone of a fraction of a degree. Measured against that formula on an unshadowed plane (bpy 5.0.1,
+        use_bump_map_correction off): sun 0.99997, point 0.99997 (docs/world-light.md, "Shadows").
+
+        Cycles drops a closure whose mean weight is below ``CLOSURE_WEIGHT_CUTOFF`` (1e-5, ``bsdf_alloc``), and C
+        is the BTF times the cone's solid angle / π: a 0.5° cone would drop every BTF value under 0.13. So where C
+        would fall below ``LAMP_WEIGHT_MIN`` the cone is widened until it does not (at most a hemisphere): the
+        lamp's term stays exact (C / solid angle is unchanged), and what else the wider cone lets in (another
+        lamp, the sky) is weighted by that dark BTF value."""
+        scale = t.math("MULTIPLY", on, t.math("GREATER_THAN", lz, 0.0))
+        if not self.m["cosine_included"]:
+            scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
+        v = t.vmath("SCALE", val, scale=scale)
+        vbar = t.vmath("DOT_PRODUCT", v, (1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0))
+        # 4 sin²(a/2) ≥ W / v̄ (Blender's Divide gives 0 for v̄ = 0 and Sqrt 0 below 0: no cone widening, C = 0)
+        need = t.math("MULTIPLY", t.math("ARCSINE", t.math("MINIMUM", t.math("SQRT", t.math(
+            "DIVIDE", LAMP_WEIGHT_MIN / 4.0, vbar)), 1.0)), 2.0)
+        a = t.math("MINIMUM", t.math("MAXIMUM", half_angle, need), math.pi / 2)
+        toon = t.node("ShaderNodeBsdfToon", component="DIFFUSE")
+        toon.inputs["Smooth"].default_value = 0.0
+        t.link(t.vmath("SCALE", v, scale=_two_one_minus_cos(t, a)), toon.inputs["Color"])
+        t.link(t.math("MULTIPLY", a, 2.0 / math.pi), toon.inputs["Size"])
+        # through a node: a BSDF's Normal fed straight by a group input (the sun-only slot's zaxis) is unlinked once
+        # Cycles inlines the group, and an unlinked Normal is the shading normal, not the socket's value
+        t.link(t.vmath("NORMALIZE", ldir), toon.inputs["Normal"])
+        return toon.outputs[0]
+
     def world_transfer(self, t, gin, frame, corners, parts):
         """The world's SH remainder by radiance transfer: ``(1/π) Σ_t rgb_t ⊙ c_t^local`` × the occlusion
         factor (vector socket). ``rgb_t``: the transfer block (coefficient t as its one "light", the 3 view
@@ -523,23 +559,28 @@ class _Realtime:
             t._world_occ = t.math("ADD", t.math("SUBTRACT", 1.0, f), t.math("MULTIPLY", f, ao.outputs["AO"]))
         return t._world_occ
 
-    def shade(self, t, gin, block, frame, corners, max_lights, light_kinds, world=None):
-        """The Emission shader socket: Σ over the light slots of the BTF at ``corners`` (``corners``), plus
-        with ``world`` ({"suns": K, "parts": transfer parts or None}) the world's K suns (inputs ``W{k}_dir``,
-        ``W{k}_color``: the lamp-slot body, a sun's irradiance) and its SH remainder (``world_transfer``)."""
-        N, x, y, Pos, iv, wv = frame
-        total = None
+    def shade(self, t, gin, block, frame, corners, max_lights, light_kinds, world=None, bsdfs=True):
+        """(Emission shader socket, Shadowed shader socket; the Emission one again with ``bsdfs`` False).
 
-        def add(v):
-            nonlocal total
-            total = v if total is None else t.vmath("ADD", total, v)
+        Emission: Σ over the light slots of the BTF at ``corners`` (``corners``), plus with ``world`` ({"suns": K,
+        "parts": transfer parts or None}) the world's K suns (inputs ``W{k}_dir``, ``W{k}_color``: the lamp-slot
+        body, a sun's irradiance) and its SH remainder (``world_transfer``), all as one emission: no lamp casts a
+        shadow (EEVEE's output). Shadowed (Cycles' output with ``build_realtime_material(…, lamp_shadows=True)``):
+        the world part as emission and each lamp slot as its ``lamp_bsdf``, whose shadow Cycles traces."""
+        N, x, y, Pos, iv, wv = frame
+        lamps, world_total, toons = None, None, []
+
+        def plus(a, b):
+            return b if a is None else t.vmath("ADD", a, b)
 
         for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
             kind = gin.outputs[socket_name(i, "kind")]
             on = t.math("GREATER_THAN", kind, 0.5)
             ldir, att = _light_dir_att(t, gin, i, Pos, light_kinds)
             val, lz = self.light_value(t, block, frame, corners, ldir)
-            add(self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")]))
+            lamps = plus(lamps, self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")]))
+            if bsdfs:
+                toons.append(self.lamp_bsdf(t, val, lz, on, ldir, _light_half_angle(t, gin, i, Pos, light_kinds)))
         if world:
             sun_occ = None
             if int(world["suns"]):
@@ -549,16 +590,29 @@ class _Realtime:
                 sun_occ = t.math("ADD", t.math("SUBTRACT", 1.0, s_), t.math("MULTIPLY", s_, self.world_ao(t, gin, N)))
             for k in range(int(world["suns"])):
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
-                add(self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"]))
+                world_total = plus(world_total, self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"]))
             if world.get("parts") is not None:
-                add(self.world_transfer(t, gin, frame, corners, world["parts"]))
-        em = t.node("ShaderNodeEmission")
-        if total is not None:
-            t.link(total, em.inputs["Color"])
-        else:
-            em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-        em.inputs["Strength"].default_value = 1.0
-        return em.outputs[0]
+                world_total = plus(world_total, self.world_transfer(t, gin, frame, corners, world["parts"]))
+
+        def emission(total):
+            em = t.node("ShaderNodeEmission")
+            if total is not None:
+                t.link(total, em.inputs["Color"])
+            else:
+                em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+            em.inputs["Strength"].default_value = 1.0
+            return em.outputs[0]
+
+        em = emission(world_total if lamps is None else plus(world_total, lamps))
+        if not toons:
+            return em, em
+        shadowed = emission(world_total)
+        for toon in toons:
+            add = t.node("ShaderNodeAddShader")
+            t.link(shadowed, add.inputs[0])
+            t.link(toon, add.inputs[1])
+            shadowed = add.outputs[0]
+        return em, shadowed
 
     def world_parts(self, order, views="blend"):
         """(transfer block group, T, offset fixes or None, stochastic) for the SH remainder of ``order`` (0–2): the
@@ -597,9 +651,14 @@ class _Realtime:
             slow_group = None
         block = None if slow_group is not None else self.block_group(self.pair_group())
         ng, t = _new_group(self.name)
+        # the outputs first: their identifiers (Socket_0, Socket_1) then stay the same when a rebuild with more
+        # or fewer inputs swaps the group in, and the material's links to them survive the swap
+        ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+        ng.interface.new_socket("Shadowed", in_out="OUTPUT", socket_type="NodeSocketShader")
         for i in range(int(max_lights)):
             for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
-                                ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat")):
+                                ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat"),
+                                ("radius", "NodeSocketFloat")):
                 s = ng.interface.new_socket(socket_name(i, field), in_out="INPUT", socket_type=kind)
                 if field == "color":
                     s.default_value = (0.0, 0.0, 0.0, 1.0)
@@ -628,7 +687,6 @@ class _Realtime:
             s.default_value = WORLD_AO_DISTANCE
             wspec = dict(wspec, parts=self.world_parts(wspec["order"], wspec["views"])
                          if wspec["order"] is not None else None)
-        ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
         gin = t.node("NodeGroupInput")
         gout = t.node("NodeGroupOutput")
         N, x, y, V, Pos = _local_frame(t)
@@ -667,7 +725,7 @@ class _Realtime:
                 # the per-corner group (the EEVEE output's) as the B = 0 input: one build of that evaluation
                 n = _instance(t, slow_group, **{s_.name: gin.outputs[s_.name] for s_ in slow_group.interface.items_tree
                                                if getattr(s_, "in_out", None) == "INPUT"})
-                slow = n.outputs["Emission"]
+                slow = (n.outputs["Emission"], n.outputs["Shadowed"])
                 block = self.block_group(self.pair_group())
             elif stochastic:
                 slow = self.shade(t, gin, block, frame, self.chosen_corner(t, grid, iv, Pos), max_lights,
@@ -678,9 +736,13 @@ class _Realtime:
                                   light_kinds, wspec)
             t.dep = dep0
             fast = self.shade(t, gin, block, frame, self.corners(t, uv, grid, iv, src0, fast=True),
-                              max_lights, light_kinds, wspec)
-            em = _branch(t, hint, slow, fast)
-        t.link(em, gout.inputs["Emission"])
+                              max_lights, light_kinds, wspec, bsdfs=False)
+            # Shadowed: the B = 0 evaluation everywhere (per-corner or one corner, right at every point); the fast
+            # branch serves the Emission output only, so the group keeps its one B-hint Mix Shader (a second one
+            # for the toons would double the branch code Cycles and the editor carry)
+            em = (_branch(t, hint, slow[0], fast[0]), slow[1])
+        t.link(em[0], gout.inputs["Emission"])
+        t.link(em[1], gout.inputs["Shadowed"])
         ng["btf_fast_path"] = bool(fast_path and self.cov is not None)
         ng["btf_corners"] = "stochastic" if stochastic else "blend"
         ng["btf_frame_rotation"] = bool(self.cov is not None and self.cov.get("frame_rotation")
@@ -736,6 +798,46 @@ def _light_dir_att(t, gin, i, Pos, light_kinds):
     att = t.math("ADD", is_sun, t.math("DIVIDE", t.math("SUBTRACT", 1.0, is_sun),
                                        t.math("MULTIPLY", d2, 4.0 * math.pi)))
     return ldir, att
+
+
+# added to a lamp's own angular radius for the half-angle of its toon cone (``_Realtime.lamp_bsdf``): the cone must
+# hold every direction Cycles samples on the lamp, and float32 acos near 1 (Cycles' toon compares angles) errs by
+# ~0.02° at a direction the group computes and Cycles computes again; 0.5° covers that with room, and lets in only
+# ~2e-4 sr of anything else (the world seen through the cone: ~1e-4 of a sun's light)
+LAMP_CONE_MARGIN = math.radians(0.5)
+# the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
+LAMP_WEIGHT_MIN = 3e-5
+
+
+def _two_one_minus_cos(t, a):
+    """``2 (1 − cos a)`` for ``0 ≤ a ≤ π/2`` (float socket) as ``a² (1 − a²/12 (1 − a²/30 (1 − a²/56 (1 − a²/90))))``,
+    its Taylor polynomial to a¹⁰: the first term left out, ``2 a¹²/12!``, is ≤ 4.7e-7 of the value at π/2 and
+    less below; unlike ``1 − cos a`` in float32 it keeps full precision for small cones (as Cycles'
+    ``one_minus_cos`` does)."""
+    a2 = t.math("MULTIPLY", a, a)
+    p = t.math("MULTIPLY_ADD", a2, -1.0 / 90.0, 1.0)
+    for k in (56.0, 30.0, 12.0):
+        p = t.math("MULTIPLY_ADD", t.math("MULTIPLY", a2, -1.0 / k), p, 1.0)
+    return t.math("MULTIPLY", a2, p)
+
+
+def _light_half_angle(t, gin, i, Pos, light_kinds):
+    """Half-angle (radians) of the cone that holds light slot ``i`` seen from ``Pos``, plus ``LAMP_CONE_MARGIN``.
+
+    The slot's ``radius`` (``lights``): a sun's angular radius (half its angle), else the light's radius in
+    metres (a point or spot's soft size, half an area light's diagonal), seen at distance d as asin(r / d)
+    (π/2 inside it)."""
+    r = gin.outputs[socket_name(i, "radius")]
+    if light_kinds == frozenset({"sun"}):
+        a = r
+    else:
+        to_pt = t.vmath("SUBTRACT", gin.outputs[socket_name(i, "pos")], Pos)
+        d = t.math("SQRT", t.math("MAXIMUM", t.vmath("DOT_PRODUCT", to_pt, to_pt), 1e-12))
+        a = t.math("ARCSINE", t.math("MINIMUM", t.math("DIVIDE", r, d), 1.0))
+        if light_kinds != frozenset({"point"}):
+            is_sun = t.math("COMPARE", gin.outputs[socket_name(i, "kind")], 2.0, 0.25)
+            a = t.math("ADD", t.math("MULTIPLY", is_sun, r), t.math("MULTIPLY", t.math("SUBTRACT", 1.0, is_sun), a))
+    return t.math("MINIMUM", t.math("ADD", a, LAMP_CONE_MARGIN), math.pi / 2)
 
 
 def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_path=True, slow_group=None,
@@ -861,7 +963,7 @@ def svm_stack_estimate(factor_dir, max_lights):
 
 
 def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_kinds=None, fast_path=True,
-                            corners="blend", world="scene", transfer_views=TRANSFER_VIEWS):
+                            corners="blend", world="scene", transfer_views=TRANSFER_VIEWS, lamp_shadows=False):
     """A material evaluating factor images for up to ``max_lights`` lights of ``scene`` (the EEVEE preview).
 
     ``light_kinds``: None (each slot a sun or a point light) or the kinds the scene has (``build_realtime_group``).
@@ -875,6 +977,13 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
     ``world``: "scene" (default) lights the BTF with ``scene``'s world too (``shaders.world_light``: suns + SH
     remainder chosen from a measured error, refreshed when the world changes); None: lamps only (the old group);
     or a ``worldlight.WorldLight``. ``transfer_views``: "blend" or "stochastic" (``TRANSFER_VIEWS``).
+
+    ``lamp_shadows``: True, Cycles renders the group's "Shadowed" output (each lamp slot a toon BSDF whose shadow
+    Cycles traces, ``_Realtime.lamp_bsdf``) and EEVEE its "Emission" output (lamps unshadowed: EEVEE renders a
+    Toon BSDF as a plain Diffuse); False (default), both engines the Emission output, noise-free: with the
+    toons Cycles picks one lamp per sample, so two or more lamps add its light-selection noise (a 4 spp render
+    departs up to 3 % per pixel from the noise-free one; docs/world-light.md, "Shadows"). Every group has both
+    outputs, so switching is relinking the Cycles Material Output.
     """
     scene = scene or bpy.context.scene
     wl = None
@@ -899,7 +1008,16 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         grp.node_tree = build_realtime_group(f"BTF Real-time {name}", factor_dir, max_lights, light_kinds,
                                              world=wspec)
         grp.label = "BTF (real-time)"
-        _set_output(mat, grp.outputs["Emission"])
+        if lamp_shadows:
+            # one group node, one output per engine: each engine compiles only what its output needs
+            nt = mat.node_tree
+            for target, sock, yy in (("CYCLES", "Shadowed", 0.0), ("EEVEE", "Emission", -200.0)):
+                out = nt.nodes.new("ShaderNodeOutputMaterial")
+                out.target = target
+                out.location = (400.0, yy)
+                nt.links.new(grp.outputs[sock], out.inputs["Surface"])
+        else:
+            _set_output(mat, grp.outputs["Emission"])
     else:
         # through a map, one group per engine: Cycles' skips the branch a shading point does not take, EEVEE
         # would evaluate both (and MIP-map the fast one's Linear lookups across seams); the EEVEE group (the 4
@@ -911,9 +1029,14 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
                                       fast_path=True, slow_group=eevee, corners=corners,
                                       world=wspec) if fast_path else eevee
         for target, tree, yy in (("CYCLES", cycles, 0.0), ("EEVEE", eevee, -300.0)):
-            _engine_output(nt, tree, f"BTF (real-time, {target.title()})", target, yy, "Emission")
+            _engine_output(nt, tree, f"BTF (real-time, {target.title()})", target, yy,
+                           "Shadowed" if lamp_shadows and target == "CYCLES" else "Emission")
     # the surface emits what it reflects; Cycles must not sample it as a light
     mat.cycles.emission_sampling = "NONE"
+    # Cycles scales a diffuse closure whose normal leaves the smooth normal by a GGX shadowing term of that
+    # angle (bsdf.h bump_shadowing_term, "bump map correction"): the lamp toons' normals point at the lamps, so
+    # it would darken a lamp at 60° by 19 % (measured: 0.814), at 80° by 70 %; the group has no bump to correct
+    mat.cycles.use_bump_map_correction = False
     mat[PATH_PROP] = "realtime"
     mat[DIR_PROP] = os.path.abspath(os.fspath(factor_dir))
     if world == "scene" or wl is not None:

@@ -1,0 +1,194 @@
+"""Lamp shadows for the real-time group (issue 21 item 3): each lamp slot as a Diffuse Toon BSDF pointed at the lamp
+(``shaders/nodegroups/realtime.py``, ``_Realtime.lamp_bsdf``), so that Cycles traces the lamp's shadow itself.
+
+Real Cycles renders (SVM, direct light only) against the numpy reference (``btf_addon.render.reference``, which
+traces shadow rays against the sphere and the floor): the toon path lights an unshadowed plane exactly as the
+emission path does, for a sun with a wide disc, point lights with and without a radius, and nothing from a sun
+below the horizon; on a sphere on a floor the sun's shadow is where and as dark as the reference says, alone and
+with a soft HDRI.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from btf_addon.capture import gonio
+from btf_addon.compress import encode, load_methods
+from btf_addon.fileio.imageio import read_exr, write_exr
+from btf_addon.render import envmap
+from btf_addon.render import factor_images as fi
+from btf_addon.render import reference as ref
+from btf_addon.render import worldlight as W
+from btf_addon.render.cli import parse_camera, parse_light
+from render_helpers import blender_module as _mod, rel_rmse
+
+N = 8
+CAM = "orbit:60,-90,2.4"
+SUN = "sun:40,0,3.0"
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shadows")
+    load_methods()
+    btf = gonio.make_sample("leather", texels=N, seed=1)
+    fi.write_factor_images(encode(btf, "fmf", components=4), d / "fmf")
+    return {"fdir": str(d / "fmf"), "lf": fi.load_factor_images(d / "fmf"), "tmp": d}
+
+
+def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True, world=None, env=None,
+            setup=None, tag="r"):
+    """A real Cycles render (SVM, no bounces) of the real-time material on ``scene_kind``; ``setup(light objects)``
+    edits the lamps before the material is built."""
+    S = _mod("scene")
+    NG = _mod("nodegroups")
+    scn = S.reset()
+    objs = S.build_scene_objects(scn, scene_kind, N, N)
+    S.add_camera(scn, parse_camera(camera))
+    lamps = [S.add_light(scn, parse_light(spec)) for spec in lights]
+    if setup is not None:
+        setup(lamps)
+    if env is not None:
+        S.set_world_env(scn, env)
+    mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn, world=world,
+                                     lamp_shadows=lamp_shadows)
+    S.setup_render(scn, "cycles", samples, size)
+    scn.cycles.shading_system = False
+    scn.cycles.max_bounces = 0
+    for o in objs:
+        o.data.materials.clear()
+        o.data.materials.append(mat)
+    out = sample["tmp"] / f"{tag}.exr"
+    S.render_to(scn, str(out))
+    return read_exr(out)[..., :3], mat
+
+
+def _plane_interior(size):
+    o, d = ref.camera_rays(parse_camera("top-ortho"), size)
+    hit, _, uv, _ = ref.intersect("plane", o, d, N, N)
+    return (hit & np.all((uv > 0.01) & (uv < 0.99), axis=1)).reshape(size[1], size[0])
+
+
+@pytest.mark.bpy
+def test_lamp_toons_light_a_plane_as_the_emission_path(bpy, ext, sample):
+    """The toon formula (colour = BTF · 2 (1 − cos a), Cycles' toon = 1 / (2π (1 − cos a)) inside the cone) on an
+    unshadowed plane, one lamp at a time, against the emission path of the same group: a sun, a sun with an 8° disc
+    (the ``radius`` driver must widen the cone to 4° + margin, or only (0.5/4)² of the disc would count), a point
+    light, a point light of radius 0.1 m, and a sun below the horizon (nothing may leak)."""
+    size = (N, N)
+    inside = _plane_interior(size)
+
+    def widen(lamps):
+        lamps[0].data.angle = math.radians(8.0)
+
+    def soft(lamps):
+        lamps[0].data.shadow_soft_size = 0.1
+
+    # (name, light, setup, samples): a lamp with an extent is sampled over its disc, and Cycles weights those
+    # samples against its toon's own (multiple importance sampling): noise, where a delta lamp has none
+    cases = [("sun", "sun:50,30,2", None, 2), ("point", "point:0.3,0.2,1,60", None, 2),
+             ("sun 8° disc", "sun:50,30,2", widen, 64), ("point r 0.1 m", "point:0.3,0.2,1,60", soft, 64)]
+    for name, spec, setup, spp in cases:
+        img, mat = _render(sample, "plane", "top-ortho", [spec], size, spp, setup=setup, tag=name.replace(" ", "_"))
+        assert not mat.cycles.use_bump_map_correction
+        # the emission path of the same group (noise-free, held to the reference in tests/test_nodegroups.py), at
+        # 2 spp: for the delta lamps the same pixel-filter positions as the toon render
+        flat, _ = _render(sample, "plane", "top-ortho", [spec], size, 2, setup=setup, lamp_shadows=False, tag="flat")
+        e = rel_rmse(img, flat, inside)
+        bias = float(img[inside].mean() / flat[inside].mean()) - 1.0
+        print(f"FIG toon plane {name} ({spp} spp): vs the emission path {e:.2e}, mean {bias:+.2e}")
+        if spp == 2:
+            # delta lamps, no noise: the same BTF value through Cycles' float32 1/(2π one_minus_cos a) against our
+            # polynomial 2 (1 − cos a) (≤ 5e-7) and the float32 node math: measured 3e-5 of the value
+            assert e < 1e-3
+        else:
+            # measured per-pixel noise at 64 spp: ≤ 2.4 % (sun, 8° disc in a 4.5° cone), so 4 % on the RMSE; the mean
+            # of 36 px × 64 samples within 1.5 %, which also bounds the sphere light's ∫L dω = E (1 + (r/d)²/4 + …)
+            # (< 0.3 % at d ≥ 1 m). Without the radius driver the cone would hold (0.5°/4°)² of the disc.
+            assert e < 0.04 and abs(bias) < 0.015
+
+    def below_horizon(lamps):
+        # the spec parser refuses θ > 90°: turn the sun to shine from 10° below the plane
+        from mathutils import Vector
+        th = math.radians(100.0)
+        lamps[0].rotation_mode = "QUATERNION"
+        lamps[0].rotation_quaternion = Vector((math.sin(th), 0.0, math.cos(th))).to_track_quat("Z", "Y")
+
+    below, _ = _render(sample, "plane", "top-ortho", ["sun:80,0,2"], size, 2, setup=below_horizon, tag="below")
+    assert float(below.max()) == 0.0
+
+
+def _floor_masks(size):
+    """(surface, floor in the sun's shadow with its 3×3 neighbourhood, floor lit by the sun with its 3×3
+    neighbourhood) pixel masks of the sphere+floor scene under ``SUN``: the reference's own geometry."""
+    o, d = ref.camera_rays(parse_camera(CAM), size)
+    hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
+    floor = hit & (np.abs(P[:, 2] - ref.FLOOR_Z) < 1e-9)
+    L = parse_light(SUN)
+    th, ph = math.radians(L["theta"]), math.radians(L["phi"])
+    w = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
+    shade = ref.scene_occluded("sphere+floor", P, np.broadcast_to(w, P.shape), np.full(len(P), np.inf))
+    H, Wd = size[1], size[0]
+
+    def core(m):
+        m = m.reshape(H, Wd)
+        out = m.copy()
+        pad = np.pad(m, 1, constant_values=False)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                out &= pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + Wd]
+        return out
+
+    return hit.reshape(H, Wd), core(floor & shade), core(floor & ~shade)
+
+
+@pytest.mark.bpy
+def test_a_sun_lamp_casts_the_reference_shadow(bpy, ext, sample):
+    """Sphere on a floor under a sun lamp alone: the toon path against the reference over the whole surface, and
+    the floor in the sphere's shadow black (the reference: exactly 0) where the emission path lights it."""
+    size = (24, 24)
+    hit, shadow, lit = _floor_masks(size)
+    assert shadow.sum() >= 4 and lit.sum() >= 20
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [SUN], size=size)
+    img, _ = _render(sample, "sphere+floor", CAM, [SUN], size, 4, tag="sun_shadow")
+    flat, _ = _render(sample, "sphere+floor", CAM, [SUN], size, 1, lamp_shadows=False, tag="sun_flat")
+    e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
+    ratio = img[shadow].mean() / img[lit].mean()
+    print(f"FIG sun lamp shadow, Cycles {size[0]}²: surface {e:.4f} (emission path {e_flat:.4f}); shadowed floor / "
+          f"lit floor {ratio:.4f} (emission path {flat[shadow].mean() / flat[lit].mean():.3f}, reference 0)")
+    assert float(truth[shadow].max()) == 0.0
+    # the shadowed floor: Cycles' shadow ray is blocked, the toon adds nothing (no world, no bounce)
+    assert ratio < 1e-3
+    assert flat[shadow].mean() / flat[lit].mean() > 0.3        # the emission path shows no shadow there
+    # whole surface: the node math (0.5 %) plus pixels where the 96 × 48 mesh sphere's silhouette and shadow
+    # edge differ from the analytic sphere's (a pixel-centre ray hits one surface in the reference and the
+    # other in Cycles: measured 1.95 % at 32², 16 spp; here at 24² a larger share of pixels are edge pixels)
+    assert e < 0.05
+    assert e_flat > 0.3
+
+
+@pytest.mark.bpy
+def test_sun_lamp_and_soft_hdri_shadow(bpy, ext, sample, tmp_path):
+    """A sun lamp plus a soft HDRI (the issue's cast-shadow case; SH order 2 remainder, AO occluded): the shadowed
+    floor is as much darker than the lit floor as the reference says (the emission path: 0.96 against the
+    reference's 0.63, measured), and the whole surface is near the reference (emission path: 0.20)."""
+    size = (24, 24)
+    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
+    p = tmp_path / "soft.exr"
+    write_exr(p, env)
+    # the split the error probe picks for this sky (docs/world-light.md: 0 suns + SH 2), without the probe's cost
+    wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
+    hit, shadow, lit = _floor_masks(size)
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}", SUN], size=size)
+    img, _ = _render(sample, "sphere+floor", CAM, [SUN], size, 8, world=wl, env=p, tag="sun_sky")
+    e = rel_rmse(img, truth, hit)
+    r_ref = truth[shadow].mean() / truth[lit].mean()
+    r_img = img[shadow].mean() / img[lit].mean()
+    print(f"FIG sun lamp + soft HDRI, Cycles {size[0]}²: surface {e:.4f}; shadowed / lit floor {r_img:.3f}, "
+          f"reference {r_ref:.3f} ({shadow.sum()} / {lit.sum()} px)")
+    # the shadowed floor is lit by the sky alone, which the group occludes by scalar AO (4 rays × 8 spp per
+    # pixel: binomial noise √(p(1−p)/32) ≤ 9 % of the sky term per pixel, averaged over the core's pixels) and
+    # whose SH-2 truncation the probe measured at 7.6 %: the ratio within 0.1 of the reference's
+    assert r_ref < 0.8 and abs(r_img - r_ref) < 0.1
+    # the sky's scalar occlusion stays (docs/world-light.md: soft HDRI alone 14 % over the surface at 48²)
+    assert e < 0.15
