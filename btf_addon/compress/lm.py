@@ -131,9 +131,16 @@ def lobe_values(P, C, eta):
     return _lobe_parts(P, C, eta)[2]
 
 
-def _lobe_parts(P, C, eta):
-    """``(d, ld, s)`` (B, k, M): ``d = P.C``, ``ld = log d`` (0 where d <= 0), ``s = d⁺^n``."""
-    d = (C.reshape(-1, 3) @ P.T).reshape(C.shape[:-1] + (len(P),))   # one GEMM, not one per item
+def _lobe_parts(P, C, eta, per_item=False):
+    """``(d, ld, s)`` (B, k, M): ``d = P.C``, ``ld = log d`` (0 where d <= 0), ``s = d⁺^n``.
+
+    ``per_item``: one small product per item (the same shape for every item, so an item's values do
+    not depend on how many items share the call; BLAS may round the edge rows of one large product
+    differently) instead of one GEMM over all items."""
+    if per_item and C.ndim == 3:
+        d = C @ P.T
+    else:
+        d = (C.reshape(-1, 3) @ P.T).reshape(C.shape[:-1] + (len(P),))   # one GEMM, not one per item
     pos = d > 0
     # masks by multiplication, not ``where=``: numpy's masked ufunc loops are several times slower
     ld = np.log(np.maximum(d, 1e-300))
@@ -252,7 +259,7 @@ def canonicalize(rho_s, C, eta, norm, init_dir):
     return rho_s, C
 
 
-def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None):
+def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None, per_item=False):
     """Greedy choice of starting lobes among shared candidates, linear parts in closed form.
 
     Parameters
@@ -264,6 +271,8 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None
         once for all batches of a fit.
     solver : the batched solver of the small systems (default :func:`spd_solve`;
         :func:`fit_lobes_vp` passes :func:`solve_small`).
+    per_item : every product shaped per item (see :func:`_lobe_parts`): no item's start depends on
+        the other items of the call.
 
     Returns ``rho_d (B, nc), rho_s (B, k, nc), C (B, k, 3), eta (B, k)``.
 
@@ -279,15 +288,19 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None
     if shared:
         Sc = candidate_values(P, candidates) if cand_values is None else cand_values   # (K, M)
     else:
-        Sc = lobe_values(P, Cc, np.broadcast_to(ec, Cc.shape[:2]))      # (B, K, M)
+        Sc = _lobe_parts(P, Cc, np.broadcast_to(ec, Cc.shape[:2]), per_item)[2]   # (B, K, M)
     base = [Rb] if diffuse else []                                      # columns (B, M) each
     sel = np.zeros((B, k), dtype=np.int64)
     yy = np.einsum("bmc,bmc->b", Y, Y)
     RY = Rb[:, :, None] * Y                                              # (B, M, nc)
     if shared:
-        # one GEMM over all items (a stacked matmul would loop over them with skinny products)
-        cand_y = (np.ascontiguousarray(np.swapaxes(RY, 1, 2)).reshape(B * nc, M) @ Sc.T).reshape(B, nc, -1)
-        cand_d = (Rb * Rb) @ (Sc * Sc).T                                 # (B, K)
+        cand_y = np.swapaxes(RY, 1, 2) @ Sc.T                            # (B, nc, K)
+        if per_item and np.ndim(R) == 1:
+            cand_d = np.broadcast_to((R * R) @ (Sc * Sc).T, (B, len(Sc)))   # the same for every item
+        elif per_item:
+            cand_d = ((Rb * Rb)[:, None, :] @ (Sc * Sc).T)[:, 0]
+        else:
+            cand_d = (Rb * Rb) @ (Sc * Sc).T                             # (B, K)
     else:
         cand_y = np.swapaxes(RY, 1, 2) @ np.swapaxes(Sc, 1, 2)
         cand_d = np.einsum("bm,bkm->bk", Rb * Rb, Sc * Sc)
@@ -298,10 +311,7 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None
         Fb = np.stack(base, axis=1) if q0 else np.zeros((B, 0, M))       # (B, q0, M)
         Gb = Fb @ np.swapaxes(Fb, 1, 2)                                  # (B, q0, q0)
         by = Fb @ Y                                                      # (B, q0, nc)
-        if shared:
-            cross = ((Fb * Rb[:, None, :]).reshape(B * q0, M) @ Sc.T).reshape(B, q0, -1)   # (B, q0, K)
-        else:
-            cross = (Fb * Rb[:, None, :]) @ np.swapaxes(Sc, 1, 2)
+        cross = (Fb * Rb[:, None, :]) @ (Sc.T if shared else np.swapaxes(Sc, 1, 2))   # (B, q0, K)
         K = len(ec)
         q = q0 + 1
         G = np.zeros((B, K, q, q))
@@ -829,7 +839,8 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
     Cc, _ = candidate_arrays(candidates, B)
     init_dir = np.broadcast_to(Cc[..., 0, :], (B, 3))[:, None, :]
     if init is None:
-        _, _, C, eta = initial_lobes(Y, P, R, k, candidates, diffuse, cand_values, solver=solve_small)
+        _, _, C, eta = initial_lobes(Y, P, R, k, candidates, diffuse, cand_values, solver=solve_small,
+                                     per_item=True)
     else:
         C, eta = (np.array(a, dtype=np.float64) for a in init[2:])
     lo_e, hi_e = np.log(N_MIN), np.log(N_MAX)
@@ -843,7 +854,7 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
     Yt = np.ascontiguousarray(np.swapaxes(Y, 1, 2))                     # (B, nc, M)
     yy = np.einsum("bcm,bcm->b", Yt, Yt)
     scale = 0.5 * yy + offset                                           # 0.5 Σ y² of the original data
-    d, ld, s = _lobe_parts(P, C, eta)
+    d, ld, s = _lobe_parts(P, C, eta, per_item=True)
     # rows [data (nc); Phi (q); D (4k)] of the Jacobian basis and [data; Phi] of the trial basis:
     # one Gram product each gives every sum an iteration needs
     Fbuf = np.empty((B, nc + Q, M))
@@ -944,7 +955,7 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
         nC = Ca + dt[:, ~is_eta].reshape(b_, k, 3)
         ne = np.clip(ea + dt[:, is_eta], lo_e, hi_e)
         _, nC = canonicalize(np.zeros((b_, k, 1)), nC, ne, norm, init_dir[a])
-        nd, nld, ns = _lobe_parts(P, nC, ne)
+        nd, nld, ns = _lobe_parts(P, nC, ne, per_item=True)
         nx, newc = _vp_linear(ns, Ra, Tbuf[:b_], yya, cap_q[a], diffuse)
         ok = np.isfinite(newc) & (newc < cost[a]) & ~bad & np.all(np.isfinite(nx), axis=(1, 2))
         iters[a] += 1
