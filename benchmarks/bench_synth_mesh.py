@@ -9,6 +9,7 @@ sample (corduroy by default) and its appearance space computed once:
 
     python benchmarks/bench_synth_mesh.py [--kind corduroy] [--methods tile,quilt,pixel,wang]
     python benchmarks/bench_synth_mesh.py --rounded-cube      # issue 22 item 5: before / after, below
+    python benchmarks/bench_synth_mesh.py --render docs/img/rounded_cube_corduroy.png   # its picture (bpy)
 
 Both atlases are new UVs, so each chart is turned in UV for ∂P/∂u to follow the direction (world x).
 Printed per surface and method: atlas size, charts, coverage, the synthesis time (all charts, one canvas),
@@ -172,6 +173,71 @@ def rounded_cube_main(args):
                           f"{len(r['joins']):>6}{dt:>6.2f}", flush=True)
 
 
+def render_main(args):
+    """docs/img/rounded_cube_corduroy.png: the Blender rounded cube (1 m, bevel 0.1 m × 4, Smart UV), corduroy
+    32² at 13.33 mm per texel, Cycles (real-time group, SVM), 16 spp, 256 × 192 per panel: the sample tiled
+    over the UVs at its physical scale (``btf.physical_scale``'s work), the coverage synthesis as it was
+    before issue 22 (each chart alone, charts apart: ``--field chart --layout separate``), and
+    ``synthesize_coverage`` with its defaults now."""
+    import importlib
+    import json
+    from btf_addon.extension import load_extension
+    load_extension()
+    import bpy
+    from btf_addon.capture import gonio
+    from btf_addon.fileio.imageio import read_exr, write_png
+    from btf_addon.render.specs import parse_camera, parse_light
+    S = importlib.import_module("btf_material.shaders.scene")
+    M = importlib.import_module("btf_material.shaders.materials")
+    SJ = importlib.import_module("btf_material.shaders.synth_job")
+    US = importlib.import_module("btf_material.shaders.uv_scale")
+    gonio.cached_sample(args.kind, 32)
+    source = os.path.join(gonio.cache_dir(), "samples", f"{args.kind}-32-ubo2003-s0-uint8-g{gonio.GEN_VERSION}")
+    texel_mm, imgs, figs = 13.33, [], {}
+    for case in ("plain", "before", "after"):
+        scene = S.reset()
+        bpy.ops.mesh.primitive_cube_add(size=1.0)
+        o = bpy.context.active_object
+        mod = o.modifiers.new("bevel", "BEVEL")
+        mod.width, mod.segments = 0.1, 4
+        bpy.ops.object.modifier_apply(modifier="bevel")
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.uv.smart_project(angle_limit=np.radians(66.0), island_margin=0.02)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        S.add_light(scene, parse_light("sun:45,300,3"))
+        S.add_light(scene, parse_light("sun:60,200,1.5"))
+        S.add_camera(scene, parse_camera("orbit:58,-62,3.17"))
+        mat = M.apply_btf_material([o], "realtime", source, scene, name="BTF", max_lights=2)
+        mat["btf_texel_mm"] = texel_mm
+        if case == "plain":
+            ((_, rep),) = US.apply_physical_scale([o], scene)
+            figs[case] = {"uv_repeat": rep}
+        else:
+            (plan,) = SJ.prepare_all([o], scene, method="quilt", texel_mm=texel_mm)
+            if case == "before":
+                plan.job.argv += ["--field", "chart", "--layout", "separate"]
+            job = plan.job.start()
+            while job.running():
+                time.sleep(0.1)
+            job.wait()
+            job.result()
+            r = plan.finish()[3]
+            figs[case] = {"seam": r["seams"]["energy"], "tile_seam": r["tile_seams"]["energy"],
+                          "plain_tile_seam": r["plain_tile_seams"]["energy"],
+                          "jump_deg": r["direction_jumps"]["mean_deg"], "joins": len(r["joins"])}
+        S.setup_render(scene, "cycles", 16, (256, 192))
+        scene.cycles.shading_system = False
+        exr = os.path.join(os.path.dirname(os.path.abspath(args.render)), f"_{case}.exr")
+        S.render_to(scene, exr)
+        imgs.append(read_exr(exr)[..., :3])
+        os.remove(exr)
+    gap = np.ones((imgs[0].shape[0], 4, 3), np.float32)
+    img = np.concatenate([imgs[0], gap, imgs[1], gap, imgs[2]], axis=1)
+    write_png(args.render, np.clip(img / float(np.percentile(img, 99.5)), 0, 1) ** (1 / 2.2))
+    print(json.dumps(figs, indent=1))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--kind", default="corduroy")
@@ -180,7 +246,11 @@ def main():
     ap.add_argument("--seeds", type=int, default=3, help="--rounded-cube: seeds per method (mean ± std)")
     ap.add_argument("--rounded-cube", action="store_true", dest="rounded_cube",
                     help="issue 22 item 5: the rounded cube before/after the direction field and unfolded canvas")
+    ap.add_argument("--render", default=None, metavar="PNG",
+                    help="issue 22 item 5: render the rounded cube plain / before / after (bpy, Cycles)")
     args = ap.parse_args()
+    if args.render:
+        return render_main(args)
     if args.rounded_cube:
         return rounded_cube_main(args)
     from btf_addon.capture import gonio

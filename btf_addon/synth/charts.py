@@ -601,5 +601,6 @@ def synthesize_atlas(E, mesh, W, H, method="quilt", direction=None, gutter=DEFAU
             "raster": raster_out,
             "canvas": res, "charts": charts, "chart_of_face": cof, "seconds": time.perf_counter() - t0,
             "params": res["params"], "canvas_size": [int(Wc), int(Hc)], "gutter": g,
-            "uv_angles": np.asarray(angles, dtype=np.float64), "layout": layout, "joins": joins,
+            "uv_angles": np.asarray(angles, dtype=np.float64), "flipped": np.asarray(flipped, dtype=bool),
+            "layout": layout, "joins": joins,
             "field": field}
