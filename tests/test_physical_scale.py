@@ -61,7 +61,11 @@ def test_uv_world_scale_for_metre_and_normalized_uvs():
 
 
 @pytest.mark.bpy
-def test_object_scale_reads_as_doubled_uvs_in_cycles(bpy, ext, tmp_path):
+@pytest.mark.parametrize("path", ["realtime", "osl"])
+def test_object_scale_reads_as_doubled_uvs_in_cycles(bpy, ext, tmp_path, path):
+    """The real-time group (SVM) and the OSL material; the closure group's UV goes through the same
+    ``scaled_uv`` (``nodegroups/closures.py``), not rendered here (a closure fit costs more than this file's
+    budget)."""
     from btf_addon.compress import encode, load_methods
     from btf_addon.data.btf import write_native
     from btf_addon.fileio.imageio import read_exr
@@ -72,33 +76,44 @@ def test_object_scale_reads_as_doubled_uvs_in_cycles(bpy, ext, tmp_path):
     btf = _tiny()                                        # stripes 4 texels apart across its 8
     write_native(btf, tmp_path / "src")
     fi.write_factor_images(encode(btf, "fmf", components=2), tmp_path / "fmf")
-    S, ng, US = _mod("scene"), _mod("nodegroups"), _mod("uv_scale")
+    S, ng, om, US = _mod("scene"), _mod("nodegroups"), _mod("osl_material"), _mod("uv_scale")
     tree = _mod("nodegroups.tree")
 
-    def render(uv_factor, prop):
-        scene = S.reset()
-        plane = S.build_plane(scene, 8, 8)
-        for d in plane.data.uv_layers.active.data:
-            d.uv = (d.uv[0] * uv_factor, d.uv[1] * uv_factor)
-        S.add_camera(scene, parse_camera("top-ortho"))
-        S.add_light(scene, parse_light("sun:30,200,2"))
+    # one scene, one material (OSL compiles once): the cases change only the UV map and the property
+    scene = S.reset()
+    plane = S.build_plane(scene, 8, 8)
+    uv0 = [tuple(d.uv) for d in plane.data.uv_layers.active.data]
+    S.add_camera(scene, parse_camera("top-ortho"))
+    S.add_light(scene, parse_light("sun:30,200,2"))
+    if path == "osl":
+        mat = om.build_osl_material("BTF", str(tmp_path / "fmf"), scene, mip=False)
+    else:
         mat = ng.build_realtime_material("BTF", str(tmp_path / "fmf"), max_lights=1, scene=scene)
-        mat["btf_source"] = str(tmp_path / "src")
-        plane.data.materials.append(mat)
-        if prop is not None:
+    mat["btf_source"] = str(tmp_path / "src")
+    plane.data.materials.append(mat)
+    S.setup_render(scene, "cycles", 1, (16, 16))
+    scene.cycles.shading_system = path == "osl"
+
+    def render(uv_factor, prop):
+        for d, (u, v) in zip(plane.data.uv_layers.active.data, uv0):
+            d.uv = (u * uv_factor, v * uv_factor)
+        plane.data.update()
+        if prop is None:
+            plane.pop(tree.UV_SCALE_PROP, None)
+        else:
             plane[tree.UV_SCALE_PROP] = prop
-        S.setup_render(scene, "cycles", 1, (16, 16))
-        scene.cycles.shading_system = False
+        plane.update_tag()
         out = tmp_path / f"r_{uv_factor}_{prop}.exr"
         S.render_to(scene, str(out))
-        return read_exr(out)[..., :3], scene, plane, mat
+        return read_exr(out)[..., :3]
 
-    plain, _, _, _ = render(1.0, None)
-    doubled, _, _, _ = render(2.0, None)
-    scaled, scene, plane, mat = render(1.0, 2.0)          # last: its scene stays for the repeat below
+    plain = render(1.0, None)
+    doubled = render(2.0, None)
+    scaled = render(1.0, 2.0)
+    render(1.0, None)                                      # the UV map back as it was for the repeat below
     assert plain.max() > 0
     e, far = rel_rmse(scaled, doubled), rel_rmse(plain, doubled)
-    print(f"FIG btf_uv_scale 2 vs UVs doubled: rel RMSE {e:.2e}; scale 1 vs doubled {far:.3f}")
+    print(f"FIG {path}: btf_uv_scale 2 vs UVs doubled: rel RMSE {e:.2e}; scale 1 vs doubled {far:.3f}")
     assert e < 1e-6 and far > 0.05
     # the physical repeat written on the object: the 1 m plane (UVs [0, 1]²), 8 texels at the default
     # texel size, 1 m per Blender unit
