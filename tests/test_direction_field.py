@@ -231,3 +231,26 @@ def test_surface_synth_reports_field_layout_and_both_baselines(tmp_path):
                  "--out", str(tmp_path / "t")]) == 0
     rep = json.load(open(os.path.join(tmp_path / "t", "synth.json")))
     assert rep["layout"] == "separate" and rep["joins"] == [] and rep["field"] == "smooth"
+
+
+def test_the_meshs_own_tangents_carry_onto_a_new_atlas(tmp_path):
+    """``--field tangents``: a new xatlas atlas of the folded strip (charts turned however xatlas likes) is
+    turned chart by chart so its ∂P/∂u follows the strip's own UV tangent on every face."""
+    m0 = folded(0.0, n=4)
+    want = C.face_tangents(m0)
+    m, (W, H), info = C.prepare_atlas(m0, size=(64, 64), uv_mode="xatlas", direction=want, field="smooth")
+    got = C.face_tangents(m)
+    assert info["generator"] == "xatlas" and info["oriented"]
+    assert np.min((got * want).sum(1)) > 1 - 1e-9
+    from btf_addon.cli import main
+    from btf_addon.data.btf import write_native
+    from test_physical_scale import _tiny
+    write_native(_tiny(), tmp_path / "in")
+    obj = tmp_path / "strip.obj"
+    A.write_obj(str(obj), m0)
+    assert main(["synth", str(tmp_path / "in"), "--method", "tile", "--mesh", str(obj), "--size", "64", "64",
+                 "--uv", "xatlas", "--field", "tangents", "--out", str(tmp_path / "o")]) == 0
+    rep = json.load(open(os.path.join(tmp_path / "o", "synth.json")))
+    assert rep["direction"] == "mesh UV tangents" and rep["field"] == "smooth"
+    assert main(["synth", str(tmp_path / "in"), "--method", "tile", "--mesh", str(obj), "--size", "64", "64",
+                 "--field", "tangents", "--direction", "1", "0", "0", "--out", str(tmp_path / "p")]) == 2

@@ -85,20 +85,17 @@ def face_frames(mesh):
 def chart_angles(mesh, chart_of_face, n_charts, W, H, direction=None):
     """Per-chart angle ``α`` (radians, texel space, from +u towards +v) the sample's x axis must take.
 
-    ``direction``: world vector (3,) or None (every α = 0). Returns ``(angles (n_charts,), aligned (n_charts,)
-    bool)``; ``aligned`` is False for a chart the direction is normal to everywhere (α = 0 there).
+    ``direction``: world vector (3,), one per face ``(F, 3)`` (a field: e.g. ``face_tangents`` of the mesh's
+    own UVs), or None (every α = 0). Returns ``(angles (n_charts,), aligned (n_charts,) bool)``;
+    ``aligned`` is False for a chart the direction is normal to everywhere (α = 0 there).
     """
     angles = np.zeros(n_charts)
     aligned = np.zeros(n_charts, dtype=bool)
     if direction is None:
         return angles, aligned
-    d = np.asarray(direction, dtype=np.float64).reshape(3)
-    nd = np.linalg.norm(d)
-    if not np.isfinite(nd) or nd == 0:
-        raise BTFError(f"the direction {tuple(direction)} is not a nonzero finite vector")
-    d = d / nd
     dPdu, dPdv, n = face_frames(mesh)
-    dt = d[None, :] - (n @ d)[:, None] * n                       # projection on each face's tangent plane
+    d = _unit_directions(direction, mesh.n_faces)
+    dt = d - (n * d).sum(1)[:, None] * n                         # projection on each face's tangent plane
     J = np.stack([dPdu, dPdv], axis=2)                           # (F, 3, 2)
     ab = np.einsum("fij,fj->fi", np.linalg.pinv(J), dt)          # the UV step along dt: (F, 2) = (du, dv)
     ab = np.nan_to_num(ab)
@@ -114,6 +111,30 @@ def chart_angles(mesh, chart_of_face, n_charts, W, H, direction=None):
     aligned = strength > 1e-9 * np.maximum(tot, 1e-300)
     angles = np.where(aligned, np.arctan2(acc[:, 1], acc[:, 0]), 0.0)
     return angles, aligned
+
+
+def _unit_directions(direction, n_faces):
+    """A world direction (3,) or one per face (F, 3) -> unit vectors ``(F, 3)`` (a zero face vector stays 0:
+    no direction there); BTFError for anything else."""
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape == (3,):
+        nd = np.linalg.norm(d)
+        if not np.isfinite(nd) or nd == 0:
+            raise BTFError(f"the direction {tuple(direction)} is not a nonzero finite vector")
+        return np.broadcast_to(d / nd, (int(n_faces), 3))
+    if d.shape != (int(n_faces), 3) or not np.all(np.isfinite(d)) or not np.any(d):
+        raise BTFError(f"a direction field must be finite (faces, 3) = ({n_faces}, 3), not all zero; got "
+                       f"shape {d.shape}")
+    nd = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.where(nd > 0, nd, 1.0)
+
+
+def face_tangents(mesh):
+    """The UV tangent ``∂P/∂u`` of every face of ``mesh``'s own UVs, unit ``(F, 3)`` (0 on a face whose UVs
+    are degenerate): the direction field "the mesh's own tangents", to carry onto new UVs."""
+    dPdu = np.nan_to_num(face_frames(mesh)[0])
+    nd = np.linalg.norm(dPdu, axis=1, keepdims=True)
+    return dPdu / np.where(nd > 0, nd, 1.0)
 
 
 def chart_mirrored(mesh, chart_of_face, n_charts):

@@ -266,10 +266,11 @@ def register(sub):
 
 
 def _field_args(p):
-    p.add_argument("--field", default="smooth", choices=("smooth", "uv", "chart"),
+    p.add_argument("--field", default="smooth", choices=("smooth", "tangents", "uv", "chart"),
                    help="with --mesh: the charts' directions chosen together, continuous across chart borders "
-                        "(smooth, default; without --direction too), uv (without --direction: each chart's u "
-                        "axis) or chart (each chart alone, as before)")
+                        "(smooth, default; without --direction too), tangents (the mesh's own UV tangents as "
+                        "the direction, carried onto new UVs), uv (without --direction: each chart's u axis) "
+                        "or chart (each chart alone, as before)")
     p.add_argument("--layout", default="auto", choices=("auto", "unfold", "separate"),
                    help="with --mesh: neighbouring charts side by side in the synthesized canvas where their "
                         "border allows (unfold), or every chart apart (auto, default: unfold except for tile, "

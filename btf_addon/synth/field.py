@@ -95,7 +95,7 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
     """Per-chart angle ``α`` (radians, texel space, +u towards +v) of the sample's x axis, chosen together
     over the charts (module docstring).
 
-    ``direction``: a world vector (3,) or None. ``field``: ``"uv"`` (no direction: every α = 0, the UV u
+    ``direction``: a world vector (3,), one per face (F, 3), or None. ``field``: ``"uv"`` (no direction: every α = 0, the UV u
     axis, as ``charts.chart_angles``) or ``"smooth"`` (no direction: continuous across the borders of a
     spanning tree of the charts, grown from the largest chart of each connected piece, which keeps α = 0).
     With a direction (either field), the tree grows from the chart the direction defines best; a chart
@@ -165,11 +165,10 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
 def _strength(mesh, cof, n, W, H, direction, area):
     """Length of the area-weighted mean of the direction's projected unit vectors in texel space ÷ the
     chart's area (0..1): how well ``direction`` defines one angle on each chart."""
-    from .charts import face_frames
-    d = np.asarray(direction, dtype=np.float64).reshape(3)
-    d = d / np.linalg.norm(d)
+    from .charts import _unit_directions, face_frames
     dPdu, dPdv, n_f = face_frames(mesh)
-    dt = d[None, :] - (n_f @ d)[:, None] * n_f
+    d = _unit_directions(direction, mesh.n_faces)
+    dt = d - (n_f * d).sum(1)[:, None] * n_f
     J = np.stack([dPdu, dPdv], axis=2)
     ab = np.nan_to_num(np.einsum("fij,fj->fi", np.linalg.pinv(J), dt))
     vec = np.stack([ab[:, 0] * W, ab[:, 1] * H], axis=1)

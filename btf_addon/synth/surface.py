@@ -61,7 +61,9 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
     ``uv_mode`` (``charts.prepare_atlas``): auto | own | repack | xatlas. ``keep_handedness=False``: mirrored
     charts as before they were handled (``charts.synthesize_atlas``; only to measure that error).
     ``field``: the charts' directions chosen together, continuous across chart borders (``"smooth"``, the
-    default: also without a direction; ``field.chart_field``), ``"uv"`` (without a direction each chart's u
+    default: also without a direction; ``field.chart_field``), ``"tangents"`` (the direction is the mesh's
+    own UV tangent ∂P/∂u face by face, ``charts.face_tangents``, carried onto new UVs), ``"uv"`` (without a
+    direction each chart's u
     axis), or None (each chart alone, as before issue 22). ``layout``: ``"unfold"`` (neighbouring charts
     side by side in the synthesized canvas where their border allows, ``charts.unfold_layout``),
     ``"separate"``, or ``"auto"`` (default: unfold for the synthesis methods, separate for ``tile``, the
@@ -97,6 +99,15 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
             raise BTFError(f"the direction must be a nonzero finite X Y Z vector, got {list(direction)}", path)
     if layout == "auto":
         layout = "separate" if method == "tile" else "unfold"
+    named = None if direction is None else [float(x) for x in direction]
+    if field == "tangents":
+        # the mesh's own UV tangents as the direction, carried onto whatever UVs the atlas gets (xatlas,
+        # repacked islands) and smoothed across the charts where they give none
+        if direction is not None:
+            raise BTFError("give --direction or --field tangents, not both", path)
+        if mesh.uvs is None:
+            raise BTFError("--field tangents needs the mesh's own UVs", mesh.path)
+        direction, field, named = C.face_tangents(mesh), "smooth", "mesh UV tangents"
     progress(0.02, "atlas")
     m, (W, H), ainfo = C.prepare_atlas(mesh, texel_mm=texel_mm, size=size, unit_mm=unit_mm, padding=max(1, gutter),
                                        uv_mode=uv_mode, direction=direction, field=field)
@@ -153,7 +164,7 @@ def run_surface_synth(path, mesh, method, out, texel_mm=None, size=None, unit_mm
               "seconds": res["seconds"], "tile_seconds": base["seconds"],
               "mesh": {"path": mesh.path, "faces": m.n_faces, "vertices": int(m.positions.shape[0])},
               "atlas": ainfo, "texel_mm": None if texel_mm is None else float(texel_mm),
-              "direction": None if direction is None else [float(x) for x in direction],
+              "direction": named,
               "gutter": res["gutter"], "canvas_size": res["canvas_size"], "charts": charts,
               "seams": seams, "tile_seams": seams_tile, "plain_tile_seams": seams_plain,
               "field": field, "layout": layout, "joins": [list(j) for j in res["joins"]],
