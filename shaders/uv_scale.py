@@ -7,8 +7,9 @@ property so a sample reads at its real size: ``repeat = (mesh units per UV unit)
 object's world-space triangles (``uv_world_scale``: √(world area / UV area), so UVs in metres and
 normalized ones both read right).
 
-The material keeps the texel size as ``btf_texel_mm`` (set from the file on first use: a baked BTF's
-``texel_mm``, a Bonn header's ``ppmm``; ``DEFAULT_TEXEL_MM`` otherwise, said by ``btf_texel_mm_from``)
+The material keeps the texel size as ``btf_texel_mm`` (``get_texel_mm``: the add-on's registered property
+and an ID property of the same name, which Blender 5 keeps apart), set from the file on first use (a baked
+BTF's ``texel_mm``, a Bonn header's ``ppmm``; ``DEFAULT_TEXEL_MM`` otherwise, said by ``btf_texel_mm_from``)
 and the sample's width as ``btf_texels``; both are editable, and the panel's Scale row edits the first.
 An object whose material reads through an ID map (synthesized coverage) keeps scale 1: the atlas is
 already laid out at the physical density.
@@ -21,6 +22,32 @@ from .nodegroups.tree import UV_SCALE_PROP
 TEXEL_PROP = "btf_texel_mm"
 TEXELS_PROP = "btf_texels"
 FROM_PROP = "btf_texel_mm_from"
+_quiet = [False]        # set while this module writes the texel size: the panel's update callback stays out
+
+
+def _registered(mat):
+    """Whether the add-on registered ``Material.btf_texel_mm`` (the panel's property). In Blender 5 a
+    registered property is not an ID property: ``mat["btf_texel_mm"]`` is a different value."""
+    return TEXEL_PROP in mat.bl_rna.properties
+
+
+def get_texel_mm(mat):
+    """The material's texel size in mm (0: not set): the registered property when set, else the ID property
+    (scripts and a Blender without the add-on registered)."""
+    v = float(getattr(mat, TEXEL_PROP, 0.0) or 0.0) if _registered(mat) else 0.0
+    return v if v > 0 else float(mat.get(TEXEL_PROP, 0.0) or 0.0)
+
+
+def set_texel_mm(mat, value, origin):
+    """Store the texel size (both places, so either reader sees it) and where it came from."""
+    _quiet[0] = True
+    try:
+        if _registered(mat):
+            setattr(mat, TEXEL_PROP, float(value))
+        mat[TEXEL_PROP] = float(value)
+        mat[FROM_PROP] = str(origin)
+    finally:
+        _quiet[0] = False
 
 
 def material_texel_mm(mat):
@@ -30,12 +57,12 @@ def material_texel_mm(mat):
     from ..btf_addon.synth.scale import texel_mm_of
     if mat is None or not mat.get("btf_source"):
         raise BTFError(f"material {getattr(mat, 'name', None)!r} is not a BTF material")
-    t, n = float(mat.get(TEXEL_PROP, 0.0) or 0.0), int(mat.get(TEXELS_PROP, 0) or 0)
+    t, n = get_texel_mm(mat), int(mat.get(TEXELS_PROP, 0) or 0)
     if t <= 0 or n <= 0:
         src = open_btf(mat["btf_source"])
         v, origin = texel_mm_of(src)
         if t <= 0:
-            mat[TEXEL_PROP], mat[FROM_PROP] = v, origin
+            set_texel_mm(mat, v, origin)
             t = v
         n = int(src.width)
         mat[TEXELS_PROP] = n
@@ -72,7 +99,9 @@ def apply_physical_scale(objects, scene):
 def on_texel_mm_edit(mat, context):
     """The panel's edit of ``btf_texel_mm``: re-apply the scale on every object using ``mat``."""
     import bpy
-    mat[FROM_PROP] = "edited"
+    if _quiet[0]:
+        return
+    set_texel_mm(mat, getattr(mat, TEXEL_PROP), "edited")
     users = [o for o in bpy.data.objects if o.type == "MESH" and o.active_material == mat]
     try:
         apply_physical_scale(users, context.scene)
