@@ -95,9 +95,10 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
     """Per-chart angle ``α`` (radians, texel space, +u towards +v) of the sample's x axis, chosen together
     over the charts (module docstring).
 
-    ``direction``: a world vector (3,), one per face (F, 3), or None. ``field``: ``"uv"`` (no direction: every α = 0, the UV u
-    axis, as ``charts.chart_angles``) or ``"smooth"`` (no direction: continuous across the borders of a
-    spanning tree of the charts, grown from the largest chart of each connected piece, which keeps α = 0).
+    ``direction``: a world vector (3,), one per face (F, 3), or None. ``field``: ``"uv"`` (no direction:
+    every α = 0, the UV u axis, as ``charts.chart_angles``) or ``"smooth"`` (no direction: continuous across
+    the borders of a spanning tree of the charts, grown from the largest chart of each connected piece,
+    which keeps α = 0).
     With a direction (either field), the tree grows from the chart the direction defines best; a chart
     it reaches takes the angle continuous with its parent where the direction is weak there (strength <
     ``reliable``) or where that angle is within ``snap_deg`` of the projected one, else the projected one.
