@@ -729,8 +729,12 @@ def nnls_small(G, b, cap=None):
     bind; see ``RHO_CAP``). Returns ``x (B, q, nc)``.
     """
     B, q, nc = b.shape
-    # a ridge of 1e-12 of the trace keeps a dead lobe's zero column solvable (its unknown comes out 0)
-    ridge = (1e-12 * np.abs(np.trace(G, axis1=1, axis2=2)) + 1e-300)[:, None, None] * np.eye(q)
+    # a ridge of 1e-14 of each unknown's own diagonal (scale-free) keeps a dead lobe's zero column
+    # solvable (its unknown comes out 0); it moves the solution by ~1e-14·cond(G) relative and the cost
+    # by ~1e-28·cond(G) of the data energy. (A ridge of 1e-12 of the trace held exact fits ~1e-15 of
+    # the energy above their minimum, where the LM could no longer find a decrease.)
+    dg = np.abs(np.diagonal(G, axis1=1, axis2=2))
+    ridge = (1e-14 * dg + 1e-300)[:, :, None] * np.eye(q)
     x = solve_small(G + ridge, b)
     fine = np.all(np.isfinite(x) & (x >= 0), axis=1)                   # (B, nc)
     hard = np.nonzero(~np.all(fine, axis=1))[0]
