@@ -53,9 +53,10 @@ def worlds(tmp):
 
 
 def engine_list(args):
-    """(engine, lamp shadows) per column: Cycles, with ``--shadows`` Cycles with lamp shadows, EEVEE."""
+    """(engine, lamp shadows) per column: Cycles, with ``--shadows`` Cycles with lamp shadows, EEVEE (and with
+    ``--shadows`` EEVEE with its lamp visibility)."""
     return [("cycles", False)] + ([("cycles", True)] if args.shadows else []) + \
-        ([] if args.no_eevee else [("eevee", False)])
+        ([] if args.no_eevee else [("eevee", False)] + ([("eevee", True)] if args.shadows else []))
 
 
 def accuracy_worlds(args, tmp):
@@ -209,12 +210,13 @@ def main(argv=None):
         t_ref = time.perf_counter() - t0
         imgs = [truth]
         res = {"reference_s": round(t_ref, 1)}
+        plain = {}          # engine -> its picture without lamp shadows
         for eng, shadows in engines:
             uniform = (0.5, 0.5, 0.5) if name == "uniform" else None
             if shadows and not lights:
                 # no lamp: the lamp-shadow column is the Cycles picture (no separate render)
                 res[eng + " shadows"] = res[eng]
-                imgs.append(imgs[1])
+                imgs.append(plain[eng])
                 continue
             scn, mat, t_build = build(mods, fdir, args.texels, cam, path, lights, uniform, args.views, shadows)
             if path is None and uniform is None:
@@ -223,6 +225,8 @@ def main(argv=None):
                             os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"))
             wd = json.loads(mat["btf_world_data"]) if "btf_world_data" in mat else \
                 {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}
+            if not shadows:
+                plain[eng] = img
             eng = eng + (" shadows" if shadows else "")
             e_all, e_free = relative_rmse(truth, img, hit), relative_rmse(truth, img, free)
             e_in = relative_rmse(truth, img, inner)

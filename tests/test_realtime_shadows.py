@@ -37,9 +37,9 @@ def sample(tmp_path_factory):
 
 
 def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True, world=None, env=None,
-            setup=None, tag="r"):
-    """A real Cycles render (SVM, no bounces) of the real-time material on ``scene_kind``; ``setup(light objects)``
-    edits the lamps before the material is built."""
+            setup=None, tag="r", engine="cycles"):
+    """A real Cycles render (SVM, no bounces; or EEVEE) of the real-time material on ``scene_kind``;
+    ``setup(light objects)`` edits the lamps before the material is built."""
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -52,7 +52,7 @@ def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True
         S.set_world_env(scn, env)
     mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn, world=world,
                                      lamp_shadows=lamp_shadows)
-    S.setup_render(scn, "cycles", samples, size)
+    S.setup_render(scn, engine, samples, size)
     scn.cycles.shading_system = False
     scn.cycles.max_bounces = 0
     for o in objs:
@@ -165,6 +165,26 @@ def test_a_sun_lamp_casts_the_reference_shadow(bpy, ext, sample):
     # other in Cycles: measured 1.95 % at 32², 16 spp; here at 24² a larger share of pixels are edge pixels)
     assert e < 0.05
     assert e_flat > 0.3
+
+
+@pytest.mark.bpy
+def test_eevee_sees_the_sun_lamp_shadow(bpy, ext, sample):
+    """EEVEE's output with lamp shadows (``eevee_visibility``: Shader to RGB of a Diffuse facing the lamp, EEVEE's
+    shadow maps): the same scene as above, against the same reference."""
+    size = (24, 24)
+    hit, shadow, lit = _floor_masks(size)
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [SUN], size=size)
+    img, mat = _render(sample, "sphere+floor", CAM, [SUN], size, 2, engine="eevee", tag="sun_eevee")
+    out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "EEVEE")
+    assert out.inputs["Surface"].links[0].from_socket.name == "EEVEE Shadowed"
+    e = rel_rmse(img, truth, hit)
+    ratio = img[shadow].mean() / img[lit].mean()
+    print(f"FIG sun lamp shadow, EEVEE {size[0]}²: surface {e:.4f}; shadowed floor / lit floor {ratio:.4f} (reference 0)")
+    assert np.all(np.isfinite(img))
+    # EEVEE's shadow map is filtered (its soft edge spans a pixel or two at 24²) and its own base error on this
+    # scene is 2 % where nothing is shadowed (docs/world-light.md): measured 3.9 % over the surface at 32²
+    assert ratio < 0.05
+    assert e < 0.10
 
 
 @pytest.mark.bpy

@@ -560,15 +560,17 @@ class _Realtime:
         return t._world_occ
 
     def shade(self, t, gin, block, frame, corners, max_lights, light_kinds, world=None, bsdfs=True):
-        """(Emission shader socket, Shadowed shader socket; the Emission one again with ``bsdfs`` False).
+        """(Emission, Shadowed, EEVEE Shadowed) shader sockets; with ``bsdfs`` False the Emission one three times.
 
         Emission: Σ over the light slots of the BTF at ``corners`` (``corners``), plus with ``world`` ({"suns": K,
         "parts": transfer parts or None}) the world's K suns (inputs ``W{k}_dir``, ``W{k}_color``: the lamp-slot
         body, a sun's irradiance) and its SH remainder (``world_transfer``), all as one emission: no lamp casts a
         shadow (EEVEE's output). Shadowed (Cycles' output with ``build_realtime_material(…, lamp_shadows=True)``):
-        the world part as emission and each lamp slot as its ``lamp_bsdf``, whose shadow Cycles traces."""
+        the world part as emission and each lamp slot as its ``lamp_bsdf``, whose shadow Cycles traces. EEVEE
+        Shadowed (EEVEE's output with ``lamp_shadows``): the Emission one with each lamp's term × its visibility
+        as EEVEE's own lighting gives it (``eevee_visibility``)."""
         N, x, y, Pos, iv, wv = frame
-        lamps, world_total, toons = None, None, []
+        lamps, world_total, toons, slots = None, None, [], []
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
@@ -578,9 +580,14 @@ class _Realtime:
             on = t.math("GREATER_THAN", kind, 0.5)
             ldir, att = _light_dir_att(t, gin, i, Pos, light_kinds)
             val, lz = self.light_value(t, block, frame, corners, ldir)
-            lamps = plus(lamps, self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")]))
+            term = self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")])
+            lamps = plus(lamps, term)
             if bsdfs:
                 toons.append(self.lamp_bsdf(t, val, lz, on, ldir, _light_half_angle(t, gin, i, Pos, light_kinds)))
+                # the lamp's irradiance facing it (mean of the colour): what a white Diffuse facing it receives
+                e = t.math("MULTIPLY", t.math("MULTIPLY", att, on),
+                           t.vmath("DOT_PRODUCT", gin.outputs[socket_name(i, "color")], (1 / 3, 1 / 3, 1 / 3)))
+                slots.append((term, ldir, e))
         if world:
             sun_occ = None
             if int(world["suns"]):
@@ -605,14 +612,65 @@ class _Realtime:
 
         em = emission(world_total if lamps is None else plus(world_total, lamps))
         if not toons:
-            return em, em
+            return em, em, em
         shadowed = emission(world_total)
         for toon in toons:
             add = t.node("ShaderNodeAddShader")
             t.link(shadowed, add.inputs[0])
             t.link(toon, add.inputs[1])
             shadowed = add.outputs[0]
-        return em, shadowed
+        seen = world_total
+        for i, (term, ldir, e) in enumerate(slots):
+            others = [(slots[j][1], slots[j][2]) for j in range(len(slots)) if j != i]
+            seen = plus(seen, t.vmath("SCALE", term, scale=self.eevee_visibility(t, gin, N, ldir, e, others, world)))
+        return em, shadowed, emission(seen)
+
+    def eevee_visibility(self, t, gin, N, ldir, e, others, world):
+        """EEVEE's visibility of one lamp (float socket in [0, 1]): a white Diffuse BSDF whose normal points at the
+        lamp, read back by Shader to RGB (EEVEE only: Cycles has no Shader to RGB), receives ``(E·V + W + O) / π``
+        — the lamp's irradiance ``e`` × its shadow-map visibility V, the world's diffuse light W on that normal and
+        the other lamps' O. W is estimated from the group's world inputs (SH remainder × the world's AO factor, plus
+        the world's suns), O as the other lamps unshadowed: ``V ≈ clamp((π·D − W − O) / e, 0, 1)``. Exact for one
+        lamp and no world; otherwise the error of those estimates over e (measured in docs/world-light.md)."""
+        dif = t.node("ShaderNodeBsdfDiffuse")
+        dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        t.link(t.vmath("NORMALIZE", ldir), dif.inputs["Normal"])
+        s2r = t.node("ShaderNodeShaderToRGB")
+        t.link(dif.outputs[0], s2r.inputs[0])
+        got = t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
+        for odir, oe in others:
+            got = t.math("SUBTRACT", got, t.math("MULTIPLY", oe, t.math("MAXIMUM", t.vmath("DOT_PRODUCT", ldir, odir), 0.0)))
+        if world:
+            got = t.math("SUBTRACT", got, self.world_irradiance(t, gin, N, ldir, world))
+        return t.math("DIVIDE", got, e, clamp=True)
+
+    def world_irradiance(self, t, gin, N, n, world):
+        """The mean (over colour) irradiance the group's world inputs give a surface of normal ``n`` (float socket):
+        the SH remainder ``π c00 Y00 + 2π/3 K1 (n · c1) + π/4 nᵀ S n`` (``envmap.sh_irradiance``'s cosine bands; the
+        inputs as ``world_light.set_inputs`` writes them) × the world's AO factor at ``N``, plus ``Σ_k P_k max(n·d_k, 0)``
+        over the world's suns."""
+        third = (1 / 3, 1 / 3, 1 / 3)
+        total = None
+
+        def plus(a, b):
+            return b if a is None else t.math("ADD", a, b)
+
+        order = world.get("order")
+        if order is not None:
+            sh = t.math("MULTIPLY", t.vmath("DOT_PRODUCT", gin.outputs["SH0"], third), math.pi * 0.28209479177387814)
+            if order >= 1:
+                k1 = 2 * math.pi / 3 * 0.4886025119029199 / 3
+                for ch in "rgb":
+                    sh = t.math("MULTIPLY_ADD", t.vmath("DOT_PRODUCT", n, gin.outputs[f"SH1_{ch}"]), k1, sh)
+            if order >= 2:
+                for ch in "rgb":
+                    Sn = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"SH2_{ch}{r}"], n) for r in range(3)))
+                    sh = t.math("MULTIPLY_ADD", t.vmath("DOT_PRODUCT", n, Sn), math.pi / 4 / 3, sh)
+            total = t.math("MULTIPLY", sh, self.world_ao(t, gin, N))
+        for k in range(int(world["suns"])):
+            pk = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], third)
+            total = plus(total, t.math("MULTIPLY", pk, t.math("MAXIMUM", t.vmath("DOT_PRODUCT", n, gin.outputs[f"W{k}_dir"]), 0.0)))
+        return 0.0 if total is None else total
 
     def world_parts(self, order, views="blend"):
         """(transfer block group, T, offset fixes or None, stochastic) for the SH remainder of ``order`` (0–2): the
@@ -655,6 +713,7 @@ class _Realtime:
         # or fewer inputs swaps the group in, and the material's links to them survive the swap
         ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
         ng.interface.new_socket("Shadowed", in_out="OUTPUT", socket_type="NodeSocketShader")
+        ng.interface.new_socket("EEVEE Shadowed", in_out="OUTPUT", socket_type="NodeSocketShader")
         for i in range(int(max_lights)):
             for field, kind in (("pos", "NodeSocketVector"), ("zaxis", "NodeSocketVector"),
                                 ("color", "NodeSocketColor"), ("kind", "NodeSocketFloat"),
@@ -725,7 +784,7 @@ class _Realtime:
                 # the per-corner group (the EEVEE output's) as the B = 0 input: one build of that evaluation
                 n = _instance(t, slow_group, **{s_.name: gin.outputs[s_.name] for s_ in slow_group.interface.items_tree
                                                if getattr(s_, "in_out", None) == "INPUT"})
-                slow = (n.outputs["Emission"], n.outputs["Shadowed"])
+                slow = (n.outputs["Emission"], n.outputs["Shadowed"], n.outputs["EEVEE Shadowed"])
                 block = self.block_group(self.pair_group())
             elif stochastic:
                 slow = self.shade(t, gin, block, frame, self.chosen_corner(t, grid, iv, Pos), max_lights,
@@ -740,9 +799,10 @@ class _Realtime:
             # Shadowed: the B = 0 evaluation everywhere (per-corner or one corner, right at every point); the fast
             # branch serves the Emission output only, so the group keeps its one B-hint Mix Shader (a second one
             # for the toons would double the branch code Cycles and the editor carry)
-            em = (_branch(t, hint, slow[0], fast[0]), slow[1])
+            em = (_branch(t, hint, slow[0], fast[0]), slow[1], slow[2])
         t.link(em[0], gout.inputs["Emission"])
         t.link(em[1], gout.inputs["Shadowed"])
+        t.link(em[2], gout.inputs["EEVEE Shadowed"])
         ng["btf_fast_path"] = bool(fast_path and self.cov is not None)
         ng["btf_corners"] = "stochastic" if stochastic else "blend"
         ng["btf_frame_rotation"] = bool(self.cov is not None and self.cov.get("frame_rotation")
@@ -1011,7 +1071,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
         if lamp_shadows:
             # one group node, one output per engine: each engine compiles only what its output needs
             nt = mat.node_tree
-            for target, sock, yy in (("CYCLES", "Shadowed", 0.0), ("EEVEE", "Emission", -200.0)):
+            for target, sock, yy in (("CYCLES", "Shadowed", 0.0), ("EEVEE", "EEVEE Shadowed", -200.0)):
                 out = nt.nodes.new("ShaderNodeOutputMaterial")
                 out.target = target
                 out.location = (400.0, yy)
@@ -1030,7 +1090,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
                                       world=wspec) if fast_path else eevee
         for target, tree, yy in (("CYCLES", cycles, 0.0), ("EEVEE", eevee, -300.0)):
             _engine_output(nt, tree, f"BTF (real-time, {target.title()})", target, yy,
-                           "Shadowed" if lamp_shadows and target == "CYCLES" else "Emission")
+                           "Emission" if not lamp_shadows else "Shadowed" if target == "CYCLES" else "EEVEE Shadowed")
     # the surface emits what it reflects; Cycles must not sample it as a light
     mat.cycles.emission_sampling = "NONE"
     # Cycles scales a diffuse closure whose normal leaves the smooth normal by a GGX shadowing term of that
