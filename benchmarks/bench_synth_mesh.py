@@ -127,6 +127,38 @@ def blender_rounded_cube(path):
     return A.Mesh(d["P"], d["F"], d["UV"], "Blender rounded cube (bevel 0.1 × 4, Smart UV)")
 
 
+def _border_table(name, mesh, FD):
+    """Per chart border of the rounded cube: the sample x axis's jump (degrees, length-weighted mean over the
+    border's edges) before (each chart's u axis) and with the smooth field, the sides named by normal."""
+    W = H = 256
+    cof = A.charts_of(mesh)
+    n = int(cof.max()) + 1
+    _, _, nrm = C.face_frames(mesh)
+    side = {}
+    for c in range(n):
+        v = nrm[cof == c].mean(axis=0)
+        k = int(np.argmax(np.abs(v)))
+        side[c] = ("+" if v[k] > 0 else "-") + "xyz"[k]
+    names = {"+z": "top", "-z": "bottom", "-y": "front", "+y": "back", "+x": "right", "-x": "left"}
+    rows = {}
+    cases = (("none, before", None, None), ("none, after", None, "smooth"),
+             ("world x, before", (1.0, 0.0, 0.0), None), ("world x, after", (1.0, 0.0, 0.0), "smooth"))
+    for case, direction, field in cases:
+        if field is None:
+            a, _ = C.chart_angles(mesh, cof, n, W, H, direction)
+        else:
+            a, _ = FD.chart_field(mesh, cof, n, W, H, direction, field)
+        pe = FD.border_jumps(mesh, cof, W, H, a)["per_edge"]
+        for pair in np.unique(np.sort(pe["charts"], 1), axis=0):
+            sel = (np.sort(pe["charts"], 1) == pair).all(1)
+            j = float(np.average(np.abs(pe["jump_deg"][sel]), weights=pe["length"][sel]))
+            rows.setdefault(tuple(sorted((names[side[pair[0]]], names[side[pair[1]]]))), {})[case] = j
+    print(f"{name}: the sample x axis's jump across each border (before: each chart alone; after: the field)")
+    print("  " + " " * 14 + "".join(f"{c[0]:>17}" for c in cases))
+    for (x, y), d in sorted(rows.items()):
+        print(f"  {x + '–' + y:<14}" + "".join(f"{d[c[0]]:>16.1f}°" for c in cases))
+
+
 def rounded_cube_main(args):
     """Issue 22 item 5 on the rounded cube, corduroy 32² over a 256² atlas of its own (Smart UV) UVs:
     before (each chart alone, charts apart: the code before issue 22) and after (the smooth direction
@@ -147,6 +179,8 @@ def rounded_cube_main(args):
     print(f"rounded cube, {args.kind} 32², atlas 256² over its own UVs; load average {os.getloadavg()[0]:.1f}")
     print(f"{'mesh':<8}{'direction':<11}{'case':<8}{'method':<7}{'seam (seeds)':>12}{'tile':>7}{'plain':>7}"
           f"{'jump°':>8}{'line°':>7}{'>10°':>6}{'joins':>6}{'s':>6}")
+    for name, mesh in meshes:
+        _border_table(name, mesh, FD)
     for name, mesh in meshes:
         for direction in (None, (1.0, 0.0, 0.0)):
             m, (W, H), info = C.prepare_atlas(mesh, size=(256, 256), direction=direction)
