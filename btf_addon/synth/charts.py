@@ -95,7 +95,11 @@ def chart_angles(mesh, chart_of_face, n_charts, W, H, direction=None):
         return angles, aligned
     dPdu, dPdv, n = face_frames(mesh)
     d = _unit_directions(direction, mesh.n_faces)
-    dt = d - (n * d).sum(1)[:, None] * n                         # projection on each face's tangent plane
+    if np.asarray(direction).shape == (3,):
+        # one vector: the same products as before per-face fields existed (bit for bit: exact turns stay)
+        dt = d[0][None, :] - (n @ d[0])[:, None] * n             # projection on each face's tangent plane
+    else:
+        dt = d - (n * d).sum(1)[:, None] * n
     J = np.stack([dPdu, dPdv], axis=2)                           # (F, 3, 2)
     ab = np.einsum("fij,fj->fi", np.linalg.pinv(J), dt)          # the UV step along dt: (F, 2) = (du, dv)
     ab = np.nan_to_num(ab)
