@@ -1,7 +1,7 @@
 """``btf bake`` cost: one render per view (light groups) against one render per image, and its accuracy.
 
     .venv/bin/python benchmarks/bench_bake.py [--texels 32] [--samples 16] [--views 3] [--json OUT]
-    .venv/bin/python benchmarks/bench_bake.py --accuracy [--texels 16] [--samples 8] [--work DIR]
+    .venv/bin/python benchmarks/bench_bake.py --accuracy [--texels 16] [--samples 8] [--unmeasured 6] [--work DIR]
 
 Timing (the issue-22 target: 32² texels × 81 × 81 at 16 samples per image ≤ 5 min on 2 cores):
 
@@ -20,7 +20,7 @@ Wall seconds and CPU seconds (the child's, all render threads) are printed; ``2-
 seconds / 2 — what two dedicated cores would take, since the cores here are shared with other jobs.
 
 Accuracy (``--accuracy``): a full UBO2003 bake of the bumps tile, compressed with FMF (8
-components), then ``btf validate`` (6 unmeasured + 2 measured directions per side): spatial-mean
+components), then ``btf validate`` (``--unmeasured`` 6 + 2 measured directions per side): spatial-mean
 error at measured and unmeasured pairs against Cycles renders of the tiled geometry; then the same bake and
 truth evaluated with the plain barycentric light weights (the baseline) beside the cosine-weighted ones.
 """
@@ -131,18 +131,29 @@ def timing(args, tmp):
     return out
 
 
-def interpolation_baseline(full_dir, truth_dir):
+def interpolation_baseline(full_dir, truth_dir, n_unmeasured=6):
     """The same bake and truth with the plain barycentric light weights (the interpolation before issue 22
     item 4) beside the cosine-weighted ones ``BTF.decode`` uses now: summary rows of both."""
     import dataclasses
+    import numpy as np
     from btf_addon.capture import bake as B
     from btf_addon.data.btf import read_native
     full, truth = read_native(full_dir), read_native(truth_dir)
-    _, _, mv, ml = B.validation_plan(full.views, full.lights, 6, 2)          # the plan validate used above
+    _, _, mv, ml = B.validation_plan(full.views, full.lights, n_unmeasured, 2)   # the plan validate used above
     plain = dataclasses.replace(full, cosine_included=False)      # same values; decode's plain light weights
     rows = B.validate_sources([("btf, plain barycentric", plain)], truth, mv, ml)
     rows += B.validate_sources([("btf, cosine-weighted", full)], truth, mv, ml)
-    return B.summarize(rows)
+    # the unmeasured pairs by what is interpolated: the light only (view measured), the view only, both
+    for r in rows:
+        if not r["measured"]:
+            r["pairs"] = ("light only" if mv[r["iv"]] else "view only" if ml[r["il"]] else "view and light")
+    out = []
+    for src in ("btf, plain barycentric", "btf, cosine-weighted"):
+        for cls in ("light only", "view only", "view and light"):
+            e = np.array([r["mean_rel"] for r in rows if r["source"] == src and r.get("pairs") == cls])
+            out.append({"source": src, "interpolated": cls, "n": len(e), "mean_rel_median": float(np.median(e)),
+                        "mean_rel_max": float(e.max())})
+    return B.summarize(rows), out
 
 
 def accuracy(args, tmp):
@@ -159,12 +170,12 @@ def accuracy(args, tmp):
         subprocess.run([sys.executable, "-m", "btf_addon", "compress", full, "--method", "fmf",
                         "--components", "8", "--out", fmf], cwd=ROOT, env=_env(), check=True, capture_output=True)
     r = subprocess.run([sys.executable, "-m", "btf_addon", "validate", full, "--compressed", fmf,
-                        "--unmeasured", "6", "--measured", "2", "--out", val, "--json"],
+                        "--unmeasured", str(args.unmeasured), "--measured", "2", "--out", val, "--json"],
                        cwd=ROOT, env=_env(), capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(r.stderr[-3000:])
     rep = json.loads(r.stdout[r.stdout.index("{"):])
-    base = interpolation_baseline(full, rep["truth"])
+    base, split = interpolation_baseline(full, rep["truth"], args.unmeasured)
     print(f"btf bake accuracy — bumps tile, {args.texels}² texels, UBO2003 81 × 81, {args.samples} samples per image "
           f"(bake {wall:.0f} s wall, {cpu:.0f} s CPU); truth: {rep['truth_samples']} samples per image")
     print(f"{'source':<10} {'pairs':<11} {'n':>3} {'mean err median':>16} {'max':>8} {'texel rRMSE med':>16} "
@@ -178,9 +189,13 @@ def accuracy(args, tmp):
         print(f"{d['source']:<24} {d['pairs']:<11} {d['n']:>3} {100 * d['mean_rel_median']:8.2f}% "
               f"{100 * d['mean_rel_max']:7.2f}% {100 * d['texel_rel_rmse_median']:10.2f}% "
               f"{d['delta_e2000_mean_median']:8.2f}")
+    print("unmeasured pairs by what is interpolated (spatial-mean error median / max):")
+    for d in split:
+        print(f"{d['source']:<24} {d['interpolated']:<15} {d['n']:>3} {100 * d['mean_rel_median']:8.2f}% "
+              f"{100 * d['mean_rel_max']:7.2f}%")
     print("targets: measured pairs ≤ 3 %, unmeasured median ≤ 5 %, max ≤ 10 % (spatial mean)")
     print(f"plot: {rep['plot']}  ({time.perf_counter() - t0:.0f} s in all)")
-    return {"bake_wall_s": wall, "bake_cpu_s": cpu, "summary": rep["summary"], "interpolation": base,
+    return {"bake_wall_s": wall, "bake_cpu_s": cpu, "summary": rep["summary"], "interpolation": base, "interpolation_by_kind": split,
             "plot": rep["plot"]}
 
 
@@ -191,6 +206,7 @@ def main():
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--accuracy", action="store_true")
     p.add_argument("--validate-out", default=None, help="--accuracy: keep the validation folder here")
+    p.add_argument("--unmeasured", type=int, default=6, help="--accuracy: unmeasured directions per side")
     p.add_argument("--work", default=None,
                    help="--accuracy: keep the bake here; a rerun with the same folder reuses it (re-validates only)")
     p.add_argument("--json", default=None)
