@@ -201,6 +201,7 @@ def run(name, args, factors, timeout):
            "--kind", args.kind, "--rank", str(args.rank), "--factors", factors,
            "--laf-workers", str(args.laf_workers)]
     t0 = time.perf_counter()
+    load0 = os.getloadavg()
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -209,6 +210,8 @@ def run(name, args, factors, timeout):
         if line.startswith("RESULT "):
             r = json.loads(line[7:])
             r["wall_s"] = time.perf_counter() - t0
+            # the 1-minute load average before and after: the machine is shared, every figure carries its load
+            r["load"] = [round(load0[0], 1), round(os.getloadavg()[0], 1)]
             return r
     return {"run": name, "error": (p.stderr or p.stdout).strip().splitlines()[-1:] or ["no output"]}
 
@@ -236,6 +239,7 @@ def main(argv=None):
         print(ln)
     tmp = tempfile.mkdtemp(prefix="bench-")
     res = {}
+    per_rep = {}                              # run -> [(time_s, cpu_s)] per repeat: each pair's ratio
     names = args.runs.split(",")
     for rep in range(max(1, args.repeat)):
         for name in names:
@@ -253,6 +257,8 @@ def main(argv=None):
                 elif "rmse" in r:
                     r["rel_rmse"] = r["rmse"] / rms_of(btf)
             print(f"  {name} #{rep + 1}: {r}", flush=True)
+            if "error" not in r:
+                per_rep.setdefault(name, []).append((r["time_s"], r["cpu_s"]))
             prev = res.get(name)
             if prev is None or "error" in prev:
                 res[name] = dict(r, repeats=1)
@@ -288,6 +294,13 @@ def main(argv=None):
         checks["fmf_cpu_over_sklearn"] = f["cpu_s"] / s["cpu_s"]
         checks["fmf_time_target_0.6"] = checks["fmf_time_over_sklearn"] <= 0.6
         checks["fmf_cpu_target_0.6"] = checks["fmf_cpu_over_sklearn"] <= 0.6
+    if per_rep.get("fmf") and per_rep.get("sklearn"):
+        # each repeat's fmf run against the sklearn run that followed it (interleaved: similar load);
+        # "every run" (issue 24) is the largest of these
+        pairs = list(zip(per_rep["fmf"], per_rep["sklearn"]))
+        checks["fmf_over_sklearn_per_repeat_time"] = [round(a[0] / b[0], 3) for a, b in pairs]
+        checks["fmf_over_sklearn_per_repeat_cpu"] = [round(a[1] / b[1], 3) for a, b in pairs]
+        checks["fmf_every_repeat_target_0.6"] = all(a[0] <= 0.6 * b[0] and a[1] <= 0.6 * b[1] for a, b in pairs)
     if "rmse" in f and "rmse" in s:
         checks["fmf_rmse_over_sklearn"] = f["rmse"] / s["rmse"]
         checks["fmf_rmse_target_le_1"] = f["rmse"] <= s["rmse"]

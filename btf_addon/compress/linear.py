@@ -60,6 +60,7 @@ STORED_BLOCK_BYTES = 256 << 20   # stored (8-bit) bytes of a block read for the 
 # columns at 81 × 81 directions); measured at 128², CPU s of FMF rank 32: 2 MB 13.9, 8 MB 11.2, 32 MB 8.7,
 # 64 MB 8.5, 128 MB 8.7 (min of 2, shared 2-core EPYC)
 TILE_BYTES = 64 << 20
+TILE_THREADS_MAX = 8              # threads that convert and multiply the tiles of a stored block
 SAMPLE_FRACTION = 16             # sample_start fits its basis on 1/16 of the texel rows …
 SAMPLE_BANDS = 4                 # … in 4 evenly spaced bands (each band costs one read per image)
 SAMPLE_PASSES = 3                # block-Krylov passes over the (in-memory) sample
@@ -160,6 +161,12 @@ class StoredBlock:
         import cv2
         out = cv2.LUT(self.raw, self.lut)
         return out if dtype is None else out.astype(dtype, copy=False)
+
+    def tile_ranges(self, max_bytes=None):
+        """The column ranges ``[(c0, c1)]`` of ``tiles``."""
+        m, nb = self.raw.shape
+        tc = max(1, min(nb, (TILE_BYTES if max_bytes is None else max_bytes) // max(4 * m, 1)))
+        return [(c0, min(nb, c0 + tc)) for c0 in range(0, nb, tc)]
 
     def tiles(self, max_bytes=None):
         """Yield ``(c0, c1, T)``: float32 ``(m, c1-c0)`` columns c0:c1; ``T`` is reused, valid until the next."""
@@ -279,21 +286,70 @@ def block_products(xb, q32, muq=None, sums=False):
                 float(np.einsum("ij,ij->i", xb, xb).sum(dtype=np.float64)))
     zb = np.empty((nb, l), dtype=np.float32)
     y = np.zeros((m, l))
-    prod = np.empty((m, l), dtype=np.float32)
     rs = np.zeros(m) if sums else None
     ss = 0.0
-    for c0, c1, t in xb.tiles():
+    nt = _tile_threads()
+    ranges = xb.tile_ranges()
+    import threading
+    local = threading.local()
+
+    def tile(c0, c1):
+        # one tile, start to end in this thread with a one-thread BLAS: convert, both products, sums;
+        # each thread reuses its tile buffer (a fresh 64 MB array would be page-faulted in every time)
+        import cv2
+        buf = getattr(local, "buf", None)
+        if buf is None or buf.shape[1] < c1 - c0:
+            buf = local.buf = np.empty((m, ranges[0][1] - ranges[0][0]), dtype=np.float32)
+        t = buf if buf.shape[1] == c1 - c0 else np.empty((m, c1 - c0), dtype=np.float32)
+        cv2.LUT(xb.raw[:, c0:c1], xb.lut, dst=t)
         zt = zb[c0:c1]
         np.matmul(t.T, q32, out=zt)
         if muq is not None:
             zt -= muq
-        np.matmul(t, zt, out=prod)
-        y += prod
-        if sums:
-            # float32 sums of ≤ one tile's columns (pairwise), accumulated in float64 across tiles
-            rs += t.sum(axis=1)
-            ss += float(np.einsum("ij,ij->i", t, t).sum(dtype=np.float64))
+        prod = t @ zt
+        if not sums:
+            return prod, None, None
+        # float32 sums of ≤ one tile's columns (pairwise), accumulated in float64 across tiles
+        return prod, t.sum(axis=1), float(np.einsum("ij,ij->i", t, t).sum(dtype=np.float64))
+    if nt <= 1 or len(ranges) < 2:
+        results = (tile(c0, c1) for c0, c1 in ranges)
+        for prod, r1, s1 in results:
+            y += prod
+            if sums:
+                rs += r1
+                ss += s1
+        return zb, y, rs, (ss if sums else None)
+    # Tiles in ``nt`` threads, each with a one-thread BLAS (the conversion of one tile overlaps the
+    # products of another; no BLAS thread spins while a table lookup runs), the tile results summed in
+    # tile order: the same values for any thread count and schedule.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..tasks.parallel import single_threaded_blas
+    import cv2
+    cv_threads = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        with single_threaded_blas(), ThreadPoolExecutor(max_workers=nt) as ex:
+            for prod, r1, s1 in ex.map(lambda r: tile(*r), ranges):
+                y += prod
+                if sums:
+                    rs += r1
+                    ss += s1
+    finally:
+        cv2.setNumThreads(cv_threads)
     return zb, y, rs, (ss if sums else None)
+
+
+def _tile_threads():
+    """Threads for the tiles of a stored block: as many as the BLAS would use (its thread count stands
+    for what the user or the environment allows: ``OPENBLAS_NUM_THREADS=1`` gives one); 1 without
+    threadpoolctl, which is pinned."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:           # pragma: no cover
+        return 1
+    n = [d.get("num_threads") or 1 for d in threadpool_info() if d.get("user_api") == "blas"]
+    return max(1, min(max(n, default=1), TILE_THREADS_MAX))
 
 
 def rsvd_streamed(blocks, m, n_cols, ranks, center=True, oversample=10, power_iters=4, seed=0, omega=None,
