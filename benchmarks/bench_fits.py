@@ -14,9 +14,10 @@ processes), the error measured on the decode against the input (``measure.measur
 unquantized model, ``error_rel`` = what is stored) and the ratios new / old, plus the load average
 before and after each run (the machine is shared: CPU time is the steadier figure).
 
-* ``closure``: ``ClosureFit.encode`` (default parameters: 8 iterations, f16) on the cached procedural
-  sample (``gonio.cached_sample``, corduroy, ``--texels``² × 81 × 81; 64 is the default sample of
-  ``make demo`` / samples/default.json).
+* ``closure``: ``ClosureFit.encode`` with each side's default parameters (today: 2 iterations from the
+  brightest-light start, f16; the baselines: 8) on the cached procedural sample (``gonio.cached_sample``,
+  corduroy, ``--texels``² × 81 × 81; 64 is the default sample of ``make demo`` / samples/default.json).
+  ``--baseline 2da16ec`` compares with the batched 8-iteration fit before the brightest-light start.
 * ``laf``: 2 Lafortune lobes (default parameters: 60 iterations), on ``--laf-texels``² × 81 × 81 (the
   256² sample is 1.29 GB and is generated once, ~5 min); ``--laf-rows`` fits only the first rows of it (the
   same rows for both: the baseline takes ~19 min at 256², today's bench_compress figure is 1133 s).

@@ -27,7 +27,9 @@ state* (no other job running, speed probe ≈ PROBE_REF_S):
   other jobs, machine factor 3.71: measured encode 181.7 s, decode 16.6 s); the
   old constant (560 s) was that of the per-start fit with finite-difference
   Jacobians. The load-based factor underestimates a load of 15 on 2 cores, so
-  the constant is, if anything, high (docs/performance.md);
+  the constant is, if anything, high (docs/performance.md). Since the brightest-light
+  start (2 iterations by default) the row scales that constant by the wall ratio of the
+  two encodes measured side by side (0.468; docs/performance.md);
 * laf: recalibrated for the variable-projection fit on 2026-12-24 with
   ``benchmarks/bench_report_eta.py --calibrate --methods laf:k=2`` (load ≈ 17,
   machine factor 9.21: measured encode 237.6 s → 25.8 s); the old constant
@@ -102,9 +104,10 @@ COST = {
             "exp": {"degree": 0.5, "iterations": 0.5}},
     # the closure fit (issue 24): 2 iterations from the brightest-light start by default. Encode: the
     # batched fit's calibrated 49.0 s (``bench_report_eta.py --calibrate --methods closure``, 2026-12-24,
-    # 8 iterations) × 0.389, the CPU ratio of the two fits over the 81 views side by side (docs/performance.md);
-    # exponent 0.55: CPU time of 2 → 8 iterations measured ×2.2 (the start grid is a fixed cost)
-    "closure": {"encode": 19.1, "decode": 4.5, "ref": {"iterations": 2}, "exp": {"iterations": 0.55}},
+    # 8 iterations) × 0.468, the wall ratio of the two encodes side by side (``bench_fits.py --runs closure
+    # --baseline 2da16ec``, docs/performance.md); exponent 0.55: 2 → 8 iterations measured ×2.2 in CPU
+    # time (the start grid is a fixed cost)
+    "closure": {"encode": 22.9, "decode": 4.5, "ref": {"iterations": 2}, "exp": {"iterations": 0.55}},
 }
 UNKNOWN_METHOD = {"encode": 30.0, "decode": 3.0}   # a method without a measured cost
 
