@@ -12,6 +12,8 @@ figures are the minimum over the repeats: the machine is shared):
                rank 32, no centring (the same problem as sklearn), from the uint8 file;
 * ``fmf1``, ``fmf2``  the same with ``power_iters=1`` / ``2`` (one- and two-pass, out-of-core mode);
 * ``fmf_random``  a Gaussian start instead of the sample start (4 passes);
+* ``fmf_serial_tiles``  the default FMF with a stored block's tiles one after the other in one thread
+               and the multi-threaded BLAS (``linear.TILE_THREADS_MAX = 1``, the code before the tile threads);
 * ``sklearn``  ``sklearn.utils.extmath.randomized_svd(X, rank, random_state=0)`` with its defaults
                (n_oversamples=10 as FMF, n_iter='auto' = 7 power iterations here, LU normalizer) on
                the same matrix, built in memory as float32 first (the build is timed separately and
@@ -84,7 +86,9 @@ def _peak():
 
 
 FMF_RUNS = {"fmf": {}, "fmf1": {"power_iters": 1}, "fmf2": {"power_iters": 2},
-            "fmf_random": {"start": "random"}}
+            "fmf_random": {"start": "random"}, "fmf_serial_tiles": {}}
+# fmf_serial_tiles: the default FMF with the tiles of a stored block taken one after the other in this
+# thread with the multi-threaded BLAS (linear.TILE_THREADS_MAX = 1), as before the tile threads
 
 
 def machine():
@@ -122,6 +126,9 @@ def worker(args):
         from btf_addon.compress import METHODS
         from btf_addon.compress import quant as qz
         kw = FMF_RUNS[args.worker]
+        if args.worker == "fmf_serial_tiles":
+            from btf_addon.compress import linear
+            linear.TILE_THREADS_MAX = 1
         t0, c0 = time.perf_counter(), _cpu()
         comp = METHODS["fmf"].encode(btf, components=args.rank, center=False, **kw)
         out["time_s"], out["cpu_s"] = time.perf_counter() - t0, _cpu() - c0
@@ -307,13 +314,13 @@ def main(argv=None):
     if "peak_rss_gb" in f and "peak_rss_gb" in s:
         checks["fmf_rss_over_sklearn"] = f["peak_rss_gb"] / s["peak_rss_gb"]
         checks["fmf_rss_target_0.6"] = checks["fmf_rss_over_sklearn"] <= 0.6
-    for short in ("fmf1", "fmf2", "fmf_random"):
+    for short in ("fmf1", "fmf2", "fmf_random", "fmf_serial_tiles"):
         o = res.get(short, {})
         if "time_s" in o and "time_s" in f and "rmse" in o and "rmse" in f:
             checks[f"{short}_rmse_over_fmf"] = o["rmse"] / f["rmse"]
             checks[f"{short}_time_over_fmf"] = o["time_s"] / f["time_s"]
             checks[f"{short}_cpu_over_fmf"] = o["cpu_s"] / f["cpu_s"]
-            if short != "fmf_random":
+            if short in ("fmf1", "fmf2"):
                 checks[f"{short}_target_rmse_1.05_time_0.5"] = (o["rmse"] <= 1.05 * f["rmse"]
                                                                 and o["time_s"] <= 0.5 * f["time_s"])
     if "time_s" in p and "time_s" in f:
