@@ -60,16 +60,16 @@ def _truth(comp, views):
     return out.reshape(SIZE[1], SIZE[0], 3), inside
 
 
-def _render(tilted, views, samples, seed):
+def _render(tilted, views, samples, seed, engine="cycles"):
     S, NG = _mod("scene"), _mod("nodegroups")
     scene = S.reset()
     plane = S.build_plane(scene, N, N)
     S.add_camera(scene, parse_camera(ORBIT))
     S.add_light(scene, parse_light(LIGHT))
     plane.data.materials.append(NG.build_closure_material("BTF", tilted["cdir"], views=views))
-    S.setup_render(scene, "cycles", samples, SIZE, seed=seed)
+    S.setup_render(scene, engine, samples, SIZE, seed=seed)
     scene.cycles.shading_system = False
-    out = tilted["tmp"] / f"{views}_{seed}.exr"
+    out = tilted["tmp"] / f"{views}_{seed}_{engine}.exr"
     S.render_to(scene, str(out))
     return read_exr(out)[..., :3]
 
@@ -97,6 +97,21 @@ def test_values_mode_is_the_value_interpolation_without_noise(bpy, ext, tilted):
     # the stochastic mode's view choice at 2 spp does
     assert rel_rmse(a, b, m) < 1e-3
     assert rel_rmse(s0, s1, m) > 10 * rel_rmse(a, b, m)
+
+
+def test_values_mode_in_eevee_follows_the_value_interpolation(bpy, ext, tilted):
+    """EEVEE: each view's pair lit through Shader to RGB, the colours weighted (EEVEE does not keep a mixed
+    material's 6 closures apart: with Mix Shader nodes this case measured 12 % off on a sphere)."""
+    values_truth, m = _truth(tilted["comp"], "stochastic")
+    params_truth, _ = _truth(tilted["comp"], "blend")
+    gap = rel_rmse(params_truth, values_truth, m)
+    img = _render(tilted, "values", 2, 0, engine="eevee")
+    err = rel_rmse(img, values_truth, m)
+    print(f"FIG closure views, tilted diffuse normals, EEVEE 2 spp: values vs value interpolation {err:.4f}, vs the "
+          f"parameter model {rel_rmse(img, params_truth, m):.4f} (the models differ by {gap:.4f})")
+    # it follows its own model, not blend's: closer to the value interpolation than half the models' gap
+    assert err < 0.5 * gap
+    assert err < rel_rmse(img, params_truth, m)
 
 
 def test_unknown_view_mode_is_refused(bpy, ext, tilted):

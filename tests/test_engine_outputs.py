@@ -124,6 +124,21 @@ def test_osl_from_a_measured_btf_gets_an_fmf_group_for_eevee(bpy, ext, sample, t
     assert OM.eevee_factor_dir(mat).endswith(".fmf8.factors")
     assert fi.load_factor_images(OM.eevee_factor_dir(mat)).manifest["method"] == "fmf"
     assert G.engine_summary(mat) == "Cycles: OSL (CPU only) · EEVEE: exact node group"
+    # the EEVEE group follows the world (world_light.refresh, as the depsgraph / render_pre handlers call it)
+    WL = _mod("world_light")
+    # what shaders.register() installs: a group without world inputs is rebuilt with them
+    _mod("lights").set_realtime_loader(lambda: _mod("nodegroups"))
+    w = bpy.data.worlds.new("Flat grey")
+    if bpy.app.version < (5, 0, 0):
+        w.use_nodes = True
+    next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground").inputs["Color"].default_value = \
+        (0.4, 0.4, 0.4, 1.0)
+    scene.world = w
+    assert WL.stale(mat, scene)
+    assert mat.name in WL.refresh(scene)
+    assert not WL.stale(mat, scene) and "not updated" not in mat.get(WL.NOTES_PROP, "")
+    group = mat.node_tree.nodes[OM.EEVEE_NODE]
+    assert tuple(group.inputs["SH0"].default_value)[:3] != (0.0, 0.0, 0.0)      # the grey world's SH band 0
 
 
 def test_realtime_faces_away_from_the_sun_are_lit_by_the_world(bpy, ext, sample):

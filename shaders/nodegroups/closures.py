@@ -67,7 +67,8 @@ def _closure_cover_offsets(t, cov, img, grid, src0, lay, cells=None, neighbours=
     return out
 
 
-def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear", fast_path=True):
+def build_closure_group(name, closure_dir, views="stochastic", texture_filter="linear", fast_path=True,
+                        values_rgb=True):
     """The node group (output ``BSDF``) of a directory written by ``write_closure_images``.
 
     ``texture_filter``: how the parameter atlases are filtered, bilinearly either way:
@@ -85,7 +86,12 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     * ``"values"``: the 3 views' closure pairs mixed by w_k through two Mix Shader nodes (linear in
       radiance: exactly Σ_k w_k·closures_k, the stochastic mode's expectation and the reference's
       value interpolation), noise-free at any sample count (EEVEE viewport); 3 views' fetches and
-      closures (numpy truth: ``eval_points(views="stochastic")``, ``NUMPY_VIEWS``).
+      closures (numpy truth: ``eval_points(views="stochastic")``, ``NUMPY_VIEWS``). In the EEVEE group
+      (``"bilinear"`` filter) with ``values_rgb`` (default) each pair is lit on its own through a Shader
+      to RGB node and the 3 colours are weighted into one Emission: EEVEE does not keep 6 closures of a
+      mixed material apart (measured with Mix Shader nodes on view-dependent normals: 12 % from the value
+      interpolation, 0.8 % through Shader to RGB; ``docs/rendering.md``); the surface then emits its lit
+      colour, as the real-time group does.
     * ``"blend"``: the parameters of the 3 views blended with w_k, then one closure pair:
       noise-free, 3 views' fetches, one pair's closures, and between views an approximation of the
       value interpolation (blended normals and roughness; numpy: ``eval_points(views="blend")``).
@@ -197,6 +203,16 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
             return closure_pair(*params(chosen))
         if views == "values":
             pairs = [closure_pair(*params(origins[k])) for k in range(3)]
+            if texture_filter == "bilinear" and values_rgb:
+                # EEVEE: each pair lit on its own (Shader to RGB), the 3 colours weighted, one Emission
+                col = None
+                for k, pair in enumerate(pairs):
+                    rgb = t.node("ShaderNodeShaderToRGB")
+                    t.link(pair, rgb.inputs["Shader"])
+                    col = _vmadd(t, rgb.outputs["Color"], t.combine(wv[k], wv[k], wv[k]), col)
+                em = t.node("ShaderNodeEmission")
+                t.link(col, em.inputs["Color"])
+                return em.outputs[0]
             # Σ w_k·pair_k as two Mix Shaders (linear in radiance): (1 − w2)·mix(pair0, pair1, w1/(w0 + w1)) +
             # w2·pair2; w0 + w1 = 0 (all weight on view 2): Blender's DIVIDE gives 0, and w2 = 1 takes pair 2
             first = _branch(t, t.math("DIVIDE", w1, t.math("ADD", w0, w1)), pairs[0], pairs[1], "view weights 0-1")
@@ -306,10 +322,10 @@ def ensure_closure_dir(src, out_dir=None, iterations=8):
     return out_dir
 
 
-def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fast_path=True):
+def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fast_path=True, values_rgb=True):
     """A material that is the native-closure BTF of a closure-image directory (or a BTF, fitted first).
 
-    ``views``: "stochastic" | "values" | "blend" (``build_closure_group``); ``fast_path``: through an ID map, the Cycles group's B-hint branch
+    ``views``: "stochastic" | "values" | "blend" and ``values_rgb`` (``build_closure_group``); ``fast_path``: through an ID map, the Cycles group's B-hint branch
     (``build_closure_group``; False: per-corner only).
     """
     cdir = ensure_closure_dir(closure_dir_or_btf_dir)
@@ -319,7 +335,7 @@ def build_closure_material(name, closure_dir_or_btf_dir, views="stochastic", fas
     # Linear lookups, EEVEE must not (its Linear lookups MIP-map across tiles, _bilinear_closest)
     for target, filt, y in (("CYCLES", "linear", 0.0), ("EEVEE", "bilinear", -300.0)):
         _engine_output(nt, build_closure_group(f"BTF Closures {name} ({target.title()})", cdir, views, filt,
-                                               fast_path),
+                                               fast_path, values_rgb),
                        f"BTF (native closures, {views} views, {target.title()})", target, y, "BSDF")
     # the fitted normals are part of the reflectance model, not a bump map: Cycles' bump-map
     # correction (a GGX shadowing factor on diffuse closures whose normal departs from the smooth
