@@ -174,6 +174,10 @@ def main(argv=None):
     p.add_argument("--methods", action="store_true",
                    help="only: every method the group takes (and an ID-mapped FMF) under the soft HDRI, vs reference")
     p.add_argument("--only-cost", action="store_true", help="skip the accuracy part")
+    p.add_argument("--toon-check", action="store_true",
+                   help="only: Cycles' diffuse Toon BSDF against 1/(2π(1−cos a)) on a plane (bump map correction "
+                        "on/off, sun and point lights), and the group's lamp toons with 2 and 4 lamps against the "
+                        "emission path (light-selection noise)")
     p.add_argument("--shadows", action="store_true",
                    help="add a Cycles row with lamp shadows (build_realtime_material(lamp_shadows=True)) and a "
                         "sun-lamp-only world, and its cost row")
@@ -197,6 +201,8 @@ def main(argv=None):
     cam = "orbit:60,-90,2.4"
     if args.methods:
         return methods(args, mods, tmp, cam)
+    if args.toon_check:
+        return toon_check(mods, tmp, fdir, lf)
     hit, inner, free = masks(cam, args.size, args.texels)
     results = {"kind": args.kind, "size": args.size, "worlds": {}}
     rows = []
@@ -329,6 +335,78 @@ def methods(args, mods, tmp, cam):
             row.append(f"{eng} interior {relative_rmse(truth, img, inner):.3f} free {relative_rmse(truth, img, free):.3f}"
                        f" finite {bool(np.isfinite(img).all())}")
         print(f"  {name:16s} ({lf.manifest['model']['color']['model']}): " + "; ".join(row), flush=True)
+
+
+def toon_check(mods, tmp, fdir, lf):
+    """What the lamp toons rest on (``nodegroups.realtime._Realtime.lamp_bsdf``), measured in Cycles (SVM, 16 spp,
+    no bounces, 8² px of a 2 cm patch of a plane, no world): a Diffuse Toon BSDF of colour C whose Normal (through a
+    node: an unlinked Normal is the shading normal) points at the lamp, cone half-angle a = 1°, gives
+    C · E / (2π (1 − cos a)) — printed as the ratio to that, with the material's bump map correction on (Blender's
+    default) and off; then the group's toons against its emission path for 1, 2 and 4 suns (4 spp)."""
+    import bpy
+    from btf_addon.fileio.imageio import read_exr
+    from btf_addon.render.cli import parse_camera, parse_light
+    from btf_addon.data.metrics import relative_rmse
+    S = mods["scene"]
+    print("Toon BSDF, Cycles: ratio to C·E/(2π(1−cos a)), a = 1°")
+    for bump in (True, False):
+        row = []
+        for kind, th in (("SUN", 0), ("SUN", 40), ("SUN", 60), ("SUN", 80), ("POINT", 60)):
+            scn = S.reset()
+            S.build_plane(scn, 1, 1)
+            cam = S.add_camera(scn, parse_camera("top-ortho"))
+            cam.data.ortho_scale = 0.02
+            t = math.radians(th)
+            l = (math.sin(t), 0.0, math.cos(t))
+            spec = {"kind": "sun", "theta": float(th), "phi": 0.0, "strength": 3.0} if kind == "SUN" else \
+                {"kind": "point", "pos": tuple(2.0 * x for x in l), "power": 100.0}
+            S.add_light(scn, spec)
+            E = 3.0 if kind == "SUN" else 100.0 / (4 * math.pi * 4.0)
+            mat = bpy.data.materials.new("toon")
+            nt = mat.node_tree
+            for n in list(nt.nodes):
+                nt.nodes.remove(n)
+            toon = nt.nodes.new("ShaderNodeBsdfToon")
+            toon.component = "DIFFUSE"
+            toon.inputs["Smooth"].default_value = 0.0
+            a = math.radians(1.0)
+            toon.inputs["Size"].default_value = a / (math.pi / 2)
+            toon.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1.0)
+            nrm = nt.nodes.new("ShaderNodeCombineXYZ")
+            for k in range(3):
+                nrm.inputs[k].default_value = l[k]
+            nt.links.new(nrm.outputs[0], toon.inputs["Normal"])
+            out = nt.nodes.new("ShaderNodeOutputMaterial")
+            nt.links.new(toon.outputs[0], out.inputs["Surface"])
+            mat.cycles.use_bump_map_correction = bump
+            next(o for o in scn.objects if o.type == "MESH").data.materials.append(mat)
+            S.setup_render(scn, "cycles", 16, (8, 8))
+            scn.cycles.shading_system = False
+            scn.cycles.max_bounces = 0
+            path = os.path.join(tmp, "toon.exr")
+            S.render_to(scn, path)
+            v = float(read_exr(path)[..., 0].mean())
+            row.append(f"{kind.lower()} {th}° {v / (0.5 * E / (2 * math.pi * (1 - math.cos(a)))):.5f}")
+        print(f"  bump map correction {'on ' if bump else 'off'}: " + ", ".join(row), flush=True)
+    suns = ["sun:30,200,2", "sun:50,40,1", "sun:20,90,1", "sun:60,300,1"]
+    for n in (1, 2, 4):
+        imgs = []
+        for ls in (False, True):
+            scn = S.reset()
+            plane = S.build_plane(scn, 8, 8)
+            S.add_camera(scn, parse_camera("orbit:40,30,2.2"))
+            for spec in suns[:n]:
+                S.add_light(scn, parse_light(spec))
+            plane.data.materials.append(mods["nodegroups"].build_realtime_material("BTF", fdir, n, scn, world=None,
+                                                                                   lamp_shadows=ls))
+            S.setup_render(scn, "cycles", 4, (16, 16))
+            scn.cycles.shading_system = False
+            path = os.path.join(tmp, "lamps.exr")
+            S.render_to(scn, path)
+            imgs.append(read_exr(path)[..., :3])
+        m = imgs[0].max(axis=2) > 0
+        print(f"  {n} sun(s), 16² 4 spp: lamp toons vs emission path rel. RMSE {relative_rmse(imgs[0], imgs[1], m):.4f}, "
+              f"mean {imgs[1][m].mean() / imgs[0][m].mean():.4f}", flush=True)
 
 
 if __name__ == "__main__":
