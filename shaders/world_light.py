@@ -359,6 +359,13 @@ def set_inputs(node, wl):
             node.inputs[f"W{k}_color"].default_value = tuple(float(v) for v in wl.sun_rgb[k]) + (1.0,)
         else:
             node.inputs[f"W{k}_color"].default_value = (0.0, 0.0, 0.0, 1.0)
+        if node.inputs.get(f"W{k}_cone") is not None:
+            # the sun's shadow cone in Cycles (nodegroups.realtime._Realtime.world_sun_bsdf); none: emission
+            cone = k < wl.n_suns and wl.sun_cone is not None and not wl.sun_ao
+            q = np.maximum(np.asarray(wl.sun_q[k], dtype=np.float64), 1e-30) if cone else None
+            node.inputs[f"W{k}_cone"].default_value = float(wl.sun_cone[k]) if cone else 0.0
+            node.inputs[f"W{k}_gain"].default_value = tuple(float(v) for v in wl.sun_rgb[k] / q) if cone else (0.0,) * 3
+            node.inputs[f"W{k}_ring"].default_value = tuple(float(v) for v in wl.sun_ring[k] / q) if cone else (0.0,) * 3
     if node.inputs.get("Sun AO") is not None:
         node.inputs["Sun AO"].default_value = 1.0 if wl.sun_ao else 0.0
     sh = np.asarray(wl.sh, dtype=np.float64)

@@ -189,6 +189,12 @@ class WorldLight:
     errors: dict = field(default_factory=dict)
     error: float = float("nan")
     sun_ao: bool = False        # the suns stand for the whole world: occlude them like the SH part
+    # per sun, for its shadow in Cycles (``sun_cones``): the half-angle (radians) of the cone about its direction
+    # that holds its region, the whole map's ``∫ L dω`` inside that cone (RGB) and the map's mean radiance in a
+    # ring just outside it (RGB); None: not computed (the suns then stay unshadowed emission)
+    sun_cone: np.ndarray | None = None
+    sun_q: np.ndarray | None = None
+    sun_ring: np.ndarray | None = None
 
     @property
     def n_suns(self):
@@ -220,16 +226,23 @@ class WorldLight:
         return {"sun_dirs": np.asarray(self.sun_dirs).tolist(), "sun_rgb": np.asarray(self.sun_rgb).tolist(),
                 "sh": np.asarray(self.sh).tolist(), "threshold": None if not math.isfinite(self.threshold)
                 else float(self.threshold), "error": None if not math.isfinite(self.error) else float(self.error),
-                "notes": list(self.notes), "sun_ao": bool(self.sun_ao)}
+                "notes": list(self.notes), "sun_ao": bool(self.sun_ao),
+                **({} if self.sun_cone is None else {"sun_cone": np.asarray(self.sun_cone).tolist(),
+                                                      "sun_q": np.asarray(self.sun_q).tolist(),
+                                                      "sun_ring": np.asarray(self.sun_ring).tolist()})}
 
     @classmethod
     def from_dict(cls, d):
+        cones = {} if d.get("sun_cone") is None else {
+            "sun_cone": np.asarray(d["sun_cone"], dtype=np.float64).reshape(-1),
+            "sun_q": np.asarray(d["sun_q"], dtype=np.float64).reshape(-1, 3),
+            "sun_ring": np.asarray(d["sun_ring"], dtype=np.float64).reshape(-1, 3)}
         return cls(np.asarray(d["sun_dirs"], dtype=np.float64).reshape(-1, 3),
                    np.asarray(d["sun_rgb"], dtype=np.float64).reshape(-1, 3),
                    np.asarray(d["sh"], dtype=np.float64).reshape(-1, 3),
                    math.inf if d.get("threshold") is None else float(d["threshold"]),
                    list(d.get("notes", [])), {}, float("nan") if d.get("error") is None else float(d["error"]),
-                   bool(d.get("sun_ao", False)))
+                   bool(d.get("sun_ao", False)), **cones)
 
     def nbytes(self):
         return int(self.sun_dirs.size + self.sun_rgb.size + self.sh.size) * 4
@@ -247,9 +260,10 @@ def threshold_for_fraction(env, fraction):
     return float(y[order[min(k, len(order) - 1)]])
 
 
-def split_world(env, n_suns, sh_order, threshold):
+def split_world(env, n_suns, sh_order, threshold, cones=True):
     """Split a (working-size) map into ``n_suns`` suns above luminance ``threshold`` and SH of order
-    ``sh_order`` of the rest: a :class:`WorldLight`. ``n_suns = 0`` or an infinite threshold: SH only."""
+    ``sh_order`` of the rest: a :class:`WorldLight`. ``n_suns = 0`` or an infinite threshold: SH only.
+    ``cones``: also each sun's shadow cone (:func:`sun_cones`)."""
     env = np.asarray(env, dtype=np.float64)
     if sh_order not in range(0, 5):
         raise BTFError(f"SH order must be 0..4 for irradiance, got {sh_order}")
@@ -268,7 +282,87 @@ def split_world(env, n_suns, sh_order, threshold):
         dirs, power, rest = np.zeros((0, 3)), np.zeros((0, 3)), env
         threshold = math.inf
     sh = np.einsum("hwn,hwc->nc", _pixel_sh(rest.shape[0], rest.shape[1], sh_order), rest)
-    return WorldLight(dirs, power, sh, float(threshold))
+    wl = WorldLight(dirs, power, sh, float(threshold))
+    if cones:
+        with_sun_cones(wl, env)
+    return wl
+
+
+# added to the angle of a sun's farthest excess pixel (its far corner) for its shadow cone: float32 acos near 1
+# (Cycles' toon compares angles) errs by ~0.02°; as for a lamp's cone (``nodegroups.realtime.LAMP_CONE_MARGIN``)
+SUN_CONE_MARGIN = math.radians(0.5)
+# the ring outside a sun's cone whose mean radiance stands for what a widened cone adds (``sun_cones``)
+SUN_RING_WIDTH = math.radians(10.0)
+
+
+def sun_cones(env, dirs, threshold, sub=16):
+    """Each sun's shadow cone on the map ``env`` (the working map the suns were cut from): ``(half_angle (K,),
+    Q (K, 3), ring (K, 3))``.
+
+    The group's Cycles output lights with sun k through a Diffuse Toon BSDF pointed at ``dirs[k]`` with this
+    half-angle, so Cycles collects the world's radiance inside the cone, occluded, with its own shadow rays.
+    The cone holds every excess pixel (``Y > threshold``) nearer this sun than any other, corners included,
+    plus ``SUN_CONE_MARGIN``. ``Q`` is ``∫_cone L dω`` of the whole map (pixels cut by the cone's edge by
+    ``sub × sub`` sub-pixels): scaling the toon by ``P_k / Q_k`` makes its unoccluded light exactly the
+    sun's. ``ring``: the mean radiance between the cone and ``SUN_RING_WIDTH`` beyond it, what a cone widened
+    past Cycles' closure weight cutoff lets in per steradian."""
+    env = np.asarray(env, dtype=np.float64)[..., :3]
+    dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+    K = len(dirs)
+    if K == 0:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    h, w = env.shape[:2]
+    pd = envmap.pixel_directions(h, w).reshape(-1, 3)
+    dom = envmap.pixel_solid_angles(h, w).ravel()
+    rad = env.reshape(-1, 3)
+    th_edge = np.pi * np.arange(h + 1) / h
+    sin_max = np.maximum(np.sin(th_edge[:-1]), np.sin(th_edge[1:]))
+    sin_max = np.where((th_edge[:-1] < np.pi / 2) & (th_edge[1:] > np.pi / 2), 1.0, sin_max)
+    # the angle from a pixel's centre to its farthest point is at most half its diagonal (≤ 1° at 128 rows)
+    half_diag = np.repeat(0.5 * np.hypot(np.pi / h, (2 * np.pi / w) * sin_max), w)
+    ang = np.arccos(np.clip(pd @ dirs.T, -1.0, 1.0))          # (pixels, K)
+    y = envmap.luminance(env).ravel()
+    excess = (y > threshold) if math.isfinite(threshold) else np.zeros(len(y), bool)
+    owner = np.argmin(ang, axis=1)
+    cone = np.empty(K)
+    Q = np.zeros((K, 3))
+    ring = np.zeros((K, 3))
+    # sub-pixel offsets (row, column fractions) for the pixels the cone's edge cuts
+    f = (np.arange(sub) + 0.5) / sub
+    for k in range(K):
+        mine = excess & (owner == k)
+        far = float((ang[mine, k] + half_diag[mine]).max()) if mine.any() else 0.0
+        a = min(far + SUN_CONE_MARGIN, math.pi / 2)
+        cone[k] = a
+        full = ang[:, k] + half_diag <= a
+        cut = ~full & (ang[:, k] - half_diag < a)
+        q = (rad[full] * dom[full, None]).sum(axis=0)
+        if cut.any():
+            idx = np.flatnonzero(cut)
+            i, j = idx // w, idx % w
+            t0 = np.pi * (i[:, None] + f[None, :]) / h                     # sub-row centres (n, sub)
+            # each sub-row's share of its pixel's solid angle: its band of cos θ over the pixel's
+            z = np.cos(np.pi * (i[:, None] + np.arange(sub + 1)[None, :] / sub) / h)
+            band = (z[:, :-1] - z[:, 1:]) / (z[:, :1] - z[:, -1:])          # (n, sub)
+            ph = 2 * np.pi * (0.5 - (j[:, None] + f[None, :]) / w)            # sub-column centres (n, sub)
+            st, ct = np.sin(t0), np.cos(t0)
+            d = np.stack([st[:, :, None] * np.cos(ph)[:, None, :], st[:, :, None] * np.sin(ph)[:, None, :],
+                          np.broadcast_to(ct[:, :, None], (len(idx), sub, sub))], axis=-1)
+            inside = (d @ dirs[k]) >= math.cos(a)                          # (n, sub, sub)
+            share = (inside * band[:, :, None]).sum(axis=(1, 2)) / sub
+            q = q + (rad[idx] * (dom[idx] * share)[:, None]).sum(axis=0)
+        Q[k] = q
+        rg = (ang[:, k] > a) & (ang[:, k] <= a + SUN_RING_WIDTH)
+        if rg.any():
+            ring[k] = (rad[rg] * dom[rg, None]).sum(axis=0) / dom[rg].sum()
+    return cone, Q, ring
+
+
+def with_sun_cones(wl, env):
+    """``wl`` with its suns' shadow cones (:func:`sun_cones`) from the map they were cut from; returns ``wl``."""
+    if wl.n_suns and not wl.sun_ao:
+        wl.sun_cone, wl.sun_q, wl.sun_ring = sun_cones(env, wl.sun_dirs, wl.threshold)
+    return wl
 
 
 _PIXEL_SH = {}
@@ -594,11 +688,11 @@ def choose_split(env, evaluator=None, max_suns=MAX_SUNS, orders=TRANSFER_ORDERS,
     cands = {}
     ks = [k for k in (1, 2, 4, 8) if k <= max_suns]
     for order in orders:
-        cands[(0, order, 0.0)] = split_world(work, 0, order, math.inf)
+        cands[(0, order, 0.0)] = split_world(work, 0, order, math.inf, cones=False)
         for frac in fractions:
             T = threshold_for_fraction(work, frac)
             for k in ks:
-                cands[(k, order, frac)] = split_world(work, k, order, T)
+                cands[(k, order, frac)] = split_world(work, k, order, T, cones=False)
     errors = {key: measure(wl) for key, wl in cands.items()}
 
     def cost(key):       # light evaluations: one per sun, 3 pairs (1/3) per transfer column
@@ -612,7 +706,7 @@ def choose_split(env, evaluator=None, max_suns=MAX_SUNS, orders=TRANSFER_ORDERS,
         emin = min(errors.values())
         best = min((k for k, e in errors.items() if e <= emin * 1.1 + 0.005), key=lambda k: (cost(k), errors[k]))
         why = f"none within {target:.1%}: the cheapest within 10 % + 0.5 points of the best"
-    wl = cands[best]
+    wl = with_sun_cones(cands[best], work)
     wl.errors, wl.error = errors, errors[best]
     measure_name = "BTF response" if probe is not None else "irradiance"
     notes.append(f"world {name!r}: {wl.n_suns} sun(s) + SH order {wl.sh_order}, {measure_name} error "

@@ -495,6 +495,39 @@ class _Realtime:
         t.link(t.vmath("NORMALIZE", ldir), toon.inputs["Normal"])
         return toon.outputs[0]
 
+    def world_sun_bsdf(self, t, gin, k, val, lz, has):
+        """World sun k as a Diffuse Toon BSDF (Cycles' Shadowed output), the world-sun twin of ``lamp_bsdf``.
+
+        Cycles lights a toon from the world too (its importance map, with shadow rays and MIS), so a toon
+        pointed at ``W{k}_dir`` with half-angle ``a`` = ``W{k}_cone`` collects ``Q_k^vis / (2π (1 − cos a))`` ⊙ its
+        colour, ``Q_k^vis`` the world's ``∫ L dω`` inside the cone that the scene leaves visible. Colour
+        ``C = BTF · [l_z > 0] · 2 (1 − cos a) ⊙ P_k / Q_k`` (``W{k}_gain`` = P_k / Q_k, Q_k of the whole map in the
+        cone, ``worldlight.sun_cones``) makes it, unoccluded, exactly the emission term ``BTF · P_k / π``;
+        occluded, that term × the cone's visible share of its radiance.
+
+        Where C would fall under Cycles' closure weight cutoff the cone is widened as a lamp's is; the wider
+        cone lets in about ``ring · 2π (cos a_k − cos a)`` more (``W{k}_ring`` = that mean radiance / Q_k), so
+        the gain is divided by ``1 + W{k}_ring · π (2 (1 − cos a) − 2 (1 − cos a_k))``."""
+        scale = t.math("GREATER_THAN", lz, 0.0)
+        if not self.m["cosine_included"]:
+            scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
+        vg = t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), gin.outputs[f"W{k}_gain"])
+        vbar = t.vmath("DOT_PRODUCT", vg, (1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0))
+        need = t.math("MULTIPLY", t.math("ARCSINE", t.math("MINIMUM", t.math("SQRT", t.math(
+            "DIVIDE", LAMP_WEIGHT_MIN / 4.0, vbar)), 1.0)), 2.0)
+        a0 = gin.outputs[f"W{k}_cone"]
+        a = t.math("MINIMUM", t.math("MAXIMUM", a0, need), math.pi / 2)
+        ta = _two_one_minus_cos(t, a)
+        spill = t.vmath("ADD", t.vmath("SCALE", gin.outputs[f"W{k}_ring"], scale=t.math(
+            "MULTIPLY", t.math("SUBTRACT", ta, _two_one_minus_cos(t, a0)), math.pi)), (1.0, 1.0, 1.0))
+        col = t.vmath("DIVIDE", t.vmath("SCALE", vg, scale=t.math("MULTIPLY", ta, has)), spill)
+        toon = t.node("ShaderNodeBsdfToon", component="DIFFUSE")
+        toon.inputs["Smooth"].default_value = 0.0
+        t.link(col, toon.inputs["Color"])
+        t.link(t.math("MULTIPLY", a, 2.0 / math.pi), toon.inputs["Size"])
+        t.link(t.vmath("NORMALIZE", gin.outputs[f"W{k}_dir"]), toon.inputs["Normal"])
+        return toon.outputs[0]
+
     def world_transfer(self, t, gin, frame, corners, parts):
         """The world's SH remainder by radiance transfer: ``(1/π) Σ_t rgb_t ⊙ c_t^local`` × the occlusion
         factor (vector socket). ``rgb_t``: the transfer block (coefficient t as its one "light", the 3 view
@@ -571,6 +604,8 @@ class _Realtime:
         as EEVEE's own lighting gives it (``eevee_visibility``)."""
         N, x, y, Pos, iv, wv = frame
         lamps, world_total, toons, slots = None, None, [], []
+        # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
+        sun_rest, sun_toons = None, []
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
@@ -597,9 +632,20 @@ class _Realtime:
                 sun_occ = t.math("ADD", t.math("SUBTRACT", 1.0, s_), t.math("MULTIPLY", s_, self.world_ao(t, gin, N)))
             for k in range(int(world["suns"])):
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
-                world_total = plus(world_total, self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"]))
+                term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
+                world_total = plus(world_total, term)
+                if bsdfs:
+                    # a sun with a shadow cone (W{k}_cone > 0) is its toon in the Shadowed output, one without (an
+                    # old .blend's data, suns standing for the whole world) stays emission there
+                    has = t.math("GREATER_THAN", gin.outputs[f"W{k}_cone"], 0.0)
+                    sun_toons.append(self.world_sun_bsdf(t, gin, k, val, lz, has))
+                    sun_rest = plus(sun_rest, t.vmath("SCALE", term, scale=t.math("SUBTRACT", 1.0, has)))
+                else:
+                    sun_rest = plus(sun_rest, term)
             if world.get("parts") is not None:
-                world_total = plus(world_total, self.world_transfer(t, gin, frame, corners, world["parts"]))
+                sky = self.world_transfer(t, gin, frame, corners, world["parts"])
+                world_total = plus(world_total, sky)
+                sun_rest = plus(sun_rest, sky)
 
         def emission(total):
             em = t.node("ShaderNodeEmission")
@@ -611,10 +657,10 @@ class _Realtime:
             return em.outputs[0]
 
         em = emission(world_total if lamps is None else plus(world_total, lamps))
-        if not toons:
+        if not toons and not sun_toons:
             return em, em, em
-        shadowed = emission(world_total)
-        for toon in toons:
+        shadowed = emission(sun_rest)
+        for toon in sun_toons + toons:
             add = t.node("ShaderNodeAddShader")
             t.link(shadowed, add.inputs[0])
             t.link(toon, add.inputs[1])
@@ -727,6 +773,12 @@ class _Realtime:
                 ng.interface.new_socket(f"W{k}_dir", in_out="INPUT", socket_type="NodeSocketVector")
                 s = ng.interface.new_socket(f"W{k}_color", in_out="INPUT", socket_type="NodeSocketColor")
                 s.default_value = (0.0, 0.0, 0.0, 1.0)
+                # the sun's shadow cone (``world_sun_bsdf``): half-angle (0: no cone, emission), P/Q, ring/Q
+                s = ng.interface.new_socket(f"W{k}_cone", in_out="INPUT", socket_type="NodeSocketFloat")
+                s.default_value = 0.0
+                for field in ("gain", "ring"):
+                    s = ng.interface.new_socket(f"W{k}_{field}", in_out="INPUT", socket_type="NodeSocketVector")
+                    s.default_value = (0.0, 0.0, 0.0)
             if wspec["suns"]:
                 s = ng.interface.new_socket("Sun AO", in_out="INPUT", socket_type="NodeSocketFloat")
                 s.default_value = 0.0
