@@ -212,3 +212,97 @@ def test_sun_lamp_and_soft_hdri_shadow(bpy, ext, sample, tmp_path):
     assert r_ref < 0.8 and abs(r_img - r_ref) < 0.1
     # the sky's scalar occlusion stays (docs/world-light.md: soft HDRI alone 14 % over the surface at 48²)
     assert e < 0.15
+
+
+# an HDRI with a small bright sun (≈ 1.8° e-folding radius, 55 % of the floor's irradiance): world-sun shadows
+SUN_SKY = dict(h=64, w=128, sun_width=0.0005, sun_rgb=(600.0, 550.0, 450.0))
+
+
+def _sun_sky(tmp_path):
+    env = envmap.synthetic_sky(SUN_SKY["h"], SUN_SKY["w"], SUN_SKY["sun_width"], SUN_SKY["sun_rgb"])
+    p = tmp_path / "sun_sky.exr"
+    write_exr(p, env)
+    # one sun of the excess above the brightest 0.2 % of the sphere, SH order 1 for the rest (no probe: its cost)
+    work = W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS)
+    return p, W.split_world(work, 1, 1, W.threshold_for_fraction(work, 0.002))
+
+
+def test_sun_cone_holds_the_sun_and_integrates_the_map():
+    """``worldlight.sun_cones`` on a uniform map (radiance 0.5) with a bright 3 × 3-pixel patch: the cone holds
+    every excess pixel to its far corner, and Q is the analytic ``0.5 · 2π (1 − cos a)`` plus the patch's energy
+    (pixels cut by the cone's edge integrated by sub-pixels); the cone data survive to_dict / from_dict."""
+    h, w = W.WORK_ROWS, 2 * W.WORK_ROWS
+    env = np.full((h, w, 3), 0.5)
+    env[40:43, 70:73] = (80.0, 60.0, 40.0)
+    wl = W.split_world(env, 1, 0, 10.0)
+    a = float(wl.sun_cone[0])
+    dom = envmap.pixel_solid_angles(h, w)
+    patch = ((env[40:43, 70:73] - 0.5) * dom[40:43, 70:73, None]).sum(axis=(0, 1))
+    want = 0.5 * 2 * math.pi * (1 - math.cos(a)) + patch
+    assert np.allclose(wl.sun_q[0], want, rtol=5e-3)
+    # the excess (Y > 10) is the patch above 10, all of it in the sun's P and inside the cone
+    d = envmap.pixel_directions(h, w)[40:43, 70:73].reshape(-1, 3)
+    assert float(np.degrees(np.arccos(np.clip(d @ wl.sun_dirs[0], -1, 1)).max())) < math.degrees(a) - 0.5
+    assert np.all(wl.sun_rgb[0] <= wl.sun_q[0])
+    assert np.allclose(wl.sun_ring[0], 0.5)
+    back = W.WorldLight.from_dict(wl.to_dict())
+    assert np.allclose(back.sun_cone, wl.sun_cone) and np.allclose(back.sun_q, wl.sun_q)
+
+
+@pytest.mark.bpy
+def test_world_sun_toon_lights_a_plane_as_the_emission_path(bpy, ext, sample, tmp_path):
+    """A plane under the HDRI with a small bright sun, nothing occluding: the Shadowed output (the world sun as a
+    toon whose colour is scaled by P/Q, Cycles sampling the world inside its cone) against the emission path of the
+    same group at the same samples, within the noise of Cycles' world sampling."""
+    p, wl = _sun_sky(tmp_path)
+    assert wl.n_suns == 1 and 0.5 < float(wl.sun_rgb[0] @ (1, 1, 1)) / float(wl.sun_q[0] @ (1, 1, 1)) <= 1.0
+    size = (N, N)
+    inside = _plane_interior(size)
+    img, mat = _render(sample, "plane", "top-ortho", [], size, 64, world=wl, env=p, tag="wsun_plane")
+    out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "CYCLES")
+    assert out.inputs["Surface"].links[0].from_socket.name == "Shadowed"
+    flat, _ = _render(sample, "plane", "top-ortho", [], size, 64, world=wl, env=p, lamp_shadows=False,
+                      tag="wsun_plane_flat")
+    e = rel_rmse(img, flat, inside)
+    bias = float(img[inside].mean() / flat[inside].mean()) - 1.0
+    print(f"FIG world-sun toon plane (64 spp): vs the emission path {e:.4f}, mean {bias:+.4f}")
+    # measured 1.3 % per pixel and +0.04 % on the mean at 64 spp (4.8 % at 16 spp: noise, falling as 1/√spp)
+    assert e < 0.04 and abs(bias) < 0.015
+
+
+@pytest.mark.bpy
+def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
+    """Sphere on a floor under the HDRI with a small bright sun alone (no lamp): the floor in the sphere's shadow of
+    the sun is as much darker than the lit floor as the reference (which traces shadow rays to the map's bright
+    pixels) says, where the emission path shows next to no shadow; the whole surface near the reference."""
+    p, wl = _sun_sky(tmp_path)
+    size = (32, 32)
+    o, d = ref.camera_rays(parse_camera(CAM), size)
+    hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
+    floor = hit & (np.abs(P[:, 2] - ref.FLOOR_Z) < 1e-9)
+    shade = ref.scene_occluded("sphere+floor", P, np.broadcast_to(wl.sun_dirs[0], P.shape), np.full(len(P), np.inf))
+
+    def core(m):
+        m = m.reshape(size[1], size[0])
+        out = m.copy()
+        pad = np.pad(m, 1, constant_values=False)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                out &= pad[1 + dy:1 + dy + size[1], 1 + dx:1 + dx + size[0]]
+        return out
+
+    hit, shadow, lit = hit.reshape(size[1], size[0]), core(floor & shade), core(floor & ~shade)
+    assert shadow.sum() >= 20 and lit.sum() >= 50
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
+    img, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="wsun_sphere")
+    flat, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, lamp_shadows=False,
+                      tag="wsun_sphere_flat")
+    e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
+    r_ref, r_img = truth[shadow].mean() / truth[lit].mean(), img[shadow].mean() / img[lit].mean()
+    r_flat = flat[shadow].mean() / flat[lit].mean()
+    print(f"FIG world-sun shadow, Cycles {size[0]}²: surface {e:.4f} (emission path {e_flat:.4f}); shadowed / lit "
+          f"floor {r_img:.3f}, reference {r_ref:.3f}, emission path {r_flat:.3f} ({shadow.sum()} / {lit.sum()} px)")
+    # measured: 0.247 against the reference's 0.216 (the sky in the shadow is occluded by scalar AO, 4 rays × 16 spp),
+    # the emission path 0.571; surface 0.093 (emission path 0.249)
+    assert r_ref < 0.4 and abs(r_img - r_ref) < 0.08 and r_flat > 0.45
+    assert e < 0.15 and e_flat > 0.2
