@@ -60,10 +60,17 @@ def engine_list(args):
 
 
 def accuracy_worlds(args, tmp):
-    """``worlds`` plus, with ``--shadows``, a sun lamp alone (no world: path None)."""
+    """``worlds`` plus, with ``--shadows``, a sun lamp alone (no world: path None) and an HDRI with a bright sun."""
     out = worlds(tmp)
     if args.shadows:
         out["sun lamp alone"] = (None, ("sun:40,0,3.0",))
+        # a sun that outshines the sky (≈ 55 % of the floor's irradiance; tests/test_realtime_shadows.py's world),
+        # whose shadow the world-sun toons must cast
+        from btf_addon.fileio.imageio import write_exr
+        from btf_addon.render import envmap
+        p = os.path.join(tmp, "HDRI_bright_sun.exr")
+        write_exr(p, envmap.synthetic_sky(64, 128, 0.0005, (600.0, 550.0, 450.0)))
+        out["HDRI bright sun"] = (p, ())
     return out
 
 
@@ -179,8 +186,8 @@ def main(argv=None):
                         "on/off, sun and point lights), and the group's lamp toons with 2 and 4 lamps against the "
                         "emission path (light-selection noise)")
     p.add_argument("--shadows", action="store_true",
-                   help="add a Cycles row with lamp shadows (build_realtime_material(lamp_shadows=True)) and a "
-                        "sun-lamp-only world, and its cost row")
+                   help="add Cycles and EEVEE columns with shadows (build_realtime_material(lamp_shadows=True): lamp "
+                        "shadows, and in Cycles the world suns' shadows), a sun-lamp-only world, and the cost rows")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -219,8 +226,8 @@ def main(argv=None):
         plain = {}          # engine -> its picture without lamp shadows
         for eng, shadows in engines:
             uniform = (0.5, 0.5, 0.5) if name == "uniform" else None
-            if shadows and not lights:
-                # no lamp: the lamp-shadow column is the Cycles picture (no separate render)
+            if shadows and not lights and eng == "eevee":
+                # no lamp: EEVEE's shadowed output is its plain one (the world's suns have no EEVEE shadow)
                 res[eng + " shadows"] = res[eng]
                 imgs.append(plain[eng])
                 continue
@@ -265,11 +272,13 @@ def main(argv=None):
         soft = worlds(tmp)[args.cost_world][0]
         print(f"cost under {args.cost_world!r}:")
         for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI") + \
-                (("group + one sun, lamp shadows",) if args.shadows else ()):
+                (("group + one sun, lamp shadows", "group + HDRI, sun shadows") if args.shadows else ()):
             per = []
             for spp in COST_SPP:
                 if case == "group + HDRI":
                     scn, mat, _ = build(mods, fdir, args.texels, cam, soft, (), views=args.views)
+                elif case == "group + HDRI, sun shadows":
+                    scn, mat, _ = build(mods, fdir, args.texels, cam, soft, (), views=args.views, lamp_shadows=True)
                 elif case == "group + one sun":
                     scn, mat, _ = build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",))
                 elif case == "group + one sun, lamp shadows":
@@ -291,7 +300,8 @@ def main(argv=None):
               f"load {os.getloadavg()[0]:.1f}")
         if args.shadows:
             print(f"cost ratio: one sun with lamp shadows / without "
-                  f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×")
+                  f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×; HDRI with its suns' "
+                  f"shadows / without {cost['group + HDRI, sun shadows'] / cost['group + HDRI']:.2f}×")
         results["cost"] = cost
     if args.json:
         with open(args.json, "w") as f:
