@@ -270,13 +270,9 @@ def test_world_sun_toon_lights_a_plane_as_the_emission_path(bpy, ext, sample, tm
     assert e < 0.04 and abs(bias) < 0.015
 
 
-@pytest.mark.bpy
-def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
-    """Sphere on a floor under the HDRI with a small bright sun alone (no lamp): the floor in the sphere's shadow of
-    the sun is as much darker than the lit floor as the reference (which traces shadow rays to the map's bright
-    pixels) says, where the emission path shows next to no shadow; the whole surface near the reference."""
-    p, wl = _sun_sky(tmp_path)
-    size = (32, 32)
+def _sun_floor_masks(wl, size):
+    """(surface, floor in the shadow of the world's sun 0, floor it lights), each floor mask with its 3×3
+    neighbourhood, of the sphere+floor scene: the reference's own geometry."""
     o, d = ref.camera_rays(parse_camera(CAM), size)
     hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
     floor = hit & (np.abs(P[:, 2] - ref.FLOOR_Z) < 1e-9)
@@ -291,7 +287,17 @@ def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
                 out &= pad[1 + dy:1 + dy + size[1], 1 + dx:1 + dx + size[0]]
         return out
 
-    hit, shadow, lit = hit.reshape(size[1], size[0]), core(floor & shade), core(floor & ~shade)
+    return hit.reshape(size[1], size[0]), core(floor & shade), core(floor & ~shade)
+
+
+@pytest.mark.bpy
+def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
+    """Sphere on a floor under the HDRI with a small bright sun alone (no lamp): the floor in the sphere's shadow of
+    the sun is as much darker than the lit floor as the reference (which traces shadow rays to the map's bright
+    pixels) says, where the emission path shows next to no shadow; the whole surface near the reference."""
+    p, wl = _sun_sky(tmp_path)
+    size = (32, 32)
+    hit, shadow, lit = _sun_floor_masks(wl, size)
     assert shadow.sum() >= 20 and lit.sum() >= 50
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
     img, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="wsun_sphere")
@@ -306,3 +312,30 @@ def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
     # the emission path 0.571; surface 0.093 (emission path 0.249)
     assert r_ref < 0.4 and abs(r_img - r_ref) < 0.08 and r_flat > 0.45
     assert e < 0.15 and e_flat > 0.2
+
+
+@pytest.mark.bpy
+def test_eevee_sees_the_world_sun_shadow(bpy, ext, sample, tmp_path):
+    """EEVEE's "EEVEE Shadowed" output under the same HDRI: EEVEE turns the world's excess above World › Sun
+    Threshold (default 10; this sun peaks at 600) into a shadowed sun of its own, and the group reads each world
+    sun's visibility through Shader to RGB (``eevee_visibility``). Against the reference and EEVEE's emission path."""
+    p, wl = _sun_sky(tmp_path)
+    size = (32, 32)
+    hit, shadow, lit = _sun_floor_masks(wl, size)
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
+    img, _ = _render(sample, "sphere+floor", CAM, [], size, 4, world=wl, env=p, engine="eevee", tag="wsun_eevee")
+    flat, _ = _render(sample, "sphere+floor", CAM, [], size, 4, world=wl, env=p, engine="eevee", lamp_shadows=False,
+                      tag="wsun_eevee_flat")
+    e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
+    r_ref, r_img = truth[shadow].mean() / truth[lit].mean(), img[shadow].mean() / img[lit].mean()
+    r_flat = flat[shadow].mean() / flat[lit].mean()
+    lit_ratio = float(img[lit].mean() / truth[lit].mean())
+    print(f"FIG world-sun shadow, EEVEE {size[0]}²: surface {e:.4f} (emission path {e_flat:.4f}); shadowed / lit "
+          f"floor {r_img:.3f}, reference {r_ref:.3f}, emission path {r_flat:.3f}; lit floor / reference {lit_ratio:.3f}")
+    assert np.all(np.isfinite(img))
+    # measured: surface 0.142 (emission path 0.302), ratio 0.385 (reference 0.216, emission path 0.634): the sun's
+    # shadow is there; what stays is the sky's occlusion by EEVEE's horizon scan in the shadow (1.7× the reference
+    # there) and the lit floor 7 % dark (EEVEE's probe irradiance is not the group's SH estimate of it)
+    assert r_img < 0.5 and r_flat > 0.55
+    assert e < 0.2 and e_flat > 0.25
+    assert 0.85 < lit_ratio < 1.1

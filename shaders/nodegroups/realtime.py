@@ -495,7 +495,7 @@ class _Realtime:
         t.link(t.vmath("NORMALIZE", ldir), toon.inputs["Normal"])
         return toon.outputs[0]
 
-    def world_sun_bsdf(self, t, gin, k, val, lz, has):
+    def world_sun_bsdf(self, t, gin, k, val, lz):
         """World sun k as a Diffuse Toon BSDF (Cycles' Shadowed output), the world-sun twin of ``lamp_bsdf``.
 
         Cycles lights a toon from the world too (its importance map, with shadow rays and MIS), so a toon
@@ -520,7 +520,7 @@ class _Realtime:
         ta = _two_one_minus_cos(t, a)
         spill = t.vmath("ADD", t.vmath("SCALE", gin.outputs[f"W{k}_ring"], scale=t.math(
             "MULTIPLY", t.math("SUBTRACT", ta, _two_one_minus_cos(t, a0)), math.pi)), (1.0, 1.0, 1.0))
-        col = t.vmath("DIVIDE", t.vmath("SCALE", vg, scale=t.math("MULTIPLY", ta, has)), spill)
+        col = t.vmath("DIVIDE", t.vmath("SCALE", vg, scale=ta), spill)
         toon = t.node("ShaderNodeBsdfToon", component="DIFFUSE")
         toon.inputs["Smooth"].default_value = 0.0
         t.link(col, toon.inputs["Color"])
@@ -605,10 +605,19 @@ class _Realtime:
         N, x, y, Pos, iv, wv = frame
         lamps, world_total, toons, slots = None, None, [], []
         # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
-        sun_rest, sun_toons = None, []
+        sun_rest, sun_toons, sky, world_suns = None, [], None, []
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
+
+        def emission(total):
+            em = t.node("ShaderNodeEmission")
+            if total is not None:
+                t.link(total, em.inputs["Color"])
+            else:
+                em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+            em.inputs["Strength"].default_value = 1.0
+            return em.outputs[0]
 
         for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
             kind = gin.outputs[socket_name(i, "kind")]
@@ -635,37 +644,53 @@ class _Realtime:
                 term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
                 world_total = plus(world_total, term)
                 if bsdfs:
-                    # a sun with a shadow cone (W{k}_cone > 0) is its toon in the Shadowed output, one without (an
-                    # old .blend's data, suns standing for the whole world) stays emission there
+                    # a sun with a shadow cone (W{k}_cone > 0) is its toon in the Shadowed output, one without (suns
+                    # standing for the whole world, AO-occluded) stays emission there: a Mix Shader, whose branch a
+                    # factor of exactly 0 or 1 leaves out SVM skips, and which keeps the sun's BTF value on the SVM
+                    # stack only while this one closure is compiled
                     has = t.math("GREATER_THAN", gin.outputs[f"W{k}_cone"], 0.0)
-                    sun_toons.append(self.world_sun_bsdf(t, gin, k, val, lz, has))
-                    sun_rest = plus(sun_rest, t.vmath("SCALE", term, scale=t.math("SUBTRACT", 1.0, has)))
-                else:
-                    sun_rest = plus(sun_rest, term)
+                    mix = t.node("ShaderNodeMixShader")
+                    t.link(has, mix.inputs["Fac"])
+                    t.link(emission(term), mix.inputs[1])
+                    t.link(self.world_sun_bsdf(t, gin, k, val, lz), mix.inputs[2])
+                    sun_toons.append(mix.outputs[0])
+                    e_k = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], (1 / 3, 1 / 3, 1 / 3))
+                    world_suns.append((term, gin.outputs[f"W{k}_dir"], e_k, has))
             if world.get("parts") is not None:
                 sky = self.world_transfer(t, gin, frame, corners, world["parts"])
                 world_total = plus(world_total, sky)
                 sun_rest = plus(sun_rest, sky)
-
-        def emission(total):
-            em = t.node("ShaderNodeEmission")
-            if total is not None:
-                t.link(total, em.inputs["Color"])
-            else:
-                em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-            em.inputs["Strength"].default_value = 1.0
-            return em.outputs[0]
+        if not bsdfs or not sun_toons:
+            sun_rest = world_total
 
         em = emission(world_total if lamps is None else plus(world_total, lamps))
         if not toons and not sun_toons:
             return em, em, em
-        shadowed = emission(sun_rest)
-        for toon in sun_toons + toons:
+        # closures in the order of the fetch chain (``_Tree.fetch``: lamps, then world suns, then the SH part):
+        # Cycles' SVM compiles an Add Shader's first input with all its dependencies before the second, and a
+        # closure late in the chain depends on every earlier fetch, so compiled first it would leave every
+        # earlier light's fetched values on the stack until their own closures (out of SVM stack space at 2 suns)
+        shadowed = None
+        for cl in toons + sun_toons + [emission(sun_rest)]:
+            if shadowed is None:
+                shadowed = cl
+                continue
             add = t.node("ShaderNodeAddShader")
             t.link(shadowed, add.inputs[0])
-            t.link(toon, add.inputs[1])
+            t.link(cl, add.inputs[1])
             shadowed = add.outputs[0]
-        seen = world_total
+        if EEVEE_WORLD_SUN_VISIBILITY and world_suns:
+            # each world sun × its visibility as EEVEE's lighting gives it: EEVEE turns the world's excess above
+            # World › Sun Threshold into one shadowed sun of its own, whose shadow Shader to RGB sees
+            seen = sky
+            lamps_seen = [(ldir, e) for _, ldir, e in slots]
+            for k, (term, sdir, e_k, has) in enumerate(world_suns):
+                others = lamps_seen + [(world_suns[j][1], world_suns[j][2]) for j in range(len(world_suns)) if j != k]
+                v = self.eevee_visibility(t, gin, N, sdir, e_k, others, dict(world, suns=0))
+                seen = plus(seen, t.vmath("SCALE", term, scale=t.math(
+                    "ADD", t.math("SUBTRACT", 1.0, has), t.math("MULTIPLY", has, v))))
+        else:
+            seen = world_total
         for i, (term, ldir, e) in enumerate(slots):
             others = [(slots[j][1], slots[j][2]) for j in range(len(slots)) if j != i]
             seen = plus(seen, t.vmath("SCALE", term, scale=self.eevee_visibility(t, gin, N, ldir, e, others, world)))
@@ -917,6 +942,9 @@ def _light_dir_att(t, gin, i, Pos, light_kinds):
 # ~0.02° at a direction the group computes and Cycles computes again; 0.5° covers that with room, and lets in only
 # ~2e-4 sr of anything else (the world seen through the cone: ~1e-4 of a sun's light)
 LAMP_CONE_MARGIN = math.radians(0.5)
+# EEVEE's "EEVEE Shadowed" output: the world's suns × their visibility read back through Shader to RGB (True) or
+# unshadowed (False); measured in docs/world-light.md ("World suns in EEVEE")
+EEVEE_WORLD_SUN_VISIBILITY = True
 # the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
 LAMP_WEIGHT_MIN = 3e-5
 
