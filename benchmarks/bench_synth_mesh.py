@@ -96,22 +96,29 @@ def box(sx=0.6, sy=0.4, sz=0.3, n=8):
     return A.Mesh(key, inv.ravel()[np.array(F)], None, "box")
 
 
+def add_rounded_cube():
+    """The issue's rounded cube as a Blender object in the current scene: a 1 m cube, Bevel 0.1 m × 4 segments
+    applied, Smart UV Project (66°, margin 0.02)."""
+    import bpy
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    o = bpy.context.active_object
+    mod = o.modifiers.new("bevel", "BEVEL")
+    mod.width, mod.segments = 0.1, 4
+    bpy.ops.object.modifier_apply(modifier="bevel")
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.uv.smart_project(angle_limit=np.radians(66.0), island_margin=0.02)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return o
+
+
 def blender_rounded_cube(path):
     """The issue's rounded cube made by Blender itself (bpy from PyPI): a 1 m cube, Bevel 0.1 m × 4 segments
     applied, Smart UV Project (66°, margin 0.02), triangulated; cached as an .npz at ``path``."""
     if not os.path.isfile(path):
         import bpy
         bpy.ops.wm.read_factory_settings(use_empty=True)
-        bpy.ops.mesh.primitive_cube_add(size=1.0)
-        o = bpy.context.active_object
-        mod = o.modifiers.new("bevel", "BEVEL")
-        mod.width, mod.segments = 0.1, 4
-        bpy.ops.object.modifier_apply(modifier="bevel")
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.uv.smart_project(angle_limit=np.radians(66.0), island_margin=0.02)
-        bpy.ops.object.mode_set(mode="OBJECT")
-        me = o.data
+        me = add_rounded_cube().data
         me.calc_loop_triangles()
         nt = len(me.loop_triangles)
         v, lp = np.empty(nt * 3, dtype=np.int64), np.empty(nt * 3, dtype=np.int64)
@@ -230,15 +237,7 @@ def render_main(args):
     texel_mm, imgs, figs = 13.33, [], {}
     for case in ("plain", "before", "after"):
         scene = S.reset()
-        bpy.ops.mesh.primitive_cube_add(size=1.0)
-        o = bpy.context.active_object
-        mod = o.modifiers.new("bevel", "BEVEL")
-        mod.width, mod.segments = 0.1, 4
-        bpy.ops.object.modifier_apply(modifier="bevel")
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.uv.smart_project(angle_limit=np.radians(66.0), island_margin=0.02)
-        bpy.ops.object.mode_set(mode="OBJECT")
+        o = add_rounded_cube()
         S.add_light(scene, parse_light("sun:45,300,3"))
         S.add_light(scene, parse_light("sun:60,200,1.5"))
         S.add_camera(scene, parse_camera("orbit:58,-62,3.17"))

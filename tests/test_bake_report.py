@@ -11,14 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PLAN = {"views": [[0, 0], [45, 30], [70, 200]], "lights": [[0, 0], [60, 0], [40, 135]]}
-
-
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
+from test_bake import PLAN, ROOT, _env     # the plan the operator test bakes with, and its child environment
 
 
 def _run(*argv):
