@@ -223,14 +223,8 @@ def main(argv=None):
         t_ref = time.perf_counter() - t0
         imgs = [truth]
         res = {"reference_s": round(t_ref, 1)}
-        plain = {}          # engine -> its picture without lamp shadows
         for eng, shadows in engines:
             uniform = (0.5, 0.5, 0.5) if name == "uniform" else None
-            if shadows and not lights and eng == "eevee":
-                # no lamp: EEVEE's shadowed output is its plain one (the world's suns have no EEVEE shadow)
-                res[eng + " shadows"] = res[eng]
-                imgs.append(plain[eng])
-                continue
             scn, mat, t_build = build(mods, fdir, args.texels, cam, path, lights, uniform, args.views, shadows)
             if path is None and uniform is None:
                 scn.world = None        # a sun lamp alone: black surroundings (setup_render)
@@ -238,8 +232,6 @@ def main(argv=None):
                             os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"))
             wd = json.loads(mat["btf_world_data"]) if "btf_world_data" in mat else \
                 {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}
-            if not shadows:
-                plain[eng] = img
             eng = eng + (" shadows" if shadows else "")
             e_all, e_free = relative_rmse(truth, img, hit), relative_rmse(truth, img, free)
             e_in = relative_rmse(truth, img, inner)

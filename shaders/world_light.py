@@ -368,6 +368,10 @@ def set_inputs(node, wl):
             node.inputs[f"W{k}_ring"].default_value = tuple(float(v) for v in wl.sun_ring[k] / q) if cone else (0.0,) * 3
     if node.inputs.get("Sun AO") is not None:
         node.inputs["Sun AO"].default_value = 1.0 if wl.sun_ao else 0.0
+    if node.inputs.get("EEVEE Sun Shadow") is not None:
+        from ..btf_addon.render.worldlight import EEVEE_SUN_SHARE_MIN
+        node.inputs["EEVEE Sun Shadow"].default_value = \
+            1.0 if not wl.sun_ao and wl.sun_share() >= EEVEE_SUN_SHARE_MIN else 0.0
     sh = np.asarray(wl.sh, dtype=np.float64)
     if node.inputs.get("SH0") is not None:
         node.inputs["SH0"].default_value = tuple(float(v) for v in sh[0]) + (1.0,)

@@ -247,6 +247,20 @@ class WorldLight:
     def nbytes(self):
         return int(self.sun_dirs.size + self.sun_rgb.size + self.sh.size) * 4
 
+    def sun_share(self):
+        """The suns' share of the split's irradiance on a surface facing their power-weighted mean direction
+        (0 without suns): how much of what EEVEE's Shader to RGB reads there is the suns' (``EEVEE_SUN_SHARE_MIN``)."""
+        if not self.n_suns:
+            return 0.0
+        e = np.asarray(self.sun_rgb, dtype=np.float64).mean(axis=1)
+        d = (np.asarray(self.sun_dirs, dtype=np.float64) * e[:, None]).sum(axis=0)
+        if not np.any(e > 0) or np.linalg.norm(d) == 0:
+            return 0.0
+        d = d / np.linalg.norm(d)
+        es = float((np.maximum(self.sun_dirs @ d, 0.0) * e).sum())
+        sky = float(self.sh_irradiance(d[None])[0].mean())
+        return es / max(es + sky, 1e-300)
+
 
 def threshold_for_fraction(env, fraction):
     """The luminance T whose excess region (Y > T) covers ``fraction`` of the sphere's 4π."""
@@ -291,6 +305,12 @@ def split_world(env, n_suns, sh_order, threshold, cones=True):
 # added to the angle of a sun's farthest excess pixel (its far corner) for its shadow cone: float32 acos near 1
 # (Cycles' toon compares angles) errs by ~0.02°; as for a lamp's cone (``nodegroups.realtime.LAMP_CONE_MARGIN``)
 SUN_CONE_MARGIN = math.radians(0.5)
+# the least ``WorldLight.sun_share`` for which EEVEE's output reads the world suns' visibility (``nodegroups.realtime``,
+# "EEVEE Sun Shadow"): the visibility is what Shader to RGB reads less the group's estimate of the rest of EEVEE's
+# world light, over the suns' irradiance, so an error in that estimate grows as the suns' share falls. Measured
+# (docs/world-light.md, sphere on a floor, 32², EEVEE): share 0.50 surface error 0.30 -> 0.14, 0.25 0.25 -> 0.22,
+# 0.12 0.27 -> 0.31 (worse: off)
+EEVEE_SUN_SHARE_MIN = 0.2
 # the ring outside a sun's cone whose mean radiance stands for what a widened cone adds (``sun_cones``)
 SUN_RING_WIDTH = math.radians(10.0)
 

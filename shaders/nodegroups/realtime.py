@@ -680,15 +680,25 @@ class _Realtime:
             t.link(cl, add.inputs[1])
             shadowed = add.outputs[0]
         if EEVEE_WORLD_SUN_VISIBILITY and world_suns:
-            # each world sun × its visibility as EEVEE's lighting gives it: EEVEE turns the world's excess above
-            # World › Sun Threshold into one shadowed sun of its own, whose shadow Shader to RGB sees
+            # the world suns × one visibility as EEVEE's lighting gives it: EEVEE turns the world's excess above
+            # World › Sun Threshold into one shadowed sun of its own, whose shadow Shader to RGB sees. One for all
+            # suns, read facing their power-weighted mean direction and divided by their irradiance there: EEVEE
+            # has one sun, and per sun the error of the estimate would be divided by that sun's share alone
             seen = sky
-            lamps_seen = [(ldir, e) for _, ldir, e in slots]
-            for k, (term, sdir, e_k, has) in enumerate(world_suns):
-                others = lamps_seen + [(world_suns[j][1], world_suns[j][2]) for j in range(len(world_suns)) if j != k]
-                v = self.eevee_visibility(t, gin, N, sdir, e_k, others, dict(world, suns=0))
+            mean_dir = None
+            for _, sdir, e_k, _ in world_suns:
+                mean_dir = plus(mean_dir, t.vmath("SCALE", sdir, scale=e_k))
+            mean_dir = t.vmath("NORMALIZE", mean_dir)
+            e_all = None
+            for _, sdir, e_k, _ in world_suns:
+                c = t.math("MULTIPLY", e_k, t.math("MAXIMUM", t.vmath("DOT_PRODUCT", mean_dir, sdir), 0.0))
+                e_all = c if e_all is None else t.math("ADD", e_all, c)
+            v = self.eevee_visibility(t, gin, N, mean_dir, e_all, [(ldir, e) for _, ldir, e in slots],
+                                      dict(world, suns=0))
+            for term, sdir, e_k, has in world_suns:
+                f = t.math("MULTIPLY", has, gin.outputs["EEVEE Sun Shadow"])
                 seen = plus(seen, t.vmath("SCALE", term, scale=t.math(
-                    "ADD", t.math("SUBTRACT", 1.0, has), t.math("MULTIPLY", has, v))))
+                    "ADD", t.math("SUBTRACT", 1.0, f), t.math("MULTIPLY", f, v))))
         else:
             seen = world_total
         for i, (term, ldir, e) in enumerate(slots):
@@ -806,6 +816,10 @@ class _Realtime:
                     s.default_value = (0.0, 0.0, 0.0)
             if wspec["suns"]:
                 s = ng.interface.new_socket("Sun AO", in_out="INPUT", socket_type="NodeSocketFloat")
+                s.default_value = 0.0
+                # 1: EEVEE's shadowed output reads the world suns' visibility (world_light.set_inputs: where the
+                # suns' share of the light makes that reading reliable, worldlight.EEVEE_SUN_SHARE_MIN)
+                s = ng.interface.new_socket("EEVEE Sun Shadow", in_out="INPUT", socket_type="NodeSocketFloat")
                 s.default_value = 0.0
             if wspec["order"] is not None:
                 s = ng.interface.new_socket("SH0", in_out="INPUT", socket_type="NodeSocketColor")
