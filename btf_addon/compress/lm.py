@@ -306,12 +306,28 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None
         cand_d = np.einsum("bm,bkm->bk", Rb * Rb, Sc * Sc)
     eps = 1e-12
     coef = None
+    # shared candidates and one row scale for all items (LAF): every basis column an item can choose is
+    # a row of E = [R; R·Sc], so all Gram entries are one shared (K+1)² matrix and only E·y is per item
+    # (the per-item products with the chosen columns were half of the start's time)
+    gram_path = shared and per_item and np.ndim(R) == 1
+    if gram_path:
+        GE = _candidate_gram(Sc, R)                                      # (K + 1, K + 1)
+        Ey = np.concatenate([(np.swapaxes(Y, 1, 2) @ R)[:, :, None], cand_y], axis=2)   # (B, nc, K + 1)
+        cand_d = np.broadcast_to(np.diagonal(GE)[1:], (B, len(Sc)))
+        chosen = np.zeros((B, 0), dtype=np.int64)
+        if diffuse:
+            chosen = np.zeros((B, 1), dtype=np.int64)                   # row 0 of E: the diffuse column
     for j in range(k):
         q0 = len(base)
-        Fb = np.stack(base, axis=1) if q0 else np.zeros((B, 0, M))       # (B, q0, M)
-        Gb = Fb @ np.swapaxes(Fb, 1, 2)                                  # (B, q0, q0)
-        by = Fb @ Y                                                      # (B, q0, nc)
-        cross = (Fb * Rb[:, None, :]) @ (Sc.T if shared else np.swapaxes(Sc, 1, 2))   # (B, q0, K)
+        if gram_path:
+            Gb = GE[chosen[:, :, None], chosen[:, None, :]]              # (B, q0, q0)
+            by = np.swapaxes(np.take_along_axis(Ey, chosen[:, None, :], axis=2), 1, 2)   # (B, q0, nc)
+            cross = GE[chosen, 1:]                                       # (B, q0, K)
+        else:
+            Fb = np.stack(base, axis=1) if q0 else np.zeros((B, 0, M))   # (B, q0, M)
+            Gb = Fb @ np.swapaxes(Fb, 1, 2)                              # (B, q0, q0)
+            by = Fb @ Y                                                  # (B, q0, nc)
+            cross = (Fb * Rb[:, None, :]) @ (Sc.T if shared else np.swapaxes(Sc, 1, 2))   # (B, q0, K)
         K = len(ec)
         q = q0 + 1
         G = np.zeros((B, K, q, q))
@@ -331,12 +347,34 @@ def initial_lobes(Y, P, R, k, candidates, diffuse, cand_values=None, solver=None
         best = np.argmin(cost, axis=1)
         sel[:, j] = best
         coef = x[np.arange(B), best]                                     # (B, q, nc)
-        base.append(Rb * (Sc[best] if shared else Sc[np.arange(B), best]))
+        if gram_path:
+            chosen = np.concatenate([chosen, 1 + best[:, None]], axis=1)
+            base.append(None)
+        else:
+            base.append(Rb * (Sc[best] if shared else Sc[np.arange(B), best]))
     qd = 1 if diffuse else 0
     rho_d = coef[:, 0] if diffuse else np.zeros((B, nc))
     rho_s = coef[:, qd:qd + k]
     Csel = Cc[sel] if shared else np.take_along_axis(Cc, sel[:, :, None], axis=1)
     return rho_d, rho_s, Csel, ec[sel]
+
+
+_CAND_GRAM_CACHE = {}
+
+
+def _candidate_gram(Sc, R):
+    """``E Eᵀ`` for ``E = [R; R·Sc]`` (shared candidate values ``Sc (K, M)``, row scale ``R (M,)``),
+    cached: every batch of a fit has the same candidates and (merged) row scale."""
+    key = (id(Sc), Sc.shape, R.tobytes())
+    hit = _CAND_GRAM_CACHE.get(key)
+    if hit is not None and hit[0] is Sc:
+        return hit[1]
+    E = np.concatenate([R[None, :], Sc * R[None, :]], axis=0)
+    GE = E @ E.T
+    if len(_CAND_GRAM_CACHE) >= 4:
+        _CAND_GRAM_CACHE.clear()
+    _CAND_GRAM_CACHE[key] = (Sc, GE)           # Sc is kept alive: its id stays unique
+    return GE
 
 
 def candidate_values(P, candidates):
@@ -613,7 +651,8 @@ def summarize(results, n_meas):
 # view, where only l_z counts) are merged exactly (:func:`merge_equal_geometry`): the lobes see P only,
 # so their squared residuals add up to one weighted residual plus a constant.
 
-VP_FTOL = 1e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
+VP_FTOL = 3e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
+VP_LAM0 = 0.1      # the variable-projection fit's first damping (see fit_lobes_vp)
 
 
 def merge_equal_geometry(P, R, Y):
@@ -638,18 +677,20 @@ def merge_equal_geometry(P, R, Y):
     B, M, nc = Y.shape
     Mg = len(Pm)
     Rb = np.broadcast_to(R, (B, M))
-    # group sums with bincount over the flattened (item, group) index
-    flat = (np.arange(B)[:, None] * Mg + grp[None, :]).ravel()
+    # group sums with one bincount over the flattened (item, group, channel) index of the contiguous
+    # data (one strided bincount per channel took ~4 × as long)
     if R.ndim == 1:
-        W = np.broadcast_to(np.bincount(grp, weights=R * R, minlength=Mg), (B, Mg))
+        W = np.bincount(grp, weights=R * R, minlength=Mg)                               # (M',)
     else:
+        flat = (np.arange(B)[:, None] * Mg + grp[None, :]).ravel()
         W = np.bincount(flat, weights=(Rb * Rb).ravel(), minlength=B * Mg).reshape(B, Mg)
-    RY = np.stack([np.bincount(flat, weights=(Rb * Y[:, :, c]).ravel(), minlength=B * Mg)
-                   for c in range(nc)], axis=-1).reshape(B, Mg, nc)
+    flat3 = _merge_index(grp, Mg, B, nc)
+    RY = np.bincount(flat3, weights=(Rb[:, :, None] * Y).ravel(), minlength=B * Mg * nc).reshape(B, Mg, nc)
     Rm = np.sqrt(W)
     pos = W > 0
-    yhat = np.where(pos[:, :, None], RY / np.where(pos, W, 1.0)[:, :, None], 0.0)    # (B, M', nc)
-    Ym = Rm[:, :, None] * yhat
+    # y' = R' ŷ = Σ R_m y_m / R' (a group of R = 0 rows merges to y' = 0)
+    inv_rm = np.where(pos, 1.0 / np.where(pos, Rm, 1.0), 0.0)
+    Ym = RY * inv_rm[..., None]
     # 0.5 Σ y² - 0.5 Σ y'² (exact algebra); where that cancels to below 1e-6 of the energy (data the
     # lobes fit exactly), from the residuals against ŷ instead, so no digit is lost
     yf = Y.reshape(B, -1)
@@ -658,10 +699,28 @@ def merge_equal_geometry(P, R, Y):
     offset = 0.5 * (e_all - np.einsum("bm,bm->b", ym, ym))
     near = np.nonzero(~(offset > 1e-6 * 0.5 * e_all))[0]
     if len(near):
-        res = Y[near] - Rb[near][:, :, None] * np.take(yhat[near], grp, axis=1)
+        yhat = Ym[near] * np.broadcast_to(inv_rm, (B, Mg))[near][:, :, None]        # ŷ = y' / R'
+        res = Y[near] - Rb[near][:, :, None] * np.take(yhat, grp, axis=1)
         offset[near] = 0.5 * np.einsum("bmc,bmc->b", res, res)
-    Rout = Rm[0] if R.ndim == 1 else Rm
-    return Pm, Rout, Ym, offset
+    return Pm, Rm, Ym, offset
+
+
+_MERGE_INDEX_CACHE = {}
+
+
+def _merge_index(grp, Mg, B, nc):
+    """Flat (item, group, channel) index of every (item, pair, channel) for the bincount of
+    :func:`merge_equal_geometry`, cached: every full batch of a fit has the same shape, and building
+    the index costs as much as the bincount itself."""
+    key = (id(grp), len(grp), Mg, B, nc)
+    hit = _MERGE_INDEX_CACHE.get(key)
+    if hit is not None and hit[0] is grp:
+        return hit[1]
+    flat3 = ((np.arange(B)[:, None, None] * Mg + grp[None, :, None]) * nc + np.arange(nc)).ravel()
+    if len(_MERGE_INDEX_CACHE) >= 4:
+        _MERGE_INDEX_CACHE.clear()
+    _MERGE_INDEX_CACHE[key] = (grp, flat3)      # grp is kept alive: its id stays unique
+    return flat3
 
 
 def solve_small(A, b):
@@ -782,7 +841,10 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
         Yb = Y[sl]
         Rs = R[sl] if R.ndim == 2 else R
         # the albedo bound comes from the original measurements (see _fit_lobes_batch)
-        ymax = np.max(np.max(np.abs(Yb), axis=2) / np.maximum(_rows(Rs, len(Yb)), 1e-2), axis=1)
+        # one reduction over the contiguous (pair, channel) axes: a max over the 3 channels first
+        # runs numpy's reduction loop 3 values at a time (as long as the merge itself)
+        Rc = np.maximum(np.asarray(Rs), 1e-2)
+        ymax = np.max(np.abs(Yb) / Rc[..., None], axis=(1, 2))
         offset = None
         if groups is not None:
             _, Rs, Yb, offset = merge_equal_geometry(P, Rs, Yb)
@@ -866,7 +928,7 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
     Fbuf[:, :nc] = Yt
     Tbuf[:, :nc] = Yt
     x, cost = _vp_linear(s, Rb, Tbuf, yy, cap_q, diffuse)                # cost without the offset
-    lam = np.full(B, LAM0)
+    lam = np.full(B, VP_LAM0)
     nu = np.full(B, 2.0)
     iters = np.zeros(B, dtype=np.int64)
     status = np.full(B, 2, dtype=np.int64)
