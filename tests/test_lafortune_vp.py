@@ -123,7 +123,7 @@ def test_vp_ends_no_higher_than_the_joint_lm_on_data_the_model_misses():
 def test_vp_batches_match_one_batch(monkeypatch):
     Y, P, R = _noisy_two_lobe_items(T=7)
     whole = lm.fit_lobes_vp(Y, P, R, 2, LF._laf_candidates(), iterations=40)
-    monkeypatch.setattr(lm, "BATCH_MEASUREMENTS", 3 * 3105)     # batches of 3, 3 and 1 merged texels
+    monkeypatch.setattr(lm, "VP_BATCH_MEASUREMENTS", 3 * 3105)  # batches of 3, 3 and 1 merged texels
     split = lm.fit_lobes_vp(Y, P, R, 2, LF._laf_candidates(), iterations=40)
     for k in whole:
         np.testing.assert_allclose(split[k], whole[k], rtol=1e-9, atol=1e-12)

@@ -653,6 +653,10 @@ def summarize(results, n_meas):
 
 VP_FTOL = 3e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
 VP_LAM0 = 0.1      # the variable-projection fit's first damping (see fit_lobes_vp)
+# items × merged measurements per VP batch: larger than the joint LM's cache-sized batches, because
+# the VP iteration's many small (b, 17, 17) steps cost per call, not per item (measured on 512
+# corduroy texels: 1 << 18 and 1 << 19 take ~0.75 × the CPU of 1 << 16, 1 << 20 ~0.85 ×)
+VP_BATCH_MEASUREMENTS = 1 << 18
 
 
 def merge_equal_geometry(P, R, Y):
@@ -823,15 +827,16 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
     """:func:`fit_lobes` by variable projection: same arguments, same result dict.
 
     ``merge``: merge equal geometry rows first (:func:`merge_equal_geometry`; exact, the reported
-    ``cost`` is that of the original data). Items are solved in batches of about
-    ``BATCH_MEASUREMENTS`` measurements; no item's result depends on the batch it is in.
+    ``cost`` is that of the original data). Items are solved in equal batches of at most about
+    ``VP_BATCH_MEASUREMENTS`` measurements; no item's result depends on the batch it is in.
     """
     Y = np.asarray(Y, dtype=np.float64)
     R = np.asarray(R, dtype=np.float64)
     B, M0 = Y.shape[:2]
     groups = _geometry_groups(np.asarray(P, dtype=np.float64)) if merge else None
     Mm = M0 if groups is None else len(groups[0])
-    step = max(1, BATCH_MEASUREMENTS // max(1, Mm))
+    step = max(1, VP_BATCH_MEASUREMENTS // max(1, Mm))
+    step = -(-B // -(-B // step))          # equal batches: no small remainder batch
     per_item_cands = isinstance(candidates, tuple) and len(candidates) == 2 and np.ndim(candidates[0]) == 3
     Pfit = P if groups is None else groups[0]
     cv = None if per_item_cands or init is not None else candidate_values(Pfit, candidates)
