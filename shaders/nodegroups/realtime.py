@@ -599,9 +599,10 @@ class _Realtime:
         "parts": transfer parts or None}) the world's K suns (inputs ``W{k}_dir``, ``W{k}_color``: the lamp-slot
         body, a sun's irradiance) and its SH remainder (``world_transfer``), all as one emission: no lamp casts a
         shadow (EEVEE's output). Shadowed (Cycles' output with ``build_realtime_material(…, lamp_shadows=True)``):
-        the world part as emission and each lamp slot as its ``lamp_bsdf``, whose shadow Cycles traces. EEVEE
-        Shadowed (EEVEE's output with ``lamp_shadows``): the Emission one with each lamp's term × its visibility
-        as EEVEE's own lighting gives it (``eevee_visibility``)."""
+        each lamp slot as its ``lamp_bsdf`` and each world sun with a cone as its ``world_sun_bsdf``, whose shadows
+        Cycles traces, and the SH part as emission. EEVEE Shadowed (EEVEE's output with ``lamp_shadows``): the
+        Emission one with each lamp's term × its visibility as EEVEE's own lighting gives it
+        (``eevee_visibility``), and with input "EEVEE Sun Shadow" 1 the world suns' terms × their joint one."""
         N, x, y, Pos, iv, wv = frame
         lamps, world_total, toons, slots = None, None, [], []
         # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
@@ -1132,12 +1133,14 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
     remainder chosen from a measured error, refreshed when the world changes); None: lamps only (the old group);
     or a ``worldlight.WorldLight``. ``transfer_views``: "blend" or "stochastic" (``TRANSFER_VIEWS``).
 
-    ``lamp_shadows``: True, Cycles renders the group's "Shadowed" output (each lamp slot a toon BSDF whose shadow
-    Cycles traces, ``_Realtime.lamp_bsdf``) and EEVEE its "Emission" output (lamps unshadowed: EEVEE renders a
-    Toon BSDF as a plain Diffuse); False (default), both engines the Emission output, noise-free: with the
-    toons Cycles picks one lamp per sample, so two or more lamps add its light-selection noise (a 4 spp render
-    departs up to 3 % per pixel from the noise-free one; docs/world-light.md, "Shadows"). Every group has both
-    outputs, so switching is relinking the Cycles Material Output.
+    ``lamp_shadows``: True, Cycles renders the group's "Shadowed" output (each lamp slot and each of the world's
+    suns a toon BSDF whose shadow Cycles traces, ``_Realtime.lamp_bsdf`` / ``world_sun_bsdf``) and EEVEE its
+    "EEVEE Shadowed" output (the lamps' and, where the suns carry enough of the light, the world suns' terms ×
+    their visibility read through Shader to RGB, ``eevee_visibility``; EEVEE renders a Toon BSDF as a plain
+    Diffuse); False (default), both engines the Emission output, noise-free: with the toons Cycles picks one lamp
+    per sample and samples the world inside each sun's cone, so they add noise (a 4 spp render with several lamps
+    departs up to 3 % per pixel from the noise-free one; docs/world-light.md, "Shadows"). Every group has all
+    outputs, so switching is relinking the Material Outputs.
     """
     scene = scene or bpy.context.scene
     wl = None
