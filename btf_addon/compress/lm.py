@@ -152,6 +152,14 @@ def _lobe_parts(P, C, eta, per_item=False):
     return d, ld, s
 
 
+def _lobe_grads32(d, ld, s, eta):
+    """:func:`_lobe_grads` for float32 lobe parts (the VP fit's Jacobian basis)."""
+    ns = np.exp(eta).astype(np.float32)[..., None] * s
+    dsdd = ns / np.maximum(d, np.float32(1e-30))     # s <= d where d <= 1e-30 (n >= 1): no overflow
+    dsde = ns * ld
+    return dsdd, dsde
+
+
 def _lobe_grads(d, ld, s, eta):
     """``ds/d(P.C)`` and ``ds/d eta`` from :func:`_lobe_parts` (0 where d <= 0)."""
     ns = np.exp(eta)[..., None] * s
@@ -862,14 +870,14 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
-def _vp_linear(s, Ra, buf, yy, cap_q, diffuse, exact_below=1e-6):
-    """Exact NNLS albedos for lobe values ``s (b, k, M)``: ``x (b, q, nc)`` and the cost ``(b,)``.
+def _vp_linear(s, Ra, buf, diffuse, cap_q):
+    """Exact NNLS albedos for lobe values ``s (b, k, M)``: ``x (b, q, nc)``, the cost ``(b,)`` and
+    the residual ``r = f - y (b, nc, M)``.
 
     ``buf (b, nc + q, M)`` holds the channel-major data in its first ``nc`` rows; the basis
     ``Phi = [R] + [R s_j]`` is written below them, so one Gram product gives ``PhiᵀPhi`` and
-    ``Phiᵀy``. The cost is ``0.5 yy - Σ xᵀby + 0.5 Σ xᵀGx`` from those sums; where that is below
-    ``exact_below`` of ``0.5 yy`` (where the sums' cancellation would lose digits) it is recomputed
-    from the residual itself.
+    ``Phiᵀy``. The cost is ``0.5 Σ r²`` from the residual itself (no cancellation; the float32
+    Jacobian Gram of the next iteration needs the residual anyway).
     """
     b, k, M = s.shape
     nc = buf.shape[1] - k - (1 if diffuse else 0)
@@ -881,14 +889,19 @@ def _vp_linear(s, Ra, buf, yy, cap_q, diffuse, exact_below=1e-6):
     G = Ge[:, nc:, nc:]
     by = Ge[:, nc:, :nc]                                                # (b, q, nc)
     x = nnls_small(G, by, cap_q)
-    cost = 0.5 * yy - np.einsum("bqc,bqc->b", x, by) + 0.5 * np.einsum("bqc,bqr,brc->b", x, G, x)
-    near = np.nonzero(~(cost > exact_below * 0.5 * yy))[0]
-    if len(near):
-        r = np.swapaxes(x[near], 1, 2) @ buf[near, nc:]                 # (n, nc, M)
-        r -= buf[near, :nc]
-        rr = r.reshape(len(near), -1)
-        cost[near] = 0.5 * np.einsum("bm,bm->b", rr, rr)
-    return x, cost
+    r = np.swapaxes(x, 1, 2) @ buf[:, nc:]                              # (b, nc, M)
+    r -= buf[:, :nc]
+    rr = r.reshape(b, -1)
+    return x, 0.5 * np.einsum("bm,bm->b", rr, rr), r
+
+
+def _residual_rows(r, cost, out):
+    """The residual as float32 rows of the Jacobian basis, divided by its rms (float32's range holds
+    any data scale); returns that divisor ``(b,)``."""
+    b, nc, M = r.shape
+    sig = np.sqrt(np.maximum(2.0 * cost / (nc * M), 1e-300))
+    np.multiply(r, (1.0 / sig)[:, None, None], out=out)
+    return sig
 
 
 def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60,
@@ -926,13 +939,15 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
     yy = np.einsum("bcm,bcm->b", Yt, Yt)
     scale = 0.5 * yy + offset                                           # 0.5 Σ y² of the original data
     d, ld, s = _lobe_parts(P, C, eta, per_item=True)
-    # rows [data (nc); Phi (q); D (4k)] of the Jacobian basis and [data; Phi] of the trial basis:
-    # one Gram product each gives every sum an iteration needs
-    Fbuf = np.empty((B, nc + Q, M))
+    # rows [residual (nc); Phi (q); D (4k)] of the Jacobian basis and [data; Phi] of the trial basis:
+    # one Gram product each gives every sum an iteration needs. The Jacobian basis is float32 (half
+    # the memory traffic of the largest arrays; sgemm): it only shapes the step, whose trial cost is
+    # evaluated in float64, and its residual rows are the float64 residual rounded once, so the
+    # gradient is accurate relative to the residual however small it gets (an exact fit).
+    Fbuf = np.empty((B, nc + Q, M), dtype=np.float32)
     Tbuf = np.empty((B, nc + q, M))
-    Fbuf[:, :nc] = Yt
     Tbuf[:, :nc] = Yt
-    x, cost = _vp_linear(s, Rb, Tbuf, yy, cap_q, diffuse)                # cost without the offset
+    x, cost, r = _vp_linear(s, Rb, Tbuf, diffuse, cap_q)                # cost without the offset
     lam = np.full(B, VP_LAM0)
     nu = np.full(B, 2.0)
     iters = np.zeros(B, dtype=np.int64)
@@ -943,7 +958,9 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
         cost[bad_start] = 0.5 * yy[bad_start]
         status[bad_start] = 1
     status[(cost + offset <= 1e-24 * scale + 1e-300) & ~bad_start] = 0
-    PT = np.ascontiguousarray(P.T)
+    sig = _residual_rows(r, cost, Fbuf[:, :nc])
+    del r
+    PT = np.ascontiguousarray(P.T).astype(np.float32)
     eye_p = np.eye(NP, dtype=bool)
     th_idx = NL + np.arange(nth)
     ii = np.arange(nth)
@@ -955,8 +972,10 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
     # working copies of the active items, compacted when the active set shrinks (the buffers'
     # data rows with them)
     w_idx = np.arange(B)
-    Ra, yya = Rb, yy
-    Ld, Lld, Ls = d, ld, s
+    Ra = Rb
+    Ra32 = Rb.astype(np.float32)
+    # the accepted point's lobe parts, float32: they only build the Jacobian basis
+    Ld, Lld, Ls = (v.astype(np.float32) for v in (d, ld, s))
     for _ in range(int(iterations)):
         if len(act) == 0:
             break
@@ -964,27 +983,26 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
         b_ = len(a)
         if b_ != len(w_idx):
             kr = np.isin(w_idx, a)
-            w_idx, Ra, yya = w_idx[kr], Ra[kr], yya[kr]
+            w_idx, Ra, Ra32 = w_idx[kr], Ra[kr], Ra32[kr]
             Ld, Lld, Ls = Ld[kr], Lld[kr], Ls[kr]
-            Fbuf[:b_, :nc] = Yt[a]
+            Fbuf[:b_, :nc] = Fbuf[:len(kr), :nc][kr]
             Tbuf[:b_, :nc] = Yt[a]
         ea, xa, Ca = eta[a], x[a], C[a]
         cfull = cost[a] + offset[a]
-        dsdd, dsde = _lobe_grads(Ld, Lld, Ls, ea)
+        dsdd, dsde = _lobe_grads32(Ld, Lld, Ls, ea)
         Fe = Fbuf[:b_]
         F = Fe[:, nc:]
         if diffuse:
-            F[:, 0] = Ra
-        np.multiply(Ls, Ra[:, None], out=F[:, qd:q])
+            F[:, 0] = Ra32
+        np.multiply(Ls, Ra32[:, None], out=F[:, qd:q])
         for j in range(k):
-            sr = dsdd[:, j] * Ra
+            sr = dsdd[:, j] * Ra32
             for i in range(3):
                 np.multiply(sr, PT[i], out=F[:, q + 4 * j + i])
-            np.multiply(dsde[:, j], Ra, out=F[:, q + 4 * j + 3])
-        Ge = Fe @ np.swapaxes(Fe, 1, 2)                                  # (b, nc + Q, nc + Q)
+            np.multiply(dsde[:, j], Ra32, out=F[:, q + 4 * j + 3])
+        Ge = (Fe @ np.swapaxes(Fe, 1, 2)).astype(np.float64)             # (b, nc + Q, nc + Q)
         G = Ge[:, nc:, nc:]                                              # (b, Q, Q)
-        FY = Ge[:, nc:, :nc]                                             # (b, Q, nc)
-        Fr = G[:, :, :q] @ xa - FY                                      # <F_row, r_c>  (b, Q, nc)
+        Fr = Ge[:, nc:, :nc] * sig[a, None, None]                        # <F_row, r_c>  (b, Q, nc)
         Xth = xa[:, qd + lobe_of, :]                                    # (b, nth, nc): each column's albedo
         # the full Gauss-Newton normal matrix JᵀJ over (albedos, theta)
         JTJ = np.empty((b_, NP, NP))
@@ -1027,15 +1045,19 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
         ne = np.clip(ea + dt[:, is_eta], lo_e, hi_e)
         _, nC = canonicalize(np.zeros((b_, k, 1)), nC, ne, norm, init_dir[a])
         nd, nld, ns = _lobe_parts(P, nC, ne, per_item=True)
-        nx, newc = _vp_linear(ns, Ra, Tbuf[:b_], yya, cap_q[a], diffuse)
+        nx, newc, nr = _vp_linear(ns, Ra, Tbuf[:b_], diffuse, cap_q[a])
         ok = np.isfinite(newc) & (newc < cost[a]) & ~bad & np.all(np.isfinite(nx), axis=(1, 2))
         iters[a] += 1
         if np.any(ok):
             o = a[ok]
             if np.all(ok):
-                Ld, Lld, Ls = nd, nld, ns
+                Ld, Lld, Ls = (v.astype(np.float32) for v in (nd, nld, ns))
+                sig[o] = _residual_rows(nr, newc, Fbuf[:b_, :nc])
             else:
                 Ld[ok], Lld[ok], Ls[ok] = nd[ok], nld[ok], ns[ok]
+                rows = np.empty((len(o), nc, M), dtype=np.float32)
+                sig[o] = _residual_rows(nr[ok], newc[ok], rows)
+                Fbuf[:b_, :nc][ok] = rows
             C[o], eta[o], x[o] = nC[ok], ne[ok], nx[ok]
             dec = cost[o] - newc[ok]
             rel = dec / np.maximum(cfull[ok], 1e-300)
