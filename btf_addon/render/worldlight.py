@@ -351,7 +351,10 @@ def sun_cones(env, dirs, threshold, sub=16):
     f = (np.arange(sub) + 0.5) / sub
     for k in range(K):
         mine = excess & (owner == k)
-        far = float((ang[mine, k] + half_diag[mine]).max()) if mine.any() else 0.0
+        # a sun none of whose excess pixels is nearest to it (its median-cut box holds pixels nearer another sun)
+        # still gets a cone of a few pixels: a cone below a pixel would weigh the map's pixel mean against what
+        # Cycles sees of the full-size image there
+        far = float((ang[mine, k] + half_diag[mine]).max()) if mine.any() else 4.0 * float(half_diag.max())
         a = min(far + SUN_CONE_MARGIN, math.pi / 2)
         cone[k] = a
         full = ang[:, k] + half_diag <= a
