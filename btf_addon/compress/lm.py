@@ -659,8 +659,14 @@ def summarize(results, n_meas):
 # view, where only l_z counts) are merged exactly (:func:`merge_equal_geometry`): the lobes see P only,
 # so their squared residuals add up to one weighted residual plus a constant.
 
-VP_FTOL = 3e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
-VP_LAM0 = 0.1      # the variable-projection fit's first damping (see fit_lobes_vp)
+# The stop and the first damping, measured on the first 8 rows of the 256² corduroy sample (2048 texels,
+# 2 lobes; fit rel. RMSE sqrt(2 Σ cost / Σ y²), mean iterations): ftol 1e-4 / damping 1e-3 (the first
+# VP fit) 0.506788 in 8.32; 1e-4 / 1e-2 0.506616 in 7.71; 3e-4 / 0.1 0.506633 in 6.62; 5e-4 / 0.03
+# 0.506666 in 5.91; 1e-3 / 0.1 0.506801 in 5.32 (above the first fit). A larger first damping starts
+# with shorter, safer steps toward the start's basin and ends in lower minima more often than the
+# small one, which outweighs the looser stop.
+VP_FTOL = 5e-4     # relative cost decrease that ends a variable-projection fit (see fit_lobes_vp)
+VP_LAM0 = 0.03     # the variable-projection fit's first damping (see fit_lobes_vp)
 # items × merged measurements per VP batch: larger than the joint LM's cache-sized batches, because
 # the VP iteration's many small (b, 17, 17) steps cost per call, not per item (measured on 512
 # corduroy texels: 1 << 18 and 1 << 19 take ~0.75 × the CPU of 1 << 16, 1 << 20 ~0.85 ×)
