@@ -339,3 +339,13 @@ def test_eevee_sees_the_world_sun_shadow(bpy, ext, sample, tmp_path):
     assert r_img < 0.5 and r_flat > 0.55
     assert e < 0.2 and e_flat > 0.25
     assert 0.85 < lit_ratio < 1.1
+
+
+def test_sun_share_is_the_suns_part_of_the_irradiance_facing_them():
+    """``WorldLight.sun_share`` (what gates EEVEE's world-sun visibility): a sun of irradiance 2 at the zenith over a
+    uniform sky of radiance 0.5 (SH order 0) gives 2 / (2 + 0.5 π) facing the sun; no suns, 0."""
+    sh = np.zeros((1, 3))
+    sh[0] = 0.5 * math.sqrt(4 * math.pi)         # ∫ L Y00 dω for L = 0.5, Y00 = 1 / √(4π)
+    wl = W.WorldLight(np.array([[0.0, 0.0, 1.0]]), np.full((1, 3), 2.0), sh)
+    assert abs(wl.sun_share() - 2.0 / (2.0 + 0.5 * math.pi)) < 1e-6
+    assert W.WorldLight(np.zeros((0, 3)), np.zeros((0, 3)), sh).sun_share() == 0.0
