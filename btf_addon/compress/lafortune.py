@@ -237,9 +237,9 @@ LAF_FITTER = "vp"
 
 def _laf_block(Y, P, R, k, cands, iterations, fitter=None):
     """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes)."""
-    Y = np.asarray(Y, dtype=np.float64)
     if (fitter or LAF_FITTER) == "lm":
-        return lm.fit_lobes(Y, P, R, k, cands, norm="max", iterations=iterations)
+        return lm.fit_lobes(np.asarray(Y, dtype=np.float64), P, R, k, cands, norm="max", iterations=iterations)
+    # float32 rows go as they are: the VP fit converts them one batch at a time
     return lm.fit_lobes_vp(Y, P, R, k, cands, norm="max", iterations=iterations)
 
 

@@ -844,7 +844,11 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
     ``cost`` is that of the original data). Items are solved in equal batches of at most about
     ``VP_BATCH_MEASUREMENTS`` measurements; no item's result depends on the batch it is in.
     """
-    Y = np.asarray(Y, dtype=np.float64)
+    Y = np.asarray(Y)
+    if Y.dtype != np.float32:
+        Y = np.asarray(Y, dtype=np.float64)
+    # float32 data (exact in float64) are converted one batch at a time: a whole block's float64
+    # copy is a fresh mapping of tens of MB, paid in page faults
     R = np.asarray(R, dtype=np.float64)
     B, M0 = Y.shape[:2]
     groups = _geometry_groups(np.asarray(P, dtype=np.float64)) if merge else None
@@ -857,7 +861,7 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
     parts = []
     for s in range(0, B, step):
         sl = slice(s, s + step)
-        Yb = Y[sl]
+        Yb = np.asarray(Y[sl], dtype=np.float64)
         Rs = R[sl] if R.ndim == 2 else R
         # the albedo bound comes from the original measurements (see _fit_lobes_batch)
         # one reduction over the contiguous (pair, channel) axes: a max over the 3 channels first
