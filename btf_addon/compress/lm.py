@@ -854,7 +854,8 @@ def fit_lobes_vp(Y, P, R, k, candidates, norm="max", diffuse=True, iterations=60
     groups = _geometry_groups(np.asarray(P, dtype=np.float64)) if merge else None
     Mm = M0 if groups is None else len(groups[0])
     step = max(1, VP_BATCH_MEASUREMENTS // max(1, Mm))
-    step = -(-B // -(-B // step))          # equal batches: no small remainder batch
+    if B:
+        step = -(-B // -(-B // step))      # equal batches: no small remainder batch
     per_item_cands = isinstance(candidates, tuple) and len(candidates) == 2 and np.ndim(candidates[0]) == 3
     Pfit = P if groups is None else groups[0]
     cv = None if per_item_cands or init is not None else candidate_values(Pfit, candidates)
