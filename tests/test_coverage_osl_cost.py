@@ -63,8 +63,9 @@ def test_one_copy_of_the_tap_and_spatial_code_whatever_the_level_count(bpy, ext,
     assert "lvl == 0 && ((int)(m[2] + 0.5) & 1)" in old and ">> lvl" not in old
 
 
-def _minified(ext, folder, px, shift, dispatch, tmp, level_hint=True):
-    """Top-ortho render of the plane (OUT² output texels) on px² pixels, moved by ``shift`` pixels, one sun."""
+def _minified(ext, folder, px, shift, dispatch, tmp, level_hint=True, after_build=None):
+    """Top-ortho render of the plane (OUT² output texels) on px² pixels, moved by ``shift`` pixels, one sun;
+    ``after_build()`` runs between the material's build and the render."""
     S = _mod("scene")
     om = _mod("osl_material")
     from btf_addon.render.cli import parse_camera
@@ -76,6 +77,8 @@ def _minified(ext, folder, px, shift, dispatch, tmp, level_hint=True):
     S.setup_render(scene, "cycles", 1, (px, px))
     plane.data.materials.append(om.build_osl_material("BTF", folder, scene, level_dispatch=dispatch,
                                                          level_hint=level_hint))
+    if after_build is not None:
+        after_build()
     out = os.path.join(tmp, f"m{len(os.listdir(tmp))}.exr")
     S.render_to(scene, out)
     return read_exr(out)[..., :3]
@@ -124,26 +127,29 @@ def test_minified_planes_read_their_level_through_the_map_in_both_layouts(bpy, e
 @pytest.mark.parametrize("key,px", [("fmf_quilt", 16), ("fmf_wang", 8)])
 def test_the_shader_reads_the_footprints_bit_of_the_map(bpy, ext, cov, tmp_path, key, px):  # noqa: F811
     """A copy of the map whose B claims every block of every level translated (bits 1.. set everywhere, bit 0
-    as written; the OSL path reads the file as it is): the minified plane at level L ≥ 1 then leaves
+    as written), put in place after the material is built (the build refuses a B that disagrees with R, G; the
+    shader reads the file as it is at render): the minified plane at level L ≥ 1 then leaves
     ``decode_points(level=L)`` — the shader takes bit L at the footprint's level — while the shader that reads
     bit 0 at level 0 only (``level_hint=False``) still equals it."""
     import shutil
-    from btf_addon.fileio.imageio import write_exr
     level = int(np.log2(OUT // px))
     folder = tmp_path / "claims"
     shutil.copytree(cov["dirs"][key], folder)
     entry = _manifest(str(folder))["coverage"]
     p = str(folder / entry["file"])
-    img = read_exr(p)
+    valid = read_exr(p)
     full = (1 << entry["levels"]) - 1
-    img[..., 2] = full - 1 + np.mod(img[..., 2], 2)
-    write_exr(p, img, half=False)
+    lying = valid.copy()
+    lying[..., 2] = full - 1 + np.mod(valid[..., 2], 2)
     shift = (0.37, -0.21)
     lf = fi.load_factor_images(cov["dirs"][key])
     uv, want, inner = _minified_truth(lf, px, shift, (level,))
     want = want[level]
-    claimed = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path))
-    bit0 = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path), level_hint=False)
+    claimed = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path),
+                        after_build=lambda: _rewrite_map(folder, lying))
+    _rewrite_map(folder, valid)
+    bit0 = _minified(ext, str(folder), px, shift, "fetch", str(tmp_path), level_hint=False,
+                     after_build=lambda: _rewrite_map(folder, lying))
     e, e0 = rel_rmse(claimed, want, inner), rel_rmse(bit0, want, inner)
     print(f"FIG osl {key} level {level} through a map claiming every block translated: level_hint {e:.2e}, "
           f"bit 0 only {e0:.2e} from decode_points")
@@ -242,11 +248,22 @@ def test_the_wang_border_table_is_the_border_blocks_translated_for_every_neighbo
         assert border.any() and caught > 0.9, L
 
 
+def _rewrite_map(folder, img):
+    """Write ``img`` as the coverage map of the factor folder ``folder`` and record its new size and checksum
+    (a changed map with its old record is refused at load, ``check_factor_files``)."""
+    from btf_addon.fileio.imageio import write_exr
+    m = _manifest(str(folder))
+    p = os.path.join(str(folder), m["coverage"]["file"])
+    write_exr(p, img, half=False)
+    m["files"][m["coverage"]["file"]] = fi.file_record(p)
+    with open(os.path.join(str(folder), fi.MANIFEST), "w") as f:
+        json.dump(m, f)
+
+
 def _legacy_copy(folder, tmp_path):
     """A copy of a Wang factor folder whose atlas B has the per-tile bits only (as attached before B carried
     the tile-border bits), its file record updated: it still loads."""
     import shutil
-    from btf_addon.fileio.imageio import write_exr
     from btf_addon.render import coverage_images as ci
     out = tmp_path / "legacy"
     shutil.copytree(folder, out)
@@ -257,10 +274,7 @@ def _legacy_copy(folder, tmp_path):
     old = ci._wang_level_hint(cm.wang["tiles"], cm.src_w, cm.src_h, cm.levels, border=False)
     assert np.any(old != img[..., 2])
     img[..., 2] = old
-    write_exr(p, img, half=False)
-    m["files"][m["coverage"]["file"]] = fi.file_record(p)
-    with open(out / fi.MANIFEST, "w") as f:
-        json.dump(m, f)
+    _rewrite_map(out, img)
     assert fi.load_factor_images(str(out)).coverage is not None
     return str(out)
 

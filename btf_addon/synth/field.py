@@ -2,7 +2,7 @@
 
 Synthesis over an atlas places the sample rigidly in each chart (``charts.synthesize_atlas``): one angle
 ``α`` per chart (texel space, from +u towards +v), the direction of the sample's x axis. Choosing each
-chart's α alone (``charts.chart_angles``: a world direction projected on the chart; α = 0 without one)
+chart's α alone (``frames.chart_angles``: a world direction projected on the chart; α = 0 without one)
 leaves the sample turning at chart borders wherever the charts' UVs are turned against each other (a
 smart-UV atlas turns its islands freely) or the direction is normal to a chart (a box's sides for a
 direction along its axis). This module chooses the charts' angles *together*:
@@ -10,7 +10,7 @@ direction along its axis). This module chooses the charts' angles *together*:
 - **Continuity across a border.** Each chart's content is its sample turned rigidly in texel space, so the
   field runs on across a shared 3-D edge when the edge's two texel-space copies (x right, y towards +v)
   make the same angle with the sample's x axis on both sides: ``arg z_a − α_a = arg z_b − α_b`` (on a
-  mirrored chart, ``charts.chart_mirrored``, UV angles turn the other way on the surface: ``s = −1``
+  mirrored chart, ``frames.chart_mirrored``, UV angles turn the other way on the surface: ``s = −1``
   negates both terms). With ``u_c = e^{i s_c α_c}`` that reads ``u_b = u_a · ẑ_b / ẑ_a`` (``ẑ`` the unit
   edge direction, conjugated where ``s = −1``): linear in ``u``. The same condition lays the two copies of
   the border parallel once each chart is turned by its α, which is what ``charts.unfold_layout`` needs.
@@ -20,7 +20,7 @@ direction along its axis). This module chooses the charts' angles *together*:
   the chart graph (Prim's, longest and most rigid borders first), so every tree border is continuous
   exactly and the jumps a closed surface must have (a vector field on a sphere-like surface has
   singularities) are left on the other borders, whole, instead of being spread thin over all of them.
-- **Data.** A chart where the given world direction projects well (``charts.chart_angles``' strength:
+- **Data.** A chart where the given world direction projects well (``frames.chart_angles``' strength:
   the length of the area-weighted mean projected unit vector ≥ ``RELIABLE`` × the chart's area) is a
   root candidate (the strongest first) and keeps exactly the projected angle as a root; the others (a box
   side the direction is normal to; a bevel's two halves cancel) take the angle carried over the tree; a
@@ -40,6 +40,7 @@ import numpy as np
 
 from ..errors import BTFError
 from . import atlas as A
+from .frames import _unit_directions, chart_angles, chart_mirrored, face_frames
 
 RELIABLE = 0.15          # a chart keeps its projected direction when the projection is at least this strong
 FIELDS = ("uv", "smooth")
@@ -96,7 +97,7 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
     over the charts (module docstring).
 
     ``direction``: a world vector (3,), one per face (F, 3), or None. ``field``: ``"uv"`` (no direction:
-    every α = 0, the UV u axis, as ``charts.chart_angles``) or ``"smooth"`` (no direction: continuous across
+    every α = 0, the UV u axis, as ``frames.chart_angles``) or ``"smooth"`` (no direction: continuous across
     the borders of a spanning tree of the charts, grown from the largest chart of each connected piece,
     which keeps α = 0).
     With a direction (either field), the tree grows from the chart the direction defines best; a chart
@@ -108,7 +109,6 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
     """
     import heapq
 
-    from .charts import chart_angles, chart_mirrored
     if field not in FIELDS:
         raise BTFError(f"unknown direction field {field!r} ({', '.join(FIELDS)})", mesh.path)
     cof = np.asarray(chart_of_face, dtype=np.int64)
@@ -166,7 +166,6 @@ def chart_field(mesh, chart_of_face, n_charts, W, H, direction=None, field="uv",
 def _strength(mesh, cof, n, W, H, direction, area):
     """Length of the area-weighted mean of the direction's projected unit vectors in texel space ÷ the
     chart's area (0..1): how well ``direction`` defines one angle on each chart."""
-    from .charts import _unit_directions, face_frames
     dPdu, dPdv, n_f = face_frames(mesh)
     d = _unit_directions(direction, mesh.n_faces)
     dt = d - (n_f * d).sum(1)[:, None] * n_f
@@ -194,7 +193,6 @@ def border_jumps(mesh, chart_of_face, W, H, angles):
     """
     cof = np.asarray(chart_of_face, dtype=np.int64)
     angles = np.asarray(angles, dtype=np.float64)
-    from .charts import face_frames
     dPdu, dPdv, _ = face_frames(mesh)
     e1, e2, _ = face_bases(mesh)
     faces, corners = A.shared_edges(mesh)
