@@ -173,8 +173,11 @@ def eevee_factor_dir(source, osl_dir, cache_dir=None):
 
 
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic", cache_dir=None,
-                   light_kinds=None):
+                   light_kinds=None, shadows=True):
     """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
+    ``shadows``: the real-time group's shadowed outputs (Cycles: each lamp and world sun as a Toon BSDF
+    pointed at it, so Cycles traces its shadow; EEVEE: their visibility through Shader to RGB), for the
+    real-time path and the OSL material's EEVEE output (False: the noise-free emission-only outputs);
     ``closure_views``: how the closures path combines views ("stochastic" | "values" | "blend",
     ``nodegroups.build_closure_group``); ``light_kinds``: the
     real-time group's light kinds (None: every slot a sun or a point light; see
@@ -188,12 +191,12 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
         return nodegroups.build_closure_material(name, closure_dir, views=closure_views)
     if path == "realtime":
         return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime", cache_dir), max_lights,
-                                                  scene, light_kinds=light_kinds)
+                                                  scene, light_kinds=light_kinds, lamp_shadows=shadows)
     if path == "osl":
         from . import osl_material
         osl_dir = factor_dir_for(source, "osl", cache_dir)
         mat = osl_material.build_osl_material(name, osl_dir, scene, eevee=eevee_factor_dir(source, osl_dir, cache_dir),
-                                              eevee_lights=max_lights)
+                                              eevee_lights=max_lights, eevee_shadows=shadows)
         mat[nodegroups.PATH_PROP] = "osl"
         return mat
     raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")
@@ -217,13 +220,13 @@ def remove_new_datablocks(before):
 
 
 def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic",
-                       cache_dir=None, light_kinds=None):
+                       cache_dir=None, light_kinds=None, shadows=True):
     """Give every mesh in ``objects`` one new BTF material (replacing its first slot); returns the material.
 
     The material records its path in ``material["btf_path"]`` and the folder the user chose in
     ``material["btf_source"]`` (the BTF or compressed BTF every path is made from); OSL needs Cycles'
     OSL shading system, which this switches on (:func:`assign`). On failure nothing is created or assigned.
-    ``cache_dir``, ``light_kinds``: as :func:`build_material`.
+    ``cache_dir``, ``light_kinds``, ``shadows``: as :func:`build_material`.
     """
     if source is None or not os.fspath(source).strip():
         raise BTFError("choose a BTF: the BTF folder field is empty")
@@ -239,7 +242,8 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
     before = snapshot_datablocks()
     try:
         mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}",
-                             max_lights, closure_views, cache_dir=cache_dir, light_kinds=light_kinds)
+                             max_lights, closure_views, cache_dir=cache_dir, light_kinds=light_kinds,
+                             shadows=shadows)
     except BaseException:
         remove_new_datablocks(before)
         raise

@@ -28,6 +28,12 @@ def _images(mat_or_group_node):
     return [n for n in compat.tree_nodes(mat_or_group_node.node_tree) if n.bl_idname == "ShaderNodeTexImage"]
 
 
+def _output_sockets(mat):
+    """target -> the name of the socket feeding each Material Output's Surface ("ALL" for both engines)."""
+    return {n.target: n.inputs["Surface"].links[0].from_socket.name for n in mat.node_tree.nodes
+            if n.bl_idname == "ShaderNodeOutputMaterial" and n.inputs["Surface"].links}
+
+
 def test_apply_material_paths_and_switch(registered, tmp_path):
     bpy = registered
     load_methods()
@@ -75,6 +81,8 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     assert bpy.ops.btf.apply_material(path="REALTIME", directory=str(tmp_path / "fmf"), max_lights=1) == {"FINISHED"}
     mat2 = plane.material_slots[0].material
     assert mat2 != mat and AM.active_path(mat2) == "realtime"
+    # lamps and world suns cast shadows by default: each engine's output takes the group's shadowed output
+    assert _output_sockets(mat2) == {"CYCLES": "Shadowed", "EEVEE": "EEVEE Shadowed"}
     texs = _images(mat2)
     assert any(n.image.name.startswith("angular") and n.interpolation == "Closest" for n in texs)
     assert all(n.image.colorspace_settings.is_data and n.image.alpha_mode == "CHANNEL_PACKED" for n in texs)
@@ -90,6 +98,7 @@ def test_apply_material_paths_and_switch(registered, tmp_path):
     assert bpy.ops.btf.apply_material(path="OSL", directory=str(tmp_path / "fmf")) == {"FINISHED"}
     mat3 = plane.material_slots[0].material
     assert AM.active_path(mat3) == "osl" and scene.cycles.shading_system
+    assert _output_sockets(mat3)["EEVEE"] == "EEVEE Shadowed"        # Cycles' output is the OSL script's
 
     # `blender -c btf …` runs the same CLI; the command is registered with the add-on
     CC = importlib.import_module("btf_material.operators.cli_command")

@@ -63,7 +63,8 @@ def test_collect_move_render_identical(bpy, ext, tmp_path):
         AM = importlib.import_module("btf_material.operators.apply_material")
         C = importlib.import_module("btf_material.operators.collect")
         scene, sphere, floor = sun_lit_sphere_floor(4, (40, 32))
-        AM.apply_btf_material([floor], "realtime", str(src / "plaster.factors"), scene)   # node-group path
+        # node-group path, without its shadows: the sphere's would cover the closures plane the checks below find
+        AM.apply_btf_material([floor], "realtime", str(src / "plaster.factors"), scene, shadows=False)
         AM.apply_btf_material([sphere], "osl", str(src / "cord.factors"), scene)        # OSL path
         plane = S.build_plane(scene)
         plane.location = (0.0, -0.9, -0.45)

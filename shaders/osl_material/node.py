@@ -103,7 +103,7 @@ def regenerate(node, lights):
 
 def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, env_samples=1, ambient=0.0,
                        area_samples=2, mip=True, level_dispatch="fetch", level_hint=True, wang_border=True,
-                       three_fetch=True, eevee="auto", eevee_lights=4):
+                       three_fetch=True, eevee="auto", eevee_lights=4, eevee_shadows=True):
     """A material whose surface is the BTF OSL shader for ``factor_dir``, wired to ``scene``'s lights.
 
     ``env_lights``: median-cut directions for the scene's world HDRI (an
@@ -168,7 +168,7 @@ def build_osl_material(name, factor_dir, scene, max_lights=None, env_lights=64, 
     if eevee == "auto":
         eevee = factor_dir if realtime_reason(factor_dir) is None else None
     if eevee:
-        add_eevee_output(mat, eevee, scene, eevee_lights)
+        add_eevee_output(mat, eevee, scene, eevee_lights, shadows=eevee_shadows)
     else:
         mat[EEVEE_PROP] = False
     return mat
@@ -205,13 +205,15 @@ def realtime_reason(factor_dir):
     return None
 
 
-def add_eevee_output(mat, factor_dir, scene, max_lights=4):
+def add_eevee_output(mat, factor_dir, scene, max_lights=4, shadows=True):
     """Give OSL material ``mat`` a Material Output for EEVEE (which has no OSL: its script node renders black
     there) fed by the exact real-time group of ``factor_dir`` (``nodegroups.build_realtime_group``, EEVEE's
     shape: the 4 mapped corners through an ID map), lit by the first ``max_lights`` scene lamps and by the
     scene's world (``world_light``: suns + SH, refreshed when the world changes), and make the OSL output
     Cycles'. ``factor_dir``: the OSL folder itself when the group evaluates it, else an FMF folder made from
-    the same source (``materials.build_material``). Returns the group node."""
+    the same source (``materials.build_material``). ``shadows``: the group's "EEVEE Shadowed" output (the lamps'
+    and the world suns' visibility through Shader to RGB, as the OSL output traces them in Cycles) instead of
+    "Emission". Returns the group node."""
     from .. import nodegroups, world_light
     from ..lights import wire_lights
     factor_dir = os.path.abspath(os.fspath(factor_dir))
@@ -222,7 +224,8 @@ def add_eevee_output(mat, factor_dir, scene, max_lights=4):
     wl = world_light.world_light_for(scene, factor_dir)
     group = nodegroups.build_realtime_group(f"BTF Real-time {mat.name} (Eevee)", factor_dir, max_lights,
                                             fast_path=False, world=world_light._world_spec(wl))
-    node = nodegroups._engine_output(nt, group, EEVEE_NODE, "EEVEE", -400.0, "Emission")
+    node = nodegroups._engine_output(nt, group, EEVEE_NODE, "EEVEE", -400.0,
+                                     "EEVEE Shadowed" if shadows else "Emission")
     node.name = EEVEE_NODE
     mat[EEVEE_PROP] = True
     # the world data follows the scene's world (world_light.refresh); it is measured on the material's folder
