@@ -161,3 +161,23 @@ def test_laf_prints_progress_per_block():
         LF.fit_laf_streamed(btf, lobes=1, iterations=5, block_bytes=1 << 20)
     lines = buf.getvalue().splitlines()
     assert lines[0].startswith("laf: pass 1: 0/2 blocks") and lines[-1].startswith("laf: pass 1: 2/2 blocks")
+
+
+@pytest.mark.parametrize("transfer", ["linear", "srgb"])
+def test_laf_8bit_rows_sent_as_stored_fit_as_in_one_process(transfer):
+    """Worker processes get an 8-bit BTF's rows as stored (uint8) and convert them with the BTF's own
+    table: the fit is bit for bit the one that reads linear float32 rows in this process."""
+    btf32, _ = _exact_btf()
+    f = np.asarray(btf32.data, dtype=np.float64)
+    data8 = np.clip(np.round(f / f.max() * 255.0), 0, 255).astype(np.uint8)
+    btf = BTF(data8, UBO, UBO, scale=float(f.max()), transfer=transfer, cosine_included=True)
+    lut = LF._u8_table(btf)
+    assert lut is not None and lut.dtype == np.float32
+    np.testing.assert_array_equal(lut[LF._read_items_u8(btf, 0, 2)], LF._read_items(btf, 0, 2, keep_float32=True))
+    one, res1 = LF.fit_laf_streamed(btf, lobes=1, iterations=20, block_bytes=1 << 20, workers=1)
+    two, res2 = LF.fit_laf_streamed(btf, lobes=1, iterations=20, block_bytes=1 << 20, workers=2)
+    assert len(res2) == 2                               # two row blocks, so two worker processes
+    for k in one:
+        np.testing.assert_array_equal(two[k], one[k])
+    # a float32 BTF is not sent as 8-bit values
+    assert LF._u8_table(btf32) is None

@@ -235,8 +235,37 @@ def _workers_param(params):
 LAF_FITTER = "vp"
 
 
-def _laf_block(Y, P, R, k, cands, iterations, fitter=None):
-    """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes)."""
+def _u8_table(btf):
+    """``float32 (256,)``: the linear value of every stored 8-bit value of a BTF stored as uint8
+    (so a worker can be sent the 8-bit rows, a quarter of the bytes), or None for any other source.
+
+    Taken from ``btf.to_linear`` itself on all 256 values (repeated to a block's size, so the same
+    conversion path is taken) and checked against it on a real row, so the values the fit sees do
+    not depend on which way they were sent."""
+    from ..data.btf import BTF
+    if not isinstance(btf, BTF) or btf.data.dtype != np.uint8 or btf.height < 1:
+        return None
+    probe = np.tile(np.arange(256, dtype=np.uint8), 64).reshape(-1, 1, 1)
+    lut = np.asarray(btf.to_linear(probe), dtype=np.float32).reshape(64, 256)[0]
+    row = np.ascontiguousarray(btf.data[:, :, :1])
+    if not np.array_equal(lut[row], np.asarray(btf.rows(0, 1), dtype=np.float32)):
+        return None
+    return lut
+
+
+def _read_items_u8(btf, y0, y1):
+    """Texels of rows y0:y1 as stored, uint8 ``(T, n_views, n_lights, C)`` (see :func:`_u8_table`)."""
+    d = np.asarray(btf.data[:, :, y0:y1])
+    nv, nl, r, w, c = d.shape
+    return np.ascontiguousarray(np.moveaxis(d.reshape(nv, nl, r * w, c), 2, 0))
+
+
+def _laf_block(Y, P, R, k, cands, iterations, fitter=None, lut=None):
+    """One row block of :func:`fit_laf_streamed` (module level: runs in worker processes).
+
+    ``lut``: ``Y`` holds stored 8-bit values, their linear values are ``lut[Y]``."""
+    if lut is not None:
+        Y = lut[Y]
     if (fitter or LAF_FITTER) == "lm":
         return lm.fit_lobes(np.asarray(Y, dtype=np.float64), P, R, k, cands, norm="max", iterations=iterations)
     # float32 rows go as they are: the VP fit converts them one batch at a time
@@ -279,8 +308,15 @@ def fit_laf_streamed(btf, lobes=2, iterations=60, block_bytes=DEFAULT_BLOCK_BYTE
     blocks = list(_row_blocks(btf, M * nc * 8 * 2, block_bytes))
     # automatic: a small fit is done before worker processes would have started
     nw = 1 if not workers and T * M < PARALLEL_MIN_MEASUREMENTS else parallel.n_workers(workers, len(blocks))
-    tasks = ((_read_items(btf, y0, y1, keep_float32=True).reshape(-1, M, nc), P, R, k, cands, iterations, fitter)
-             for y0, y1 in blocks)
+    # an 8-bit BTF goes to the workers as stored: sending a block's float32 rows cost the parent
+    # ~0.07 s of system time per 256-texel row (20 MB through the pipe), a quarter of that as uint8
+    lut = _u8_table(btf) if nw > 1 else None
+    if lut is not None:
+        tasks = ((_read_items_u8(btf, y0, y1).reshape(-1, M, nc), P, R, k, cands, iterations, fitter, lut)
+                 for y0, y1 in blocks)
+    else:
+        tasks = ((_read_items(btf, y0, y1, keep_float32=True).reshape(-1, M, nc), P, R, k, cands, iterations,
+                  fitter) for y0, y1 in blocks)
     results = []
     from ..tasks import progress as _progress
     bar = _progress.pass_progress(len(blocks)) if progress is None else None   # the worker job's line
