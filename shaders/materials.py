@@ -172,6 +172,10 @@ def eevee_factor_dir(source, osl_dir, cache_dir=None):
     return out
 
 
+# whether a material was built with its shadowed outputs (``build_material(shadows=…)``; a rebuild keeps it)
+SHADOWS_PROP = "btf_shadows"
+
+
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic", cache_dir=None,
                    light_kinds=None, shadows=True):
     """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
@@ -190,14 +194,17 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
         closure_dir = nodegroups.ensure_closure_dir(source, out_dir=derived_base(source, cache_dir) + ".closure")
         return nodegroups.build_closure_material(name, closure_dir, views=closure_views)
     if path == "realtime":
-        return nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime", cache_dir), max_lights,
-                                                  scene, light_kinds=light_kinds, lamp_shadows=shadows)
+        mat = nodegroups.build_realtime_material(name, factor_dir_for(source, "realtime", cache_dir), max_lights,
+                                                 scene, light_kinds=light_kinds, lamp_shadows=shadows)
+        mat[SHADOWS_PROP] = bool(shadows)
+        return mat
     if path == "osl":
         from . import osl_material
         osl_dir = factor_dir_for(source, "osl", cache_dir)
         mat = osl_material.build_osl_material(name, osl_dir, scene, eevee=eevee_factor_dir(source, osl_dir, cache_dir),
                                               eevee_lights=max_lights, eevee_shadows=shadows)
         mat[nodegroups.PATH_PROP] = "osl"
+        mat[SHADOWS_PROP] = bool(shadows)
         return mat
     raise BTFError(f"unknown reconstruction path {path!r} (osl, closures, realtime)")
 
@@ -254,9 +261,9 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
 
 def apply_packed(mat, folder, scene, cache_dir=None):
     """Re-build BTF material ``mat`` on its packed ``folder`` for ``scene`` (``scene_analysis.pack_blend_scene``):
-    same path, name and light slots on the same objects; a real-time group holds only the light code of the
-    kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind later rebuilds
-    it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the new one."""
+    same path, name, light slots and shadowed outputs on the same objects; a real-time group holds only the
+    light code of the kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind
+    later rebuilds it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the new one."""
     from .lights import scene_realtime_kinds
     objs = [o for o in scene.objects if o.type == "MESH" and any(s.material is mat for s in o.material_slots)]
     name, path = mat.name, mat.get("btf_path", "osl")
@@ -266,7 +273,7 @@ def apply_packed(mat, folder, scene, cache_dir=None):
     mat.name = f"{name} (full)"
     try:
         return apply_btf_material(objs, path, folder, scene, max_lights=max_lights, name=name, cache_dir=cache_dir,
-                                  light_kinds=kinds)
+                                  light_kinds=kinds, shadows=bool(mat.get(SHADOWS_PROP, True)))
     except BaseException:
         mat.name = name
         raise

@@ -72,7 +72,8 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
     S.add_light(scn, parse_light(SUN))
     S.setup_render(scn, "cycles", 4, SIZE)
     scn.cycles.shading_system = False
-    full = M.apply_btf_material([obj], "realtime", fmf, scn, max_lights=2, name="BTF")
+    # the emission outputs (packing keeps them): noise-free at 4 spp, so the images below compare to float noise
+    full = M.apply_btf_material([obj], "realtime", fmf, scn, max_lights=2, name="BTF", shadows=False)
     assert L.LIGHT_KINDS_PROP not in _group_node(full).node_tree          # applied: the general group
     with bpy.context.temp_override(material=full, scene=scn):
         assert bpy.ops.btf.pack_scene(error_budget=0.0) == {"FINISHED"}
@@ -81,9 +82,10 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
     folder = info["folder"]
     assert info["views_kept"] < info["views"]               # packed for real: views dropped
     assert packed.name == "BTF" and full.name == "BTF (full)" and obj.material_slots[0].material == packed
+    assert not packed[M.SHADOWS_PROP] and full[M.SHADOWS_PROP] is not None    # packing kept the emission outputs
     ng = _group_node(packed).node_tree
     assert list(ng[L.LIGHT_KINDS_PROP]) == ["sun"] and L.slot_count(_group_node(packed)) == 2
-    general = M.build_material("realtime", folder, scn, "BTF general", max_lights=2)
+    general = M.build_material("realtime", folder, scn, "BTF general", max_lights=2, shadows=False)
     ng_general = _group_node(general).node_tree
     n_sun, n_general = len(ng.nodes), len(ng_general.nodes)
     print(f"FIG outer group nodes, 2 slots: sun only {n_sun}, general {n_general}")
@@ -153,11 +155,12 @@ def test_undo_and_redo_across_a_rebuild_stay_consistent(sh, fmf, tmp_path):
     S.add_camera(scn, parse_camera(ORBIT))
     S.add_light(scn, parse_light(SUN))
     S.setup_render(scn, "cycles", 4, SIZE)
-    full = M.apply_btf_material([obj], "realtime", fmf, scn, max_lights=2, name="BTF")
+    # the emission outputs (packing keeps them): noise-free at 4 spp, so the images below compare to float noise
+    full = M.apply_btf_material([obj], "realtime", fmf, scn, max_lights=2, name="BTF", shadows=False)
     with bpy.context.temp_override(material=full, scene=scn):
         assert bpy.ops.btf.pack_scene(error_budget=0.0) == {"FINISHED"}
     folder = json.loads(obj.material_slots[0].material["btf_pack"])["folder"]
-    M.build_material("realtime", folder, scn, "BTF general", max_lights=2)
+    M.build_material("realtime", folder, scn, "BTF general", max_lights=2, shadows=False)
     group_name = _group_node(bpy.data.materials["BTF"]).node_tree.name
     bpy.ops.ed.undo_push(message="packed")
     S.add_light(scn, parse_light(POINT))
