@@ -39,9 +39,9 @@ state* (no other job running, speed probe ≈ PROBE_REF_S):
   (float32 Jacobian, larger batches, ftol 5e-4 / first damping 0.03) the
   constant is scaled by the CPU ratio new / old that
   ``benchmarks/bench_fits.py --runs laf --laf-texels 64 --baseline 4301b72``
-  measured side by side on this sample (0.7635, 2026-12-25, load ≈ 2.7–2.9):
-  26.0 s → 19.9 s (not recalibrated: slaf's fits changed the same way, its
-  constant was left as it was, unmeasured);
+  measured side by side on this sample (0.6161 at e184a34, 2026-12-25, load
+  ≈ 2.1–2.2): 26.0 s → 16.0 s (not recalibrated; slaf's fits changed the same
+  way, its constant was left as it was, unmeasured);
 * the evaluation constants: that run's per-run wall time minus encode and
   decode (≈ 4.5 s at all pairs), split between the per-value part and
   CIEDE2000 by evaluating with and without ΔE pairs.
@@ -99,8 +99,8 @@ COST = {
     "hf": {"encode": 6.6, "decode": 1.2},
     "cmf": {"encode": 35.3, "decode": 8.2, "mult": {"clusters": {"set": 0.63}}},
     # the variable-projection fit (issue 24): ``bench_report_eta.py --calibrate --methods laf:k=2``, 2026-12-24
-    # (26.0 s), times the second round's measured CPU ratio 0.7635 (bench_fits.py side by side, 64²)
-    "laf": {"encode": 19.9, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
+    # (26.0 s), times the second round's measured CPU ratio 0.6161 (bench_fits.py side by side, 64²)
+    "laf": {"encode": 16.0, "decode": 2.2, "ref": {"lobes": 2, "iterations": 60},
             "exp": {"lobes": 1.3, "iterations": 0.5}},
     "slaf": {"encode": 259.0, "decode": 2.6, "ref": {"lobes": 2, "iterations": 60, "rounds": 4},
              "exp": {"lobes": 1.3, "iterations": 0.5, "rounds": 1.0}},
