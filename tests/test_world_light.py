@@ -14,6 +14,7 @@ import pytest
 
 from btf_addon.capture import gonio
 from btf_addon.compress import encode, load_methods
+from btf_addon.errors import BTFError
 from btf_addon.fileio.imageio import read_exr, write_exr
 from btf_addon.render import envmap
 from btf_addon.render import factor_images as fi
@@ -80,6 +81,28 @@ def test_bad_pixels_are_cleaned_with_a_note():
     assert "black" in notes[0] and "'Void'" in notes[0]
     wl = W.choose_split(np.zeros((4, 8, 3)), name="Void")
     assert wl.n_suns == 0 and not np.any(wl.sh)
+
+
+def test_an_hdri_file_with_bad_pixels_is_read_clean_with_notes(tmp_path):
+    """The OSL path's median cut and the reference read HDRI files through ``envmap.read_env``: a file with NaN,
+    +Inf and negative pixels (Blender's own forest.exr has negative ones) is read finite and ≥ 0, the rest of
+    its pixels × strength unchanged, each fix named with the file; a negative strength is refused."""
+    env = np.full((8, 16, 3), 0.25, np.float32)
+    env[0, 0, 2] = np.nan
+    env[2, 3] = np.inf
+    env[4, 5, 1] = -0.5
+    import OpenEXR                      # write_exr refuses NaN/Inf: the file is written as another tool would
+    p = tmp_path / "bad.exr"
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGB": env}).write(str(p))
+    notes = []
+    got = envmap.read_env(str(p), 2.0, notes)
+    want = np.full_like(env, 0.5)
+    want[0, 0, 2] = want[4, 5, 1] = 0.0
+    np.testing.assert_array_equal(got, want)
+    text = " ".join(notes)
+    assert str(p) in text and "NaN" in text and "infinite" in text and "negative radiance in 1 pixel" in text
+    with pytest.raises(BTFError, match="strength"):
+        envmap.read_env(str(p), -1.0)
 
 
 def test_transfer_texture_lights_a_plane_as_the_reference(sample, tmp_path):

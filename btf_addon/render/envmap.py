@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 
 import numpy as np
 
@@ -33,19 +34,47 @@ from ..errors import BTFError
 from ..fileio.imageio import read_image
 
 
-def read_env(path, strength=1.0):
-    """Read an equirectangular map (.exr / .hdr / 8-bit) as float32 RGB ``(H, W, 3)`` × ``strength``."""
+def clean_env(env, what="environment map"):
+    """``(env float32 (H, W, 3), notes [str])``: NaN pixels set to 0 (ignored), +Inf to the largest finite
+    value (clamped), −Inf and negative radiance to 0 — what HDRIs carry (Blender's own ``forest.exr`` has
+    negative pixels); each note names ``what`` and counts the pixels."""
+    env = np.asarray(env, dtype=np.float32)
+    notes = []
+    nan = np.isnan(env)
+    if nan.any():
+        env = np.where(nan, np.float32(0), env)
+        notes.append(f"{what}: {int(nan.any(axis=2).sum())} NaN pixel(s) ignored (set to 0)")
+    inf = np.isinf(env)
+    if inf.any():
+        fin = env[np.isfinite(env)]
+        cap = np.float32(fin.max()) if fin.size else np.float32(0)
+        env = np.where(inf & (env > 0), cap, env)
+        env = np.where(inf & (env < 0), np.float32(0), env)
+        notes.append(f"{what}: {int(inf.any(axis=2).sum())} infinite pixel(s) clamped to {float(cap):.4g}")
+    neg = env < 0
+    if neg.any():
+        env = np.maximum(env, np.float32(0))
+        notes.append(f"{what}: negative radiance in {int(neg.any(axis=2).sum())} pixel(s) set to 0")
+    return np.ascontiguousarray(env), notes
+
+
+def read_env(path, strength=1.0, notes=None):
+    """Read an equirectangular map (.exr / .hdr / 8-bit) as float32 RGB ``(H, W, 3)`` × ``strength``, cleaned
+    by :func:`clean_env`; what was cleaned is appended to the list ``notes`` (None: printed on stderr)."""
     img = read_image(path)
     if img.ndim != 3 or img.shape[2] < 3:
         raise BTFError(f"an environment map needs 3 colour channels, found shape {img.shape}", path)
     h, w = img.shape[:2]
     if w < 2 or h < 1:
         raise BTFError(f"environment map too small ({w}×{h})", path)
-    img = img[..., :3].astype(np.float32) * np.float32(strength)
-    if not np.all(np.isfinite(img)):
-        raise BTFError("environment map contains NaN/Inf", path)
-    if img.min() < 0:
-        raise BTFError("environment map has negative radiance", path)
+    if not np.isfinite(strength) or strength < 0:
+        raise BTFError(f"environment strength {strength!r} is not a finite number ≥ 0", path)
+    img, done = clean_env(img[..., :3].astype(np.float32) * np.float32(strength), path)
+    if notes is None:
+        for n in done:
+            print("BTF:", n, file=sys.stderr)
+    else:
+        notes.extend(done)
     return img
 
 

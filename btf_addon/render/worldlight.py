@@ -56,33 +56,16 @@ MAX_ENV_PIXELS = 16384 * 8192
 def sanitize_env(env, name="world"):
     """A map safe to light with: ``(env float32 (H, W, 3), notes [str])``.
 
-    NaN pixels are set to 0 (ignored), +Inf and values above the largest finite one to that
-    largest finite value (clamped), negative radiance to 0. ``notes`` says what was done, naming
-    ``name``; a map that is black everywhere gets a note too (it lights nothing).
+    ``envmap.clean_env`` (NaN pixels to 0, +Inf to the largest finite value, negative radiance to 0, each
+    with a note naming ``name``); a map that is black everywhere gets a note too (it lights nothing).
     """
     env = np.asarray(env, dtype=np.float32)
     if env.ndim != 3 or env.shape[2] < 3 or env.shape[0] < 1 or env.shape[1] < 2:
         raise BTFError(f"world {name!r}: an environment map needs (H, W, 3) pixels, got shape {env.shape}")
-    env = env[..., :3]
-    notes = []
-    nan = np.isnan(env)
-    if nan.any():
-        env = np.where(nan, np.float32(0), env)
-        notes.append(f"world {name!r}: {int(nan.any(axis=2).sum())} NaN pixel(s) ignored (set to 0)")
-    inf = np.isinf(env)
-    if inf.any():
-        fin = env[np.isfinite(env)]
-        cap = np.float32(fin.max()) if fin.size else np.float32(0)
-        env = np.where(inf & (env > 0), cap, env)
-        env = np.where(inf & (env < 0), np.float32(0), env)
-        notes.append(f"world {name!r}: {int(inf.any(axis=2).sum())} infinite pixel(s) clamped to {float(cap):.4g}")
-    neg = env < 0
-    if neg.any():
-        env = np.maximum(env, np.float32(0))
-        notes.append(f"world {name!r}: negative radiance in {int(neg.any(axis=2).sum())} pixel(s) set to 0")
+    env, notes = envmap.clean_env(env[..., :3], f"world {name!r}")
     if not np.any(env > 0):
         notes.append(f"world {name!r} is black: it lights nothing (the lamps alone light the BTF)")
-    return np.ascontiguousarray(env), notes
+    return env, notes
 
 
 def _row_overlap(h_in, h_out):
