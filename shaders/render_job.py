@@ -75,9 +75,12 @@ def build_material(path, name, args, factor_dir, scene):
     """The BTF material of reconstruction ``path`` (osl | closures | realtime)."""
     if path == "osl":
         from .osl_material import build_osl_material
+        # a Cycles render never shows the EEVEE output: not built (its world data and group cost seconds to
+        # minutes on a full-rank model)
         return build_osl_material(name, factor_dir, scene, env_lights=args.env_lights,
                                   env_samples=args.env_samples, ambient=args.ambient,
-                                  area_samples=args.area_samples)
+                                  area_samples=args.area_samples,
+                                  **({"eevee": None} if args.engine == "cycles" else {}))
     try:
         from . import nodegroups
     except ImportError as e:
