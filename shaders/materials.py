@@ -263,7 +263,8 @@ def apply_packed(mat, folder, scene, cache_dir=None):
     """Re-build BTF material ``mat`` on its packed ``folder`` for ``scene`` (``scene_analysis.pack_blend_scene``):
     same path, name, light slots and shadowed outputs on the same objects; a real-time group holds only the
     light code of the kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind
-    later rebuilds it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the new one."""
+    later rebuilds it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the
+    new one."""
     from .lights import scene_realtime_kinds
     objs = [o for o in scene.objects if o.type == "MESH" and any(s.material is mat for s in o.material_slots)]
     name, path = mat.name, mat.get("btf_path", "osl")

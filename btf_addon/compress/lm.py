@@ -587,11 +587,7 @@ def _fit_lobes_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iteration
             dec = cost[o] - newc[ok]
             rel = dec / np.maximum(cost[o], 1e-300)
             cost[o] = newc[ok]
-            # Nielsen's update: shrink the damping by how well the quadratic model predicted the gain
-            dk = delta[ok]
-            pr = -(np.einsum("bp,bp->b", g[ok], dk) + 0.5 * np.einsum("bp,bpq,bq->b", dk, JTJ[ok], dk))
-            gain = dec / np.maximum(pr, 1e-300)
-            lam[o] = np.maximum(lam[o] * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(gain, 1.0) - 1.0) ** 3), 1e-12)
+            lam[o] = _nielsen_damping(lam[o], g[ok], delta[ok], JTJ[ok], dec)
             nu[o] = 2.0
             small = np.max(np.abs(delta[ok]) / (np.abs(ta[ok]) + 1e-6 * typ[o]), axis=1) < 1e-9
             conv = (rel <= ftol) | small | (cost[o] <= 1e-24 * scale[o] + 1e-300)
@@ -620,6 +616,14 @@ def _fit_lobes_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iteration
     rho_d, rho_s, C, eta = lay.unpack(th)
     return {"rho_d": rho_d, "rho_s": rho_s, "C": C, "eta": eta, "cost": cost,
             "iterations": iters, "status": status}
+
+
+def _nielsen_damping(lam, g, dk, JTJ, dec):
+    """Nielsen's update of the damping ``lam (b,)`` after accepted steps ``dk (b, p)``: shrunk by how well the
+    quadratic model (gradient ``g (b, p)``, Gauss–Newton matrix ``JTJ (b, p, p)``) predicted the gain ``dec (b,)``."""
+    pr = -(np.einsum("bp,bp->b", g, dk) + 0.5 * np.einsum("bp,bpq,bq->b", dk, JTJ, dk))
+    gain = dec / np.maximum(pr, 1e-300)
+    return np.maximum(lam * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(gain, 1.0) - 1.0) ** 3), 1e-12)
 
 
 def summarize(results, n_meas):
@@ -1073,10 +1077,7 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
             dec = cost[o] - newc[ok]
             rel = dec / np.maximum(cfull[ok], 1e-300)
             cost[o] = newc[ok]
-            dk = delta[ok]
-            pr = -(np.einsum("bp,bp->b", g[ok], dk) + 0.5 * np.einsum("bp,bpq,bq->b", dk, JTJ[ok], dk))
-            gain = dec / np.maximum(pr, 1e-300)
-            lam[o] = np.maximum(lam[o] * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(gain, 1.0) - 1.0) ** 3), 1e-12)
+            lam[o] = _nielsen_damping(lam[o], g[ok], delta[ok], JTJ[ok], dec)
             nu[o] = 2.0
             th_old = np.concatenate([Ca[ok], ea[ok][:, :, None]], axis=2).reshape(len(o), nth)
             small = np.max(np.abs(dt[ok]) / (np.abs(th_old) + 1e-6), axis=1) < 1e-9
