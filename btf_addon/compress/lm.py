@@ -601,8 +601,7 @@ def _fit_lobes_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iteration
             A0[bad[~ok]] = np.eye(lay.P)
             g0 = g[~ok]
             d0 = -spd_solve(A0, g0)
-            pred = -(np.einsum("bp,bp->b", g0, d0)
-                     + 0.5 * np.einsum("bp,bpq,bq->b", d0, JTJ[~ok], d0))
+            pred = _model_decrease(g0, d0, JTJ[~ok])
             floor_c = 1e-6 * cost[rej] + 1e-14 * np.sqrt(4 * cost[rej] * scale[rej])
             flat = np.isfinite(pred) & (pred <= floor_c) & ~bad[~ok]
             status[rej[flat]] = 0
@@ -618,11 +617,16 @@ def _fit_lobes_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iteration
             "iterations": iters, "status": status}
 
 
+def _model_decrease(g, d, JTJ):
+    """``(b,)``: the decrease of the cost the quadratic model (gradient ``g (b, p)``, Gauss–Newton matrix
+    ``JTJ (b, p, p)``) predicts for the steps ``d (b, p)``."""
+    return -(np.einsum("bp,bp->b", g, d) + 0.5 * np.einsum("bp,bpq,bq->b", d, JTJ, d))
+
+
 def _nielsen_damping(lam, g, dk, JTJ, dec):
     """Nielsen's update of the damping ``lam (b,)`` after accepted steps ``dk (b, p)``: shrunk by how well the
     quadratic model (gradient ``g (b, p)``, Gauss–Newton matrix ``JTJ (b, p, p)``) predicted the gain ``dec (b,)``."""
-    pr = -(np.einsum("bp,bp->b", g, dk) + 0.5 * np.einsum("bp,bpq,bq->b", dk, JTJ, dk))
-    gain = dec / np.maximum(pr, 1e-300)
+    gain = dec / np.maximum(_model_decrease(g, dk, JTJ), 1e-300)
     return np.maximum(lam * np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.minimum(gain, 1.0) - 1.0) ** 3), 1e-12)
 
 
@@ -1092,7 +1096,7 @@ def _fit_lobes_vp_batch(Y, P, R, k, candidates, norm="max", diffuse=True, iterat
             A0[bad[~ok]] = np.eye(NP)
             g0 = g[~ok]
             d0 = -solve_small(A0, g0)
-            pred = -(np.einsum("bp,bp->b", g0, d0) + 0.5 * np.einsum("bp,bpq,bq->b", d0, JTJ[~ok], d0))
+            pred = _model_decrease(g0, d0, JTJ[~ok])
             cr = cfull[~ok]
             floor_c = 1e-6 * cr + 1e-14 * np.sqrt(4 * cr * scale[rej])
             flat = np.isfinite(pred) & (pred <= floor_c) & ~bad[~ok]
