@@ -33,6 +33,7 @@ def main():
     from btf_addon.data.btf import write_native
     work = os.path.abspath(args.out)
     os.makedirs(work, exist_ok=True)
+    os.makedirs(os.path.join(work, "build"), exist_ok=True)
     zip_path, _ = build_extension_zip(os.path.join(work, "build"))
     write_native(gonio.make_sample("leather", texels=32, seed=3), os.path.join(work, "leather"))
     home = pathlib.Path(work) / "home"
