@@ -9,6 +9,18 @@ def blender_module(name):
     return importlib.import_module(f"btf_material.shaders.{name}")
 
 
+def fmf_sample(folder, kind, texels, seed=1, components=4):
+    """A simulated ``kind`` BTF (``texels``², ``seed``) and its FMF factor images in ``folder``/fmf: the dict the
+    render tests' module fixtures share (``btf``, ``fdir``, ``lf`` the loaded factor images, ``tmp`` = folder)."""
+    from btf_addon.capture import gonio
+    from btf_addon.compress import encode, load_methods
+    from btf_addon.render import factor_images as fi
+    load_methods()
+    btf = gonio.make_sample(kind, texels=texels, seed=seed)
+    fi.write_factor_images(encode(btf, "fmf", components=components), folder / "fmf")
+    return {"btf": btf, "fdir": str(folder / "fmf"), "lf": fi.load_factor_images(folder / "fmf"), "tmp": folder}
+
+
 def rel_rmse(a, b, mask=None):
     """Relative RMSE of ``a`` against the truth ``b``."""
     return relative_rmse(b, a, mask)

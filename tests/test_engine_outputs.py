@@ -11,13 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from btf_addon.capture import gonio
-from btf_addon.compress import encode, load_methods
 from btf_addon.fileio.imageio import read_exr
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.cli import parse_camera, parse_light
-from render_helpers import blender_module as _mod, rel_rmse
+from render_helpers import blender_module as _mod, fmf_sample, rel_rmse
 
 pytestmark = pytest.mark.bpy
 N = 8
@@ -27,11 +25,7 @@ SUN = "sun:30,200,2"
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    d = tmp_path_factory.mktemp("engines")
-    load_methods()
-    btf = gonio.make_sample("plaster", texels=N, seed=1)
-    fi.write_factor_images(encode(btf, "fmf", components=4), d / "fmf")
-    return {"btf": btf, "fdir": str(d / "fmf"), "lf": fi.load_factor_images(d / "fmf"), "tmp": d}
+    return fmf_sample(tmp_path_factory.mktemp("engines"), "plaster", N)
 
 
 def _interior(camera, size):

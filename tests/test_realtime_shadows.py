@@ -12,15 +12,12 @@ import math
 import numpy as np
 import pytest
 
-from btf_addon.capture import gonio
-from btf_addon.compress import encode, load_methods
 from btf_addon.fileio.imageio import read_exr, write_exr
 from btf_addon.render import envmap
-from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render import worldlight as W
 from btf_addon.render.cli import parse_camera, parse_light
-from render_helpers import blender_module as _mod, rel_rmse
+from render_helpers import blender_module as _mod, fmf_sample, rel_rmse
 
 N = 8
 CAM = "orbit:60,-90,2.4"
@@ -29,11 +26,7 @@ SUN = "sun:40,0,3.0"
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    d = tmp_path_factory.mktemp("shadows")
-    load_methods()
-    btf = gonio.make_sample("leather", texels=N, seed=1)
-    fi.write_factor_images(encode(btf, "fmf", components=4), d / "fmf")
-    return {"fdir": str(d / "fmf"), "lf": fi.load_factor_images(d / "fmf"), "tmp": d}
+    return fmf_sample(tmp_path_factory.mktemp("shadows"), "leather", N)
 
 
 def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True, world=None, env=None,

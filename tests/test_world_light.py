@@ -12,8 +12,6 @@ import math
 import numpy as np
 import pytest
 
-from btf_addon.capture import gonio
-from btf_addon.compress import encode, load_methods
 from btf_addon.errors import BTFError
 from btf_addon.fileio.imageio import read_exr, write_exr
 from btf_addon.render import envmap
@@ -21,7 +19,7 @@ from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render import worldlight as W
 from btf_addon.render.cli import parse_camera
-from render_helpers import blender_module as _mod, rel_rmse
+from render_helpers import blender_module as _mod, fmf_sample, rel_rmse
 
 N = 8
 SIZE = (32, 32)
@@ -30,11 +28,7 @@ CAM = "orbit:60,-90,2.4"
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    d = tmp_path_factory.mktemp("world")
-    load_methods()
-    btf = gonio.make_sample("leather", texels=N, seed=1)
-    fi.write_factor_images(encode(btf, "fmf", components=4), d / "fmf")
-    return {"fdir": str(d / "fmf"), "lf": fi.load_factor_images(d / "fmf"), "tmp": d}
+    return fmf_sample(tmp_path_factory.mktemp("world"), "leather", N)
 
 
 def _energy(env):
