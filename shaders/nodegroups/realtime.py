@@ -529,8 +529,8 @@ class _Realtime:
         return toon.outputs[0]
 
     def world_transfer(self, t, gin, frame, corners, parts):
-        """The world's SH remainder by radiance transfer: ``(1/π) Σ_t rgb_t ⊙ c_t^local`` × the occlusion
-        factor (vector socket). ``rgb_t``: the transfer block (coefficient t as its one "light", the 3 view
+        """The world's SH remainder by radiance transfer, unoccluded: ``max((1/π) Σ_t rgb_t ⊙ c_t^local, 0)``
+        (vector socket; the caller occludes it). ``rgb_t``: the transfer block (coefficient t as its one "light", the 3 view
         weights); ``c_0`` = input SH0; band 1: ``c_t^local = (axis_t · SH1_r, axis_t · SH1_g, axis_t · SH1_b)``
         with axis = x, y, N (the band-1 coefficients rotate into the local frame as vectors)."""
         N, x, y, Pos, iv, wv = frame
@@ -579,7 +579,48 @@ class _Realtime:
                 c = t.combine(*(band2[ch][tt - 4] for ch in "rgb"))
             term = t.vmath("MULTIPLY", val, c)
             total = term if total is None else t.vmath("ADD", total, term)
-        return t.vmath("SCALE", total, scale=t.math("MULTIPLY", self.world_ao(t, gin, N), 1.0 / math.pi))
+        # clamped at 0 per colour: a sharp horizon rings in the SH remainder (negative radiance below it), and the
+        # response of a normal facing down went negative in blue (the red-brown crescent under the sphere)
+        return t.vmath("MAXIMUM", t.vmath("SCALE", total, scale=1.0 / math.pi), (0.0, 0.0, 0.0))
+
+    def sh_irradiance_rgb(self, t, gin, n, order):
+        """The SH remainder's irradiance on a surface of normal ``n``, per colour (vector socket):
+        ``π c00 Y00 + 2π/3 Y1 (n · c1) + π/4 nᵀ S n`` (``world_irradiance``'s bands, not averaged over colour)."""
+        e = t.vmath("SCALE", gin.outputs["SH0"], scale=math.pi * 0.28209479177387814)
+        if order >= 1:
+            k1 = 2 * math.pi / 3 * 0.4886025119029199
+            e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(
+                *(t.vmath("DOT_PRODUCT", n, gin.outputs[f"SH1_{ch}"]) for ch in "rgb")), scale=k1))
+        if order >= 2:
+            q = []
+            for ch in "rgb":
+                Sn = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"SH2_{ch}{r}"], n) for r in range(3)))
+                q.append(t.vmath("DOT_PRODUCT", n, Sn))
+            e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(*q), scale=math.pi / 4))
+        return e
+
+    def sky_diffuse(self, t, gin, N, sky, order, direct=None):
+        """(Diffuse BSDF socket, its colour C): the SH part with a traced, world-weighted visibility (Cycles'
+        Shadowed output, ``SKY_VISIBILITY`` "traced"). Cycles lights a Diffuse BSDF of colour C from the world by
+        its importance map with shadow rays: ``C/π · E_vis(n)``. With ``C = π · sky / E_SH(n)`` (E_SH the
+        remainder's unoccluded irradiance from the same SH data, ``sh_irradiance_rgb``) it returns ``sky``
+        unoccluded and ``sky · E_vis / E_SH`` occluded: the visible share of the sky's irradiance, not of the
+        hemisphere's solid angle as the AO node gives. The Diffuse also sees the world's suns and the lamps, which
+        their toons already light, and Cycles cannot take them out again (it clamps a closure's weight at 0,
+        ``bsdf_alloc``: a toon of negative colour renders 0): with ``direct`` (their unoccluded irradiance on
+        ``n``, per colour) E is ``E_SH + direct``, exact unoccluded, but then the sky's visibility is mixed with
+        theirs. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings negative below
+        a sharp horizon and C would blow up there."""
+        e = self.sh_irradiance_rgb(t, gin, N, order)
+        floor = t.vmath("SCALE", gin.outputs["SH0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
+        e = t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+        if direct is not None:
+            e = t.vmath("ADD", e, direct)
+        col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
+        dif = t.node("ShaderNodeBsdfDiffuse")
+        t.link(col, dif.inputs["Color"])
+        t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
+        return dif.outputs[0], col
 
     def world_ao(self, t, gin, N):
         """The world's occlusion factor ``1 − f + f·AO`` (f = the "World AO" input, 0 turns it off): one Ambient
@@ -607,6 +648,12 @@ class _Realtime:
         lamps, world_total, toons, slots = None, None, [], []
         # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
         sun_rest, sun_toons, sky, world_suns = None, [], None, []
+        # what the traced sky's Diffuse must not see again (``sky_toon``): (direction, half-angle, gain, ring, cone, on)
+        # the lamps' and world suns' unoccluded irradiance on N (per colour, mean), which the traced sky's Diffuse
+        # sees too (``sky_diffuse``)
+        direct, sky_bsdf = [], None
+        # every light's unoccluded response (lamps, world suns, SH part): the "diffuse-all" Diffuse's numerator
+        unocc = None
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
@@ -627,11 +674,16 @@ class _Realtime:
             val, lz = self.light_value(t, block, frame, corners, ldir)
             term = self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")])
             lamps = plus(lamps, term)
+            unocc = plus(unocc, term)
             if bsdfs:
-                toons.append(self.lamp_bsdf(t, val, lz, on, ldir, _light_half_angle(t, gin, i, Pos, light_kinds)))
+                half = _light_half_angle(t, gin, i, Pos, light_kinds)
+                toons.append(self.lamp_bsdf(t, val, lz, on, ldir, half))
                 # the lamp's irradiance facing it (mean of the colour): what a white Diffuse facing it receives
                 e = t.math("MULTIPLY", t.math("MULTIPLY", att, on),
                            t.vmath("DOT_PRODUCT", gin.outputs[socket_name(i, "color")], (1 / 3, 1 / 3, 1 / 3)))
+                cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", ldir)), 0.0)
+                direct.append((t.vmath("SCALE", gin.outputs[socket_name(i, "color")], scale=t.math(
+                    "MULTIPLY", t.math("MULTIPLY", att, on), cos_n)), t.math("MULTIPLY", e, cos_n)))
                 slots.append((term, ldir, e))
         if world:
             sun_occ = None
@@ -644,6 +696,7 @@ class _Realtime:
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
                 term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
                 world_total = plus(world_total, term)
+                unocc = plus(unocc, self.lit(t, val, lz, 1.0, gin.outputs[f"W{k}_color"]))
                 if bsdfs:
                     # a sun with a shadow cone (W{k}_cone > 0) is its toon in the Shadowed output, one without (suns
                     # standing for the whole world, AO-occluded) stays emission there: a Mix Shader, whose branch a
@@ -657,22 +710,51 @@ class _Realtime:
                     sun_toons.append(mix.outputs[0])
                     e_k = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], (1 / 3, 1 / 3, 1 / 3))
                     world_suns.append((term, gin.outputs[f"W{k}_dir"], e_k, has))
+                    cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", gin.outputs[f"W{k}_dir"])), 0.0)
+                    direct.append((t.vmath("SCALE", gin.outputs[f"W{k}_color"], scale=cos_n),
+                                   t.math("MULTIPLY", e_k, cos_n)))
             if world.get("parts") is not None:
-                sky = self.world_transfer(t, gin, frame, corners, world["parts"])
+                sky_raw = self.world_transfer(t, gin, frame, corners, world["parts"])
+                sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N))
                 world_total = plus(world_total, sky)
-                sun_rest = plus(sun_rest, sky)
-        if not bsdfs or not sun_toons:
+                if bsdfs and SKY_VISIBILITY == "diffuse-all":
+                    # one Diffuse for every light: C = π · (all responses) / (all irradiance), unoccluded exact,
+                    # occluded the response × the visible share of the irradiance Cycles traces; no toons
+                    d_rgb = None
+                    for dv, _ in direct:
+                        d_rgb = plus(d_rgb, dv)
+                    sky_bsdf, _ = self.sky_diffuse(t, gin, N, plus(unocc, sky_raw), world["order"], d_rgb)
+                    toons, sun_toons = [], []
+                elif bsdfs and SKY_VISIBILITY in ("traced", "traced-all"):
+                    d_rgb, d_mean = None, None
+                    for dv, dm in direct:
+                        d_rgb = plus(d_rgb, dv)
+                        d_mean = dm if d_mean is None else t.math("ADD", d_mean, dm)
+                    if SKY_VISIBILITY == "traced-all" or d_rgb is None:
+                        sky_bsdf, _ = self.sky_diffuse(t, gin, N, sky_raw, world["order"], d_rgb)
+                    else:
+                        # "traced": the Diffuse only where no lamp or world sun lights N (it would see them again),
+                        # the AO-occluded emission elsewhere; a factor of exactly 0 or 1, so SVM runs one branch
+                        mix = t.node("ShaderNodeMixShader")
+                        t.link(t.math("GREATER_THAN", d_mean, 0.0), mix.inputs["Fac"])
+                        t.link(self.sky_diffuse(t, gin, N, sky_raw, world["order"])[0], mix.inputs[1])
+                        t.link(emission(sky), mix.inputs[2])
+                        sky_bsdf = mix.outputs[0]
+                else:
+                    sun_rest = plus(sun_rest, sky)
+        if not bsdfs or (not sun_toons and sky_bsdf is None):
             sun_rest = world_total
 
         em = emission(world_total if lamps is None else plus(world_total, lamps))
-        if not toons and not sun_toons:
+        if not toons and not sun_toons and sky_bsdf is None:
             return em, em, em
         # closures in the order of the fetch chain (``_Tree.fetch``: lamps, then world suns, then the SH part):
         # Cycles' SVM compiles an Add Shader's first input with all its dependencies before the second, and a
         # closure late in the chain depends on every earlier fetch, so compiled first it would leave every
         # earlier light's fetched values on the stack until their own closures (out of SVM stack space at 2 suns)
         shadowed = None
-        for cl in toons + sun_toons + [emission(sun_rest)]:
+        rest = [] if sky_bsdf is not None and sun_rest is None else [emission(sun_rest)]
+        for cl in toons + sun_toons + ([] if sky_bsdf is None else [sky_bsdf]) + rest:
             if shadowed is None:
                 shadowed = cl
                 continue
@@ -960,6 +1042,11 @@ LAMP_CONE_MARGIN = math.radians(0.5)
 # EEVEE's "EEVEE Shadowed" output: the world's suns × their visibility read back through Shader to RGB (True) or
 # unshadowed (False); measured in docs/world-light.md ("World suns in EEVEE")
 EEVEE_WORLD_SUN_VISIBILITY = True
+# Cycles' "Shadowed" output: the SH part occluded by a traced, world-weighted visibility ("traced": a Diffuse BSDF,
+# ``_Realtime.sky_diffuse``) or by the scalar AO factor as emission ("ao"); measured in docs/world-light.md
+SKY_VISIBILITY = "ao"
+# the floor of the unoccluded SH irradiance ``sky_diffuse`` divides by, as a fraction of the world's mean irradiance
+SKY_E_FLOOR = 0.05
 # the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
 LAMP_WEIGHT_MIN = 3e-5
 
