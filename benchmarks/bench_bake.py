@@ -165,7 +165,7 @@ def accuracy(args, tmp):
     wall = cpu = float("nan")
     if not (args.work and os.path.isdir(full)):          # --work keeps the bake: a rerun only re-evaluates
         make_tile(scene)
-        res, wall, cpu = bake(scene, full, "ubo2003", args.texels, args.samples)
+        res, wall, cpu = bake(scene, full, args.sampling, args.texels, args.samples)
     if not os.path.isdir(fmf):
         subprocess.run([sys.executable, "-m", "btf_addon", "compress", full, "--method", "fmf",
                         "--components", "8", "--out", fmf], cwd=ROOT, env=_env(), check=True, capture_output=True)
@@ -176,7 +176,7 @@ def accuracy(args, tmp):
         raise SystemExit(r.stderr[-3000:])
     rep = json.loads(r.stdout[r.stdout.index("{"):])
     base, split = interpolation_baseline(full, rep["truth"], args.unmeasured)
-    print(f"btf bake accuracy — bumps tile, {args.texels}² texels, UBO2003 81 × 81, {args.samples} samples per image "
+    print(f"btf bake accuracy — bumps tile, {args.texels}² texels, {args.sampling}, {args.samples} samples per image "
           f"(bake {wall:.0f} s wall, {cpu:.0f} s CPU); truth: {rep['truth_samples']} samples per image")
     print(f"{'source':<10} {'pairs':<11} {'n':>3} {'mean err median':>16} {'max':>8} {'texel rRMSE med':>16} "
           f"{'ΔE2000 med':>11}")
@@ -206,6 +206,7 @@ def main():
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--accuracy", action="store_true")
     p.add_argument("--validate-out", default=None, help="--accuracy: keep the validation folder here")
+    p.add_argument("--sampling", default="ubo2003", help="--accuracy: the bake's plan (ubo2003, ubo2014, …)")
     p.add_argument("--unmeasured", type=int, default=6, help="--accuracy: unmeasured directions per side")
     p.add_argument("--work", default=None,
                    help="--accuracy: keep the bake here; a rerun with the same folder reuses it (re-validates only)")
