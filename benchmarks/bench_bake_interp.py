@@ -42,13 +42,20 @@ def _theta(h):
     return np.arccos(np.clip(h[..., 2], -1, 1))
 
 
+def _mirror_angle(v, l):
+    """Degrees between l and the mirror direction of v about the normal (z)."""
+    return np.degrees(np.arccos(np.clip(-v[..., 0] * l[..., 0] - v[..., 1] * l[..., 1] + v[..., 2] * l[..., 2], -1, 1)))
+
+
 class Candidates:
     """Weightings of measured (view, light) combinations for query pairs ``v, l (N, 3)``: each returns
     ``(view idx (N, K), light idx (N, K), weights (N, K))``."""
 
-    def __init__(self, btf):
+    def __init__(self, btf, data=None):
         self.b = btf
         self.V, self.L = btf.views.vectors, btf.lights.vectors
+        if data is not None:
+            self.means = data[..., :3].mean((2, 3, 4))
 
     def product(self, v, l, cosine=True):
         """``BTF.decode``: barycentric view weights × (cosine-weighted) barycentric light weights."""
@@ -68,7 +75,9 @@ class Candidates:
         """(a) with the marginals kept: the 3 × 3 weights with the product's view and light marginals that
         minimize the entropy-regularized cost (Sinkhorn; ε → ∞ is the product). Cost: the squared angle
         between the half-vectors (``h``) or between their polar angles θ_h (``theta_h``). Where either side
-        is measured the product is kept (the marginals force it anyway)."""
+        is measured the product is kept (the marginals force it anyway). ``refl``: the squared difference of
+        the angles between the light and the view's mirror direction about the normal, combination against
+        query (a Phong-like lobe coordinate)."""
         iv, wv = self.b.views.interp_weights(v)
         il, wl = self.b.lights.interp_weights(l, cosine=True)
         n = len(v)
@@ -78,6 +87,9 @@ class Candidates:
         hq = _unit(v + l)[:, None, None, :]
         if cost == "h":
             c = np.degrees(np.arccos(np.clip((hij * hq).sum(-1), -1, 1))) ** 2
+        elif cost == "refl":
+            c = (_mirror_angle(self.V[iv][:, :, None, :], self.L[il][:, None, :, :])
+                 - _mirror_angle(v, l)[:, None, None]) ** 2
         else:
             c = np.degrees(_theta(hij) - _theta(hq)) ** 2
         K = np.exp(-c / eps_deg2)
@@ -89,6 +101,19 @@ class Candidates:
         keep = (wv.max(1) >= 1 - 1e-9) | (wl.max(1) >= 1 - 1e-9)
         W = np.where(keep[:, None, None], wv[:, :, None] * wl[:, None, :], W)
         return np.repeat(iv, 3, 1), np.tile(il, (1, 3)), W.reshape(n, 9)
+
+    def lobe_transport(self, v, l, model, strength=1.0):
+        """(b) each combination's lobe part (its share ρ of the tile mean by the model) rescaled so that the lobe
+        parts together give the model's lobe at the query; the rest interpolated as now. Texel-independent
+        weights; measured pairs keep the product."""
+        pv, pl, w0 = self.product(v, l)
+        Vk, Lk = self.V[pv], self.L[pl]
+        Mk = self.means[pv, pl]
+        rho = strength * np.clip(model.lobe(Vk, Lk) * Lk[..., 2] / np.maximum(Mk, 1e-9), 0, 1)
+        delta = 1e-3 * self.means.max()         # keeps the ratio continuous where there is no lobe at all
+        r = (strength * model.lobe(v, l) * np.maximum(l[:, 2], 0) + delta) / ((w0 * rho * Mk).sum(1) + delta)
+        w = w0 * ((1 - rho) + rho * r[:, None])
+        return pv, pl, np.where((w0.max(1) >= 1 - 1e-9)[:, None], w0, w)
 
     def hold_h(self, v, l, beta):
         """(a) the view interpolated at a fixed half-vector: view vertex v_i is paired with the light
@@ -109,8 +134,74 @@ class Candidates:
         return (pv, np.where(keep[:, None], pl, il.reshape(n, 9)), np.where(keep[:, None], w0, W.reshape(n, 9)))
 
 
-def candidates(c):
-    return [
+class LobeModel:
+    """(b) the tile mean's cosine-free value as a floor plus a lobe: y = F(v, l) · c + [D0(θ_h) + D1(θ_h)
+    (1 − cos θ_d)⁵] / (4 cos θ_v cos θ_l), D0, D1 piecewise linear in θ_h (knots every ``step``°, a
+    second-difference penalty ``lam``), F a few smooth floor terms; linear least squares on every measured
+    pair's spatial mean."""
+
+    def __init__(self, step=4.0, lam=1.0):
+        self.step, self.lam = step, lam
+
+    def _design(self, v, l):
+        h = _unit(v + l)
+        g = int(np.ceil(90 / self.step)) + 1
+        f = np.degrees(_theta(h)) / self.step
+        i0 = np.clip(np.floor(f).astype(int), 0, g - 2)
+        t = f - i0
+        fr = (1 - np.clip((h * l).sum(-1), 0, 1)) ** 5
+        geo = 1.0 / (4 * np.maximum(v[..., 2], 0.05) * np.maximum(l[..., 2], 0.05))
+        idx = np.stack([i0, i0 + 1, g + i0, g + i0 + 1], -1)
+        wt = np.stack([1 - t, t, (1 - t) * fr, t * fr], -1) * geo[..., None]
+        cv, cl = v[..., 2], l[..., 2]
+        sv, sl = np.sqrt(np.maximum(1 - cv ** 2, 0)), np.sqrt(np.maximum(1 - cl ** 2, 0))
+        cd = (v[..., 0] * l[..., 0] + v[..., 1] * l[..., 1]) / np.maximum(sv * sl, 1e-9) * sv * sl
+        F = np.stack([np.ones_like(cv), cv, cl, cv * cl, cv ** 2, cl ** 2, cd, cd ** 2, sv ** 4, sl ** 4,
+                      sv ** 2 * sl ** 2 * cd], -1)
+        return idx, wt, 2 * g, F
+
+    def fit(self, v, l, y):
+        idx, wt, G, F = self._design(v, l)
+        A = np.zeros((len(y), G + F.shape[1]))
+        for k in range(idx.shape[-1]):
+            np.add.at(A, (np.arange(len(y)), idx[:, k]), wt[:, k])
+        A[:, G:] = F
+        g = G // 2
+        R = np.zeros((2 * (g - 2), A.shape[1]))
+        for off in (0, g):
+            for r in range(g - 2):
+                R[(off // g) * (g - 2) + r, off + r:off + r + 3] = (1, -2, 1)
+        sol = np.linalg.lstsq(np.vstack([A, self.lam * R]), np.r_[y, np.zeros(len(R))], rcond=None)[0]
+        self.D, self.c = sol[:G], sol[G:]
+        return self
+
+    def lobe(self, v, l):
+        idx, wt, _, _ = self._design(v, l)
+        return np.maximum((self.D[idx] * wt).sum(-1), 0.0)
+
+    def total(self, v, l):
+        idx, wt, _, F = self._design(v, l)
+        return (self.D[idx] * wt).sum(-1) + F @ self.c
+
+
+def lobe_model(btf, data, step=4.0, lam=1.0, folds=5):
+    """The model fitted to every measured pair's spatial mean, and its k-fold cross-validated relative error."""
+    vi, li = (a.ravel() for a in np.meshgrid(np.arange(btf.n_views), np.arange(btf.n_lights), indexing="ij"))
+    v, l = btf.views.vectors[vi], btf.lights.vectors[li]
+    y = data[..., :3].mean((2, 3, 4)).ravel() / l[:, 2]
+    fold = np.random.default_rng(0).integers(0, folds, len(y))
+    err = np.empty(len(y))
+    for k in range(folds):
+        m = LobeModel(step, lam).fit(v[fold != k], l[fold != k], y[fold != k])
+        err[fold == k] = np.abs(m.total(v[fold == k], l[fold == k]) / y[fold == k] - 1)
+    return LobeModel(step, lam).fit(v, l, y), err
+
+
+def candidates(c, model=None):
+    extra = [] if model is None else [
+        ("lobe model, lobe part transported", lambda v, l: c.lobe_transport(v, l, model)),
+        ("lobe model, half the lobe part transported", lambda v, l: c.lobe_transport(v, l, model, 0.5))]
+    return extra + [
         ("plain barycentric (before issue 22 item 4)", lambda v, l: c.product(v, l, cosine=False)),
         ("cosine-weighted product (BTF.decode now)", c.product),
         ("half-vector kernel σ 15°", lambda v, l: c.h_kernel(v, l, 15)),
@@ -119,6 +210,9 @@ def candidates(c):
         ("coupling, h cost, ε 30 deg²", lambda v, l: c.coupling(v, l, 30)),
         ("coupling, θ_h cost, ε 100 deg²", lambda v, l: c.coupling(v, l, 100, "theta_h")),
         ("coupling, θ_h cost, ε 10 deg²", lambda v, l: c.coupling(v, l, 10, "theta_h")),
+        ("coupling, mirror-angle cost, ε 1000 deg²", lambda v, l: c.coupling(v, l, 1000, "refl")),
+        ("coupling, mirror-angle cost, ε 300 deg²", lambda v, l: c.coupling(v, l, 300, "refl")),
+        ("coupling, mirror-angle cost, ε 100 deg²", lambda v, l: c.coupling(v, l, 100, "refl")),
         ("hold h, β 0.25", lambda v, l: c.hold_h(v, l, 0.25)),
         ("hold h, β 0.5", lambda v, l: c.hold_h(v, l, 0.5)),
     ]
@@ -182,15 +276,19 @@ def main():
     args = p.parse_args()
     btf = read_native(args.bake)
     data = np.asarray(btf.data, np.float64)
-    c = Candidates(btf)
-    out = {"bake": os.path.abspath(args.bake), "load_average": os.getloadavg(), "truths": {}}
+    c = Candidates(btf, data)
+    model, cv_err = lobe_model(btf, data)
+    print(f"lobe model (b): 5-fold cross-validated relative error of the measured spatial means: median "
+          f"{100 * np.median(cv_err):.2f} %, 95th percentile {100 * np.percentile(cv_err, 95):.2f} %")
+    out = {"bake": os.path.abspath(args.bake), "load_average": os.getloadavg(), "truths": {},
+           "lobe_model_cv_rel_err": {"median": float(np.median(cv_err)), "p95": float(np.percentile(cv_err, 95))}}
     for tdir in args.truth:
         truth = read_native(tdir)
         print(f"\n{tdir}: {truth.n_views} views × {truth.n_lights} lights; bake {btf.n_views} × {btf.n_lights}")
         print(f"{'candidate':44} {'n':>3} {'median':>7} {'max':>7} {'>5%':>4} {'rRMSE':>6} | light only  | "
               f"view only   | view and light | measured")
         res = {}
-        for name, scheme in candidates(c):
+        for name, scheme in candidates(c, model):
             rows = score(btf, data, truth, scheme)
             s = summary(rows)
             res[name] = {"summary": s, "rows": rows}
