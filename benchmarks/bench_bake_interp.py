@@ -6,7 +6,8 @@ and its Cycles truths (issue 22: the unmeasured-pair maximum).
 
 ``WORK`` is a ``bench_bake.py --accuracy --work WORK`` folder (its bake ``full`` and the truths ``btf validate``
 rendered into ``--validate-out``). Every candidate weights the 3 × 3 measured (view, light) combinations the
-barycentric view and light weights pick (``hold h``: 3 views × 3 lights of its own per view) and is evaluated
+barycentric view and light weights pick (``hold h``: 3 views × 3 lights of its own per view) — by the
+half-vector or mirror direction (the issue's idea a) or through a lobe model of the tile mean (idea b) — and is evaluated
 on the same bake and truth with the metrics of ``btf validate`` (``capture.bake.pair_errors``: spatial-mean
 error, per-texel relative RMSE), split by what is interpolated. Measured pairs: every candidate keeps the
 weights of ``BTF.decode`` where both directions are measured (checked: the figures are the same).
