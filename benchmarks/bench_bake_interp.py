@@ -7,9 +7,9 @@ and its Cycles truths (issue 22: the unmeasured-pair maximum).
 ``WORK`` is a ``bench_bake.py --accuracy --work WORK`` folder (its bake ``full`` and the truths ``btf validate``
 rendered into ``--validate-out``). Every candidate weights the 3 × 3 measured (view, light) combinations the
 barycentric view and light weights pick (``hold h``: 3 views × 3 lights of its own per view) — by the
-half-vector or mirror direction (the issue's idea a) or through a lobe model of the tile mean (idea b) — and is evaluated
-on the same bake and truth with the metrics of ``btf validate`` (``capture.bake.pair_errors``: spatial-mean
-error, per-texel relative RMSE), split by what is interpolated. Measured pairs: every candidate keeps the
+half-vector or mirror direction (the issue's idea a) or through a lobe model of the tile mean (idea b) —
+and is evaluated on the same bake and truth with the metrics of ``btf validate`` (``capture.bake.pair_errors``:
+spatial-mean error, per-texel relative RMSE), split by what is interpolated. Measured pairs: every candidate keeps the
 weights of ``BTF.decode`` where both directions are measured (checked: the figures are the same).
 
 A truth direction counts as measured when it is within 0.01° of one of the bake's, so a bake of another plan
@@ -272,7 +272,8 @@ def coupling_range(btf, data, truth, iv, il):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--bake", required=True, help="the baked BTF (bench_bake.py --accuracy --work WORK: WORK/full)")
-    p.add_argument("--truth", action="append", required=True, help="a truth BTF (WORK/<validate-out>/truth); repeatable")
+    p.add_argument("--truth", action="append", required=True,
+                   help="a truth BTF (WORK/<validate-out>/truth); repeatable")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     btf = read_native(args.bake)
@@ -297,8 +298,8 @@ def main():
             print(f"{name:44} {s['n']:>3} {100 * s['mean_rel'][0]:6.2f}% {100 * s['mean_rel'][1]:6.2f}% "
                   f"{s['over_5pct']:>4} {100 * s['texel_rel_rmse_median']:5.2f}% | {f(s['light only'])} | "
                   f"{f(s['view only'])} | {f(s['view and light'])}    | {f(s['measured'])}")
-        worst = sorted((r for r in res["cosine-weighted product (BTF.decode now)"]["rows"] if r["class"] == "view and light"),
-                       key=lambda r: -r["mean_rel"])[:3]
+        now = res["cosine-weighted product (BTF.decode now)"]["rows"]
+        worst = sorted((r for r in now if r["class"] == "view and light"), key=lambda r: -r["mean_rel"])[:3]
         for r in worst:
             lo, hi, now = coupling_range(btf, data, truth, r["iv"], r["il"])
             print(f"  worst pair view {truth.views.degrees[r['iv']].round(1).tolist()} light "
