@@ -188,6 +188,9 @@ def main(argv=None):
     p.add_argument("--shadows", action="store_true",
                    help="add Cycles and EEVEE columns with shadows (build_realtime_material(lamp_shadows=True): lamp "
                         "shadows, and in Cycles the world suns' shadows), a sun-lamp-only world, and the cost rows")
+    p.add_argument("--sky-visibility", default=None, choices=("ao", "traced", "diffuse-all", "split"),
+                   help="Cycles' Shadowed output: how the SH part is occluded (nodegroups.realtime.SKY_VISIBILITY; "
+                        "default: the module's)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -200,6 +203,10 @@ def main(argv=None):
     from btf_addon.render import factor_images as fi, reference as ref, worldlight as W, envmap
     load_extension()
     mods = {m: importlib.import_module(f"btf_material.shaders.{m}") for m in ("scene", "nodegroups", "world_light")}
+    realtime = importlib.import_module("btf_material.shaders.nodegroups.realtime")
+    if args.sky_visibility:
+        realtime.SKY_VISIBILITY = args.sky_visibility
+    print(f"Cycles' Shadowed output: sky visibility {realtime.SKY_VISIBILITY!r}")
     tmp = tempfile.mkdtemp(prefix="btf-bench-world-")
     load_methods()
     fdir = os.path.join(tmp, "fmf")

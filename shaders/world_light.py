@@ -372,6 +372,17 @@ def set_inputs(node, wl):
         from ..btf_addon.render.worldlight import EEVEE_SUN_SHARE_MIN
         node.inputs["EEVEE Sun Shadow"].default_value = \
             1.0 if not wl.sun_ao and wl.sun_share() >= EEVEE_SUN_SHARE_MIN else 0.0
+    if node.inputs.get("Sky E0") is not None:
+        # the remainder's order-2 SH for the traced sky's unoccluded irradiance (nodegroups.realtime.sky_split)
+        from ..btf_addon.render.worldlight import band2_matrices
+        irr = wl.irradiance_sh()
+        node.inputs["Sky E0"].default_value = tuple(float(v) for v in irr[0]) + (1.0,)
+        vec = irr[[3, 1, 2]]
+        S = band2_matrices(irr)
+        for c, ch in enumerate("rgb"):
+            node.inputs[f"Sky E1_{ch}"].default_value = tuple(float(v) for v in vec[:, c])
+            for r in range(3):
+                node.inputs[f"Sky E2_{ch}{r}"].default_value = tuple(float(v) for v in S[c, r])
     sh = np.asarray(wl.sh, dtype=np.float64)
     if node.inputs.get("SH0") is not None:
         node.inputs["SH0"].default_value = tuple(float(v) for v in sh[0]) + (1.0,)

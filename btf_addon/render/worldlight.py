@@ -178,6 +178,9 @@ class WorldLight:
     sun_cone: np.ndarray | None = None
     sun_q: np.ndarray | None = None
     sun_ring: np.ndarray | None = None
+    # the remainder's SH of order 2 whatever ``sh``'s order (9, 3): its irradiance, which the traced sky divides by
+    # (``nodegroups.realtime._Realtime.sky_split``), is within ~1 % at order 2 where order 1 errs by a few %
+    irr_sh: np.ndarray | None = None
 
     @property
     def n_suns(self):
@@ -212,7 +215,8 @@ class WorldLight:
                 "notes": list(self.notes), "sun_ao": bool(self.sun_ao),
                 **({} if self.sun_cone is None else {"sun_cone": np.asarray(self.sun_cone).tolist(),
                                                       "sun_q": np.asarray(self.sun_q).tolist(),
-                                                      "sun_ring": np.asarray(self.sun_ring).tolist()})}
+                                                      "sun_ring": np.asarray(self.sun_ring).tolist()}),
+                **({} if self.irr_sh is None else {"irr_sh": np.asarray(self.irr_sh).tolist()})}
 
     @classmethod
     def from_dict(cls, d):
@@ -225,10 +229,20 @@ class WorldLight:
                    np.asarray(d["sh"], dtype=np.float64).reshape(-1, 3),
                    math.inf if d.get("threshold") is None else float(d["threshold"]),
                    list(d.get("notes", [])), {}, float("nan") if d.get("error") is None else float(d["error"]),
-                   bool(d.get("sun_ao", False)), **cones)
+                   bool(d.get("sun_ao", False)), **cones,
+                   irr_sh=None if d.get("irr_sh") is None else np.asarray(d["irr_sh"], dtype=np.float64).reshape(9, 3))
+
+    def irradiance_sh(self):
+        """(9, 3): the remainder's order-2 SH for its irradiance (``irr_sh``, else ``sh`` padded with zeros)."""
+        if self.irr_sh is not None:
+            return np.asarray(self.irr_sh, dtype=np.float64)
+        out = np.zeros((9, 3))
+        sh = np.asarray(self.sh, dtype=np.float64)[:9]
+        out[:len(sh)] = sh
+        return out
 
     def nbytes(self):
-        return int(self.sun_dirs.size + self.sun_rgb.size + self.sh.size) * 4
+        return int(self.sun_dirs.size + self.sun_rgb.size + self.sh.size + (0 if self.irr_sh is None else 27)) * 4
 
     def sun_share(self):
         """The suns' share of the split's irradiance on a surface facing their power-weighted mean direction
@@ -279,7 +293,8 @@ def split_world(env, n_suns, sh_order, threshold, cones=True):
         dirs, power, rest = np.zeros((0, 3)), np.zeros((0, 3)), env
         threshold = math.inf
     sh = np.einsum("hwn,hwc->nc", _pixel_sh(rest.shape[0], rest.shape[1], sh_order), rest)
-    wl = WorldLight(dirs, power, sh, float(threshold))
+    irr = sh[:9] if sh_order >= 2 else np.einsum("hwn,hwc->nc", _pixel_sh(rest.shape[0], rest.shape[1], 2), rest)
+    wl = WorldLight(dirs, power, sh, float(threshold), irr_sh=irr)
     if cones:
         with_sun_cones(wl, env)
     return wl

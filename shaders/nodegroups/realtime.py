@@ -459,7 +459,7 @@ class _Realtime:
             scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
         return t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), color)
 
-    def lamp_bsdf(self, t, val, lz, on, ldir, half_angle):
+    def lamp_bsdf(self, t, val, lz, on, ldir, half_angle, minus=None):
         """A Diffuse Toon BSDF standing for one lamp slot, so that Cycles traces the lamp's shadow itself
         (Cycles 5.0 has no ray-cast shader node).
 
@@ -481,6 +481,9 @@ class _Realtime:
         if not self.m["cosine_included"]:
             scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
         v = t.vmath("SCALE", val, scale=scale)
+        if minus is not None:
+            # what the traced sky's Diffuse receives from this lamp already (``sky_split``)
+            v = t.vmath("MAXIMUM", t.vmath("SUBTRACT", v, minus), (0.0, 0.0, 0.0))
         vbar = t.vmath("DOT_PRODUCT", v, (1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0))
         # 4 sin²(a/2) ≥ W / v̄ (Blender's Divide gives 0 for v̄ = 0 and Sqrt 0 below 0: no cone widening, C = 0)
         need = t.math("MULTIPLY", t.math("ARCSINE", t.math("MINIMUM", t.math("SQRT", t.math(
@@ -495,7 +498,7 @@ class _Realtime:
         t.link(t.vmath("NORMALIZE", ldir), toon.inputs["Normal"])
         return toon.outputs[0]
 
-    def world_sun_bsdf(self, t, gin, k, val, lz):
+    def world_sun_bsdf(self, t, gin, k, val, lz, minus=None):
         """World sun k as a Diffuse Toon BSDF (Cycles' Shadowed output), the world-sun twin of ``lamp_bsdf``.
 
         Cycles lights a toon from the world too (its importance map, with shadow rays and MIS), so a toon
@@ -511,7 +514,10 @@ class _Realtime:
         scale = t.math("GREATER_THAN", lz, 0.0)
         if not self.m["cosine_included"]:
             scale = t.math("MULTIPLY", scale, t.math("MAXIMUM", lz, 0.0))
-        vg = t.vmath("MULTIPLY", t.vmath("SCALE", val, scale=scale), gin.outputs[f"W{k}_gain"])
+        vs = t.vmath("SCALE", val, scale=scale)
+        if minus is not None:
+            vs = t.vmath("MAXIMUM", t.vmath("SUBTRACT", vs, minus), (0.0, 0.0, 0.0))
+        vg = t.vmath("MULTIPLY", vs, gin.outputs[f"W{k}_gain"])
         vbar = t.vmath("DOT_PRODUCT", vg, (1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0))
         need = t.math("MULTIPLY", t.math("ARCSINE", t.math("MINIMUM", t.math("SQRT", t.math(
             "DIVIDE", LAMP_WEIGHT_MIN / 4.0, vbar)), 1.0)), 2.0)
@@ -583,18 +589,21 @@ class _Realtime:
         # response of a normal facing down went negative in blue (the red-brown crescent under the sphere)
         return t.vmath("MAXIMUM", t.vmath("SCALE", total, scale=1.0 / math.pi), (0.0, 0.0, 0.0))
 
-    def sh_irradiance_rgb(self, t, gin, n, order):
+    def sh_irradiance_rgb(self, t, gin, n, order, prefix=None):
         """The SH remainder's irradiance on a surface of normal ``n``, per colour (vector socket):
-        ``π c00 Y00 + 2π/3 Y1 (n · c1) + π/4 nᵀ S n`` (``world_irradiance``'s bands, not averaged over colour)."""
-        e = t.vmath("SCALE", gin.outputs["SH0"], scale=math.pi * 0.28209479177387814)
+        ``π c00 Y00 + 2π/3 Y1 (n · c1) + π/4 nᵀ S n`` (``world_irradiance``'s bands, not averaged over colour).
+        ``prefix`` "Sky E": from the order-2 inputs ``Sky E0``, ``Sky E1_c``, ``Sky E2_cr`` (``irr_sh``) instead of
+        the transfer's SH inputs."""
+        n0, n1, n2 = ("SH0", "SH1_", "SH2_") if prefix is None else (f"{prefix}0", f"{prefix}1_", f"{prefix}2_")
+        e = t.vmath("SCALE", gin.outputs[n0], scale=math.pi * 0.28209479177387814)
         if order >= 1:
             k1 = 2 * math.pi / 3 * 0.4886025119029199
             e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(
-                *(t.vmath("DOT_PRODUCT", n, gin.outputs[f"SH1_{ch}"]) for ch in "rgb")), scale=k1))
+                *(t.vmath("DOT_PRODUCT", n, gin.outputs[f"{n1}{ch}"]) for ch in "rgb")), scale=k1))
         if order >= 2:
             q = []
             for ch in "rgb":
-                Sn = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"SH2_{ch}{r}"], n) for r in range(3)))
+                Sn = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"{n2}{ch}{r}"], n) for r in range(3)))
                 q.append(t.vmath("DOT_PRODUCT", n, Sn))
             e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(*q), scale=math.pi / 4))
         return e
@@ -621,6 +630,47 @@ class _Realtime:
         t.link(col, dif.inputs["Color"])
         t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
         return dif.outputs[0], col
+
+    def response_per_cos(self, t, val, lz, on):
+        """``v / cos`` (vector socket): a light's response per unit of the irradiance a Diffuse facing N would take
+        from it (``v`` as the toons weight it, cos = the light's local z), and 1e6 where the light is off or below
+        N's horizon (it bounds nothing there)."""
+        lit = t.math("MULTIPLY", on, t.math("GREATER_THAN", lz, 1e-4))
+        if self.m["cosine_included"]:
+            r = t.vmath("SCALE", val, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", lz, 1e-4)))
+        else:
+            r = val
+        return t.vmath("ADD", t.vmath("SCALE", r, scale=lit), t.vmath("SCALE", (1e6, 1e6, 1e6),
+                                                                          scale=t.math("SUBTRACT", 1.0, lit)))
+
+    def sky_split(self, t, gin, N, sky, order, bounds):
+        """(Diffuse BSDF, its colour C', the rest of the SH response): the SH part with a traced, world-weighted
+        visibility (Cycles' Shadowed output, ``SKY_VISIBILITY`` "split").
+
+        Cycles lights a Diffuse BSDF of colour C from the world by its importance map, with shadow rays:
+        ``C/π · E_vis(n)``. With ``C = π · sky / E_SH(n)`` (E_SH the remainder's unoccluded irradiance from the same
+        SH data, ``sh_irradiance_rgb``) it returns ``sky`` unoccluded and ``sky · E_vis / E_SH`` occluded: the
+        visible share of the sky's irradiance, not of the hemisphere's solid angle (the AO node's). The Diffuse
+        also receives every lamp and world sun, ``C/π · cos · E · V`` each, which their toons light already, and
+        Cycles cannot subtract it with a toon of negative colour (it clamps a closure's weight at 0,
+        ``bsdf_alloc``; measured: 0). So each toon's colour is lowered by exactly that (``minus`` of
+        ``lamp_bsdf`` / ``world_sun_bsdf``: ``v − C' cos``), which needs ``C' cos ≤ v``: the Diffuse takes
+        ``C' = min(C, v_k / cos_k)`` over the lights (``bounds``, ``response_per_cos``), and the rest of the
+        response, ``sky − C' E_SH / π``, stays AO-occluded emission. For a Lambertian BTF ``v_k / cos_k`` = C:
+        all of it traced. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings
+        negative below a sharp horizon and C would blow up there."""
+        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
+        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
+        e = t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+        col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
+        for b in bounds:
+            col = t.vmath("MINIMUM", col, b)
+        dif = t.node("ShaderNodeBsdfDiffuse")
+        t.link(col, dif.inputs["Color"])
+        t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
+        rest = t.vmath("MAXIMUM", t.vmath("SUBTRACT", sky, t.vmath("SCALE", t.vmath("MULTIPLY", col, e),
+                                                                     scale=1.0 / math.pi)), (0.0, 0.0, 0.0))
+        return dif.outputs[0], col, rest
 
     def world_ao(self, t, gin, N):
         """The world's occlusion factor ``1 − f + f·AO`` (f = the "World AO" input, 0 turns it off): one Ambient
@@ -651,9 +701,12 @@ class _Realtime:
         # what the traced sky's Diffuse must not see again (``sky_toon``): (direction, half-angle, gain, ring, cone, on)
         # the lamps' and world suns' unoccluded irradiance on N (per colour, mean), which the traced sky's Diffuse
         # sees too (``sky_diffuse``)
-        direct, sky_bsdf = [], None
+        direct, sky_bsdf, sun_rest_bsdf = [], None, None
         # every light's unoccluded response (lamps, world suns, SH part): the "diffuse-all" Diffuse's numerator
         unocc = None
+        # "split": the SH part's traced Diffuse, below which every lamp and world sun toon is lowered (``sky_split``)
+        split = bool(bsdfs and world and world.get("parts") is not None and SKY_VISIBILITY == "split")
+        deferred, bounds = [], []
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
@@ -677,7 +730,13 @@ class _Realtime:
             unocc = plus(unocc, term)
             if bsdfs:
                 half = _light_half_angle(t, gin, i, Pos, light_kinds)
-                toons.append(self.lamp_bsdf(t, val, lz, on, ldir, half))
+                if split:
+                    # built once the Diffuse's colour is known (``sky_split``)
+                    deferred.append(("lamp", len(toons), (val, lz, on, ldir, half)))
+                    bounds.append(self.response_per_cos(t, val, lz, on))
+                    toons.append(None)
+                else:
+                    toons.append(self.lamp_bsdf(t, val, lz, on, ldir, half))
                 # the lamp's irradiance facing it (mean of the colour): what a white Diffuse facing it receives
                 e = t.math("MULTIPLY", t.math("MULTIPLY", att, on),
                            t.vmath("DOT_PRODUCT", gin.outputs[socket_name(i, "color")], (1 / 3, 1 / 3, 1 / 3)))
@@ -706,7 +765,11 @@ class _Realtime:
                     mix = t.node("ShaderNodeMixShader")
                     t.link(has, mix.inputs["Fac"])
                     t.link(emission(term), mix.inputs[1])
-                    t.link(self.world_sun_bsdf(t, gin, k, val, lz), mix.inputs[2])
+                    if split:
+                        deferred.append(("sun", mix, (k, val, lz)))
+                        bounds.append(self.response_per_cos(t, val, lz, has))
+                    else:
+                        t.link(self.world_sun_bsdf(t, gin, k, val, lz), mix.inputs[2])
                     sun_toons.append(mix.outputs[0])
                     e_k = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], (1 / 3, 1 / 3, 1 / 3))
                     world_suns.append((term, gin.outputs[f"W{k}_dir"], e_k, has))
@@ -717,7 +780,23 @@ class _Realtime:
                 sky_raw = self.world_transfer(t, gin, frame, corners, world["parts"])
                 sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N))
                 world_total = plus(world_total, sky)
-                if bsdfs and SKY_VISIBILITY == "diffuse-all":
+                if split:
+                    sky_bsdf, cprime, rest = self.sky_split(t, gin, N, sky_raw, world["order"], bounds)
+                    for kind, where, args in deferred:
+                        if kind == "lamp":
+                            val, lz, on, ldir, half = args
+                            minus = t.vmath("SCALE", cprime, scale=t.math("MULTIPLY", on, t.math("MAXIMUM", lz, 0.0)))
+                            toons[where] = self.lamp_bsdf(t, val, lz, on, ldir, half, minus)
+                        else:
+                            k, val, lz = args
+                            minus = t.vmath("SCALE", cprime, scale=t.math("MAXIMUM", lz, 0.0))
+                            t.link(self.world_sun_bsdf(t, gin, k, val, lz, minus), where.inputs[2])
+                    # the rest of the response, AO-occluded; a factor of exactly 0 (none left) skips it and its AO rays
+                    mix = t.node("ShaderNodeMixShader")
+                    t.link(t.math("GREATER_THAN", t.vmath("DOT_PRODUCT", rest, (1.0, 1.0, 1.0)), 0.0), mix.inputs["Fac"])
+                    t.link(emission(t.vmath("SCALE", rest, scale=self.world_ao(t, gin, N))), mix.inputs[2])
+                    sun_rest_bsdf = mix.outputs[0]
+                elif bsdfs and SKY_VISIBILITY == "diffuse-all":
                     # one Diffuse for every light: C = π · (all responses) / (all irradiance), unoccluded exact,
                     # occluded the response × the visible share of the irradiance Cycles traces; no toons
                     d_rgb = None
@@ -754,7 +833,8 @@ class _Realtime:
         # earlier light's fetched values on the stack until their own closures (out of SVM stack space at 2 suns)
         shadowed = None
         rest = [] if sky_bsdf is not None and sun_rest is None else [emission(sun_rest)]
-        for cl in toons + sun_toons + ([] if sky_bsdf is None else [sky_bsdf]) + rest:
+        for cl in toons + sun_toons + ([] if sky_bsdf is None else [sky_bsdf]) + rest + \
+                ([] if sun_rest_bsdf is None else [sun_rest_bsdf]):
             if shadowed is None:
                 shadowed = cl
                 continue
@@ -914,6 +994,13 @@ class _Realtime:
                     for ch in "rgb":
                         for r in range(3):
                             ng.interface.new_socket(f"SH2_{ch}{r}", in_out="INPUT", socket_type="NodeSocketVector")
+                # the remainder's order-2 SH for its unoccluded irradiance (``sky_split``, ``WorldLight.irr_sh``)
+                s = ng.interface.new_socket("Sky E0", in_out="INPUT", socket_type="NodeSocketColor")
+                s.default_value = (0.0, 0.0, 0.0, 1.0)
+                for ch in "rgb":
+                    ng.interface.new_socket(f"Sky E1_{ch}", in_out="INPUT", socket_type="NodeSocketVector")
+                    for r in range(3):
+                        ng.interface.new_socket(f"Sky E2_{ch}{r}", in_out="INPUT", socket_type="NodeSocketVector")
             s = ng.interface.new_socket("World AO", in_out="INPUT", socket_type="NodeSocketFloat")
             s.default_value = 1.0
             s = ng.interface.new_socket("AO Distance", in_out="INPUT", socket_type="NodeSocketFloat")
@@ -1042,9 +1129,12 @@ LAMP_CONE_MARGIN = math.radians(0.5)
 # EEVEE's "EEVEE Shadowed" output: the world's suns × their visibility read back through Shader to RGB (True) or
 # unshadowed (False); measured in docs/world-light.md ("World suns in EEVEE")
 EEVEE_WORLD_SUN_VISIBILITY = True
-# Cycles' "Shadowed" output: the SH part occluded by a traced, world-weighted visibility ("traced": a Diffuse BSDF,
-# ``_Realtime.sky_diffuse``) or by the scalar AO factor as emission ("ao"); measured in docs/world-light.md
-SKY_VISIBILITY = "ao"
+# Cycles' "Shadowed" output: how the SH part is occluded. "split" (``_Realtime.sky_split``): a Diffuse BSDF traced
+# under the world for the part of the response the lamp and sun toons can give up, the rest by the AO factor;
+# "traced": a Diffuse BSDF (``sky_diffuse``) only where no lamp or world sun lights N, else AO; "diffuse-all": one
+# Diffuse for every light (no toons); "ao": the scalar AO factor on an emission. Measured in docs/world-light.md
+# ("Occlusion of the SH part"): split has the least bias with lamps and world suns, at more noise at 16 spp
+SKY_VISIBILITY = "split"
 # the floor of the unoccluded SH irradiance ``sky_diffuse`` divides by, as a fraction of the world's mean irradiance
 SKY_E_FLOOR = 0.05
 # the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
