@@ -342,3 +342,77 @@ def test_sun_share_is_the_suns_part_of_the_irradiance_facing_them():
     wl = W.WorldLight(np.array([[0.0, 0.0, 1.0]]), np.full((1, 3), 2.0), sh)
     assert abs(wl.sun_share() - 2.0 / (2.0 + 0.5 * math.pi)) < 1e-6
     assert W.WorldLight(np.zeros((0, 3)), np.zeros((0, 3)), sh).sun_share() == 0.0
+
+
+def _sky_occlusion(size):
+    """(surface, floor, cosine-weighted occluded fraction of each pixel's hemisphere) of the sphere+floor scene:
+    the reference's geometry, 256 directions."""
+    o, d = ref.camera_rays(parse_camera(CAM), size)
+    hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
+    floor = hit & (np.abs(P[:, 2] - ref.FLOOR_Z) < 1e-9)
+    dirs = W.fibonacci_sphere(256)
+    occl = np.zeros(len(hit))
+    for k in np.flatnonzero(hit):
+        c = dirs @ F[k, 2]
+        up = c > 0
+        b = ref.scene_occluded("sphere+floor", np.broadcast_to(P[k], (int(up.sum()), 3)), dirs[up],
+                               np.full(int(up.sum()), np.inf))
+        occl[k] = (c[up] * b).sum() / c[up].sum()
+    shape = (size[1], size[0])
+    return hit.reshape(shape), floor.reshape(shape), occl.reshape(shape)
+
+
+@pytest.mark.bpy
+def test_traced_sky_darkens_the_contact_ring_as_the_reference(bpy, ext, sample, tmp_path):
+    """A sphere on a floor under a soft HDRI (SH 2, no sun, no lamp): Cycles' Shadowed output occludes the SH part by
+    a Diffuse BSDF traced under the world (``SKY_VISIBILITY`` "split", ``_Realtime.sky_split``). The floor's ring
+    near the contact (15–60 % of its cosine-weighted hemisphere hidden by the sphere) is as much darker than the open
+    floor as the reference says, nearer to it than the scalar AO factor ("ao"), and the surface error is lower."""
+    RT = _mod("nodegroups.realtime")
+    assert RT.SKY_VISIBILITY == "split"
+    size = (24, 24)
+    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
+    p = tmp_path / "soft.exr"
+    write_exr(p, env)
+    wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
+    hit, floor, occl = _sky_occlusion(size)
+    ring, open_ = floor & (occl > 0.15) & (occl < 0.6), floor & (occl < 0.05)
+    assert ring.sum() >= 10 and open_.sum() >= 15
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
+    img, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="sky_traced")
+    try:
+        RT.SKY_VISIBILITY = "ao"
+        ao, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="sky_ao")
+    finally:
+        RT.SKY_VISIBILITY = "split"
+    r_ref, r_img, r_ao = (float(x[ring].mean() / x[open_].mean()) for x in (truth, img, ao))
+    e, e_ao = rel_rmse(img, truth, hit), rel_rmse(ao, truth, hit)
+    print(f"FIG traced sky, soft HDRI, Cycles {size[0]}² 16 spp: contact ring / open floor {r_img:.3f}, reference "
+          f"{r_ref:.3f}, AO {r_ao:.3f} ({ring.sum()} / {open_.sum()} px); surface {e:.4f}, AO {e_ao:.4f}")
+    assert r_ref < 0.9 and abs(r_img - r_ref) < 0.06 and abs(r_img - r_ref) < abs(r_ao - r_ref)
+    assert e < e_ao
+
+
+@pytest.mark.bpy
+def test_traced_sky_lights_an_open_plane_as_the_emission_path(bpy, ext, sample, tmp_path):
+    """A plane under a sun lamp and a soft HDRI, nothing occluding: the Shadowed output (the traced sky's Diffuse,
+    which Cycles lights by the world and the lamp, and the lamp's toon lowered by what the Diffuse takes from the
+    lamp) equals the emission path within noise: the lamp is not counted twice and no colour is clamped."""
+    assert _mod("nodegroups.realtime").SKY_VISIBILITY == "split"
+    size = (N, N)
+    inside = _plane_interior(size)
+    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
+    p = tmp_path / "soft.exr"
+    write_exr(p, env)
+    wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
+    img, mat = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, tag="sky_plane")
+    grp = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
+    assert any(n.bl_idname == "ShaderNodeBsdfDiffuse" for n in grp.node_tree.nodes)
+    flat, _ = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, lamp_shadows=False,
+                      tag="sky_plane_flat")
+    inside = flat.max(axis=2) > 0
+    e = rel_rmse(img, flat, inside)
+    bias = float(img[inside].mean() / flat[inside].mean()) - 1.0
+    print(f"FIG traced sky plane, sun lamp + soft HDRI (64 spp): vs the emission path {e:.4f}, mean {bias:+.4f}")
+    # measured (8², 64 spp): 0.3 % per pixel, mean −0.03 %; with the lamp counted twice the mean was +50 %
+    assert e < 0.03 and abs(bias) < 0.01
