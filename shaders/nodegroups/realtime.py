@@ -864,6 +864,27 @@ class _Realtime:
                     "ADD", t.math("SUBTRACT", 1.0, f), t.math("MULTIPLY", f, v))))
         else:
             seen = world_total
+        if EEVEE_SKY_VISIBILITY == "shader-to-rgb" and sky is not None:
+            # EEVEE's own occlusion of its world light (its horizon scan on its probe) read back: a white Diffuse on
+            # N through Shader to RGB gives E_vis/π; over the SH irradiance, the sky's visibility. Only where no lamp
+            # or world sun lights N (their light would be in the reading, and their shadows unknown): AO elsewhere
+            dif = t.node("ShaderNodeBsdfDiffuse")
+            dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+            t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
+            s2r = t.node("ShaderNodeShaderToRGB")
+            t.link(dif.outputs[0], s2r.inputs[0])
+            got = t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
+            e_sh = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E"),
+                                             (1 / 3, 1 / 3, 1 / 3)), 1e-9)
+            v = t.math("DIVIDE", got, e_sh, clamp=True)
+            d_mean = None
+            for _, dm in direct:
+                d_mean = dm if d_mean is None else t.math("ADD", d_mean, dm)
+            if d_mean is not None:
+                g = t.math("GREATER_THAN", d_mean, 0.0)
+                v = t.math("ADD", t.math("MULTIPLY", g, self.world_ao(t, gin, N)),
+                           t.math("MULTIPLY", t.math("SUBTRACT", 1.0, g), v))
+            seen = plus(seen, t.vmath("SUBTRACT", t.vmath("SCALE", sky_raw, scale=v), sky))
         for i, (term, ldir, e) in enumerate(slots):
             others = [(slots[j][1], slots[j][2]) for j in range(len(slots)) if j != i]
             seen = plus(seen, t.vmath("SCALE", term, scale=self.eevee_visibility(t, gin, N, ldir, e, others, world)))
@@ -1135,6 +1156,10 @@ EEVEE_WORLD_SUN_VISIBILITY = True
 # Diffuse for every light (no toons); "ao": the scalar AO factor on an emission. Measured in docs/world-light.md
 # ("Occlusion of the SH part"): split has the least bias with lamps and world suns, at more noise at 16 spp
 SKY_VISIBILITY = "split"
+# EEVEE's "EEVEE Shadowed" output: the SH part × the AO node's horizon scan ("ao") or × the visibility read back
+# through Shader to RGB of a white Diffuse where no lamp or world sun lights N ("shader-to-rgb"); measured in
+# docs/world-light.md
+EEVEE_SKY_VISIBILITY = "ao"
 # the floor of the unoccluded SH irradiance ``sky_diffuse`` divides by, as a fraction of the world's mean irradiance
 SKY_E_FLOOR = 0.05
 # the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
