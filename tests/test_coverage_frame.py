@@ -489,7 +489,7 @@ def _check(label, img, truth, wrong, mask, bound, wrong_label="reference with α
 def test_osl_path_turns_the_frame(bpy, ext, turned, tmp_path, deg, view):
     om = _mod("osl_material")
     d = turned["factors"][deg]
-    img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), deg, *view, str(tmp_path),
+    img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False, eevee=None), deg, *view, str(tmp_path),
                          svm=False)
     truth, mask = _turned_reference(fi.load_factor_images(d), deg, *view)
     wrong, _ = _turned_reference(fi.load_factor_images(d), deg, *view, rotate=False)
@@ -870,7 +870,7 @@ def test_blender_paths_on_a_mirrored_chart(bpy, ext, mirrored, tmp_path, path):
     bound, views = 5e-3, "stochastic"
     if path == "osl":
         om = _mod("osl_material")
-        img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False), 30, *ORBIT, str(tmp_path),
+        img = _render_turned(lambda s: om.build_osl_material("BTF", d, s, mip=False, eevee=None), 30, *ORBIT, str(tmp_path),
                              svm=False, layout=lay)
     elif path == "realtime":
         ng = _mod("nodegroups")

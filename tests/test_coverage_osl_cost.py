@@ -75,7 +75,7 @@ def _minified(ext, folder, px, shift, dispatch, tmp, level_hint=True, after_buil
     S.add_camera(scene, parse_camera("top-ortho"))
     S.add_light(scene, {"kind": "sun", "theta": SUN_DEG[0], "phi": SUN_DEG[1], "strength": 1.0})
     S.setup_render(scene, "cycles", 1, (px, px))
-    plane.data.materials.append(om.build_osl_material("BTF", folder, scene, level_dispatch=dispatch,
+    plane.data.materials.append(om.build_osl_material("BTF", folder, scene, level_dispatch=dispatch, eevee=None,
                                                          level_hint=level_hint))
     if after_build is not None:
         after_build()

@@ -292,7 +292,7 @@ def _check(label, img, emu, truth, mask, emu_bound, truth_bound):
 def test_osl_path_through_the_map(bpy, ext, cov, tmp_path, key, cam):
     om = _mod("osl_material")
     # mip off: the emulation and the reference read level 0 (the minified case is the next test)
-    img = _render(ext, lambda s: om.build_osl_material("BTF", cov["dirs"][key], s, mip=False), cam, svm=False,
+    img = _render(ext, lambda s: om.build_osl_material("BTF", cov["dirs"][key], s, mip=False, eevee=None), cam, svm=False,
                   tmp=str(tmp_path))
     emu, truth = _emulation_and_truth(cov, key, cam)
     _check(f"osl {key} {cam}", img, emu, truth, _interior(cam, (OUT, OUT)), 5e-3,
@@ -306,7 +306,7 @@ def test_osl_minified_plane_reads_the_mip_level_through_the_map(bpy, ext, cov, t
     om = _mod("osl_material")
     key = "fmf_quilt"
     px = 8
-    img = _render(ext, lambda s: om.build_osl_material("BTF", cov["dirs"][key], s), "top-ortho", svm=False,
+    img = _render(ext, lambda s: om.build_osl_material("BTF", cov["dirs"][key], s, eevee=None), "top-ortho", svm=False,
                   size=(px, px), tmp=str(tmp_path))
     lf = fi.load_factor_images(cov["dirs"][key])
     jj, ii = np.meshgrid(np.arange(px) + 0.5, np.arange(px) + 0.5)

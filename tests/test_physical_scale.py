@@ -86,7 +86,7 @@ def test_object_scale_reads_as_doubled_uvs_in_cycles(bpy, ext, tmp_path, path):
     S.add_camera(scene, parse_camera("top-ortho"))
     S.add_light(scene, parse_light("sun:30,200,2"))
     if path == "osl":
-        mat = om.build_osl_material("BTF", str(tmp_path / "fmf"), scene, mip=False)
+        mat = om.build_osl_material("BTF", str(tmp_path / "fmf"), scene, mip=False, eevee=None)
     else:
         mat = ng.build_realtime_material("BTF", str(tmp_path / "fmf"), max_lights=1, scene=scene)
     mat["btf_source"] = str(tmp_path / "src")

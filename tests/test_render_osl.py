@@ -69,7 +69,8 @@ def _render(ext, scn, obj, factor_dir, size, samples, tmp, fresh=False, **mat_kw
         mat = obj.data.materials[0]
     else:
         obj.data.materials.clear()
-        mat = ext.shaders.osl_material.build_osl_material("BTF", factor_dir, scn, **mat_kw)
+        # Cycles renders only: no EEVEE output (its build is most of an OSL material's; test_engine_outputs has it)
+        mat = ext.shaders.osl_material.build_osl_material("BTF", factor_dir, scn, **{"eevee": None, **mat_kw})
         obj.data.materials.append(mat)
     out = str(tmp / f"r{len(os.listdir(tmp))}.exr")
     S.render_to(scn, out)

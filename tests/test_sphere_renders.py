@@ -144,7 +144,7 @@ def test_osl_on_a_low_poly_sphere_and_floor(bpy, ext, sample):
     reg = _regions()
     truth = ref.render(sample["factors"], "sphere+floor", CAM, [SUN], size=SIZE)
     scn, objs = _scene(_low_poly_objects)
-    img = _render(sample, scn, objs, OM.build_osl_material("BTF", sample["fdir"], scn), svm=False, tag="osl")
+    img = _render(sample, scn, objs, OM.build_osl_material("BTF", sample["fdir"], scn, eevee=None), svm=False, tag="osl")
     m = reg["same"]
     # the terminator band: lit on the smooth sphere up to 15° from grazing, the band a shadow ray
     # from the flat 22.5° facets leaves black along their edges (not the last degree: the pixel
@@ -168,7 +168,7 @@ def test_osl_on_a_low_poly_sphere_and_floor(bpy, ext, sample):
     truth_w = ref.render(sample["factors"], "sphere+floor", CAM, [SUN, f"env:{env}"], size=SIZE)
     scn, objs = _scene(_default_objects, world_rgb=rgb)
     samples, draws = 16, 4
-    img_w = _render(sample, scn, objs, OM.build_osl_material("BTF", sample["fdir"], scn, env_samples=draws),
+    img_w = _render(sample, scn, objs, OM.build_osl_material("BTF", sample["fdir"], scn, env_samples=draws, eevee=None),
                     samples=samples, svm=False, tag="osl_world")
     dark = m & ~reg["lit"]
     ratio = img_w[m].mean() / truth_w[m].mean()
