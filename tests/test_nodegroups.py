@@ -232,21 +232,22 @@ def test_realtime_group_clusters_in_eevee(bpy, ext, sample):
 
 
 def test_realtime_group_refuses_what_overflows_cycles_svm_stack(bpy, ext, sample):
-    """FMF-48 with 4 light slots needs more than Cycles' 255-float SVM stack (measured: it renders
-    black); in a Cycles scene it is refused with one clear error, in EEVEE it builds. FMF-32 with one
-    slot is under the limit and renders what the emulation says (not black)."""
+    """FMF-48 needs more than Cycles' 255-float SVM stack (4 light slots measured: it renders black; the
+    estimate is over the limit from one slot on, which keeps the EEVEE build small); in a Cycles scene it is
+    refused with one clear error, in EEVEE it builds. FMF-32 with one slot is under the limit and renders
+    what the emulation says (not black)."""
     NG = _mod("nodegroups")
     S = _mod("scene")
     big = sample["tmp"] / "rt-fmf48"
     fi.write_factor_images(encode(sample["btf"], "fmf", components=48), big, mips=False)
-    assert NG.svm_stack_estimate(big, 4) > NG.SVM_STACK_SAFE
+    assert NG.svm_stack_estimate(big, 1) > NG.SVM_STACK_SAFE
     scene = S.reset()
     S.setup_render(scene, "cycles", 1, (4, 4))
     with pytest.raises(BTFError, match="255 floats of Cycles' shader stack") as e:
-        NG.build_realtime_material("BTF", big, 4, scene)
+        NG.build_realtime_material("BTF", big, 1, scene)
     assert str(big) in str(e.value)
     S.setup_render(scene, "eevee", 1, (4, 4))
-    mat = NG.build_realtime_material("BTF", big, 4, scene)
+    mat = NG.build_realtime_material("BTF", big, 1, scene)
     assert mat["btf_svm_stack_estimate"] > NG.SVM_STACK_SAFE
     # the BTF panel warns once the scene switches to Cycles
     import importlib
