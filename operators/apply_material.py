@@ -65,10 +65,10 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
 
 
 def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic",
-                       light_kinds=None, shadows=True):
+                       light_kinds=None, shadows=True, eevee=True):
     """``shaders.materials.apply_btf_material`` with the add-on's cache folder."""
     return M.apply_btf_material(objects, path, source, scene, max_lights, name, closure_views,
-                                cache_dir=_cache_dir, light_kinds=light_kinds, shadows=shadows)
+                                cache_dir=_cache_dir, light_kinds=light_kinds, shadows=shadows, eevee=eevee)
 
 
 def shading_note(scene):

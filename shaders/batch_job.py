@@ -372,7 +372,9 @@ def run(job):
         folder, targets = prepared[m["name"]]
         entry = next(e for e in summary["materials"] if e["name"] == m["name"])
         try:
-            built[m["name"]] = AM.apply_btf_material(targets, m["path"], folder, scene, name=f"BTF {m['name']}")
+            # the batch renders Cycles only (setup_png) and saves no .blend: an OSL material needs no EEVEE output
+            built[m["name"]] = AM.apply_btf_material(targets, m["path"], folder, scene, name=f"BTF {m['name']}",
+                                                     eevee=False)
             entry["status"] = "ok"
             return targets
         except Exception as e:          # noqa: BLE001

@@ -177,11 +177,13 @@ SHADOWS_PROP = "btf_shadows"
 
 
 def build_material(path, source, scene, name="BTF", max_lights=4, closure_views="stochastic", cache_dir=None,
-                   light_kinds=None, shadows=True):
+                   light_kinds=None, shadows=True, eevee=True):
     """One material of reconstruction ``path`` ("osl" | "closures" | "realtime") for ``source``;
     ``shadows``: the real-time group's shadowed outputs (Cycles: each lamp and world sun as a Toon BSDF
     pointed at it, so Cycles traces its shadow; EEVEE: their visibility through Shader to RGB), for the
     real-time path and the OSL material's EEVEE output (False: the noise-free emission-only outputs);
+    ``eevee``: False gives the OSL material no EEVEE output (a Cycles-only render job: batch; the real-time
+    group's build is most of an OSL material's); the other paths serve both engines from one group anyway;
     ``closure_views``: how the closures path combines views ("stochastic" | "values" | "blend",
     ``nodegroups.build_closure_group``); ``light_kinds``: the
     real-time group's light kinds (None: every slot a sun or a point light; see
@@ -201,7 +203,8 @@ def build_material(path, source, scene, name="BTF", max_lights=4, closure_views=
     if path == "osl":
         from . import osl_material
         osl_dir = factor_dir_for(source, "osl", cache_dir)
-        mat = osl_material.build_osl_material(name, osl_dir, scene, eevee=eevee_factor_dir(source, osl_dir, cache_dir),
+        mat = osl_material.build_osl_material(name, osl_dir, scene,
+                                              eevee=eevee_factor_dir(source, osl_dir, cache_dir) if eevee else None,
                                               eevee_lights=max_lights, eevee_shadows=shadows)
         mat[nodegroups.PATH_PROP] = "osl"
         mat[SHADOWS_PROP] = bool(shadows)
@@ -227,13 +230,13 @@ def remove_new_datablocks(before):
 
 
 def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, closure_views="stochastic",
-                       cache_dir=None, light_kinds=None, shadows=True):
+                       cache_dir=None, light_kinds=None, shadows=True, eevee=True):
     """Give every mesh in ``objects`` one new BTF material (replacing its first slot); returns the material.
 
     The material records its path in ``material["btf_path"]`` and the folder the user chose in
     ``material["btf_source"]`` (the BTF or compressed BTF every path is made from); OSL needs Cycles'
     OSL shading system, which this switches on (:func:`assign`). On failure nothing is created or assigned.
-    ``cache_dir``, ``light_kinds``, ``shadows``: as :func:`build_material`.
+    ``cache_dir``, ``light_kinds``, ``shadows``, ``eevee``: as :func:`build_material`.
     """
     if source is None or not os.fspath(source).strip():
         raise BTFError("choose a BTF: the BTF folder field is empty")
@@ -250,7 +253,7 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
     try:
         mat = build_material(path, source, scene, name or f"BTF {os.path.basename(source.rstrip(os.sep))}",
                              max_lights, closure_views, cache_dir=cache_dir, light_kinds=light_kinds,
-                             shadows=shadows)
+                             shadows=shadows, eevee=eevee)
     except BaseException:
         remove_new_datablocks(before)
         raise
@@ -261,7 +264,7 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
 
 def apply_packed(mat, folder, scene, cache_dir=None):
     """Re-build BTF material ``mat`` on its packed ``folder`` for ``scene`` (``scene_analysis.pack_blend_scene``):
-    same path, name, light slots and shadowed outputs on the same objects; a real-time group holds only the
+    same path, name, light slots, shadowed outputs and (OSL) EEVEE output or not on the same objects; a real-time group holds only the
     light code of the kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind
     later rebuilds it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the
     new one."""
@@ -274,7 +277,8 @@ def apply_packed(mat, folder, scene, cache_dir=None):
     mat.name = f"{name} (full)"
     try:
         return apply_btf_material(objs, path, folder, scene, max_lights=max_lights, name=name, cache_dir=cache_dir,
-                                  light_kinds=kinds, shadows=bool(mat.get(SHADOWS_PROP, True)))
+                                  light_kinds=kinds, shadows=bool(mat.get(SHADOWS_PROP, True)),
+                                  eevee=bool(mat.get("btf_eevee", True)))
     except BaseException:
         mat.name = name
         raise
