@@ -217,7 +217,8 @@ def _plane_scene(sh, factor_dir, camera, size, lights=(SUN,)):
     for spec in lights:
         S.add_light(scn, parse_light(spec))
     S.setup_render(scn, "cycles", 4, size)
-    mat = sh.osl_material.build_osl_material("BTF", factor_dir, scn)
+    # Cycles renders and packing only: no EEVEE output (most of an OSL material's build; test_engine_outputs has it)
+    mat = sh.osl_material.build_osl_material("BTF", factor_dir, scn, eevee=None)
     obj.data.materials.append(mat)
     return scn, obj
 
@@ -254,14 +255,14 @@ def test_cycles_render_of_the_packed_folder_is_the_same(shaders, ext, fmf, tmp_p
     cam, size = "orbit:35,20,2.5", (32, 24)
     scn, obj = _plane_scene(shaders, fmf["fmf"], cam, size)
     if path != "osl":
-        AM.apply_btf_material([obj], path, fmf["fmf"], scn, name="BTF")
+        AM.apply_btf_material([obj], path, fmf["fmf"], scn, name="BTF", eevee=False)
     reports, _ = shaders.scene_analysis.pack_blend_scene(scn, str(tmp_path / "packed"), error_budget=0.0)
     assert len(reports) == 1            # the material on the plane (the replaced one is on no object)
     rep = next(iter(reports.values()))
     assert rep["status"] == "ok" and 0 < rep["views"]["kept"] < 81
     imgs = []
     for folder in (fmf["fmf"], rep["out"]):
-        AM.apply_btf_material([obj], path, folder, scn, name=f"BTF {len(imgs)}")
+        AM.apply_btf_material([obj], path, folder, scn, name=f"BTF {len(imgs)}", eevee=False)
         scn.cycles.shading_system = path == "osl"
         p = str(tmp_path / f"r{len(imgs)}.exr")
         shaders.scene.render_to(scn, p)
