@@ -70,7 +70,8 @@ class Candidates:
         pv, pl, w0 = self.product(v, l)
         ang = np.arccos(np.clip((_unit(self.V[pv] + self.L[pl]) * _unit(v + l)[:, None]).sum(-1), -1, 1))
         wk = w0 * np.exp(-(ang / np.radians(sigma_deg)) ** 2)
-        return pv, pl, wk * (w0.sum(1) / wk.sum(1))[:, None]
+        wk = wk * (w0.sum(1) / wk.sum(1))[:, None]
+        return pv, pl, np.where((w0.max(1) >= 1 - 1e-9)[:, None], w0, wk)
 
     def coupling(self, v, l, eps_deg2, cost="h", iters=300):
         """(a) with the marginals kept: the 3 × 3 weights with the product's view and light marginals that
