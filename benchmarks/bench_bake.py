@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_bake.py [--texels 32] [--samples 16] [--views 3] [--json OUT]
     .venv/bin/python benchmarks/bench_bake.py --accuracy [--texels 16] [--samples 8] [--unmeasured 6] [--work DIR]
+        [--validate-out DIR] [--sampling ubo2003|ubo2014|…]
 
 Timing (the issue-22 target: 32² texels × 81 × 81 at 16 samples per image ≤ 5 min on 2 cores):
 
