@@ -1,7 +1,8 @@
 """World light in the real-time group (issue 21): accuracy per world and engine, cost, world-data size.
 
     .venv/bin/python benchmarks/bench_world.py [--size 48] [--texels 8] [--kind leather] [--sheet PNG]
-                                              [--cost-size 64] [--no-eevee] [--json OUT]
+                                              [--cost-size 64] [--no-eevee] [--json OUT] [--shadows]
+                                              [--sky-visibility ao|traced|diffuse-all|split]
 
 Accuracy: the sphere+floor scene (``btf_addon.render.reference`` conventions), an FMF-4 of a simulated
 BTF, the real-time group with the scene's world (``shaders.world_light``: suns + SH remainder chosen from
@@ -10,7 +11,8 @@ the numpy reference of the same factor images, for: an HDRI with a small bright 
 world, and a sun lamp + the soft HDRI. Relative RMSE over the surface pixels (background excluded), and over
 the interior pixels (whose 3×3 neighbourhood is one surface: no silhouette, where mesh and analytic
 sphere differ in coverage) and the "free" ones among them (< 3 % of the hemisphere occluded: where the
-group's scalar AO is exact). ``--sheet``: a PNG contact sheet (reference | Cycles | EEVEE per world).
+group's scalar AO is exact). ``--sky-visibility``: how Cycles' shadowed column occludes the SH part
+(``nodegroups.realtime.SKY_VISIBILITY``; docs/world-light.md, "Occlusion of the SH part"). ``--sheet``: a PNG contact sheet (reference | Cycles | EEVEE per world).
 
 Cost (Cycles CPU seconds of the process per sample, the slope between 8 and 32 spp, ``--cost-size`` px): the group lit by
 the HDRI (its suns + transfer + AO) vs the same group lit by one sun lamp vs a Principled BSDF reading 4
