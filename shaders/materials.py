@@ -144,19 +144,40 @@ def factor_dir_for(source, path="osl", cache_dir=None):
     raise BTFError("no factor images could be made", source)   # unreachable: the FMF plan always returns
 
 
+# the most model scalars (terms × (spatial + angular channels)) an OSL material's EEVEE output takes as they are:
+# twice FMF-8's 36. The group's node count grows with them and its build time with the square of that (bpy
+# 5.0.1 re-sorts the whole tree on every node and link): a full-rank DFMF (96 scalars at 8² texels, a Bonn
+# file's hundreds) took ~200 s to apply for a preview EEVEE shows
+EEVEE_MAX_SCALARS = 72
+
+
+def _model_scalars(factor_dir):
+    from ..btf_addon.data.btf import read_manifest
+    from ..btf_addon.render.factor_images import MANIFEST
+    m, mp = read_manifest(os.fspath(factor_dir), MANIFEST, "factor-image folder")
+    try:
+        md = m["model"]
+        return int(md["n_terms"]) * (int(md["spatial_channels"]) + int(md["angular_channels"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise BTFError(f"corrupt manifest (model: {e!r})", mp) from None
+
+
 def eevee_factor_dir(source, osl_dir, cache_dir=None):
     """The factor folder of an OSL material's EEVEE output (EEVEE has no OSL): the OSL folder when the exact
-    real-time group evaluates it, else an FMF-8 compression of ``source`` made beside it
-    (``<source>.fmf8.factors``, as the real-time path makes from a measured BTF: the OSL folder of a small
-    measured BTF is its raw table); None for a raw-table factor folder chosen as the source (nothing to
-    compress). ``cache_dir``: see :func:`derived_base`."""
+    real-time group evaluates it and it has at most ``EEVEE_MAX_SCALARS`` model scalars, else an FMF-8
+    compression of ``source`` made beside it (``<source>.fmf8.factors``, as the real-time path makes from a
+    measured BTF: the OSL folder of a small measured BTF is its raw table, that of a full-rank DFMF too large
+    to build in seconds); a factor folder chosen as the source is used as it is (nothing to compress), None
+    for one of raw-table images (no EEVEE output). ``cache_dir``: see :func:`derived_base`."""
     from .osl_material import realtime_reason
     from ..btf_addon.render import factor_images as fi
-    if realtime_reason(osl_dir) is None:
+    evaluable = realtime_reason(osl_dir) is None
+    if evaluable and _model_scalars(osl_dir) <= EEVEE_MAX_SCALARS:
         return osl_dir
     source = os.path.abspath(os.fspath(source))
     if describe_source(source)["kind"] == "factors":
-        return None         # a folder of raw-table images holds no BTF to compress: no EEVEE output
+        # a folder of raw-table images holds no BTF to compress: no EEVEE output
+        return osl_dir if evaluable else None
     out = derived_base(source, cache_dir) + ".fmf8.factors"
     if os.path.isfile(os.path.join(out, fi.MANIFEST)):
         try:

@@ -135,6 +135,38 @@ def test_osl_from_a_measured_btf_gets_an_fmf_group_for_eevee(bpy, ext, sample, t
     assert tuple(group.inputs["SH0"].default_value)[:3] != (0.0, 0.0, 0.0)      # the grey world's SH band 0
 
 
+def test_osl_from_a_full_rank_dfmf_gets_an_fmf8_group_for_eevee_and_a_small_fmf_its_own(bpy, ext, sample, tmp_path):
+    """A compressed full-rank DFMF (96 model scalars at 8² texels) is OSL's as it is, but too large for an EEVEE
+    group built in seconds (``materials.EEVEE_MAX_SCALARS``): the EEVEE output gets the FMF-8 of the same source,
+    and renders it as the numpy reference of that FMF-8 does. A small FMF (the module's FMF-4) keeps its own
+    folder for both engines."""
+    import time
+    from btf_addon.compress import encode
+    S, M, OM = _mod("scene"), _mod("materials"), _mod("osl_material")
+    src = tmp_path / "dfmf.compressed"
+    encode(sample["btf"], "dfmf").save(src)
+    scene = S.reset()
+    plane = S.build_plane(scene, N, N)
+    S.add_camera(scene, parse_camera(ORBIT))
+    S.add_light(scene, parse_light(SUN))
+    t0 = time.perf_counter()
+    mat = M.build_material("osl", str(src), scene, "BTF dfmf")
+    print(f"FIG OSL material from a full-rank DFMF (EEVEE output from its FMF-8): {time.perf_counter() - t0:.1f} s")
+    osl_dir, eevee_dir = mat["btf_factor_dir"], OM.eevee_factor_dir(mat)
+    assert M._model_scalars(osl_dir) > M.EEVEE_MAX_SCALARS                # the OSL shader reads the DFMF itself
+    assert fi.load_factor_images(osl_dir).manifest["method"] == "dfmf"
+    assert eevee_dir.endswith(".fmf8.factors") and M._model_scalars(eevee_dir) <= M.EEVEE_MAX_SCALARS
+    assert fi.load_factor_images(eevee_dir).manifest["method"] == "fmf"
+    plane.data.materials.append(mat)
+    img = _render(scene, "eevee", tmp_path / "e.exr")
+    want = ref.render(fi.load_factor_images(eevee_dir), "plane", ORBIT, [SUN], size=(16, 16))
+    err = rel_rmse(img, want, _interior(ORBIT, (16, 16)))
+    print(f"FIG EEVEE output of the DFMF material vs the reference of its FMF-8: {err:.4f}")
+    assert err < 0.04          # the group's EEVEE tolerance (GPU bilinear filtering), as above
+    small = M.build_material("osl", sample["fdir"], scene, "BTF fmf4")
+    assert OM.eevee_factor_dir(small) == small["btf_factor_dir"]
+
+
 def test_realtime_faces_away_from_the_sun_are_lit_by_the_world(bpy, ext, sample):
     """Sphere on a floor, a sun and a uniform grey world: the sphere's pixels facing away from the sun get the
     world's light (not 0), in Cycles and EEVEE, near the reference's level there."""
