@@ -61,6 +61,26 @@ def test_split_keeps_energy_and_finds_the_sun():
     np.testing.assert_allclose(total, _energy(env), rtol=1e-6)
 
 
+def test_order_2_irradiance_of_an_order_1_split():
+    """``WorldLight.irr_sh`` (what Cycles' traced sky divides by): the remainder's order-2 SH whatever the transfer's
+    order. On a sky with a sharp horizon its irradiance is nearer the remainder's exact irradiance (numerical, from
+    the working map) than the order-1 SH's; it survives to_dict / from_dict."""
+    env = envmap.synthetic_sky(32, 64, 0.002, (60.0, 55.0, 45.0))
+    work = W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS)
+    T = W.threshold_for_fraction(work, 0.002)
+    wl = W.split_world(work, 2, 1, T, cones=False)
+    y = envmap.luminance(work)
+    rest = work * np.where(y > T, T / np.maximum(y, 1e-300), 1.0)[..., None]
+    n = W.fibonacci_sphere(64)
+    exact = W.exact_irradiance(rest, n)
+    e1 = np.abs(envmap.sh_irradiance(wl.sh, n) - exact).max() / exact.max()
+    e2 = np.abs(envmap.sh_irradiance(wl.irradiance_sh(), n) - exact).max() / exact.max()
+    print(f"FIG remainder irradiance, worst over 64 normals / max: order 1 {e1:.4f}, order 2 (irr_sh) {e2:.4f}")
+    assert e2 < 0.03 and e2 < 0.5 * e1
+    back = W.WorldLight.from_dict(json.loads(json.dumps(wl.to_dict())))
+    assert np.allclose(back.irradiance_sh(), wl.irradiance_sh())
+
+
 def test_bad_pixels_are_cleaned_with_a_note():
     env = np.full((8, 16, 3), 0.5, np.float32)
     env[1, 2, 0] = np.nan
