@@ -612,7 +612,7 @@ class _Realtime:
         """(Diffuse BSDF socket, its colour C): the SH part with a traced, world-weighted visibility (Cycles'
         Shadowed output, ``SKY_VISIBILITY`` "traced"). Cycles lights a Diffuse BSDF of colour C from the world by
         its importance map with shadow rays: ``C/π · E_vis(n)``. With ``C = π · sky / E_SH(n)`` (E_SH the
-        remainder's unoccluded irradiance from the same SH data, ``sh_irradiance_rgb``) it returns ``sky``
+        remainder's unoccluded irradiance from its order-2 SH, ``sh_irradiance_rgb``) it returns ``sky``
         unoccluded and ``sky · E_vis / E_SH`` occluded: the visible share of the sky's irradiance, not of the
         hemisphere's solid angle as the AO node gives. The Diffuse also sees the world's suns and the lamps, which
         their toons already light, and Cycles cannot take them out again (it clamps a closure's weight at 0,
@@ -620,8 +620,8 @@ class _Realtime:
         ``n``, per colour) E is ``E_SH + direct``, exact unoccluded, but then the sky's visibility is mixed with
         theirs. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings negative below
         a sharp horizon and C would blow up there."""
-        e = self.sh_irradiance_rgb(t, gin, N, order)
-        floor = t.vmath("SCALE", gin.outputs["SH0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
+        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
+        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
         e = t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
         if direct is not None:
             e = t.vmath("ADD", e, direct)
@@ -698,7 +698,6 @@ class _Realtime:
         lamps, world_total, toons, slots = None, None, [], []
         # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
         sun_rest, sun_toons, sky, world_suns = None, [], None, []
-        # what the traced sky's Diffuse must not see again (``sky_toon``): (direction, half-angle, gain, ring, cone, on)
         # the lamps' and world suns' unoccluded irradiance on N (per colour, mean), which the traced sky's Diffuse
         # sees too (``sky_diffuse``)
         direct, sky_bsdf, sun_rest_bsdf = [], None, None
@@ -791,9 +790,11 @@ class _Realtime:
                             k, val, lz = args
                             minus = t.vmath("SCALE", cprime, scale=t.math("MAXIMUM", lz, 0.0))
                             t.link(self.world_sun_bsdf(t, gin, k, val, lz, minus), where.inputs[2])
-                    # the rest of the response, AO-occluded; a factor of exactly 0 (none left) skips it and its AO rays
+                    # the rest of the response, AO-occluded; a factor of exactly 0 (none left but float rounding)
+                    # skips it and its AO rays
                     mix = t.node("ShaderNodeMixShader")
-                    t.link(t.math("GREATER_THAN", t.vmath("DOT_PRODUCT", rest, (1.0, 1.0, 1.0)), 0.0), mix.inputs["Fac"])
+                    t.link(t.math("GREATER_THAN", t.vmath("DOT_PRODUCT", rest, (1.0, 1.0, 1.0)), t.vmath(
+                        "DOT_PRODUCT", sky_raw, (1e-4, 1e-4, 1e-4))), mix.inputs["Fac"])
                     t.link(emission(t.vmath("SCALE", rest, scale=self.world_ao(t, gin, N))), mix.inputs[2])
                     sun_rest_bsdf = mix.outputs[0]
                 elif bsdfs and SKY_VISIBILITY == "diffuse-all":
@@ -804,12 +805,12 @@ class _Realtime:
                         d_rgb = plus(d_rgb, dv)
                     sky_bsdf, _ = self.sky_diffuse(t, gin, N, plus(unocc, sky_raw), world["order"], d_rgb)
                     toons, sun_toons = [], []
-                elif bsdfs and SKY_VISIBILITY in ("traced", "traced-all"):
+                elif bsdfs and SKY_VISIBILITY == "traced":
                     d_rgb, d_mean = None, None
                     for dv, dm in direct:
                         d_rgb = plus(d_rgb, dv)
                         d_mean = dm if d_mean is None else t.math("ADD", d_mean, dm)
-                    if SKY_VISIBILITY == "traced-all" or d_rgb is None:
+                    if d_rgb is None:
                         sky_bsdf, _ = self.sky_diffuse(t, gin, N, sky_raw, world["order"], d_rgb)
                     else:
                         # "traced": the Diffuse only where no lamp or world sun lights N (it would see them again),
