@@ -24,6 +24,7 @@ from .tree import (
     _octa_uv,
     _to_local,
     _vmadd,
+    lay_out,
     load_data_image)
 
 
@@ -292,7 +293,7 @@ def build_closure_group(name, closure_dir, views="stochastic", texture_filter="l
     ng["btf_closure_filter"] = texture_filter
     ng["btf_fast_path"] = fast_path
     ng["btf_frame_rotation"] = rotate
-    return ng
+    return lay_out(ng)
 
 
 def ensure_closure_dir(src, out_dir=None, iterations=8):

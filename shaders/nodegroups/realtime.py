@@ -29,6 +29,7 @@ from .tree import (
     _set_output,
     _sub_group,
     _to_local,
+    lay_out,
     load_data_image)
 from .world import WORLD_AO_DISTANCE, WORLD_AO_SAMPLES, transfer_image
 
@@ -1261,8 +1262,8 @@ def build_realtime_group(name, factor_dir, max_lights=4, light_kinds=None, fast_
     the scene's world. Recorded: ``ng["btf_world"]`` = {"suns": K, "order": n or −1}.
     """
     factor_dir = os.path.abspath(os.fspath(factor_dir))
-    return _Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path, slow_group,
-                                             corners, world)
+    return lay_out(_Realtime(name, factor_dir).build(max_lights, realtime_light_kinds(light_kinds), fast_path,
+                                                     slow_group, corners, world))
 
 
 def _color_pre(t, z, color):

@@ -21,12 +21,15 @@ class _Tree:
         self.dep = None     # the spare output of the last ``fetch`` (see there)
 
     def node(self, kind, **props):
+        # bpy 5.0.1 updates the whole tree (its topology cache) on every node, link and property set, even one
+        # that sets a property to the value it has (0.6 ms each at 700 nodes: a group's build is quadratic in
+        # its size), so only what differs from the new node's defaults is set, and the positions are set
+        # once per tree at the end (``lay_out``)
         n = self.t.nodes.new(kind)
         for k, v in props.items():
-            setattr(n, k, v)
+            if getattr(n, k) != v:
+                setattr(n, k, v)
         self.x += 1
-        # a loose grid so the group stays inspectable; the editor's auto-layout is not available headless
-        n.location = ((self.x // 40) * 220.0, -(self.x % 40) * 60.0)
         return n
 
     def _in(self, sock, val):
@@ -111,6 +114,24 @@ class _Tree:
             grp, items = items[:3], items[3:]
             items.insert(0, self.combine(*(grp + [grp[-1]] * (3 - len(grp)))))
         self.dep = items[0] if items else None
+
+
+def lay_out(tree):
+    """Put the nodes of ``tree`` and of the groups nested in it on a loose grid, in creation order, so that a
+    built group stays inspectable (the editor's auto-layout is not available headless): one ``foreach_set``
+    per tree, which bpy does not follow by a tree update per node (see ``_Tree.node``). Returns ``tree``."""
+    todo, seen = [tree], set()
+    while todo:
+        t = todo.pop()
+        if t.name in seen:
+            continue
+        seen.add(t.name)
+        flat = []
+        for i in range(1, len(t.nodes) + 1):
+            flat += [(i // 40) * 220.0, -(i % 40) * 60.0]
+        t.nodes.foreach_set("location", flat)
+        todo += [n.node_tree for n in t.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree is not None]
+    return tree
 
 
 def load_data_image(path):
