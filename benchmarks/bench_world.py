@@ -117,19 +117,13 @@ def render(mods, scn, engine, samples, size, path):
 
 def masks(cam, size, texels):
     import numpy as np
-    from btf_addon.render import reference as ref, worldlight as W
+    from btf_addon.render import reference as ref
     from btf_addon.render.cli import parse_camera
     o, d = ref.camera_rays(parse_camera(cam), (size, size))
     hit, P, uv, F = ref.intersect("sphere+floor", o, d, texels, texels)
     sphere = hit & (np.abs(np.linalg.norm(P, axis=1) - ref.SPHERE_RADIUS) < 1e-6)
-    dirs = W.fibonacci_sphere(256)
     occl = np.ones(len(hit))
-    for k in np.flatnonzero(hit):
-        c = dirs @ F[k, 2]
-        up = c > 0
-        b = ref.scene_occluded("sphere+floor", np.broadcast_to(P[k], (int(up.sum()), 3)), dirs[up],
-                               np.full(int(up.sum()), np.inf))
-        occl[k] = (c[up] * b).sum() / c[up].sum()
+    occl[hit] = ref.occluded_fraction("sphere+floor", P[hit], F[hit, 2])
     kind = np.where(sphere, 1, np.where(hit, 2, 0)).reshape(size, size)
     same = kind > 0
     pad = np.pad(kind, 1, mode="edge")

@@ -350,14 +350,8 @@ def _sky_occlusion(size):
     o, d = ref.camera_rays(parse_camera(CAM), size)
     hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
     floor = hit & (np.abs(P[:, 2] - ref.FLOOR_Z) < 1e-9)
-    dirs = W.fibonacci_sphere(256)
     occl = np.zeros(len(hit))
-    for k in np.flatnonzero(hit):
-        c = dirs @ F[k, 2]
-        up = c > 0
-        b = ref.scene_occluded("sphere+floor", np.broadcast_to(P[k], (int(up.sum()), 3)), dirs[up],
-                               np.full(int(up.sum()), np.inf))
-        occl[k] = (c[up] * b).sum() / c[up].sum()
+    occl[hit] = ref.occluded_fraction("sphere+floor", P[hit], F[hit, 2])
     shape = (size[1], size[0])
     return hit.reshape(shape), floor.reshape(shape), occl.reshape(shape)
 

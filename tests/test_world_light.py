@@ -169,14 +169,8 @@ def _world_masks():
     o, d = ref.camera_rays(parse_camera(CAM), SIZE)
     hit, P, uv, F = ref.intersect("sphere+floor", o, d, N, N)
     sphere = hit & (np.abs(np.linalg.norm(P, axis=1) - ref.SPHERE_RADIUS) < 1e-6)
-    dirs = W.fibonacci_sphere(256)
     occl = np.ones(len(hit))
-    for k in np.flatnonzero(hit):
-        c = dirs @ F[k, 2]
-        up = c > 0
-        blocked = ref.scene_occluded("sphere+floor", np.broadcast_to(P[k], (int(up.sum()), 3)), dirs[up],
-                                     np.full(int(up.sum()), np.inf))
-        occl[k] = (c[up] * blocked).sum() / c[up].sum()
+    occl[hit] = ref.occluded_fraction("sphere+floor", P[hit], F[hit, 2])
     H, Wd = SIZE[1], SIZE[0]
     kind = np.where(sphere, 1, np.where(hit, 2, 0)).reshape(H, Wd)
     same = kind > 0

@@ -264,6 +264,22 @@ def scene_occluded(scene, P, to_light, dist):
     return sphere | floor
 
 
+def occluded_fraction(scene, P, normals, n_dirs=256):
+    """Cosine-weighted fraction ``(N,)`` of the hemisphere about each unit normal ``(N, 3)`` at points ``P``
+    ``(N, 3)`` that the scene's own geometry hides (``scene_occluded`` along ``n_dirs`` Fibonacci directions):
+    what a uniform sky loses there, the truth the tests and benchmarks hold an AO or traced sky against."""
+    from .worldlight import fibonacci_sphere
+    dirs = fibonacci_sphere(int(n_dirs))
+    out = np.zeros(len(P))
+    for k in range(len(P)):
+        c = dirs @ normals[k]
+        up = c > 0
+        n_up = int(up.sum())
+        b = scene_occluded(scene, np.broadcast_to(P[k], (n_up, 3)), dirs[up], np.full(n_up, np.inf))
+        out[k] = (c[up] * b).sum() / c[up].sum()
+    return out
+
+
 def occluded(P, to_light, dist, occluder):
     """Shadow ray test against the optional occluder (a square parallel to z = 0).
 
