@@ -186,9 +186,7 @@ def test_sun_lamp_and_soft_hdri_shadow(bpy, ext, sample, tmp_path):
     floor is as much darker than the lit floor as the reference says (the emission path: 0.96 against the
     reference's 0.63, measured), and the whole surface is near the reference (emission path: 0.20)."""
     size = (24, 24)
-    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
-    p = tmp_path / "soft.exr"
-    write_exr(p, env)
+    p, env = _soft_sky(tmp_path)
     # the split the error probe picks for this sky (docs/world-light.md: 0 suns + SH 2), without the probe's cost
     wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
     hit, shadow, lit = _floor_masks(size)
@@ -344,6 +342,14 @@ def test_sun_share_is_the_suns_part_of_the_irradiance_facing_them():
     assert W.WorldLight(np.zeros((0, 3)), np.zeros((0, 3)), sh).sun_share() == 0.0
 
 
+def _soft_sky(tmp_path):
+    """(path, map): the soft sky of the world-light tests (16 × 32, no sun) written as an HDRI."""
+    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
+    p = tmp_path / "soft.exr"
+    write_exr(p, env)
+    return p, env
+
+
 def _sky_occlusion(size):
     """(surface, floor, cosine-weighted occluded fraction of each pixel's hemisphere) of the sphere+floor scene:
     the reference's geometry, 256 directions."""
@@ -365,9 +371,7 @@ def test_traced_sky_darkens_the_contact_ring_as_the_reference(bpy, ext, sample, 
     RT = _mod("nodegroups.realtime")
     assert RT.SKY_VISIBILITY == "split"
     size = (24, 24)
-    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
-    p = tmp_path / "soft.exr"
-    write_exr(p, env)
+    p, env = _soft_sky(tmp_path)
     wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
     hit, floor, occl = _sky_occlusion(size)
     ring, open_ = floor & (occl > 0.15) & (occl < 0.6), floor & (occl < 0.05)
@@ -395,9 +399,7 @@ def test_traced_sky_lights_an_open_plane_as_the_emission_path(bpy, ext, sample, 
     assert _mod("nodegroups.realtime").SKY_VISIBILITY == "split"
     size = (N, N)
     inside = _plane_interior(size)
-    env = envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7))
-    p = tmp_path / "soft.exr"
-    write_exr(p, env)
+    p, env = _soft_sky(tmp_path)
     wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
     img, mat = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, tag="sky_plane")
     grp = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")

@@ -870,12 +870,7 @@ class _Realtime:
             # EEVEE's own occlusion of its world light (its horizon scan on its probe) read back: a white Diffuse on
             # N through Shader to RGB gives E_vis/π; over the SH irradiance, the sky's visibility. Only where no lamp
             # or world sun lights N (their light would be in the reading, and their shadows unknown): AO elsewhere
-            dif = t.node("ShaderNodeBsdfDiffuse")
-            dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-            t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
-            s2r = t.node("ShaderNodeShaderToRGB")
-            t.link(dif.outputs[0], s2r.inputs[0])
-            got = t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
+            got = _eevee_irradiance(t, N)
             e_sh = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E"),
                                              (1 / 3, 1 / 3, 1 / 3)), 1e-9)
             v = t.math("DIVIDE", got, e_sh, clamp=True)
@@ -899,12 +894,7 @@ class _Realtime:
         the other lamps' O. W is estimated from the group's world inputs (SH remainder × the world's AO factor, plus
         the world's suns), O as the other lamps unshadowed: ``V ≈ clamp((π·D − W − O) / e, 0, 1)``. Exact for one
         lamp and no world; otherwise the error of those estimates over e (measured in docs/world-light.md)."""
-        dif = t.node("ShaderNodeBsdfDiffuse")
-        dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-        t.link(t.vmath("NORMALIZE", ldir), dif.inputs["Normal"])
-        s2r = t.node("ShaderNodeShaderToRGB")
-        t.link(dif.outputs[0], s2r.inputs[0])
-        got = t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
+        got = _eevee_irradiance(t, ldir)
         for odir, oe in others:
             got = t.math("SUBTRACT", got, t.math("MULTIPLY", oe, t.math("MAXIMUM", t.vmath("DOT_PRODUCT", ldir, odir), 0.0)))
         if world:
@@ -1104,6 +1094,17 @@ LIGHT_KINDS = ("point", "sun")
 # what a light type is lit as (``lights.KIND_CODE``: the slot's kind socket 1 point, 2 sun, 3 spot, 4 area):
 # the real-time group lights a spot or an area light as a point light at its position
 LIGHT_KIND_OF = {"point": "point", "sun": "sun", "spot": "point", "area": "point"}
+
+
+def _eevee_irradiance(t, normal):
+    """EEVEE's irradiance (mean of the colour, float socket) on a surface facing ``normal``, every light and
+    shadow as EEVEE gives them: π × Shader to RGB of a white Diffuse BSDF with that normal (EEVEE only)."""
+    dif = t.node("ShaderNodeBsdfDiffuse")
+    dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    t.link(t.vmath("NORMALIZE", normal), dif.inputs["Normal"])
+    s2r = t.node("ShaderNodeShaderToRGB")
+    t.link(dif.outputs[0], s2r.inputs[0])
+    return t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
 
 
 def realtime_light_kinds(light_kinds):
