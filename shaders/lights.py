@@ -248,6 +248,23 @@ def _nested_trees(tree):
     return out
 
 
+def remove_unused_group(tree):
+    """Remove node group ``tree`` (no users left) and every helper group nested in it that nothing else uses then
+    (a helper used by two of them, the block group by the lamp slot and the world suns, goes once both are gone)."""
+    names = [t.name for t in _nested_trees(tree)]
+    bpy.data.node_groups.remove(tree)
+    gone = True
+    while gone:
+        gone = False
+        for nm in list(names):
+            t = bpy.data.node_groups.get(nm)
+            if t is None or t.users == 0:
+                if t is not None:
+                    bpy.data.node_groups.remove(t)
+                names.remove(nm)
+                gone = True
+
+
 def rebuild_for_kinds(node, kinds):
     """Rebuild the real-time group of ``node`` with ``kinds`` (same folder, slots and fast path) and put the
     new group into every group node that used the old one; the old group and its nested groups are removed
@@ -276,11 +293,7 @@ def rebuild_for_kinds(node, kinds):
                     if s.name in keep:
                         s.default_value = keep[s.name]
     if old.users == 0:
-        nested = _nested_trees(old)
-        bpy.data.node_groups.remove(old)
-        for t in nested:
-            if t.users == 0:
-                bpy.data.node_groups.remove(t)
+        remove_unused_group(old)
         new.name = name
     return new
 

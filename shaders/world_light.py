@@ -456,7 +456,8 @@ def _rebuild(node, spec):
             except (TypeError, ValueError):
                 pass
     if old.users == 0:
-        bpy.data.node_groups.remove(old)
+        from .lights import remove_unused_group
+        remove_unused_group(old)
         new.name = name
     return new
 

@@ -37,3 +37,10 @@ def sun_lit_sphere_floor(samples, size):
     S.add_camera(scene, {"kind": "orbit", "theta": 60.0, "phi": -90.0, "dist": 2.2})
     S.setup_render(scene, "cycles", samples, size)
     return scene, sphere, floor
+
+
+def inline_node_count(tree):
+    """The nodes of node tree ``tree`` as Cycles and EEVEE compile it: nested groups inlined (a helper group counted
+    once per instance), the group nodes themselves not."""
+    return sum(inline_node_count(n.node_tree) if n.bl_idname == "ShaderNodeGroup" and n.node_tree else 1
+               for n in tree.nodes)

@@ -36,7 +36,7 @@ from btf_addon.render.cli import parse_camera, parse_light
 from btf_addon.data.sampling import Sampling
 from btf_addon.synth.cli import run_synth
 from btf_addon.synth.wang import cell_tiles
-from render_helpers import blender_module as _mod, rel_rmse
+from render_helpers import blender_module as _mod, inline_node_count, rel_rmse
 
 pytestmark = pytest.mark.bpy
 N = 8
@@ -69,7 +69,7 @@ def _render(sample, build, camera, lights, size=(N, N), samples=2, texels=(N, N)
 
 def _group_nodes(mat):
     grp = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
-    return grp.node_tree, len(grp.node_tree.nodes)
+    return grp.node_tree, inline_node_count(grp.node_tree)
 
 
 @pytest.mark.parametrize("kinds,lights", [({"sun"}, ["sun:30,200,2", "sun:50,40,1"]),

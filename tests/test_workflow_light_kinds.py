@@ -18,7 +18,7 @@ from btf_addon.fileio.imageio import read_exr
 from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render.specs import parse_camera, parse_light
-from render_helpers import rel_rmse
+from render_helpers import inline_node_count, rel_rmse
 
 pytestmark = pytest.mark.bpy
 
@@ -87,8 +87,8 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
     assert list(ng[L.LIGHT_KINDS_PROP]) == ["sun"] and L.slot_count(_group_node(packed)) == 2
     general = M.build_material("realtime", folder, scn, "BTF general", max_lights=2, shadows=False)
     ng_general = _group_node(general).node_tree
-    n_sun, n_general = len(ng.nodes), len(ng_general.nodes)
-    print(f"FIG outer group nodes, 2 slots: sun only {n_sun}, general {n_general}")
+    n_sun, n_general = inline_node_count(ng), inline_node_count(ng_general)
+    print(f"FIG group nodes (nested groups inlined), 2 slots: sun only {n_sun}, general {n_general}")
     assert n_sun < n_general
     # sun only: the same image as the general group
     a = _render(sh, scn, obj, packed, str(tmp_path / "sun_packed.exr"))
@@ -107,8 +107,10 @@ def test_packed_group_has_only_the_scenes_kinds_and_a_new_kind_rebuilds_it(sh, f
     L._on_depsgraph_update(scn)
     node = _group_node(packed)
     assert list(node.node_tree[L.LIGHT_KINDS_PROP]) == ["point", "sun"]
-    assert node.node_tree.name == name and len(node.node_tree.nodes) == n_general
+    assert node.node_tree.name == name and inline_node_count(node.node_tree) == n_general
     assert bpy.data.node_groups.get(name) == node.node_tree                # the old one is gone, not renamed
+    # and so are its helper groups (lamp slot, block, pair): no node group is left without a user
+    assert not [g.name for g in bpy.data.node_groups if g.users == 0]
     assert _group_node(twin).node_tree == node.node_tree                    # swapped for every user
     assert _group_node(full).node_tree == full_tree                         # the general groups untouched
     assert not any(g.users == 0 for g in bpy.data.node_groups), [g.name for g in bpy.data.node_groups if not g.users]

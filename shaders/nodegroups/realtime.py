@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+from types import SimpleNamespace
 
 import bpy
 import numpy as np
@@ -452,6 +453,53 @@ class _Realtime:
             val = vc if val is None else t.vmath("ADD", val, vc)
         return val, lz
 
+    def lamp_slot_group(self, block, corners, light_kinds):
+        """``(tree, {input: socket})``: the body of one lamp slot of ``shade`` as a helper group, instanced for every
+        slot, with the inputs of ``corners`` it reads. bpy 5.0.1 updates a whole tree on every node and link, so a
+        group's build time grows with the square of its size; inline, the slots were 70 % of the main tree's nodes
+        (FMF-8, 4 slots). Cycles and EEVEE inline nested groups: the shader is the one the inline slots made.
+
+        Inputs: the slot's ``LAMP_SLOT_FIELDS``, the frame (N, x, y, Pos, iv0–2, wv0–2), the corners (``c{k}_w``, ``c{k}_<block
+        input>``) and the fetch chain's ``dep``. Outputs: the BTF value ``val`` and local z ``lz`` of the light,
+        ``on``, its direction ``ldir``, its emission term ``term`` (``lit``), the toon cone's ``half`` angle, the
+        ``bound`` (``response_per_cos``), its irradiance facing it ``e`` (mean of the colour) and on N, ``direct``
+        (per colour) and ``direct mean``, and ``dep``."""
+        V, F = "NodeSocketVector", "NodeSocketFloat"
+        kinds = {"VALUE": F, "VECTOR": V, "RGBA": "NodeSocketColor"}
+        inputs = [("pos", V), ("zaxis", V), ("color", "NodeSocketColor"), ("kind", F), ("radius", F),
+                  ("N", V), ("x", V), ("y", V), ("Pos", V)] + [f"iv{a}" for a in range(3)] + \
+            [f"wv{a}" for a in range(3)] + ["dep"]
+        corner_in = {}
+        for c, (wc, ins) in enumerate(corners):
+            if wc is not None:
+                corner_in[f"c{c}_w"] = wc
+            corner_in.update({f"c{c}_{k}": v for k, v in ins.items()})
+        inputs += [(k, kinds.get(getattr(v, "type", "VALUE"), F)) for k, v in corner_in.items()]
+        outputs = [("val", V), ("lz", F), ("on", F), ("ldir", V), ("term", V), ("half", F), ("bound", V), ("e", F),
+                   ("direct", V), ("direct mean", F), ("dep", F)]
+        ng, t, gi, go = _sub_group(f"{self.name} · lamp slot", inputs, outputs)
+        t.dep = gi.outputs["dep"]
+        slot = SimpleNamespace(outputs={socket_name(0, f): gi.outputs[f] for f in LAMP_SLOT_FIELDS})
+        N, Pos, color = gi.outputs["N"], gi.outputs["Pos"], gi.outputs["color"]
+        frame = (N, gi.outputs["x"], gi.outputs["y"], Pos, [gi.outputs[f"iv{a}"] for a in range(3)],
+                 [gi.outputs[f"wv{a}"] for a in range(3)])
+        cs = [(None if wc is None else gi.outputs[f"c{c}_w"], {k: gi.outputs[f"c{c}_{k}"] for k in ins})
+              for c, (wc, ins) in enumerate(corners)]
+        on = t.math("GREATER_THAN", gi.outputs["kind"], 0.5)
+        ldir, att = _light_dir_att(t, slot, 0, Pos, light_kinds)
+        val, lz = self.light_value(t, block, frame, cs, ldir)
+        att_on = t.math("MULTIPLY", att, on)
+        # the lamp's irradiance facing it (mean of the colour): what a white Diffuse facing it receives
+        e = t.math("MULTIPLY", att_on, t.vmath("DOT_PRODUCT", color, (1 / 3, 1 / 3, 1 / 3)))
+        cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", ldir)), 0.0)
+        got = {"val": val, "lz": lz, "on": on, "ldir": ldir, "term": self.lit(t, val, lz, att_on, color),
+               "half": _light_half_angle(t, slot, 0, Pos, light_kinds), "bound": self.response_per_cos(t, val, lz, on),
+               "e": e, "direct": t.vmath("SCALE", color, scale=t.math("MULTIPLY", att_on, cos_n)),
+               "direct mean": t.math("MULTIPLY", e, cos_n), "dep": t.dep}
+        for k, sock in got.items():
+            t.link(sock, go.inputs[k])
+        return ng, corner_in
+
     def lit(self, t, val, lz, scale, color):
         """``val · scale / π · [l_z > 0] (· max(l_z, 0) without the cosine) ⊙ color`` (vector socket)."""
         scale = t.math("MULTIPLY", scale, 1.0 / math.pi)
@@ -720,30 +768,28 @@ class _Realtime:
             em.inputs["Strength"].default_value = 1.0
             return em.outputs[0]
 
+        slot = None
         for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
-            kind = gin.outputs[socket_name(i, "kind")]
-            on = t.math("GREATER_THAN", kind, 0.5)
-            ldir, att = _light_dir_att(t, gin, i, Pos, light_kinds)
-            val, lz = self.light_value(t, block, frame, corners, ldir)
-            term = self.lit(t, val, lz, t.math("MULTIPLY", att, on), gin.outputs[socket_name(i, "color")])
+            if slot is None:
+                slot, corner_in = self.lamp_slot_group(block, corners, light_kinds)
+            n = _instance(t, slot, dep=t.dep, N=N, x=x, y=y, Pos=Pos, **{f"iv{a}": iv[a] for a in range(3)},
+                          **{f"wv{a}": wv[a] for a in range(3)}, **corner_in,
+                          **{f: gin.outputs[socket_name(i, f)] for f in LAMP_SLOT_FIELDS})
+            t.dep = n.outputs["dep"]
+            val, lz, on, ldir, term = (n.outputs[k] for k in ("val", "lz", "on", "ldir", "term"))
             lamps = plus(lamps, term)
             unocc = plus(unocc, term)
             if bsdfs:
-                half = _light_half_angle(t, gin, i, Pos, light_kinds)
+                half = n.outputs["half"]
                 if split:
                     # built once the Diffuse's colour is known (``sky_split``)
                     deferred.append(("lamp", len(toons), (val, lz, on, ldir, half)))
-                    bounds.append(self.response_per_cos(t, val, lz, on))
+                    bounds.append(n.outputs["bound"])
                     toons.append(None)
                 else:
                     toons.append(self.lamp_bsdf(t, val, lz, on, ldir, half))
-                # the lamp's irradiance facing it (mean of the colour): what a white Diffuse facing it receives
-                e = t.math("MULTIPLY", t.math("MULTIPLY", att, on),
-                           t.vmath("DOT_PRODUCT", gin.outputs[socket_name(i, "color")], (1 / 3, 1 / 3, 1 / 3)))
-                cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", ldir)), 0.0)
-                direct.append((t.vmath("SCALE", gin.outputs[socket_name(i, "color")], scale=t.math(
-                    "MULTIPLY", t.math("MULTIPLY", att, on), cos_n)), t.math("MULTIPLY", e, cos_n)))
-                slots.append((term, ldir, e))
+                direct.append((n.outputs["direct"], n.outputs["direct mean"]))
+                slots.append((term, ldir, n.outputs["e"]))
         if world:
             sun_occ = None
             if int(world["suns"]):
@@ -1091,6 +1137,8 @@ class _Realtime:
 
 
 LIGHT_KINDS = ("point", "sun")
+# the group inputs of one lamp slot (``L{i}_<field>``, ``lights.socket_name``) its body reads (``lamp_slot_group``)
+LAMP_SLOT_FIELDS = ("pos", "zaxis", "color", "kind", "radius")
 # what a light type is lit as (``lights.KIND_CODE``: the slot's kind socket 1 point, 2 sun, 3 spot, 4 area):
 # the real-time group lights a spot or an area light as a point light at its position
 LIGHT_KIND_OF = {"point": "point", "sun": "sun", "spot": "point", "area": "point"}
