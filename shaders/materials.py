@@ -176,7 +176,7 @@ def eevee_factor_dir(source, osl_dir, cache_dir=None):
         return osl_dir
     source = os.path.abspath(os.fspath(source))
     if describe_source(source)["kind"] == "factors":
-        # a folder of raw-table images holds no BTF to compress: no EEVEE output
+        # a factor folder holds no BTF to compress: its own model however large, none for the raw table
         return osl_dir if evaluable else None
     out = derived_base(source, cache_dir) + ".fmf8.factors"
     if os.path.isfile(os.path.join(out, fi.MANIFEST)):
@@ -285,10 +285,10 @@ def apply_btf_material(objects, path, source, scene, max_lights=4, name=None, cl
 
 def apply_packed(mat, folder, scene, cache_dir=None):
     """Re-build BTF material ``mat`` on its packed ``folder`` for ``scene`` (``scene_analysis.pack_blend_scene``):
-    same path, name, light slots, shadowed outputs and (OSL) EEVEE output or not on the same objects; a real-time group holds only the
-    light code of the kinds the scene's wired lights have (``lights.scene_realtime_kinds``; adding another kind
-    later rebuilds it, ``lights.wire_lights``). The full material stays, renamed ``<name> (full)``. Returns the
-    new one."""
+    same path, name, light slots, shadowed outputs and (OSL) EEVEE output or none on the same objects; a
+    real-time group holds only the light code of the kinds the scene's wired lights have
+    (``lights.scene_realtime_kinds``; adding another kind later rebuilds it, ``lights.wire_lights``). The full
+    material stays, renamed ``<name> (full)``. Returns the new one."""
     from .lights import scene_realtime_kinds
     objs = [o for o in scene.objects if o.type == "MESH" and any(s.material is mat for s in o.material_slots)]
     name, path = mat.name, mat.get("btf_path", "osl")

@@ -459,8 +459,8 @@ class _Realtime:
         group's build time grows with the square of its size; inline, the slots were 70 % of the main tree's nodes
         (FMF-8, 4 slots). Cycles and EEVEE inline nested groups: the shader is the one the inline slots made.
 
-        Inputs: the slot's ``LAMP_SLOT_FIELDS``, the frame (N, x, y, Pos, iv0–2, wv0–2), the corners (``c{k}_w``, ``c{k}_<block
-        input>``) and the fetch chain's ``dep``. Outputs: the BTF value ``val`` and local z ``lz`` of the light,
+        Inputs: the slot's ``LAMP_SLOT_FIELDS``, the frame (N, x, y, Pos, iv0–2, wv0–2), the corners (``c{k}_w``,
+        ``c{k}_<block input>``) and the fetch chain's ``dep``. Outputs: the BTF value ``val`` and local z ``lz`` of the light,
         ``on``, its direction ``ldir``, its emission term ``term`` (``lit``), the toon cone's ``half`` angle, the
         ``bound`` (``response_per_cos``), its irradiance facing it ``e`` (mean of the colour) and on N, ``direct``
         (per colour) and ``direct mean``, and ``dep``."""
