@@ -460,8 +460,8 @@ class _Realtime:
         (FMF-8, 4 slots). Cycles and EEVEE inline nested groups: the shader is the one the inline slots made.
 
         Inputs: the slot's ``LAMP_SLOT_FIELDS``, the frame (N, x, y, Pos, iv0–2, wv0–2), the corners (``c{k}_w``,
-        ``c{k}_<block input>``) and the fetch chain's ``dep``. Outputs: the BTF value ``val`` and local z ``lz`` of the light,
-        ``on``, its direction ``ldir``, its emission term ``term`` (``lit``), the toon cone's ``half`` angle, the
+        ``c{k}_<block input>``) and the fetch chain's ``dep``. Outputs: the BTF value ``val`` and local z ``lz``
+        of the light, ``on``, its direction ``ldir``, its emission term ``term`` (``lit``), the toon cone's ``half`` angle, the
         ``bound`` (``response_per_cos``), its irradiance facing it ``e`` (mean of the colour) and on N, ``direct``
         (per colour) and ``direct mean``, and ``dep``."""
         V, F = "NodeSocketVector", "NodeSocketFloat"
@@ -669,16 +669,19 @@ class _Realtime:
         ``n``, per colour) E is ``E_SH + direct``, exact unoccluded, but then the sky's visibility is mixed with
         theirs. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings negative below
         a sharp horizon and C would blow up there."""
-        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
-        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
-        e = t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+        e = self.sky_irradiance(t, gin, N)
         if direct is not None:
             e = t.vmath("ADD", e, direct)
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
-        dif = t.node("ShaderNodeBsdfDiffuse")
-        t.link(col, dif.inputs["Color"])
-        t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
-        return dif.outputs[0], col
+        return _diffuse(t, col, N), col
+
+    def sky_irradiance(self, t, gin, N):
+        """E_SH: the SH remainder's unoccluded irradiance on N per colour from its order-2 inputs ``Sky E*``
+        (``sh_irradiance_rgb``), floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00`` (the SH rings
+        negative below a sharp horizon, and what is divided by it would blow up there)."""
+        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
+        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
+        return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
 
     def response_per_cos(self, t, val, lz, on):
         """``v / cos`` (vector socket): a light's response per unit of the irradiance a Diffuse facing N would take
@@ -708,18 +711,13 @@ class _Realtime:
         response, ``sky − C' E_SH / π``, stays AO-occluded emission. For a Lambertian BTF ``v_k / cos_k`` = C:
         all of it traced. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings
         negative below a sharp horizon and C would blow up there."""
-        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
-        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
-        e = t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+        e = self.sky_irradiance(t, gin, N)
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
         for b in bounds:
             col = t.vmath("MINIMUM", col, b)
-        dif = t.node("ShaderNodeBsdfDiffuse")
-        t.link(col, dif.inputs["Color"])
-        t.link(t.vmath("NORMALIZE", N), dif.inputs["Normal"])
         rest = t.vmath("MAXIMUM", t.vmath("SUBTRACT", sky, t.vmath("SCALE", t.vmath("MULTIPLY", col, e),
                                                                      scale=1.0 / math.pi)), (0.0, 0.0, 0.0))
-        return dif.outputs[0], col, rest
+        return _diffuse(t, col, N), col, rest
 
     def world_ao(self, t, gin, N):
         """The world's occlusion factor ``1 − f + f·AO`` (f = the "World AO" input, 0 turns it off): one Ambient
@@ -819,7 +817,8 @@ class _Realtime:
                     sun_toons.append(mix.outputs[0])
                     e_k = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], (1 / 3, 1 / 3, 1 / 3))
                     world_suns.append((term, gin.outputs[f"W{k}_dir"], e_k, has))
-                    cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", gin.outputs[f"W{k}_dir"])), 0.0)
+                    cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", gin.outputs[f"W{k}_dir"])),
+                                   0.0)
                     direct.append((t.vmath("SCALE", gin.outputs[f"W{k}_color"], scale=cos_n),
                                    t.math("MULTIPLY", e_k, cos_n)))
             if world.get("parts") is not None:
@@ -847,16 +846,11 @@ class _Realtime:
                 elif bsdfs and SKY_VISIBILITY == "diffuse-all":
                     # one Diffuse for every light: C = π · (all responses) / (all irradiance), unoccluded exact,
                     # occluded the response × the visible share of the irradiance Cycles traces; no toons
-                    d_rgb = None
-                    for dv, _ in direct:
-                        d_rgb = plus(d_rgb, dv)
+                    d_rgb = _direct_sums(t, direct)[0]
                     sky_bsdf, _ = self.sky_diffuse(t, gin, N, plus(unocc, sky_raw), world["order"], d_rgb)
                     toons, sun_toons = [], []
                 elif bsdfs and SKY_VISIBILITY == "traced":
-                    d_rgb, d_mean = None, None
-                    for dv, dm in direct:
-                        d_rgb = plus(d_rgb, dv)
-                        d_mean = dm if d_mean is None else t.math("ADD", d_mean, dm)
+                    d_rgb, d_mean = _direct_sums(t, direct)
                     if d_rgb is None:
                         sky_bsdf, _ = self.sky_diffuse(t, gin, N, sky_raw, world["order"], d_rgb)
                     else:
@@ -920,9 +914,7 @@ class _Realtime:
             e_sh = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E"),
                                              (1 / 3, 1 / 3, 1 / 3)), 1e-9)
             v = t.math("DIVIDE", got, e_sh, clamp=True)
-            d_mean = None
-            for _, dm in direct:
-                d_mean = dm if d_mean is None else t.math("ADD", d_mean, dm)
+            d_mean = _direct_sums(t, direct)[1]
             if d_mean is not None:
                 g = t.math("GREATER_THAN", d_mean, 0.0)
                 v = t.math("ADD", t.math("MULTIPLY", g, self.world_ao(t, gin, N)),
@@ -1144,14 +1136,28 @@ LAMP_SLOT_FIELDS = ("pos", "zaxis", "color", "kind", "radius")
 LIGHT_KIND_OF = {"point": "point", "sun": "sun", "spot": "point", "area": "point"}
 
 
+def _diffuse(t, color, normal):
+    """A Diffuse BSDF of ``color`` (socket or RGBA) on ``normal`` (through a node: see ``lamp_bsdf``)."""
+    dif = t.node("ShaderNodeBsdfDiffuse")
+    t._in(dif.inputs["Color"], color)
+    t.link(t.vmath("NORMALIZE", normal), dif.inputs["Normal"])
+    return dif.outputs[0]
+
+
+def _direct_sums(t, direct):
+    """(per-colour vector, mean float) sums of the lights' ``direct`` irradiance pairs on N; (None, None) for none."""
+    rgb = mean = None
+    for dv, dm in direct:
+        rgb = dv if rgb is None else t.vmath("ADD", rgb, dv)
+        mean = dm if mean is None else t.math("ADD", mean, dm)
+    return rgb, mean
+
+
 def _eevee_irradiance(t, normal):
     """EEVEE's irradiance (mean of the colour, float socket) on a surface facing ``normal``, every light and
     shadow as EEVEE gives them: π × Shader to RGB of a white Diffuse BSDF with that normal (EEVEE only)."""
-    dif = t.node("ShaderNodeBsdfDiffuse")
-    dif.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    t.link(t.vmath("NORMALIZE", normal), dif.inputs["Normal"])
     s2r = t.node("ShaderNodeShaderToRGB")
-    t.link(dif.outputs[0], s2r.inputs[0])
+    t.link(_diffuse(t, (1.0, 1.0, 1.0, 1.0), normal), s2r.inputs[0])
     return t.math("MULTIPLY", t.vmath("DOT_PRODUCT", s2r.outputs["Color"], (1 / 3, 1 / 3, 1 / 3)), math.pi)
 
 
