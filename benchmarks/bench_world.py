@@ -168,6 +168,9 @@ def main(argv=None):
     p.add_argument("--cost-size", type=int, default=96)
     p.add_argument("--texels", type=int, default=8)
     p.add_argument("--kind", default="leather")
+    p.add_argument("--components", type=int, default=4, help="FMF components of the accuracy part")
+    p.add_argument("--spp", type=int, default=16, help="Cycles samples per pixel of the accuracy renders")
+    p.add_argument("--eevee-samples", type=int, default=4, help="EEVEE TAA samples of the accuracy renders")
     p.add_argument("--sheet", default=None)
     p.add_argument("--no-eevee", action="store_true")
     p.add_argument("--no-cost", action="store_true")
@@ -206,7 +209,8 @@ def main(argv=None):
     tmp = tempfile.mkdtemp(prefix="btf-bench-world-")
     load_methods()
     fdir = os.path.join(tmp, "fmf")
-    fi.write_factor_images(encode(gonio.make_sample(args.kind, texels=args.texels, seed=1), "fmf", components=4), fdir)
+    fi.write_factor_images(encode(gonio.make_sample(args.kind, texels=args.texels, seed=1), "fmf",
+                                   components=args.components), fdir)
     lf = fi.load_factor_images(fdir)
     cam = "orbit:60,-90,2.4"
     if args.methods:
@@ -217,7 +221,8 @@ def main(argv=None):
     results = {"kind": args.kind, "size": args.size, "worlds": {}}
     rows = []
     engines = engine_list(args)
-    print(f"accuracy: {args.kind} FMF-4 {args.texels}², sphere+floor {args.size}², Cycles 16 spp / EEVEE 4, "
+    print(f"accuracy: {args.kind} FMF-{args.components} {args.texels}², sphere+floor {args.size}², Cycles {args.spp} spp / "
+          f"EEVEE {args.eevee_samples}, "
           f"load {os.getloadavg()[0]:.1f}")
     for name, (path, lights) in ([] if args.only_cost else accuracy_worlds(args, tmp).items()):
         spec = ([] if path is None else [f"env:{path}"]) + list(lights)
@@ -231,7 +236,7 @@ def main(argv=None):
             scn, mat, t_build = build(mods, fdir, args.texels, cam, path, lights, uniform, args.views, shadows)
             if path is None and uniform is None:
                 scn.world = None        # a sun lamp alone: black surroundings (setup_render)
-            img, t = render(mods, scn, eng, 16 if eng == "cycles" else 4, args.size,
+            img, t = render(mods, scn, eng, args.spp if eng == "cycles" else args.eevee_samples, args.size,
                             os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"))
             wd = json.loads(mat["btf_world_data"]) if "btf_world_data" in mat else \
                 {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}

@@ -30,13 +30,13 @@ def sample(tmp_path_factory):
 
 
 def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True, world=None, env=None,
-            setup=None, tag="r", engine="cycles"):
+            setup=None, tag="r", engine="cycles", texels=N):
     """A real Cycles render (SVM, no bounces; or EEVEE) of the real-time material on ``scene_kind``;
     ``setup(light objects)`` edits the lamps before the material is built."""
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
-    objs = S.build_scene_objects(scn, scene_kind, N, N)
+    objs = S.build_scene_objects(scn, scene_kind, texels, texels)
     S.add_camera(scn, parse_camera(camera))
     lamps = [S.add_light(scn, parse_light(spec)) for spec in lights]
     if setup is not None:
@@ -412,3 +412,31 @@ def test_traced_sky_lights_an_open_plane_as_the_emission_path(bpy, ext, sample, 
     print(f"FIG traced sky plane, sun lamp + soft HDRI (64 spp): vs the emission path {e:.4f}, mean {bias:+.4f}")
     # measured (8², 64 spp): 0.3 % per pixel, mean −0.03 %; with the lamp counted twice the mean was +50 %
     assert e < 0.03 and abs(bias) < 0.01
+
+
+@pytest.mark.bpy
+def test_traced_sky_stays_bounded_where_the_factors_reconstruct_a_negative_value(bpy, ext, tmp_path):
+    """An FMF-8 of the leather (32²) reconstructs some values below 0 (2 % of them in blue, down to −1.5): at the
+    pair view (60°, 162°), light (75°, 330°) 13 % of the texels. Under that sun lamp, a second one and a soft HDRI
+    the traced sky's Diffuse took ``C' = min(C, v/cos)`` < 0 there, and the other lamp's toon, lowered by
+    ``C'·cos``, was raised instead (sphere on a floor, 96², 64 spp: blue fireflies 400× the pixel, rel. RMSE 1.66).
+    The Shadowed output of an open plane must stay at the emission path's level."""
+    s32 = fmf_sample(tmp_path / "fmf8", "leather", 32, components=8)
+    from btf_addon.compress import encode
+    dec = np.asarray(encode(s32["btf"], "fmf", components=8).decode_all())
+    assert (dec[46, 79] < 0).any(axis=-1).mean() > 0.05         # the premise: negative values at this pair
+    size = (16, 16)
+    p, env = _soft_sky(tmp_path)
+    wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
+    cam, suns = "orbit:60,162,2.2", ["sun:75,330,3.0", "sun:30,90,2.0"]
+    img, _ = _render(s32, "plane", cam, suns, size, 64, world=wl, env=p, tag="neg_plane", texels=32)
+    flat, _ = _render(s32, "plane", cam, suns, size, 64, world=wl, env=p, lamp_shadows=False,
+                      tag="neg_plane_flat", texels=32)
+    inside = flat.max(axis=2) > 0
+    e = rel_rmse(img, np.maximum(flat, 0.0), inside)
+    ratio = float(img[inside].max() / flat[inside].max())
+    print(f"FIG traced sky plane, FMF-8 with negative values (64 spp): vs the emission path {e:.4f}, "
+          f"max / emission max {ratio:.3f}")
+    # measured: 0.023 and 0.98 (before the fix 0.090: the Diffuse's negative weight clamped to 0 by Cycles and the
+    # other lamp's toon raised)
+    assert ratio < 1.3 and e < 0.04

@@ -715,6 +715,11 @@ class _Realtime:
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
         for b in bounds:
             col = t.vmath("MINIMUM", col, b)
+        if bounds:
+            # a factored BTF can reconstruct a light's value below 0 in a colour (an FMF-8 of the leather did, in
+            # blue): a negative bound made C' negative, and the toons, lowered by C'·cos, were raised by it instead
+            # (fireflies 400× the pixel's value)
+            col = t.vmath("MAXIMUM", col, (0.0, 0.0, 0.0))
         rest = t.vmath("MAXIMUM", t.vmath("SUBTRACT", sky, t.vmath("SCALE", t.vmath("MULTIPLY", col, e),
                                                                      scale=1.0 / math.pi)), (0.0, 0.0, 0.0))
         return _diffuse(t, col, N), col, rest
