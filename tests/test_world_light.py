@@ -181,7 +181,8 @@ def _world_masks():
     return same, same & (occl.reshape(H, Wd) < 0.03)
 
 
-def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samples=8, lights=(), tag="w"):
+def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samples=8, lights=(), tag="w",
+                  lamp_shadows=False):
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -198,7 +199,7 @@ def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samp
         bg.inputs["Color"].default_value = (*world_rgb, 1.0)
         bg.inputs["Strength"].default_value = 1.0
         scn.world = w
-    mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn)
+    mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn, lamp_shadows=lamp_shadows)
     S.setup_render(scn, engine, samples, SIZE)
     if engine == "cycles":
         scn.cycles.shading_system = False
@@ -361,3 +362,92 @@ def test_mapping_rotation_reads_as_cycles_shows_it(bpy, ext, tmp_path):
     assert rel_rmse(ours, seen) < 0.06
     # and unrotated they would disagree: the test sees the rotation
     assert rel_rmse(W.reduce_equirect(env, 32), seen) > 0.3
+
+
+def _lobe_btf(glossy, sigma_deg=15.0):
+    """UBO2003 views and lights, 4² texels, grey: ``cos θ_l · ((1 − glossy) + glossy · 3 exp(−α²/2σ²))``, α the
+    angle between the light and the view's mirror direction (cosine included)."""
+    from btf_addon import BTF, Sampling
+    views, lights = Sampling.ubo2003(), Sampling.ubo2003()
+    V, L = views.vectors, lights.vectors
+    R = V * np.array([-1.0, -1.0, 1.0])
+    alpha = np.arccos(np.clip(R @ L.T, -1, 1))                                  # (NV, NL)
+    val = L[None, :, 2] * ((1 - glossy) + glossy * 3 * np.exp(-alpha ** 2 / (2 * math.radians(sigma_deg) ** 2)))
+    data = np.broadcast_to(val[:, :, None, None, None], (len(V), len(L), 4, 4, 3)).astype(np.float32)
+    return BTF(np.ascontiguousarray(data), views, lights)
+
+
+def _moment_direction(f, n_th=90, n_ph=360):
+    """``∫ f(ω) ω dω`` over the upper hemisphere by a midpoint rule, normalized (independent of the BTF's
+    interpolation)."""
+    th = (np.arange(n_th) + 0.5) * (math.pi / 2) / n_th
+    ph = (np.arange(n_ph) + 0.5) * 2 * math.pi / n_ph
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    d = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+    m = (f(d)[:, None] * d * np.sin(T).reshape(-1, 1)).sum(0)
+    return m / np.linalg.norm(m)
+
+
+def test_bent_normals_are_n_for_a_lambertian_btf_and_follow_a_glossy_lobe(tmp_path):
+    """``worldlight.bent_normals``: the direction of the BTF's response-weighted mean light per view, from the
+    factor images. A Lambertian BTF gives N; a glossy lobe about the mirror direction R leans towards R, in R's
+    plane of incidence, as an independent quadrature of the analytic lobe says (within the UBO2003 lights'
+    interpolation)."""
+    from btf_addon.compress import encode, load_methods
+    load_methods()
+    got = {}
+    for g in (0.0, 0.5):
+        fi.write_factor_images(encode(_lobe_btf(g), "fmf", components=4), tmp_path / f"g{g}")
+        lf = fi.load_factor_images(tmp_path / f"g{g}")
+        got[g] = (W.bent_normals(lf), lf.views.vectors)
+    B0, V = got[0.0]
+    ang0 = np.degrees(np.arccos(np.clip(B0[:, 2], -1, 1)))
+    print(f"FIG bent normals, Lambertian: max angle to N {ang0.max():.2f}°")
+    assert ang0.max() < 2.0
+    B, V = got[0.5]
+    sig = math.radians(15.0)
+    for iv in (0, 20, 50, 70):
+        v = V[iv]
+        r = v * np.array([-1.0, -1.0, 1.0])
+        truth = _moment_direction(lambda d: d[:, 2] * (0.5 + 1.5 * np.exp(-np.arccos(np.clip(d @ r, -1, 1)) ** 2
+                                                                        / (2 * sig ** 2))))
+        err = math.degrees(math.acos(min(1.0, float(B[iv] @ truth))))
+        tilt, tilt_t = (math.degrees(math.acos(float(x[2]))) for x in (B[iv], truth))
+        print(f"FIG bent normal, view {np.degrees(math.acos(v[2])):.0f}°: tilt {tilt:.1f}° (quadrature {tilt_t:.1f}°), "
+              f"off by {err:.2f}°")
+        assert err < 3.0
+        if v[2] < 0.999:
+            # in R's plane of incidence, on R's side
+            assert float(B[iv, :2] @ r[:2]) > 0.9 * np.linalg.norm(B[iv, :2]) * np.linalg.norm(r[:2])
+        if v[2] < 0.8:
+            assert tilt > 5.0                     # a real lean, not N
+
+
+@pytest.mark.bpy
+def test_ao_about_the_bent_normal_occludes_a_glossy_btf_as_the_reference(bpy, ext, sample, tmp_path):
+    """A uniform grey world on the glossy leather, sphere on a floor, Cycles: the AO about the BTF's bent normal
+    (``WORLD_AO_NORMAL`` "bent", the Emission output) and the traced sky's Diffuse on it (``SKY_DIFFUSE_NORMAL``
+    "bent", the Shadowed output) against both on N. The sphere's underside, seen at grazing views, reflects the
+    floor (black in the reference: no bounce), and the floor in front of the sphere reflects the sphere; a
+    visibility about N keeps half the sky there (a light rim under the sphere). Over the interior pixels the bent
+    normal must be nearer the reference, by a clear margin, in both outputs."""
+    RT = _mod("nodegroups.realtime")
+    hit, _ = _world_masks()
+    grey = tmp_path / "grey.exr"
+    write_exr(grey, np.full((16, 32, 3), 0.5, np.float32))
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{grey}"], size=SIZE)
+    errs = {}
+    old = RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL
+    try:
+        for mode in ("normal", "bent"):
+            RT.WORLD_AO_NORMAL = RT.SKY_DIFFUSE_NORMAL = mode
+            for shadows in (False, True):
+                img, mat, _ = _render_scene(sample, world_rgb=(0.5, 0.5, 0.5), samples=16, tag=f"ao_{mode}_{shadows}",
+                                            lamp_shadows=shadows)
+                errs[mode, shadows] = rel_rmse(img, truth, hit)
+    finally:
+        RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL = old
+    for shadows, what in ((False, "Emission (AO)"), (True, "Shadowed (traced Diffuse)")):
+        print(f"FIG uniform world, Cycles 16 spp, interior, {what}: about N {errs['normal', shadows]:.4f}, about the "
+              f"bent normal {errs['bent', shadows]:.4f}")
+        assert errs["bent", shadows] < 0.8 * errs["normal", shadows]

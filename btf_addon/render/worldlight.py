@@ -511,6 +511,34 @@ def transfer_atlas(lf, order):
     return out
 
 
+def bent_normals(lf, n_uv=8):
+    """Per measured view, the BTF's own bent normal: the direction of ``∫ ρ(v, ω) ω dω`` over the local upper
+    hemisphere, ρ the texel-averaged luminance of the (cosine-included) BTF, interpolated over the lights as the
+    BTF is. ``(NV, 3)`` float32 unit vectors in the local (x, y, z = N) frame.
+
+    A Lambertian surface gives N = (0, 0, 1); a glossy one leans towards the view's mirror direction, as its
+    response does. A cosine lobe about it stands for the BTF's lobe where the world is occluded: the Ambient
+    Occlusion node's visibility about the bent normal instead of N (the floor in front of a glossy sphere sees
+    the sphere in its mirror direction, a grazing view of the sphere's underside sees the floor; docs/world-light.md).
+    Where the response's moment is ~0 or points below the horizon, N. ``n_uv``²: texel centres averaged."""
+    W = transfer_weights(lf.lights, 1, not lf.cosine_included)[:, 1:4]       # (NL, 3): ∝ ∫ w_l ω [cos] dω
+    g = (np.arange(n_uv) + 0.5) / n_uv
+    uv = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    NV, NL, T = len(lf.views), len(lf.lights), len(uv)
+    lv = lf.lights.vectors
+    out = np.zeros((NV, 3))
+    for iv, v in enumerate(lf.views.vectors):
+        val = lf.decode_points(np.repeat(v[None], NL * T, axis=0), np.repeat(lv, T, axis=0), np.tile(uv, (NL, 1)))
+        rho = val[:, :3].reshape(NL, T, -1).mean(axis=(1, 2)) if val.shape[1] >= 3 else \
+            val.reshape(NL, T, -1).mean(axis=(1, 2))
+        out[iv] = np.maximum(rho, 0.0) @ W
+    norm = np.linalg.norm(out, axis=1)
+    ok = (norm > 1e-12) & (out[:, 2] > 1e-3 * np.maximum(norm, 1e-300))
+    res = np.tile([0.0, 0.0, 1.0], (NV, 1))
+    res[ok] = out[ok] / norm[ok, None]
+    return res.astype(np.float32)
+
+
 def transfer_offset_scale(lights, order, cosine):
     """``S_t = Σ_l Ŵ_lt`` (T,): a colour model's constant offset projects to ``offset · S_t``."""
     return transfer_weights(lights, order, cosine).sum(0)

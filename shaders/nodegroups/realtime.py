@@ -32,7 +32,7 @@ from .tree import (
     _to_local,
     lay_out,
     load_data_image)
-from .world import WORLD_AO_DISTANCE, WORLD_AO_SAMPLES, transfer_image
+from .world import WORLD_AO_DISTANCE, WORLD_AO_SAMPLES, bent_image, transfer_image
 
 
 REALTIME_COLORS = ("rgb", "linear", "ylog-ratio", "exp")
@@ -683,19 +683,24 @@ class _Realtime:
         floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
         return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
 
-    def response_per_cos(self, t, val, lz, on):
+    def response_per_cos(self, t, val, lz, on, cd=None):
         """``v / cos`` (vector socket): a light's response per unit of the irradiance a Diffuse facing N would take
         from it (``v`` as the toons weight it, cos = the light's local z), and 1e6 where the light is off or below
-        N's horizon (it bounds nothing there)."""
+        N's horizon (it bounds nothing there). ``cd``: the Diffuse's cosine of the light when its normal is not N
+        (the bent normal's, ``SKY_DIFFUSE_NORMAL``)."""
         lit = t.math("MULTIPLY", on, t.math("GREATER_THAN", lz, 1e-4))
-        if self.m["cosine_included"]:
+        if cd is not None:
+            lit = t.math("MULTIPLY", lit, t.math("GREATER_THAN", cd, 1e-4))
+            v = val if self.m["cosine_included"] else t.vmath("SCALE", val, scale=t.math("MAXIMUM", lz, 0.0))
+            r = t.vmath("SCALE", v, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", cd, 1e-4)))
+        elif self.m["cosine_included"]:
             r = t.vmath("SCALE", val, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", lz, 1e-4)))
         else:
             r = val
         return t.vmath("ADD", t.vmath("SCALE", r, scale=lit), t.vmath("SCALE", (1e6, 1e6, 1e6),
                                                                           scale=t.math("SUBTRACT", 1.0, lit)))
 
-    def sky_split(self, t, gin, N, sky, order, bounds):
+    def sky_split(self, t, gin, N, sky, order, bounds, B=None):
         """(Diffuse BSDF, its colour C', the rest of the SH response): the SH part with a traced, world-weighted
         visibility (Cycles' Shadowed output, ``SKY_VISIBILITY`` "split").
 
@@ -711,7 +716,13 @@ class _Realtime:
         response, ``sky − C' E_SH / π``, stays AO-occluded emission. For a Lambertian BTF ``v_k / cos_k`` = C:
         all of it traced. E_SH is floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00``: the SH rings
         negative below a sharp horizon and C would blow up there."""
-        e = self.sky_irradiance(t, gin, N)
+        if B is None:
+            e = self.sky_irradiance(t, gin, N)
+        else:
+            # the Diffuse on the bent normal B: Cycles lights it from directions above B's and the surface's
+            # horizons, the share (1 + B·N) / 2 of a uniform sky's E(B)
+            share = t.math("MULTIPLY", t.math("ADD", 1.0, t.vmath("DOT_PRODUCT", B, t.vmath("NORMALIZE", N))), 0.5)
+            e = t.vmath("SCALE", self.sky_irradiance(t, gin, B), scale=t.math("MAXIMUM", share, 0.5))
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
         for b in bounds:
             col = t.vmath("MINIMUM", col, b)
@@ -722,18 +733,56 @@ class _Realtime:
             col = t.vmath("MAXIMUM", col, (0.0, 0.0, 0.0))
         rest = t.vmath("MAXIMUM", t.vmath("SUBTRACT", sky, t.vmath("SCALE", t.vmath("MULTIPLY", col, e),
                                                                      scale=1.0 / math.pi)), (0.0, 0.0, 0.0))
-        return _diffuse(t, col, N), col, rest
+        return _diffuse(t, col, N if B is None else B), col, rest
 
-    def world_ao(self, t, gin, N):
+    def world_ao(self, t, gin, N, bent=False):
         """The world's occlusion factor ``1 − f + f·AO`` (f = the "World AO" input, 0 turns it off): one Ambient
-        Occlusion node per group (Cycles: ``WORLD_AO_SAMPLES`` traced rays; EEVEE: its horizon scan)."""
-        if getattr(t, "_world_occ", None) is None:
+        Occlusion node per group and kind (Cycles: ``WORLD_AO_SAMPLES`` traced rays; EEVEE: its horizon scan).
+
+        ``bent`` (the BTF's own response to the world, with ``WORLD_AO_NORMAL`` "bent"): the AO about the BTF's
+        bent normal B (``bent_normal``) instead of N, over ``(1 + B·N) / 2`` and at most 1 — the share of a cosine
+        lobe about B above N's horizon, which a closed object's own surface occludes (a floor's open underside
+        does not: there it is 1 by the clamp). Without ``bent`` (a white Diffuse's light: EEVEE's lamp-visibility
+        estimates) the AO about N."""
+        key = "_world_occ_bent" if bent and WORLD_AO_NORMAL == "bent" and getattr(t, "_bent_frame", None) else \
+            "_world_occ"
+        if getattr(t, key, None) is None:
             ao = t.node("ShaderNodeAmbientOcclusion", samples=WORLD_AO_SAMPLES, only_local=False, inside=False)
             t.link(gin.outputs["AO Distance"], ao.inputs["Distance"])
-            t.link(N, ao.inputs["Normal"])
+            vis = ao.outputs["AO"]
+            if key == "_world_occ_bent":
+                B = self.bent(t)
+                t.link(B, ao.inputs["Normal"])
+                share = t.math("MULTIPLY", t.math("ADD", 1.0, t.vmath("DOT_PRODUCT", B, t.vmath("NORMALIZE", N))), 0.5)
+                vis = t.math("MINIMUM", t.math("DIVIDE", vis, t.math("MAXIMUM", share, 0.5)), 1.0)
+            else:
+                t.link(N, ao.inputs["Normal"])
             f = gin.outputs["World AO"]
-            t._world_occ = t.math("ADD", t.math("SUBTRACT", 1.0, f), t.math("MULTIPLY", f, ao.outputs["AO"]))
-        return t._world_occ
+            setattr(t, key, t.math("ADD", t.math("SUBTRACT", 1.0, f), t.math("MULTIPLY", f, vis)))
+        return getattr(t, key)
+
+    def bent(self, t):
+        """``bent_normal`` of the shading frame, built once per tree."""
+        if getattr(t, "_bent_B", None) is None:
+            t._bent_B = self.bent_normal(t, t._bent_frame)
+        return t._bent_B
+
+    def bent_normal(self, t, frame):
+        """B (vector socket, world space, unit): the BTF's bent normals of the 3 nearest measured views
+        (``worldlight.bent_normals``: a packed NV × 1 float image, ``bent_image``) in the shading frame
+        ``x, y, N``, blended by the views' weights."""
+        N, x, y, Pos, iv, wv = frame
+        img = bent_image(self.dir)
+        nv = float(img.size[0])
+        acc = None
+        for a in range(3):
+            u = t.math("DIVIDE", t.math("ADD", iv[a], 0.5), nv)
+            bx, by, bz, _ = t.fetch(img, u, 0.5, need=3)
+            va = t.vmath("ADD", t.vmath("ADD", t.vmath("SCALE", x, scale=bx), t.vmath("SCALE", y, scale=by)),
+                         t.vmath("SCALE", N, scale=bz))
+            va = t.vmath("SCALE", va, scale=wv[a])
+            acc = va if acc is None else t.vmath("ADD", acc, va)
+        return t.vmath("NORMALIZE", acc)
 
     def shade(self, t, gin, block, frame, corners, max_lights, light_kinds, world=None, bsdfs=True):
         """(Emission, Shadowed, EEVEE Shadowed) shader sockets; with ``bsdfs`` False the Emission one three times.
@@ -747,6 +796,8 @@ class _Realtime:
         Emission one with each lamp's term × its visibility as EEVEE's own lighting gives it
         (``eevee_visibility``), and with input "EEVEE Sun Shadow" 1 the world suns' terms × their joint one."""
         N, x, y, Pos, iv, wv = frame
+        t._bent_frame = frame if world else None
+        t._bent_B = None
         lamps, world_total, toons, slots = None, None, [], []
         # the world without its toon-lit suns (the Shadowed output's emission part), and those suns' toons
         sun_rest, sun_toons, sky, world_suns = None, [], None, []
@@ -758,6 +809,14 @@ class _Realtime:
         # "split": the SH part's traced Diffuse, below which every lamp and world sun toon is lowered (``sky_split``)
         split = bool(bsdfs and world and world.get("parts") is not None and SKY_VISIBILITY == "split")
         deferred, bounds = [], []
+        # the split's Diffuse on the BTF's bent normal (``SKY_DIFFUSE_NORMAL``): each light's cosine as it sees it
+        Bd = self.bent(t) if split and SKY_DIFFUSE_NORMAL == "bent" else None
+
+        def cos_d(ldir, lz):
+            if Bd is None:
+                return t.math("MAXIMUM", lz, 0.0)
+            return t.math("MULTIPLY", t.math("MAXIMUM", t.vmath("DOT_PRODUCT", Bd, t.vmath("NORMALIZE", ldir)), 0.0),
+                          t.math("GREATER_THAN", lz, 0.0))
 
         def plus(a, b):
             return b if a is None else t.vmath("ADD", a, b)
@@ -787,7 +846,8 @@ class _Realtime:
                 if split:
                     # built once the Diffuse's colour is known (``sky_split``)
                     deferred.append(("lamp", len(toons), (val, lz, on, ldir, half)))
-                    bounds.append(n.outputs["bound"])
+                    bounds.append(n.outputs["bound"] if Bd is None else
+                                  self.response_per_cos(t, val, lz, on, cos_d(ldir, lz)))
                     toons.append(None)
                 else:
                     toons.append(self.lamp_bsdf(t, val, lz, on, ldir, half))
@@ -799,7 +859,8 @@ class _Realtime:
                 # "Sun AO" 1: the suns stand for the whole world (a non-linear colour model has no transfer), so
                 # they are occluded like it; 0 (the default): a sun of the world's excess, unshadowed like a lamp
                 s_ = gin.outputs["Sun AO"]
-                sun_occ = t.math("ADD", t.math("SUBTRACT", 1.0, s_), t.math("MULTIPLY", s_, self.world_ao(t, gin, N)))
+                sun_occ = t.math("ADD", t.math("SUBTRACT", 1.0, s_), t.math("MULTIPLY", s_, self.world_ao(t, gin, N,
+                                                                                                      bent=True)))
             for k in range(int(world["suns"])):
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
                 term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
@@ -816,7 +877,8 @@ class _Realtime:
                     t.link(emission(term), mix.inputs[1])
                     if split:
                         deferred.append(("sun", mix, (k, val, lz)))
-                        bounds.append(self.response_per_cos(t, val, lz, has))
+                        bounds.append(self.response_per_cos(t, val, lz, has, None if Bd is None else
+                                                            cos_d(gin.outputs[f"W{k}_dir"], lz)))
                     else:
                         t.link(self.world_sun_bsdf(t, gin, k, val, lz), mix.inputs[2])
                     sun_toons.append(mix.outputs[0])
@@ -828,25 +890,25 @@ class _Realtime:
                                    t.math("MULTIPLY", e_k, cos_n)))
             if world.get("parts") is not None:
                 sky_raw = self.world_transfer(t, gin, frame, corners, world["parts"])
-                sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N))
+                sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N, bent=True))
                 world_total = plus(world_total, sky)
                 if split:
-                    sky_bsdf, cprime, rest = self.sky_split(t, gin, N, sky_raw, world["order"], bounds)
+                    sky_bsdf, cprime, rest = self.sky_split(t, gin, N, sky_raw, world["order"], bounds, Bd)
                     for kind, where, args in deferred:
                         if kind == "lamp":
                             val, lz, on, ldir, half = args
-                            minus = t.vmath("SCALE", cprime, scale=t.math("MULTIPLY", on, t.math("MAXIMUM", lz, 0.0)))
+                            minus = t.vmath("SCALE", cprime, scale=t.math("MULTIPLY", on, cos_d(ldir, lz)))
                             toons[where] = self.lamp_bsdf(t, val, lz, on, ldir, half, minus)
                         else:
                             k, val, lz = args
-                            minus = t.vmath("SCALE", cprime, scale=t.math("MAXIMUM", lz, 0.0))
+                            minus = t.vmath("SCALE", cprime, scale=cos_d(gin.outputs[f"W{k}_dir"], lz))
                             t.link(self.world_sun_bsdf(t, gin, k, val, lz, minus), where.inputs[2])
                     # the rest of the response, AO-occluded; a factor of exactly 0 (none left but float rounding)
                     # skips it and its AO rays
                     mix = t.node("ShaderNodeMixShader")
                     t.link(t.math("GREATER_THAN", t.vmath("DOT_PRODUCT", rest, (1.0, 1.0, 1.0)), t.vmath(
                         "DOT_PRODUCT", sky_raw, (1e-4, 1e-4, 1e-4))), mix.inputs["Fac"])
-                    t.link(emission(t.vmath("SCALE", rest, scale=self.world_ao(t, gin, N))), mix.inputs[2])
+                    t.link(emission(t.vmath("SCALE", rest, scale=self.world_ao(t, gin, N, bent=True))), mix.inputs[2])
                     sun_rest_bsdf = mix.outputs[0]
                 elif bsdfs and SKY_VISIBILITY == "diffuse-all":
                     # one Diffuse for every light: C = π · (all responses) / (all irradiance), unoccluded exact,
@@ -922,7 +984,7 @@ class _Realtime:
             d_mean = _direct_sums(t, direct)[1]
             if d_mean is not None:
                 g = t.math("GREATER_THAN", d_mean, 0.0)
-                v = t.math("ADD", t.math("MULTIPLY", g, self.world_ao(t, gin, N)),
+                v = t.math("ADD", t.math("MULTIPLY", g, self.world_ao(t, gin, N, bent=True)),
                            t.math("MULTIPLY", t.math("SUBTRACT", 1.0, g), v))
             seen = plus(seen, t.vmath("SUBTRACT", t.vmath("SCALE", sky_raw, scale=v), sky))
         for i, (term, ldir, e) in enumerate(slots):
@@ -1218,6 +1280,14 @@ EEVEE_WORLD_SUN_VISIBILITY = True
 # Diffuse for every light (no toons); "ao": the scalar AO factor on an emission. Measured in docs/world-light.md
 # ("Occlusion of the SH part"): split has the least bias with lamps and world suns, at more noise at 16 spp
 SKY_VISIBILITY = "split"
+# How the world's AO node occludes the BTF's response to the world: "bent", about the BTF's bent normal (the
+# direction of its response-weighted mean light, per measured view: ``worldlight.bent_normals``), so a glossy
+# lobe's occlusion follows the mirror direction; "normal", about N (a white Diffuse's). docs/world-light.md,
+# "Occlusion about the bent normal".
+WORLD_AO_NORMAL = "bent"
+# The normal of the split's traced Diffuse (``SKY_VISIBILITY`` "split"): "bent" (the BTF's bent normal, as the AO) or
+# "normal" (N).
+SKY_DIFFUSE_NORMAL = "bent"
 # EEVEE's "EEVEE Shadowed" output: the SH part × the AO node's horizon scan ("ao") or × the visibility read back
 # through Shader to RGB of a white Diffuse where no lamp or world sun lights N ("shader-to-rgb"); measured in
 # docs/world-light.md

@@ -14,6 +14,7 @@ import numpy as np
 WORLD_AO_SAMPLES = 4          # rays per shading point (Cycles); the noise averages out over the render samples
 WORLD_AO_DISTANCE = 100.0     # metres: the world is at infinity, so nearly everything in a scene occludes it
 TRANSFER_IMAGE_PROP = "btf_transfer_key"
+BENT_IMAGE_PROP = "btf_bent_key"
 
 
 def transfer_image(lf, order):
@@ -38,4 +39,29 @@ def transfer_image(lf, order):
     img.update()
     img.pack()
     img[TRANSFER_IMAGE_PROP] = key
+    return img
+
+
+def bent_image(folder):
+    """The BTF's bent normal per measured view (``worldlight.bent_normals``) as a packed NV × 1 float image
+    (Non-Color, xyz = the local direction), reused while the folder's angular atlas is the same."""
+    import hashlib
+    from ...btf_addon.render import worldlight
+    from ...btf_addon.render.factor_images import load_factor_images
+    lf = load_factor_images(folder)
+    an = lf.manifest["angular"]
+    key = hashlib.sha1(f"{lf.path}|{an['file']}|{os.path.getmtime(os.path.join(lf.path, an['file']))}|"
+                       f"bent".encode()).hexdigest()[:12]
+    for img in bpy.data.images:
+        if img.get(BENT_IMAGE_PROP) == key:
+            return img
+    b = worldlight.bent_normals(lf)
+    px = np.concatenate([b, np.ones((len(b), 1), np.float32)], axis=1)
+    img = bpy.data.images.new(f"BTF bent normals {key}", len(b), 1, alpha=True, float_buffer=True)
+    img.colorspace_settings.is_data = True
+    img.alpha_mode = "CHANNEL_PACKED"
+    img.pixels.foreach_set(px.reshape(-1).astype(np.float32))
+    img.update()
+    img.pack()
+    img[BENT_IMAGE_PROP] = key
     return img
