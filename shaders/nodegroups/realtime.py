@@ -683,6 +683,33 @@ class _Realtime:
         floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
         return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
 
+    def sky_radiance_rgb(self, t, gin, d):
+        """The SH remainder's radiance towards ``d`` (unit, world) per colour from its order-2 inputs ``Sky E*``:
+        ``c00 Y00 + Y1 (d · c1) + dᵀ S d`` (``sh_irradiance_rgb``'s bands without the cosine lobe's factors)."""
+        L = t.vmath("SCALE", gin.outputs["Sky E0"], scale=0.28209479177387814)
+        L = t.vmath("ADD", L, t.vmath("SCALE", t.combine(
+            *(t.vmath("DOT_PRODUCT", d, gin.outputs[f"Sky E1_{ch}"]) for ch in "rgb")), scale=0.4886025119029199))
+        q = []
+        for ch in "rgb":
+            Sd = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"Sky E2_{ch}{r}"], d) for r in range(3)))
+            q.append(t.vmath("DOT_PRODUCT", d, Sd))
+        return t.vmath("ADD", L, t.combine(*q))
+
+    def cut_sky_irradiance(self, t, gin, N, B):
+        """What a Diffuse on the bent normal B receives of the SH remainder, unoccluded (vector socket): Cycles
+        lights a closure only from above the surface, so ``E_SH(B)`` less the lune above B's horizon and below N's.
+        That lune holds ``π (1 − B·N) / 2`` of a cosine lobe about B; its radiance is read at its middle, N's
+        horizon towards B (the SH is smooth there; clamped at 0: it rings under a sharp horizon). Floored as
+        ``sky_irradiance``."""
+        Nn = t.vmath("NORMALIZE", N)
+        cb = t.vmath("DOT_PRODUCT", B, Nn)
+        hd = t.vmath("NORMALIZE", t.vmath("SUBTRACT", B, t.vmath("SCALE", Nn, scale=cb)))
+        lune = t.math("MULTIPLY", t.math("SUBTRACT", 1.0, cb), math.pi / 2)
+        loss = t.vmath("SCALE", t.vmath("MAXIMUM", self.sky_radiance_rgb(t, gin, hd), (0.0, 0.0, 0.0)), scale=lune)
+        e = t.vmath("SUBTRACT", self.sh_irradiance_rgb(t, gin, B, 2, prefix="Sky E"), loss)
+        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
+        return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+
     def response_per_cos(self, t, val, lz, on, cd=None):
         """``v / cos`` (vector socket): a light's response per unit of the irradiance a Diffuse facing N would take
         from it (``v`` as the toons weight it, cos = the light's local z), and 1e6 where the light is off or below
@@ -719,10 +746,7 @@ class _Realtime:
         if B is None:
             e = self.sky_irradiance(t, gin, N)
         else:
-            # the Diffuse on the bent normal B: Cycles lights it from directions above B's and the surface's
-            # horizons, the share (1 + B·N) / 2 of a uniform sky's E(B)
-            share = t.math("MULTIPLY", t.math("ADD", 1.0, t.vmath("DOT_PRODUCT", B, t.vmath("NORMALIZE", N))), 0.5)
-            e = t.vmath("SCALE", self.sky_irradiance(t, gin, B), scale=t.math("MAXIMUM", share, 0.5))
+            e = self.cut_sky_irradiance(t, gin, N, B)
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
         for b in bounds:
             col = t.vmath("MINIMUM", col, b)
