@@ -158,8 +158,11 @@ os.makedirs(os.path.join(work, "scene"), exist_ok=True)
 bpy.ops.wm.save_as_mainfile(filepath=os.path.join(work, "scene", "scene.blend"))
 bpy.ops.btf.import_btf(filepath=os.path.join(work, "fmf3/compressed.json"), path="REALTIME")
 m = plane.material_slots[0].material
+# the factor images; not the group's generated data images (the world's transfer texture, the bent normals), which
+# have no file of their own (Blender names their path after the working directory when the .blend is saved)
 imgs = [n.image.filepath for t in [m.node_tree] + [n.node_tree for n in m.node_tree.nodes if n.bl_idname == "ShaderNodeGroup"]
-        for n in t.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image]
+        for n in t.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image
+        and not (n.image.get("btf_bent_key") or n.image.get("btf_transfer_key"))]
 res["saved"] = {"import": m["btf_import"], "images": sorted(set(os.path.dirname(p) for p in imgs))}
 # the same BTF once more: the material and its folder get the same number
 bpy.ops.btf.import_btf(filepath=os.path.join(work, "fmf3/compressed.json"), path="REALTIME")
