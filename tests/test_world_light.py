@@ -451,3 +451,36 @@ def test_ao_about_the_bent_normal_occludes_a_glossy_btf_as_the_reference(bpy, ex
         print(f"FIG uniform world, Cycles 16 spp, interior, {what}: about N {errs['normal', shadows]:.4f}, about the "
               f"bent normal {errs['bent', shadows]:.4f}")
         assert errs["bent", shadows] < 0.8 * errs["normal", shadows]
+
+
+@pytest.mark.bpy
+def test_traced_sky_on_the_bent_normal_keeps_the_silhouette(bpy, ext, sample, tmp_path):
+    """A soft HDRI (bright sky, dark ground), Cycles' Shadowed output: the traced sky's Diffuse on the bent normal
+    against the Diffuse on N, over every surface pixel, silhouette included. Cycles lights the Diffuse only from
+    above the surface; at the sphere's upper silhouette the part of B's lobe it cuts looks at the dark ground, so
+    dividing by a uniform sky's share there made it 35 % too bright (48²: surface 0.119 on N, 0.133 bent): the
+    lune's own SH radiance must be what is taken off (``cut_sky_irradiance``)."""
+    RT = _mod("nodegroups.realtime")
+    o, d = ref.camera_rays(parse_camera(CAM), SIZE)
+    surface = ref.intersect("sphere+floor", o, d, N, N)[0].reshape(SIZE[1], SIZE[0])
+    interior, _ = _world_masks()
+    soft = tmp_path / "soft.exr"
+    write_exr(soft, envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7)))
+    truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{soft}"], size=SIZE)
+    errs = {}
+    old = RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL
+    try:
+        for mode in ("normal", "bent"):
+            RT.WORLD_AO_NORMAL = RT.SKY_DIFFUSE_NORMAL = mode
+            img, _, _ = _render_scene(sample, world_path=soft, samples=16, tag=f"soft_{mode}", lamp_shadows=True)
+            errs[mode] = (rel_rmse(img, truth, surface), rel_rmse(img, truth, interior),
+                          float(img[surface].mean() / truth[surface].mean()))
+    finally:
+        RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL = old
+    for mode in ("normal", "bent"):
+        print(f"FIG soft HDRI, Shadowed, Cycles 16 spp, Diffuse on {mode}: surface {errs[mode][0]:.4f}, interior "
+              f"{errs[mode][1]:.4f}, mean / reference {errs[mode][2]:.4f}")
+    # measured (32², 16 spp): surface 0.120 → 0.098, interior 0.124 → 0.094; with a uniform sky's share instead of
+    # the lune's radiance the surface was 0.119 (the silhouette ate the interior's gain)
+    assert errs["bent"][0] < 0.9 * errs["normal"][0] and errs["bent"][1] < errs["normal"][1]
+    assert abs(errs["bent"][2] - 1.0) < 0.03
