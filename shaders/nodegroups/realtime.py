@@ -748,6 +748,7 @@ class _Realtime:
         else:
             e = self.cut_sky_irradiance(t, gin, N, B)
         col = t.vmath("DIVIDE", t.vmath("SCALE", sky, scale=math.pi), e)
+        col = t.vmath("MINIMUM", col, (SKY_C_MAX, SKY_C_MAX, SKY_C_MAX))
         for b in bounds:
             col = t.vmath("MINIMUM", col, b)
         if bounds:
@@ -1318,6 +1319,12 @@ SKY_DIFFUSE_NORMAL = "bent"
 EEVEE_SKY_VISIBILITY = "ao"
 # the floor of the unoccluded SH irradiance ``sky_diffuse`` divides by, as a fraction of the world's mean irradiance
 SKY_E_FLOOR = 0.05
+# the most the split's traced Diffuse reflects (its colour C', a white surface's 1): Cycles lights it by everything
+# the group has no estimate for — indirect light off the floor, lamps beyond the slots, emissive meshes — and where
+# the unoccluded sky irradiance it divides by is small (a bent normal facing the ground), C = π·sky/E would scale
+# that light up (a bright rim under a sphere on a sunlit floor, 4 bounces). What a cap leaves goes to the AO-occluded
+# rest of the response.
+SKY_C_MAX = 1.0
 # the least mean colour a lamp toon is given (3 × Cycles' CLOSURE_WEIGHT_CUTOFF, 1e-5: float32 headroom)
 LAMP_WEIGHT_MIN = 3e-5
 
