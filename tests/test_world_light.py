@@ -299,8 +299,8 @@ def test_world_change_updates_the_group(bpy, ext, sample):
 
 @pytest.mark.bpy
 def test_world_data_is_saved_in_the_blend(bpy, ext, sample, tmp_path):
-    """The world's values live on the group node and the transfer texture is a packed image: a saved .blend,
-    opened again (no add-on code runs on load), holds both as applied."""
+    """The world's values live on the group node, the transfer texture and the bent normals are packed images: a
+    saved .blend, opened again (no add-on code runs on load), holds them as applied."""
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -318,6 +318,10 @@ def test_world_data_is_saved_in_the_blend(bpy, ext, sample, tmp_path):
     px = np.empty(len(tex.pixels), np.float32)
     tex.pixels.foreach_get(px)
     assert before and tex.packed_file is not None
+    bent = next(i for i in bpy.data.images if i.name.startswith("BTF bent normals"))
+    bpx = np.empty(len(bent.pixels), np.float32)
+    bent.pixels.foreach_get(bpx)
+    assert bent.packed_file is not None and tuple(bent.size) == (len(sample["lf"].views), 1)
     path = str(tmp_path / "world.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path)
@@ -331,6 +335,13 @@ def test_world_data_is_saved_in_the_blend(bpy, ext, sample, tmp_path):
     px2 = np.empty(len(tex.pixels), np.float32)
     tex.pixels.foreach_get(px2)
     assert tex.packed_file is not None and np.array_equal(px, px2)
+    bent = next(i for i in bpy.data.images if i.name.startswith("BTF bent normals"))
+    bpx2 = np.empty(len(bent.pixels), np.float32)
+    bent.pixels.foreach_get(bpx2)
+    # the BTF's bent normals as worldlight computes them, kept bit for bit
+    B = W.bent_normals(sample["lf"])
+    assert bent.packed_file is not None and np.array_equal(bpx, bpx2)
+    np.testing.assert_allclose(bpx2.reshape(-1, 4)[:, :3], B, atol=1e-7)
 
 
 @pytest.mark.bpy
