@@ -434,6 +434,18 @@ def test_bent_normals_are_n_for_a_lambertian_btf_and_follow_a_glossy_lobe(tmp_pa
             assert tilt > 5.0                     # a real lean, not N
 
 
+def _about(mode, render):
+    """``render()`` with the world's visibility of the BTF (the AO node and the traced sky's Diffuse) about
+    ``mode``: "normal" (N) or "bent" (the BTF's bent normal, the default)."""
+    RT = _mod("nodegroups.realtime")
+    old = RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL
+    RT.WORLD_AO_NORMAL = RT.SKY_DIFFUSE_NORMAL = mode
+    try:
+        return render()
+    finally:
+        RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL = old
+
+
 @pytest.mark.bpy
 def test_ao_about_the_bent_normal_occludes_a_glossy_btf_as_the_reference(bpy, ext, sample, tmp_path):
     """A uniform grey world on the glossy leather, sphere on a floor, Cycles: the AO about the BTF's bent normal
@@ -442,22 +454,16 @@ def test_ao_about_the_bent_normal_occludes_a_glossy_btf_as_the_reference(bpy, ex
     floor (black in the reference: no bounce), and the floor in front of the sphere reflects the sphere; a
     visibility about N keeps half the sky there (a light rim under the sphere). Over the interior pixels the bent
     normal must be nearer the reference, by a clear margin, in both outputs."""
-    RT = _mod("nodegroups.realtime")
     hit, _ = _world_masks()
     grey = tmp_path / "grey.exr"
     write_exr(grey, np.full((16, 32, 3), 0.5, np.float32))
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{grey}"], size=SIZE)
     errs = {}
-    old = RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL
-    try:
-        for mode in ("normal", "bent"):
-            RT.WORLD_AO_NORMAL = RT.SKY_DIFFUSE_NORMAL = mode
-            for shadows in (False, True):
-                img, mat, _ = _render_scene(sample, world_rgb=(0.5, 0.5, 0.5), samples=16, tag=f"ao_{mode}_{shadows}",
-                                            lamp_shadows=shadows)
-                errs[mode, shadows] = rel_rmse(img, truth, hit)
-    finally:
-        RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL = old
+    for mode in ("normal", "bent"):
+        for shadows in (False, True):
+            img = _about(mode, lambda: _render_scene(sample, world_rgb=(0.5, 0.5, 0.5), samples=16,
+                                                     tag=f"ao_{mode}_{shadows}", lamp_shadows=shadows)[0])
+            errs[mode, shadows] = rel_rmse(img, truth, hit)
     for shadows, what in ((False, "Emission (AO)"), (True, "Shadowed (traced Diffuse)")):
         print(f"FIG uniform world, Cycles 16 spp, interior, {what}: about N {errs['normal', shadows]:.4f}, about the "
               f"bent normal {errs['bent', shadows]:.4f}")
@@ -471,7 +477,6 @@ def test_traced_sky_on_the_bent_normal_keeps_the_silhouette(bpy, ext, sample, tm
     above the surface; at the sphere's upper silhouette the part of B's lobe it cuts looks at the dark ground, so
     dividing by a uniform sky's share there made it 35 % too bright (48²: surface 0.119 on N, 0.133 bent): the
     lune's own SH radiance must be what is taken off (``cut_sky_irradiance``)."""
-    RT = _mod("nodegroups.realtime")
     o, d = ref.camera_rays(parse_camera(CAM), SIZE)
     surface = ref.intersect("sphere+floor", o, d, N, N)[0].reshape(SIZE[1], SIZE[0])
     interior, _ = _world_masks()
@@ -479,15 +484,11 @@ def test_traced_sky_on_the_bent_normal_keeps_the_silhouette(bpy, ext, sample, tm
     write_exr(soft, envmap.synthetic_sky(16, 32, 0.3, (1.0, 0.9, 0.7)))
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{soft}"], size=SIZE)
     errs = {}
-    old = RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL
-    try:
-        for mode in ("normal", "bent"):
-            RT.WORLD_AO_NORMAL = RT.SKY_DIFFUSE_NORMAL = mode
-            img, _, _ = _render_scene(sample, world_path=soft, samples=16, tag=f"soft_{mode}", lamp_shadows=True)
-            errs[mode] = (rel_rmse(img, truth, surface), rel_rmse(img, truth, interior),
-                          float(img[surface].mean() / truth[surface].mean()))
-    finally:
-        RT.WORLD_AO_NORMAL, RT.SKY_DIFFUSE_NORMAL = old
+    for mode in ("normal", "bent"):
+        img = _about(mode, lambda: _render_scene(sample, world_path=soft, samples=16, tag=f"soft_{mode}",
+                                                 lamp_shadows=True)[0])
+        errs[mode] = (rel_rmse(img, truth, surface), rel_rmse(img, truth, interior),
+                      float(img[surface].mean() / truth[surface].mean()))
     for mode in ("normal", "bent"):
         print(f"FIG soft HDRI, Shadowed, Cycles 16 spp, Diffuse on {mode}: surface {errs[mode][0]:.4f}, interior "
               f"{errs[mode][1]:.4f}, mean / reference {errs[mode][2]:.4f}")
