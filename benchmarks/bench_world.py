@@ -14,7 +14,8 @@ sphere differ in coverage) and the "free" ones among them (< 3 % of the hemisphe
 group's scalar AO is exact). ``--sky-visibility``: how Cycles' shadowed column occludes the SH part
 (``nodegroups.realtime.SKY_VISIBILITY``; docs/world-light.md, "Occlusion of the SH part"). ``--sheet``: a PNG contact sheet (reference | Cycles | EEVEE per world).
 
-Cost (Cycles CPU seconds of the process per sample, the slope between 8 and 32 spp, ``--cost-size`` px): the group lit by
+Cost (Cycles CPU seconds of the process per sample, the slope between 8 and 32 spp or ``--cost-spp A,B``, the median of
+``--cost-repeats`` runs, ``--cost-size`` px): the group lit by
 the HDRI (its suns + transfer + AO) vs the same group lit by one sun lamp vs a Principled BSDF reading 4
 image textures under the same HDRI. Size: the world data of one material (the group node's values) and the
 transfer texture, and the time to reduce a 4096 × 2048 HDRI (a 16k map is reduced the same way, strip by
@@ -175,6 +176,10 @@ def main(argv=None):
     p.add_argument("--no-eevee", action="store_true")
     p.add_argument("--no-cost", action="store_true")
     p.add_argument("--cost-world", default="HDRI small sun", help="the HDRI of the cost rows")
+    p.add_argument("--cost-spp", default=",".join(map(str, COST_SPP)),
+                   help="the two sample counts whose CPU-time slope is the cost (default %(default)s)")
+    p.add_argument("--cost-repeats", type=int, default=1,
+                   help="measure each cost slope this many times and report the median (the spread is printed)")
     p.add_argument("--views", default="blend", choices=("blend", "stochastic"),
                    help="the transfer's view combination (nodegroups.TRANSFER_VIEWS)")
     p.add_argument("--methods", action="store_true",
@@ -271,30 +276,38 @@ def main(argv=None):
         cost = {}
         soft = worlds(tmp)[args.cost_world][0]
         print(f"cost under {args.cost_world!r}:")
+        spps = tuple(int(x) for x in args.cost_spp.split(","))
+
+        def scene_for(case):
+            if case == "group + HDRI":
+                return build(mods, fdir, args.texels, cam, soft, (), views=args.views)[0]
+            if case == "group + HDRI, sun shadows":
+                return build(mods, fdir, args.texels, cam, soft, (), views=args.views, lamp_shadows=True)[0]
+            if case == "group + one sun":
+                return build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",))[0]
+            if case == "group + one sun, lamp shadows":
+                return build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",), lamp_shadows=True)[0]
+            scn = build(mods, fdir, args.texels, cam, soft, ())[0]
+            m = bench_render.principled_material("P4", bench_render.texture_files(fdir)[:4])
+            for o in scn.objects:
+                if o.type == "MESH":
+                    o.data.materials.clear()
+                    o.data.materials.append(m)
+            return scn
+
         for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI") + \
                 (("group + one sun, lamp shadows", "group + HDRI, sun shadows") if args.shadows else ()):
-            per = []
-            for spp in COST_SPP:
-                if case == "group + HDRI":
-                    scn, mat, _ = build(mods, fdir, args.texels, cam, soft, (), views=args.views)
-                elif case == "group + HDRI, sun shadows":
-                    scn, mat, _ = build(mods, fdir, args.texels, cam, soft, (), views=args.views, lamp_shadows=True)
-                elif case == "group + one sun":
-                    scn, mat, _ = build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",))
-                elif case == "group + one sun, lamp shadows":
-                    scn, mat, _ = build(mods, fdir, args.texels, cam, None, ("sun:40,0,3.0",), lamp_shadows=True)
-                else:
-                    scn, _, _ = build(mods, fdir, args.texels, cam, soft, ())
-                    m = bench_render.principled_material("P4", bench_render.texture_files(fdir)[:4])
-                    for o in scn.objects:
-                        if o.type == "MESH":
-                            o.data.materials.clear()
-                            o.data.materials.append(m)
-                _, t = render(mods, scn, "cycles", spp, args.cost_size, os.path.join(tmp, "cost.exr"))
-                per.append(t)
-            cost[case] = (per[1] - per[0]) / (COST_SPP[1] - COST_SPP[0])
-            print(f"cost {case:26s}: {cost[case]:.4f} CPU s/sample ({args.cost_size}², {COST_SPP[0]} → {COST_SPP[1]} spp: "
-                  f"{per[0]:.2f} → {per[1]:.2f} s)", flush=True)
+            slopes = []
+            for _ in range(max(1, args.cost_repeats)):
+                per = [render(mods, scene_for(case), "cycles", spp, args.cost_size, os.path.join(tmp, "cost.exr"))[1]
+                       for spp in spps]
+                slopes.append((per[1] - per[0]) / (spps[1] - spps[0]))
+                print(f"cost {case:26s}: {slopes[-1]:.4f} CPU s/sample ({args.cost_size}², {spps[0]} → {spps[1]} spp: "
+                      f"{per[0]:.2f} → {per[1]:.2f} s)", flush=True)
+            cost[case] = float(np.median(slopes))
+            if len(slopes) > 1:
+                print(f"cost {case:26s}: median {cost[case]:.4f} of {len(slopes)} (range {min(slopes):.4f} … "
+                      f"{max(slopes):.4f})", flush=True)
         print(f"cost ratios: HDRI/one sun {cost['group + HDRI'] / cost['group + one sun']:.2f}× (target ≤ 1.5), "
               f"HDRI group/Principled {cost['group + HDRI'] / cost['principled 4 tex + HDRI']:.2f}× (target ≤ 1.0); "
               f"load {os.getloadavg()[0]:.1f}")
