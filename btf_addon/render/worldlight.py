@@ -513,7 +513,7 @@ def transfer_atlas(lf, order):
 
 def bent_normals(lf, n_uv=8):
     """Per measured view, the BTF's own bent normal: the direction of ``∫ ρ(v, ω) ω dω`` over the local upper
-    hemisphere, ρ the texel-averaged luminance of the (cosine-included) BTF, interpolated over the lights as the
+    hemisphere, ρ the BTF (cosine-included) averaged over texels and colours, interpolated over the lights as the
     BTF is. ``(NV, 3)`` float32 unit vectors in the local (x, y, z = N) frame.
 
     A Lambertian surface gives N = (0, 0, 1); a glossy one leans towards the view's mirror direction, as its
@@ -529,8 +529,7 @@ def bent_normals(lf, n_uv=8):
     out = np.zeros((NV, 3))
     for iv, v in enumerate(lf.views.vectors):
         val = lf.decode_points(np.repeat(v[None], NL * T, axis=0), np.repeat(lv, T, axis=0), np.tile(uv, (NL, 1)))
-        rho = val[:, :3].reshape(NL, T, -1).mean(axis=(1, 2)) if val.shape[1] >= 3 else \
-            val.reshape(NL, T, -1).mean(axis=(1, 2))
+        rho = val[:, :3].reshape(NL, T, -1).mean(axis=(1, 2))
         out[iv] = np.maximum(rho, 0.0) @ W
     norm = np.linalg.norm(out, axis=1)
     ok = (norm > 1e-12) & (out[:, 2] > 1e-3 * np.maximum(norm, 1e-300))

@@ -105,7 +105,7 @@ class _Realtime:
         self.name = name
         self.dir = factor_dir
         m, lf = _factor_manifest(factor_dir)
-        self.m = m
+        self.m, self.lf = m, lf
         md, sp, an, lk = m["model"], m["spatial"], m["angular"], m["lookup"]
         self.J, self.sg, self.sa, self.D = int(md["n_terms"]), int(md["spatial_channels"]), \
             int(md["angular_channels"]), int(md["n_model_channels"])
@@ -638,23 +638,24 @@ class _Realtime:
         # response of a normal facing down went negative in blue (the red-brown crescent under the sphere)
         return t.vmath("MAXIMUM", t.vmath("SCALE", total, scale=1.0 / math.pi), (0.0, 0.0, 0.0))
 
-    def sh_irradiance_rgb(self, t, gin, n, order, prefix=None):
+    def sh_irradiance_rgb(self, t, gin, n, order, prefix=None, radiance=False):
         """The SH remainder's irradiance on a surface of normal ``n``, per colour (vector socket):
         ``π c00 Y00 + 2π/3 Y1 (n · c1) + π/4 nᵀ S n`` (``world_irradiance``'s bands, not averaged over colour).
         ``prefix`` "Sky E": from the order-2 inputs ``Sky E0``, ``Sky E1_c``, ``Sky E2_cr`` (``irr_sh``) instead of
-        the transfer's SH inputs."""
+        the transfer's SH inputs. ``radiance``: the radiance towards ``n`` instead (the bands without the cosine
+        lobe's factors π, 2π/3, π/4)."""
         n0, n1, n2 = ("SH0", "SH1_", "SH2_") if prefix is None else (f"{prefix}0", f"{prefix}1_", f"{prefix}2_")
-        e = t.vmath("SCALE", gin.outputs[n0], scale=math.pi * 0.28209479177387814)
+        a0, a1, a2 = (1.0, 1.0, 1.0) if radiance else (math.pi, 2 * math.pi / 3, math.pi / 4)
+        e = t.vmath("SCALE", gin.outputs[n0], scale=a0 * 0.28209479177387814)
         if order >= 1:
-            k1 = 2 * math.pi / 3 * 0.4886025119029199
             e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(
-                *(t.vmath("DOT_PRODUCT", n, gin.outputs[f"{n1}{ch}"]) for ch in "rgb")), scale=k1))
+                *(t.vmath("DOT_PRODUCT", n, gin.outputs[f"{n1}{ch}"]) for ch in "rgb")), scale=a1 * 0.4886025119029199))
         if order >= 2:
             q = []
             for ch in "rgb":
                 Sn = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"{n2}{ch}{r}"], n) for r in range(3)))
                 q.append(t.vmath("DOT_PRODUCT", n, Sn))
-            e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(*q), scale=math.pi / 4))
+            e = t.vmath("ADD", e, t.vmath("SCALE", t.combine(*q), scale=a2))
         return e
 
     def sky_diffuse(self, t, gin, N, sky, order, direct=None):
@@ -679,21 +680,12 @@ class _Realtime:
         """E_SH: the SH remainder's unoccluded irradiance on N per colour from its order-2 inputs ``Sky E*``
         (``sh_irradiance_rgb``), floored at ``SKY_E_FLOOR`` × the mean irradiance ``π c00 Y00`` (the SH rings
         negative below a sharp horizon, and what is divided by it would blow up there)."""
-        e = self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E")
+        return self.sky_floored(t, gin, self.sh_irradiance_rgb(t, gin, N, 2, prefix="Sky E"))
+
+    def sky_floored(self, t, gin, e):
+        """``e`` floored at ``SKY_E_FLOOR`` × the SH remainder's mean irradiance ``π c00 Y00`` (and at 1e-12)."""
         floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
         return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
-
-    def sky_radiance_rgb(self, t, gin, d):
-        """The SH remainder's radiance towards ``d`` (unit, world) per colour from its order-2 inputs ``Sky E*``:
-        ``c00 Y00 + Y1 (d · c1) + dᵀ S d`` (``sh_irradiance_rgb``'s bands without the cosine lobe's factors)."""
-        L = t.vmath("SCALE", gin.outputs["Sky E0"], scale=0.28209479177387814)
-        L = t.vmath("ADD", L, t.vmath("SCALE", t.combine(
-            *(t.vmath("DOT_PRODUCT", d, gin.outputs[f"Sky E1_{ch}"]) for ch in "rgb")), scale=0.4886025119029199))
-        q = []
-        for ch in "rgb":
-            Sd = t.combine(*(t.vmath("DOT_PRODUCT", gin.outputs[f"Sky E2_{ch}{r}"], d) for r in range(3)))
-            q.append(t.vmath("DOT_PRODUCT", d, Sd))
-        return t.vmath("ADD", L, t.combine(*q))
 
     def cut_sky_irradiance(self, t, gin, N, B):
         """What a Diffuse on the bent normal B receives of the SH remainder, unoccluded (vector socket): Cycles
@@ -705,25 +697,20 @@ class _Realtime:
         cb = t.vmath("DOT_PRODUCT", B, Nn)
         hd = t.vmath("NORMALIZE", t.vmath("SUBTRACT", B, t.vmath("SCALE", Nn, scale=cb)))
         lune = t.math("MULTIPLY", t.math("SUBTRACT", 1.0, cb), math.pi / 2)
-        loss = t.vmath("SCALE", t.vmath("MAXIMUM", self.sky_radiance_rgb(t, gin, hd), (0.0, 0.0, 0.0)), scale=lune)
-        e = t.vmath("SUBTRACT", self.sh_irradiance_rgb(t, gin, B, 2, prefix="Sky E"), loss)
-        floor = t.vmath("SCALE", gin.outputs["Sky E0"], scale=math.pi * 0.28209479177387814 * SKY_E_FLOOR)
-        return t.vmath("MAXIMUM", e, t.vmath("MAXIMUM", floor, (1e-12, 1e-12, 1e-12)))
+        radiance = self.sh_irradiance_rgb(t, gin, hd, 2, prefix="Sky E", radiance=True)
+        loss = t.vmath("SCALE", t.vmath("MAXIMUM", radiance, (0.0, 0.0, 0.0)), scale=lune)
+        return self.sky_floored(t, gin, t.vmath("SUBTRACT", self.sh_irradiance_rgb(t, gin, B, 2, prefix="Sky E"), loss))
 
     def response_per_cos(self, t, val, lz, on, cd=None):
         """``v / cos`` (vector socket): a light's response per unit of the irradiance a Diffuse facing N would take
         from it (``v`` as the toons weight it, cos = the light's local z), and 1e6 where the light is off or below
         N's horizon (it bounds nothing there). ``cd``: the Diffuse's cosine of the light when its normal is not N
         (the bent normal's, ``SKY_DIFFUSE_NORMAL``)."""
-        lit = t.math("MULTIPLY", on, t.math("GREATER_THAN", lz, 1e-4))
-        if cd is not None:
-            lit = t.math("MULTIPLY", lit, t.math("GREATER_THAN", cd, 1e-4))
-            v = val if self.m["cosine_included"] else t.vmath("SCALE", val, scale=t.math("MAXIMUM", lz, 0.0))
-            r = t.vmath("SCALE", v, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", cd, 1e-4)))
-        elif self.m["cosine_included"]:
-            r = t.vmath("SCALE", val, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", lz, 1e-4)))
-        else:
-            r = val
+        cd = lz if cd is None else cd
+        lit = t.math("MULTIPLY", t.math("MULTIPLY", on, t.math("GREATER_THAN", lz, 1e-4)),
+                     t.math("GREATER_THAN", cd, 1e-4))
+        v = val if self.m["cosine_included"] else t.vmath("SCALE", val, scale=t.math("MAXIMUM", lz, 0.0))
+        r = t.vmath("SCALE", v, scale=t.math("DIVIDE", 1.0, t.math("MAXIMUM", cd, 1e-4)))
         return t.vmath("ADD", t.vmath("SCALE", r, scale=lit), t.vmath("SCALE", (1e6, 1e6, 1e6),
                                                                           scale=t.math("SUBTRACT", 1.0, lit)))
 
@@ -797,7 +784,7 @@ class _Realtime:
         (``worldlight.bent_normals``: a packed NV × 1 float image, ``bent_image``) in the shading frame
         ``x, y, N``, blended by the views' weights."""
         N, x, y, Pos, iv, wv = frame
-        img = bent_image(self.dir)
+        img = bent_image(self.lf)
         nv = float(img.size[0])
         acc = None
         for a in range(3):
@@ -1068,8 +1055,7 @@ class _Realtime:
         if not self.linear:
             raise BTFError(f"the world's SH part needs a linear colour model (rgb, linear), not "
                            f"{self.color['model']!r}: the world is lit by suns only", self.dir)
-        from ...btf_addon.render.factor_images import load_factor_images
-        lf = load_factor_images(self.dir)
+        lf = self.lf
         img = transfer_image(lf, order)
         T = worldlight.TRANSFER_COLUMNS[order]
         tb = copy.copy(self)

@@ -17,51 +17,49 @@ TRANSFER_IMAGE_PROP = "btf_transfer_key"
 BENT_IMAGE_PROP = "btf_bent_key"
 
 
+def _data_image_key(lf, tag):
+    """A key of ``lf``'s folder, its angular atlas (name, record, time) and ``tag``: a data image built from them is
+    reused while they are the same."""
+    import hashlib
+    an = lf.manifest["angular"]
+    rec = lf.manifest.get("files", {}).get(an["file"], {}) if isinstance(lf.manifest.get("files"), dict) else {}
+    return hashlib.sha1(f"{lf.path}|{an['file']}|{rec}|{os.path.getmtime(os.path.join(lf.path, an['file']))}|"
+                        f"{tag}".encode()).hexdigest()[:12]
+
+
+def _packed_data_image(name, prop, key, make):
+    """The packed float image (Non-Color) whose ``prop`` is ``key``: the one already in the file, or a new one of
+    ``make()`` (H, W, 4, top row first), computed only then."""
+    for img in bpy.data.images:
+        if img.get(prop) == key:
+            return img
+    rgba = make()
+    h, w = rgba.shape[:2]
+    img = bpy.data.images.new(f"{name} {key}", w, h, alpha=True, float_buffer=True)
+    img.colorspace_settings.is_data = True
+    img.alpha_mode = "CHANNEL_PACKED"
+    # Blender's pixel buffer runs bottom-up
+    img.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).reshape(-1).astype(np.float32))
+    img.update()
+    img.pack()
+    img[prop] = key
+    return img
+
+
 def transfer_image(lf, order):
     """The radiance-transfer texture of ``lf`` (``worldlight.transfer_atlas``) as a packed float image (Non-Color,
     Closest through ``_Tree.fetch``), reused while the folder's angular atlas and the order are the same."""
-    import hashlib
     from ...btf_addon.render import worldlight
-    an = lf.manifest["angular"]
-    rec = lf.manifest.get("files", {}).get(an["file"], {}) if isinstance(lf.manifest.get("files"), dict) else {}
-    key = hashlib.sha1(f"{lf.path}|{an['file']}|{rec}|{os.path.getmtime(os.path.join(lf.path, an['file']))}|"
-                       f"{order}".encode()).hexdigest()[:12]
-    for img in bpy.data.images:
-        if img.get(TRANSFER_IMAGE_PROP) == key:
-            return img
-    atlas = worldlight.transfer_atlas(lf, order)
-    h, w = atlas.shape[:2]
-    img = bpy.data.images.new(f"BTF transfer o{order} {key}", w, h, alpha=True, float_buffer=True)
-    img.colorspace_settings.is_data = True
-    img.alpha_mode = "CHANNEL_PACKED"
-    # Blender's pixel buffer runs bottom-up, the atlas top-down
-    img.pixels.foreach_set(np.ascontiguousarray(atlas[::-1]).reshape(-1).astype(np.float32))
-    img.update()
-    img.pack()
-    img[TRANSFER_IMAGE_PROP] = key
-    return img
+    return _packed_data_image(f"BTF transfer o{order}", TRANSFER_IMAGE_PROP, _data_image_key(lf, order),
+                              lambda: worldlight.transfer_atlas(lf, order))
 
 
-def bent_image(folder):
+def bent_image(lf):
     """The BTF's bent normal per measured view (``worldlight.bent_normals``) as a packed NV × 1 float image
     (Non-Color, xyz = the local direction), reused while the folder's angular atlas is the same."""
-    import hashlib
     from ...btf_addon.render import worldlight
-    from ...btf_addon.render.factor_images import load_factor_images
-    lf = load_factor_images(folder)
-    an = lf.manifest["angular"]
-    key = hashlib.sha1(f"{lf.path}|{an['file']}|{os.path.getmtime(os.path.join(lf.path, an['file']))}|"
-                       f"bent".encode()).hexdigest()[:12]
-    for img in bpy.data.images:
-        if img.get(BENT_IMAGE_PROP) == key:
-            return img
-    b = worldlight.bent_normals(lf)
-    px = np.concatenate([b, np.ones((len(b), 1), np.float32)], axis=1)
-    img = bpy.data.images.new(f"BTF bent normals {key}", len(b), 1, alpha=True, float_buffer=True)
-    img.colorspace_settings.is_data = True
-    img.alpha_mode = "CHANNEL_PACKED"
-    img.pixels.foreach_set(px.reshape(-1).astype(np.float32))
-    img.update()
-    img.pack()
-    img[BENT_IMAGE_PROP] = key
-    return img
+
+    def make():
+        b = worldlight.bent_normals(lf)
+        return np.concatenate([b, np.ones((len(b), 1), np.float32)], axis=1)[None]
+    return _packed_data_image("BTF bent normals", BENT_IMAGE_PROP, _data_image_key(lf, "bent"), make)
