@@ -8,8 +8,9 @@ Accuracy: the sphere+floor scene (``btf_addon.render.reference`` conventions), a
 BTF, the real-time group with the scene's world (``shaders.world_light``: suns + SH remainder chosen from
 the measured error), rendered by Cycles (SVM, 16 spp, direct light only) and EEVEE (4 TAA samples) against
 the numpy reference of the same factor images, for: an HDRI with a small bright sun, a soft HDRI, a uniform
-world, and a sun lamp + the soft HDRI. Relative RMSE over the surface pixels (background excluded), and over
-the interior pixels (whose 3×3 neighbourhood is one surface: no silhouette, where mesh and analytic
+world, and a sun lamp + the soft HDRI. Relative RMSE over the surface pixels (background excluded), over those
+where Blender's meshes meet the same object as the reference's analytic scene ("same coverage", ``mesh_kinds``),
+and over the interior pixels (whose 3×3 neighbourhood is one surface: no silhouette, where mesh and analytic
 sphere differ in coverage) and the "free" ones among them (< 3 % of the hemisphere occluded: where the
 group's scalar AO is exact). ``--sky-visibility``: how Cycles' shadowed column occludes the SH part
 (``nodegroups.realtime.SKY_VISIBILITY``; docs/world-light.md, "Occlusion of the SH part"). ``--sheet``: a PNG contact sheet (reference | Cycles | EEVEE per world).
@@ -17,7 +18,7 @@ group's scalar AO is exact). ``--sky-visibility``: how Cycles' shadowed column o
 Cost (Cycles CPU seconds of the process per sample, the slope between 8 and 32 spp or ``--cost-spp A,B``, the median of
 ``--cost-repeats`` runs, ``--cost-size`` px): the group lit by
 the HDRI (its suns + transfer + AO) vs the same group lit by one sun lamp vs a Principled BSDF reading 4
-image textures under the same HDRI. Size: the world data of one material (the group node's values) and the
+image textures under the same HDRI, and the group with *Apply*'s 4 lamp slots, all off (their fetches are left out). Size: the world data of one material (the group node's values) and the
 transfer texture, and the time to reduce a 4096 × 2048 HDRI (a 16k map is reduced the same way, strip by
 strip).
 """
@@ -77,7 +78,7 @@ def accuracy_worlds(args, tmp):
     return out
 
 
-def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blend", lamp_shadows=False):
+def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blend", lamp_shadows=False, max_lights=None):
     import bpy
     from btf_addon.render.cli import parse_camera, parse_light
     S, NG = mods["scene"], mods["nodegroups"]
@@ -95,7 +96,8 @@ def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blen
     elif world_path is not None:
         S.set_world_env(scn, world_path)
     t0 = time.perf_counter()
-    mat = NG.build_realtime_material("BTF", fdir, max(1, len(lights)), scn, transfer_views=views,
+    mat = NG.build_realtime_material("BTF", fdir, max(1, len(lights)) if max_lights is None else max_lights, scn,
+                                     transfer_views=views,
                                      lamp_shadows=lamp_shadows)
     t_build = time.perf_counter() - t0
     for o in objs:
@@ -131,7 +133,40 @@ def masks(cam, size, texels):
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             same &= pad[1 + dy:1 + dy + size, 1 + dx:1 + dx + size] == kind
-    return hit.reshape(size, size), same, same & (occl.reshape(size, size) < 0.03)
+    return hit.reshape(size, size), same, same & (occl.reshape(size, size) < 0.03), kind
+
+
+def mesh_kinds(mods, cam, size, texels):
+    """``(size, size)`` what each pixel centre of Blender's scene meets: 0 nothing, 1 the sphere, 2 the floor. Cycles
+    renders the scene's own meshes once (1 spp, a flat emission per object; ``setup_render``'s 0.01-pixel filter,
+    as the accuracy renders). The mesh sphere (96 × 48 faces) lies inside the analytic one by up to 0.27 mm, so at
+    this camera a few pixel centres on the reference's silhouette miss it and show the world behind: pixels that
+    measure tessellation, not the group (``same``, in ``main``)."""
+    import bpy
+    from btf_addon.fileio.imageio import read_exr
+    from btf_addon.render.cli import parse_camera
+    S = mods["scene"]
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scn = S.reset()
+    objs = S.build_scene_objects(scn, "sphere+floor", texels, texels)
+    S.add_camera(scn, parse_camera(cam))
+    for o, rgb in zip(objs, ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))):
+        m = bpy.data.materials.new(f"kind {o.name}")
+        nt = m.node_tree
+        nt.nodes.clear()
+        em = nt.nodes.new("ShaderNodeEmission")
+        em.inputs["Color"].default_value = (*rgb, 1.0)
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        nt.links.new(em.outputs[0], out.inputs["Surface"])
+        o.data.materials.clear()
+        o.data.materials.append(m)
+    S.setup_render(scn, "cycles", 1, (size, size))
+    scn.world = None
+    scn.cycles.shading_system = False
+    path = os.path.join(tempfile.mkdtemp(prefix="btf-bench-kinds-"), "kinds.exr")
+    S.render_to(scn, path)
+    img = read_exr(path)
+    return np.where(img[..., 0] > 0.5, 1, np.where(img[..., 1] > 0.5, 2, 0))
 
 
 def sheet(rows, path, labels):
@@ -222,7 +257,11 @@ def main(argv=None):
         return methods(args, mods, tmp, cam)
     if args.toon_check:
         return toon_check(mods, tmp, fdir, lf)
-    hit, inner, free = masks(cam, args.size, args.texels)
+    hit, inner, free, kind_ref = masks(cam, args.size, args.texels)
+    # surface pixels where the reference's analytic scene and Blender's meshes meet the same object
+    same = hit & (mesh_kinds(mods, cam, args.size, args.texels) == kind_ref)
+    print(f"coverage: {int(hit.sum())} surface pixels, {int((hit & ~same).sum())} of them where the mesh scene meets "
+          f"another object or none (left out of 'same')")
     results = {"kind": args.kind, "size": args.size, "worlds": {}}
     rows = []
     engines = engine_list(args)
@@ -247,11 +286,13 @@ def main(argv=None):
                 {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}
             eng = eng + (" shadows" if shadows else "")
             e_all, e_free = relative_rmse(truth, img, hit), relative_rmse(truth, img, free)
-            e_in = relative_rmse(truth, img, inner)
-            res[eng] = {"surface": round(e_all, 4), "interior": round(e_in, 4), "free": round(e_free, 4), "black_px": int((img[hit].max(1) <= 0).sum()),
+            e_in, e_same = relative_rmse(truth, img, inner), relative_rmse(truth, img, same)
+            res[eng] = {"surface": round(e_all, 4), "same coverage": round(e_same, 4), "interior": round(e_in, 4),
+                        "free": round(e_free, 4), "black_px": int((img[hit].max(1) <= 0).sum()),
                         "suns": len(wd["sun_dirs"]), "sh_order": int(round(math.sqrt(len(wd["sh"])))) - 1,
                         "probe_error": wd["error"], "build_s": round(t_build, 1), "render_cpu_s": round(t, 1)}
-            print(f"  {name:22s} {eng:6s}: surface {e_all:.3f}  interior {e_in:.3f}  free {e_free:.3f}  ({len(wd['sun_dirs'])} sun(s) + "
+            print(f"  {name:22s} {eng:6s}: surface {e_all:.3f}  same coverage {e_same:.3f}  interior {e_in:.3f}  "
+                  f"free {e_free:.3f}  ({len(wd['sun_dirs'])} sun(s) + "
                   f"SH order {res[eng]['sh_order']}, probe {wd['error']:.3f}; build {t_build:.1f} s)", flush=True)
             imgs.append(img)
         results["worlds"][name] = res
@@ -281,6 +322,10 @@ def main(argv=None):
         def scene_for(case):
             if case == "group + HDRI":
                 return build(mods, fdir, args.texels, cam, soft, (), views=args.views)[0]
+            if case.endswith("4 lamp slots"):
+                # Apply's material: 4 slots of any kind, all off under a world alone
+                return build(mods, fdir, args.texels, cam, soft, (), views=args.views, max_lights=4,
+                             lamp_shadows="sun shadows" in case)[0]
             if case == "group + HDRI, sun shadows":
                 return build(mods, fdir, args.texels, cam, soft, (), views=args.views, lamp_shadows=True)[0]
             if case == "group + one sun":
@@ -295,8 +340,9 @@ def main(argv=None):
                     o.data.materials.append(m)
             return scn
 
-        for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI") + \
-                (("group + one sun, lamp shadows", "group + HDRI, sun shadows") if args.shadows else ()):
+        for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI", "group + HDRI, 4 lamp slots") + \
+                (("group + one sun, lamp shadows", "group + HDRI, sun shadows",
+                  "group + HDRI, sun shadows, 4 lamp slots") if args.shadows else ()):
             slopes = []
             for _ in range(max(1, args.cost_repeats)):
                 per = [render(mods, scene_for(case), "cycles", spp, args.cost_size, os.path.join(tmp, "cost.exr"))[1]
@@ -315,6 +361,9 @@ def main(argv=None):
             print(f"cost ratio: one sun with lamp shadows / without "
                   f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×; HDRI with its suns' "
                   f"shadows / without {cost['group + HDRI, sun shadows'] / cost['group + HDRI']:.2f}×")
+        print(f"cost of Apply's 4 lamp slots, all off: {cost['group + HDRI, 4 lamp slots'] / cost['group + HDRI']:.2f}× the "
+              f"group's 1" + (f"; with shadows {cost['group + HDRI, sun shadows, 4 lamp slots'] / cost['group + HDRI, sun shadows']:.2f}×"
+                             if args.shadows else ""))
         results["cost"] = cost
     if args.json:
         with open(args.json, "w") as f:
@@ -349,7 +398,7 @@ def methods(args, mods, tmp, cam):
     for name, fd in folders.items():
         lf = fi.load_factor_images(fd)
         tex = lf.surface_size[0]
-        hit, inner, free = masks(cam, args.size, tex)
+        hit, inner, free, _ = masks(cam, args.size, tex)
         truth = ref.render(lf, "sphere+floor", cam, [f"env:{soft}"], size=(args.size, args.size))
         row = []
         for eng in ("cycles",) + (() if args.no_eevee else ("eevee",)):

@@ -332,7 +332,8 @@ def test_env_table_equals_the_light_sum(btf, tmp_path, meth, kw):
     vd = np.concatenate([comp.views.vectors[[0, 4]], centres[[30, 70, 100], [64, 20, 90]]])
     any_light = np.random.default_rng(5).normal(size=(len(vd), 3))
     out = lf.decode(vd, any_light, fi.texel_uv(W, H))
-    E = envmap.binned_env(env, comp.lights) / np.pi
+    # the lights spread as the BTF interpolates them (a cosine-included BTF: interp_weights(…, cosine=True))
+    E = envmap.binned_env(env, comp.lights, light_cosine=bool(comp.cosine_included)) / np.pi
     L = comp.lights.vectors
     per = comp.decode(np.repeat(vd, len(L), axis=0), np.tile(L, (len(vd), 1))).reshape(len(vd), len(L), H * W, 3)
     want = np.einsum("nltc,lc->ntc", per, E)

@@ -34,8 +34,9 @@ _INTEGRALS = {}
 
 
 def interpolated_hemisphere_integral(b, n_theta=120, n_phi=480):
-    """(1/π) ∫ BTF_interp(view = normal, l) dω for a texel of ``b``, by a fine midpoint rule."""
-    key = (b.lights.name, float(np.asarray(b.abrdf(0, 0)).sum()))
+    """(1/π) ∫ BTF_interp(view = normal, l) dω for a texel of ``b``, by a fine midpoint rule (the lights
+    interpolated as ``BTF.decode`` does: for a cosine-included BTF, ``interp_weights(…, cosine=True)``)."""
+    key = (b.lights.name, float(np.asarray(b.abrdf(0, 0)).sum()), bool(b.cosine_included))
     if key not in _INTEGRALS:
         _INTEGRALS[key] = _hemisphere_integral(b, n_theta, n_phi)
     return _INTEGRALS[key]
@@ -46,7 +47,7 @@ def _hemisphere_integral(b, n_theta, n_phi):
     ph = (np.arange(n_phi) + 0.5) / n_phi * 2 * math.pi
     T, P = np.meshgrid(th, ph, indexing="ij")
     d = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1).reshape(-1, 3)
-    idx, w = b.lights.interp_weights(d)
+    idx, w = b.lights.interp_weights(d, cosine=bool(b.cosine_included))
     vals = (b.abrdf(0, 0)[0, :, 0][idx] * w).sum(1)
     dom = (np.sin(T) * (math.pi / 2 / n_theta) * (2 * math.pi / n_phi)).ravel()
     return float((vals * dom).sum() / math.pi)

@@ -81,6 +81,40 @@ def test_order_2_irradiance_of_an_order_1_split():
     assert np.allclose(back.irradiance_sh(), wl.irradiance_sh())
 
 
+def test_transfer_integrates_the_btf_as_decode_interpolates_it():
+    """The transfer weights integrate the BTF over the hemisphere with the light weights ``BTF.decode`` uses
+    (a cosine-included BTF: the cosine-free part interpolated between the rings): Σ_l BTF(v, l) Ŵ_lt against
+    an independent fine-grid integral of ``decode`` × Y_t. With plain barycentric weights (the chord of the
+    cosine between the rings) the two differ by ~1 % for this BTF."""
+    from btf_addon.data.btf import BTF
+    from btf_addon.data.sampling import Sampling
+    views = Sampling.from_degrees([0.0], [0.0], name="normal")
+    lights = Sampling.ubo2003()
+    rng = np.random.default_rng(4)
+    # a cosine-included BTF with a smooth cosine-free part: value = cos θ_l · (0.4 + 0.3 sin θ_l cos φ_l + noise)
+    th, ph = lights.theta, lights.phi
+    ang = np.cos(th) * (0.4 + 0.3 * np.sin(th) * np.cos(ph) + 0.02 * rng.standard_normal(len(th)))
+    b = BTF(np.ascontiguousarray(np.broadcast_to(ang[None, :, None, None, None], (1, len(th), 1, 1, 3)),
+                                 dtype=np.float32), views, lights, cosine_included=True)
+    for order in (0, 1):
+        Wt = W.transfer_weights(lights, order, cosine=False)                     # (NL, T)
+        got = ang @ Wt
+        n_t, n_p = 360, 720
+        tq = (np.arange(n_t) + 0.5) / n_t * (np.pi / 2)
+        pq = (np.arange(n_p) + 0.5) / n_p * 2 * np.pi
+        T_, P_ = np.meshgrid(tq, pq, indexing="ij")
+        d = np.stack([np.sin(T_) * np.cos(P_), np.sin(T_) * np.sin(P_), np.cos(T_)], -1).reshape(-1, 3)
+        dom = (np.sin(T_) * (np.pi / 2 / n_t) * (2 * np.pi / n_p)).ravel()
+        vals = b.decode(np.broadcast_to([0.0, 0.0, 1.0], d.shape), d)[:, 0, 0].astype(np.float64)
+        want = (vals * dom) @ W.local_sh_basis(d, order)
+        plain_idx, plain_w = lights.interp_weights(d)
+        plain = ((ang[plain_idx] * plain_w).sum(1) * dom) @ W.local_sh_basis(d, order)
+        print(f"FIG transfer order {order}: Σ BTF·Ŵ {got.round(5)}, decode's integral {want.round(5)}, "
+              f"plain weights' {plain.round(5)}")
+        assert np.allclose(got, want, rtol=2e-3, atol=2e-4 * abs(want[0]))
+        assert abs(plain[0] / want[0] - 1) > 5e-3      # the check can tell the two interpolations apart
+
+
 def test_bad_pixels_are_cleaned_with_a_note():
     env = np.full((8, 16, 3), 0.5, np.float32)
     env[1, 2, 0] = np.nan
@@ -182,7 +216,7 @@ def _world_masks():
 
 
 def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samples=8, lights=(), tag="w",
-                  lamp_shadows=False):
+                  lamp_shadows=False, max_lights=None, light_kinds=None):
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -199,7 +233,8 @@ def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samp
         bg.inputs["Color"].default_value = (*world_rgb, 1.0)
         bg.inputs["Strength"].default_value = 1.0
         scn.world = w
-    mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn, lamp_shadows=lamp_shadows)
+    mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)) if max_lights is None else max_lights,
+                                     scn, light_kinds=light_kinds, lamp_shadows=lamp_shadows)
     S.setup_render(scn, engine, samples, SIZE)
     if engine == "cycles":
         scn.cycles.shading_system = False
@@ -248,6 +283,34 @@ def test_world_lights_the_group_in_cycles_and_eevee(bpy, ext, sample, tmp_path):
         # spatial factors bilinearly on the GPU (2 % in test_nodegroups)
         assert e_free < predicted + 0.05
         assert e_all < tol_all
+
+
+@pytest.mark.bpy
+def test_empty_lamp_slots_change_no_pixel_under_a_world(bpy, ext, sample, tmp_path):
+    """The material *Apply* builds has 4 lamp slots of any kind; in a scene lit by its world alone they are all
+    off. Their fetches are left out of the shader (the fetch chain skips an off slot: a cost, measured in
+    benchmarks/bench_world.py), which must change nothing: the same picture as a group built without slots,
+    Emission and Shadowed outputs, pixel for pixel (same seed, same samples)."""
+    soft = tmp_path / "soft.exr"
+    write_exr(soft, envmap.synthetic_sky(16, 32, 0.002, (60.0, 55.0, 45.0)))
+    def group_of(mat):
+        g = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
+        slots = sum(1 for n in g.node_tree.nodes if n.bl_idname == "ShaderNodeGroup" and "lamp slot" in n.node_tree.name)
+        return slots, json.loads(mat["btf_world_data"])
+
+    for shadows in (False, True):
+        four, mat, _ = _render_scene(sample, world_path=soft, samples=4, tag=f"slots4_{shadows}", lamp_shadows=shadows,
+                                     max_lights=4)
+        slots4, data = group_of(mat)
+        none, mat, _ = _render_scene(sample, world_path=soft, samples=4, tag=f"slots0_{shadows}", lamp_shadows=shadows,
+                                     max_lights=4, light_kinds=[])
+        slots0, _ = group_of(mat)
+        assert (slots4, slots0) == (4, 0)
+        assert data["sun_dirs"], "the world should give the group suns to fetch"
+        assert four.mean() > 0.01
+        diff = np.abs(four - none).max()
+        print(f"FIG empty lamp slots, shadows {shadows}: max |4 empty slots − none| {diff:.2e} (mean {four.mean():.4f})")
+        assert diff <= 1e-5 * max(1.0, float(four.max()))
 
 
 @pytest.mark.bpy

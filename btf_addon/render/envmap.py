@@ -304,7 +304,8 @@ def sh_irradiance(coeffs, normals):
 # per-measured-light binning (seed §5.5.3)
 # ---------------------------------------------------------------------------
 
-def binned_env(env, lights, world_to_local=None, mode="interp", cosine=False, visibility=None, table=None):
+def binned_env(env, lights, world_to_local=None, mode="interp", cosine=False, visibility=None, table=None,
+               light_cosine=False):
     """E_l: the environment integrated over each measured light direction.
 
     Parameters
@@ -318,7 +319,11 @@ def binned_env(env, lights, world_to_local=None, mode="interp", cosine=False, vi
     visibility : optional (H, W) or (P, H, W) weights in [0, 1] (shadowing), P shading points
     table : optional ``factor_images.lookup_tables(lights, n)`` (idx, w) images: "interp" weights
         from the nearest table texel instead of ``interp_weights`` (for many frames: the
-        table is built once; a 256² texel is ~0.7°, below a 64 × 128 map's pixel)
+        table is built once; a 256² texel is ~0.7°, below a 64 × 128 map's pixel); for the lights of a
+        cosine-included BTF built with ``cosine=True``, as ``light_cosine`` asks
+    light_cosine : the lights of a cosine-included BTF: "interp" spreads each pixel with
+        ``interp_weights(…, cosine=True)``, the weights ``BTF.decode`` interpolates such a BTF with (the
+        cosine-free part between the lights, the pixel's own cosine put back)
 
     Returns
     -------
@@ -342,7 +347,7 @@ def binned_env(env, lights, world_to_local=None, mode="interp", cosine=False, vi
         idx, wt = table[0][r, c].astype(np.int64), table[1][r, c].astype(np.float64)
         np.add.at(Wm, (np.repeat(np.arange(len(d)), 3), idx.ravel()), wt.ravel())
     elif mode == "interp":
-        idx, wt = lights.interp_weights(d)
+        idx, wt = lights.interp_weights(d, cosine=bool(light_cosine))
         np.add.at(Wm, (np.repeat(np.arange(len(d)), 3), idx.ravel()), wt.ravel())
     elif mode == "nearest":
         Wm[np.arange(len(d)), lights.nearest(d)] = 1.0

@@ -527,7 +527,7 @@ def env_factor_model(src, env, world_to_local=None, visibility=None):
     if D != 3:
         raise BTFError(f"{m.method}: the environment table needs 3 colour channels, got {D}")
     E = envmap.binned_env(env, m.lights, world_to_local, mode="interp", cosine=not m.cosine_included,
-                          visibility=visibility) / math.pi                        # (NL, 3)
+                          visibility=visibility, light_cosine=bool(m.cosine_included)) / math.pi                        # (NL, 3)
     one = Sampling.from_degrees([0.0], [0.0], name="env")
     A = m.angular.reshape(K, NV, NL, J, m.sa)
     if m.set_mode == "pair":

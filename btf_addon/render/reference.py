@@ -458,7 +458,7 @@ def _add_env(ev, env, mode, k, Ph, Fh, vloc, uvh, occluder, add, scene="plane"):
     table = None
     if len(uf) * len(wdirs) > ENV_EXACT_BUDGET:
         from .factor_images import lookup_tables
-        table = lookup_tables(lights, ENV_TABLE_SIZE)
+        table = lookup_tables(lights, ENV_TABLE_SIZE, cosine=bool(ev.cosine_included))
     for g in range(len(uf)):
         pts = np.flatnonzero(inv == g)
         R = uf[g].reshape(3, 3)
@@ -469,7 +469,7 @@ def _add_env(ev, env, mode, k, Ph, Fh, vloc, uvh, occluder, add, scene="plane"):
                             & ~scene_occluded(scene, np.broadcast_to(Ph[p], (len(wdirs), 3)), wdirs, far)
                             for p in pts]).reshape(-1, h, w)
         E = envmap.binned_env(env, lights, R, mode="interp", cosine=not ev.cosine_included,
-                              visibility=vis, table=table)           # (nl, 3) or (P, nl, 3)
+                              visibility=vis, table=table, light_cosine=bool(ev.cosine_included))           # (nl, 3) or (P, nl, 3)
         if E.ndim == 2:
             E = np.broadcast_to(E, (len(pts), nl, 3))
         # BTF at every measured light direction for these points

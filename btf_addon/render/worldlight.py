@@ -468,7 +468,8 @@ def transfer_weights(lights, order, cosine):
     """``Ŵ (n_lights, T)``: ``∫_{z > 0} w_l(ω) Y_t(ω) [cos θ] dω`` over the local upper hemisphere, with
     ``w_l`` the barycentric weights the BTF is interpolated with (``Sampling.interp_weights``) and Y_t
     :func:`local_sh_basis` (T = 1 or 4): ``Σ_l BTF(v, l) Ŵ_lt`` is the interpolated BTF projected on Y_t.
-    ``cosine``: multiply by cos θ (a BTF stored without it)."""
+    ``cosine``: multiply by cos θ (a BTF stored without it); without it the BTF includes the cosine, and w_l are
+    ``interp_weights(…, cosine=True)``, as ``BTF.decode`` and the factor images' light tables interpolate it."""
     h, w = HEMI_ROWS, 4 * HEMI_ROWS
     z = np.cos(0.5 * np.pi * np.arange(h + 1) / h)
     dom = np.broadcast_to(((2 * np.pi / w) * (z[:-1] - z[1:]))[:, None], (h, w)).reshape(-1)
@@ -478,7 +479,7 @@ def transfer_weights(lights, order, cosine):
     d = np.stack(np.broadcast_arrays(st * np.cos(ph)[None], st * np.sin(ph)[None], np.cos(th)[:, None]),
                  axis=-1).reshape(-1, 3)
     Y = local_sh_basis(d, order) * (dom * (d[:, 2] if cosine else 1.0))[:, None]
-    idx, wt = lights.interp_weights(d)
+    idx, wt = lights.interp_weights(d, cosine=not cosine)
     out = np.zeros((len(lights), Y.shape[1]))
     for c in range(3):
         np.add.at(out, idx[:, c], wt[:, c, None] * Y)
@@ -620,7 +621,7 @@ class ErrorProbe:
         self.dom = envmap.pixel_solid_angles(h, w).reshape(-1)
         from .factor_images import lookup_tables
         from ..data.sampling import octa_texel
-        tab = lookup_tables(lights, 128)
+        tab = lookup_tables(lights, 128, cosine=bool(ev.cosine_included))
         # per frame: the (pixels × lights) weights binned_env would use (cosine for a BTF without it)
         self.Wf = np.zeros((nF, len(d), nl), np.float32)
         for f in range(nF):

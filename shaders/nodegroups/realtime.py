@@ -849,8 +849,13 @@ class _Realtime:
             n = _instance(t, slot, dep=t.dep, N=N, x=x, y=y, Pos=Pos, **{f"iv{a}": iv[a] for a in range(3)},
                           **{f"wv{a}": wv[a] for a in range(3)}, **corner_in,
                           **{f: gin.outputs[socket_name(i, f)] for f in LAMP_SLOT_FIELDS})
-            t.dep = n.outputs["dep"]
             val, lz, on, ldir, term = (n.outputs[k] for k in ("val", "lz", "on", "ldir", "term"))
+            # the chain goes on from the slot's last fetch only where the slot is on: an unused slot's kind is a
+            # constant 0, Cycles folds ``dep + on · (slot dep − dep)`` to ``dep``, and the slot's fetches, which
+            # nothing else then needs, are left out of the shader (measured: a world-lit group with 4 empty slots
+            # cost 1.6× the one with none, docs/world-light.md "Measured: cost")
+            before = 0.0 if t.dep is None else t.dep
+            t.dep = t.math("ADD", before, t.math("MULTIPLY", on, t.math("SUBTRACT", n.outputs["dep"], before)))
             lamps = plus(lamps, term)
             unocc = plus(unocc, term)
             if bsdfs:
