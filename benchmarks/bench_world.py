@@ -59,8 +59,9 @@ def worlds(tmp):
 def engine_list(args):
     """(engine, lamp shadows) per column: Cycles, with ``--shadows`` Cycles with lamp shadows, EEVEE (and with
     ``--shadows`` EEVEE with its lamp visibility)."""
-    return [("cycles", False)] + ([("cycles", True)] if args.shadows else []) + \
-        ([] if args.no_eevee else [("eevee", False)] + ([("eevee", True)] if args.shadows else []))
+    plain = not (args.shadows and getattr(args, "only_shadows", False))
+    return ([("cycles", False)] if plain else []) + ([("cycles", True)] if args.shadows else []) + \
+        ([] if args.no_eevee else ([("eevee", False)] if plain else []) + ([("eevee", True)] if args.shadows else []))
 
 
 def accuracy_worlds(args, tmp):
@@ -106,10 +107,18 @@ def build(mods, fdir, texels, cam, world_path, lights, uniform=None, views="blen
     return scn, mat, t_build
 
 
-def render(mods, scn, engine, samples, size, path):
+def render(mods, scn, engine, samples, size, path, aa=False):
+    """``aa``: antialiased — Cycles' box filter of one pixel (its samples spread evenly over the pixel) and EEVEE's
+    filter of 1 pixel, for a comparison against the box-filtered reference (``--aa``); else point samples (a
+    0.01-pixel filter, ``setup_render``)."""
     from btf_addon.fileio.imageio import read_exr
     S = mods["scene"]
     S.setup_render(scn, engine, samples, (size, size))
+    if aa and engine == "cycles":
+        scn.cycles.pixel_filter_type = "BOX"
+        scn.cycles.filter_width = 1.0
+    elif aa:
+        scn.render.filter_size = 1.0
     if engine == "cycles":
         scn.cycles.shading_system = False
         scn.cycles.max_bounces = 0
@@ -134,6 +143,87 @@ def masks(cam, size, texels):
         for dx in (-1, 0, 1):
             same &= pad[1 + dy:1 + dy + size, 1 + dx:1 + dx + size] == kind
     return hit.reshape(size, size), same, same & (occl.reshape(size, size) < 0.03), kind
+
+
+def probe_orders(args, tmp, lf):
+    """The error probe (``worldlight.ErrorProbe``, the chooser's measure) of splits forced to SH orders 1–4, with 0
+    suns and with 4 suns of the brightest 1 % of the sphere, for the accuracy part's HDRIs."""
+    from btf_addon.render import worldlight as W
+    from btf_addon.render.reference import PointEvaluator
+    from btf_addon.fileio.imageio import read_exr
+    ev = PointEvaluator(lf)
+    maps = {name: path for name, (path, lights) in accuracy_worlds(argparse.Namespace(shadows=True), tmp).items()
+            if path is not None and not lights and name != "uniform"}
+    print(f"probe error per SH order of the remainder ({args.kind} FMF-{args.components} {args.texels}²):")
+    for name, path in maps.items():
+        env, _ = W.sanitize_env(read_exr(path)[..., :3], name)
+        work = W.reduce_equirect(env, W.WORK_ROWS)
+        probe = W.ErrorProbe(ev, work)
+        for k, frac in ((0, None), (4, 0.01)):
+            T = math.inf if frac is None else W.threshold_for_fraction(work, frac)
+            errs = [probe.error(W.split_world(work, k, order, T, cones=False)) for order in (1, 2, 3, 4)]
+            print(f"  {name:16s} {k} suns: " + "  ".join(f"SH{o} {e:.4f}" for o, e in zip((1, 2, 3, 4), errs)),
+                  flush=True)
+
+
+def occlusion_lobes(args, tmp, lf, cam, n_dirs=1024):
+    """The occluded world response of the sphere on a floor (``args.size``² pixels, ``n_dirs`` Fibonacci directions
+    traced against the analytic scene, the BTF decoded per direction and pixel, colour-averaged) against the
+    unoccluded response × the visible share of one lobe's world light — what a traced closure of that lobe gives
+    (Cycles' Diffuse about N or about the BTF's bent normal B, a cone or a cosine power about B whose mean cosine
+    matches the pixel's response lobe). Relative RMSE over the surface, per world: the best any one lobe does."""
+    from btf_addon.data.metrics import relative_rmse
+    from btf_addon.fileio.imageio import read_exr
+    from btf_addon.render import envmap, reference as ref, worldlight as W
+    from btf_addon.render.cli import parse_camera
+    o, d = ref.camera_rays(parse_camera(cam), (args.size, args.size))
+    hit, P, uv, F = ref.intersect("sphere+floor", o, d, args.texels, args.texels)
+    P, uv, F = P[hit], uv[hit], F[hit]
+    vloc = np.einsum("nij,nj->ni", F, -d[hit])
+    dirs = W.fibonacci_sphere(n_dirs)
+    iv, wv = lf.views.interp_weights(vloc)
+    Bl = np.einsum("na,nab->nb", wv, W.bent_normals(lf)[iv])
+    Bl /= np.linalg.norm(Bl, axis=1, keepdims=True)
+    soft = worlds(tmp)["soft HDRI"][0]
+    env = read_exr(soft)[..., :3].mean(-1)
+    h, wd = env.shape
+    th = np.arccos(np.clip(dirs[:, 2], -1, 1))
+    ph = np.mod(np.arctan2(dirs[:, 1], dirs[:, 0]), 2 * np.pi)
+    # envmap's equirect convention: column from u = 0.5 − φ/2π
+    col = np.floor(np.mod(0.5 - ph / (2 * np.pi), 1.0) * wd).astype(int) % wd
+    radiance = {"uniform": np.ones(len(dirs)), "soft HDRI": env[np.clip((th / np.pi * h).astype(int), 0, h - 1), col]}
+    print(f"occlusion by one lobe, sphere+floor {args.size}², {n_dirs} directions, {args.kind} FMF-{args.components} "
+          f"{args.texels}² (relative RMSE of the occluded response):")
+    for wname, Lw in radiance.items():
+        res = {}
+        for s in range(0, len(P), 64):
+            sl = slice(s, min(len(P), s + 64))
+            m = sl.stop - sl.start
+            wl = np.einsum("nij,kj->nki", F[sl], dirs)
+            up = wl[..., 2] > 0
+            vis = np.stack([~ref.scene_occluded("sphere+floor", P[sl][j] + 1e-6 * F[sl][j, 2] + 0 * dirs, dirs,
+                                                np.full(len(dirs), np.inf)) for j in range(m)])
+            rho = np.zeros(m * len(dirs))
+            upf = up.ravel()
+            rho[upf] = lf.decode_points(np.repeat(vloc[sl], len(dirs), axis=0)[upf], wl.reshape(-1, 3)[upf],
+                                        np.repeat(uv[sl], len(dirs), axis=0)[upf])[:, :3].mean(1)
+            rho = rho.reshape(m, len(dirs)) * up * Lw
+            U = rho.sum(1)
+            cB = np.einsum("mki,mi->mk", wl, Bl[sl])
+            mlen = np.linalg.norm(np.einsum("mk,mki->mi", rho, wl), axis=1) / np.maximum(U, 1e-12)
+            p = np.clip((2 * mlen - 1) / np.maximum(1 - mlen, 1e-3), 0, 200)
+            lobes = {"truth (the BTF's own lobe)": rho, "Diffuse about N": np.maximum(wl[..., 2], 0),
+                     "Diffuse about B (the group)": np.maximum(cB, 0) * up,
+                     "cone about B, mean cosine matched": (cB >= np.clip(2 * mlen - 1, -0.99, 0.999)[:, None]) * up,
+                     "cosine power about B, mean matched": np.maximum(cB, 0) ** p[:, None] * up,
+                     "no occlusion": None}
+            for k, lobe in lobes.items():
+                v = np.ones(m) if lobe is None else \
+                    (lobe * Lw * vis).sum(1) / np.maximum((lobe * Lw).sum(1), 1e-12)
+                res.setdefault(k, []).append(U * v)
+        truth = np.concatenate(res.pop("truth (the BTF's own lobe)"))
+        for k, v in res.items():
+            print(f"  {wname:10s} {k:38s} {relative_rmse(truth, np.concatenate(v)):.4f}", flush=True)
 
 
 def mesh_kinds(mods, cam, size, texels):
@@ -220,6 +310,10 @@ def main(argv=None):
     p.add_argument("--methods", action="store_true",
                    help="only: every method the group takes (and an ID-mapped FMF) under the soft HDRI, vs reference")
     p.add_argument("--only-cost", action="store_true", help="skip the accuracy part")
+    p.add_argument("--occlusion-lobes", action="store_true",
+                   help="only (numpy): how well one lobe's traced visibility stands for the BTF's own, sphere on a floor")
+    p.add_argument("--probe-orders", action="store_true",
+                   help="only (numpy): the split probe's error for SH orders 1–4 of the remainder, 0 and 4 suns, per HDRI")
     p.add_argument("--toon-check", action="store_true",
                    help="only: Cycles' diffuse Toon BSDF against 1/(2π(1−cos a)) on a plane (bump map correction "
                         "on/off, sun and point lights), and the group's lamp toons with 2 and 4 lamps against the "
@@ -230,6 +324,12 @@ def main(argv=None):
     p.add_argument("--sky-visibility", default=None, choices=("ao", "traced", "diffuse-all", "split"),
                    help="Cycles' Shadowed output: how the SH part is occluded (nodegroups.realtime.SKY_VISIBILITY; "
                         "default: the module's)")
+    p.add_argument("--aa", type=int, default=0,
+                   help="antialiased comparison: the reference at this many times the size, box-filtered down, against "
+                        "Cycles' box filter and EEVEE's 1-pixel filter (what a picture shows: EEVEE mip-filters the "
+                        "factor images, a point-sampled reference does not); 0: point samples (default)")
+    p.add_argument("--only-shadows", action="store_true",
+                   help="with --shadows: only the shadowed columns (what Apply gives an artist)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -257,21 +357,31 @@ def main(argv=None):
         return methods(args, mods, tmp, cam)
     if args.toon_check:
         return toon_check(mods, tmp, fdir, lf)
+    if args.probe_orders:
+        return probe_orders(args, tmp, lf)
+    if args.occlusion_lobes:
+        return occlusion_lobes(args, tmp, lf, cam)
     hit, inner, free, kind_ref = masks(cam, args.size, args.texels)
     # surface pixels where the reference's analytic scene and Blender's meshes meet the same object
     same = hit & (mesh_kinds(mods, cam, args.size, args.texels) == kind_ref)
     print(f"coverage: {int(hit.sum())} surface pixels, {int((hit & ~same).sum())} of them where the mesh scene meets "
           f"another object or none (left out of 'same')")
-    results = {"kind": args.kind, "size": args.size, "worlds": {}}
+    results = {"kind": args.kind, "size": args.size, "aa": args.aa, "worlds": {}}
     rows = []
     engines = engine_list(args)
     print(f"accuracy: {args.kind} FMF-{args.components} {args.texels}², sphere+floor {args.size}², Cycles {args.spp} spp / "
-          f"EEVEE {args.eevee_samples}, "
+          f"EEVEE {args.eevee_samples}, " + (f"antialiased (reference {args.aa}× box-filtered), " if args.aa > 1 else
+                                             "point samples, ") +
           f"load {os.getloadavg()[0]:.1f}")
     for name, (path, lights) in ([] if args.only_cost else accuracy_worlds(args, tmp).items()):
         spec = ([] if path is None else [f"env:{path}"]) + list(lights)
         t0 = time.perf_counter()
-        truth = ref.render(lf, "sphere+floor", cam, spec, size=(args.size, args.size))
+        if args.aa > 1:
+            k = int(args.aa)
+            truth = ref.render(lf, "sphere+floor", cam, spec, size=(args.size * k, args.size * k))
+            truth = truth.reshape(args.size, k, args.size, k, -1).mean((1, 3))
+        else:
+            truth = ref.render(lf, "sphere+floor", cam, spec, size=(args.size, args.size))
         t_ref = time.perf_counter() - t0
         imgs = [truth]
         res = {"reference_s": round(t_ref, 1)}
@@ -281,7 +391,8 @@ def main(argv=None):
             if path is None and uniform is None:
                 scn.world = None        # a sun lamp alone: black surroundings (setup_render)
             img, t = render(mods, scn, eng, args.spp if eng == "cycles" else args.eevee_samples, args.size,
-                            os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"))
+                            os.path.join(tmp, f"{name.replace(' ', '_')}_{eng}{'_shadows' if shadows else ''}.exr"),
+                            aa=args.aa > 1)
             wd = json.loads(mat["btf_world_data"]) if "btf_world_data" in mat else \
                 {"sun_dirs": [], "sh": [[0.0, 0.0, 0.0]], "error": 0.0}
             eng = eng + (" shadows" if shadows else "")
@@ -306,9 +417,10 @@ def main(argv=None):
     t0 = time.perf_counter()
     work = W.reduce_equirect(big, W.WORK_ROWS)
     t_red = time.perf_counter() - t0
-    wl = W.split_world(work, 4, 1, W.threshold_for_fraction(work, 0.002))
-    tex = W.transfer_atlas(lf, 1)
-    print(f"size: world values {wl.nbytes()} B (4 suns + SH order 1), transfer texture {tex.nbytes} B, "
+    # the largest the group builds: 4 suns and SH order 3
+    wl = W.split_world(work, 4, 3, W.threshold_for_fraction(work, 0.002))
+    tex = W.transfer_atlas(lf, 3)
+    print(f"size: world values {wl.nbytes()} B (4 suns + SH order 3), transfer texture {tex.nbytes} B, "
           f"working map {work.nbytes} B; reducing a 4096×2048 HDRI ({big.nbytes / 2**20:.0f} MiB) took {t_red:.2f} s")
     results["size"] = {"world_values_B": wl.nbytes(), "transfer_B": int(tex.nbytes), "reduce_4k_s": round(t_red, 2)}
     del big

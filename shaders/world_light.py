@@ -59,18 +59,18 @@ TRANSFER_VIEWS = "blend"
 
 
 def _world_spec(world):
-    """None, or {"suns": K ≥ 0, "order": None | 0 | 1 | 2, "views": "blend" | "stochastic"} from a ``world``
+    """None, or {"suns": K ≥ 0, "order": None | 0 | 1 | 2 | 3, "views": "blend" | "stochastic"} from a ``world``
     argument: a dict with those keys ("views" optional: ``TRANSFER_VIEWS``), or a ``worldlight.WorldLight``."""
     if world is None:
         return None
     if hasattr(world, "n_suns"):
         order = world.sh_order if np.any(np.asarray(world.sh) != 0) else None
-        world = {"suns": world.n_suns, "order": None if order is None else min(int(order), 2)}
+        world = {"suns": world.n_suns, "order": None if order is None else min(int(order), 3)}
     k = int(world.get("suns", 0))
     order = world.get("order")
     order = None if order is None or int(order) < 0 else int(order)
-    if k < 0 or k > 16 or order not in (None, 0, 1, 2):
-        raise BTFError(f"world light: 0..16 suns and SH order 0..2 (or none), got {k} suns, order {order}")
+    if k < 0 or k > 16 or order not in (None, 0, 1, 2, 3):
+        raise BTFError(f"world light: 0..16 suns and SH order 0..3 (or none), got {k} suns, order {order}")
     if k == 0 and order is None:
         return None
     views = str(world.get("views", TRANSFER_VIEWS))
@@ -396,6 +396,13 @@ def set_inputs(node, wl):
         for c, ch in enumerate("rgb"):
             for r in range(3):
                 node.inputs[f"SH2_{ch}{r}"].default_value = tuple(float(v) for v in S[c, r])
+    if node.inputs.get("SH3_r00") is not None:
+        from ..btf_addon.render.worldlight import band3_tensors
+        T3 = band3_tensors(sh) if len(sh) >= 16 else np.zeros((3, 3, 3, 3))
+        for c, ch in enumerate("rgb"):
+            for r in range(3):
+                for s_ in range(3):
+                    node.inputs[f"SH3_{ch}{r}{s_}"].default_value = tuple(float(v) for v in T3[c, r, s_])
 
 
 def apply_to_material(mat, scene, wl=None, follow=True):

@@ -417,8 +417,14 @@ def _pixel_sh(h, w, order):
 # radiance transfer (Sloan et al.; Müller et al. for factored BTFs): the angular factors projected on SH
 # ---------------------------------------------------------------------------
 
-TRANSFER_ORDERS = (0, 1, 2)     # what the node group evaluates (band 1 rotates as a vector, band 2 as a matrix)
-TRANSFER_COLUMNS = {0: 1, 1: 4, 2: 9}
+# what the node group evaluates: band 1 rotates as a vector, band 2 as a matrix, band 3 as a rank-3 tensor. Irradiance
+# needs no band 3 (the clamped cosine's is 0), a glossy BTF's transfer does: for the leather FMF-8 the probe's error
+# under a soft HDRI is 6.3 % at order 2 and 2.1 % at order 3 (4: 2.1 %; docs/world-light.md, "SH order 3")
+TRANSFER_ORDERS = (0, 1, 2, 3)
+TRANSFER_COLUMNS = {0: 1, 1: 4, 2: 9, 3: 16}
+# band 3's independent entries of a symmetric traceless T (the others follow from T_aab summed over a = 0), in the
+# order of the transfer's columns 9..15, and the harmonic cubic each multiplies in Σ T_abc ω_a ω_b ω_c
+BAND3_ENTRIES = ((0, 0, 0), (1, 1, 1), (0, 0, 1), (0, 1, 1), (0, 0, 2), (1, 1, 2), (0, 1, 2))
 HEMI_ROWS = 48              # the local hemisphere grid the projection integrates over (48 × 192, ≤ 1.9°)
 
 
@@ -427,7 +433,10 @@ def local_sh_basis(dirs, order):
     order ≥ 1 the band-1 functions of x, y, z (Y11, Y1−1, Y10: each ``√(3/4π)·component``), then for order 2
     the quadratic monomials ``x² − z², y² − z², 2xy, 2xz, 2yz``: band 2 of the lighting is ``ωᵀ S ω`` with S
     symmetric and traceless (:func:`band2_matrices`), i.e. ``S_xx(x² − z²) + S_yy(y² − z²) + S_xy·2xy +
-    S_xz·2xz + S_yz·2yz`` with S in the local frame (``F S Fᵀ``)."""
+    S_xz·2xz + S_yz·2yz`` with S in the local frame (``F S Fᵀ``); for order 3 the harmonic cubics
+    ``x³ − 3xz², y³ − 3yz², 3x²y − 3yz², 3xy² − 3xz², 3x²z − z³, 3y²z − z³, 6xyz``: band 3 is
+    ``Σ T_abc ω_a ω_b ω_c`` with T symmetric and traceless (:func:`band3_tensors`), these its entries
+    ``T_xxx, T_yyy, T_xxy, T_xyy, T_xxz, T_yyz, T_xyz`` (``BAND3_ENTRIES``) in the local frame."""
     d = np.asarray(dirs, dtype=np.float64)
     Y = envmap.sh_basis(d, min(order, 1))
     if order == 0:
@@ -438,7 +447,50 @@ def local_sh_basis(dirs, order):
         d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
         x, y, z = d[..., 0:1], d[..., 1:2], d[..., 2:3]
         cols += [x * x - z * z, y * y - z * z, 2 * x * y, 2 * x * z, 2 * y * z]
+    if order >= 3:
+        cols += _band3_cubics(x, y, z)
     return np.concatenate(cols, axis=-1)
+
+
+def _band3_cubics(x, y, z):
+    """The harmonic cubics of ``BAND3_ENTRIES`` (a traceless T's ``Σ T_abc ω_a ω_b ω_c`` per free entry)."""
+    return [x ** 3 - 3 * x * z * z, y ** 3 - 3 * y * z * z, 3 * x * x * y - 3 * y * z * z, 3 * x * y * y - 3 * x * z * z,
+            3 * x * x * z - z ** 3, 3 * y * y * z - z ** 3, 6 * x * y * z]
+
+
+def _band3_forms():
+    """R_m (7, 3, 3, 3): symmetric traceless tensors with ``Y_3m(ω) = Σ R_m,abc ω_a ω_b ω_c`` on the unit sphere
+    (fitted exactly: band 3 of ``envmap.sh_basis`` is a harmonic cubic; 80 directions determine the 7 tensors)."""
+    d = fibonacci_sphere(80)
+    Y = envmap.sh_basis(d, 3)[:, 9:16]
+    x, y, z = d.T
+    A = np.stack(_band3_cubics(x, y, z), axis=1)
+    coef, *_ = np.linalg.lstsq(A, Y, rcond=None)                   # (7 entries, 7 m)
+    R = np.zeros((7, 3, 3, 3))
+    for m in range(7):
+        R[m] = _tensor_from_entries(coef[:, m])
+    return R
+
+
+def _tensor_from_entries(e):
+    """The symmetric traceless (3, 3, 3) tensor of the 7 free entries ``e`` (``BAND3_ENTRIES`` order)."""
+    import itertools
+    t = {k: v for k, v in zip(BAND3_ENTRIES, e)}
+    t[(2, 2, 2)] = -t[(0, 0, 2)] - t[(1, 1, 2)]
+    t[(0, 2, 2)] = -t[(0, 0, 0)] - t[(0, 1, 1)]
+    t[(1, 2, 2)] = -t[(0, 0, 1)] - t[(1, 1, 1)]
+    T = np.zeros((3, 3, 3))
+    for key, v in t.items():
+        for p in set(itertools.permutations(key)):
+            T[p] = v
+    return T
+
+
+def band3_tensors(sh):
+    """``T_c`` (3 colours, 3, 3, 3): the band-3 part of SH radiance coefficients ``(≥ 16, 3)`` as cubic forms,
+    ``Σ_m c_3m Y_3m(ω) = Σ T_c,abc ω_a ω_b ω_c`` (world frame)."""
+    sh = np.asarray(sh, dtype=np.float64)
+    return np.einsum("mc,mabk->cabk", sh[9:16], _band3_forms())
 
 
 def _band2_forms():
@@ -489,7 +541,7 @@ def transfer_weights(lights, order, cosine):
 def transfer_atlas(lf, order):
     """The radiance-transfer texture of a factor-image folder (``LoadedFactors``): ``(AH, bpr·T, 4)``
     float32, the angular atlas's block layout with T columns per block instead of NL (T = 1 for order
-    0, 4 for order 1, 9 for order 2): texel ``((blk % bpr)·T + t, (blk // bpr)·NV + iv)`` holds
+    0, 4 for order 1, 9 for order 2, 16 for order 3): texel ``((blk % bpr)·T + t, (blk // bpr)·NV + iv)`` holds
     ``Σ_l A_q(k, iv, l) Ŵ_lt`` of the 4 angular scalars of group qg (``blk = k·n_groups + qg``).
 
     Evaluated like one more light whose "light index" is t (3 views, weights ``w_v``): a linear
@@ -565,6 +617,10 @@ def transfer_radiance(vals_t, sh, frames, order):
         Sl = np.einsum("nia,cab,njb->ncij", frames, band2_matrices(sh), frames)   # F S Fᵀ per colour
         coef = np.stack([Sl[..., 0, 0], Sl[..., 1, 1], Sl[..., 0, 1], Sl[..., 0, 2], Sl[..., 1, 2]], axis=1)
         out = out + (vals_t[:, 4:9] * coef).sum(1)
+    if order >= 3:
+        Tl = np.einsum("nia,njb,nkd,cabd->ncijk", frames, frames, frames, band3_tensors(sh))   # T(F·, F·, F·)
+        coef = np.stack([Tl[:, :, a, b, d] for a, b, d in BAND3_ENTRIES], axis=1)              # (N, 7, 3)
+        out = out + (vals_t[:, 9:16] * coef).sum(1)
     return out / math.pi
 
 
@@ -715,7 +771,7 @@ def choose_split(env, evaluator=None, max_suns=MAX_SUNS, orders=TRANSFER_ORDERS,
     orders : SH orders tried (the group builds ``TRANSFER_ORDERS``); fractions : sun-region sizes tried
         (``threshold_for_fraction``)
     target : relative error that is good enough: the cheapest candidate within it wins (cost: one light
-        evaluation per sun, 1/3, 4/3, 3 for transfer orders 0, 1, 2); if none is, the most accurate
+        evaluation per sun, 1/3, 4/3, 3, 16/3 for transfer orders 0, 1, 2, 3); if none is, the most accurate
         one (within 10 % + 0.5 points of the best error, then the cheapest)
 
     Returns

@@ -616,6 +616,20 @@ class _Realtime:
                 Sx, Sy, SN = (t.combine(*(t.vmath("DOT_PRODUCT", row, a) for row in rows)) for a in (x, y, N))
                 band2[ch] = [t.vmath("DOT_PRODUCT", x, Sx), t.vmath("DOT_PRODUCT", y, Sy), t.vmath("DOT_PRODUCT", x, Sy),
                              t.vmath("DOT_PRODUCT", x, SN), t.vmath("DOT_PRODUCT", y, SN)]
+        band3 = {}
+        if T > 9:
+            # band 3 is Σ T_abc ω_a ω_b ω_c per colour (inputs SH3_{c}{r}{s} = T[r, s, :], world); its local
+            # coefficients T(a, b, c) for frame axes a, b, c are bᵀ A_a c with A_a[r][s] = T[r, s, :] · a
+            # (worldlight.BAND3_ENTRIES: xxx, yyy, xxy, xyy, xxN, yyN, xyN)
+            for ch in "rgb":
+                def A_times(a, c):
+                    return t.combine(*(t.vmath("DOT_PRODUCT", t.combine(*(t.vmath(
+                        "DOT_PRODUCT", gin.outputs[f"SH3_{ch}{r}{s}"], a) for s in range(3))), c) for r in range(3)))
+                Axx, Axy, AxN = A_times(x, x), A_times(x, y), A_times(x, N)
+                Ayy, AyN = A_times(y, y), A_times(y, N)
+                band3[ch] = [t.vmath("DOT_PRODUCT", x, Axx), t.vmath("DOT_PRODUCT", y, Ayy), t.vmath("DOT_PRODUCT", y, Axx),
+                             t.vmath("DOT_PRODUCT", y, Axy), t.vmath("DOT_PRODUCT", N, Axx), t.vmath("DOT_PRODUCT", N, Ayy),
+                             t.vmath("DOT_PRODUCT", N, Axy)]
         for tt in range(T):
             val = None
             for wc, ins in corners:
@@ -630,8 +644,10 @@ class _Realtime:
             elif tt < 4:
                 axis = (x, y, N)[tt - 1]
                 c = t.combine(*(t.vmath("DOT_PRODUCT", axis, gin.outputs[f"SH1_{ch}"]) for ch in "rgb"))
-            else:
+            elif tt < 9:
                 c = t.combine(*(band2[ch][tt - 4] for ch in "rgb"))
+            else:
+                c = t.combine(*(band3[ch][tt - 9] for ch in "rgb"))
             term = t.vmath("MULTIPLY", val, c)
             total = term if total is None else t.vmath("ADD", total, term)
         # clamped at 0 per colour: a sharp horizon rings in the SH remainder (negative radiance below it), and the
@@ -755,7 +771,10 @@ class _Realtime:
         bent normal B (``bent_normal``) instead of N, over ``(1 + B·N) / 2`` and at most 1 — the share of a cosine
         lobe about B above N's horizon, which a closed object's own surface occludes (a floor's open underside
         does not: there it is 1 by the clamp). Without ``bent`` (a white Diffuse's light: EEVEE's lamp-visibility
-        estimates) the AO about N."""
+        estimates) the AO about N.
+
+        The clamp makes the quotient read low where nothing occludes: a 4-ray estimate over the share, clamped at 1
+        per sample (0.965 instead of 1 on a lone sphere; docs/world-light.md, "What is left of the occlusion")."""
         key = "_world_occ_bent" if bent and WORLD_AO_NORMAL == "bent" and getattr(t, "_bent_frame", None) else \
             "_world_occ"
         if getattr(t, key, None) is None:
@@ -1052,7 +1071,7 @@ class _Realtime:
         return 0.0 if total is None else total
 
     def world_parts(self, order, views="blend"):
-        """(transfer block group, T, offset fixes or None, stochastic) for the SH remainder of ``order`` (0–2): the
+        """(transfer block group, T, offset fixes or None, stochastic) for the SH remainder of ``order`` (0–3): the
         radiance-transfer texture (``worldlight.transfer_atlas``) as a packed float image of this folder, and
         a copy of this builder reading it in place of the angular atlas (T columns per block)."""
         import copy
@@ -1128,6 +1147,12 @@ class _Realtime:
                     for ch in "rgb":
                         for r in range(3):
                             ng.interface.new_socket(f"SH2_{ch}{r}", in_out="INPUT", socket_type="NodeSocketVector")
+                if wspec["order"] >= 3:
+                    for ch in "rgb":
+                        for r in range(3):
+                            for s_ in range(3):
+                                ng.interface.new_socket(f"SH3_{ch}{r}{s_}", in_out="INPUT",
+                                                        socket_type="NodeSocketVector")
                 # the remainder's order-2 SH for its unoccluded irradiance (``sky_split``, ``WorldLight.irr_sh``)
                 s = ng.interface.new_socket("Sky E0", in_out="INPUT", socket_type="NodeSocketColor")
                 s.default_value = (0.0, 0.0, 0.0, 1.0)
@@ -1509,7 +1534,7 @@ def build_realtime_material(name, factor_dir, max_lights=4, scene=None, light_ki
     if wspec:
         wspec = _world_spec(dict(wspec, views=transfer_views))
     est = svm_stack_estimate(factor_dir, max_lights + (0 if not wspec else wspec["suns"] + (
-        0 if wspec["order"] is None else {0: 1, 1: 2, 2: 4}[wspec["order"]])))
+        0 if wspec["order"] is None else {0: 1, 1: 2, 2: 4, 3: 6}[wspec["order"]])))
     if scene.render.engine == "CYCLES" and est > SVM_STACK_SAFE:
         raise BTFError(f"the real-time group of this model needs about {est} of the {SVM_STACK_FLOATS} floats of "
                        f"Cycles' shader stack with {max_lights} light slot(s) and would render black: use EEVEE, "
