@@ -201,8 +201,9 @@ def occlusion_lobes(args, tmp, lf, cam, n_dirs=1024):
             m = sl.stop - sl.start
             wl = np.einsum("nij,kj->nki", F[sl], dirs)
             up = wl[..., 2] > 0
-            vis = np.stack([~ref.scene_occluded("sphere+floor", P[sl][j] + 1e-6 * F[sl][j, 2] + 0 * dirs, dirs,
-                                                np.full(len(dirs), np.inf)) for j in range(m)])
+            # from just above the surface, every direction, to infinity
+            vis = np.stack([~ref.scene_occluded("sphere+floor", np.broadcast_to(P[sl][j] + 1e-6 * F[sl][j, 2], dirs.shape),
+                                                dirs, np.full(len(dirs), np.inf)) for j in range(m)])
             rho = np.zeros(m * len(dirs))
             upf = up.ravel()
             rho[upf] = lf.decode_points(np.repeat(vloc[sl], len(dirs), axis=0)[upf], wl.reshape(-1, 3)[upf],
