@@ -26,6 +26,7 @@ the reduction.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -458,6 +459,7 @@ def _band3_cubics(x, y, z):
             3 * x * x * z - z ** 3, 3 * y * y * z - z ** 3, 6 * x * y * z]
 
 
+@functools.lru_cache(maxsize=None)
 def _band3_forms():
     """R_m (7, 3, 3, 3): symmetric traceless tensors with ``Y_3m(ω) = Σ R_m,abc ω_a ω_b ω_c`` on the unit sphere
     (fitted exactly: band 3 of ``envmap.sh_basis`` is a harmonic cubic; 80 directions determine the 7 tensors)."""
@@ -469,6 +471,7 @@ def _band3_forms():
     R = np.zeros((7, 3, 3, 3))
     for m in range(7):
         R[m] = _tensor_from_entries(coef[:, m])
+    R.flags.writeable = False           # cached: shared by every caller
     return R
 
 
@@ -493,6 +496,7 @@ def band3_tensors(sh):
     return np.einsum("mc,mabk->cabk", sh[9:16], _band3_forms())
 
 
+@functools.lru_cache(maxsize=None)
 def _band2_forms():
     """Q_m (5, 3, 3): symmetric traceless matrices with ``Y_2m(ω) = ωᵀ Q_m ω`` on the unit sphere (fitted
     exactly: band 2 of ``envmap.sh_basis`` is a quadratic form; 50 directions determine the 5 matrices)."""
@@ -506,6 +510,7 @@ def _band2_forms():
     for m in range(5):
         sxx, syy, sxy, sxz, syz = coef[:, m]
         Q[m] = [[sxx, sxy, sxz], [sxy, syy, syz], [sxz, syz, -sxx - syy]]
+    Q.flags.writeable = False           # cached: shared by every caller
     return Q
 
 

@@ -625,8 +625,7 @@ class _Realtime:
                 def A_times(a, c):
                     return t.combine(*(t.vmath("DOT_PRODUCT", t.combine(*(t.vmath(
                         "DOT_PRODUCT", gin.outputs[f"SH3_{ch}{r}{s}"], a) for s in range(3))), c) for r in range(3)))
-                Axx, Axy, AxN = A_times(x, x), A_times(x, y), A_times(x, N)
-                Ayy, AyN = A_times(y, y), A_times(y, N)
+                Axx, Axy, Ayy = A_times(x, x), A_times(x, y), A_times(y, y)
                 band3[ch] = [t.vmath("DOT_PRODUCT", x, Axx), t.vmath("DOT_PRODUCT", y, Ayy), t.vmath("DOT_PRODUCT", y, Axx),
                              t.vmath("DOT_PRODUCT", y, Axy), t.vmath("DOT_PRODUCT", N, Axx), t.vmath("DOT_PRODUCT", N, Ayy),
                              t.vmath("DOT_PRODUCT", N, Axy)]
