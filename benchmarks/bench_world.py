@@ -185,13 +185,8 @@ def occlusion_lobes(args, tmp, lf, cam, n_dirs=1024):
     Bl = np.einsum("na,nab->nb", wv, W.bent_normals(lf)[iv])
     Bl /= np.linalg.norm(Bl, axis=1, keepdims=True)
     soft = worlds(tmp)["soft HDRI"][0]
-    env = read_exr(soft)[..., :3].mean(-1)
-    h, wd = env.shape
-    th = np.arccos(np.clip(dirs[:, 2], -1, 1))
-    ph = np.mod(np.arctan2(dirs[:, 1], dirs[:, 0]), 2 * np.pi)
-    # envmap's equirect convention: column from u = 0.5 − φ/2π
-    col = np.floor(np.mod(0.5 - ph / (2 * np.pi), 1.0) * wd).astype(int) % wd
-    radiance = {"uniform": np.ones(len(dirs)), "soft HDRI": env[np.clip((th / np.pi * h).astype(int), 0, h - 1), col]}
+    sky = envmap.lookup(read_exr(soft)[..., :3], dirs, "closest").mean(-1)
+    radiance = {"uniform": np.ones(len(dirs)), "soft HDRI": sky}
     print(f"occlusion by one lobe, sphere+floor {args.size}², {n_dirs} directions, {args.kind} FMF-{args.components} "
           f"{args.texels}² (relative RMSE of the occluded response):")
     for wname, Lw in radiance.items():
