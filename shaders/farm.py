@@ -161,9 +161,10 @@ def btf_images():
         if m.get("btf_path") or FILES_PROP in m:
             for img in file_images(m):
                 imgs[img.name] = img
+    from .compat import tree_nodes
     for ng in bpy.data.node_groups:
         if any(k in ng for k in DIR_PROPS):
-            for n in ng.nodes:
+            for n in tree_nodes(ng):       # a real-time group's fetches are in its sections (nested groups)
                 if n.bl_idname == "ShaderNodeTexImage" and n.image is not None and n.image.source == "FILE":
                     imgs[n.image.name] = n.image
     return list(imgs.values())

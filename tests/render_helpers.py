@@ -44,3 +44,12 @@ def inline_node_count(tree):
     once per instance), the group nodes themselves not."""
     return sum(inline_node_count(n.node_tree) if n.bl_idname == "ShaderNodeGroup" and n.node_tree else 1
                for n in tree.nodes)
+
+
+def all_nodes(tree):
+    """The nodes of node tree ``tree`` and of every group nested in it, group nodes included (a real-time group's
+    sections, ``nodegroups.tree._Tree.section``, are nested groups)."""
+    for n in tree.nodes:
+        yield n
+        if n.bl_idname == "ShaderNodeGroup" and n.node_tree:
+            yield from all_nodes(n.node_tree)

@@ -36,7 +36,7 @@ from btf_addon.render.cli import parse_camera, parse_light
 from btf_addon.data.sampling import Sampling
 from btf_addon.synth.cli import run_synth
 from btf_addon.synth.wang import cell_tiles
-from render_helpers import blender_module as _mod, inline_node_count, rel_rmse
+from render_helpers import all_nodes, blender_module as _mod, inline_node_count, rel_rmse
 
 pytestmark = pytest.mark.bpy
 N = 8
@@ -130,7 +130,9 @@ def test_no_light_kinds_is_black_and_unknown_kinds_are_refused(bpy, ext, sample)
     assert float(imgs["general"].mean()) > 1e-3          # the hand-set sun slot lights the general group
     assert np.abs(imgs["none"]).max() == 0.0
     assert list(trees["none"]["btf_light_kinds"]) == []
-    assert not any(nd.bl_idname == "ShaderNodeGroup" for nd in trees["none"].nodes)   # no per-light block
+    # no per-light block (the group's sections, ``_Tree.section``, are nested groups too)
+    assert not any(nd.bl_idname == "ShaderNodeGroup" and not nd.node_tree.get("btf_section")
+                   for nd in all_nodes(trees["none"]))
     # spot and area lights are lit as point lights by the group
     assert ng.realtime_light_kinds(["spot", "AREA", "sun"]) == frozenset({"point", "sun"})
     with pytest.raises(BTFError, match="unknown light kind 'laser'"):
@@ -229,11 +231,12 @@ def _blacken(branch):
     replaced by a black emission."""
     def edit(mat):
         tree = _cycles_group(mat)
-        mix = [n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader"]
+        mix = [n for n in all_nodes(tree) if n.bl_idname == "ShaderNodeMixShader"]
         assert len(mix) == 1
-        em = tree.nodes.new("ShaderNodeEmission")
+        home = mix[0].id_data             # the Mix's own tree: the group, or a section of it
+        em = home.nodes.new("ShaderNodeEmission")
         em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-        tree.links.new(em.outputs[0], mix[0].inputs[branch])
+        home.links.new(em.outputs[0], mix[0].inputs[branch])
         return mat
     return edit
 
@@ -251,7 +254,7 @@ def _render_map(maps, model, method, fast_path=True, edit=None, samples=2, views
             assert _cycles_group(mat)["btf_corners"] == (corners if fast_path else "blend")
         tree = _cycles_group(mat)
         assert bool(tree["btf_fast_path"]) == fast_path
-        assert any(n.bl_idname == "ShaderNodeMixShader" for n in tree.nodes) == fast_path
+        assert any(n.bl_idname == "ShaderNodeMixShader" for n in all_nodes(tree)) == fast_path
         return edit(mat) if edit else mat
     img, _ = _render(maps, build, "top-ortho", [SUN], size=(PX, PX), samples=samples, texels=(OUT, OUT))
     return img
@@ -323,7 +326,7 @@ def test_rotation_nodes_only_with_frame_rotation(bpy, ext, maps, tmp_path):
     d = _folder(maps, "fmf", "quilt")
 
     def trig(tree):
-        return sum(n.bl_idname == "ShaderNodeMath" and n.operation in ("SINE", "COSINE") for n in tree.nodes)
+        return sum(n.bl_idname == "ShaderNodeMath" and n.operation in ("SINE", "COSINE") for n in all_nodes(tree))
     plain = ng.build_realtime_group("plain", d, 1)
     assert not plain["btf_frame_rotation"] and trig(plain) == 0
     # the same map with a turned frame on its left half (α in channel A, as synth --mesh writes it)
@@ -352,13 +355,14 @@ def _blacken_labelled(*edits):
     (1: a cell's last row / column, 2: inside the cell))."""
     def edit(mat):
         tree = _cycles_group(mat)
-        mix = {n.label: n for n in tree.nodes if n.bl_idname == "ShaderNodeMixShader"}
-        assert len(mix) == sum(n.bl_idname == "ShaderNodeMixShader" for n in tree.nodes)
+        mix = {n.label: n for n in all_nodes(tree) if n.bl_idname == "ShaderNodeMixShader"}
+        assert len(mix) == sum(n.bl_idname == "ShaderNodeMixShader" for n in all_nodes(tree))
         assert {label for label, _ in edits} <= set(mix)
         for label, branch in edits:
-            em = tree.nodes.new("ShaderNodeEmission")
+            home = mix[label].id_data         # the Mix's own tree: the group, or a section of it
+            em = home.nodes.new("ShaderNodeEmission")
             em.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-            tree.links.new(em.outputs[0], mix[label].inputs[branch])
+            home.links.new(em.outputs[0], mix[label].inputs[branch])
         return mat
     return edit
 

@@ -17,7 +17,7 @@ from btf_addon.render import envmap
 from btf_addon.render import reference as ref
 from btf_addon.render import worldlight as W
 from btf_addon.render.cli import parse_camera, parse_light
-from render_helpers import blender_module as _mod, fmf_sample, rel_rmse
+from render_helpers import all_nodes, blender_module as _mod, fmf_sample, rel_rmse
 
 N = 8
 CAM = "orbit:60,-90,2.4"
@@ -30,9 +30,11 @@ def sample(tmp_path_factory):
 
 
 def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True, world=None, env=None,
-            setup=None, tag="r", engine="cycles", texels=N):
+            setup=None, tag="r", engine="cycles", texels=N, flat_samples=None):
     """A real Cycles render (SVM, no bounces; or EEVEE) of the real-time material on ``scene_kind``;
-    ``setup(light objects)`` edits the lamps before the material is built."""
+    ``setup(light objects)`` edits the lamps before the material is built. With ``flat_samples`` (and
+    ``lamp_shadows``) also the emission path of the same group (its Emission output, what ``lamp_shadows=False``
+    wires), rendered at that many samples: ``(image, material, emission image)``."""
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -53,7 +55,19 @@ def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True
         o.data.materials.append(mat)
     out = sample["tmp"] / f"{tag}.exr"
     S.render_to(scn, str(out))
-    return read_exr(out)[..., :3], mat
+    if flat_samples is None:
+        return read_exr(out)[..., :3], mat
+    target = "CYCLES" if engine == "cycles" else "EEVEE"
+    mo = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == target)
+    link = mo.inputs["Surface"].links[0]
+    assert link.from_socket.name == ("Shadowed" if engine == "cycles" else "EEVEE Shadowed")
+    mat.node_tree.links.new(link.from_node.outputs["Emission"], mo.inputs["Surface"])
+    S.setup_render(scn, engine, flat_samples, size)
+    scn.cycles.shading_system = False
+    scn.cycles.max_bounces = 0
+    flat = sample["tmp"] / f"{tag}_flat.exr"
+    S.render_to(scn, str(flat))
+    return read_exr(out)[..., :3], mat, read_exr(flat)[..., :3]
 
 
 def _plane_interior(size):
@@ -143,8 +157,7 @@ def test_a_sun_lamp_casts_the_reference_shadow(bpy, ext, sample):
     hit, shadow, lit = _floor_masks(size)
     assert shadow.sum() >= 4 and lit.sum() >= 20
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [SUN], size=size)
-    img, _ = _render(sample, "sphere+floor", CAM, [SUN], size, 4, tag="sun_shadow")
-    flat, _ = _render(sample, "sphere+floor", CAM, [SUN], size, 1, lamp_shadows=False, tag="sun_flat")
+    img, _, flat = _render(sample, "sphere+floor", CAM, [SUN], size, 4, tag="sun_shadow", flat_samples=1)
     e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
     ratio = img[shadow].mean() / img[lit].mean()
     print(f"FIG sun lamp shadow, Cycles {size[0]}²: surface {e:.4f} (emission path {e_flat:.4f}); shadowed floor / "
@@ -249,11 +262,8 @@ def test_world_sun_toon_lights_a_plane_as_the_emission_path(bpy, ext, sample, tm
     assert wl.n_suns == 1 and 0.5 < float(wl.sun_rgb[0] @ (1, 1, 1)) / float(wl.sun_q[0] @ (1, 1, 1)) <= 1.0
     size = (N, N)
     inside = _plane_interior(size)
-    img, mat = _render(sample, "plane", "top-ortho", [], size, 64, world=wl, env=p, tag="wsun_plane")
-    out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "CYCLES")
-    assert out.inputs["Surface"].links[0].from_socket.name == "Shadowed"
-    flat, _ = _render(sample, "plane", "top-ortho", [], size, 64, world=wl, env=p, lamp_shadows=False,
-                      tag="wsun_plane_flat")
+    img, mat, flat = _render(sample, "plane", "top-ortho", [], size, 64, world=wl, env=p, tag="wsun_plane",
+                             flat_samples=64)
     e = rel_rmse(img, flat, inside)
     bias = float(img[inside].mean() / flat[inside].mean()) - 1.0
     print(f"FIG world-sun toon plane (64 spp): vs the emission path {e:.4f}, mean {bias:+.4f}")
@@ -291,9 +301,8 @@ def test_world_sun_casts_the_reference_shadow(bpy, ext, sample, tmp_path):
     hit, shadow, lit = _sun_floor_masks(wl, size)
     assert shadow.sum() >= 20 and lit.sum() >= 50
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
-    img, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="wsun_sphere")
-    flat, _ = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, lamp_shadows=False,
-                      tag="wsun_sphere_flat")
+    img, _, flat = _render(sample, "sphere+floor", CAM, [], size, 16, world=wl, env=p, tag="wsun_sphere",
+                           flat_samples=16)
     e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
     r_ref, r_img = truth[shadow].mean() / truth[lit].mean(), img[shadow].mean() / img[lit].mean()
     r_flat = flat[shadow].mean() / flat[lit].mean()
@@ -314,9 +323,8 @@ def test_eevee_sees_the_world_sun_shadow(bpy, ext, sample, tmp_path):
     size = (32, 32)
     hit, shadow, lit = _sun_floor_masks(wl, size)
     truth = ref.render(sample["lf"], "sphere+floor", CAM, [f"env:{p}"], size=size)
-    img, _ = _render(sample, "sphere+floor", CAM, [], size, 4, world=wl, env=p, engine="eevee", tag="wsun_eevee")
-    flat, _ = _render(sample, "sphere+floor", CAM, [], size, 4, world=wl, env=p, engine="eevee", lamp_shadows=False,
-                      tag="wsun_eevee_flat")
+    img, _, flat = _render(sample, "sphere+floor", CAM, [], size, 4, world=wl, env=p, engine="eevee", tag="wsun_eevee",
+                           flat_samples=4)
     e, e_flat = rel_rmse(img, truth, hit), rel_rmse(flat, truth, hit)
     r_ref, r_img = truth[shadow].mean() / truth[lit].mean(), img[shadow].mean() / img[lit].mean()
     r_flat = flat[shadow].mean() / flat[lit].mean()
@@ -401,11 +409,10 @@ def test_traced_sky_lights_an_open_plane_as_the_emission_path(bpy, ext, sample, 
     inside = _plane_interior(size)
     p, env = _soft_sky(tmp_path)
     wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
-    img, mat = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, tag="sky_plane")
+    img, mat, flat = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, tag="sky_plane",
+                             flat_samples=64)
     grp = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
-    assert any(n.bl_idname == "ShaderNodeBsdfDiffuse" for n in grp.node_tree.nodes)
-    flat, _ = _render(sample, "plane", "orbit:40,30,2.2", [SUN], size, 64, world=wl, env=p, lamp_shadows=False,
-                      tag="sky_plane_flat")
+    assert any(n.bl_idname == "ShaderNodeBsdfDiffuse" for n in all_nodes(grp.node_tree))
     inside = flat.max(axis=2) > 0
     e = rel_rmse(img, flat, inside)
     bias = float(img[inside].mean() / flat[inside].mean()) - 1.0
@@ -429,9 +436,8 @@ def test_traced_sky_stays_bounded_where_the_factors_reconstruct_a_negative_value
     p, env = _soft_sky(tmp_path)
     wl = W.split_world(W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS), 0, 2, math.inf)
     cam, suns = "orbit:60,162,2.2", ["sun:75,330,3.0", "sun:30,90,2.0"]
-    img, _ = _render(s32, "plane", cam, suns, size, 64, world=wl, env=p, tag="neg_plane", texels=32)
-    flat, _ = _render(s32, "plane", cam, suns, size, 64, world=wl, env=p, lamp_shadows=False,
-                      tag="neg_plane_flat", texels=32)
+    img, _, flat = _render(s32, "plane", cam, suns, size, 64, world=wl, env=p, tag="neg_plane", texels=32,
+                           flat_samples=64)
     inside = flat.max(axis=2) > 0
     e = rel_rmse(img, np.maximum(flat, 0.0), inside)
     ratio = float(img[inside].max() / flat[inside].max())

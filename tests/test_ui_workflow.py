@@ -45,6 +45,7 @@ PN = importlib.import_module(MOD + ".operators.panel")
 PR = importlib.import_module(MOD + ".operators.prefs")
 AS = importlib.import_module(MOD + ".operators.assets")
 S = importlib.import_module(MOD + ".shaders.scene")
+C = importlib.import_module(MOD + ".shaders.compat")
 res["jobs_file"] = importlib.import_module(MOD + ".btf_addon.tasks.jobs").__file__
 res["cache"] = PR.cache_dir()
 res["prefs"] = {k: getattr(PR.get_prefs(), k) for k in ("cache_folder", "workers", "default_method", "default_path")}
@@ -160,8 +161,7 @@ bpy.ops.btf.import_btf(filepath=os.path.join(work, "fmf3/compressed.json"), path
 m = plane.material_slots[0].material
 # the factor images; not the group's generated data images (the world's transfer texture, the bent normals), which
 # have no file of their own (Blender names their path after the working directory when the .blend is saved)
-imgs = [n.image.filepath for t in [m.node_tree] + [n.node_tree for n in m.node_tree.nodes if n.bl_idname == "ShaderNodeGroup"]
-        for n in t.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image
+imgs = [n.image.filepath for n in C.tree_nodes(m.node_tree) if n.bl_idname == "ShaderNodeTexImage" and n.image
         and not (n.image.get("btf_bent_key") or n.image.get("btf_transfer_key"))]
 res["saved"] = {"import": m["btf_import"], "images": sorted(set(os.path.dirname(p) for p in imgs))}
 # the same BTF once more: the material and its folder get the same number
@@ -186,9 +186,8 @@ with bpy.data.libraries.load(lib["blend"], assets_only=True) as (src, dst):
     dst.materials = list(src.materials)
 loaded = [m for m in dst.materials if m is not None]
 res["asset_catalogs"] = sorted({m.asset_data.catalog_id for m in loaded if m.asset_data})
-trees = [m.node_tree for m in loaded]
-trees += [n.node_tree for t in list(trees) for n in t.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree]
-asset_imgs = [n.image for t in trees for n in t.nodes if n.bl_idname == "ShaderNodeTexImage" and n.image]
+asset_imgs = [n.image for m in loaded for n in C.tree_nodes(m.node_tree) if n.bl_idname == "ShaderNodeTexImage"
+              and n.image]
 res["asset_packed"] = bool(asset_imgs) and all(i.packed_file is not None for i in asset_imgs)
 res["asset_libraries"] = [(l.name, l.path) for l in bpy.context.preferences.filepaths.asset_libraries]
 

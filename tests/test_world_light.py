@@ -19,7 +19,7 @@ from btf_addon.render import factor_images as fi
 from btf_addon.render import reference as ref
 from btf_addon.render import worldlight as W
 from btf_addon.render.cli import parse_camera
-from render_helpers import blender_module as _mod, fmf_sample, rel_rmse
+from render_helpers import all_nodes, blender_module as _mod, fmf_sample, rel_rmse
 
 N = 8
 SIZE = (32, 32)
@@ -244,7 +244,7 @@ def _world_masks():
 
 
 def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samples=8, lights=(), tag="w",
-                  lamp_shadows=False, max_lights=None, light_kinds=None):
+                  lamp_shadows=False, max_lights=None, light_kinds=None, world="scene"):
     S = _mod("scene")
     NG = _mod("nodegroups")
     scn = S.reset()
@@ -262,7 +262,7 @@ def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samp
         bg.inputs["Strength"].default_value = 1.0
         scn.world = w
     mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)) if max_lights is None else max_lights,
-                                     scn, light_kinds=light_kinds, lamp_shadows=lamp_shadows)
+                                     scn, light_kinds=light_kinds, lamp_shadows=lamp_shadows, world=world)
     S.setup_render(scn, engine, samples, SIZE)
     if engine == "cycles":
         scn.cycles.shading_system = False
@@ -368,22 +368,71 @@ def test_empty_lamp_slots_change_no_pixel_under_a_world(bpy, ext, sample, tmp_pa
     write_exr(soft, envmap.synthetic_sky(16, 32, 0.002, (60.0, 55.0, 45.0)))
     def group_of(mat):
         g = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup")
-        slots = sum(1 for n in g.node_tree.nodes if n.bl_idname == "ShaderNodeGroup" and "lamp slot" in n.node_tree.name)
+        slots = sum(1 for n in all_nodes(g.node_tree) if n.bl_idname == "ShaderNodeGroup" and "lamp slot" in n.node_tree.name)
         return slots, json.loads(mat["btf_world_data"])
 
-    for shadows in (False, True):
-        four, mat, _ = _render_scene(sample, world_path=soft, samples=4, tag=f"slots4_{shadows}", lamp_shadows=shadows,
-                                     max_lights=4)
-        slots4, data = group_of(mat)
-        none, mat, _ = _render_scene(sample, world_path=soft, samples=4, tag=f"slots0_{shadows}", lamp_shadows=shadows,
-                                     max_lights=4, light_kinds=[])
-        slots0, _ = group_of(mat)
-        assert (slots4, slots0) == (4, 0)
+    S = _mod("scene")
+    got = {}
+    for n_slots, kinds in ((4, None), (0, [])):
+        # one build each, Shadowed output first, then its Emission output (the Cycles output relinked)
+        img, mat, scn = _render_scene(sample, world_path=soft, samples=4, tag=f"slots{n_slots}", lamp_shadows=True,
+                                      max_lights=4, light_kinds=kinds)
+        slots, data = group_of(mat)
+        assert slots == n_slots
         assert data["sun_dirs"], "the world should give the group suns to fetch"
+        out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "CYCLES")
+        grp = out.inputs["Surface"].links[0].from_node
+        assert out.inputs["Surface"].links[0].from_socket.name == "Shadowed"
+        got[n_slots, True] = img
+        mat.node_tree.links.new(grp.outputs["Emission"], out.inputs["Surface"])
+        path = sample["tmp"] / f"slots{n_slots}_emission.exr"
+        S.render_to(scn, str(path))
+        got[n_slots, False] = read_exr(path)[..., :3]
+    for shadows in (False, True):
+        four, none = got[4, shadows], got[0, shadows]
         assert four.mean() > 0.01
         diff = np.abs(four - none).max()
         print(f"FIG empty lamp slots, shadows {shadows}: max |4 empty slots − none| {diff:.2e} (mean {four.mean():.4f})")
         assert diff <= 1e-5 * max(1.0, float(four.max()))
+    assert np.abs(got[4, True] - got[4, False]).max() > 1e-3       # the two outputs differ: both were rendered
+
+
+@pytest.mark.bpy
+def test_sections_render_what_one_flat_tree_renders(bpy, ext, sample, tmp_path, monkeypatch):
+    """The real-time group is built in sections (nested groups, ``nodegroups.tree._Tree.section``) so that bpy's
+    per-call tree update stays small; Cycles and EEVEE inline them, so the pictures must be those of the same group
+    built as one flat tree: Cycles' Shadowed output (lamp toons, world-sun toons, traced sky) and EEVEE's, a sun lamp
+    and a small-sun HDRI, pixel for pixel (same seed, same samples)."""
+    tree = _mod("nodegroups.tree")
+    S = _mod("scene")
+    hdri = tmp_path / "sun.exr"
+    env = envmap.synthetic_sky(16, 32, 0.01, (60.0, 55.0, 45.0))
+    write_exr(hdri, env)
+    # one world sun (its toon, deferred after the traced sky) + SH 2: every kind of crossing, and a flat build
+    # that stays affordable (its cost grows as the square of its size)
+    work = W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS)
+    wl = W.split_world(work, 1, 2, W.threshold_for_fraction(work, 0.01))
+    got = {}
+    for flat in (False, True):
+        monkeypatch.setattr(tree, "SECTION_NODES", 0 if flat else tree.SECTION_NODES)
+        # one build per tree, rendered by both engines (the material has an output for each)
+        img, mat, scn = _render_scene(sample, world_path=hdri, samples=4, lights=("sun:40,0,3.0",),
+                                      tag=f"flat{flat}", lamp_shadows=True, world=wl)
+        assert json.loads(mat["btf_world_data"])["sun_dirs"]
+        g = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup").node_tree
+        sections = [n for n in all_nodes(g) if n.bl_idname == "ShaderNodeGroup" and n.node_tree.get("btf_section")]
+        assert bool(sections) != flat
+        got[flat, "cycles"] = img
+        S.setup_render(scn, "eevee", 2, SIZE)
+        out = tmp_path / f"flat{flat}_eevee.exr"
+        S.render_to(scn, str(out))
+        got[flat, "eevee"] = read_exr(out)[..., :3]
+    for engine in ("cycles", "eevee"):
+        a, b = got[False, engine], got[True, engine]
+        assert a.mean() > 0.01
+        diff = float(np.abs(a - b).max())
+        print(f"FIG sections against one flat tree, {engine}: max |difference| {diff:.2e} (mean {a.mean():.4f})")
+        assert diff <= 1e-5 * max(1.0, float(a.max()))
 
 
 @pytest.mark.bpy

@@ -359,7 +359,9 @@ def binned_env(env, lights, world_to_local=None, mode="interp", cosine=False, vi
     if vis.ndim == 2:
         return Wm.T @ (rad * vis.reshape(-1)[up, None])
     vis = vis.reshape(len(vis), -1)[:, up]                # (P, n_up)
-    return np.einsum("pn,nl,nc->plc", vis, Wm, rad)
+    # Σ_n vis[p, n] Wm[n, l] rad[n, c] as 3 matrix products (a 3-operand einsum runs it as one naive loop, 100×
+    # slower: the reference's shadowed world renders spent most of their time there)
+    return np.stack([(vis * rad[:, c]) @ Wm for c in range(rad.shape[1])], axis=-1)
 
 
 def is_env_file(path):

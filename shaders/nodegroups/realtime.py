@@ -612,6 +612,7 @@ class _Realtime:
             # band 2 is ωᵀ S ω per colour (inputs SH2_{c}{row}: S's rows, world); its local coefficients are the
             # entries of F S Fᵀ: S_xx = x·Sx, S_yy = y·Sy, S_xy = x·Sy, S_xz = x·SN, S_yz = y·SN
             for ch in "rgb":
+                t.section("world transfer")
                 rows = [gin.outputs[f"SH2_{ch}{r}"] for r in range(3)]
                 Sx, Sy, SN = (t.combine(*(t.vmath("DOT_PRODUCT", row, a) for row in rows)) for a in (x, y, N))
                 band2[ch] = [t.vmath("DOT_PRODUCT", x, Sx), t.vmath("DOT_PRODUCT", y, Sy), t.vmath("DOT_PRODUCT", x, Sy),
@@ -622,6 +623,8 @@ class _Realtime:
             # coefficients T(a, b, c) for frame axes a, b, c are bᵀ A_a c with A_a[r][s] = T[r, s, :] · a
             # (worldlight.BAND3_ENTRIES: xxx, yyy, xxy, xyy, xxN, yyN, xyN)
             for ch in "rgb":
+                t.section("world transfer")
+
                 def A_times(a, c):
                     return t.combine(*(t.vmath("DOT_PRODUCT", t.combine(*(t.vmath(
                         "DOT_PRODUCT", gin.outputs[f"SH3_{ch}{r}{s}"], a) for s in range(3))), c) for r in range(3)))
@@ -630,6 +633,7 @@ class _Realtime:
                              t.vmath("DOT_PRODUCT", y, Axy), t.vmath("DOT_PRODUCT", N, Axx), t.vmath("DOT_PRODUCT", N, Ayy),
                              t.vmath("DOT_PRODUCT", N, Axy)]
         for tt in range(T):
+            t.section("world transfer")
             val = None
             for wc, ins in corners:
                 n = _instance(t, tblock, dep=t.dep, **iv_in, il0=float(tt), **w, **ins)
@@ -826,6 +830,7 @@ class _Realtime:
         Emission one with each lamp's term × its visibility as EEVEE's own lighting gives it
         (``eevee_visibility``), and with input "EEVEE Sun Shadow" 1 the world suns' terms × their joint one."""
         N, x, y, Pos, iv, wv = frame
+        t.section("shade")
         t._bent_frame = frame if world else None
         t._bent_B = None
         lamps, world_total, toons, slots = None, None, [], []
@@ -860,8 +865,16 @@ class _Realtime:
             em.inputs["Strength"].default_value = 1.0
             return em.outputs[0]
 
+        def sun_mix(has, em_k, bsdf):
+            mix = t.node("ShaderNodeMixShader")
+            t.link(has, mix.inputs["Fac"])
+            t.link(em_k, mix.inputs[1])
+            t.link(bsdf, mix.inputs[2])
+            return mix.outputs[0]
+
         slot = None
         for i in range(int(max_lights) if light_kinds is None or light_kinds else 0):
+            t.section("lamp")
             if slot is None:
                 slot, corner_in = self.lamp_slot_group(block, corners, light_kinds)
             n = _instance(t, slot, dep=t.dep, N=N, x=x, y=y, Pos=Pos, **{f"iv{a}": iv[a] for a in range(3)},
@@ -897,7 +910,9 @@ class _Realtime:
                 sun_occ = t.math("ADD", t.math("SUBTRACT", 1.0, s_), t.math("MULTIPLY", s_, self.world_ao(t, gin, N,
                                                                                                       bent=True)))
             for k in range(int(world["suns"])):
+                t.section("world sun")
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
+                t.section("world sun")
                 term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
                 world_total = plus(world_total, term)
                 unocc = plus(unocc, self.lit(t, val, lz, 1.0, gin.outputs[f"W{k}_color"]))
@@ -907,16 +922,16 @@ class _Realtime:
                     # factor of exactly 0 or 1 leaves out SVM skips, and which keeps the sun's BTF value on the SVM
                     # stack only while this one closure is compiled
                     has = t.math("GREATER_THAN", gin.outputs[f"W{k}_cone"], 0.0)
-                    mix = t.node("ShaderNodeMixShader")
-                    t.link(has, mix.inputs["Fac"])
-                    t.link(emission(term), mix.inputs[1])
+                    em_k = emission(term)
                     if split:
-                        deferred.append(("sun", mix, (k, val, lz)))
+                        # the Mix is built with its toon (``sun_mix``), after ``sky_split``: a node is linked
+                        # into only while its section is open (``_Tree.section``)
+                        deferred.append(("sun", len(sun_toons), (k, val, lz, has, em_k)))
                         bounds.append(self.response_per_cos(t, val, lz, has, None if Bd is None else
                                                             cos_d(gin.outputs[f"W{k}_dir"], lz)))
+                        sun_toons.append(None)
                     else:
-                        t.link(self.world_sun_bsdf(t, gin, k, val, lz), mix.inputs[2])
-                    sun_toons.append(mix.outputs[0])
+                        sun_toons.append(sun_mix(has, em_k, self.world_sun_bsdf(t, gin, k, val, lz)))
                     e_k = t.vmath("DOT_PRODUCT", gin.outputs[f"W{k}_color"], (1 / 3, 1 / 3, 1 / 3))
                     world_suns.append((term, gin.outputs[f"W{k}_dir"], e_k, has))
                     cos_n = t.math("MAXIMUM", t.vmath("DOT_PRODUCT", N, t.vmath("NORMALIZE", gin.outputs[f"W{k}_dir"])),
@@ -924,20 +939,23 @@ class _Realtime:
                     direct.append((t.vmath("SCALE", gin.outputs[f"W{k}_color"], scale=cos_n),
                                    t.math("MULTIPLY", e_k, cos_n)))
             if world.get("parts") is not None:
+                t.section("world transfer")
                 sky_raw = self.world_transfer(t, gin, frame, corners, world["parts"])
                 sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N, bent=True))
                 world_total = plus(world_total, sky)
                 if split:
+                    t.section("sky")
                     sky_bsdf, cprime, rest = self.sky_split(t, gin, N, sky_raw, world["order"], bounds, Bd)
                     for kind, where, args in deferred:
+                        t.section("toon")
                         if kind == "lamp":
                             val, lz, on, ldir, half = args
                             minus = t.vmath("SCALE", cprime, scale=t.math("MULTIPLY", on, cos_d(ldir, lz)))
                             toons[where] = self.lamp_bsdf(t, val, lz, on, ldir, half, minus)
                         else:
-                            k, val, lz = args
+                            k, val, lz, has, em_k = args
                             minus = t.vmath("SCALE", cprime, scale=cos_d(gin.outputs[f"W{k}_dir"], lz))
-                            t.link(self.world_sun_bsdf(t, gin, k, val, lz, minus), where.inputs[2])
+                            sun_toons[where] = sun_mix(has, em_k, self.world_sun_bsdf(t, gin, k, val, lz, minus))
                     # the rest of the response, AO-occluded; a factor of exactly 0 (none left but float rounding)
                     # skips it and its AO rays
                     mix = t.node("ShaderNodeMixShader")
@@ -986,6 +1004,7 @@ class _Realtime:
             t.link(shadowed, add.inputs[0])
             t.link(cl, add.inputs[1])
             shadowed = add.outputs[0]
+        t.section("eevee")
         if EEVEE_WORLD_SUN_VISIBILITY and world_suns:
             # the world suns × one visibility as EEVEE's lighting gives it: EEVEE turns the world's excess above
             # World › Sun Threshold into one shadowed sun of its own, whose shadow Shader to RGB sees. One for all
@@ -1002,6 +1021,7 @@ class _Realtime:
                 e_all = c if e_all is None else t.math("ADD", e_all, c)
             v = self.eevee_visibility(t, gin, N, mean_dir, e_all, [(ldir, e) for _, ldir, e in slots],
                                       dict(world, suns=0))
+            t.section("eevee")
             for term, sdir, e_k, has in world_suns:
                 f = t.math("MULTIPLY", has, gin.outputs["EEVEE Sun Shadow"])
                 seen = plus(seen, t.vmath("SCALE", term, scale=t.math(
@@ -1023,6 +1043,7 @@ class _Realtime:
                            t.math("MULTIPLY", t.math("SUBTRACT", 1.0, g), v))
             seen = plus(seen, t.vmath("SUBTRACT", t.vmath("SCALE", sky_raw, scale=v), sky))
         for i, (term, ldir, e) in enumerate(slots):
+            t.section("eevee")
             others = [(slots[j][1], slots[j][2]) for j in range(len(slots)) if j != i]
             seen = plus(seen, t.vmath("SCALE", term, scale=self.eevee_visibility(t, gin, N, ldir, e, others, world)))
         return em, shadowed, emission(seen)

@@ -12,13 +12,23 @@ PATH_PROP = "btf_path"          # the material's reconstruction path: "osl" | "c
 DIR_PROP = "btf_factor_dir"
 
 
+# the interface socket type of a socket crossing into or out of a section (``_Tree.section``)
+_IFACE = {"VALUE": "NodeSocketFloat", "VECTOR": "NodeSocketVector", "RGBA": "NodeSocketColor",
+          "SHADER": "NodeSocketShader", "INT": "NodeSocketInt", "BOOLEAN": "NodeSocketBool"}
+# a section is closed at the next ``section()`` once it holds this many nodes (0: no sections, one flat tree)
+SECTION_NODES = 150
+
+
 class _Tree:
     """Nodes and links with plain-number operands: ``t.math("ADD", a, 1.0)``."""
 
     def __init__(self, tree):
         self.t = tree
+        self.root = tree
         self.x = 0
         self.dep = None     # the spare output of the last ``fetch`` (see there)
+        self._open = None   # the open section: {"tree", "gi", "imports": {pointer: name}, "srcs": [root socket]}
+        self._closed = {}   # a closed section's tree pointer -> {"node": its group node in root, "go", "exports"}
 
     def node(self, kind, **props):
         # bpy 5.0.1 updates the whole tree (its topology cache) on every node, link and property set, even one
@@ -32,9 +42,72 @@ class _Tree:
         self.x += 1
         return n
 
+    def section(self, name="part"):
+        """From here on, nodes go into a nested group (a *section* of the tree) once the open one holds
+        ``SECTION_NODES``: bpy's per-call update then walks a section, not the whole group, so a large group
+        builds in linear time (``benchmarks/bench_group_build.py``). Cycles and EEVEE inline nested groups,
+        so the compiled shader is the same graph. Sockets cross sections on their own (``_resolve``): a root
+        socket read in a section becomes one of its inputs, a closed section's socket read later one of its
+        outputs. The one thing a caller must not do is link into a node of a section already closed (it
+        would need a link back against the sections' order): build such a node where its inputs are known."""
+        if not SECTION_NODES:
+            return
+        if self._open is not None:
+            if len(self.t.nodes) < SECTION_NODES:
+                return
+            self._close()
+        tree = bpy.data.node_groups.new(f"{self.root.name} · {name}", "ShaderNodeTree")
+        tree["btf_section"] = True
+        gi = tree.nodes.new("NodeGroupInput")
+        go = tree.nodes.new("NodeGroupOutput")
+        self._open = {"tree": tree, "gi": gi, "go": go, "imports": {}, "srcs": []}
+        self.t = tree
+
+    def _close(self):
+        o, self._open = self._open, None
+        self.t = self.root
+        g = self.root.nodes.new("ShaderNodeGroup")
+        g.node_tree = o["tree"]
+        for i, src in enumerate(o["srcs"]):
+            self.root.links.new(src, g.inputs[f"i{i}"])
+        self._closed[o["tree"].as_pointer()] = {"node": g, "go": o["go"], "exports": {}}
+
+    def _resolve(self, val, tree):
+        """``val`` (a socket of this group's root or of one of its sections) as a socket of ``tree``."""
+        vt = val.id_data
+        if vt == tree:
+            return val
+        closed = self._closed.get(vt.as_pointer())
+        if closed is not None:
+            # a closed section's socket: one of its outputs (made the first time it is read outside)
+            key = val.as_pointer()
+            name = closed["exports"].get(key)
+            if name is None:
+                name = f"o{len(closed['exports'])}"
+                vt.interface.new_socket(name, in_out="OUTPUT", socket_type=_IFACE[val.type])
+                vt.links.new(val, closed["go"].inputs[name])
+                closed["exports"][key] = name
+            return self._resolve(closed["node"].outputs[name], tree)
+        o = self._open
+        if o is not None and vt == o["tree"] and tree == self.root:
+            # read by the root (its outputs): the open section closes first
+            self._close()
+            return self._resolve(val, tree)
+        if o is not None and tree == o["tree"] and vt == self.root:
+            key = val.as_pointer()
+            name = o["imports"].get(key)
+            if name is None:
+                name = f"i{len(o['srcs'])}"
+                tree.interface.new_socket(name, in_out="INPUT", socket_type=_IFACE[val.type])
+                o["imports"][key] = name
+                o["srcs"].append(val)
+            return o["gi"].outputs[name]
+        raise BTFError(f"a node-group builder linked {val.node.name!r} of {vt.name!r} into {tree.name!r}: "
+                       "a section closed already", self.root.name)
+
     def _in(self, sock, val):
         if isinstance(val, bpy.types.NodeSocket):
-            self.t.links.new(val, sock)
+            sock.id_data.links.new(self._resolve(val, sock.id_data), sock)
         elif val is not None:
             sock.default_value = val
 
@@ -79,7 +152,7 @@ class _Tree:
         return n.outputs["Color"], n.outputs["Alpha"]
 
     def link(self, a, b):
-        self.t.links.new(a, b)
+        b.id_data.links.new(self._resolve(a, b.id_data), b)
 
     def fetch(self, img, u, v, need=4, interpolation="Closest", extension="EXTEND"):
         """RGBA scalars of ``img`` (Closest) at computed coordinates ``(u, v)``: a list of 4 float
