@@ -18,7 +18,8 @@ group's scalar AO is exact). ``--sky-visibility``: how Cycles' shadowed column o
 Cost (Cycles CPU seconds of the process per sample, the slope between 8 and 32 spp or ``--cost-spp A,B``, the median of
 ``--cost-repeats`` runs, ``--cost-size`` px): the group lit by
 the HDRI (its suns + transfer + AO) vs the same group lit by one sun lamp vs a Principled BSDF reading 4
-image textures under the same HDRI, and the group with *Apply*'s 4 lamp slots, all off (their fetches are left out). Size: the world data of one material (the group node's values) and the
+image textures under the same HDRI, and the group with *Apply*'s 4 lamp slots, all off (their fetches are left out).
+``--eevee-cost A,B``: the same cases' EEVEE frame time (``eevee_cost``). Size: the world data of one material (the group node's values) and the
 transfer texture, and the time to reduce a 4096 × 2048 HDRI (a 16k map is reduced the same way, strip by
 strip).
 """
@@ -125,6 +126,42 @@ def render(mods, scn, engine, samples, size, path, aa=False):
     t0 = time.process_time()
     S.render_to(scn, path)
     return read_exr(path)[..., :3], time.process_time() - t0
+
+
+def eevee_cost(mods, scene_for, args, tmp):
+    """EEVEE's frame time per case of the Cycles cost rows: each TAA sample renders the frame once, so the slope of
+    the render time between A and B samples is the time of one frame; a 1-sample render first compiles the scene's
+    shaders (EEVEE keeps them), so the slope holds no compilation. Wall and process CPU seconds (headless, EEVEE
+    runs on Mesa's software GL here: its CPU threads are this process's)."""
+    a, b = (int(x) for x in args.eevee_cost.split(","))
+    out = {}
+    cases = ("group + HDRI", "group + one sun", "principled 4 tex + HDRI") + \
+        (("group + one sun, lamp shadows", "group + HDRI, sun shadows") if args.shadows else ())
+    for case in cases:
+        walls, cpus = [], []
+        for _ in range(max(1, args.cost_repeats)):
+            scn = scene_for(case)
+            path = os.path.join(tmp, "eevee_cost.exr")
+            render(mods, scn, "eevee", 1, args.cost_size, path)
+            got = []
+            for spp in (a, b):
+                w0 = time.perf_counter()
+                cpu = render(mods, scn, "eevee", spp, args.cost_size, path)[1]
+                got.append((time.perf_counter() - w0, cpu))
+            walls.append((got[1][0] - got[0][0]) / (b - a))
+            cpus.append((got[1][1] - got[0][1]) / (b - a))
+            print(f"eevee cost {case:26s}: {1000 * walls[-1]:.1f} ms wall / {1000 * cpus[-1]:.1f} ms CPU per frame "
+                  f"({args.cost_size}², {a} → {b} samples: {got[0][0]:.2f} → {got[1][0]:.2f} s wall)", flush=True)
+        out[case] = {"wall_s": float(np.median(walls)), "cpu_s": float(np.median(cpus))}
+    w = {k: v["wall_s"] for k, v in out.items()}
+    print(f"eevee cost ratios (wall): HDRI/one sun {w['group + HDRI'] / w['group + one sun']:.2f}× (target ≤ 1.5), "
+          f"HDRI group/Principled {w['group + HDRI'] / w['principled 4 tex + HDRI']:.2f}× (target ≤ 1.0); "
+          f"load {os.getloadavg()[0]:.1f}")
+    if args.shadows:
+        print(f"eevee cost ratios (wall), shadowed outputs: HDRI/one sun "
+              f"{w['group + HDRI, sun shadows'] / w['group + one sun, lamp shadows']:.2f}×, HDRI group/Principled "
+              f"{w['group + HDRI, sun shadows'] / w['principled 4 tex + HDRI']:.2f}×")
+    return out
 
 
 def masks(cam, size, texels):
@@ -326,6 +363,10 @@ def main(argv=None):
                         "factor images, a point-sampled reference does not); 0: point samples (default)")
     p.add_argument("--only-shadows", action="store_true",
                    help="with --shadows: only the shadowed columns (what Apply gives an artist)")
+    p.add_argument("--eevee-cost", default=None, metavar="A,B",
+                   help="also EEVEE's frame time: wall and CPU seconds per TAA sample, the slope between A and B "
+                        "samples on one scene after a 1-sample warm-up (its shaders compiled), same cases")
+    p.add_argument("--no-cycles-cost", action="store_true", help="with --eevee-cost: EEVEE's cost rows only")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -448,7 +489,8 @@ def main(argv=None):
                     o.data.materials.append(m)
             return scn
 
-        for case in ("group + HDRI", "group + one sun", "principled 4 tex + HDRI", "group + HDRI, 4 lamp slots") + \
+        for case in () if args.no_cycles_cost else \
+                ("group + HDRI", "group + one sun", "principled 4 tex + HDRI", "group + HDRI, 4 lamp slots") + \
                 (("group + one sun, lamp shadows", "group + HDRI, sun shadows",
                   "group + HDRI, sun shadows, 4 lamp slots") if args.shadows else ()):
             slopes = []
@@ -462,17 +504,20 @@ def main(argv=None):
             if len(slopes) > 1:
                 print(f"cost {case:26s}: median {cost[case]:.4f} of {len(slopes)} (range {min(slopes):.4f} … "
                       f"{max(slopes):.4f})", flush=True)
-        print(f"cost ratios: HDRI/one sun {cost['group + HDRI'] / cost['group + one sun']:.2f}× (target ≤ 1.5), "
-              f"HDRI group/Principled {cost['group + HDRI'] / cost['principled 4 tex + HDRI']:.2f}× (target ≤ 1.0); "
-              f"load {os.getloadavg()[0]:.1f}")
-        if args.shadows:
-            print(f"cost ratio: one sun with lamp shadows / without "
-                  f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×; HDRI with its suns' "
-                  f"shadows / without {cost['group + HDRI, sun shadows'] / cost['group + HDRI']:.2f}×")
-        print(f"cost of Apply's 4 lamp slots, all off: {cost['group + HDRI, 4 lamp slots'] / cost['group + HDRI']:.2f}× the "
-              f"group's 1" + (f"; with shadows {cost['group + HDRI, sun shadows, 4 lamp slots'] / cost['group + HDRI, sun shadows']:.2f}×"
-                             if args.shadows else ""))
+        if cost:
+            print(f"cost ratios: HDRI/one sun {cost['group + HDRI'] / cost['group + one sun']:.2f}× (target ≤ 1.5), "
+                  f"HDRI group/Principled {cost['group + HDRI'] / cost['principled 4 tex + HDRI']:.2f}× (target ≤ 1.0); "
+                  f"load {os.getloadavg()[0]:.1f}")
+            if args.shadows:
+                print(f"cost ratio: one sun with lamp shadows / without "
+                      f"{cost['group + one sun, lamp shadows'] / cost['group + one sun']:.2f}×; HDRI with its suns' "
+                      f"shadows / without {cost['group + HDRI, sun shadows'] / cost['group + HDRI']:.2f}×")
+            print(f"cost of Apply's 4 lamp slots, all off: {cost['group + HDRI, 4 lamp slots'] / cost['group + HDRI']:.2f}× the "
+                  f"group's 1" + (f"; with shadows {cost['group + HDRI, sun shadows, 4 lamp slots'] / cost['group + HDRI, sun shadows']:.2f}×"
+                                 if args.shadows else ""))
         results["cost"] = cost
+        if args.eevee_cost:
+            results["eevee_cost"] = eevee_cost(mods, scene_for, args, tmp)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)

@@ -122,7 +122,7 @@ def test_osl_from_a_measured_btf_gets_an_fmf_group_for_eevee(bpy, ext, sample, t
     WL = _mod("world_light")
     # what shaders.register() installs: a group without world inputs is rebuilt with them
     _mod("lights").set_realtime_loader(lambda: _mod("nodegroups"))
-    w = bpy.data.worlds.new("Flat grey")
+    w = _mod("compat").new_world("Flat grey")
     if bpy.app.version < (5, 0, 0):
         w.use_nodes = True
     next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground").inputs["Color"].default_value = \
@@ -176,7 +176,7 @@ def test_realtime_faces_away_from_the_sun_are_lit_by_the_world(bpy, ext, sample)
     objs = S.build_scene_objects(scene, "sphere+floor", N, N)
     S.add_camera(scene, parse_camera(cam))
     S.add_light(scene, parse_light(sun))
-    w = bpy.data.worlds.new("Flat grey")
+    w = _mod("compat").new_world("Flat grey")
     if bpy.app.version < (5, 0, 0):
         w.use_nodes = True
     bg = next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")

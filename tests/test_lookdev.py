@@ -57,7 +57,7 @@ def test_material_preview_hdri_lights_the_group_and_never_a_render_or_a_save(bpy
     try:
         scn = S.reset()
         objs = S.build_scene_objects(scn, "sphere+floor", N, N)
-        w = bpy.data.worlds.new("Flat")
+        w = _mod("compat").new_world("Flat")
         bg = next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
         bg.inputs["Color"].default_value = (GREY, GREY, GREY, 1.0)
         scn.world = w

@@ -101,7 +101,7 @@ def _scene(objs_for, lights=(SUN,), world_rgb=None):
         S.add_light(scn, parse_light(spec))
     if world_rgb is not None:
         import bpy
-        w = bpy.data.worlds.new("BTF test world")
+        w = _mod("compat").new_world("BTF test world")
         if bpy.app.version < (5, 0, 0):
             w.use_nodes = True
         bg = next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")

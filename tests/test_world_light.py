@@ -256,7 +256,7 @@ def _render_scene(sample, world_path=None, world_rgb=None, engine="cycles", samp
         S.set_world_env(scn, world_path)
     elif world_rgb is not None:
         import bpy
-        w = bpy.data.worlds.new("Flat grey")
+        w = _mod("compat").new_world("Flat grey")
         bg = next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
         bg.inputs["Color"].default_value = (*world_rgb, 1.0)
         bg.inputs["Strength"].default_value = 1.0
@@ -463,7 +463,7 @@ def test_world_change_updates_the_group(bpy, ext, sample):
     try:
         scn = S.reset()
         S.build_scene_objects(scn, "sphere+floor", N, N)
-        w = bpy.data.worlds.new("Flat")
+        w = _mod("compat").new_world("Flat")
         bg = next(n for n in w.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
         bg.inputs["Color"].default_value = (0.2, 0.2, 0.2, 1.0)
         scn.world = w
