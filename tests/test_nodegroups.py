@@ -263,3 +263,57 @@ def test_realtime_group_refuses_what_overflows_cycles_svm_stack(bpy, ext, sample
                   size=(16, 16))
     emu = ref.render(fi.load_factor_images(ok), "plane", ORBIT, lights, size=(16, 16))
     assert rel_rmse(img, emu, _interior(ORBIT, (16, 16))) < 0.005
+
+
+@pytest.mark.bpy
+def test_sections_carry_sockets_both_ways_and_refuse_a_link_back(bpy, ext, monkeypatch, tmp_path):
+    """``_Tree.section``: a root socket read in a section becomes one input of it (once, however often it is read), a
+    closed section's socket read later one output (once); the value flows through (a Cycles render of an emission
+    of 0.25 · 2 + 0.5 set up across 3 trees reads 1.0); a link into a node of a closed section is refused with a
+    BTFError naming both trees, as it would make the sections' order circular."""
+    tree_mod = _mod("nodegroups.tree")
+    S = _mod("scene")
+    monkeypatch.setattr(tree_mod, "SECTION_NODES", 1)        # every section() call closes the open section
+    scene = S.reset()
+    ng = bpy.data.node_groups.new("sections", "ShaderNodeTree")
+    ng.interface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+    t = tree_mod._Tree(ng)
+    gout = t.node("NodeGroupOutput")
+    quarter = t.math("MULTIPLY", 0.5, 0.5)                  # root
+    t.section("a")
+    doubled = t.math("ADD", quarter, quarter)              # in section a: one input for both reads
+    held = t.node("ShaderNodeMath", operation="ADD")        # a node of section a, linked into later (refused)
+    t.section("b")
+    one = t.math("ADD", doubled, 0.5)                      # in section b: a's output, imported through the root
+    em = t.node("ShaderNodeEmission")
+    t._in(em.inputs["Strength"], one)
+    em.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    with pytest.raises(BTFError, match="section closed already"):
+        t._in(held.inputs[1], one)
+    t.link(em.outputs[0], gout.inputs["Emission"])          # closes section b, exports its emission
+    groups = [n for n in ng.nodes if n.bl_idname == "ShaderNodeGroup"]
+    assert [g.label for g in groups] == ["a", "b"]
+    a, b = (g.node_tree for g in groups)
+    ins = lambda tr: [s for s in tr.interface.items_tree if s.in_out == "INPUT"]      # noqa: E731
+    outs = lambda tr: [s for s in tr.interface.items_tree if s.in_out == "OUTPUT"]    # noqa: E731
+    assert (len(ins(a)), len(outs(a)), len(ins(b)), len(outs(b))) == (1, 1, 1, 1)
+    assert a.get("btf_section") and b.get("btf_section")
+    # rendered: a plane whose material is that group, seen from above, emits 1.0
+    S.build_scene_objects(scene, "plane", 4, 4)
+    S.add_camera(scene, parse_camera("top-ortho"))
+    mat = _mod("compat").new_material("sections")
+    for n in list(mat.node_tree.nodes):
+        mat.node_tree.nodes.remove(n)
+    g = mat.node_tree.nodes.new("ShaderNodeGroup")
+    g.node_tree = ng
+    out = mat.node_tree.nodes.new("ShaderNodeOutputMaterial")
+    mat.node_tree.links.new(g.outputs["Emission"], out.inputs["Surface"])
+    for o in scene.objects:
+        if o.type == "MESH":
+            o.data.materials.append(mat)
+    S.setup_render(scene, "cycles", 1, (8, 8))
+    scene.cycles.shading_system = False
+    S.render_to(scene, str(tmp_path / "sections.exr"))
+    img = read_exr(tmp_path / "sections.exr")[..., :3]
+    centre = img[3:5, 3:5]
+    assert np.allclose(centre, 1.0, atol=1e-4), centre

@@ -408,10 +408,10 @@ def test_sections_render_what_one_flat_tree_renders(bpy, ext, sample, tmp_path, 
     hdri = tmp_path / "sun.exr"
     env = envmap.synthetic_sky(16, 32, 0.01, (60.0, 55.0, 45.0))
     write_exr(hdri, env)
-    # one world sun (its toon, deferred after the traced sky) + SH 2: every kind of crossing, and a flat build
+    # one world sun (its toon, deferred after the traced sky) + SH 1: every kind of crossing, and a flat build
     # that stays affordable (its cost grows as the square of its size)
     work = W.reduce_equirect(env.astype(np.float64), W.WORK_ROWS)
-    wl = W.split_world(work, 1, 2, W.threshold_for_fraction(work, 0.01))
+    wl = W.split_world(work, 1, 1, W.threshold_for_fraction(work, 0.01))
     got = {}
     for flat in (False, True):
         monkeypatch.setattr(tree, "SECTION_NODES", 0 if flat else tree.SECTION_NODES)

@@ -60,7 +60,7 @@ class _Tree:
         tree["btf_section"] = True
         gi = tree.nodes.new("NodeGroupInput")
         go = tree.nodes.new("NodeGroupOutput")
-        self._open = {"tree": tree, "gi": gi, "go": go, "imports": {}, "srcs": []}
+        self._open = {"tree": tree, "gi": gi, "go": go, "imports": {}, "srcs": [], "name": name}
         self.t = tree
 
     def _close(self):
@@ -68,6 +68,7 @@ class _Tree:
         self.t = self.root
         g = self.root.nodes.new("ShaderNodeGroup")
         g.node_tree = o["tree"]
+        g.label = o["name"]
         for i, src in enumerate(o["srcs"]):
             self.root.links.new(src, g.inputs[f"i{i}"])
         self._closed[o["tree"].as_pointer()] = {"node": g, "go": o["go"], "exports": {}}
