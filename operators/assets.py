@@ -75,7 +75,9 @@ def write_asset_library(folder, ready=READY, texels=32, register=True):
                 mat = nodegroups.build_closure_material(name, cdir)
                 cat = "BTF/Materials/Native closures"
             mat["btf_source"] = src
-            for t in _groups(mat):
+            # the material's own groups are assets; the groups nested in them (blocks, lamp slots, sections) are
+            # parts of those, written with them but not offered alone in the Asset Browser
+            for t in (n.node_tree for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree):
                 if t not in groups:
                     groups.append(t)
             for n in (n for t in [mat.node_tree] + _groups(mat) for n in t.nodes):
