@@ -128,6 +128,51 @@ def render(mods, scn, engine, samples, size, path, aa=False):
     return read_exr(path)[..., :3], time.process_time() - t0
 
 
+def cost_split(args, mods, tmp, fdir, cam):
+    """Where the HDRI group's time goes: the split forced (``worldlight.split_world``: suns above the brightest 1 %
+    of the sphere, SH remainder of the order), no lamp slot, each of the group's two Cycles outputs (the material's
+    Cycles output relinked), per transfer-view mode; the slope of process CPU time per sample."""
+    import math
+    from btf_addon.fileio.imageio import read_exr
+    from btf_addon.render import worldlight as W
+    path = worlds(tmp)[args.cost_world][0]
+    env = read_exr(path)[..., :3].astype(np.float64)
+    work = W.reduce_equirect(env, W.WORK_ROWS)
+    spps = tuple(int(x) for x in args.cost_spp.split(","))
+    S, NG = mods["scene"], mods["nodegroups"]
+    out = {}
+    for output in ("Emission", "Shadowed"):
+        for order, suns in ((0, 0), (3, 0), (3, 4)):
+            for views in (("blend",) if order == 0 else ("blend", "stochastic")):
+                wl = W.split_world(work, suns, order, W.threshold_for_fraction(work, 0.01) if suns else math.inf)
+                slopes = []
+                for _ in range(max(1, args.cost_repeats)):
+                    scn, mat, _ = build(mods, fdir, args.texels, cam, path, ())
+                    mat = NG.build_realtime_material("BTF split", fdir, 1, scn, world=wl, lamp_shadows=True,
+                                                     light_kinds=[], transfer_views=views)
+                    mo = next(n for n in mat.node_tree.nodes
+                              if n.bl_idname == "ShaderNodeOutputMaterial" and n.target == "CYCLES")
+                    grp = mo.inputs["Surface"].links[0].from_node
+                    mat.node_tree.links.new(grp.outputs[output], mo.inputs["Surface"])
+                    for o in scn.objects:
+                        if o.type == "MESH":
+                            o.data.materials.clear()
+                            o.data.materials.append(mat)
+                    per = [render(mods, scn, "cycles", spp, args.cost_size, os.path.join(tmp, "split.exr"))[1]
+                           for spp in spps]
+                    slopes.append((per[1] - per[0]) / (spps[1] - spps[0]))
+                key = f"{output}, {suns} suns + SH {order}, {views}"
+                out[key] = float(np.median(slopes))
+                print(f"cost split {key:40s}: {out[key]:.4f} CPU s/sample (median of {len(slopes)}: "
+                      f"{', '.join(f'{x:.4f}' for x in slopes)}; {args.cost_size}², {spps[0]} → {spps[1]} spp)",
+                      flush=True)
+    print(f"load {os.getloadavg()[0]:.1f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"cost_split": out}, f, indent=1)
+    return out
+
+
 def eevee_cost(mods, scene_for, args, tmp):
     """EEVEE's frame time per case of the Cycles cost rows: each TAA sample renders the frame once, so the slope of
     the render time between A and B samples is the time of one frame; a 1-sample render first compiles the scene's
@@ -367,6 +412,10 @@ def main(argv=None):
                    help="also EEVEE's frame time: wall and CPU seconds per TAA sample, the slope between A and B "
                         "samples on one scene after a 1-sample warm-up (its shaders compiled), same cases")
     p.add_argument("--no-cycles-cost", action="store_true", help="with --eevee-cost: EEVEE's cost rows only")
+    p.add_argument("--cost-split", action="store_true",
+                   help="only: Cycles CPU s/sample of the HDRI group (--cost-world) with its split forced to SH 0 / SH 3 "
+                        "/ 4 suns + SH 3, transfer views blend and stochastic, in its Emission and Shadowed outputs "
+                        "(--cost-size px, --cost-spp slope, median of --cost-repeats)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_EXTENSIONS", tempfile.mkdtemp(prefix="btf-bench-ext-"))
@@ -398,6 +447,8 @@ def main(argv=None):
         return probe_orders(args, tmp, lf)
     if args.occlusion_lobes:
         return occlusion_lobes(args, tmp, lf, cam)
+    if args.cost_split:
+        return cost_split(args, mods, tmp, fdir, cam)
     hit, inner, free, kind_ref = masks(cam, args.size, args.texels)
     # surface pixels where the reference's analytic scene and Blender's meshes meet the same object
     same = hit & (mesh_kinds(mods, cam, args.size, args.texels) == kind_ref)
