@@ -912,7 +912,7 @@ class _Realtime:
             for k in range(int(world["suns"])):
                 t.section("world sun")
                 val, lz = self.light_value(t, block, frame, corners, gin.outputs[f"W{k}_dir"])
-                t.section("world sun")
+                t.section("world sun")      # a sun's fetches and its terms are ~150 nodes each
                 term = self.lit(t, val, lz, sun_occ, gin.outputs[f"W{k}_color"])
                 world_total = plus(world_total, term)
                 unocc = plus(unocc, self.lit(t, val, lz, 1.0, gin.outputs[f"W{k}_color"]))
@@ -939,7 +939,6 @@ class _Realtime:
                     direct.append((t.vmath("SCALE", gin.outputs[f"W{k}_color"], scale=cos_n),
                                    t.math("MULTIPLY", e_k, cos_n)))
             if world.get("parts") is not None:
-                t.section("world transfer")
                 sky_raw = self.world_transfer(t, gin, frame, corners, world["parts"])
                 sky = t.vmath("SCALE", sky_raw, scale=self.world_ao(t, gin, N, bent=True))
                 world_total = plus(world_total, sky)
