@@ -47,9 +47,12 @@ def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True
         S.set_world_env(scn, env)
     mat = NG.build_realtime_material("BTF", sample["fdir"], max(1, len(lights)), scn, world=world,
                                      lamp_shadows=lamp_shadows)
-    S.setup_render(scn, engine, samples, size)
-    scn.cycles.shading_system = False
-    scn.cycles.max_bounces = 0
+    def settings(n):
+        S.setup_render(scn, engine, n, size)        # (it turns OSL on)
+        scn.cycles.shading_system = False
+        scn.cycles.max_bounces = 0
+
+    settings(samples)
     for o in objs:
         o.data.materials.clear()
         o.data.materials.append(mat)
@@ -62,9 +65,7 @@ def _render(sample, scene_kind, camera, lights, size, samples, lamp_shadows=True
     link = mo.inputs["Surface"].links[0]
     assert link.from_socket.name == ("Shadowed" if engine == "cycles" else "EEVEE Shadowed")
     mat.node_tree.links.new(link.from_node.outputs["Emission"], mo.inputs["Surface"])
-    S.setup_render(scn, engine, flat_samples, size)
-    scn.cycles.shading_system = False
-    scn.cycles.max_bounces = 0
+    settings(flat_samples)
     flat = sample["tmp"] / f"{tag}_flat.exr"
     S.render_to(scn, str(flat))
     return read_exr(out)[..., :3], mat, read_exr(flat)[..., :3]

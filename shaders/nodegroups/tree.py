@@ -27,7 +27,8 @@ class _Tree:
         self.root = tree
         self.x = 0
         self.dep = None     # the spare output of the last ``fetch`` (see there)
-        self._open = None   # the open section: {"tree", "gi", "imports": {pointer: name}, "srcs": [root socket]}
+        self._open = None   # the open section: its tree, group input/output nodes, name, imports (socket pointer ->
+        #                     input name) and their root sockets, in input order
         self._closed = {}   # a closed section's tree pointer -> {"node": its group node in root, "go", "exports"}
 
     def node(self, kind, **props):
@@ -108,7 +109,7 @@ class _Tree:
 
     def _in(self, sock, val):
         if isinstance(val, bpy.types.NodeSocket):
-            sock.id_data.links.new(self._resolve(val, sock.id_data), sock)
+            self.link(val, sock)
         elif val is not None:
             sock.default_value = val
 
